@@ -1,0 +1,17 @@
+"""Specific exceptions: every failure a user can meet names the file, record or key at fault."""
+
+
+class MTPPError(Exception):
+    """Base class. The CLI prints the message on one line and exits with code 2."""
+
+
+class DataError(MTPPError):
+    """Input data is missing, malformed or inconsistent (names the file/record/key)."""
+
+
+class ConfigError(MTPPError):
+    """A configuration combination that cannot work."""
+
+
+class TrainingError(MTPPError):
+    """Training cannot go on (for example a non-finite loss)."""
