@@ -1,0 +1,14 @@
+"""Evaluation metrics: ADE/FDE per horizon, min-over-paths variants, lane accuracy."""
+from mtpp.metrics.displacement import (
+    ADE,
+    FDE,
+    HORIZONS_S,
+    STEPS_PER_SECOND,
+    LaneAccuracy,
+    MinADE,
+    MinFDE,
+    displacement_metrics,
+)
+
+__all__ = ["ADE", "FDE", "MinADE", "MinFDE", "LaneAccuracy", "displacement_metrics", "HORIZONS_S",
+           "STEPS_PER_SECOND"]

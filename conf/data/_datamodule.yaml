@@ -1,0 +1,18 @@
+# Shared by every data source: the DataModule's knobs (mtpp.data.datamodule.MTPPDataModule).
+_target_: mtpp.data.datamodule.MTPPDataModule
+_recursive_: false
+defaults:
+  - _process@process                 # the paper's pre-processing knobs (conf/data/_process.yaml)
+cache_dir: ${paths.cache_dir}
+split:
+  kind: random                       # random (paper 8:1:1 by scene) | challenge (official nuScenes lists)
+  ratios: [0.8, 0.1, 0.1]            # train : val : test, by scene
+  seed: 0                            # scene shuffle seed
+batch_size: 256                      # samples per training batch (paper)
+eval_batch_size: 512                 # samples per val/test batch
+num_workers: 0                       # DataLoader workers (0 = main process)
+process_workers: 2                   # processes for the one-off pre-processing
+rotation: true                       # random k*15 deg rotation of training samples (paper, 24x)
+turn_upsampling: 6                   # turning training samples drawn this many times as often (1 = off)
+max_train_samples: null              # cap per split, for quick runs (null = all)
+max_eval_samples: null

@@ -1,0 +1,19 @@
+# The paper's data pre-processing (mtpp.data.samples.ProcessConfig). Part of the cache key.
+history_steps: 4          # past keyframes besides the current one (2 s at 2 Hz)
+future_steps: 12          # predicted keyframes (6 s at 2 Hz), all must be annotated
+frame: translation        # translation (paper: relative to the current position) | heading
+smoothing: true           # Kalman (constant velocity) + RTS smoothing with filterpy
+smoothing_kwargs: {}      # noise levels for mtpp.data.smoothing.smooth_track
+max_angle_deg: 30.0       # deg, direction filter: lanes deviating more are removed
+points_ahead: 17          # lane points after the nearest one (18 points, 85 m)
+spacing: 5.0              # m between lane centre points
+on_lane_distance: 2.0     # m, agents farther from every lane are dropped (parked cars)
+lane_radius: 50.0         # m, radius of the surrounding-lane search
+extension: geometric      # geometric (paper, nearest point to the virtual point) | graph (lane successors)
+max_join_distance: 10.0   # m, an extension candidate needs a centre point this close to the virtual point
+min_side_offset: 1.5      # m, lanes closer than this to the middle lane's line (its own next/previous
+                          # chunks) are not side lanes; 0 = the paper's literal rule (see docs)
+raster_size: 64           # px per side of the drivable-area patch for model=map (0 = none)
+raster_extent: 128.0      # m covered by one patch side (the 6 s reach at 50 km/h is ~83 m)
+raster_resolution: 0.5    # m per cell of the scene grid the patches are sampled from
+turn_threshold_deg: 30.0  # deg of heading change over the future that counts as a turn

@@ -1,0 +1,21 @@
+# @package _global_
+# A tiny world and a tiny model, for tests and smoke runs (seconds on a CPU).
+data:
+  source:
+    world: {scenes: 6, vehicles_per_scene: 8, pedestrians_per_scene: 2}
+  batch_size: 32
+  eval_batch_size: 64
+  process_workers: 1
+model:
+  d_model: 32
+  encoder_layers: 1
+  decoder_layers: 1
+  heads: 2
+  ff_dim: 64
+  fusion_dim: 64
+trainer:
+  max_epochs: 1
+  limit_train_batches: 3
+  limit_val_batches: 2
+  limit_test_batches: 2
+  log_every_n_steps: 1

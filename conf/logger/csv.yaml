@@ -1,0 +1,6 @@
+# Plain CSV metrics in <run>/csv/metrics.csv.
+csv:
+  _target_: lightning.pytorch.loggers.CSVLogger
+  save_dir: ${paths.output_dir}
+  name: csv
+  version: ""

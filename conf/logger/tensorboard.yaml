@@ -1,0 +1,7 @@
+# TensorBoard: `tensorboard --logdir outputs` (or multirun/) shows every run, hparams included.
+tensorboard:
+  _target_: lightning.pytorch.loggers.TensorBoardLogger
+  save_dir: ${paths.output_dir}
+  name: tb
+  version: ""
+  default_hp_metric: false

@@ -1,0 +1,17 @@
+# lightning.Trainer on the CPU. Every key is a Trainer argument.
+_target_: lightning.Trainer
+default_root_dir: ${paths.output_dir}
+accelerator: cpu              # cpu | gpu | auto
+devices: 1
+max_epochs: 20                # passes over the (upsampled) training split
+max_steps: -1                 # -1 = no step limit
+precision: 32-true
+gradient_clip_val: 1.0        # global L2 norm clip (0 = off)
+log_every_n_steps: 10         # optimizer steps between scalar logs
+check_val_every_n_epoch: 1
+limit_train_batches: null     # float fraction or int batches (null = all)
+limit_val_batches: null
+limit_test_batches: null
+deterministic: false          # true: deterministic algorithms (for exact resume checks)
+enable_progress_bar: true
+num_sanity_val_steps: 0

@@ -1,0 +1,35 @@
+"""Score a physics baseline with the same metrics, on the same samples, as MTPP."""
+from __future__ import annotations
+
+from typing import Callable, Iterable
+
+import torch
+
+from mtpp.baselines.physics import constant_acceleration, constant_velocity, ctrv, kalman_prediction
+from mtpp.data.batch import Batch
+from mtpp.metrics import displacement_metrics
+
+BASELINES: dict[str, Callable] = {
+    "cv": constant_velocity,
+    "ca": constant_acceleration,
+    "ctrv": ctrv,
+    "kalman": kalman_prediction,
+}
+
+
+def baseline_paths(name: str, batch: Batch) -> torch.Tensor:
+    """(B, 1, T, 2) single-path prediction of baseline `name` in the batch frame."""
+    if name not in BASELINES:
+        raise KeyError(f"unknown baseline {name!r}; choose from {sorted(BASELINES)}")
+    hist = batch.history.double().cpu().numpy()
+    pred = BASELINES[name](hist, steps=batch.future.shape[1], dt=0.5)  # (B, T, 2)
+    return torch.as_tensor(pred, dtype=torch.float32)[:, None]
+
+
+@torch.no_grad()
+def evaluate_baseline(name: str, batches: Iterable[Batch], prefix: str = "test/") -> dict[str, float]:
+    metrics = displacement_metrics(prefix)
+    for batch in batches:
+        paths = baseline_paths(name, batch)
+        metrics.update(paths, torch.ones(paths.shape[:2]), batch.future.float())
+    return {k: float(v) for k, v in metrics.compute().items()}

@@ -1,0 +1,130 @@
+"""MTPPDataModule: source -> processed cache (once, in prepare_data) -> split datasets -> typed batches."""
+from __future__ import annotations
+
+import json
+import logging
+from pathlib import Path
+
+import lightning as L
+import numpy as np
+from hydra.utils import instantiate
+from omegaconf import DictConfig, OmegaConf
+from torch.utils.data import DataLoader
+
+from mtpp.data.augment import upsample_indices
+from mtpp.data.batch import Batch
+from mtpp.data.cache import SampleCache, build_cache, cache_key
+from mtpp.data.dataset import SampleDataset
+from mtpp.data.samples import ProcessConfig
+from mtpp.data.split import make_split
+from mtpp.errors import DataError
+
+log = logging.getLogger(__name__)
+
+
+def _plain(cfg) -> dict:
+    return OmegaConf.to_container(cfg, resolve=True) if isinstance(cfg, DictConfig) else dict(cfg)
+
+
+class MTPPDataModule(L.LightningDataModule):
+    """Wraps the lane-processed samples of one source.
+
+    Args:
+        source: plain config of the source, `{_target_: ..., **kwargs}`; instantiated only when processing.
+        dataroot: the data folder (interpolated into `source`; kept for reference).
+        process: keyword arguments of `ProcessConfig` (everything that shapes the samples).
+        cache_dir: folder holding one sub-folder per cache key.
+        split: `{kind: random|challenge, ratios: [0.8, 0.1, 0.1], seed: int}`.
+        rotation: random k*15 degree rotation of training samples.
+        turn_upsampling: factor by which turning training samples are repeated (1 = off).
+    """
+
+    def __init__(
+        self,
+        source: dict,
+        dataroot: str | None = None,
+        process: dict | None = None,
+        cache_dir: str = "data/cache",
+        split: dict | None = None,
+        batch_size: int = 256,
+        eval_batch_size: int | None = None,
+        num_workers: int = 0,
+        process_workers: int = 2,
+        rotation: bool = True,
+        turn_upsampling: int = 6,
+        max_train_samples: int | None = None,
+        max_eval_samples: int | None = None,
+    ):
+        super().__init__()
+        self.dataroot = dataroot
+        self.source_cfg = _plain(source)
+        self.process = ProcessConfig(**_plain(process or {}))
+        self.cache_dir = Path(cache_dir)
+        self.split_cfg = {"kind": "random", "ratios": (0.8, 0.1, 0.1), "seed": 0, **_plain(split or {})}
+        self.batch_size, self.eval_batch_size = batch_size, eval_batch_size or batch_size
+        self.num_workers, self.process_workers = num_workers, process_workers
+        self.rotation, self.turn_upsampling = rotation, int(turn_upsampling)
+        self.max_train_samples, self.max_eval_samples = max_train_samples, max_eval_samples
+        self.cache: SampleCache | None = None
+        self.rows: dict[str, np.ndarray] = {}
+
+    @property
+    def cache_folder(self) -> Path:
+        return self.cache_dir / cache_key(self.source_cfg, self.process)
+
+    def prepare_data(self) -> None:
+        """Process the source once into the cache (reused when complete)."""
+        folder = self.cache_folder
+        if (folder / "_COMPLETE").exists():
+            return
+        source = instantiate(self.source_cfg)
+        total = len(source) if hasattr(source, "__len__") else None
+        build_cache(source.scenes(), self.process, folder, source=self.source_cfg,
+                    num_workers=self.process_workers, total=total)
+
+    def setup(self, stage: str | None = None) -> None:
+        if self.cache is not None:
+            return
+        self.cache = SampleCache(self.cache_folder)
+        split = make_split(self.split_cfg["kind"], self.cache.meta["scenes"], self.split_cfg["ratios"], self.split_cfg["seed"])
+        names = np.asarray(self.cache.meta["scenes"])
+        scene_of = names[np.asarray(self.cache.arrays["scene"])]  # (N,) scene name per sample
+        for k, scenes in split.items():
+            rows = np.flatnonzero(np.isin(scene_of, scenes))
+            cap = self.max_train_samples if k == "train" else self.max_eval_samples
+            if cap is not None and len(rows) > cap:
+                rows = np.sort(np.random.default_rng(0).choice(rows, cap, replace=False))
+            self.rows[k] = rows
+        if len(self.rows["train"]) == 0:
+            raise DataError(f"no training samples after processing (cache {self.cache_folder}); see its report.json")
+        log.info("samples per split: %s; processing report: %s", self.split_sizes(), json.dumps(self.cache.report))
+
+    def split_sizes(self) -> dict[str, int]:
+        return {k: int(len(v)) for k, v in self.rows.items()}
+
+    @property
+    def report(self) -> dict:
+        """Drop counts of the processing, plus the split sizes."""
+        return {**self.cache.report, **{f"samples_{k}": v for k, v in self.split_sizes().items()}}
+
+    def dataset(self, split: str, augment: bool = False) -> SampleDataset:
+        rows = self.rows[split]
+        if augment:
+            rows = upsample_indices(rows, np.asarray(self.cache.arrays["turn"]), self.turn_upsampling)
+        return SampleDataset(self.cache, rows, rotate_aug=augment and self.rotation)
+
+    def _loader(self, ds: SampleDataset, batch_size: int, shuffle: bool) -> DataLoader:
+        return DataLoader(ds, batch_size=batch_size, shuffle=shuffle, num_workers=self.num_workers,
+                          collate_fn=Batch.collate, persistent_workers=False, drop_last=False)
+
+    def train_dataloader(self) -> DataLoader:
+        return self._loader(self.dataset("train", augment=True), self.batch_size, shuffle=True)
+
+    def val_dataloader(self) -> DataLoader:
+        return self._loader(self.dataset("val"), self.eval_batch_size, shuffle=False)
+
+    def test_dataloader(self) -> DataLoader:
+        return self._loader(self.dataset("test"), self.eval_batch_size, shuffle=False)
+
+    def predict_dataloader(self) -> DataLoader:
+        return self.test_dataloader()

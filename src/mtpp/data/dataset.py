@@ -1,0 +1,58 @@
+"""Torch Dataset over a split of the sample cache; features and augmentation are computed per item."""
+from __future__ import annotations
+
+import numpy as np
+import torch
+from torch.utils.data import Dataset
+
+from mtpp.data.augment import rotation_angle
+from mtpp.data.batch import Batch
+from mtpp.data.cache import SampleCache
+from mtpp.data.raster import rotate_patch
+from mtpp.data.samples import rotate
+
+
+def motion_features(history: np.ndarray, dt: float) -> np.ndarray:
+    """(H, 2) positions -> (H, 6): rel x, rel y, vx, vy, ax, ay by finite differences (first step repeats)."""
+    v = np.diff(history, axis=0, prepend=history[:1]) / dt  # (H, 2)
+    v[0] = v[1] if len(v) > 1 else 0.0
+    a = np.diff(v, axis=0, prepend=v[:1]) / dt
+    a[0] = a[1] if len(a) > 1 else 0.0
+    return np.concatenate([history, v, a], axis=1)
+
+
+class SampleDataset(Dataset):
+    """Rows `rows` (indices into the cache, may repeat for upsampling) of a SampleCache."""
+
+    def __init__(self, cache: SampleCache, rows: np.ndarray, *, rotate_aug: bool = False, dt: float = 0.5):
+        self.cache, self.rows, self.rotate_aug, self.dt = cache, np.asarray(rows, np.int64), rotate_aug, dt
+        self.raster_size = int(cache.meta["process"]["raster_size"])
+
+    def __len__(self) -> int:
+        return len(self.rows)
+
+    def __getitem__(self, i: int) -> Batch:
+        a, row = self.cache.arrays, int(self.rows[i])
+        hist, fut, lanes = np.array(a["history"][row]), np.array(a["future"][row]), np.array(a["lanes"][row])
+        mask, rot = np.array(a["lane_mask"][row]), float(a["rotation"][row])
+        R = self.raster_size
+        raster = np.unpackbits(a["raster"][row])[: R * R].reshape(R, R) if R else np.zeros((0, 0), np.uint8)
+        if self.rotate_aug:
+            # torch's RNG: seeded by Lightning's seed_everything, per worker and per epoch.
+            ang = rotation_angle(torch.randint(0, 2**31 - 1, ()).item())
+            hist, fut = rotate(hist, ang), rotate(fut, ang)
+            lanes = np.where(mask[:, None, None], rotate(lanes, ang), 0.0).astype(np.float32)
+            raster = rotate_patch(raster, ang) if R else raster
+            rot -= ang  # frame_new = R(ang) frame_old, so world = R(rot - ang) frame_new + origin
+        return Batch(
+            history=torch.from_numpy(hist.astype(np.float32)),
+            features=torch.from_numpy(motion_features(hist, self.dt).astype(np.float32)),
+            future=torch.from_numpy(fut.astype(np.float32)),
+            lanes=torch.from_numpy(lanes.astype(np.float32)),
+            lane_mask=torch.from_numpy(mask),
+            lane_label=torch.tensor(int(a["lane_label"][row])),
+            raster=torch.from_numpy(raster.astype(np.float32))[None],
+            origin=torch.from_numpy(np.array(a["origin"][row], np.float64)),
+            rotation=torch.tensor(rot, dtype=torch.float64),
+            index=torch.tensor(row),
+        )

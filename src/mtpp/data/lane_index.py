@@ -1,0 +1,222 @@
+"""Fast path for lane selection: a map's lanes resampled once into flat numpy arrays.
+
+`LaneIndex.select` gives the same result as `mtpp.data.lanes.select_lanes_with_reason` on
+`LaneIndex.resampled` (same lanes, bit-identical points, same reasons). Per agent it is vectorised over
+the lanes whose bounding box reaches the agent; a lane's extension from a given start point depends
+only on the map, so it is computed once (per parameter set) and memoised.
+"""
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+
+import numpy as np
+
+from mtpp.data.lanes import (
+    EXTENSION_FAILED,
+    JOIN_TOL_M,
+    LANE_SPACING_M,
+    NO_LANE_IN_DIRECTION,
+    OFF_LANE,
+    REAR_TOL_M,
+    STATIONARY_EPS_M,
+    Extension,
+    LaneSelection,
+    ahead_of,
+    build_selection,
+    check_args,
+    cos_between,
+    cos_limit,
+    direction_ok,
+    point_dist2,
+    resample_lanes,
+    segment_dist2,
+    side_cross,
+    virtual_point,
+)
+
+_BOX_SLACK_M = 1e-6  # widen bounding-box prefilters so that rounding never drops a lane
+
+
+class LaneIndex:
+    """All lanes of one map, resampled to `spacing`, as flat arrays for fast `select` calls."""
+
+    def __init__(
+        self,
+        centerlines: Mapping[str, np.ndarray],
+        successors: Mapping[str, Sequence[str]] | None = None,
+        spacing: float = LANE_SPACING_M,
+    ) -> None:
+        self.spacing = float(spacing)
+        self.resampled, self.skipped = resample_lanes(centerlines, self.spacing)  # sorted by id
+        self.successors = successors
+        self.ids: tuple[str, ...] = tuple(self.resampled)
+        self._index = {lane_id: i for i, lane_id in enumerate(self.ids)}
+        lines = list(self.resampled.values()) or [np.zeros((0, 2))]
+        self._count = np.array([len(line) for line in lines], dtype=np.int64)  # (L,)
+        self._start = np.concatenate([[0], np.cumsum(self._count)[:-1]]).astype(np.int64)  # (L,)
+        pts = np.concatenate(lines)  # (P, 2)
+        self._x, self._y = pts[:, 0].copy(), pts[:, 1].copy()  # (P,)
+        self._dx, self._dy = np.zeros(len(pts)), np.zeros(len(pts))  # (P,) L_i = l_i - l_{i-1}
+        self._dx[1:], self._dy[1:] = self._x[1:] - self._x[:-1], self._y[1:] - self._y[:-1]
+        if len(self.ids):
+            self._dx[self._start], self._dy[self._start] = self._dx[self._start + 1], self._dy[self._start + 1]
+            box = [np.minimum.reduceat, np.maximum.reduceat]
+            self._box = np.stack([f(c, self._start) for f in box for c in (self._x, self._y)])  # (4, L)
+        else:
+            self._box = np.zeros((4, 0))
+        # segment i -> i+1 of a lane is stored at its first point i (the lane's last point has none)
+        self._ex = np.append(self._x[1:] - self._x[:-1], 1.0)  # (P,)
+        self._ey = np.append(self._y[1:] - self._y[:-1], 0.0)  # (P,)
+        self._len2 = self._ex * self._ex + self._ey * self._ey  # (P,)
+        self._next_cache: dict[tuple, list[int]] = {}
+        self._ext_cache: dict[tuple, tuple[np.ndarray, tuple[str, ...]] | None] = {}
+
+    def __len__(self) -> int:
+        return len(self.ids)
+
+    # ---- vectorised building blocks ----
+    def _near(self, px: float, py: float, reach: float) -> np.ndarray:
+        """Indices of lanes whose bounding box comes within reach of (px, py), ascending (= by id)."""
+        r = reach + _BOX_SLACK_M
+        b = self._box
+        return np.flatnonzero((b[0] - r <= px) & (px <= b[2] + r) & (b[1] - r <= py) & (py <= b[3] + r))
+
+    def _gather(self, lanes: np.ndarray, drop_last: bool = False) -> tuple[np.ndarray, np.ndarray]:
+        """(point indices of these lanes, concatenated; offset of each lane in them (len(lanes)+1,))."""
+        counts = self._count[lanes] - int(drop_last)
+        offs = np.zeros(len(lanes) + 1, dtype=np.int64)
+        np.cumsum(counts, out=offs[1:])
+        return np.arange(offs[-1]) + np.repeat(self._start[lanes] - offs[:-1], counts), offs
+
+    def _lane_minima(self, d2: np.ndarray, offs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Per lane: (min of d2, position in d2 of its first minimum)."""
+        lane_min = np.minimum.reduceat(d2, offs[:-1])
+        hits = np.flatnonzero(d2 == np.repeat(lane_min, np.diff(offs)))
+        lane_of = np.searchsorted(offs, hits, side="right") - 1
+        first = hits[np.concatenate([[True], lane_of[1:] != lane_of[:-1]])]
+        return lane_min, first
+
+    # ---- extension, memoised per map ----
+    def _next_candidates(self, lane: int, extension: str, max_join: float) -> list[int]:
+        """Lanes that may follow `lane`, best first, before excluding the ones already stitched."""
+        key = (lane, extension, max_join)
+        if key in self._next_cache:
+            return self._next_cache[key]
+        end = self._start[lane] + self._count[lane] - 1
+        lx, ly = self._dx[end], self._dy[end]
+        if extension == "geometric":
+            vx, vy, norm = virtual_point(self._x[end], self._y[end], lx, ly, self.spacing)
+            near = self._near(vx, vy, max_join)
+            idx, offs = self._gather(near)
+            x, y = self._x[idx], self._y[idx]
+            lane_min = np.minimum.reduceat(point_dist2(x, y, vx, vy), offs[:-1]) if len(near) else near
+            rear = ahead_of(x, y, vx, vy, lx, ly, norm) < -REAR_TOL_M
+            n_rear = np.add.reduceat(rear.astype(np.int64), offs[:-1]) if len(near) else near
+            order = np.lexsort((near, lane_min))
+            ok = (lane_min <= max_join * max_join) & (n_rear < 2)
+            result = [int(near[o]) for o in order if ok[o]]
+        else:
+            succ = sorted({self._index[s] for s in self.successors.get(self.ids[lane], ()) if s in self._index})
+            keys = []
+            for s in succ:
+                first = self._start[s] + 1
+                keys.append((-cos_between(lx, ly, self._dx[first], self._dy[first]), s))
+            result = [s for _, s in sorted(keys)]
+        self._next_cache[key] = result
+        return result
+
+    def _extend(self, lane: int, a: int, n_points: int, extension: str,
+                max_join: float) -> tuple[np.ndarray, tuple[str, ...]] | None:
+        """Lane `lane` from its point a on, stitched to n_points: ((n, 2), lane ids) or None; memoised."""
+        key = (lane, a, n_points, extension, max_join)
+        if key in self._ext_cache:
+            return self._ext_cache[key]
+        s = self._start[lane]
+        stop = s + min(self._count[lane], a + n_points)
+        pieces = [np.stack([self._x[s + a:stop], self._y[s + a:stop]], axis=1)]
+        have, stitched = len(pieces[0]), [lane]
+        result = None
+        while True:
+            if have >= n_points:
+                result = (np.concatenate(pieces), tuple(self.ids[i] for i in stitched))
+                break
+            nxt = next((c for c in self._next_candidates(stitched[-1], extension, max_join)
+                        if c not in stitched), None)
+            if nxt is None:
+                break
+            end = self._start[stitched[-1]] + self._count[stitched[-1]] - 1
+            c0 = self._start[nxt]
+            skip = int(point_dist2(self._x[c0], self._y[c0], self._x[end], self._y[end]) <= JOIN_TOL_M**2)
+            stop = c0 + min(self._count[nxt], skip + n_points - have)
+            pieces.append(np.stack([self._x[c0 + skip:stop], self._y[c0 + skip:stop]], axis=1))
+            have += len(pieces[-1])
+            stitched.append(nxt)
+        self._ext_cache[key] = result
+        return result
+
+    # ---- the public call ----
+    def select(
+        self,
+        position: np.ndarray,
+        direction: np.ndarray,
+        *,
+        max_angle_deg: float = 30.0,
+        points_ahead: int = 17,
+        on_lane_distance: float = 2.0,
+        extension: Extension = "geometric",
+        radius: float = 50.0,
+        max_join_distance: float = 10.0,
+        min_side_offset: float = 0.0,
+    ) -> tuple[LaneSelection | None, str | None]:
+        """Same as `select_lanes_with_reason(position, direction, self.resampled, ...)`."""
+        check_args(max_angle_deg, points_ahead, self.spacing, on_lane_distance, extension,
+                   self.successors, radius, max_join_distance)
+        px, py = float(position[0]), float(position[1])
+        dx, dy = float(direction[0]), float(direction[1])
+        # on a lane: within on_lane_distance of some segment
+        near_on = self._near(px, py, on_lane_distance)
+        seg, _ = self._gather(near_on, drop_last=True)
+        d2seg = segment_dist2(px, py, self._x[seg], self._y[seg], self._ex[seg], self._ey[seg], self._len2[seg])
+        if not len(seg) or d2seg.min() > on_lane_distance * on_lane_distance:
+            return None, OFF_LANE
+        # surrounding lanes, nearest point l_a of each, direction filter
+        near = self._near(px, py, radius)
+        if not len(near):
+            return None, NO_LANE_IN_DIRECTION
+        idx, offs = self._gather(near)
+        lane_min, first = self._lane_minima(point_dist2(self._x[idx], self._y[idx], px, py), offs)
+        pa = idx[first]  # (K,) global index of each lane's l_a
+        keep = lane_min <= radius * radius
+        if math.sqrt(dx * dx + dy * dy) >= STATIONARY_EPS_M:
+            keep &= direction_ok(dx, dy, self._dx[pa], self._dy[pa], cos_limit(max_angle_deg))
+        if not keep.any():
+            return None, NO_LANE_IN_DIRECTION
+        # middle lane, then the side of each other lane's l_a
+        mid = int(np.argmin(np.where(keep, lane_min, np.inf)))
+        m = pa[mid]
+        mlx, mly = self._dx[m], self._dy[m]
+        cross = side_cross(mlx, mly, self._x[m], self._y[m], self._x[pa], self._y[pa])
+        dist = np.abs(cross) / np.sqrt(mlx * mlx + mly * mly)
+        others = keep & ~(dist < min_side_offset)
+        others[mid] = False
+        chosen = []
+        for side in (others & (cross > 0), None, others & ~(cross > 0)):
+            if side is None:
+                chosen.append(mid)
+            elif side.any():
+                chosen.append(int(np.argmin(np.where(side, dist, np.inf))))
+            else:
+                chosen.append(None)
+        slots = []
+        for k in chosen:
+            if k is None:
+                slots.append(None)
+                continue
+            lane = int(near[k])
+            ext = self._extend(lane, int(pa[k] - self._start[lane]), points_ahead + 1, extension,
+                               float(max_join_distance))
+            if ext is None:
+                return None, EXTENSION_FAILED
+            slots.append((ext[0], ext[1], (self._x[pa[k]], self._y[pa[k]])))
+        return build_selection(slots, points_ahead + 1), None

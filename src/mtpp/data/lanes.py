@@ -1,0 +1,352 @@
+"""The paper's lane processing: direction filtering, nearest three lanes and lane extension (reference).
+
+`select_lanes` loops over lanes in Python and is the definition of the result; the vectorised fast
+path `mtpp.data.lane_index.LaneIndex` must return identical selections on `LaneIndex.resampled`.
+Both use the same element-wise helpers below, so every comparison sees bit-identical floats.
+
+Choices where the paper is ambiguous (each one has a test in tests/test_lanes.py):
+- Centre points are resampled at 0, 5, 10, ... m along the line; no partial step is added at the end, a
+  line shorter than 5 m keeps its start and end. Lanes with < 2 distinct finite points are skipped.
+- Consecutive duplicate points are removed first, so every lane direction is non-zero.
+- "In the lane region" means within `on_lane_distance` (2 m) of some centreline polyline, measured to
+  the segments, not the points; otherwise the agent is dropped ("off_lane").
+- Surrounding lanes: any centre point within `radius` (50 m) of the agent.
+- Direction filter: the angle between X_t and L_j (L_1 := L_2) may be at most `max_angle_deg`,
+  inclusive (cosine compared with 1e-12 slack). A stationary agent (|X_t| < 1e-6 m) filters nothing.
+- Nearest-point and middle-lane ties go to the first point / the smallest lane id.
+- Side of a lane: sign of cross(L_middle, l_a - l_middle); > 0 is left (CCW), == 0 (on the line) is
+  right. Per side, the smallest perpendicular distance of l_a to the line wins, ties by lane id.
+  `min_side_offset` (default 0 = the paper) excludes lanes whose l_a lies closer than that to the
+  line; with chunked maps the middle lane's own successor/predecessor chunk lies on that line and,
+  by the paper's rule, wins a side (see the module test), so 1-2 m is a sensible non-default.
+- Extension ("geometric", the paper): v = l_k + spacing * L_k / |L_k|, L_k the last direction of the
+  last stitched lane. Candidates are all usable lanes not yet stitched into this input with a centre
+  point within `max_join_distance` (10 m) of v, ordered by that distance (ties by id). A candidate with
+  >= 2 centre points in the rear half-plane (more than 1e-6 m behind the line through v orthogonal to
+  L_k) is discarded. Points are taken from the candidate's first one on, except that a first point
+  within 1e-6 m of the last stitched point (a shared chunk endpoint) is skipped, not duplicated.
+- Extension ("graph", for comparison): follow `successors` of the last stitched lane, taking the one
+  whose first direction deviates least from L_k (ties by id); no distance or rear test, so it jumps
+  no gap but also never leaves the lane graph. No usable successor: "extension_failed".
+- If any selected lane, middle or side, cannot be extended, the agent is dropped ("extension_failed").
+"""
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from typing import Final, Literal
+
+import numpy as np
+import shapely
+
+from mtpp.errors import ConfigError, DataError
+
+LANE_SPACING_M: Final[float] = 5.0  # m between centre points, as in the paper
+OFF_LANE: Final[str] = "off_lane"
+NO_LANE_IN_DIRECTION: Final[str] = "no_lane_in_direction"
+EXTENSION_FAILED: Final[str] = "extension_failed"
+STATIONARY_EPS_M: Final[float] = 1e-6  # |X_t| below this: no direction filtering
+COS_TOL: Final[float] = 1e-12  # slack on the cosine so that exactly max_angle_deg is kept
+REAR_TOL_M: Final[float] = 1e-6  # a point is "rear" only if more than this behind the line through v
+JOIN_TOL_M: Final[float] = 1e-6  # a candidate's first point this close to l_k is a shared endpoint
+_STEP_SLACK: Final[float] = 1e-9  # relative slack when counting full resampling steps
+
+Extension = Literal["geometric", "graph"]
+Num = float | np.ndarray  # a scalar or an array of any shape; helpers work element-wise
+LaneIds = tuple[tuple[str, ...] | None, tuple[str, ...] | None, tuple[str, ...] | None]
+
+
+@dataclass(frozen=True, eq=False)
+class LaneSelection:
+    """The lane input of one agent: left, middle and right lane, each from its nearest point l_a on."""
+
+    points: np.ndarray  # (3, P, 2) float64, P = points_ahead + 1; zeros where padded
+    mask: np.ndarray  # (3,) bool, True where the lane exists; mask[1] (middle) is always True
+    lane_ids: LaneIds  # per input: the lane ids stitched into it, in order; None where padded
+    nearest: np.ndarray  # (3, 2) float64 nearest centre point l_a of each lane; zeros where padded
+
+
+# ---- element-wise geometry shared with LaneIndex (same operations => bit-identical results) ----
+def point_dist2(x: Num, y: Num, px: Num, py: Num) -> Num:
+    """Squared distance of points (x, y) to (px, py)."""
+    dx = x - px
+    dy = y - py
+    return dx * dx + dy * dy
+
+
+def segment_dist2(px: Num, py: Num, ax: Num, ay: Num, ex: Num, ey: Num, len2: Num) -> Num:
+    """Squared distance of (px, py) to segments a -> a + e with |e|^2 = len2 > 0."""
+    t = np.clip(((px - ax) * ex + (py - ay) * ey) / len2, 0.0, 1.0)
+    qx = ax + t * ex - px
+    qy = ay + t * ey - py
+    return qx * qx + qy * qy
+
+
+def cos_limit(max_angle_deg: float) -> float:
+    """Smallest cosine kept by the direction filter (inclusive at max_angle_deg)."""
+    return math.cos(math.radians(max_angle_deg)) - COS_TOL
+
+
+def direction_ok(dx: Num, dy: Num, lx: Num, ly: Num, cos_min: float) -> Num:
+    """Whether the angle between agent direction (dx, dy) and lane directions (lx, ly) is small enough."""
+    dot = dx * lx + dy * ly
+    return dot >= cos_min * (np.sqrt(dx * dx + dy * dy) * np.sqrt(lx * lx + ly * ly))
+
+
+def side_cross(lx: Num, ly: Num, mx: Num, my: Num, ax: Num, ay: Num) -> Num:
+    """Cross product of line direction (lx, ly) at (mx, my) with points (ax, ay) - m; > 0 is left."""
+    return lx * (ay - my) - ly * (ax - mx)
+
+
+def virtual_point(kx: Num, ky: Num, lx: Num, ly: Num, spacing: float) -> tuple[Num, Num, Num]:
+    """(vx, vy, |L_k|): l_k advanced by spacing along L_k."""
+    norm = np.sqrt(lx * lx + ly * ly)
+    return kx + spacing * (lx / norm), ky + spacing * (ly / norm), norm
+
+
+def ahead_of(x: Num, y: Num, vx: Num, vy: Num, lx: Num, ly: Num, norm: Num) -> Num:
+    """Signed distance of points ahead of the line through v orthogonal to L_k (< 0: rear)."""
+    return ((x - vx) * lx + (y - vy) * ly) / norm
+
+
+def cos_between(ax: Num, ay: Num, bx: Num, by: Num) -> Num:
+    """Cosine of the angle between two non-zero directions."""
+    return (ax * bx + ay * by) / (np.sqrt(ax * ax + ay * ay) * np.sqrt(bx * bx + by * by))
+
+
+# ---- centrelines ----
+def _as_line(line: np.ndarray, lane_id: str = "?") -> np.ndarray:
+    pts = np.asarray(line, dtype=np.float64)
+    if pts.ndim != 2 or pts.shape[1] != 2:
+        raise DataError(f"lane {lane_id!r}: centreline must have shape (N, 2), got {pts.shape}")
+    return pts
+
+
+def dedupe_consecutive(line: np.ndarray) -> np.ndarray:
+    """(N, 2) -> (M, 2) without consecutive duplicate points."""
+    keep = np.ones(len(line), dtype=bool)
+    keep[1:] = np.any(line[1:] != line[:-1], axis=1)
+    return line[keep]
+
+
+def is_usable(line: np.ndarray) -> bool:
+    """A centreline needs finite coordinates and at least 2 distinct points."""
+    pts = _as_line(line)
+    return len(pts) >= 2 and bool(np.isfinite(pts).all()) and bool(np.any(pts != pts[0]))
+
+
+def resample_centerline(line: np.ndarray, spacing: float = LANE_SPACING_M) -> np.ndarray:
+    """(N, 2) centreline -> (M, 2) points at 0, spacing, 2 spacing, ... m along it (M >= 2)."""
+    pts = _as_line(line)
+    if not is_usable(pts):
+        raise DataError("centreline has fewer than 2 distinct finite points; it cannot be resampled")
+    geom = shapely.LineString(pts)
+    steps = math.floor(geom.length / spacing + _STEP_SLACK)
+    if steps == 0:
+        return pts[[0, -1]].copy()
+    points = shapely.line_interpolate_point(geom, np.arange(steps + 1) * spacing)
+    return shapely.get_coordinates(points)
+
+
+def resample_lanes(
+    centerlines: Mapping[str, np.ndarray], spacing: float = LANE_SPACING_M
+) -> tuple[dict[str, np.ndarray], tuple[str, ...]]:
+    """Resample every usable lane (sorted by id); returns (id -> (M, 2), ids of the skipped lanes)."""
+    out: dict[str, np.ndarray] = {}
+    skipped: list[str] = []
+    for lane_id in sorted(centerlines):
+        line = _as_line(centerlines[lane_id], lane_id)
+        res = dedupe_consecutive(resample_centerline(line, spacing)) if is_usable(line) else line[:0]
+        if len(res) >= 2:
+            out[lane_id] = res
+        else:
+            skipped.append(lane_id)
+    return out, tuple(skipped)
+
+
+def check_args(max_angle_deg: float, points_ahead: int, spacing: float, on_lane_distance: float,
+               extension: str, successors: Mapping | None, radius: float, max_join_distance: float) -> None:
+    """Raise ConfigError for a parameter combination that cannot work."""
+    if not 0.0 <= max_angle_deg <= 180.0:
+        raise ConfigError(f"max_angle_deg must lie in [0, 180], got {max_angle_deg}")
+    if int(points_ahead) != points_ahead or points_ahead < 0:
+        raise ConfigError(f"points_ahead must be a non-negative integer, got {points_ahead}")
+    if spacing <= 0 or on_lane_distance < 0 or radius <= 0 or max_join_distance <= 0:
+        raise ConfigError("spacing, radius and max_join_distance must be > 0, on_lane_distance >= 0")
+    if extension not in ("geometric", "graph"):
+        raise ConfigError(f"extension must be 'geometric' or 'graph', got {extension!r}")
+    if extension == "graph" and successors is None:
+        raise ConfigError("extension='graph' needs the lane successors")
+
+
+# ---- the reference ----
+def _lane_direction(line: np.ndarray, j: int) -> tuple[float, float]:
+    """L_j = l_j - l_{j-1}, with L_1 := L_2."""
+    j = max(j, 1)
+    return line[j, 0] - line[j - 1, 0], line[j, 1] - line[j - 1, 1]
+
+
+def _next_geometric(lanes: dict[str, np.ndarray], last: np.ndarray, exclude: set[str], spacing: float,
+                    max_join: float) -> str | None:
+    lx, ly = _lane_direction(last, len(last) - 1)
+    vx, vy, norm = virtual_point(last[-1, 0], last[-1, 1], lx, ly, spacing)
+    found = []
+    for lane_id, line in lanes.items():
+        if lane_id not in exclude:
+            d2 = point_dist2(line[:, 0], line[:, 1], vx, vy).min()
+            if d2 <= max_join * max_join:
+                found.append((d2, lane_id))
+    for _, lane_id in sorted(found):
+        line = lanes[lane_id]
+        rear = ahead_of(line[:, 0], line[:, 1], vx, vy, lx, ly, norm) < -REAR_TOL_M
+        if np.count_nonzero(rear) < 2:
+            return lane_id
+    return None
+
+
+def _next_graph(lanes: dict[str, np.ndarray], lane_id: str, exclude: set[str],
+                successors: Mapping[str, Sequence[str]]) -> str | None:
+    lx, ly = _lane_direction(lanes[lane_id], len(lanes[lane_id]) - 1)
+    best = None
+    for nxt in successors.get(lane_id, ()):
+        if nxt in lanes and nxt not in exclude:
+            fx, fy = _lane_direction(lanes[nxt], 0)
+            key = (-cos_between(lx, ly, fx, fy), nxt)
+            best = key if best is None or key < best else best
+    return None if best is None else best[1]
+
+
+def _extend(lanes: dict[str, np.ndarray], lane_id: str, start: int, n_points: int, spacing: float,
+            extension: str, successors: Mapping[str, Sequence[str]] | None,
+            max_join: float) -> tuple[np.ndarray, tuple[str, ...]] | None:
+    """Points of lane_id from index start on, stitched to n_points; (points (n, 2), ids) or None."""
+    pieces = [lanes[lane_id][start:start + n_points]]
+    have, ids = len(pieces[0]), [lane_id]
+    while have < n_points:
+        last = lanes[ids[-1]]
+        if extension == "geometric":
+            nxt = _next_geometric(lanes, last, set(ids), spacing, max_join)
+        else:
+            nxt = _next_graph(lanes, ids[-1], set(ids), successors)
+        if nxt is None:
+            return None
+        cand = lanes[nxt]
+        skip = int(point_dist2(cand[0, 0], cand[0, 1], last[-1, 0], last[-1, 1]) <= JOIN_TOL_M**2)
+        pieces.append(cand[skip:skip + n_points - have])
+        have += len(pieces[-1])
+        ids.append(nxt)
+    return np.concatenate(pieces), tuple(ids)
+
+
+def build_selection(slots: Sequence, n_points: int) -> LaneSelection:
+    """slots: 3 entries (left, middle, right), each None or (points (n, 2), ids, nearest (2,))."""
+    points = np.zeros((3, n_points, 2))  # (3, P, 2)
+    nearest = np.zeros((3, 2))  # (3, 2)
+    for k, slot in enumerate(slots):
+        if slot is not None:
+            points[k], nearest[k] = slot[0], slot[2]
+    mask = np.array([slot is not None for slot in slots])
+    lane_ids = tuple(None if slot is None else tuple(slot[1]) for slot in slots)
+    for arr in (points, nearest, mask):
+        arr.setflags(write=False)
+    return LaneSelection(points=points, mask=mask, lane_ids=lane_ids, nearest=nearest)
+
+
+def select_lanes_with_reason(
+    position: np.ndarray,
+    direction: np.ndarray,
+    centerlines: Mapping[str, np.ndarray],
+    max_angle_deg: float = 30.0,
+    points_ahead: int = 17,
+    spacing: float = LANE_SPACING_M,
+    on_lane_distance: float = 2.0,
+    *,
+    extension: Extension = "geometric",
+    successors: Mapping[str, Sequence[str]] | None = None,
+    radius: float = 50.0,
+    max_join_distance: float = 10.0,
+    min_side_offset: float = 0.0,
+) -> tuple[LaneSelection | None, str | None]:
+    """Select the agent's three lanes; returns (selection, None) or (None, reason it was dropped).
+
+    position, direction: (2,) agent position p_t and direction X_t = p_t - p_{t-1}, metres.
+    centerlines: id -> (N, 2) centre points, `spacing` apart, in travel order (see resample_lanes).
+    """
+    check_args(max_angle_deg, points_ahead, spacing, on_lane_distance, extension, successors, radius,
+               max_join_distance)
+    px, py = float(position[0]), float(position[1])
+    dx, dy = float(direction[0]), float(direction[1])
+    lanes = {}
+    for lane_id in sorted(centerlines):
+        line = dedupe_consecutive(_as_line(centerlines[lane_id], lane_id))
+        if len(line) >= 2 and np.isfinite(line).all():  # = is_usable(line) once deduplicated
+            lanes[lane_id] = line
+
+    def on_lane(line: np.ndarray) -> bool:
+        ex, ey = line[1:, 0] - line[:-1, 0], line[1:, 1] - line[:-1, 1]
+        d2 = segment_dist2(px, py, line[:-1, 0], line[:-1, 1], ex, ey, ex * ex + ey * ey)
+        return bool(d2.min() <= on_lane_distance * on_lane_distance)
+
+    if not any(on_lane(line) for line in lanes.values()):
+        return None, OFF_LANE
+    moving = math.sqrt(dx * dx + dy * dy) >= STATIONARY_EPS_M
+    cos_min = cos_limit(max_angle_deg)
+    kept = []  # (d2 of l_a, lane id, index a)
+    for lane_id, line in lanes.items():
+        d2 = point_dist2(line[:, 0], line[:, 1], px, py)
+        a = int(np.argmin(d2))
+        if d2[a] <= radius * radius:
+            lx, ly = _lane_direction(line, a)
+            if not moving or direction_ok(dx, dy, lx, ly, cos_min):
+                kept.append((d2[a], lane_id, a))
+    if not kept:
+        return None, NO_LANE_IN_DIRECTION
+    _, mid_id, mid_a = min(kept)
+    mline = lanes[mid_id]
+    mlx, mly = _lane_direction(mline, mid_a)
+    mnorm = np.sqrt(mlx * mlx + mly * mly)
+    best: dict[bool, tuple] = {}  # is_left -> (perpendicular distance, lane id, a)
+    for _, lane_id, a in kept:
+        if lane_id != mid_id:
+            cross = side_cross(mlx, mly, mline[mid_a, 0], mline[mid_a, 1], lanes[lane_id][a, 0],
+                               lanes[lane_id][a, 1])
+            dist = abs(cross) / mnorm
+            key, left = (dist, lane_id, a), bool(cross > 0)
+            if not dist < min_side_offset and (left not in best or key < best[left]):
+                best[left] = key
+    chosen = [best.get(True), (0.0, mid_id, mid_a), best.get(False)]
+    slots = []
+    for item in chosen:
+        if item is None:
+            slots.append(None)
+            continue
+        ext = _extend(lanes, item[1], item[2], points_ahead + 1, spacing, extension, successors,
+                      max_join_distance)
+        if ext is None:
+            return None, EXTENSION_FAILED
+        slots.append((ext[0], ext[1], lanes[item[1]][item[2]]))
+    return build_selection(slots, points_ahead + 1), None
+
+
+def select_lanes(
+    position: np.ndarray,
+    direction: np.ndarray,
+    centerlines: Mapping[str, np.ndarray],
+    max_angle_deg: float = 30.0,
+    points_ahead: int = 17,
+    spacing: float = LANE_SPACING_M,
+    on_lane_distance: float = 2.0,
+    *,
+    extension: Extension = "geometric",
+    successors: Mapping[str, Sequence[str]] | None = None,
+    radius: float = 50.0,
+    max_join_distance: float = 10.0,
+    min_side_offset: float = 0.0,
+) -> LaneSelection | None:
+    """`select_lanes_with_reason` without the reason: None when the agent is dropped."""
+    return select_lanes_with_reason(
+        position, direction, centerlines, max_angle_deg, points_ahead, spacing, on_lane_distance,
+        extension=extension, successors=successors, radius=radius,
+        max_join_distance=max_join_distance, min_side_offset=min_side_offset,
+    )[0]

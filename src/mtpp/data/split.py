@@ -1,0 +1,46 @@
+"""Scene-level splits: the paper's seeded 8:1:1, or the official nuScenes prediction-challenge split."""
+from __future__ import annotations
+
+import numpy as np
+
+from mtpp.errors import ConfigError
+
+SPLITS = ("train", "val", "test")
+
+
+def random_split(scene_names: list[str], ratios: tuple[float, float, float] = (0.8, 0.1, 0.1), seed: int = 0) -> dict[str, list[str]]:
+    """Shuffle scenes with `seed` and cut by `ratios`; each split gets >= 1 scene when there are >= 3."""
+    if len(ratios) != 3 or min(ratios) < 0 or sum(ratios) <= 0:
+        raise ConfigError(f"data.split.ratios must be three non-negative numbers, got {ratios}")
+    names = sorted(set(scene_names))
+    order = np.random.default_rng(seed).permutation(len(names))
+    r = np.asarray(ratios, float) / sum(ratios)
+    n = len(names)
+    n_val = max(int(round(r[1] * n)), 1 if n >= 3 and r[1] > 0 else 0)
+    n_test = max(int(round(r[2] * n)), 1 if n >= 3 and r[2] > 0 else 0)
+    n_train = n - n_val - n_test
+    cuts = {"train": order[:n_train], "val": order[n_train : n_train + n_val], "test": order[n_train + n_val :]}
+    return {k: [names[i] for i in v] for k, v in cuts.items()}
+
+
+def challenge_split(scene_names: list[str]) -> dict[str, list[str]]:
+    """Official prediction-challenge scenes: train = 'train', val = 'train_val', test = 'val'."""
+    from nuscenes.utils.splits import create_splits_scenes
+
+    official = create_splits_scenes()
+    train, val = official["train"], official["val"]
+    lists = {"train": set(train[200:]), "val": set(train[:200]), "test": set(val)}
+    present = set(scene_names)
+    out = {k: sorted(present & v) for k, v in lists.items()}
+    if not out["train"] or not out["test"]:
+        raise ConfigError("data.split.kind=challenge needs scenes with official nuScenes names in both the train and val lists; "
+                          f"found train={len(out['train'])}, test={len(out['test'])}")
+    return out
+
+
+def make_split(kind: str, scene_names: list[str], ratios=(0.8, 0.1, 0.1), seed: int = 0) -> dict[str, list[str]]:
+    if kind == "random":
+        return random_split(scene_names, tuple(ratios), seed)
+    if kind == "challenge":
+        return challenge_split(scene_names)
+    raise ConfigError(f"data.split.kind must be 'random' or 'challenge', got {kind!r}")

@@ -1,0 +1,115 @@
+"""MTPPModule: the LightningModule that builds MTPPNet from plain values, trains it with the paper's loss
+alpha * MSE(labelled path) + (1 - alpha) * CE(lane logits), and scores it with the displacement metrics."""
+from __future__ import annotations
+
+import lightning as L
+import torch
+import torch.nn.functional as F
+from lightning.pytorch.loggers import TensorBoardLogger
+
+from mtpp.data.batch import Batch
+from mtpp.errors import TrainingError
+from mtpp.metrics import LaneAccuracy, displacement_metrics
+from mtpp.models.network import ModelOutput, MTPPNet
+
+STAGES = ("train", "val", "test")
+
+
+class MTPPModule(L.LightningModule):
+    """All constructor arguments are primitives (saved as hparams), so load_from_checkpoint rebuilds it."""
+
+    def __init__(self, map_encoder: str = "lane", decoding: str = "ar", d_model: int = 128,
+                 encoder_layers: int = 6, decoder_layers: int = 6, heads: int = 8, ff_dim: int = 512,
+                 dropout: float = 0.1, fusion_dim: int = 512, map_dim: int = 32, history_features: int = 6,
+                 future_steps: int = 12, num_paths: int = 3, lane_points: int = 18, raster_size: int = 64,
+                 classifier_dim: int = 256, generator_dim: int = 256, position_scale: float = 10.0,
+                 alpha: float = 0.5,
+                 lr: float = 5e-4, lr_decay: float = 0.9999, incremental: bool = True,
+                 plot_every_n_epochs: int = 1) -> None:
+        super().__init__()
+        if not 0.0 <= alpha <= 1.0:
+            raise ValueError(f"alpha weights MSE against CE and must lie in [0, 1], got {alpha}")
+        self.save_hyperparameters()
+        self.net = MTPPNet(map_encoder, decoding, d_model, encoder_layers, decoder_layers, heads, ff_dim,
+                           dropout, fusion_dim, map_dim, history_features, future_steps, num_paths,
+                           lane_points, raster_size, classifier_dim, generator_dim, position_scale,
+                           incremental)
+        self.val_metrics = displacement_metrics("val/", num_paths)
+        self.test_metrics = displacement_metrics("test/", num_paths)
+        self.val_lane_acc, self.test_lane_acc = LaneAccuracy(), LaneAccuracy()
+
+    def forward(self, batch: Batch, future: torch.Tensor | None = None) -> ModelOutput:
+        """future (B, T, 2) turns on teacher forcing for NAR training; None rolls out."""
+        return self.net(batch.features, batch.lanes, batch.lane_mask, batch.raster, future)
+
+    def classification_target(self, out: ModelOutput, batch: Batch) -> torch.Tensor:
+        """The lane label (lane mode), else the index of the path with least ADE (no gradient)."""
+        if self.hparams.map_encoder == "lane":
+            return batch.lane_label
+        with torch.no_grad():
+            ade = (out.paths - batch.future.unsqueeze(1)).norm(dim=-1).mean(dim=-1)  # (B, K)
+            return ade.argmin(dim=-1)  # (B,)
+
+    def loss(self, out: ModelOutput, batch: Batch) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor,
+                                                             torch.Tensor]:
+        """(loss, mse, ce, label): MSE of the labelled path against the ground truth, CE of the logits."""
+        label = self.classification_target(out, batch)  # (B,)
+        chosen = out.paths[torch.arange(len(batch), device=label.device), label]  # (B, T, 2)
+        mse = F.mse_loss(chosen, batch.future)
+        ce = F.cross_entropy(out.logits, label)
+        alpha = self.hparams.alpha
+        return alpha * mse + (1.0 - alpha) * ce, mse, ce, label
+
+    def model_step(self, batch: Batch, stage: str) -> tuple[torch.Tensor, ModelOutput]:
+        out = self(batch, future=batch.future if stage == "train" else None)
+        loss, mse, ce, label = self.loss(out, batch)
+        if not torch.isfinite(loss):
+            bad = batch.index[:5].tolist()
+            raise TrainingError(f"non-finite {stage} loss {loss.item()} (mse {mse.item()}, ce {ce.item()}) "
+                                f"at step {self.global_step}, batch with sample index {bad}"
+                                f"{' ...' if len(batch) > 5 else ''}: check these samples (a lane label "
+                                f"on a padded lane gives an infinite CE) or lower the learning rate")
+        b = len(batch)
+        self.log(f"{stage}/loss", loss, batch_size=b, prog_bar=True)
+        self.log(f"{stage}/mse", mse, batch_size=b)
+        self.log(f"{stage}/ce", ce, batch_size=b)
+        if stage != "train":
+            metrics = self.val_metrics if stage == "val" else self.test_metrics
+            lane_acc = self.val_lane_acc if stage == "val" else self.test_lane_acc
+            metrics.update(out.paths, out.probs, batch.future)
+            lane_acc.update(out.probs, label)
+            self.log_dict(metrics, batch_size=b)
+            self.log(f"{stage}/lane_acc", lane_acc, batch_size=b)
+        return loss, out
+
+    def training_step(self, batch: Batch, batch_idx: int) -> torch.Tensor:
+        loss, _ = self.model_step(batch, "train")
+        self.log("lr", self.optimizers().param_groups[0]["lr"], batch_size=len(batch))
+        return loss
+
+    def validation_step(self, batch: Batch, batch_idx: int) -> None:
+        _, out = self.model_step(batch, "val")
+        if batch_idx == 0:
+            self._maybe_plot(batch, out)
+
+    def test_step(self, batch: Batch, batch_idx: int) -> None:
+        self.model_step(batch, "test")
+
+    def predict_step(self, batch: Batch, batch_idx: int) -> dict[str, torch.Tensor]:
+        out = self(batch)
+        return {"index": batch.index, "paths": out.paths, "probs": out.probs}  # frame coordinates (m)
+
+    def _maybe_plot(self, batch: Batch, out: ModelOutput) -> None:
+        every = self.hparams.plot_every_n_epochs
+        if (not every or self.current_epoch % every or self.trainer.sanity_checking
+                or not self.trainer.is_global_zero or not isinstance(self.logger, TensorBoardLogger)):
+            return
+        from mtpp.models.plots import plot_predictions  # matplotlib only when plotting
+
+        fig = plot_predictions(batch, out.paths, out.probs, samples=4)
+        self.logger.experiment.add_figure("val/predictions", fig, global_step=self.global_step, close=True)
+
+    def configure_optimizers(self):
+        optimizer = torch.optim.Adam(self.parameters(), lr=self.hparams.lr)
+        scheduler = torch.optim.lr_scheduler.ExponentialLR(optimizer, gamma=self.hparams.lr_decay)
+        return {"optimizer": optimizer, "lr_scheduler": {"scheduler": scheduler, "interval": "step"}}

@@ -1,0 +1,291 @@
+"""ScenarioNet adapter: reads ScenarioNet scenario pickles (e.g. converted nuScenes) into `Scene`s.
+
+Rules, stated once:
+- Time: the converter writes nuScenes at 10 Hz, linearly interpolated from the 2 Hz keyframes, so
+  every `stride`-th step from index 0 is an original annotation, stride = round(0.5 s / sample_rate).
+  Only those steps are kept; timestamps are `metadata.ts[::stride]` made relative to the first one.
+- Tracks: every object becomes a `Track` (cones and barriers too; later stages filter on category).
+  Positions/headings at invalid steps are set to NaN (the pickle stores zeros there). Tracks with no
+  valid keyframe are dropped. The category is the nuScenes name in `tracks[id].metadata.type`, else the
+  ScenarioNet type mapped through `SCENARIONET_TYPE_TO_CATEGORY` ("unknown" for the rest). The ego
+  (`metadata.sdc_id`, "ego" for nuScenes) is kept as category "vehicle.ego" so that callers can tell it
+  apart (nuScenes prediction excludes it) while `Track.is_vehicle` stays true.
+- Lanes: `map_features` entries whose type starts with "LANE" and have a `polyline`; consecutive
+  duplicate points are dropped and lanes with fewer than 2 distinct points are skipped. Connectivity
+  comes from `exit_lanes`/`entry_lanes` when any lane carries them, else it is rebuilt: lane B
+  succeeds lane A when B's first point lies within `connect_tol_m` of A's last point (KD-tree) and
+  their directions there differ by less than `connect_max_angle_deg`.
+- Drivable area: the union (shapely.union_all) of each lane's `polygon` where it has one, and of its
+  centreline buffered to `FALLBACK_LANE_WIDTH_M` where it has not (nuScenes lane connectors carry no
+  polygon in this export). The export has no nuScenes drivable_area layer, so parking lots etc. are
+  missing.
+- Files: a pickle that is not a dict with any of `tracks`/`map_features`/`metadata` (for example
+  dataset_summary.pkl, dataset_mapping.pkl), or that needs modules we do not have to unpickle, is
+  another format: it is skipped with a warning and recorded in `source.skipped`. A pickle that has some
+  of those keys but misses one, has a malformed entry, or cannot be unpickled at all (truncated,
+  corrupt) is a broken scenario: `DataError` naming the file and key.
+"""
+from __future__ import annotations
+
+import logging
+import pickle
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any, Final
+
+import numpy as np
+import shapely
+from scipy.spatial import cKDTree
+
+from mtpp.data.scene import NUSC_DT, LaneGraph, Scene, Track
+from mtpp.errors import DataError
+
+log = logging.getLogger(__name__)
+
+SCENARIO_KEYS: Final[tuple[str, ...]] = ("tracks", "map_features", "metadata")
+EGO_CATEGORY: Final[str] = "vehicle.ego"
+FALLBACK_LANE_WIDTH_M: Final[float] = 3.5  # m, width of a buffered centreline without polygon
+SCENARIONET_TYPE_TO_CATEGORY: Final[dict[str, str]] = {
+    "VEHICLE": "vehicle.car",
+    "PEDESTRIAN": "human.pedestrian.adult",
+    "CYCLIST": "vehicle.bicycle",
+    "TRAFFIC_CONE": "movable_object.trafficcone",
+    "TRAFFIC_BARRIER": "movable_object.barrier",
+}
+
+
+class ScenarioNetSource:
+    """All ScenarioNet scenario pickles (`*.pkl`, recursive) under `root`, sorted by file name."""
+
+    def __init__(
+        self,
+        root: str | Path,
+        keyframe_stride: int | None = None,  # steps kept: None = round(0.5 s / sample_rate)
+        *,
+        connect_tol_m: float = 0.5,  # m, end-to-start distance that links two lanes
+        connect_max_angle_deg: float = 90.0,  # deg, largest direction change at a link
+    ) -> None:
+        self.root = Path(root)
+        if not self.root.is_dir():
+            raise DataError(f"ScenarioNet root {self.root} does not exist or is not a folder")
+        if keyframe_stride is not None and keyframe_stride < 1:
+            raise ValueError(f"keyframe_stride must be >= 1, got {keyframe_stride}")
+        self.keyframe_stride = keyframe_stride
+        self.connect_tol_m = connect_tol_m
+        self.connect_max_angle_deg = connect_max_angle_deg
+        self.paths: list[Path] = sorted(self.root.rglob("*.pkl"), key=lambda p: (p.name, str(p)))
+        if not self.paths:
+            raise DataError(f"no ScenarioNet scenario pickles under {self.root}")
+        self.skipped: list[tuple[Path, str]] = []  # (file, reason) of pickles that are not scenarios
+
+    def scenes(self) -> Iterator[Scene]:
+        """Yield one `Scene` per scenario pickle; raises DataError if none of the pickles is one."""
+        self.skipped = []
+        yielded = 0
+        for path in self.paths:
+            scene = self.load(path)
+            if scene is not None:
+                yielded += 1
+                yield scene
+        if yielded == 0:
+            raise DataError(
+                f"no ScenarioNet scenario pickles under {self.root} "
+                f"({len(self.skipped)} other pickles skipped)"
+            )
+
+    def load(self, path: str | Path) -> Scene | None:
+        """One file as a Scene; None (and an entry in `skipped`) if it is not a scenario pickle."""
+        path = Path(path)
+        try:
+            with path.open("rb") as f:
+                data = pickle.load(f)
+        except (ModuleNotFoundError, ImportError, AttributeError) as exc:
+            return self._skip(path, f"pickle needs code we do not have ({exc}); not a ScenarioNet scenario")
+        except Exception as exc:  # truncated or corrupt: a scenario we cannot read
+            raise DataError(f"{path}: cannot unpickle ({type(exc).__name__}: {exc})") from exc
+        if not isinstance(data, dict):
+            return self._skip(path, f"holds a {type(data).__name__}, not a scenario dict")
+        present = [k for k in SCENARIO_KEYS if k in data]
+        if not present:
+            return self._skip(path, f"dict without any of the keys {list(SCENARIO_KEYS)}")
+        missing = [k for k in SCENARIO_KEYS if k not in data]
+        if missing:
+            raise DataError(f"{path}: scenario pickle misses key '{missing[0]}' (has {present})")
+        return scene_from_scenario(
+            data,
+            path=path,
+            keyframe_stride=self.keyframe_stride,
+            connect_tol_m=self.connect_tol_m,
+            connect_max_angle_deg=self.connect_max_angle_deg,
+        )
+
+    def _skip(self, path: Path, reason: str) -> None:
+        log.warning("skipping %s: %s", path, reason)
+        self.skipped.append((path, reason))
+        return None
+
+
+def _get(d: Any, key: str, path: Path, where: str) -> Any:
+    if not isinstance(d, dict) or key not in d:
+        raise DataError(f"{path}: scenario misses key '{where}{key}'")
+    return d[key]
+
+
+def scene_from_scenario(
+    data: dict,
+    path: Path,
+    keyframe_stride: int | None = None,
+    connect_tol_m: float = 0.5,
+    connect_max_angle_deg: float = 90.0,
+) -> Scene:
+    """Convert one loaded ScenarioNet scenario dict into a Scene (see the module rules)."""
+    meta = _get(data, "metadata", path, "")
+    sample_rate = float(_get(meta, "sample_rate", path, "metadata."))  # s per step
+    stride = keyframe_stride if keyframe_stride is not None else max(1, round(NUSC_DT / sample_rate))
+    dt = stride * sample_rate  # s between kept steps
+    sdc_id = str(meta.get("sdc_id", "ego"))
+
+    tracks: dict[str, Track] = {}
+    num_raw = None
+    for tid, rec in _get(data, "tracks", path, "").items():
+        state = _get(rec, "state", path, f"tracks.{tid}.")
+        where = f"tracks.{tid}.state."
+        try:
+            pos = np.asarray(_get(state, "position", path, where), dtype=np.float64)
+            valid = np.asarray(_get(state, "valid", path, where)).astype(bool)
+            heading = np.asarray(_get(state, "heading", path, where), dtype=np.float64).reshape(-1)
+        except (TypeError, ValueError) as exc:
+            raise DataError(f"{path}: malformed '{where}': {exc}") from exc
+        if pos.ndim != 2 or pos.shape[1] < 2 or len(valid) != len(pos) or len(heading) != len(pos):
+            raise DataError(
+                f"{path}: '{where}' shapes disagree: position {pos.shape}, valid {valid.shape}, "
+                f"heading {heading.shape}"
+            )
+        if num_raw is None:
+            num_raw = len(pos)
+        elif len(pos) != num_raw:
+            raise DataError(f"{path}: '{where}position' has {len(pos)} steps, other tracks {num_raw}")
+        xy = pos[::stride, :2].copy()  # (T, 2) m
+        v = valid[::stride].copy()  # (T,)
+        hd = heading[::stride].copy()  # (T,) rad
+        if not v.any():
+            continue
+        xy[~v] = np.nan
+        hd[~v] = np.nan
+        tracks[str(tid)] = Track(xy=xy, valid=v, heading=hd, category=_category(str(tid), rec, sdc_id))
+
+    ts_raw = meta.get("ts")
+    if ts_raw is not None and len(ts_raw) > 0:
+        ts = np.asarray(ts_raw, dtype=np.float64)[::stride]
+        ts = ts - ts[0]  # (T,) s
+    else:
+        ts = np.arange(0 if num_raw is None else len(range(0, num_raw, stride))) * dt
+    if num_raw is not None and len(ts) != len(range(0, num_raw, stride)):
+        raise DataError(f"{path}: 'metadata.ts' has {len(ts_raw)} steps, tracks have {num_raw}")
+
+    lanes = _lane_graph(_get(data, "map_features", path, ""), path, connect_tol_m, connect_max_angle_deg)
+    return Scene(
+        name=str(meta.get("scenario_id") or data.get("id") or path.stem),
+        map_name=str(meta.get("map") or "unknown"),
+        dt=dt,
+        timestamps=ts,
+        tracks=tracks,
+        lanes=lanes,
+        drivable=_drivable(lanes),
+    )
+
+
+def _category(tid: str, rec: dict, sdc_id: str) -> str:
+    if tid == sdc_id:
+        return EGO_CATEGORY
+    name = (rec.get("metadata") or {}).get("type")
+    if isinstance(name, str) and "." in name:
+        return name
+    return SCENARIONET_TYPE_TO_CATEGORY.get(str(rec.get("type", "")), "unknown")
+
+
+def _lane_graph(features: dict, path: Path, tol_m: float, max_angle_deg: float) -> LaneGraph:
+    centerlines: dict[str, np.ndarray] = {}
+    polygons: dict[str, object] = {}
+    exits: dict[str, list[str]] = {}
+    entries: dict[str, list[str]] = {}
+    has_links = False
+    for fid, feat in features.items():
+        if not isinstance(feat, dict) or not str(feat.get("type", "")).startswith("LANE"):
+            continue
+        if "polyline" not in feat:
+            continue
+        lid = str(fid)
+        try:
+            line = np.asarray(feat["polyline"], dtype=np.float64)[:, :2]  # (N, 2) m
+        except (TypeError, ValueError, IndexError) as exc:
+            raise DataError(f"{path}: malformed 'map_features.{lid}.polyline': {exc}") from exc
+        keep = np.ones(len(line), dtype=bool)
+        keep[1:] = np.any(np.diff(line, axis=0) != 0.0, axis=1)
+        line = line[keep]
+        if len(line) < 2:
+            log.debug("%s: lane %s has fewer than 2 distinct points, skipped", path, lid)
+            continue
+        centerlines[lid] = line
+        if feat.get("polygon") is not None and len(feat["polygon"]) >= 3:
+            poly = shapely.Polygon(np.asarray(feat["polygon"], dtype=np.float64)[:, :2])
+            polygons[lid] = poly if poly.is_valid else shapely.make_valid(poly)
+        if "exit_lanes" in feat or "entry_lanes" in feat:
+            has_links = True
+            exits[lid] = [str(x) for x in feat.get("exit_lanes", [])]
+            entries[lid] = [str(x) for x in feat.get("entry_lanes", [])]
+
+    if has_links:
+        succ = {lid: [s for s in exits.get(lid, []) if s in centerlines] for lid in centerlines}
+        pred = {lid: [p for p in entries.get(lid, []) if p in centerlines] for lid in centerlines}
+        for lid in centerlines:  # make the two directions agree
+            for s in succ[lid]:
+                if lid not in pred[s]:
+                    pred[s].append(lid)
+            for p in pred[lid]:
+                if lid not in succ[p]:
+                    succ[p].append(lid)
+    else:
+        succ, pred = connect_lanes(centerlines, tol_m, max_angle_deg)
+    return LaneGraph(centerlines=centerlines, successors=succ, predecessors=pred, polygons=polygons or None)
+
+
+def connect_lanes(
+    centerlines: dict[str, np.ndarray], tol_m: float = 0.5, max_angle_deg: float = 90.0
+) -> tuple[dict[str, list[str]], dict[str, list[str]]]:
+    """Rebuild (successors, predecessors): B follows A when B starts within tol_m of A's end."""
+    ids = list(centerlines)
+    succ: dict[str, list[str]] = {lid: [] for lid in ids}
+    pred: dict[str, list[str]] = {lid: [] for lid in ids}
+    if not ids:
+        return succ, pred
+    lines = [centerlines[i] for i in ids]
+    ends = np.stack([ln[-1] for ln in lines])  # (L, 2) m
+    starts = np.stack([ln[0] for ln in lines])  # (L, 2) m
+    end_dir = np.stack([ln[-1] - ln[-2] for ln in lines])  # (L, 2) direction of travel at the end
+    start_dir = np.stack([ln[1] - ln[0] for ln in lines])  # (L, 2) direction at the start
+    end_dir /= np.linalg.norm(end_dir, axis=1, keepdims=True)
+    start_dir /= np.linalg.norm(start_dir, axis=1, keepdims=True)
+    pairs = cKDTree(ends).query_ball_tree(cKDTree(starts), r=tol_m)  # pairs[a] = starts near a's end
+    a_idx = np.array([a for a, bs in enumerate(pairs) for _ in bs], dtype=np.int64)
+    b_idx = np.array([b for bs in pairs for b in bs], dtype=np.int64)
+    if len(a_idx) == 0:
+        return succ, pred
+    cos = np.sum(end_dir[a_idx] * start_dir[b_idx], axis=1)
+    ok = (a_idx != b_idx) & (cos > np.cos(np.deg2rad(max_angle_deg)))
+    for a, b in zip(a_idx[ok], b_idx[ok]):
+        succ[ids[a]].append(ids[b])
+        pred[ids[b]].append(ids[a])
+    return succ, pred
+
+
+def _drivable(lanes: LaneGraph) -> object | None:
+    """Union of lane polygons, with buffered centrelines for lanes without polygon."""
+    polys = lanes.polygons or {}
+    parts = [
+        polys[lid] if lid in polys else shapely.buffer(shapely.LineString(line), FALLBACK_LANE_WIDTH_M / 2)
+        for lid, line in lanes.centerlines.items()
+    ]
+    if not parts:
+        return None
+    return shapely.union_all(parts)

@@ -1,0 +1,126 @@
+"""Synthetic traffic world written in the exact nuScenes on-disk format (tables + map expansion), so the
+real devkit (`NuScenes`, `NuScenesMap`, `PredictHelper`) loads it. Knows nothing of mtpp.data.
+
+    generate_world(out_dir, scenes=60, seed=0) -> summary dict
+    ensure_world(root, **params) -> dataroot (generated once per parameter set, atomically)
+"""
+from __future__ import annotations
+
+import hashlib
+import inspect
+import json
+import os
+import shutil
+import time
+from pathlib import Path
+
+import numpy as np
+
+from mtpp.sources.world.roads import build_town
+from mtpp.sources.world.shapes import town_shapes
+from mtpp.sources.world.traffic import simulate_scene
+from mtpp.sources.world.writer import CANVAS, MAP_NAMES, write_maps, write_tables
+
+__all__ = ["generate_world", "ensure_world", "scene_names", "MAP_NAMES"]
+
+COMPLETE_MARKER = "_COMPLETE"
+
+
+def scene_names(n: int, rng: np.random.Generator) -> list[str]:
+    """n distinct real nuScenes scene names: ~80% challenge `train` (official train[200:]), ~10% challenge
+    `train_val` (official train[:200]) and ~10% `val`, in shuffled order."""
+    from nuscenes.utils.splits import create_splits_scenes  # the official hard-coded split lists
+
+    splits = create_splits_scenes()
+    pools = [splits["train"][200:], splits["train"][:200], splits["val"]]
+    n_tv, n_val = round(0.1 * n), round(0.1 * n)
+    counts = [n - n_tv - n_val, n_tv, n_val]
+    if counts[0] > len(pools[0]) or n_val > len(pools[2]):
+        raise ValueError(f"at most {len(pools[0]) + len(pools[1]) + len(pools[2])} scenes are possible")
+    names = [str(x) for pool, c in zip(pools, counts) for x in rng.choice(pool, size=c, replace=False)]
+    return [names[i] for i in rng.permutation(len(names))]
+
+
+def generate_world(out_dir: str | os.PathLike, *, scenes: int = 60, seed: int = 0, keyframes: int = 40,
+                   density: float = 20.0, missing_connectors: float = 0.05, turn_ratio: float = 1 / 6,
+                   noise: float = 0.3, lane_change_prob: float = 0.3,
+                   maps: tuple[str, ...] = ("boston-seaport", "singapore-onenorth"), grid: tuple[int, int] = (5, 4),
+                   version: str = "v1.0-trainval") -> dict:
+    """Write a world of `scenes` scenes of `keyframes` samples (0.5 s apart) into out_dir (the dataroot).
+
+    density: vehicles per km of lane; missing_connectors: fraction of lane connectors left out of the map;
+    turn_ratio: planned turns per straight junction crossing; noise: largest per-track std (m) of the
+    annotation noise (each track draws 20-100% of it). Scenes are spread over `maps` (round robin); the other
+    map names get empty but valid expansion files. Returns a summary dict.
+    """
+    t_start = time.perf_counter()
+    for m in maps:
+        if m not in MAP_NAMES:
+            raise ValueError(f"unknown map name {m!r}; use one of {MAP_NAMES}")
+    if scenes < 1 or keyframes < 2:
+        raise ValueError("need scenes >= 1 and keyframes >= 2")
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    salt = f"mtpp-world-{seed}"
+    towns = {}
+    for mi, m in enumerate(maps):
+        town = build_town(m, CANVAS[m], np.random.default_rng([seed, 1, mi]), nx=grid[0], ny=grid[1],
+                          missing_connectors=missing_connectors)
+        towns[m] = (town, town_shapes(town))
+    write_maps(out, towns, salt)
+    names = scene_names(scenes, np.random.default_rng([seed, 2]))
+    sims = []
+    for si, name in enumerate(names):
+        m = maps[si % len(maps)]
+        sim = simulate_scene(towns[m][0], np.random.default_rng([seed, 3, si]), num_keyframes=keyframes,
+                             density=density, turn_ratio=turn_ratio, noise=noise, lane_change_prob=lane_change_prob)
+        sims.append((name, m, sim))
+    stats = write_tables(out, version, sims, salt)
+    agents = [a for _n, _m, s in sims for a in s.agents]
+    conns = [p for t, _s in towns.values() for p in t.paths if p.kind == "connector"]
+    turns, straights = sum(s.turns for *_x, s in sims), sum(s.straights for *_x, s in sims)
+    return {
+        "dataroot": str(out), "version": version, "scenes": scenes, "keyframes": keyframes,
+        "maps": list(maps),
+        "lanes": sum(len(s.chunk_prims) for _t, s in towns.values()),
+        "connectors": sum(p.in_map for p in conns), "connectors_missing": sum(not p.in_map for p in conns),
+        "vehicles": sum(a.category.startswith("vehicle.") and not a.parked for a in agents),
+        "parked": sum(a.parked for a in agents),
+        "pedestrians": sum(a.category.startswith("human.") for a in agents),
+        "annotations": stats["annotations"], "agent_samples": stats["agent_samples"],
+        "prediction_tokens": stats["prediction_tokens"], "turns": turns, "straights": straights,
+        "seconds": round(time.perf_counter() - t_start, 2),
+    }
+
+
+def _params_key(params: dict) -> str:
+    bound = inspect.signature(generate_world).bind("x", **params)
+    bound.apply_defaults()
+    args = {k: v for k, v in bound.arguments.items() if k != "out_dir"}
+    blob = json.dumps(args, sort_keys=True, default=list)
+    return hashlib.md5(blob.encode()).hexdigest()[:10]
+
+
+def ensure_world(root: str | os.PathLike, **params) -> Path:
+    """Dataroot `root/world-<hash of params>`, generated only if it has no `_COMPLETE` marker.
+
+    Generation goes into a temporary sibling folder that is renamed into place after the marker is written,
+    so an interrupted run never leaves a folder that looks complete.
+    """
+    root = Path(root)
+    root.mkdir(parents=True, exist_ok=True)
+    final = root / f"world-{_params_key(params)}"
+    if (final / COMPLETE_MARKER).exists():
+        return final
+    tmp = root / f".{final.name}.tmp-{os.getpid()}"
+    shutil.rmtree(tmp, ignore_errors=True)
+    summary = generate_world(tmp, **params)
+    summary["dataroot"] = str(final)
+    (tmp / COMPLETE_MARKER).write_text(json.dumps(summary, indent=1))
+    if final.exists():
+        if (final / COMPLETE_MARKER).exists():  # another process finished first
+            shutil.rmtree(tmp, ignore_errors=True)
+            return final
+        shutil.rmtree(final)
+    os.rename(tmp, final)
+    return final

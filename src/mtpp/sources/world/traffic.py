@@ -1,0 +1,351 @@
+"""Traffic of one synthetic scene: vehicles drive routes through a town's lane graph with the IDM
+car-following model, stop and go at signalised junctions, change lanes, enter and leave the town;
+parked cars stand in the parking strips and pedestrians walk on the sidewalks.
+
+The simulation runs at 0.1 s; the scene keeps the keyframes (every 0.5 s) of the agents within the
+observation radius of a fixed ego point, each contiguous visible stretch as one agent.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from mtpp.sources.world.roads import PARKING_WIDTH, WALKWAY_WIDTH, Town
+
+DT = 0.1  # s, simulation step
+STEPS_PER_KEYFRAME = 5  # 0.5 s keyframes
+ALL_RED = 3.0  # s, amber + all-red between signal phases
+STOP_DECEL = 3.5  # m/s^2, a vehicle stops for a red light if it can within this deceleration
+APPROACH_DECEL = 1.5  # m/s^2, comfortable slowing before a slower (curved) path
+SIZES = {"vehicle.car": (1.9, 4.6, 1.6), "vehicle.truck": (2.5, 7.2, 3.0), "vehicle.bus.rigid": (2.9, 11.0, 3.3)}
+
+
+@dataclass
+class Agent:
+    """One observed agent: keyframes first .. first + n - 1."""
+
+    category: str
+    size: tuple[float, float, float]  # (width, length, height) m
+    first: int  # first keyframe index
+    xy: np.ndarray  # (n, 2) m, with annotation noise
+    yaw: np.ndarray  # (n,) rad
+    speed: np.ndarray  # (n,) m/s, true speed
+    parked: bool = False
+
+
+@dataclass
+class SceneSim:
+    agents: list[Agent]
+    ego: np.ndarray  # (K, 3) x, y, yaw of the (static) ego point
+    turns: int  # junction movements planned: left or right
+    straights: int  # junction movements planned: straight
+
+
+def _lerp_geom(town_arrays: dict, g: np.ndarray, s: np.ndarray, lat: np.ndarray) -> np.ndarray:
+    """(N, 4) x, y, yaw, kappa at arc length s along geoms g, laterally offset by lat (left positive)."""
+    off, n, h = town_arrays["off"][g], town_arrays["n"][g], town_arrays["h"][g]
+    u = np.clip(s / h, 0.0, n - 1 - 1e-9)
+    i0 = np.floor(u).astype(np.int64)
+    f = u - i0
+    a, b = off + i0, off + np.minimum(i0 + 1, n - 1)
+    P = town_arrays["poses"]
+    x, y, yaw = (P[a] * (1 - f[:, None]) + P[b] * f[:, None]).T
+    kap = town_arrays["kappa"][a]
+    return np.stack([x - lat * np.sin(yaw), y + lat * np.cos(yaw), yaw, kap], axis=1)
+
+
+def pack_geoms(town: Town) -> dict:
+    """The town's sampled curves concatenated into flat arrays for vectorised lookups."""
+    sizes = np.array([len(g.s) for g in town.geoms])
+    return {"off": np.concatenate([[0], np.cumsum(sizes)[:-1]]), "n": sizes,
+            "h": np.array([g.s[-1] / (len(g.s) - 1) for g in town.geoms]),
+            "poses": np.concatenate([g.poses for g in town.geoms]),
+            "kappa": np.concatenate([g.kappa for g in town.geoms])}
+
+
+def _smooth(tau: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Quintic 0 -> 1 blend and its derivative."""
+    return tau ** 3 * (10 - 15 * tau + 6 * tau ** 2), 30 * tau ** 2 * (1 - tau) ** 2
+
+
+class _Fleet:
+    """Vehicle state arrays with room to grow."""
+
+    FIELDS = ("path", "s", "v", "v0", "len", "T", "amax", "b", "lat", "lc_from", "lc_to", "lc_s0", "lc_len",
+              "lc_at", "lc_target", "nxt")
+
+    def __init__(self, cap: int, K: int):
+        self.n = 0
+        self.alive = np.zeros(cap, bool)
+        for f in self.FIELDS:
+            setattr(self, f, np.zeros(cap))
+        self.cat: list[str] = []
+        self.plan: list[str] = []
+        self.rec = np.full((cap, K, 4), np.nan)  # x, y, yaw, speed at each keyframe
+
+    def add(self) -> int:
+        if self.n == len(self.alive):
+            grow = len(self.alive)
+            self.alive = np.concatenate([self.alive, np.zeros(grow, bool)])
+            for f in self.FIELDS:
+                setattr(self, f, np.concatenate([getattr(self, f), np.zeros(grow)]))
+            self.rec = np.concatenate([self.rec, np.full((grow,) + self.rec.shape[1:], np.nan)])
+        self.n += 1
+        return self.n - 1
+
+
+def simulate_scene(town: Town, rng: np.random.Generator, *, num_keyframes: int, density: float,
+                   turn_ratio: float, noise: float, lane_change_prob: float = 0.3, warmup: float = 20.0,
+                   obs_radius: float = 90.0, parked_mean: float = 6.0, peds_mean: float = 8.0) -> SceneSim:
+    """Simulate one scene on `town` (density: vehicles per km of lane; turn_ratio: turns per straight)."""
+    G = pack_geoms(town)
+    paths = town.paths
+    P_len = np.array([p.length for p in paths])
+    P_geom = np.array([p.geom for p in paths])
+    P_vlim = np.array([p.vlim for p in paths])
+    P_lane = np.array([p.kind == "lane" for p in paths])
+    P_dst = np.array([p.dst for p in paths])
+    P_lightJ = np.array([p.end[0] if p.kind == "lane" and p.end is not None else -1 for p in paths])
+    P_phase = np.array([int(p.end[1] in "NS") if P_lightJ[i] >= 0 else 0 for i, p in enumerate(paths)])
+    sibs: dict[tuple[int, int], list[int]] = {}
+    for i, p in enumerate(paths):
+        if p.kind == "lane":
+            sibs.setdefault((p.road, p.direction), []).append(i)
+    nJ = len(town.junctions)
+    cyc_g = rng.uniform(18.0, 30.0, (nJ, 2))
+    cyc_off = rng.uniform(0.0, 100.0, nJ)
+    p_turn = turn_ratio / (1.0 + turn_ratio)
+    counts = {"turn": 0, "straight": 0}
+    K = num_keyframes
+    fleet = _Fleet(256, K)
+
+    def decide(i: int, p: int, s_now: float) -> None:
+        path = paths[p]
+        fleet.lat[i], fleet.lc_len[i], fleet.lc_at[i] = path.d, 0.0, np.inf
+        if path.kind == "connector":
+            fleet.plan[i], fleet.nxt[i] = "", path.dst
+            return
+        if path.end is None:
+            fleet.plan[i], fleet.nxt[i] = "exit", -1
+            return
+        lanes = sibs[(path.road, path.direction)]
+        moves = sorted({m for q in lanes for m in paths[q].outgoing})
+        turns = [m for m in moves if m != "straight"]
+        c = counts["turn"] / max(1, counts["turn"] + counts["straight"])
+        if "straight" in moves and turns:
+            go_turn = rng.random() < (p_turn if c <= p_turn else 0.25 * p_turn)
+            move = str(rng.choice(turns)) if go_turn else "straight"
+        else:
+            move = str(rng.choice(moves))
+        counts["turn" if move != "straight" else "straight"] += 1
+        fleet.plan[i] = move
+        target = p
+        if move not in path.outgoing:  # mandatory lane change to a lane that has this movement
+            target = next(q for q in lanes if move in paths[q].outgoing)
+        elif move == "straight" and len(lanes) > 1 and rng.random() < lane_change_prob:
+            target = int(rng.choice([q for q in lanes if q != p]))
+        if target != p and path.length - s_now > 45.0:
+            fleet.lc_at[i] = rng.uniform(s_now + 3.0, max(s_now + 4.0, path.length - 40.0))
+            fleet.lc_target[i] = target
+        elif target != p:  # too late to change smoothly: keep the lane, take what it allows
+            fleet.plan[i] = move = "straight" if "straight" in path.outgoing else next(iter(path.outgoing))
+        fleet.nxt[i] = path.outgoing.get(move, -1)  # -1 until a mandatory lane change starts
+
+    def spawn(p: int, s: float, v: float) -> None:
+        i = fleet.add()
+        r = rng.random()
+        cat = "vehicle.bus.rigid" if r < 0.02 else ("vehicle.truck" if r < 0.07 else "vehicle.car")
+        fleet.cat.append(cat)
+        fleet.plan.append("")
+        fleet.alive[i] = True
+        fleet.path[i], fleet.s[i] = p, s
+        fleet.v0[i] = rng.uniform(10.5, 14.0) * (0.85 if cat != "vehicle.car" else 1.0)
+        fleet.v[i] = min(v, fleet.v0[i], P_vlim[p])
+        fleet.len[i] = SIZES[cat][1] + rng.uniform(-0.3, 0.3)
+        fleet.T[i], fleet.amax[i], fleet.b[i] = rng.uniform(1.1, 1.8), rng.uniform(1.5, 2.5), rng.uniform(1.8, 2.8)
+        decide(i, p, s)
+
+    lane_ids = town.lanes()
+    spacing = max(12.0, 1000.0 / density)
+    for p in lane_ids:
+        s = rng.uniform(0.0, spacing)
+        while s < P_len[p] - 5.0:
+            spawn(p, s, rng.uniform(4.0, 12.0))
+            s += 10.0 + rng.exponential(spacing - 10.0)
+    entries = [p for p in lane_ids if paths[p].start is None]
+    rate = density / 1000.0 * 9.0  # veh/s per entry lane, the flow at `density` and ~9 m/s
+
+    warm = int(round(warmup / DT))
+    total = warm + (K - 1) * STEPS_PER_KEYFRAME + 1
+    for m in range(total):
+        t = (m - warm) * DT
+        A = np.flatnonzero(fleet.alive[:fleet.n])
+        pa = fleet.path[A].astype(np.int64)
+        sa, va, la = fleet.s[A], fleet.v[A], fleet.len[A]
+        order = np.lexsort((sa, pa))
+        po = pa[order]
+        same = po[1:] == po[:-1]
+        lead = np.full(len(A), -1)
+        lead[order[:-1][same]] = order[1:][same]
+        first = np.full(len(paths), -1)
+        starts = np.r_[True, po[1:] != po[:-1]] if len(po) else np.zeros(0, bool)
+        first[po[starts]] = order[starts]
+        gap = np.full(len(A), np.inf)
+        vl = va.copy()
+        has = lead >= 0
+        gap[has] = sa[lead[has]] - sa[has] - la[lead[has]]
+        vl[has] = va[lead[has]]
+        nx = fleet.nxt[A].astype(np.int64)
+        rest = P_len[pa] - sa
+        for hop in (nx, np.where(nx >= 0, P_dst[np.maximum(nx, 0)], -1)):
+            q = ~has & (hop >= 0)
+            f = np.where(q, first[np.maximum(hop, 0)], -1)
+            q &= f >= 0
+            gap[q] = rest[q] + sa[f[q]] - la[f[q]]
+            vl[q] = va[f[q]]
+            has |= q
+            rest = rest + np.where(hop >= 0, P_len[np.maximum(hop, 0)], 0.0)
+        # signals: a red light is a standing obstacle at the lane end for those who can still stop
+        tau = (t + cyc_off) % (cyc_g.sum(1) + 2 * ALL_RED)
+        green = np.where(tau < cyc_g[:, 0], 0, np.where(
+            (tau >= cyc_g[:, 0] + ALL_RED) & (tau < cyc_g.sum(1) + ALL_RED), 1, -1))
+        lj = P_lightJ[pa]
+        dist = P_len[pa] - sa
+        red = (lj >= 0) & (green[np.maximum(lj, 0)] != P_phase[pa])
+        red &= (dist - 0.5 * la > va ** 2 / (2 * STOP_DECEL)) | (va < 0.5)
+        sg = dist - 0.5 * la - 0.5
+        upd = red & (sg < gap)
+        gap[upd], vl[upd] = sg[upd], 0.0
+        # IDM with a desired speed capped by the path's and the next path's curvature limits
+        v0e = np.minimum(fleet.v0[A], P_vlim[pa])
+        nlim = np.where(nx >= 0, P_vlim[np.maximum(nx, 0)], np.inf)
+        v0e = np.maximum(np.minimum(v0e, np.sqrt(nlim ** 2 + 2 * APPROACH_DECEL * np.maximum(dist, 0))), 0.5)
+        T, amax, b = fleet.T[A], fleet.amax[A], fleet.b[A]
+        s_star = 2.0 + np.maximum(0.0, va * T + va * (va - vl) / (2 * np.sqrt(amax * b)))
+        acc = amax * (1 - (va / v0e) ** 4 - (s_star / np.maximum(gap, 0.2)) ** 2)
+        acc = np.clip(acc, -9.0, amax)
+        vn = np.maximum(0.0, va + acc * DT)
+        geo = _lerp_geom(G, P_geom[pa], sa, fleet.lat[A])
+        factor = np.where(P_lane[pa], np.maximum(1 - geo[:, 3] * fleet.lat[A], 0.3), 1.0)
+        fleet.v[A] = vn
+        fleet.s[A] = sa + 0.5 * (va + vn) * DT / factor
+        # lane changes: start scheduled ones if the target lane is clear; lateral blend over distance
+        for i in A[fleet.s[A] >= fleet.lc_at[A]]:
+            tgt = int(fleet.lc_target[i])
+            on_t = np.flatnonzero(fleet.alive[:fleet.n] & (fleet.path[:fleet.n] == tgt))
+            if np.any(np.abs(fleet.s[on_t] - fleet.s[i]) < 10.0) and P_len[tgt] - fleet.s[i] > 45.0:
+                fleet.lc_at[i] += 5.0
+                continue
+            fleet.path[i], fleet.lc_at[i] = tgt, np.inf
+            fleet.lc_from[i], fleet.lc_to[i], fleet.lc_s0[i] = fleet.lat[i], paths[tgt].d, fleet.s[i]
+            fleet.lc_len[i] = min(max(15.0, fleet.v[i] * rng.uniform(3.0, 5.0)), P_len[tgt] - fleet.s[i] - 8.0)
+            fleet.nxt[i] = paths[tgt].outgoing.get(fleet.plan[i], -1)
+        lc = A[fleet.lc_len[A] > 0]
+        tau_lc = np.clip((fleet.s[lc] - fleet.lc_s0[lc]) / np.maximum(fleet.lc_len[lc], 1e-6), 0, 1)
+        fleet.lat[lc] = fleet.lc_from[lc] + (fleet.lc_to[lc] - fleet.lc_from[lc]) * _smooth(tau_lc)[0]
+        fleet.lc_len[lc[tau_lc >= 1]] = 0.0
+        # path transitions, exits and entries
+        for i in A[fleet.s[A] >= P_len[fleet.path[A].astype(np.int64)]]:
+            while fleet.alive[i] and fleet.s[i] >= P_len[int(fleet.path[i])]:
+                fleet.s[i] -= P_len[int(fleet.path[i])]
+                nxt = int(fleet.nxt[i])
+                if nxt < 0:
+                    fleet.alive[i] = False
+                else:
+                    fleet.path[i] = nxt
+                    decide(i, nxt, fleet.s[i])
+        for p in entries:
+            if rng.random() < rate * DT:
+                on_p = np.flatnonzero(fleet.alive[:fleet.n] & (fleet.path[:fleet.n] == p))
+                if len(on_p) == 0 or fleet.s[on_p].min() > 20.0:
+                    spawn(p, 0.0, rng.uniform(7.0, 11.0))
+        if m >= warm and (m - warm) % STEPS_PER_KEYFRAME == 0:
+            k = (m - warm) // STEPS_PER_KEYFRAME
+            A = np.flatnonzero(fleet.alive[:fleet.n])
+            pa = fleet.path[A].astype(np.int64)
+            pose = _lerp_geom(G, P_geom[pa], fleet.s[A], fleet.lat[A])
+            yaw = pose[:, 2].copy()
+            lcm = fleet.lc_len[A] > 0
+            if lcm.any():
+                i = A[lcm]
+                tau_lc = np.clip((fleet.s[i] - fleet.lc_s0[i]) / fleet.lc_len[i], 0, 1)
+                yaw[lcm] += np.arctan((fleet.lc_to[i] - fleet.lc_from[i]) * _smooth(tau_lc)[1] / fleet.lc_len[i])
+            fleet.rec[A, k] = np.stack([pose[:, 0], pose[:, 1], yaw, fleet.v[A]], axis=1)
+    return _observe(town, G, rng, fleet, counts, K=K, noise=noise, obs_radius=obs_radius,
+                    parked_mean=parked_mean, peds_mean=peds_mean)
+
+
+def _observe(town: Town, G: dict, rng: np.random.Generator, fleet: _Fleet, counts: dict, *, K: int,
+             noise: float, obs_radius: float, parked_mean: float, peds_mean: float) -> SceneSim:
+    """Agents seen from a static ego point, with annotation noise; adds parked cars and pedestrians."""
+    if rng.random() < 0.6:
+        focal = town.junctions[int(rng.integers(len(town.junctions)))].center + rng.uniform(-12, 12, 2)
+    else:
+        g = town.geoms[town.roads[int(rng.integers(len(town.roads)))].geoms[1]]
+        focal = g.poses[len(g.s) // 2, :2] + rng.uniform(-5, 5, 2)
+    ego = np.tile([focal[0], focal[1], float(rng.uniform(-math.pi, math.pi))], (K, 1))
+    agents: list[Agent] = []
+
+    def noisy(xy: np.ndarray, yaw: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        sigma = noise * rng.uniform(0.2, 1.0)
+        return xy + rng.normal(0.0, sigma, xy.shape), yaw + rng.normal(0.0, 0.01 + 0.05 * sigma, yaw.shape)
+
+    for i in range(fleet.n):
+        rec = fleet.rec[i]
+        vis = ~np.isnan(rec[:, 0]) & (np.hypot(rec[:, 0] - focal[0], rec[:, 1] - focal[1]) <= obs_radius)
+        edges = np.flatnonzero(np.diff(np.r_[0, vis.astype(int), 0]))
+        w, length, h = SIZES[fleet.cat[i]]
+        size = (w + float(rng.uniform(-0.1, 0.1)), float(fleet.len[i]), h + float(rng.uniform(-0.1, 0.1)))
+        for a, b in zip(edges[::2], edges[1::2]):
+            xy, yaw = noisy(rec[a:b, :2], rec[a:b, 2])
+            agents.append(Agent(fleet.cat[i], size, int(a), xy, yaw, rec[a:b, 3].copy()))
+
+    # parked cars: in the parking strip on the right of a road direction, away from junctions and lanes
+    lane_pts = G["poses"][:, :2]
+    placed: list[np.ndarray] = []
+    for _ in range(int(rng.poisson(parked_mean))):
+        for _try in range(30):
+            p = town.paths[int(rng.choice(town.lanes()))]
+            if p.length < 60.0:
+                continue
+            s = rng.uniform(25.0, p.length - 25.0)
+            d = -(p.n_lanes * town.lane_width + PARKING_WIDTH / 2)
+            x, y, yaw, _k = _lerp_geom(G, np.array([p.geom]), np.array([s]), np.array([d]))[0]
+            xy = np.array([x, y])
+            if np.hypot(*(xy - focal)) > obs_radius * 0.9 or any(np.hypot(*(xy - q)) < 7.0 for q in placed):
+                continue
+            if np.min(np.hypot(lane_pts[:, 0] - x, lane_pts[:, 1] - y)) < 2.5 + town.lane_width / 2 - 0.3:
+                continue
+            placed.append(xy)
+            xyn, yawn = noisy(np.tile(xy, (K, 1)), np.full(K, yaw))
+            agents.append(Agent("vehicle.car", (1.9, float(rng.uniform(4.2, 4.9)), 1.6), 0, xyn, yawn,
+                                np.zeros(K), parked=True))
+            break
+
+    # pedestrians: walk back and forth along a sidewalk
+    kt = np.arange(K) * 0.5
+    for _ in range(int(rng.poisson(peds_mean))):
+        for _try in range(30):  # start near the ego
+            road = town.roads[int(rng.integers(len(town.roads)))]
+            g = road.geoms[1]
+            length = town.geoms[g].s[-1]
+            s0 = rng.uniform(3.0, length - 3.0)
+            if np.hypot(*(town.geoms[g].poses[int(s0 / G["h"][g]), :2] - focal)) < obs_radius * 0.8:
+                break
+        d = rng.choice([-1.0, 1.0]) * (road.half_width + WALKWAY_WIDTH / 2)
+        speed = rng.uniform(1.0, 1.6) * rng.choice([-1.0, 1.0])
+        span = length - 6.0
+        u = (s0 - 3.0 + speed * kt) % (2 * span)
+        s = 3.0 + np.where(u < span, u, 2 * span - u)
+        pose = _lerp_geom(G, np.full(K, g), s, np.full(K, d))
+        forward = (u < span) == (speed > 0)
+        yaw = pose[:, 2] + np.where(forward, 0.0, math.pi)
+        vis = np.hypot(pose[:, 0] - focal[0], pose[:, 1] - focal[1]) <= obs_radius
+        edges = np.flatnonzero(np.diff(np.r_[0, vis.astype(int), 0]))
+        for a, b in zip(edges[::2], edges[1::2]):
+            xy, yw = noisy(pose[a:b, :2], yaw[a:b])
+            agents.append(Agent("human.pedestrian.adult", (0.7, 0.7, 1.75), int(a), xy, yw,
+                                np.full(b - a, abs(speed))))
+    return SceneSim(agents, ego, counts["turn"], counts["straight"])

@@ -1,0 +1,105 @@
+"""`python train.py model=lane decoding=ar`: fit, test the best checkpoint, write metrics.json, print the table."""
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+
+import hydra
+import lightning as L
+from hydra.core.hydra_config import HydraConfig
+from hydra.utils import instantiate
+from omegaconf import DictConfig, OmegaConf
+
+from mtpp.cli import CONF_DIR, metric_table, run_guarded, write_json_atomic
+from mtpp.errors import ConfigError
+
+log = logging.getLogger("mtpp.train")
+
+
+def choices() -> dict[str, str]:
+    """The config-group choices of this run (model, decoding, data, ...), for metrics.json and hparams."""
+    try:
+        ch = HydraConfig.get().runtime.choices
+    except ValueError:  # composed outside @hydra.main (tests)
+        return {}
+    return {k: str(v) for k, v in ch.items() if not k.startswith("hydra") and v is not None}
+
+
+def check_combination(cfg: DictConfig, dm) -> None:
+    """Refuse configurations that cannot work, with a message that says what to change."""
+    report = dm.cache.report
+    encoder = cfg.model.get("map_encoder", "none")
+    if encoder == "map" and dm.process.raster_size <= 0:
+        raise ConfigError("model=map needs a drivable-area raster: set data.process.raster_size > 0")
+    if encoder == "map" and report.get("samples_without_drivable_area", 0) >= report.get("kept", 0) > 0:
+        raise ConfigError("model=map needs a drivable area, and this data source has none")
+    if report.get("kept", 0) == 0:
+        raise ConfigError("no samples survived lane processing (is there lane data?); see the cache's report.json")
+
+
+def build_trainer(cfg: DictConfig, out_dir: Path) -> L.Trainer:
+    callbacks = [instantiate(c) for c in (cfg.get("callbacks") or {}).values() if c is not None]
+    loggers = [instantiate(c) for c in (cfg.get("logger") or {}).values() if c is not None]
+    return instantiate(cfg.trainer, callbacks=callbacks, logger=loggers or False, default_root_dir=str(out_dir))
+
+
+def resolve_ckpt(ckpt_path: str | None, out_dir: Path) -> str | None:
+    if ckpt_path == "last":
+        last = out_dir / "checkpoints" / "last.ckpt"
+        if not last.exists():
+            raise ConfigError(f"ckpt_path=last but {last} does not exist; rerun in that run's folder with hydra.run.dir=<run dir>")
+        return str(last)
+    return ckpt_path
+
+
+def train(cfg: DictConfig) -> dict[str, float]:
+    out_dir = Path(cfg.paths.output_dir)
+    L.seed_everything(cfg.seed, workers=True)
+    dm = instantiate(cfg.data)
+    dm.prepare_data()
+    dm.setup("fit")
+    check_combination(cfg, dm)
+    log.info("data: %s", dm.report)
+    model = instantiate(cfg.model)
+    trainer = build_trainer(cfg, out_dir)
+    hparams = {"choices": choices(), "data_report": dm.report, "seed": cfg.seed}
+    for lg in trainer.loggers:
+        lg.log_hyperparams(hparams)
+    trainer.fit(model, datamodule=dm, ckpt_path=resolve_ckpt(cfg.get("ckpt_path"), out_dir))
+    metrics: dict[str, float] = {}
+    if cfg.get("test", True):
+        has_best = trainer.checkpoint_callback is not None and trainer.checkpoint_callback.best_model_path
+        results = trainer.test(model, datamodule=dm, ckpt_path="best" if has_best else None)
+        metrics.update({k: float(v) for k, v in results[0].items()})
+        metrics.update(baseline_metrics(cfg, dm))
+    summary = {**metrics, **{f"choice/{k}": v for k, v in choices().items()},
+               **{f"data/{k}": v for k, v in dm.report.items()}}
+    write_json_atomic(out_dir / "metrics.json", summary)
+    if metrics:
+        rows = {"MTPP": metrics}
+        for name in cfg.get("baseline_rows") or []:
+            rows[name.upper()] = {k.split(f"baseline/{name}/", 1)[1]: v for k, v in metrics.items()
+                                  if k.startswith(f"baseline/{name}/")}
+        print(metric_table(rows))
+        print(f"metrics written to {out_dir / 'metrics.json'}")
+    return metrics
+
+
+def baseline_metrics(cfg: DictConfig, dm) -> dict[str, float]:
+    """Physics baselines on exactly the test samples MTPP was scored on."""
+    from mtpp.baselines.evaluate import evaluate_baseline
+
+    out = {}
+    for name in cfg.get("baseline_rows") or []:
+        for k, v in evaluate_baseline(name, dm.test_dataloader()).items():
+            out[f"baseline/{name}/{k}"] = v
+    return out
+
+
+@hydra.main(version_base="1.3", config_path=CONF_DIR, config_name="train")
+def main(cfg: DictConfig) -> None:
+    run_guarded(train, cfg)
+
+
+if __name__ == "__main__":
+    main()

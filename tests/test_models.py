@@ -1,0 +1,233 @@
+"""MTPP model: the composed configs carry the paper's sizes, forward shapes, lane masking, AR vs NAR,
+incremental == naive decoding, the loss formula, overfitting a tiny batch, checkpoint round-trip."""
+from __future__ import annotations
+
+import itertools
+from pathlib import Path
+
+import hydra
+import lightning as L
+import pytest
+import torch
+from hydra import compose, initialize_config_dir
+from torch import nn
+from torch.utils.data import DataLoader
+
+from mtpp.data.batch import Batch
+from mtpp.errors import TrainingError
+from mtpp.models import LaneEncoder, MTPPModule, RasterEncoder
+from mtpp.models.layers import cached_layer_step, causal_mask, project_memory
+
+CONF_DIR = str(Path(__file__).resolve().parents[1] / "conf")
+COMBOS = list(itertools.product(["none", "map", "lane"], ["ar", "nar"]))
+TINY = dict(d_model=16, encoder_layers=2, decoder_layers=2, heads=2, ff_dim=32, dropout=0.0, fusion_dim=32,
+            map_dim=8, raster_size=16, classifier_dim=16, generator_dim=16)
+
+
+def sample(h: int = 5, r: int = 16, seed: int | None = None) -> Batch:
+    """One random sample (no batch dimension), lanes along +x, the last lane sometimes padded."""
+    g = torch.Generator().manual_seed(seed) if seed is not None else None
+    future = torch.cumsum(torch.rand(12, 2, generator=g) + torch.tensor([1.0, -0.5]), dim=0)
+    lanes = torch.randn(3, 18, 2, generator=g) + torch.arange(18.0)[:, None] * torch.tensor([5.0, 0.0])
+    mask = torch.tensor([True, True, bool(torch.rand(1, generator=g) > 0.5)])
+    lanes[~mask] = 0.0
+    return Batch(history=torch.randn(h, 2, generator=g), features=torch.randn(h, 6, generator=g), future=future,
+                 lanes=lanes, lane_mask=mask, lane_label=torch.randint(0, 2, (), generator=g),
+                 raster=torch.rand(1, r, r, generator=g), origin=torch.zeros(2, dtype=torch.float64),
+                 rotation=torch.zeros((), dtype=torch.float64), index=torch.randint(0, 1000, (), generator=g))
+
+
+def batch(b: int = 4, seed: int = 0) -> Batch:
+    return Batch.collate([sample(seed=seed * 1000 + i) for i in range(b)])
+
+
+def compose_model(map_kind: str, decoding: str, overrides: tuple[str, ...] = ()):
+    with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
+        return compose(overrides=[f"+model={map_kind}", f"+decoding={decoding}", *overrides])
+
+
+def tiny(map_kind: str = "lane", decoding: str = "ar", **kw) -> MTPPModule:
+    torch.manual_seed(0)
+    return MTPPModule(map_kind, decoding, **{**TINY, **kw})
+
+
+@pytest.mark.parametrize("map_kind,decoding", COMBOS)
+def test_composed_config_has_paper_sizes(map_kind, decoding):
+    cfg = compose_model(map_kind, decoding)
+    module = hydra.utils.instantiate(cfg.model)
+    net = module.net
+    assert isinstance(module, MTPPModule) and net.decoding == decoding and net.map_kind == map_kind
+    enc, dec = net.motion_encoder.encoder.layers, net.decoder.decoder.layers
+    assert len(enc) == 6 and len(dec) == 6
+    for layer in [*enc, *dec]:
+        assert layer.self_attn.num_heads == 8 and layer.linear1.out_features == 512
+    assert net.fusion.out_features == 512
+    assert (net.classifier.fc1.in_features, net.classifier.fc1.out_features, net.classifier.fc2.out_features) \
+        == (512, 256, 3)
+    assert (net.decoder.generator.fc1.out_features, net.decoder.generator.fc2.out_features) == (256, 2)
+    if map_kind == "map":
+        convs = [m for m in net.map_encoder.cnn if isinstance(m, nn.Conv2d)]
+        assert [c.kernel_size[0] for c in convs] == [5, 5, 5, 3] and [c.stride[0] for c in convs] == [2, 2, 1, 1]
+        assert isinstance(net.map_encoder, RasterEncoder) and net.map_encoder.fc.out_features == 32
+    if map_kind == "lane":
+        assert isinstance(net.map_encoder, LaneEncoder)
+        conv = net.map_encoder.conv
+        assert (conv.in_channels, conv.kernel_size[0], conv.stride[0]) == (2, 3, 2)
+        assert net.map_encoder.fc.out_features == 32
+    if map_kind == "none":
+        assert net.map_encoder.out_dim == 0 and isinstance(net.map_encoder, nn.Module)
+    assert all(not hasattr(v, "keys") for v in module.hparams.values())  # plain values only
+
+
+@pytest.mark.parametrize("map_kind,decoding", COMBOS)
+def test_forward_shapes(map_kind, decoding):
+    cfg = compose_model(map_kind, decoding, tuple(f"model.{k}={v}" for k, v in TINY.items()))
+    module = hydra.utils.instantiate(cfg.model)
+    x = batch(3)
+    for out in (module(x, future=x.future), module.eval()(x)):
+        assert out.paths.shape == (3, 3, 12, 2) and out.logits.shape == out.probs.shape == (3, 3)
+        assert torch.allclose(out.probs.sum(-1), torch.ones(3))
+
+
+def test_padded_lanes_get_probability_zero():
+    x = batch(6)
+    x.lane_mask[:, 2] = False
+    x.lane_mask[0, 0] = False
+    out = tiny("lane").eval()(x)
+    assert (out.probs[:, 2] == 0).all() and out.probs[0, 0] == 0
+    assert torch.isneginf(out.logits[:, 2]).all() and torch.isfinite(out.probs).all()
+
+
+def test_nar_teacher_forcing_uses_ground_truth_ar_does_not():
+    x = batch(2)
+    other = x.future + 3.0
+    nar, ar = tiny("lane", "nar").train(), tiny("lane", "ar").train()  # dropout 0: deterministic
+    assert not torch.allclose(nar(x, future=x.future).paths, nar(x, future=other).paths)
+    assert torch.equal(ar(x, future=x.future).paths, ar(x, future=other).paths)
+    nar.eval()  # inference rolls out: the future is never needed
+    assert torch.equal(nar(x).paths, nar(x).paths)
+
+
+@pytest.mark.parametrize("map_kind", ["none", "map", "lane"])
+def test_incremental_matches_naive(map_kind):
+    module = tiny(map_kind, dropout=0.1, decoder_layers=3).eval()
+    x = batch(5)
+    fast = module(x).paths
+    module.net.incremental = False
+    naive = module(x).paths
+    assert (fast - naive).abs().max() < 1e-4
+
+
+def test_cached_layer_step_matches_layer_pre_and_post_norm():
+    torch.manual_seed(0)
+    for norm_first in (False, True):
+        layer = nn.TransformerDecoderLayer(16, 4, 32, 0.1, batch_first=True, norm_first=norm_first).eval()
+        tgt, mem = torch.randn(3, 7, 16), torch.randn(3, 2, 16)
+        full = layer(tgt, mem, tgt_mask=causal_mask(7, tgt.device))  # (3, 7, 16)
+        kv, cache, steps = project_memory(layer.multihead_attn, mem), [], []
+        for t in range(7):
+            y, cache = cached_layer_step(layer, tgt[:, t : t + 1], cache, kv)
+            steps.append(y)
+        assert (torch.cat(steps, 1) - full).abs().max() < 1e-5
+
+
+def test_ar_training_cached_loop_matches_naive_and_keeps_gradients():
+    module = tiny("lane", "ar").train()  # dropout 0: the cached and naive loops compute the same thing
+    x = batch(2)
+    paths, grads = [], []
+    for incremental in (True, False):
+        module.net.incremental = incremental
+        module.zero_grad()
+        out = module(x, future=x.future).paths
+        out[:, :, -1].sum().backward()
+        paths.append(out.detach())
+        grads.append(module.net.decoder.embed.weight.grad.clone())
+    assert (paths[0] - paths[1]).abs().max() < 1e-4
+    assert grads[0].abs().sum() > 0  # fed-back outputs carry gradient into the embedding
+    assert torch.allclose(grads[0], grads[1], atol=1e-4)
+
+
+@pytest.mark.parametrize("map_kind", ["none", "lane"])
+def test_loss_is_alpha_mse_plus_one_minus_alpha_ce(map_kind):
+    module = tiny(map_kind, alpha=0.3).eval()
+    x = batch(4)
+    out = module(x)
+    loss, mse, ce, label = module.loss(out, x)
+    if map_kind == "lane":
+        want_label = x.lane_label
+    else:
+        ade = torch.stack([torch.stack([(out.paths[b, k] - x.future[b]).norm(dim=-1).mean() for k in range(3)])
+                           for b in range(4)])
+        want_label = ade.argmin(-1)
+    assert torch.equal(label, want_label)
+    chosen = torch.stack([out.paths[b, want_label[b]] for b in range(4)])
+    want_mse = ((chosen - x.future) ** 2).mean()
+    logp = out.logits.log_softmax(-1)
+    want_ce = -torch.stack([logp[b, want_label[b]] for b in range(4)]).mean()
+    assert torch.allclose(mse, want_mse) and torch.allclose(ce, want_ce)
+    assert torch.allclose(loss, 0.3 * want_mse + 0.7 * want_ce)
+
+
+@pytest.mark.parametrize("map_kind,decoding", [("lane", "ar"), ("map", "nar")])
+def test_overfits_a_tiny_batch(map_kind, decoding):
+    module = tiny(map_kind, decoding)
+    x = batch(4)
+    opt = torch.optim.Adam(module.parameters(), lr=3e-3)
+    losses = []
+    for _ in range(40):
+        loss, *_ = module.loss(module(x, future=x.future), x)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(loss.item())
+    assert losses[-1] < 0.5 * losses[0]
+
+
+def test_non_finite_loss_names_the_samples():
+    module = tiny("lane")
+    x = batch(3)
+    x.lane_mask[:, 2] = False
+    x.lane_label[:] = 2  # a label on a padded lane: infinite CE
+    with pytest.raises(TrainingError, match=str(x.index[0].item())):
+        module.model_step(x, "train")
+
+
+def test_checkpoint_round_trip_and_predict(tmp_path):
+    module = tiny("lane", "nar", dropout=0.1)
+    loader = DataLoader([sample(seed=i) for i in range(8)], batch_size=4, collate_fn=Batch.collate)
+    trainer = L.Trainer(max_steps=2, accelerator="cpu", logger=False, enable_checkpointing=True,
+                        default_root_dir=tmp_path, enable_progress_bar=False, enable_model_summary=False)
+    trainer.fit(module, loader, loader)
+    ckpt = trainer.checkpoint_callback.best_model_path
+    assert ckpt
+    loaded = MTPPModule.load_from_checkpoint(ckpt).eval()
+    module.eval()
+    x = batch(3)
+    a, b = module(x), loaded(x)
+    assert torch.equal(a.paths, b.paths) and torch.equal(a.probs, b.probs)
+    assert loaded.hparams == module.hparams
+    preds = trainer.predict(loaded, loader)
+    assert preds[0]["paths"].shape == (4, 3, 12, 2) and preds[0]["index"].shape == (4,)
+    results = trainer.test(loaded, loader, verbose=False)[0]
+    assert {"test/ADE_1s", "test/FDE_6s", "test/minADE_3_6s", "test/lane_acc", "test/loss"} <= set(results)
+
+
+def test_validation_logs_prediction_figures(tmp_path):
+    from lightning.pytorch.loggers import TensorBoardLogger
+
+    module = tiny("lane", "ar")
+    loader = DataLoader([sample(seed=i) for i in range(4)], batch_size=4, collate_fn=Batch.collate)
+    trainer = L.Trainer(max_epochs=1, accelerator="cpu", logger=TensorBoardLogger(tmp_path), num_sanity_val_steps=0,
+                        enable_checkpointing=False, enable_progress_bar=False, enable_model_summary=False)
+    trainer.fit(module, loader, loader)
+    events = list(Path(trainer.logger.log_dir).glob("events.out.tfevents.*"))
+    assert events and any(b"val/predictions" in e.read_bytes() for e in events)
+
+
+def test_bad_options_are_rejected():
+    with pytest.raises(ValueError, match="decoding"):
+        tiny(decoding="foo")
+    with pytest.raises(ValueError, match="map_encoder"):
+        tiny(map_kind="foo")
+    with pytest.raises(ValueError, match="alpha"):
+        tiny(alpha=1.5)

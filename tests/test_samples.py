@@ -1,0 +1,175 @@
+"""Scene -> samples, cache, split and augmentation on hand-built scenes with known answers."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from shapely.geometry import box
+
+from mtpp.data.augment import rotation_angle, upsample_indices
+from mtpp.data.cache import SampleCache, build_cache, cache_key, is_complete
+from mtpp.data.dataset import SampleDataset, motion_features
+from mtpp.data.samples import ProcessConfig, heading_change, lane_label, polyline_distance, process_scene, rotate
+from mtpp.data.scene import LaneGraph, Scene, Track
+from mtpp.data.split import challenge_split, random_split
+
+
+def straight_scene(name: str = "scene-0001", T: int = 40) -> Scene:
+    """Two eastbound lanes (y=0, y=3.5) and one westbound lane (y=-3.5), 400 m long, in 40 m chunks."""
+    lanes, succ = {}, {}
+    for lane_y, sign, tag in [(0.0, 1, "e0"), (3.5, 1, "e1"), (-3.5, -1, "w0")]:
+        ids = []
+        for k in range(10):
+            x0, x1 = k * 40.0, (k + 1) * 40.0
+            xs = np.arange(x0, x1 + 1e-9, 1.0)
+            line = np.stack([xs, np.full_like(xs, lane_y)], 1)
+            ids.append(f"{tag}-{k}")
+            lanes[ids[-1]] = line if sign > 0 else line[::-1].copy()
+        order = ids if sign > 0 else ids[::-1]
+        for a, b in zip(order[:-1], order[1:]):
+            succ[a] = [b]
+        succ[order[-1]] = []
+    pred = {k: [a for a, v in succ.items() if k in v] for k in lanes}
+    ts = np.arange(T) * 0.5
+    car = Track(xy=np.stack([20 + 10 * ts, np.zeros(T)], 1), valid=np.ones(T, bool), heading=np.zeros(T), category="vehicle.car")
+    parked = Track(xy=np.tile([100.0, 9.0], (T, 1)), valid=np.ones(T, bool), heading=np.zeros(T), category="vehicle.car")
+    ped = Track(xy=np.stack([ts, np.full(T, 12.0)], 1), valid=np.ones(T, bool), heading=np.zeros(T), category="human.pedestrian.adult")
+    short = Track(xy=np.stack([50 + 8 * ts, np.full(T, 3.5)], 1), valid=np.arange(T) < 10, heading=np.zeros(T), category="vehicle.truck")
+    return Scene(name=name, map_name="boston-seaport", dt=0.5, timestamps=ts,
+                 tracks={"car": car, "parked": parked, "ped": ped, "short": short},
+                 lanes=LaneGraph(lanes, succ, pred), drivable=box(-5, -6, 405, 6))
+
+
+CFG = ProcessConfig(smoothing=False, raster_size=16, raster_extent=32.0, raster_resolution=0.5)
+
+
+def test_process_scene_counts_and_values():
+    arrays, instances, counts = process_scene(straight_scene(), CFG)
+    # car: 40 keyframes, windows of 4 past + current + 12 future -> 40 - 16 = 24 samples, all kept.
+    assert counts["candidates"] == 24 + 24  # car and parked car (short truck has only 10 valid steps)
+    assert counts["dropped_off_lane"] == 24  # the parked car, 9 m from every lane
+    assert counts["tracks_not_vehicle"] == 1  # the pedestrian
+    assert counts["kept"] == len(arrays["history"]) == 24
+    assert instances[0] == "car"
+    h, f = arrays["history"][0], arrays["future"][0]
+    np.testing.assert_allclose(h[-1], 0.0)
+    np.testing.assert_allclose(h[0], [-20.0, 0.0], atol=1e-6)  # 4 steps of 5 m behind
+    np.testing.assert_allclose(f[-1], [60.0, 0.0], atol=1e-6)  # 12 steps of 5 m ahead
+    # middle lane = y 0, left = the eastbound y 3.5 lane; the westbound lane is direction-filtered.
+    np.testing.assert_array_equal(arrays["lane_mask"][0], [True, True, False])
+    np.testing.assert_allclose(arrays["lanes"][0, 0, :, 1], 3.5, atol=1e-6)
+    np.testing.assert_allclose(arrays["lanes"][0, 1, :, 1], 0.0, atol=1e-6)
+    assert np.all(arrays["lane_label"] == 1)  # it drives on the middle lane
+    assert not arrays["turn"].any()
+    # raster: the road strip |y| < 6 is drivable, the patch covers +-16 m.
+    R = CFG.raster_size
+    patch = np.unpackbits(arrays["raster"][0])[: R * R].reshape(R, R)
+    assert 0.2 < patch.mean() < 0.6
+
+
+def test_heading_frame_rotates_to_plus_x():
+    scene = straight_scene()
+    tr = scene.tracks["car"]
+    tr.xy = tr.xy[:, ::-1].copy()  # now drives north along x = 0 ... off the lanes; rotate lanes too
+    scene.lanes.centerlines = {k: v[:, ::-1].copy() for k, v in scene.lanes.centerlines.items()}
+    scene.drivable = None
+    arrays, _, _ = process_scene(scene, ProcessConfig(smoothing=False, frame="heading", raster_size=0))
+    assert len(arrays["history"]) == 24
+    np.testing.assert_allclose(arrays["rotation"], np.pi / 2)
+    np.testing.assert_allclose(arrays["future"][0, -1], [60.0, 0.0], atol=1e-6)
+
+
+def test_helpers_known_answers():
+    line = np.array([[0.0, 0.0], [10.0, 0.0]])
+    np.testing.assert_allclose(polyline_distance(np.array([[5.0, 2.0], [-3.0, 4.0]]), line), [2.0, 5.0])
+    lanes = np.stack([np.stack([np.arange(18.0), np.full(18, y)], 1) for y in (3.0, 0.0, -3.0)])
+    fut = np.stack([np.arange(12.0), np.full(12, -2.5)], 1)
+    assert lane_label(fut, lanes, np.array([True, True, True])) == 2
+    assert lane_label(fut, lanes, np.array([True, True, False])) == 1
+    h = np.array([[0.0, 0.0], [1.0, 0.0]])
+    f = np.array([[2.0, 0.0], [2.0, 1.0]])
+    assert heading_change(h, f) == pytest.approx(np.pi / 2)
+    np.testing.assert_allclose(rotate(np.array([[1.0, 0.0]]), np.pi / 2), [[0.0, 1.0]], atol=1e-12)
+    feats = motion_features(np.stack([np.arange(5.0) * 2, np.zeros(5)], 1), dt=0.5)
+    np.testing.assert_allclose(feats[:, 2], 4.0)  # vx = 2 m / 0.5 s
+    np.testing.assert_allclose(feats[:, 4], 0.0)
+
+
+def test_cache_roundtrip_and_determinism(tmp_path):
+    scenes = [straight_scene(f"scene-{i:04d}") for i in (1, 2, 3)]
+    src = {"kind": "hand-built"}
+    a = build_cache(iter(scenes), CFG, tmp_path / cache_key(src, CFG), source=src, num_workers=1)
+    b = build_cache(iter(scenes), CFG, tmp_path / "other", source=src, num_workers=2)
+    ca, cb = SampleCache(a), SampleCache(b)
+    assert len(ca) == 72 and ca.report["kept"] == 72 and ca.report["scenes"] == 3
+    for k in ca.arrays:
+        np.testing.assert_array_equal(ca.arrays[k], cb.arrays[k])
+    assert ca.sample_id(0) == ("scene-0001", "car", 4)
+    assert cache_key(src, CFG) == cache_key(dict(src), ProcessConfig(**CFG.to_dict()))
+    assert cache_key(src, CFG) != cache_key(src, ProcessConfig(**{**CFG.to_dict(), "max_angle_deg": 20.0}))
+
+
+def test_incomplete_cache_is_rebuilt(tmp_path):
+    folder = tmp_path / "k"
+    folder.mkdir()
+    (folder / "history.npy").write_bytes(b"half-written")
+    assert not is_complete(folder)
+    build_cache(iter([straight_scene()]), CFG, folder, source={}, num_workers=1)
+    assert is_complete(folder) and len(SampleCache(folder)) == 24
+
+
+def test_random_split_is_seeded_and_disjoint():
+    names = [f"scene-{i:04d}" for i in range(50)]
+    s = random_split(names, (0.8, 0.1, 0.1), seed=3)
+    assert [len(s[k]) for k in ("train", "val", "test")] == [40, 5, 5]
+    assert set(s["train"]).isdisjoint(s["val"]) and set(s["val"]).isdisjoint(s["test"])
+    assert s == random_split(names, (0.8, 0.1, 0.1), seed=3) != random_split(names, (0.8, 0.1, 0.1), seed=4)
+
+
+def test_challenge_split_uses_official_lists():
+    from nuscenes.utils.splits import create_splits_scenes
+
+    off = create_splits_scenes()
+    names = off["train"][195:205] + off["val"][:3]
+    s = challenge_split(names)
+    assert s["train"] == sorted(off["train"][200:205])
+    assert s["val"] == sorted(off["train"][195:200])
+    assert s["test"] == sorted(off["val"][:3])
+
+
+def test_upsampling_repeats_only_turns():
+    rows = np.arange(10)
+    turn = np.zeros(10, bool)
+    turn[[2, 7]] = True
+    up = upsample_indices(rows, turn, 6)
+    assert len(up) == 10 + 2 * 5
+    assert np.bincount(up)[2] == 6 and np.bincount(up)[0] == 1
+    assert rotation_angle(0) == 0.0 and rotation_angle(25) == pytest.approx(np.deg2rad(15.0))
+
+
+def test_rotation_keeps_constant_prediction_ade(tmp_path):
+    from mtpp.metrics import displacement_metrics
+
+    folder = build_cache(iter([straight_scene()]), CFG, tmp_path / "c", source={}, num_workers=1)
+    cache = SampleCache(folder)
+    rows = np.arange(len(cache))
+    results = []
+    for aug in (False, True):
+        torch.manual_seed(0)
+        ds = SampleDataset(cache, rows, rotate_aug=aug)
+        items = [ds[i] for i in range(len(ds))]
+        m = displacement_metrics("test/")
+        for b in items:
+            # a constant prediction: the current position (frame origin) at every step
+            m.update(torch.zeros(1, 1, 12, 2), torch.ones(1, 1), b.future[None])
+        results.append({k: float(v) for k, v in m.compute().items()})
+        if aug:
+            angles = {round(float(b.rotation), 6) for b in items}
+            assert len(angles) > 3  # really rotated
+            # frame -> world still maps the future onto the same world points
+            b = items[5]
+            c, s = np.cos(float(b.rotation)), np.sin(float(b.rotation))
+            world = b.future.double().numpy() @ np.array([[c, s], [-s, c]]) + b.origin.numpy()
+            np.testing.assert_allclose(world, np.asarray(cache.arrays["future"][5]) + cache.arrays["origin"][5], atol=1e-4)
+    for k in results[0]:
+        assert results[0][k] == pytest.approx(results[1][k], rel=1e-5)

@@ -1,0 +1,81 @@
+"""End to end through the real Hydra compose, the real devkit on a tiny synthetic world, and the real Trainer."""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+from hydra import compose, initialize_config_dir
+
+from mtpp.cli import CONF_DIR
+from mtpp.train import train
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="session")
+def data_dir(tmp_path_factory) -> Path:
+    return tmp_path_factory.mktemp("mtpp-data")
+
+
+def make_cfg(data_dir: Path, out_dir: Path, *overrides: str, config: str = "train"):
+    with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
+        return compose(config, overrides=[f"paths.data_dir={data_dir}", f"paths.output_dir={out_dir}", "debug=tiny",
+                                          "logger=csv", *overrides])
+
+
+@pytest.mark.parametrize("model", ["none", "map", "lane"])
+def test_fast_dev_run_every_model(data_dir, tmp_path, model):
+    cfg = make_cfg(data_dir, tmp_path, f"model={model}", "decoding=nar", "+trainer.fast_dev_run=true", "test=false",
+                   "callbacks.model_checkpoint=null")
+    assert train(cfg) == {}
+    assert json.loads((tmp_path / "metrics.json").read_text())["data/kept"] > 0
+
+
+def test_train_writes_metrics_and_checkpoints(data_dir, tmp_path):
+    cfg = make_cfg(data_dir, tmp_path, "model=lane", "decoding=ar", "trainer.max_epochs=2")
+    metrics = train(cfg)
+    for t in range(1, 7):
+        assert metrics[f"test/ADE_{t}s"] > 0 and metrics[f"test/FDE_{t}s"] >= 0
+        assert metrics[f"baseline/cv/test/FDE_{t}s"] > 0
+    assert metrics["test/ADE_6s"] >= metrics["test/ADE_1s"]
+    saved = json.loads((tmp_path / "metrics.json").read_text())
+    assert saved["test/FDE_6s"] == pytest.approx(metrics["test/FDE_6s"])
+    assert (tmp_path / "checkpoints" / "last.ckpt").exists()
+    assert list((tmp_path / "checkpoints").glob("epoch*.ckpt"))
+    # the checkpoint rebuilds the model exactly
+    from mtpp.models.module import MTPPModule
+
+    model = MTPPModule.load_from_checkpoint(tmp_path / "checkpoints" / "last.ckpt", map_location="cpu")
+    assert model.hparams.map_encoder == "lane" and model.hparams.decoding == "ar"
+
+    # eval.py scores the same checkpoint on the same test split: same numbers as the training run's test
+    # when both used the best checkpoint; here compare against a fresh eval of that very checkpoint twice.
+    best = next((tmp_path / "checkpoints").glob("epoch*.ckpt"))
+    from mtpp.eval import evaluate
+
+    ecfg = make_cfg(data_dir, tmp_path / "eval", f"ckpt_path={best}", config="eval")
+    m1 = evaluate(ecfg)
+    assert m1["test/FDE_6s"] == pytest.approx(metrics["test/FDE_6s"], rel=1e-5)
+    import numpy as np
+
+    pred = np.load(tmp_path / "eval" / "predictions.npz")
+    assert pred["paths"].shape[1:] == (3, 12, 2) and np.allclose(pred["probs"].sum(1), 1.0, atol=1e-5)
+
+
+def test_eval_baseline_cli(data_dir, tmp_path):
+    from mtpp.eval import evaluate
+
+    m = evaluate(make_cfg(data_dir, tmp_path, "baseline=cv", config="eval"))
+    assert m["test/ADE_1s"] < m["test/ADE_6s"]
+    assert (tmp_path / "predictions.npz").exists()
+
+
+def test_cli_config_error_exits_2(data_dir, tmp_path):
+    r = subprocess.run([sys.executable, str(ROOT / "eval.py"), f"paths.data_dir={data_dir}", "debug=tiny",
+                        f"hydra.run.dir={tmp_path}"], capture_output=True, text=True, cwd=tmp_path, timeout=300)
+    assert r.returncode == 2, r.stderr[-2000:]
+    assert "ckpt_path" in r.stderr and "Traceback" not in r.stderr
