@@ -2,7 +2,7 @@
 # A tiny world and a tiny model, for tests and smoke runs (seconds on a CPU).
 data:
   source:
-    world: {scenes: 6, vehicles_per_scene: 8, pedestrians_per_scene: 2}
+    world: {scenes: 6, grid: [4, 3], density: 12.0}   # a small town, few vehicles
   batch_size: 32
   eval_batch_size: 64
   process_workers: 1

@@ -66,7 +66,7 @@ def build_cache(
     counts: Counter = Counter()
     jobs = ((s, cfg) for s in scenes)
     if num_workers > 1:
-        pool = get_context("spawn" if os.name == "nt" else "forkserver").Pool(num_workers)
+        pool = get_context("spawn" if os.name == "nt" else "fork").Pool(num_workers)
         results = pool.imap(_work, jobs, chunksize=1)
     else:
         pool, results = None, map(_work, jobs)

@@ -17,7 +17,7 @@ from mtpp.sources.world.geometry import Prim, chain, connect, offset, path_lengt
 
 ARM_ANGLES = {"E": 0.0, "N": math.pi / 2, "W": math.pi, "S": -math.pi / 2}  # rad, in the grid frame
 OPPOSITE = {"E": "W", "W": "E", "N": "S", "S": "N"}
-PARKING_WIDTH = 2.5  # m, parking strip beyond the outer lane (drivable, no lane)
+PARKING_WIDTH = 2.8  # m, parking strip beyond the outer lane (drivable, no lane)
 WALKWAY_WIDTH = 2.5  # m, sidewalk beyond the parking strip
 LATERAL_ACCEL = 2.5  # m/s^2, comfortable lateral acceleration: speed limit sqrt(a * R) on arcs
 MAX_SPEED = 14.0  # m/s (50 km/h)

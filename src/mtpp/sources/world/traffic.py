@@ -288,8 +288,8 @@ def _observe(town: Town, G: dict, rng: np.random.Generator, fleet: _Fleet, count
     ego = np.tile([focal[0], focal[1], float(rng.uniform(-math.pi, math.pi))], (K, 1))
     agents: list[Agent] = []
 
-    def noisy(xy: np.ndarray, yaw: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        sigma = noise * rng.uniform(0.2, 1.0)
+    def noisy(xy: np.ndarray, yaw: np.ndarray, scale: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+        sigma = noise * scale * rng.uniform(0.2, 1.0)
         return xy + rng.normal(0.0, sigma, xy.shape), yaw + rng.normal(0.0, 0.01 + 0.05 * sigma, yaw.shape)
 
     for i in range(fleet.n):
@@ -303,7 +303,10 @@ def _observe(town: Town, G: dict, rng: np.random.Generator, fleet: _Fleet, count
             agents.append(Agent(fleet.cat[i], size, int(a), xy, yaw, rec[a:b, 3].copy()))
 
     # parked cars: in the parking strip on the right of a road direction, away from junctions and lanes
-    lane_pts = G["poses"][:, :2]
+    lane_pts = np.concatenate(
+        [town.geoms[p.geom].poses[:, :2] + p.d * np.stack([-np.sin(town.geoms[p.geom].poses[:, 2]),
+                                                          np.cos(town.geoms[p.geom].poses[:, 2])], axis=1)
+         for p in town.paths])  # lane and connector centrelines
     placed: list[np.ndarray] = []
     for _ in range(int(rng.poisson(parked_mean))):
         for _try in range(30):
@@ -311,15 +314,15 @@ def _observe(town: Town, G: dict, rng: np.random.Generator, fleet: _Fleet, count
             if p.length < 60.0:
                 continue
             s = rng.uniform(25.0, p.length - 25.0)
-            d = -(p.n_lanes * town.lane_width + PARKING_WIDTH / 2)
+            d = -(p.n_lanes * town.lane_width + PARKING_WIDTH - 1.2)
             x, y, yaw, _k = _lerp_geom(G, np.array([p.geom]), np.array([s]), np.array([d]))[0]
             xy = np.array([x, y])
             if np.hypot(*(xy - focal)) > obs_radius * 0.9 or any(np.hypot(*(xy - q)) < 7.0 for q in placed):
                 continue
-            if np.min(np.hypot(lane_pts[:, 0] - x, lane_pts[:, 1] - y)) < 2.5 + town.lane_width / 2 - 0.3:
+            if np.min(np.hypot(lane_pts[:, 0] - x, lane_pts[:, 1] - y)) < 3.0:
                 continue
             placed.append(xy)
-            xyn, yawn = noisy(np.tile(xy, (K, 1)), np.full(K, yaw))
+            xyn, yawn = noisy(np.tile(xy, (K, 1)), np.full(K, yaw), scale=0.3)  # parked: easy to box
             agents.append(Agent("vehicle.car", (1.9, float(rng.uniform(4.2, 4.9)), 1.6), 0, xyn, yawn,
                                 np.zeros(K), parked=True))
             break

@@ -107,6 +107,9 @@ def map_json(map_name: str, town: Town | None, shapes: TownShapes | None, salt: 
         chunk_tok = {key: mb.tok("lane", *key) for key in shapes.chunk_prims}
         conn_tok = {pi: mb.tok("connector", pi) for pi in town.connectors() if town.paths[pi].in_map}
         src_of = {c: pi for pi in town.lanes() for c in town.paths[pi].outgoing.values()}
+        into: dict[int, list[str]] = {}  # lane path -> map connectors ending at its start
+        for q, t in conn_tok.items():
+            into.setdefault(town.paths[q].dst, []).append(t)
         for (pi, c), prims in shapes.chunk_prims.items():
             p = town.paths[pi]
             t = chunk_tok[(pi, c)]
@@ -120,8 +123,7 @@ def map_json(map_name: str, town: Town | None, shapes: TownShapes | None, salt: 
                                       "left_lane_divider_segments": [], "right_lane_divider_segments": []})
             arcs[t] = arcline_records(prims)
             last = c == len(p.chunks) - 1
-            incoming = [chunk_tok[(pi, c - 1)]] if c > 0 else [
-                conn_tok[q] for q in town.connectors() if town.paths[q].dst == pi and q in conn_tok]
+            incoming = [chunk_tok[(pi, c - 1)]] if c > 0 else into.get(pi, [])
             outgoing = [chunk_tok[(pi, c + 1)]] if not last else [
                 conn_tok[q] for q in p.outgoing.values() if q in conn_tok]
             conn[t] = {"incoming": incoming, "outgoing": outgoing}
@@ -129,13 +131,16 @@ def map_json(map_name: str, town: Town | None, shapes: TownShapes | None, salt: 
                 x, y, yaw = prims[-1].end()
                 u, n = np.array([math.cos(yaw), math.sin(yaw)]), np.array([-math.sin(yaw), math.cos(yaw)])
                 c0 = np.array([x, y]) - 0.6 * u
-                pts = [c0 + sx * town.lane_width / 2 * n + sy * 0.3 * u for sx, sy in ((-1, -1), (1, -1), (1, 1), (-1, 1))]
-                mb.layers["stop_line"].append({"token": mb.tok("stop", pi), "polygon_token": mb.polygon(Polygon(pts)),
+                pts = [c0 + sx * town.lane_width / 2 * n + sy * 0.3 * u
+                       for sx, sy in ((-1, -1), (1, -1), (1, 1), (-1, 1))]
+                mb.layers["stop_line"].append({"token": mb.tok("stop", pi),
+                                               "polygon_token": mb.polygon(Polygon(pts)),
                                                "stop_line_type": "TRAFFIC_LIGHT", "ped_crossing_tokens": [],
                                                "traffic_light_tokens": [], "road_block_token": ""})
         for pi, t in conn_tok.items():
             p = town.paths[pi]
-            mb.layers["lane_connector"].append({"token": t, "polygon_token": mb.polygon(shapes.connector_polys[pi])})
+            mb.layers["lane_connector"].append({"token": t,
+                                                "polygon_token": mb.polygon(shapes.connector_polys[pi])})
             arcs[t] = arcline_records(p.prims(town))
             conn[t] = {"incoming": [chunk_tok[(src_of[pi], len(town.paths[src_of[pi]].chunks) - 1)]],
                        "outgoing": [chunk_tok[(p.dst, 0)]]}
