@@ -27,6 +27,7 @@ def to_world(paths: torch.Tensor, origin: torch.Tensor, rotation: torch.Tensor) 
 
 def save_predictions(path: Path, dm, index: np.ndarray, paths: np.ndarray, probs: np.ndarray) -> None:
     ids = [dm.cache.sample_id(int(i)) for i in index]
+    path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(".tmp.npz")
     np.savez(tmp, scene=np.array([i[0] for i in ids]), instance=np.array([i[1] for i in ids]),
              keyframe=np.array([i[2] for i in ids]), paths=paths, probs=probs)

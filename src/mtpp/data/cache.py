@@ -2,6 +2,7 @@
 
 Layout of one cache folder (`<root>/<key>/`):
     <field>.npy      one array per samples.ARRAY_FIELDS entry (loaded with mmap)
+    drivable.npy     per scene: WKB bytes of the drivable-area geometry (b"" if unknown), for off-road rates
     meta.json        scene names, instance ids, map names, the config that made it
     report.json      drop counts per step
     _COMPLETE        written last; a folder without it is never read
@@ -20,6 +21,7 @@ from pathlib import Path
 from typing import Iterable
 
 import numpy as np
+import shapely
 from tqdm.auto import tqdm
 
 from mtpp import __version__
@@ -29,7 +31,7 @@ from mtpp.errors import DataError
 
 log = logging.getLogger(__name__)
 
-PROCESSING_VERSION = 1  # bump when processing output changes for the same config
+PROCESSING_VERSION = 2  # bump when processing output changes for the same config
 MARKER = "_COMPLETE"
 
 
@@ -46,7 +48,8 @@ def is_complete(folder: Path) -> bool:
 def _work(args: tuple[Scene, ProcessConfig]):
     scene, cfg = args
     arrays, instances, counts = process_scene(scene, cfg)
-    return scene.name, scene.map_name, arrays, instances, counts
+    wkb = shapely.to_wkb(scene.drivable) if scene.drivable is not None else b""
+    return scene.name, scene.map_name, arrays, instances, counts, wkb
 
 
 def build_cache(
@@ -62,7 +65,7 @@ def build_cache(
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir()
     parts: dict[str, list[np.ndarray]] = {k: [] for k in ARRAY_FIELDS}
-    scene_names, map_names, instances = [], [], []
+    scene_names, map_names, instances, drivable = [], [], [], []
     counts: Counter = Counter()
     jobs = ((s, cfg) for s in scenes)
     if num_workers > 1:
@@ -71,7 +74,7 @@ def build_cache(
     else:
         pool, results = None, map(_work, jobs)
     try:
-        for name, map_name, arrays, insts, c in tqdm(results, total=total, desc="processing scenes", unit="scene"):
+        for name, map_name, arrays, insts, c, wkb in tqdm(results, total=total, desc="processing scenes", unit="scene"):
             n = len(arrays["history"])
             arrays["scene"] = np.full(n, len(scene_names), np.int32)
             arrays["instance"] = arrays["instance"] + len(instances)
@@ -80,6 +83,7 @@ def build_cache(
             scene_names.append(name)
             map_names.append(map_name)
             instances.extend(insts)
+            drivable.append(wkb)
             counts.update(c)
             counts["scenes"] += 1
     finally:
@@ -90,6 +94,7 @@ def build_cache(
         raise DataError(f"the data source yielded no scenes ({source})")
     for k in ARRAY_FIELDS:
         np.save(tmp / f"{k}.npy", np.concatenate(parts[k]))
+    np.save(tmp / "drivable.npy", np.array(drivable + [None], dtype=object)[:-1], allow_pickle=True)
     meta = {"scenes": scene_names, "maps": map_names, "instances": instances, "source": source,
             "process": cfg.to_dict(), "mtpp_version": __version__, "processing_version": PROCESSING_VERSION}
     (tmp / "meta.json").write_text(json.dumps(meta, default=str))
@@ -114,6 +119,13 @@ class SampleCache:
 
     def __len__(self) -> int:
         return len(self.arrays["history"])
+
+    def drivable(self, scene: int):
+        """The drivable-area geometry (shapely) of scene index `scene`, or None where the source had none."""
+        if not hasattr(self, "_drivable"):
+            self._drivable = np.load(self.folder / "drivable.npy", allow_pickle=True)
+        wkb = self._drivable[scene]
+        return shapely.from_wkb(wkb) if wkb else None
 
     def sample_id(self, i: int) -> tuple[str, str, int]:
         """(scene name, instance id, keyframe) of row i."""
