@@ -19,7 +19,7 @@ install: $(STAMP)
 
 # The main job on the embedded default data (the synthetic nuScenes-format world).
 run: $(STAMP)
-	$(BIN)/python train.py $(ARGS)
+	$(BIN)/python train.py experiment=quick $(ARGS)
 
 # The test suite CI runs (slow tests excluded; `make test-all` runs them too).
 test: $(STAMP)

@@ -70,11 +70,18 @@ def rotate(points: np.ndarray, angle: float) -> np.ndarray:
     return points @ np.array([[c, s], [-s, c]], dtype=points.dtype)
 
 
-def heading_change(history: np.ndarray, future: np.ndarray) -> float:
-    """Absolute heading change (radians) from the current direction to the final future direction."""
-    d0 = history[-1] - history[-2]
-    d1 = future[-1] - future[-2]
-    a = np.arctan2(d1[1], d1[0]) - np.arctan2(d0[1], d0[0])
+def heading_change(history: np.ndarray, future: np.ndarray, headings: tuple[float, float] | None = None) -> float:
+    """Absolute heading change (radians) between now and the end of the future.
+
+    Uses the annotated headings (now, end) when both are finite: displacement directions of a stopped
+    car are noise. Otherwise the directions of the last history step and the last future step.
+    """
+    if headings is not None and np.isfinite(headings).all():
+        a = headings[1] - headings[0]
+    else:
+        d0 = history[-1] - history[-2]
+        d1 = future[-1] - future[-2]
+        a = np.arctan2(d1[1], d1[0]) - np.arctan2(d0[1], d0[0])
     return float(abs((a + np.pi) % (2 * np.pi) - np.pi))
 
 
@@ -149,7 +156,8 @@ def process_scene(scene: Scene, cfg: ProcessConfig) -> tuple[dict[str, np.ndarra
             rows["lane_label"].append(lane_label(fut_f, lanes_f, sel.mask))
             rows["origin"].append(pos)
             rows["rotation"].append(rot)
-            rows["turn"].append(heading_change(hist, fut) > np.deg2rad(cfg.turn_threshold_deg))
+            yaw = (float(track.heading[t]), float(track.heading[t + T]))
+            rows["turn"].append(heading_change(hist, fut, yaw) > np.deg2rad(cfg.turn_threshold_deg))
             rows["instance"].append(inst_idx)
             rows["keyframe"].append(t)
     n = len(rows["history"])

@@ -1,5 +1,16 @@
 """nuScenes source: reads scenes through the real devkit (`NuScenes` tables, `NuScenesMap` expansion) into
 the internal `mtpp.data.scene.Scene` model. Any malformed input raises a one-line `DataError` naming the file.
+
+Rules, stated once:
+- Tables must load with the devkit, hold unique tokens, and every scene must reference an existing log.
+  When the devkit fails (a dangling token, a missing field, bad JSON), the tables are re-read to name the
+  file, record and field at fault.
+- A scene's timeline is its `sample` records (by `scene_token`) sorted by timestamp; tracks are built from
+  the annotations of those samples by `instance_token`. The `prev`/`next` pointers are not trusted: a
+  broken chain only logs a warning.
+- A non-finite (NaN/inf/null) translation stays `valid` with NaN xy, so the sample stage counts it as
+  `points_not_finite`. Lanes whose centreline has fewer than 2 distinct points stay in the lane graph,
+  without links, so the lane stage counts them as `lanes_unusable`.
 """
 from __future__ import annotations
 
@@ -7,6 +18,7 @@ import json
 import logging
 import math
 import os
+from collections import Counter, defaultdict
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -21,6 +33,13 @@ log = logging.getLogger(__name__)
 
 TABLES = ("category", "attribute", "visibility", "instance", "sensor", "calibrated_sensor", "ego_pose", "log",
           "scene", "sample", "sample_data", "sample_annotation", "map")
+# (table, field, referenced table): the references the devkit resolves at load or this source relies on.
+REFERENCES = (("sample_annotation", "instance_token", "instance"), ("instance", "category_token", "category"),
+              ("sample_data", "calibrated_sensor_token", "calibrated_sensor"),
+              ("calibrated_sensor", "sensor_token", "sensor"), ("sample_data", "sample_token", "sample"),
+              ("sample_annotation", "sample_token", "sample"), ("sample", "scene_token", "scene"),
+              ("scene", "log_token", "log"))
+REQUIRED_FIELDS = {"sample_data": ("is_key_frame",), "sensor": ("modality", "channel"), "map": ("log_tokens",)}
 MAP_MARGIN = 100.0  # m around the scene's tracks for lanes and the drivable area
 
 
@@ -39,6 +58,16 @@ def _centerline(poses: list[tuple[float, float, float]]) -> np.ndarray:
     return pts[keep]
 
 
+def first_duplicate(records: list[dict]) -> str | None:
+    """The first token that occurs twice in a table, or None."""
+    seen: set[str] = set()
+    for r in records:
+        if r["token"] in seen:
+            return r["token"]
+        seen.add(r["token"])
+    return None
+
+
 class NuScenesSource:
     """Scenes of a nuScenes dataroot (real or the synthetic world), optionally restricted to scene names."""
 
@@ -53,20 +82,27 @@ class NuScenesSource:
 
         try:
             self.nusc = NuScenes(version=version, dataroot=str(self.dataroot), verbose=False)
-        except json.JSONDecodeError as e:
-            self._find_bad_json()
-            raise DataError(f"{self.dataroot / version}: invalid JSON in a table ({e})") from e
-        except Exception as e:  # the devkit raises AssertionError / KeyError / IndexError / bare Exception
+        except Exception as e:  # the devkit raises JSONDecodeError / AssertionError / KeyError / IndexError / Exception
+            self._diagnose(e)
             raise DataError(f"{self.dataroot / version}: the nuScenes devkit cannot load it "
                             f"({type(e).__name__}: {e})") from e
+        self._check_loaded()
         by_name = {s["name"]: s for s in self.nusc.scene}
         if scenes is not None:
             missing = [n for n in scenes if n not in by_name]
             if missing:
-                raise DataError(f"{self.dataroot / version / 'scene.json'}: no scene named {missing[0]!r}")
+                raise DataError(f"{self._file('scene')}: no scene named {missing[0]!r}")
         self._scenes = [by_name[n] for n in scenes] if scenes is not None else list(self.nusc.scene)
+        self._samples: dict[str, list[dict]] = defaultdict(list)  # scene token -> samples by timestamp
+        for s in self.nusc.sample:
+            self._samples[s["scene_token"]].append(s)
+        for v in self._samples.values():
+            v.sort(key=lambda s: s["timestamp"])
         self._maps: dict[str, object] = {}
         self._lanes: dict[str, dict] = {}
+
+    def _file(self, table: str) -> Path:
+        return self.dataroot / self.version / f"{table}.json"
 
     def _check_tables(self) -> None:
         if not self.dataroot.is_dir():
@@ -75,20 +111,55 @@ class NuScenesSource:
         if not vdir.is_dir():
             raise DataError(f"{vdir}: version folder {self.version!r} does not exist")
         for t in TABLES:
-            f = vdir / f"{t}.json"
-            if not f.is_file():
-                raise DataError(f"{f}: required nuScenes table is missing")
+            if not self._file(t).is_file():
+                raise DataError(f"{self._file(t)}: required nuScenes table is missing")
 
-    def _find_bad_json(self) -> None:
+    def _diagnose(self, err: Exception) -> None:
+        """After a devkit failure: re-read the tables and raise a DataError naming file, record and field."""
+        tables: dict[str, list] = {}
         for t in TABLES:
-            f = self.dataroot / self.version / f"{t}.json"
+            f = self._file(t)
             try:
                 with open(f) as fh:
                     rows = json.load(fh)
             except json.JSONDecodeError as e:
-                raise DataError(f"{f}: invalid JSON ({e})") from e
-            if not isinstance(rows, list):
-                raise DataError(f"{f}: expected a JSON list of records")
+                raise DataError(f"{f}: invalid JSON ({e})") from err
+            if not isinstance(rows, list) or not all(isinstance(r, dict) for r in rows):
+                raise DataError(f"{f}: expected a JSON list of records") from err
+            for i, r in enumerate(rows):
+                if "token" not in r:
+                    raise DataError(f"{f}: record {i} has no 'token'") from err
+                for key in REQUIRED_FIELDS.get(t, ()):
+                    if key not in r:
+                        raise DataError(f"{f}: record {r['token']!r} has no {key!r}") from err
+            tables[t] = rows
+        tokens = {t: {r["token"] for r in rows} for t, rows in tables.items()}
+        for table, key, target in REFERENCES:
+            for r in tables[table]:
+                if key not in r:
+                    raise DataError(f"{self._file(table)}: record {r['token']!r} has no {key!r}") from err
+                if r[key] not in tokens[target]:
+                    raise DataError(f"{self._file(table)}: record {r['token']!r} has {key}={r[key]!r}, "
+                                    f"which is not a token of {target}.json") from err
+        if not tables["map"]:
+            raise DataError(f"{self._file('map')}: the map table is empty") from err
+        mapped = {lt for m in tables["map"] for lt in m["log_tokens"]}
+        for r in tables["log"]:
+            if r["token"] not in mapped:
+                raise DataError(f"{self._file('log')}: log {r['token']!r} is not in any map.json log_tokens") \
+                    from err
+
+    def _check_loaded(self) -> None:
+        """What the devkit does not check at load: unique tokens, scenes pointing to a log."""
+        nusc = self.nusc
+        for t in TABLES:
+            records = getattr(nusc, t)
+            if len(nusc._token2ind[t]) != len(records):
+                raise DataError(f"{self._file(t)}: duplicate token {first_duplicate(records)!r}")
+        for s in nusc.scene:
+            if s.get("log_token") not in nusc._token2ind["log"]:
+                raise DataError(f"{self._file('scene')}: scene {s.get('name')!r} has log_token="
+                                f"{s.get('log_token')!r}, which is not a token of log.json")
 
     def __len__(self) -> int:
         return len(self._scenes)
@@ -123,7 +194,8 @@ class NuScenesSource:
         from nuscenes.map_expansion.arcline_path_utils import discretize_lane
 
         ids = [r["token"] for r in nmap.lane] + [r["token"] for r in nmap.lane_connector]
-        lines: dict[str, np.ndarray] = {}
+        lines: dict[str, np.ndarray] = {}  # usable: >= 2 distinct points
+        degenerate: dict[str, np.ndarray] = {}  # 1 point: kept, without links, to be counted downstream
         for t in ids:
             arcs = nmap.arcline_path_3.get(t, [])
             if not arcs:
@@ -132,14 +204,22 @@ class NuScenesSource:
                 pts = _centerline(discretize_lane(arcs, self.lane_resolution))
             except (KeyError, TypeError, ValueError, ZeroDivisionError) as e:
                 raise DataError(f"{path}: arcline_path_3[{t!r}] is malformed ({type(e).__name__}: {e})") from e
-            if len(pts) >= 2:
+            if len(pts) >= 2 and np.isfinite(pts).all():
                 lines[t] = pts
+            elif len(pts) and np.isfinite(pts).all():
+                degenerate[t] = pts
+        if degenerate:
+            log.warning("%s: %d lanes have a centreline of fewer than 2 distinct points (e.g. %s)", path,
+                        len(degenerate), next(iter(degenerate)))
         succ, pred = {}, {}
         for t in lines:
             c = nmap.connectivity.get(t, {})
             succ[t] = [o for o in c.get("outgoing", []) if o in lines]
             pred[t] = [i for i in c.get("incoming", []) if i in lines]
-        bounds = np.array([np.r_[v.min(0), v.max(0)] for v in lines.values()]).reshape(-1, 4)
+        for t in degenerate:
+            succ[t], pred[t] = [], []
+        everything = {**lines, **degenerate}
+        bounds = np.array([np.r_[v.min(0), v.max(0)] for v in everything.values()]).reshape(-1, 4)
         polys = None
         if self.lane_polygons:
             polys = {}
@@ -148,38 +228,64 @@ class NuScenesSource:
                     if r["token"] in lines and r.get("polygon_token"):
                         polys[r["token"]] = nmap.extract_polygon(r["polygon_token"])
         drivable = [nmap.extract_polygon(p) for r in nmap.drivable_area for p in r["polygon_tokens"]]
-        return {"ids": list(lines), "lines": lines, "succ": succ, "pred": pred, "bounds": bounds,
+        return {"ids": list(everything), "lines": everything, "succ": succ, "pred": pred, "bounds": bounds,
                 "polys": polys, "drivable": unary_union(drivable) if drivable else None}
 
-    def _scene(self, rec: dict) -> Scene:
-        nusc = self.nusc
-        samples = []
-        tok = rec["first_sample_token"]
-        while tok:
-            s = nusc.get("sample", tok)
-            samples.append(s)
-            tok = s["next"]
-        index = {s["token"]: k for k, s in enumerate(samples)}
-        ts = np.array([s["timestamp"] for s in samples], dtype=np.float64)
-        ts = (ts - ts[0]) / 1e6
+    def _get(self, table: str, token: str, where: str) -> dict:
+        try:
+            return self.nusc.get(table, token)
+        except KeyError:
+            raise DataError(f"{where}: {token!r} is not a token of {self._file(table).name}") from None
+
+    def _tracks(self, rec: dict, samples: list[dict]) -> dict[str, Track]:
+        """Tracks by instance on the sample timeline; warns about prev/next pointers that disagree."""
         T = len(samples)
         tracks: dict[str, Track] = {}
-        for s in samples:
+        anns = self.nusc._token2ind["sample_annotation"]
+        broken = Counter()
+        for k, s in enumerate(samples):
             for at in s["anns"]:
-                ann = nusc.get("sample_annotation", at)
+                ann = self._get("sample_annotation", at, f"{self._file('sample')}: sample {s['token']!r}")
                 inst = ann["instance_token"]
                 if inst not in tracks:
                     tracks[inst] = Track(np.zeros((T, 2)), np.zeros(T, bool), np.full(T, np.nan),
                                          ann["category_name"])
-                k = index[s["token"]]
+                try:
+                    xy = np.asarray(ann["translation"][:2], dtype=np.float64)  # null -> NaN
+                    yaw = _yaw(ann["rotation"])
+                except (KeyError, TypeError, ValueError) as e:
+                    raise DataError(f"{self._file('sample_annotation')}: record {at!r} has a malformed "
+                                    f"translation/rotation ({type(e).__name__}: {e})") from e
                 tr = tracks[inst]
-                tr.xy[k] = ann["translation"][:2]
+                tr.xy[k] = xy if xy.shape == (2,) else np.nan
                 tr.valid[k] = True
-                tr.heading[k] = _yaw(ann["rotation"])
-        map_name = nusc.get("log", rec["log_token"])["location"]
+                tr.heading[k] = yaw
+                for key in ("prev", "next"):
+                    if ann.get(key) and ann[key] not in anns:
+                        broken[key] += 1
+        if broken:
+            log.warning("scene %s: %d annotations have dangling prev/next pointers (%s); tracks are built "
+                        "from the sample order and ignore them", rec["name"], sum(broken.values()), dict(broken))
+        return tracks
+
+    def _scene(self, rec: dict) -> Scene:
+        samples = self._samples.get(rec["token"], [])
+        if not samples:
+            raise DataError(f"{self._file('scene')}: scene {rec['name']!r} has no records in sample.json")
+        ts = np.array([s["timestamp"] for s in samples], dtype=np.float64)
+        if np.any(np.diff(ts) <= 0):
+            raise DataError(f"{self._file('sample')}: scene {rec['name']!r} has two samples with the same "
+                            f"timestamp {int(ts[np.flatnonzero(np.diff(ts) <= 0)[0]])}")
+        ts = (ts - ts[0]) / 1e6
+        tracks = self._tracks(rec, samples)
+        log_rec = self._get("log", rec["log_token"], f"{self._file('scene')}: scene {rec['name']!r}")
+        map_name = log_rec.get("location")
+        if not isinstance(map_name, str) or not map_name:
+            raise DataError(f"{self._file('log')}: log {rec['log_token']!r} has no 'location' (map name)")
         self._map(map_name)
         data = self._lanes[map_name]
         pts = np.concatenate([t.xy[t.valid] for t in tracks.values()]) if tracks else np.zeros((0, 2))
+        pts = pts[np.isfinite(pts).all(1)]  # a NaN/inf annotation must not empty the map window
         if len(pts):
             lo, hi = pts.min(0) - MAP_MARGIN, pts.max(0) + MAP_MARGIN
             b = data["bounds"]

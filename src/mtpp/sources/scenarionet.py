@@ -11,7 +11,8 @@ Rules, stated once:
   (`metadata.sdc_id`, "ego" for nuScenes) is kept as category "vehicle.ego" so that callers can tell it
   apart (nuScenes prediction excludes it) while `Track.is_vehicle` stays true.
 - Lanes: `map_features` entries whose type starts with "LANE" and have a `polyline`; consecutive
-  duplicate points are dropped and lanes with fewer than 2 distinct points are skipped. Connectivity
+  duplicate points are dropped. Lanes with fewer than 2 distinct finite points stay in the graph without
+  links (and out of the drivable area), so the lane stage counts them as `lanes_unusable`. Connectivity
   comes from `exit_lanes`/`entry_lanes` when any lane carries them, else it is rebuilt: lane B
   succeeds lane A when B's first point lies within `connect_tol_m` of A's last point (KD-tree) and
   their directions there differ by less than `connect_max_angle_deg`.
@@ -140,14 +141,22 @@ def scene_from_scenario(
 ) -> Scene:
     """Convert one loaded ScenarioNet scenario dict into a Scene (see the module rules)."""
     meta = _get(data, "metadata", path, "")
-    sample_rate = float(_get(meta, "sample_rate", path, "metadata."))  # s per step
+    try:
+        sample_rate = float(_get(meta, "sample_rate", path, "metadata."))  # s per step
+    except (TypeError, ValueError) as exc:
+        raise DataError(f"{path}: malformed 'metadata.sample_rate': {exc}") from exc
+    if not sample_rate > 0:
+        raise DataError(f"{path}: 'metadata.sample_rate' must be > 0 s, got {sample_rate}")
     stride = keyframe_stride if keyframe_stride is not None else max(1, round(NUSC_DT / sample_rate))
     dt = stride * sample_rate  # s between kept steps
     sdc_id = str(meta.get("sdc_id", "ego"))
 
     tracks: dict[str, Track] = {}
     num_raw = None
-    for tid, rec in _get(data, "tracks", path, "").items():
+    raw_tracks = _get(data, "tracks", path, "")
+    if not isinstance(raw_tracks, dict):
+        raise DataError(f"{path}: 'tracks' is a {type(raw_tracks).__name__}, not a dict")
+    for tid, rec in raw_tracks.items():
         state = _get(rec, "state", path, f"tracks.{tid}.")
         where = f"tracks.{tid}.state."
         try:
@@ -209,7 +218,10 @@ def _lane_graph(features: dict, path: Path, tol_m: float, max_angle_deg: float) 
     polygons: dict[str, object] = {}
     exits: dict[str, list[str]] = {}
     entries: dict[str, list[str]] = {}
+    degenerate: dict[str, np.ndarray] = {}  # unusable centrelines, no links
     has_links = False
+    if not isinstance(features, dict):
+        raise DataError(f"{path}: 'map_features' is a {type(features).__name__}, not a dict")
     for fid, feat in features.items():
         if not isinstance(feat, dict) or not str(feat.get("type", "")).startswith("LANE"):
             continue
@@ -223,8 +235,9 @@ def _lane_graph(features: dict, path: Path, tol_m: float, max_angle_deg: float) 
         keep = np.ones(len(line), dtype=bool)
         keep[1:] = np.any(np.diff(line, axis=0) != 0.0, axis=1)
         line = line[keep]
-        if len(line) < 2:
-            log.debug("%s: lane %s has fewer than 2 distinct points, skipped", path, lid)
+        if len(line) < 2 or not np.isfinite(line).all():
+            log.debug("%s: lane %s has fewer than 2 distinct finite points, unusable", path, lid)
+            degenerate[lid] = line
             continue
         centerlines[lid] = line
         if feat.get("polygon") is not None and len(feat["polygon"]) >= 3:
@@ -247,6 +260,8 @@ def _lane_graph(features: dict, path: Path, tol_m: float, max_angle_deg: float) 
                     succ[p].append(lid)
     else:
         succ, pred = connect_lanes(centerlines, tol_m, max_angle_deg)
+    for lid, line in degenerate.items():
+        centerlines[lid], succ[lid], pred[lid] = line, [], []
     return LaneGraph(centerlines=centerlines, successors=succ, predecessors=pred, polygons=polygons or None)
 
 
@@ -285,6 +300,7 @@ def _drivable(lanes: LaneGraph) -> object | None:
     parts = [
         polys[lid] if lid in polys else shapely.buffer(shapely.LineString(line), FALLBACK_LANE_WIDTH_M / 2)
         for lid, line in lanes.centerlines.items()
+        if lid in polys or (len(line) >= 2 and np.isfinite(line).all())
     ]
     if not parts:
         return None

@@ -1,0 +1,5 @@
+import sys
+
+from mtpp.baselines.trajectron.run import main
+
+sys.exit(main())

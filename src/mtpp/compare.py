@@ -1,0 +1,233 @@
+"""`python -m mtpp.compare predictions={MTPP: a.npz} baselines=[cv,kalman]`: score physics baselines and
+prediction files (eval.py's predictions.npz format) on the same test samples of one processed split.
+
+Rows are matched by (scene, instance, keyframe); only the samples every method covers are scored. The
+ground truth is the cache's future in world coordinates (world = R(rotation) @ p + origin).
+"""
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+
+import hydra
+import numpy as np
+import torch
+from omegaconf import DictConfig, OmegaConf
+
+from mtpp.cli import CONF_DIR, HORIZONS, run_guarded, write_json_atomic
+from mtpp.errors import ConfigError, DataError
+from mtpp.metrics import STEPS_PER_SECOND, displacement_metrics
+from mtpp.metrics.offroad import OffRoadRate, offroad_flags
+
+log = logging.getLogger("mtpp.compare")
+
+TOP_K = 3  # minADE/minFDE over the 3 most probable paths (fewer if a method has fewer)
+PRED_KEYS = ("scene", "instance", "keyframe", "paths", "probs")
+Key = tuple[str, str, int]
+
+
+def frame_to_world(points: np.ndarray, origin: np.ndarray, rotation: np.ndarray) -> np.ndarray:
+    """(N, ..., 2) frame points -> world: R(rotation) @ p + origin, with origin (N, 2), rotation (N,)."""
+    p = np.asarray(points, np.float64)
+    c, s = np.cos(rotation), np.sin(rotation)  # (N,)
+    c, s = c.reshape((-1,) + (1,) * (p.ndim - 2)), s.reshape((-1,) + (1,) * (p.ndim - 2))
+    o = np.asarray(origin, np.float64).reshape((-1,) + (1,) * (p.ndim - 2) + (2,))
+    return np.stack([c * p[..., 0] - s * p[..., 1], s * p[..., 0] + c * p[..., 1]], -1) + o
+
+
+def ground_truth_world(cache, rows: np.ndarray) -> np.ndarray:
+    """(N, T, 2) float64 world-coordinate futures of cache rows `rows`."""
+    a = cache.arrays
+    return frame_to_world(a["future"][rows], a["origin"][rows], a["rotation"][rows])
+
+
+def sample_keys(cache, rows: np.ndarray) -> list[Key]:
+    """(scene name, instance id, keyframe) of each cache row."""
+    a, scenes, insts = cache.arrays, cache.meta["scenes"], cache.meta["instances"]
+    s, i, k = np.asarray(a["scene"])[rows], np.asarray(a["instance"])[rows], np.asarray(a["keyframe"])[rows]
+    return [(scenes[x], insts[y], int(z)) for x, y, z in zip(s, i, k)]
+
+
+def load_predictions(path: str | Path) -> dict[str, np.ndarray]:
+    """A predictions.npz (scene, instance, keyframe (N,), paths (N, K, T, 2) world, probs (N, K)), checked."""
+    path = Path(path)
+    if not path.is_file():
+        raise DataError(f"{path}: predictions file not found")
+    with np.load(path, allow_pickle=False) as z:
+        missing = [k for k in PRED_KEYS if k not in z.files]
+        if missing:
+            raise DataError(f"{path}: predictions file lacks arrays {missing} (has {z.files})")
+        pred = {k: z[k] for k in PRED_KEYS}
+    check_predictions(pred, str(path))
+    return pred
+
+
+def check_predictions(pred: dict[str, np.ndarray], name: str) -> None:
+    n = len(pred["paths"])
+    if pred["paths"].ndim != 4 or pred["paths"].shape[-1] != 2 or pred["probs"].shape != pred["paths"].shape[:2]:
+        raise DataError(f"{name}: expected paths (N, K, T, 2) and probs (N, K), got {pred['paths'].shape} and "
+                        f"{pred['probs'].shape}")
+    if any(len(pred[k]) != n for k in ("scene", "instance", "keyframe")):
+        raise DataError(f"{name}: scene/instance/keyframe must have one entry per path ({n})")
+
+
+def baseline_predictions(dm, split: str, name: str) -> dict[str, np.ndarray]:
+    """Physics baseline `name` (cv | ca | ctrv | kalman) on every sample of `split`, as a predictions dict."""
+    from mtpp.baselines.evaluate import baseline_paths
+
+    index, paths = [], []
+    for batch in dm._loader(dm.dataset(split), dm.eval_batch_size, shuffle=False):
+        p = baseline_paths(name, batch).double().numpy()  # (B, 1, T, 2) frame
+        paths.append(frame_to_world(p, batch.origin.numpy(), batch.rotation.numpy()))
+        index.append(batch.index.numpy())
+    rows = np.concatenate(index)
+    keys = sample_keys(dm.cache, rows)
+    world = np.concatenate(paths)
+    return {"scene": np.array([k[0] for k in keys]), "instance": np.array([k[1] for k in keys]),
+            "keyframe": np.array([k[2] for k in keys]), "paths": world, "probs": np.ones(world.shape[:2])}
+
+
+def _match(pred: dict[str, np.ndarray], row_of: dict[Key, int], name: str) -> dict[int, int]:
+    """cache row -> index into `pred`, for the prediction rows that are samples of the split."""
+    out: dict[int, int] = {}
+    for j, key in enumerate(zip(pred["scene"].tolist(), pred["instance"].tolist(), pred["keyframe"].tolist())):
+        row = row_of.get((str(key[0]), str(key[1]), int(key[2])))
+        if row is None:
+            continue
+        if row in out:
+            raise DataError(f"{name}: sample {key} appears more than once")
+        out[row] = j
+    return out
+
+
+@torch.no_grad()
+def score_method(cache, rows: np.ndarray, paths: np.ndarray, probs: np.ndarray, prefix: str = "test/",
+                 top_k: int = TOP_K) -> dict[str, float]:
+    """Metrics of (N, K, T, 2) world paths on cache rows `rows` (N,): ADE/FDE at 1-6 s of the most
+    probable path, minADE/minFDE over the top min(top_k, K) paths where K > 1, and the off-road rate."""
+    target = torch.as_tensor(ground_truth_world(cache, rows))  # (N, T, 2)
+    paths_t, probs_t = torch.as_tensor(paths, dtype=torch.float64), torch.as_tensor(probs, dtype=torch.float64)
+    horizons = tuple(t for t in HORIZONS if t * STEPS_PER_SECOND <= min(paths.shape[2], target.shape[1]))
+    if not horizons:
+        raise DataError(f"paths of {paths.shape[2]} steps are shorter than the 1 s horizon")
+    K = paths.shape[1]
+    k = min(top_k, K)
+    order = torch.argsort(probs_t, dim=1, descending=True)[:, :k]  # (N, k)
+    top = torch.take_along_dim(paths_t, order[:, :, None, None], dim=1)  # (N, k, T, 2)
+    metrics = displacement_metrics(prefix, num_paths=k, horizons_s=horizons)
+    metrics.update(top, torch.take_along_dim(probs_t, order, dim=1), target)
+    out = {name: float(v) for name, v in metrics.compute().items() if K > 1 or "min" not in name}
+    best = top[:, 0].numpy()  # (N, T, 2), the most probable path
+    offroad, known = offroad_flags(best, np.asarray(cache.arrays["scene"])[rows], cache)
+    rate = OffRoadRate()
+    rate.update(torch.from_numpy(offroad), torch.from_numpy(known))
+    out[f"{prefix}offroad_rate"] = float(rate.compute())
+    out[f"{prefix}offroad_excluded"] = float(rate.excluded)
+    return out
+
+
+def score_predictions(dm, split: str, named_predictions: dict[str, dict[str, np.ndarray]],
+                      top_k: int = TOP_K) -> dict[str, dict[str, float]]:
+    """Score every method on the samples of `split` that all of them cover.
+
+    Args:
+        dm: a set-up MTPPDataModule (`.cache`, `.rows[split]`).
+        named_predictions: {method: {scene, instance, keyframe (N,), paths (N, K, T, 2) world, probs (N, K)}}.
+
+    Returns:
+        {method: {f"{split}/ADE_1s": m, ..., f"{split}/offroad_rate": r, f"{split}/samples": n (scored),
+        f"{split}/matched": samples of the split the method covers, f"{split}/coverage": matched / split size}}.
+    """
+    if not named_predictions:
+        raise ConfigError("nothing to compare: give baselines=[cv,...] and/or predictions={name: file.npz}")
+    rows = np.asarray(dm.rows[split])
+    row_of = {key: int(r) for key, r in zip(sample_keys(dm.cache, rows), rows)}
+    matches = {}
+    for name, pred in named_predictions.items():
+        check_predictions(pred, name)
+        matches[name] = _match(pred, row_of, name)
+        log.info("%s: %d predictions, %d of the %d %s samples", name, len(pred["paths"]), len(matches[name]),
+                 len(rows), split)
+    common = set(rows.tolist())
+    for m in matches.values():
+        common &= m.keys()
+    if not common:
+        raise DataError(f"no {split} sample is covered by every method "
+                        f"({ {n: len(m) for n, m in matches.items()} } matched)")
+    scored = np.array(sorted(common), np.int64)
+    prefix = f"{split}/"
+    results = {}
+    for name, pred in named_predictions.items():
+        idx = np.array([matches[name][r] for r in scored])
+        res = score_method(dm.cache, scored, np.asarray(pred["paths"])[idx], np.asarray(pred["probs"])[idx],
+                           prefix, top_k)
+        res.update({f"{prefix}samples": float(len(scored)), f"{prefix}matched": float(len(matches[name])),
+                    f"{prefix}coverage": len(matches[name]) / len(rows)})
+        results[name] = res
+    return results
+
+
+def comparison_table(results: dict[str, dict[str, float]], prefix: str = "test/", top_k: int = TOP_K) -> str:
+    """Markdown: methods as rows; ADE/FDE at 1-6 s, minADE/minFDE at 6 s, off-road rate, coverage."""
+    cols = ([(f"ADE_{t}s", f"ADE {t}s") for t in HORIZONS] + [(f"FDE_{t}s", f"FDE {t}s") for t in HORIZONS]
+            + [(f"minADE_{top_k}_6s", f"minADE_{top_k} 6s"), (f"minFDE_{top_k}_6s", f"minFDE_{top_k} 6s")])
+    lines = ["| method | " + " | ".join(c[1] for c in cols) + " | off-road % | samples | coverage % |",
+             "|---|" + "---:|" * (len(cols) + 3)]
+    for name, m in results.items():
+        vals = [f"{m[prefix + c]:.2f}" if prefix + c in m else "–" for c, _ in cols]
+        vals.append(f"{100 * m.get(prefix + 'offroad_rate', float('nan')):.1f}")
+        vals.append(f"{int(m.get(prefix + 'samples', 0))}")
+        vals.append(f"{100 * m.get(prefix + 'coverage', float('nan')):.1f}")
+        lines.append(f"| {name} | " + " | ".join(vals) + " |")
+    return "\n".join(lines)
+
+
+def compare(cfg: DictConfig) -> dict[str, dict[str, float]]:
+    """Build the DataModule, gather the methods, score them on the common samples, write compare.{md,json}."""
+    from hydra.utils import instantiate
+
+    out_dir = Path(cfg.paths.output_dir)
+    baselines = [str(b) for b in (cfg.get("baselines") or [])]
+    files = cfg.get("predictions") or {}
+    files = OmegaConf.to_container(files, resolve=True) if OmegaConf.is_config(files) else files
+    if not isinstance(files, dict):
+        raise ConfigError(f"predictions must be a mapping {{name: path.npz}}, got {files!r}")
+    from mtpp.baselines.evaluate import BASELINES
+
+    unknown = [b for b in baselines if b not in BASELINES]
+    if unknown:
+        raise ConfigError(f"unknown baselines {unknown}; choose from {sorted(BASELINES)}")
+    dm = instantiate(cfg.data)
+    dm.prepare_data()
+    dm.setup("test")
+    if cfg.split not in dm.rows:
+        raise ConfigError(f"split must be one of {sorted(dm.rows)}, got {cfg.split!r}")
+    named: dict[str, dict[str, np.ndarray]] = {}
+    for b in baselines:
+        named[b.upper()] = baseline_predictions(dm, cfg.split, b)
+    for name, path in files.items():
+        if str(name) in named:
+            raise ConfigError(f"method name {name!r} is used twice")
+        named[str(name)] = load_predictions(path)
+    results = score_predictions(dm, cfg.split, named)
+    prefix = f"{cfg.split}/"
+    table = comparison_table(results, prefix)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    tmp = out_dir / ".compare.md.tmp"
+    tmp.write_text(table + "\n")
+    tmp.replace(out_dir / "compare.md")
+    write_json_atomic(out_dir / "compare.json", {
+        "split": cfg.split, "samples_in_split": int(len(dm.rows[cfg.split])), "methods": results,
+        "sources": {**{b.upper(): f"baseline:{b}" for b in baselines}, **{str(k): str(v) for k, v in files.items()}},
+        "table": table})
+    print(table)
+    return results
+
+
+@hydra.main(version_base="1.3", config_path=CONF_DIR, config_name="compare")
+def main(cfg: DictConfig) -> None:
+    run_guarded(compare, cfg)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,130 @@
+"""compare.py: matching by (scene, instance, keyframe), scoring on the common samples, the Hydra entry point."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from hydra import compose, initialize_config_dir
+
+from mtpp.baselines.evaluate import evaluate_baseline
+from mtpp.cli import CONF_DIR
+from mtpp.compare import (baseline_predictions, compare, comparison_table, frame_to_world, ground_truth_world,
+                          sample_keys, score_predictions)
+from mtpp.data.datamodule import MTPPDataModule
+from mtpp.errors import DataError
+
+
+@pytest.fixture(scope="module")
+def dm(tiny_world, tmp_path_factory):
+    dm = MTPPDataModule(source={"_target_": "mtpp.sources.NuScenesSource", "dataroot": str(tiny_world),
+                                "version": "v1.0-trainval"},
+                        process={"smoothing": False}, cache_dir=str(tmp_path_factory.mktemp("cache")),
+                        process_workers=1, eval_batch_size=64)
+    dm.prepare_data()
+    dm.setup()
+    return dm
+
+
+def as_predictions(dm, rows, paths, probs=None) -> dict[str, np.ndarray]:
+    keys = sample_keys(dm.cache, rows)
+    return {"scene": np.array([k[0] for k in keys]), "instance": np.array([k[1] for k in keys]),
+            "keyframe": np.array([k[2] for k in keys]), "paths": paths,
+            "probs": np.ones(paths.shape[:2]) if probs is None else probs}
+
+
+def test_frame_to_world_inverts_processing(dm):
+    rows = dm.rows["test"][:5]
+    a = dm.cache.arrays
+    world = frame_to_world(a["history"][rows], a["origin"][rows], a["rotation"][rows])  # (5, H, 2)
+    assert np.abs(world[:, -1] - a["origin"][rows]).max() < 1e-9  # current point = origin
+    gt = ground_truth_world(dm.cache, rows)
+    assert gt.shape == (5, 12, 2) and gt.dtype == np.float64
+
+
+def test_baseline_matches_evaluate_baseline(dm):
+    cv = baseline_predictions(dm, "test", "cv")
+    assert cv["paths"].shape == (len(dm.rows["test"]), 1, 12, 2)
+    res = score_predictions(dm, "test", {"CV": cv})["CV"]
+    ref = evaluate_baseline("cv", dm._loader(dm.dataset("test"), 64, shuffle=False), prefix="test/")
+    for t in range(1, 7):
+        assert res[f"test/ADE_{t}s"] == pytest.approx(ref[f"test/ADE_{t}s"], abs=1e-4)
+        assert res[f"test/FDE_{t}s"] == pytest.approx(ref[f"test/FDE_{t}s"], abs=1e-4)
+    assert not any("min" in k for k in res)  # single path: no minADE
+    assert res["test/samples"] == res["test/matched"] == len(dm.rows["test"]) and res["test/coverage"] == 1.0
+    assert 0.0 <= res["test/offroad_rate"] < 0.5 and res["test/offroad_excluded"] == 0
+
+
+def test_scores_only_the_common_samples(dm):
+    test, train = dm.rows["test"], dm.rows["train"]
+    half = test[::2]
+    gt = ground_truth_world(dm.cache, half)[:, None]  # (n, 1, 12, 2)
+    perm = np.random.default_rng(0).permutation(len(half))
+    # the perfect file covers half the test split (shuffled) plus some training rows, which are ignored
+    extra = train[:7]
+    perfect = as_predictions(dm, np.r_[half[perm], extra],
+                             np.concatenate([gt[perm], ground_truth_world(dm.cache, extra)[:, None]]))
+    cv = baseline_predictions(dm, "test", "cv")
+    res = score_predictions(dm, "test", {"CV": cv, "perfect": perfect})
+    assert res["perfect"]["test/ADE_6s"] < 1e-5 and res["perfect"]["test/FDE_6s"] < 1e-5
+    assert res["perfect"]["test/offroad_rate"] == 0.0  # raw annotations stay on the road here
+    assert res["perfect"]["test/samples"] == res["CV"]["test/samples"] == len(half)
+    assert res["perfect"]["test/matched"] == len(half) and res["CV"]["test/matched"] == len(test)
+    assert res["perfect"]["test/coverage"] == pytest.approx(len(half) / len(test))
+    only = score_predictions(dm, "test", {"CV": as_predictions(dm, half, cv["paths"][::2])})["CV"]
+    for k in ("test/ADE_3s", "test/FDE_6s", "test/offroad_rate"):
+        assert res["CV"][k] == pytest.approx(only[k], abs=1e-6)
+
+    table = comparison_table(res, "test/")
+    assert table.count("\n") == 3 and "| perfect | 0.00 |" in table and "off-road %" in table
+
+
+def test_multimodal_uses_top3_by_probability(dm):
+    rows = dm.rows["test"]
+    gt = ground_truth_world(dm.cache, rows)  # (n, 12, 2)
+    offsets = np.array([4.0, 3.0, 2.0, 1.0, 0.0])  # m; the exact mode is the least probable
+    paths = gt[:, None] + offsets[None, :, None, None] * np.array([1.0, 0.0])  # (n, 5, 12, 2)
+    probs = np.tile([0.1, 0.3, 0.25, 0.2, 0.15], (len(rows), 1))
+    res = score_predictions(dm, "test", {"M": as_predictions(dm, rows, paths, probs)})["M"]
+    assert res["test/ADE_6s"] == pytest.approx(3.0, abs=1e-4)  # most probable = the 3 m offset
+    assert res["test/minADE_3_6s"] == pytest.approx(1.0, abs=1e-4)  # top 3 = 3, 2, 1 m offsets
+    assert res["test/minFDE_3_1s"] == pytest.approx(1.0, abs=1e-4)
+
+
+def test_errors(dm):
+    rows = dm.rows["test"][:4]
+    p = as_predictions(dm, np.r_[rows, rows[:1]], ground_truth_world(dm.cache, np.r_[rows, rows[:1]])[:, None])
+    with pytest.raises(DataError, match="more than once"):
+        score_predictions(dm, "test", {"dup": p})
+    train_only = as_predictions(dm, dm.rows["train"][:4], ground_truth_world(dm.cache, dm.rows["train"][:4])[:, None])
+    with pytest.raises(DataError, match="no test sample"):
+        score_predictions(dm, "test", {"a": train_only})
+    with pytest.raises(DataError, match="expected paths"):
+        score_predictions(dm, "test", {"a": {**train_only, "probs": np.ones((4, 2))}})
+
+
+def test_hydra_entry_point(tiny_world, tmp_path):
+    out = tmp_path / "run"
+    pred_file = tmp_path / "mtpp.npz"
+    with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
+        base = [f"paths.data_dir={tmp_path / 'data'}", "data=nuscenes", f"data.dataroot={tiny_world}",
+                "data.process_workers=1", "data.process.smoothing=false"]
+        cfg = compose("compare", overrides=[*base, f"paths.output_dir={tmp_path / 'first'}", "baselines=[cv]"])
+        compare(cfg)  # builds the cache; now write a predictions file with the CV paths
+        first = json.loads((tmp_path / "first" / "compare.json").read_text())
+        ref_dm_rows = first["samples_in_split"]
+        from hydra.utils import instantiate
+
+        dm = instantiate(cfg.data)
+        dm.setup()
+        np.savez(pred_file, **baseline_predictions(dm, "test", "cv"))
+        cfg = compose("compare", overrides=[*base, f"paths.output_dir={out}", "baselines=[cv,kalman]",
+                                            f"predictions={{MTPP: {pred_file}, Trajectron++: {pred_file}}}"])
+        res = compare(cfg)
+    assert list(res) == ["CV", "KALMAN", "MTPP", "Trajectron++"]
+    assert res["MTPP"]["test/ADE_6s"] == pytest.approx(res["CV"]["test/ADE_6s"], abs=1e-6)
+    saved = json.loads((out / "compare.json").read_text())
+    assert saved["methods"]["KALMAN"]["test/FDE_6s"] == pytest.approx(res["KALMAN"]["test/FDE_6s"])
+    assert saved["samples_in_split"] == ref_dm_rows == res["CV"]["test/samples"]
+    assert (out / "compare.md").read_text().strip() == saved["table"]
+    assert saved["sources"]["MTPP"] == str(pred_file)
