@@ -2,8 +2,9 @@
 batch's sample rows and, where the DataModule has a cache, their (scene, instance, keyframe) ids.
 
 `MTPPModule.model_step` already raises `TrainingError` on a non-finite loss; the guard then only adds the
-sample ids to that error. For any other module it does the check itself, after the step (before the
-optimizer's next step, and before a checkpoint of this step is written: the last good checkpoint stays).
+sample ids to that error. For any other module it does the check itself, before backward (so no NaN
+gradient reaches the weights) and again at batch end, before this step's checkpoint is written (Lightning runs
+ModelCheckpoint last): the last good checkpoint stays.
 """
 from __future__ import annotations
 
@@ -43,13 +44,20 @@ class FiniteLossGuard(L.Callback):
         self._rows = index[: self.max_ids].tolist() if isinstance(index, torch.Tensor) else []
         self._size = len(index) if isinstance(index, torch.Tensor) else None
 
+    def on_before_backward(self, trainer: L.Trainer, pl_module: L.LightningModule, loss: torch.Tensor) -> None:
+        """Stop before a NaN gradient reaches the weights."""
+        self._check(trainer, loss)
+
     def on_train_batch_end(self, trainer: L.Trainer, pl_module: L.LightningModule, outputs: Any, batch: Any,
                            batch_idx: int) -> None:
-        loss = _loss_of(outputs)
+        """Fallback for losses that never went through backward (runs before this step's checkpoint)."""
+        self._check(trainer, _loss_of(outputs))
+
+    def _check(self, trainer: L.Trainer, loss: torch.Tensor | None) -> None:
         if loss is None or bool(torch.isfinite(loss.detach()).all()):
             return
         value = loss.detach().float().cpu().reshape(-1)[0].item()
-        raise TrainingError(f"non-finite training loss {value} at step {trainer.global_step} (batch {batch_idx}); "
+        raise TrainingError(f"non-finite training loss {value} at step {trainer.global_step}; "
                             f"{self.describe(trainer)}; the last good checkpoint is kept")
 
     def on_exception(self, trainer: L.Trainer, pl_module: L.LightningModule, exception: BaseException) -> None:

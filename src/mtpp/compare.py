@@ -135,8 +135,10 @@ def score_predictions(dm, split: str, named_predictions: dict[str, dict[str, np.
         named_predictions: {method: {scene, instance, keyframe (N,), paths (N, K, T, 2) world, probs (N, K)}}.
 
     Returns:
-        {method: {f"{split}/ADE_1s": m, ..., f"{split}/offroad_rate": r, f"{split}/samples": n (scored),
-        f"{split}/matched": samples of the split the method covers, f"{split}/coverage": matched / split size}}.
+        {method: {f"{split}/ADE_1s": m, ..., f"{split}/minADE_3_6s" (K > 1), f"{split}/offroad_rate": r,
+        f"{split}/offroad_excluded": samples without drivable geometry, f"{split}/samples": n (scored, common
+        to all), f"{split}/predictions": rows in the method's file, f"{split}/matched": samples of the split
+        it covers, f"{split}/coverage": matched / split size}}.
     """
     if not named_predictions:
         raise ConfigError("nothing to compare: give baselines=[cv,...] and/or predictions={name: file.npz}")
@@ -161,7 +163,8 @@ def score_predictions(dm, split: str, named_predictions: dict[str, dict[str, np.
         idx = np.array([matches[name][r] for r in scored])
         res = score_method(dm.cache, scored, np.asarray(pred["paths"])[idx], np.asarray(pred["probs"])[idx],
                            prefix, top_k)
-        res.update({f"{prefix}samples": float(len(scored)), f"{prefix}matched": float(len(matches[name])),
+        res.update({f"{prefix}samples": float(len(scored)), f"{prefix}predictions": float(len(pred["paths"])),
+                    f"{prefix}matched": float(len(matches[name])),
                     f"{prefix}coverage": len(matches[name]) / len(rows)})
         results[name] = res
     return results
@@ -182,6 +185,16 @@ def comparison_table(results: dict[str, dict[str, float]], prefix: str = "test/"
     return "\n".join(lines)
 
 
+def coverage_table(results: dict[str, dict[str, float]], prefix: str = "test/") -> str:
+    """Markdown: per method, its predictions, the split samples they cover, and the common samples scored."""
+    lines = ["| method | predictions | split samples covered | coverage % | scored (common) |",
+             "|---|---:|---:|---:|---:|"]
+    for name, m in results.items():
+        lines.append(f"| {name} | {int(m[prefix + 'predictions'])} | {int(m[prefix + 'matched'])} | "
+                     f"{100 * m[prefix + 'coverage']:.1f} | {int(m[prefix + 'samples'])} |")
+    return "\n".join(lines)
+
+
 def compare(cfg: DictConfig) -> dict[str, dict[str, float]]:
     """Build the DataModule, gather the methods, score them on the common samples, write compare.{md,json}."""
     from hydra.utils import instantiate
@@ -197,21 +210,22 @@ def compare(cfg: DictConfig) -> dict[str, dict[str, float]]:
     unknown = [b for b in baselines if b not in BASELINES]
     if unknown:
         raise ConfigError(f"unknown baselines {unknown}; choose from {sorted(BASELINES)}")
+    if not baselines and not files:
+        raise ConfigError("nothing to compare: give baselines=[cv,...] and/or predictions={name: file.npz}")
+    clash = [str(n) for n in files if str(n) in {b.upper() for b in baselines}]
+    if clash:
+        raise ConfigError(f"method name {clash[0]!r} is used by a baseline and a predictions file")
+    loaded = {str(name): load_predictions(path) for name, path in files.items()}  # fail before processing
     dm = instantiate(cfg.data)
     dm.prepare_data()
     dm.setup("test")
     if cfg.split not in dm.rows:
         raise ConfigError(f"split must be one of {sorted(dm.rows)}, got {cfg.split!r}")
-    named: dict[str, dict[str, np.ndarray]] = {}
-    for b in baselines:
-        named[b.upper()] = baseline_predictions(dm, cfg.split, b)
-    for name, path in files.items():
-        if str(name) in named:
-            raise ConfigError(f"method name {name!r} is used twice")
-        named[str(name)] = load_predictions(path)
+    named = {b.upper(): baseline_predictions(dm, cfg.split, b) for b in baselines}
+    named.update(loaded)
     results = score_predictions(dm, cfg.split, named)
     prefix = f"{cfg.split}/"
-    table = comparison_table(results, prefix)
+    table = comparison_table(results, prefix) + "\n\n" + coverage_table(results, prefix)
     out_dir.mkdir(parents=True, exist_ok=True)
     tmp = out_dir / ".compare.md.tmp"
     tmp.write_text(table + "\n")

@@ -1,4 +1,4 @@
-"""Evaluation metrics: ADE/FDE per horizon, min-over-paths variants, lane accuracy."""
+"""Evaluation metrics: ADE/FDE per horizon, min-over-paths variants, lane accuracy, off-road rate."""
 from mtpp.metrics.displacement import (
     ADE,
     FDE,
@@ -9,6 +9,7 @@ from mtpp.metrics.displacement import (
     MinFDE,
     displacement_metrics,
 )
+from mtpp.metrics.offroad import OffRoadRate, offroad_flags
 
 __all__ = ["ADE", "FDE", "MinADE", "MinFDE", "LaneAccuracy", "displacement_metrics", "HORIZONS_S",
-           "STEPS_PER_SECOND"]
+           "STEPS_PER_SECOND", "OffRoadRate", "offroad_flags"]

@@ -57,7 +57,10 @@ _LOADED: types.SimpleNamespace | None = None
 
 def package_dir() -> Path:
     """Folder of the installed `trajectron` package (without importing it)."""
-    spec = importlib.util.find_spec("trajectron")
+    try:
+        spec = importlib.util.find_spec("trajectron")
+    except (ImportError, ValueError):  # ValueError: sys.modules["trajectron"] is None (blocked)
+        spec = None
     if spec is None or not spec.submodule_search_locations:
         raise TrajectronUnavailable(f"the `trajectron` package is not installed; {INSTALL_HINT}")
     return Path(list(spec.submodule_search_locations)[0])
@@ -100,6 +103,11 @@ def load() -> types.SimpleNamespace:
         trajectron_mod = importlib.import_module("model.trajectron")
         registrar_mod = importlib.import_module("model.model_registrar")
         dataset_mod = importlib.import_module("model.dataset")
+        gmm2d = importlib.import_module("model.components.gmm2d")
+        # torch >= 1.8 warns on each construction of a Distribution without arg_constraints (GMM2D, built for
+        # torch 1.4, validates its own arguments); an empty dict is what the warning asks for.
+        if "arg_constraints" not in vars(gmm2d.GMM2D):
+            gmm2d.GMM2D.arg_constraints = {}
     except ImportError as e:  # e.g. ncls / dill / orjson / pandas missing
         raise TrajectronUnavailable(f"the `trajectron` package is installed at {pkg} but cannot be imported "
                                     f"({type(e).__name__}: {e}); {INSTALL_HINT}") from e

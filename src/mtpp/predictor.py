@@ -1,0 +1,243 @@
+"""Online inference: world-coordinate histories + a lane map -> 3 world-coordinate paths per agent, with the
+same lane processing, frame and features as training (mtpp.data.samples / mtpp.data.dataset).
+
+    predictor = Predictor.from_checkpoint("last.ckpt")      # processing knobs: conf/data/_process.yaml
+    predictor.set_map(centerlines, successors, drivable)     # LaneIndex (+ raster) built once per map
+    out = predictor.predict({"car-1": history_xy})           # {agent id: Prediction}
+"""
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+from mtpp.data.dataset import motion_features
+from mtpp.data.lane_index import LaneIndex
+from mtpp.data.raster import SceneRaster
+from mtpp.data.samples import ProcessConfig, rotate
+from mtpp.data.scene import NUSC_DT
+from mtpp.data.smoothing import smooth_track
+from mtpp.errors import ConfigError
+from mtpp.models.module import MTPPModule
+from mtpp.models.network import MTPPNet
+
+HISTORY_NOT_FINITE = "history_not_finite"  # a drop reason besides the lane-processing ones
+HISTORY_TOO_SHORT = "history_too_short"
+_EXPORT_MIN_BATCH = 2  # torch.export specialises a dynamic dimension of size 1, so batches of 1 are padded
+
+
+@dataclass(frozen=True, eq=False)
+class Prediction:
+    """One agent's result, world coordinates. Dropped agents have None arrays and a `reason`."""
+
+    paths: np.ndarray | None  # (K, T, 2) float64 world m, K = 3 paths, T = 12 steps (6 s)
+    probs: np.ndarray | None  # (K,) float probability of each path (0 for a padded lane)
+    lanes: np.ndarray | None  # (3, P, 2) float64 world m, the selected left/middle/right lanes; NaN where padded
+    lane_mask: np.ndarray | None  # (3,) bool, True where the lane exists
+    reason: str | None = None  # why the agent was dropped ("off_lane", ...); None if predicted
+
+    @property
+    def dropped(self) -> bool:
+        return self.reason is not None
+
+
+class PredictorMap:
+    """The map side of the processing, built once: LaneIndex of the centrelines and, for model=map, the
+    drivable raster (grid over `raster_bounds`, default the drivable area's bounds)."""
+
+    def __init__(self, centerlines: Mapping[str, np.ndarray], successors: Mapping[str, Sequence[str]] | None,
+                 drivable: object | None, cfg: ProcessConfig, need_raster: bool,
+                 raster_bounds: tuple[float, float, float, float] | None = None) -> None:
+        self.index = LaneIndex(centerlines, successors, spacing=cfg.spacing)
+        self.raster: SceneRaster | None = None
+        if need_raster:
+            if drivable is None and raster_bounds is None:
+                raise ConfigError("model map_encoder=map needs the drivable area: pass drivable= to set_map")
+            self.raster = SceneRaster(drivable, raster_bounds, cfg.raster_resolution)
+
+
+class _Exported(nn.Module):
+    """MTPPNet inference returning plain tensors (paths, probs), the signature that is exported."""
+
+    def __init__(self, net: MTPPNet) -> None:
+        super().__init__()
+        self.net = net
+
+    def forward(self, features, lanes, lane_mask, raster):
+        out = self.net(features, lanes, lane_mask, raster)
+        return out.paths, out.probs
+
+
+class Predictor:
+    """Batched, no-grad, eval-mode inference with the key/value-cached rollout (`incremental=False`: naive)."""
+
+    def __init__(self, module: MTPPModule, process: ProcessConfig | Mapping | None = None, *,
+                 device: str | torch.device = "cpu", dt: float = NUSC_DT, incremental: bool = True,
+                 **process_kwargs) -> None:
+        cfg = process if isinstance(process, ProcessConfig) else ProcessConfig(**dict(process or {}))
+        self.cfg = replace(cfg, **process_kwargs) if process_kwargs else cfg
+        self.device, self.dt = torch.device(device), float(dt)
+        self.module = module.to(self.device).eval()
+        self.net: MTPPNet = self.module.net
+        self.net.incremental = incremental
+        hp = self.module.hparams
+        if hp["lane_points"] != self.cfg.points_ahead + 1:
+            raise ConfigError(f"the model takes {hp['lane_points']} lane points but points_ahead="
+                              f"{self.cfg.points_ahead} gives {self.cfg.points_ahead + 1}: pass the training "
+                              f"points_ahead")
+        if hp["future_steps"] != self.cfg.future_steps:
+            self.cfg = replace(self.cfg, future_steps=int(hp["future_steps"]))
+        self.need_raster = hp["map_encoder"] == "map"
+        if self.need_raster and hp["raster_size"] != self.cfg.raster_size:
+            raise ConfigError(f"the model takes {hp['raster_size']}px rasters but raster_size="
+                              f"{self.cfg.raster_size}: pass the training raster settings")
+        self.map: PredictorMap | None = None
+        self._program: nn.Module | None = None  # a loaded torch.export program, if any
+
+    @classmethod
+    def from_checkpoint(cls, path: str | Path, device: str | torch.device = "cpu",
+                        process: ProcessConfig | Mapping | None = None, **kwargs) -> "Predictor":
+        """Load an MTPPModule checkpoint; processing settings default to conf/data/_process.yaml and are
+        overridden by `process` (a dict / ProcessConfig) and keyword arguments (ProcessConfig field names,
+        plus device/dt/incremental)."""
+        module = MTPPModule.load_from_checkpoint(str(path), map_location=torch.device(device))
+        return cls(module, process, device=device, **kwargs)
+
+    # ---- map ----
+    def set_map(self, centerlines: Mapping[str, np.ndarray], successors: Mapping[str, Sequence[str]] | None = None,
+                drivable: object | None = None,
+                raster_bounds: tuple[float, float, float, float] | None = None) -> PredictorMap:
+        """Build (once) the lane index and raster that later `predict(histories)` calls use."""
+        self.map = PredictorMap(centerlines, successors, drivable, self.cfg, self.need_raster, raster_bounds)
+        self._map_key = id(centerlines)
+        return self.map
+
+    # ---- processing (the same steps as mtpp.data.samples.process_scene + SampleDataset) ----
+    def _sample(self, xy: np.ndarray) -> tuple[dict | None, str | None]:
+        cfg, H = self.cfg, self.cfg.history_steps
+        xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
+        if len(xy) < H + 1:
+            return None, HISTORY_TOO_SHORT
+        finite = np.isfinite(xy).all(1)
+        if not finite[-(H + 1):].all():
+            return None, HISTORY_NOT_FINITE
+        xy = smooth_track(xy, finite, self.dt, enabled=cfg.smoothing, **cfg.smoothing_kwargs)
+        pos, d = xy[-1], xy[-1] - xy[-2]
+        sel, reason = self.map.index.select(
+            pos, d, max_angle_deg=cfg.max_angle_deg, points_ahead=cfg.points_ahead,
+            on_lane_distance=cfg.on_lane_distance, extension=cfg.extension, radius=cfg.lane_radius,
+            max_join_distance=cfg.max_join_distance, min_side_offset=cfg.min_side_offset,
+        )
+        if sel is None:
+            return None, reason
+        rot = 0.0
+        if cfg.frame == "heading" and np.hypot(*d) > 1e-3:
+            rot = float(np.arctan2(d[1], d[0]))  # no annotated heading online: a stopped car keeps rot 0
+        hist = rotate(xy[-(H + 1):] - pos, -rot).astype(np.float32)  # (H+1, 2), as the cache stores it
+        lanes = np.where(sel.mask[:, None, None], rotate(sel.points - pos, -rot), 0.0).astype(np.float32)
+        return {"hist": hist, "lanes": lanes, "mask": sel.mask, "pos": pos, "rot": rot, "world_lanes": sel.points}, None
+
+    def prepare(self, histories: Mapping[str, np.ndarray]) -> tuple[list[str], dict, dict[str, str]]:
+        """(kept ids, model inputs as tensors + origins/rotations, {dropped id: reason})."""
+        if self.map is None:
+            raise ConfigError("call Predictor.set_map(centerlines, successors, drivable) before predict")
+        kept, rows, dropped = [], [], {}
+        for agent, xy in histories.items():
+            s, reason = self._sample(xy)
+            if s is None:
+                dropped[agent] = reason
+            else:
+                kept.append(agent)
+                rows.append(s)
+        if not rows:
+            return kept, {}, dropped
+        hist = np.stack([r["hist"] for r in rows])  # (B, H+1, 2) float32
+        feats = np.stack([motion_features(h, self.dt) for h in hist]).astype(np.float32)  # (B, H+1, 6)
+        origin = np.stack([r["pos"] for r in rows])  # (B, 2) float64
+        rot = np.array([r["rot"] for r in rows])  # (B,) float64
+        R = self.cfg.raster_size
+        if self.map.raster is not None:
+            patches = self.map.raster.patches(origin, rot, size=R, extent_m=self.cfg.raster_extent)  # (B, R, R)
+        else:
+            patches = np.zeros((len(rows), R, R), np.uint8)
+        inputs = {
+            "features": torch.from_numpy(feats),
+            "lanes": torch.from_numpy(np.stack([r["lanes"] for r in rows])),  # (B, 3, P, 2)
+            "lane_mask": torch.from_numpy(np.stack([r["mask"] for r in rows])),  # (B, 3)
+            "raster": torch.from_numpy(patches.astype(np.float32))[:, None],  # (B, 1, R, R)
+            "origin": origin, "rotation": rot, "world_lanes": [r["world_lanes"] for r in rows],
+        }
+        return kept, inputs, dropped
+
+    # ---- model ----
+    @torch.no_grad()
+    def run(self, features: torch.Tensor, lanes: torch.Tensor, lane_mask: torch.Tensor,
+            raster: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Frame-coordinate (paths (B, K, T, 2), probs (B, K)) from the network or the exported program."""
+        args = [t.to(self.device) for t in (features, lanes, lane_mask, raster)]
+        if self._program is None:
+            out = self.net(*args)
+            return out.paths, out.probs
+        b = args[0].shape[0]
+        if b < _EXPORT_MIN_BATCH:
+            args = [torch.cat([a] + [a[-1:]] * (_EXPORT_MIN_BATCH - b)) for a in args]
+        paths, probs = self._program(*args)
+        return paths[:b], probs[:b]
+
+    def predict(self, histories: Mapping[str, np.ndarray], centerlines: Mapping[str, np.ndarray] | None = None,
+                successors: Mapping[str, Sequence[str]] | None = None,
+                drivable: object | None = None) -> dict[str, Prediction]:
+        """histories: {agent id: (>= H+1, 2) world xy, oldest first, last = now}. Passing `centerlines`
+        (re)builds the map only when it is a different object than last time (keyed by id)."""
+        if centerlines is not None and (self.map is None or id(centerlines) != getattr(self, "_map_key", None)):
+            self.set_map(centerlines, successors, drivable)
+        kept, x, dropped = self.prepare(histories)
+        result = {a: Prediction(None, None, None, None, r) for a, r in dropped.items()}
+        if kept:
+            paths, probs = self.run(x["features"], x["lanes"], x["lane_mask"], x["raster"])
+            paths = paths.double().cpu().numpy()  # (B, K, T, 2) frame
+            probs = probs.cpu().numpy()
+            c, s = np.cos(x["rotation"]), np.sin(x["rotation"])
+            rmat = np.stack([np.stack([c, -s], -1), np.stack([s, c], -1)], -2)  # (B, 2, 2) frame -> world
+            world = np.einsum("bij,bktj->bkti", rmat, paths) + x["origin"][:, None, None]  # (B, K, T, 2)
+            mask = x["lane_mask"].numpy()
+            for i, a in enumerate(kept):
+                lanes = np.where(mask[i][:, None, None], x["world_lanes"][i], np.nan)
+                result[a] = Prediction(world[i], probs[i], lanes, mask[i].copy())
+        return {a: result[a] for a in histories}  # the caller's order
+
+    # ---- export ----
+    def export(self, path: str | Path | None = None, example_batch: int = 8):
+        """torch.export the inference network (cached rollout unrolled) with a dynamic batch dimension;
+        save it to `path` (.pt2) if given, and use it for later `predict` calls. Returns the program."""
+        self.net.incremental = True
+        model = _Exported(self.net).eval()
+        P, R = self.cfg.points_ahead + 1, self.cfg.raster_size
+        g = torch.Generator().manual_seed(0)
+        b = max(example_batch, _EXPORT_MIN_BATCH + 1)
+        args = (torch.randn(b, self.cfg.history_steps + 1, 6, generator=g),
+                torch.randn(b, 3, P, 2, generator=g).cumsum(2), torch.ones(b, 3, dtype=torch.bool),
+                torch.zeros(b, 1, R, R))
+        args = tuple(a.to(self.device) for a in args)
+        batch = torch.export.Dim("batch", min=_EXPORT_MIN_BATCH, max=4096)
+        with torch.no_grad():
+            program = torch.export.export(model, args, dynamic_shapes=tuple({0: batch} for _ in args))
+        if path is not None:
+            torch.export.save(program, str(path))
+        self._program = program.module()
+        return program
+
+    def load_exported(self, path: str | Path) -> None:
+        """Use a program saved by `export` for the network part of `predict`."""
+        self._program = torch.export.load(str(path)).module()
+
+    def use_eager(self, incremental: bool = True) -> None:
+        """Drop any exported program; run the eager network with the cached (or naive) rollout."""
+        self._program, self.net.incremental = None, incremental
+
+
+__all__ = ["Predictor", "PredictorMap", "Prediction", "HISTORY_NOT_FINITE", "HISTORY_TOO_SHORT"]

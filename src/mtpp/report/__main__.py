@@ -1,0 +1,4 @@
+"""`python -m mtpp.report`: the tables (see mtpp.report.build)."""
+from mtpp.report.build import main
+
+main()

@@ -1,0 +1,185 @@
+"""Find finished runs (metrics.json + .hydra/) under some roots and key them by what was trained.
+
+A run's key is its *setting* (data source, experiment, debug mode, epochs, sample caps: what makes numbers
+comparable) plus the *variant* fields the tables vary (model, decoding, alpha, rotation, upsampling, ...).
+Values come from `<run>/.hydra/config.yaml` and `hydra.yaml` (runtime choices); metrics.json's `choice/*`
+keys are the fallback for runs without a .hydra folder. Runs with the same key are averaged (seeds).
+"""
+from __future__ import annotations
+
+import json
+import logging
+from collections import defaultdict
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from omegaconf import OmegaConf
+
+log = logging.getLogger(__name__)
+
+# variant field -> its path in the composed train config
+VARIANT_PATHS: dict[str, tuple[str, ...]] = {
+    "model": ("model", "map_encoder"),  # none | map | lane (= the model group's name)
+    "decoding": ("model", "decoding"),  # ar | nar
+    "alpha": ("model", "alpha"),  # MSE weight in the loss
+    "rotation": ("data", "rotation"),  # rotation augmentation on/off
+    "turn_upsampling": ("data", "turn_upsampling"),  # turning samples drawn this many times as often
+    "frame": ("data", "process", "frame"),  # translation | heading
+    "extension": ("data", "process", "extension"),  # geometric | graph
+}
+# setting field -> its path in the config; the data source, experiment and debug come from the choices
+SETTING_PATHS: dict[str, tuple[str, ...]] = {
+    "epochs": ("trainer", "max_epochs"),
+    "max_train_samples": ("data", "max_train_samples"),
+}
+# Used when the real config cannot be composed (the values of conf/ at the time of writing).
+FALLBACK_DEFAULTS = {"alpha": 0.5, "rotation": True, "turn_upsampling": 6, "frame": "translation",
+                     "extension": "geometric"}
+
+
+@dataclass(frozen=True)
+class Setting:
+    """What must agree for two runs' numbers to be comparable."""
+
+    data: str = "synthetic"
+    experiment: str | None = None
+    debug: str | None = None
+    epochs: int | None = None
+    max_train_samples: int | None = None
+
+    @property
+    def label(self) -> str:
+        parts = [self.data] + [p for p in (self.experiment, self.debug) if p]
+        if self.epochs is not None:
+            parts.append(f"{self.epochs} ep")
+        return f"ours ({', '.join(parts)})"
+
+
+@dataclass
+class RunGroup:
+    """Every run of one (setting, variant), with the mean of their metrics."""
+
+    setting: Setting
+    variant: dict
+    paths: list[Path] = field(default_factory=list)
+    metrics: dict[str, float] = field(default_factory=dict)
+
+
+def _get(cfg: dict, path: tuple[str, ...]):
+    for k in path:
+        if not isinstance(cfg, dict) or k not in cfg:
+            return None
+        cfg = cfg[k]
+    return cfg
+
+
+def _norm(v):
+    """Comparable plain value: floats rounded (0.30000000000000004 == 0.3), bool kept, None kept."""
+    if isinstance(v, float):
+        return round(v, 6)
+    return v
+
+
+def key_of(config: dict, choices: dict) -> tuple[Setting, dict]:
+    """(setting, variant) of a run from its plain config and its runtime group choices."""
+    variant = {k: _norm(_get(config, p)) for k, p in VARIANT_PATHS.items()}
+    if variant["model"] is None:
+        variant["model"] = choices.get("model")
+    if variant["decoding"] is None:
+        variant["decoding"] = choices.get("decoding")
+    s = {k: _get(config, p) for k, p in SETTING_PATHS.items()}
+    setting = Setting(data=str(choices.get("data") or "synthetic"), experiment=choices.get("experiment") or None,
+                      debug=choices.get("debug") or None, epochs=s["epochs"], max_train_samples=s["max_train_samples"])
+    return setting, variant
+
+
+def default_variant() -> dict:
+    """The variant values of conf/train.yaml as composed now (model/decoding excluded)."""
+    try:
+        from hydra import compose, initialize_config_dir
+
+        from mtpp.cli import CONF_DIR
+
+        with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
+            cfg = OmegaConf.to_container(compose("train"), resolve=False)
+        out = {k: _norm(_get(cfg, p)) for k, p in VARIANT_PATHS.items() if k not in ("model", "decoding")}
+        return {k: (FALLBACK_DEFAULTS[k] if v is None else v) for k, v in out.items()}
+    except Exception as e:  # noqa: BLE001 - a report must still build from a foreign checkout
+        log.warning("could not compose conf/train.yaml (%s); using built-in defaults", e)
+        return dict(FALLBACK_DEFAULTS)
+
+
+def _yaml(path: Path) -> dict:
+    return OmegaConf.to_container(OmegaConf.load(path), resolve=False) if path.is_file() else {}
+
+
+def read_run(folder: Path) -> tuple[Setting, dict, dict[str, float]] | None:
+    """(setting, variant, numeric metrics) of a training run folder, or None if it is not one."""
+    try:
+        raw = json.loads((folder / "metrics.json").read_text())
+    except (OSError, json.JSONDecodeError) as e:
+        log.warning("skipping %s: unreadable metrics.json (%s)", folder, e)
+        return None
+    if "choice/method" in raw or not any(k.startswith("test/") for k in raw):
+        return None  # eval.py output, or a run that was not tested
+    config = _yaml(folder / ".hydra" / "config.yaml")
+    choices = _get(_yaml(folder / ".hydra" / "hydra.yaml"), ("hydra", "runtime", "choices")) or {}
+    choices = {**{k.split("/", 1)[1]: v for k, v in raw.items() if k.startswith("choice/")}, **choices}
+    setting, variant = key_of(config, choices)
+    metrics = {k: float(v) for k, v in raw.items() if isinstance(v, (int, float)) and not isinstance(v, bool)}
+    return setting, variant, metrics
+
+
+def _freeze(variant: dict) -> tuple:
+    return tuple(sorted(variant.items()))
+
+
+def scan_runs(roots: list[Path]) -> list[RunGroup]:
+    """Every training run under `roots`, grouped by (setting, variant), metrics averaged per group."""
+    found: dict[tuple, RunGroup] = {}
+    values: dict[tuple, dict[str, list[float]]] = defaultdict(lambda: defaultdict(list))
+    for root in roots:
+        for mfile in sorted(Path(root).rglob("metrics.json")):
+            res = read_run(mfile.parent)
+            if res is None:
+                continue
+            setting, variant, metrics = res
+            key = (setting, _freeze(variant))
+            group = found.setdefault(key, RunGroup(setting, variant))
+            group.paths.append(mfile.parent)
+            for k, v in metrics.items():
+                values[key][k].append(v)
+    for key, group in found.items():
+        group.metrics = {k: float(np.mean(v)) for k, v in values[key].items()}
+    return list(found.values())
+
+
+@dataclass
+class Comparison:
+    """One compare.json of mtpp.compare: methods scored on the same matched samples."""
+
+    path: Path
+    data: str
+    debug: str | None
+    split: str
+    methods: dict[str, dict[str, float]]
+
+    @property
+    def samples(self) -> int:
+        return int(next(iter(self.methods.values())).get(f"{self.split}/samples", 0)) if self.methods else 0
+
+
+def scan_comparisons(roots: list[Path]) -> list[Comparison]:
+    out = []
+    for root in roots:
+        for f in sorted(Path(root).rglob("compare.json")):
+            try:
+                raw = json.loads(f.read_text())
+            except (OSError, json.JSONDecodeError) as e:
+                log.warning("skipping %s (%s)", f, e)
+                continue
+            choices = _get(_yaml(f.parent / ".hydra" / "hydra.yaml"), ("hydra", "runtime", "choices")) or {}
+            out.append(Comparison(f, str(choices.get("data") or "synthetic"), choices.get("debug") or None,
+                                  str(raw.get("split", "test")), raw.get("methods", {})))
+    return out

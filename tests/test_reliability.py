@@ -1,0 +1,183 @@
+"""Interruption and integrity: a SIGKILLed cache build is never taken as complete, builds are byte-identical,
+a non-finite loss stops training naming the samples and keeps the last good checkpoint, and a killed training
+run resumes from last.ckpt."""
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import lightning as L
+import numpy as np
+import pytest
+import torch
+
+from mtpp.callbacks import FiniteLossGuard
+from mtpp.data.cache import MARKER, is_complete
+from mtpp.data.datamodule import MTPPDataModule
+from mtpp.data.samples import ARRAY_FIELDS
+from mtpp.errors import TrainingError
+from mtpp.models.module import MTPPModule
+
+ROOT = Path(__file__).resolve().parents[1]
+TINY_MODEL = dict(d_model=16, encoder_layers=1, decoder_layers=1, heads=2, ff_dim=32, fusion_dim=32, map_dim=8,
+                  classifier_dim=16, generator_dim=16, plot_every_n_epochs=0)
+
+
+def source(root: Path) -> dict:
+    return {"_target_": "mtpp.sources.NuScenesSource", "dataroot": str(root), "version": "v1.0-trainval"}
+
+
+def datamodule(root: Path, cache_dir: Path, **kw) -> MTPPDataModule:
+    return MTPPDataModule(source=source(root), cache_dir=str(cache_dir), process_workers=1, **kw)
+
+
+def cache_bytes(folder: Path) -> dict[str, bytes]:
+    return {f.name: f.read_bytes() for f in sorted(folder.iterdir()) if f.suffix in (".npy", ".json")}
+
+
+@pytest.fixture(scope="module")
+def reference_cache(tiny_world, tmp_path_factory) -> Path:
+    """An uninterrupted build of the tiny world."""
+    dm = datamodule(tiny_world, tmp_path_factory.mktemp("cache-a"))
+    dm.prepare_data()
+    return dm.cache_folder
+
+
+# ---- cache integrity ------------------------------------------------------------------------------------
+def test_sigkill_during_preprocessing_leaves_nothing_complete(tiny_world, tmp_path, reference_cache):
+    cache_dir = tmp_path / "cache"
+    script = textwrap.dedent(f"""
+        from mtpp.data.datamodule import MTPPDataModule
+        MTPPDataModule(source={source(tiny_world)!r}, cache_dir={str(cache_dir)!r}, process_workers=1).prepare_data()
+    """)
+    proc = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.monotonic() + 120
+    while not list(cache_dir.glob(".tmp-*")):  # build_cache has started writing
+        assert proc.poll() is None and time.monotonic() < deadline, "the build ended before it could be killed"
+        time.sleep(0.005)
+    proc.send_signal(signal.SIGKILL)
+    assert proc.wait(timeout=30) == -signal.SIGKILL
+    folder = cache_dir / reference_cache.name
+    assert not is_complete(folder) and not (folder / MARKER).exists()  # nothing taken as complete
+    leftovers = list(cache_dir.glob(".tmp-*"))
+    assert leftovers and not any(is_complete(p) for p in leftovers)
+
+    dm = datamodule(tiny_world, cache_dir)
+    assert dm.cache_folder == folder
+    dm.prepare_data()  # rebuilds
+    assert is_complete(folder)
+    assert cache_bytes(folder) == cache_bytes(reference_cache)
+
+
+def test_incomplete_cache_folder_is_rebuilt(tiny_world, tmp_path, reference_cache):
+    """A folder under the final name without the marker (e.g. a copy cut short) is never read."""
+    folder = tmp_path / "cache" / reference_cache.name
+    folder.mkdir(parents=True)
+    np.save(folder / "history.npy", np.zeros((3, 5, 2), np.float32))
+    dm = datamodule(tiny_world, tmp_path / "cache")
+    dm.prepare_data()
+    assert is_complete(folder) and cache_bytes(folder) == cache_bytes(reference_cache)
+
+
+def test_same_seed_and_config_give_identical_cache(tiny_world, tmp_path, reference_cache):
+    dm = datamodule(tiny_world, tmp_path / "cache-b")
+    dm.prepare_data()
+    assert dm.cache_folder.name == reference_cache.name  # same key
+    a, b = cache_bytes(reference_cache), cache_bytes(dm.cache_folder)
+    assert set(a) >= {f"{k}.npy" for k in ARRAY_FIELDS} | {"meta.json", "report.json"}
+    assert [k for k in a if a[k] != b.get(k)] == []  # byte-identical arrays, meta and report
+
+
+# ---- non-finite loss --------------------------------------------------------------------------------------
+NAN_STEP = 3  # the 4th optimizer step sees a NaN
+
+
+class NaNInputAt(MTPPModule):
+    """MTPPModule whose batch at global_step == NAN_STEP carries a NaN history (its own check raises)."""
+
+    def training_step(self, batch, batch_idx):
+        if self.global_step == NAN_STEP:
+            batch.features = batch.features * float("nan")
+        return super().training_step(batch, batch_idx)
+
+
+class NaNLossAt(MTPPModule):
+    """A module without its own check: it returns a NaN loss at global_step == NAN_STEP."""
+
+    def training_step(self, batch, batch_idx):
+        loss = super().training_step(batch, batch_idx)
+        return loss * float("nan") if self.global_step == NAN_STEP else loss
+
+
+@pytest.mark.parametrize("module_cls", [NaNInputAt, NaNLossAt], ids=["module-raises", "guard-raises"])
+def test_nonfinite_loss_stops_naming_samples_and_keeps_checkpoint(tiny_world, tmp_path, reference_cache, module_cls):
+    L.seed_everything(0)
+    dm = datamodule(tiny_world, reference_cache.parent, batch_size=8, rotation=False)
+    ckpt = L.pytorch.callbacks.ModelCheckpoint(dirpath=tmp_path / "ckpt", save_last=True, every_n_train_steps=1)
+    trainer = L.Trainer(accelerator="cpu", max_steps=10, limit_val_batches=0, logger=False, enable_progress_bar=False,
+                        enable_model_summary=False, callbacks=[FiniteLossGuard(), ckpt])
+    with pytest.raises(TrainingError) as e:
+        trainer.fit(module_cls(**TINY_MODEL), datamodule=dm)
+    msg = str(e.value)
+    assert "non-finite" in msg and "\n" not in msg
+    rows = [int(r) for r in msg.split("sample index [", 1)[1].split("]", 1)[0].split(",")]
+    assert len(rows) == 5
+    scene, instance, keyframe = dm.cache.sample_id(rows[0])
+    assert f"('{scene}', '{instance}', {keyframe})" in msg  # (scene, instance, keyframe) of the first row
+    last = tmp_path / "ckpt" / "last.ckpt"
+    assert last.exists()
+    state = torch.load(last, map_location="cpu", weights_only=False)
+    assert state["global_step"] == NAN_STEP  # written after the last good step, not after the bad one
+    model = MTPPModule.load_from_checkpoint(last, map_location="cpu")
+    assert all(torch.isfinite(p).all() for p in model.parameters())
+
+
+# ---- resume a killed training run ----------------------------------------------------------------------
+def train_cmd(run_dir: Path, data_dir: Path, *extra: str) -> list[str]:
+    return [sys.executable, "train.py", "debug=tiny", "logger=csv", f"paths.data_dir={data_dir}",
+            f"hydra.run.dir={run_dir}", "seed=7", "trainer.deterministic=true", "trainer.limit_train_batches=8",
+            "trainer.max_epochs=2", "+callbacks.model_checkpoint.every_n_train_steps=2", "baseline_rows=[]", *extra]
+
+
+@pytest.mark.slow
+def test_killed_training_resumes_from_last_ckpt(tmp_path):
+    """Uninterrupted run A vs run B SIGKILLed mid-epoch 0 after its first step checkpoint, resumed with
+    ckpt_path=last. Same seed and deterministic mode."""
+    data_dir = tmp_path / "data"
+    a = subprocess.run(train_cmd(tmp_path / "A", data_dir), cwd=ROOT, capture_output=True, text=True, timeout=600)
+    assert a.returncode == 0, a.stderr[-3000:]
+
+    run_b = tmp_path / "B"
+    proc = subprocess.Popen(train_cmd(run_b, data_dir), cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    last = run_b / "checkpoints" / "last.ckpt"
+    deadline = time.monotonic() + 300
+    while not last.exists():
+        assert proc.poll() is None and time.monotonic() < deadline, "run B ended before its first checkpoint"
+        time.sleep(0.05)
+    time.sleep(0.5)  # let the checkpoint file be complete (Lightning writes it in place)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait(timeout=30)
+    step = torch.load(last, map_location="cpu", weights_only=False)["global_step"]
+    assert 0 < step < 8, step  # killed inside epoch 0 (8 steps per epoch)
+    assert not (run_b / "metrics.json").exists()
+
+    b = subprocess.run(train_cmd(run_b, data_dir, "ckpt_path=last"), cwd=ROOT, capture_output=True, text=True,
+                       timeout=600)
+    assert b.returncode == 0, b.stderr[-3000:]
+    ma = json.loads((tmp_path / "A" / "metrics.json").read_text())
+    mb = json.loads((run_b / "metrics.json").read_text())
+    keys = [k for k in ma if k.startswith("test/")]
+    assert keys and all(math.isfinite(ma[k]) and math.isfinite(mb[k]) for k in keys)
+    diff = {k: (ma[k], mb[k]) for k in keys if not math.isclose(ma[k], mb[k], rel_tol=1e-6, abs_tol=1e-9)}
+    RESUME_RESULT.update(step=step, differing=len(diff), total=len(keys), example=next(iter(diff.items()), None))
+    assert not diff, f"resumed run differs from the uninterrupted one in {len(diff)}/{len(keys)} metrics: {diff}"
+
+
+RESUME_RESULT: dict = {}
