@@ -8,7 +8,7 @@ max_angle_deg: 30.0       # deg, direction filter: lanes deviating more are remo
 points_ahead: 17          # lane points after the nearest one (18 points, 85 m)
 spacing: 5.0              # m between lane centre points
 on_lane_distance: 2.0     # m, agents farther from every lane are dropped (parked cars)
-lane_radius: 50.0         # m, radius of the surrounding-lane search
+lane_radius: 20.0         # m, surrounding lanes have a centre point this close (paper: unstated)
 extension: geometric      # geometric (paper, nearest point to the virtual point) | graph (lane successors)
 max_join_distance: 10.0   # m, an extension candidate needs a centre point this close to the virtual point
 min_side_offset: 1.5      # m, lanes closer than this to the middle lane's line (its own next/previous

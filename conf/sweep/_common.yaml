@@ -9,4 +9,6 @@ hydra:
         item_sep: ","
         exclude_keys: [sweep, experiment, debug, logger, trainer, paths.data_dir, paths.root_dir,
                        paths.cache_dir, data.dataroot, hydra.sweep.dir, ckpt_path, seed, test,
-                       trainer.max_epochs, trainer.accelerator, trainer.devices]
+                       trainer.max_epochs, trainer.accelerator, trainer.devices, trainer.limit_train_batches,
+                       trainer.limit_val_batches, trainer.limit_test_batches, baseline_rows,
+                       callbacks.model_checkpoint]

@@ -64,7 +64,7 @@ class FiniteLossGuard(L.Callback):
         """Add the sample ids to the module's own non-finite-loss TrainingError (Lightning re-raises it)."""
         if not isinstance(exception, TrainingError) or SAMPLE_IDS_MARK in str(exception) or not self._rows:
             return
-        if "non-finite" not in str(exception):
+        if "non-finite train loss" not in str(exception):  # MTPPModule.model_step's message, train stage only
             return
         ids = self.sample_ids(trainer)
         if ids:  # the same exception object is re-raised, so its message is what the CLI prints

@@ -45,7 +45,7 @@ class ProcessConfig:
     points_ahead: int = 17  # lane points after the nearest one (18 in all, 85 m)
     spacing: float = 5.0  # m between lane centre points
     on_lane_distance: float = 2.0  # m, agents farther from every lane are dropped
-    lane_radius: float = 50.0  # m, surrounding-lane search radius
+    lane_radius: float = 20.0  # m, surrounding lanes have a centre point this close
     extension: str = "geometric"  # "geometric" (paper) | "graph" (follow successors)
     max_join_distance: float = 10.0  # m, extension candidates need a point this close to the virtual point
     min_side_offset: float = 1.5  # m, side lanes closer than this to the middle lane's line are not side lanes

@@ -1,0 +1,120 @@
+"""Benchmark online inference: latency of `Predictor.predict` (lane processing + network + world transform) for
+1 and 32 agents of a synthetic scene, with the eager naive rollout, the eager key/value-cached rollout and the
+torch.export program (`Predictor.export`). Paper sizes; each method in a fresh process (own peak RSS).
+
+    python benchmarks/bench_inference.py [--map lane] [--agents 1 32] [--repeats 20]
+"""
+from __future__ import annotations
+
+import argparse
+import pickle
+import resource
+import tempfile
+import time
+from concurrent.futures import ProcessPoolExecutor
+from multiprocessing import get_context
+from pathlib import Path
+
+import numpy as np
+
+H = 4  # history steps besides the current one (conf/data/_process.yaml)
+
+
+def scene_inputs(tmp: Path, want: int) -> dict:
+    """Centrelines, successors, drivable area and >= `want` histories that pass lane processing."""
+    from mtpp.data.lane_index import LaneIndex
+    from mtpp.data.samples import ProcessConfig
+    from mtpp.data.smoothing import smooth_track
+    from mtpp.sources.nusc import NuScenesSource
+    from mtpp.sources.world import generate_world
+
+    generate_world(tmp / "world", scenes=1, seed=0)
+    scene = next(iter(NuScenesSource(tmp / "world").scenes()))
+    cfg, index = ProcessConfig(), LaneIndex(scene.lanes.centerlines, scene.lanes.successors)
+    hist = {}
+    for t in range(H, scene.num_steps):
+        for inst, tr in scene.tracks.items():
+            xy = tr.xy[t - H : t + 1]
+            if tr.is_vehicle and tr.valid[t - H : t + 1].all() and np.isfinite(xy).all():
+                sm = smooth_track(xy, np.ones(len(xy), bool), scene.dt)  # as Predictor(smoothing=True) does
+                sel, _ = index.select(sm[-1], sm[-1] - sm[-2], min_side_offset=cfg.min_side_offset)
+                if sel is not None and len(hist) < want:
+                    hist[f"{inst}@{t}"] = xy
+    return {"centerlines": scene.lanes.centerlines, "successors": scene.lanes.successors,
+            "drivable": scene.drivable, "histories": hist}
+
+
+def _time(ckpt: str, inputs_file: str, method: str, agents: list[int], repeats: int) -> dict:
+    import torch
+
+    from mtpp.predictor import Predictor
+
+    x = pickle.loads(Path(inputs_file).read_bytes())
+    predictor = Predictor.from_checkpoint(ckpt, incremental=method != "naive")
+    if method == "exported":
+        predictor.load_exported(Path(ckpt).with_suffix(".pt2"))
+    predictor.set_map(x["centerlines"], x["successors"], x["drivable"])
+    ids = list(x["histories"])
+    out = {"threads": torch.get_num_threads()}
+    for n in agents:
+        hist = {k: x["histories"][k] for k in ids[:n]}
+        first = predictor.predict(hist)  # warm-up (and the lane extension memo, as in a running system)
+        reps = repeats if n <= 8 else max(3, repeats // 4)
+        start = time.perf_counter()
+        for _ in range(reps):
+            predictor.predict(hist)
+        out[n] = {"ms": (time.perf_counter() - start) / reps * 1e3,
+                  "paths": np.stack([first[k].paths for k in hist if not first[k].dropped]),
+                  "kept": sum(not p.dropped for p in first.values())}
+    out["peak"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    return out
+
+
+def in_subprocess(fn, *args):
+    with ProcessPoolExecutor(1, mp_context=get_context("spawn")) as pool:
+        return pool.submit(fn, *args).result()
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--map", default="lane", choices=["none", "map", "lane"])
+    parser.add_argument("--agents", type=int, nargs="+", default=[1, 32])
+    parser.add_argument("--repeats", type=int, default=20)
+    args = parser.parse_args()
+    import lightning as L
+    import torch
+
+    from mtpp.models import MTPPModule
+    from mtpp.predictor import Predictor
+
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        inputs = scene_inputs(tmp, max(args.agents))
+        if len(inputs["histories"]) < max(args.agents):
+            raise SystemExit(f"only {len(inputs['histories'])} agents pass lane processing")
+        (tmp / "inputs.pkl").write_bytes(pickle.dumps(inputs))
+        torch.manual_seed(0)
+        module = MTPPModule(args.map, "ar")  # paper sizes, untrained (latency does not depend on weights)
+        trainer = L.Trainer(accelerator="cpu", logger=False, enable_progress_bar=False, enable_model_summary=False,
+                            default_root_dir=tmp)
+        trainer.strategy.connect(module)
+        ckpt = tmp / "model.ckpt"
+        trainer.save_checkpoint(ckpt)
+        t0 = time.perf_counter()
+        Predictor.from_checkpoint(ckpt).export(ckpt.with_suffix(".pt2"))
+        export_s = time.perf_counter() - t0
+        res = {m: in_subprocess(_time, str(ckpt), str(tmp / "inputs.pkl"), m, args.agents, args.repeats)
+               for m in ("naive", "cached", "exported")}
+    print(f"model {args.map}/ar, paper sizes, torch threads {res['cached']['threads']}; "
+          f"Predictor.export took {export_s:.0f} s")
+    print(f"{'method':<10} {'agents':>6} {'ms/call':>8} {'agents/s':>9} {'peak RSS MiB':>13} {'ratio vs naive':>15} "
+          f"{'max|diff| m':>12}")
+    for n in args.agents:
+        for m, r in res.items():
+            diff = np.abs(r[n]["paths"] - res["cached"][n]["paths"]).max()
+            print(f"{m:<10} {r[n]['kept']:>6} {r[n]['ms']:>8.1f} {n / r[n]['ms'] * 1e3:>9.0f} {r['peak']:>13.0f} "
+                  f"{res['naive'][n]['ms'] / r[n]['ms']:>15.2f} {diff:>12.1e}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,50 @@
+"""The figure functions write commit-sized PNGs on a tiny synthetic world."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from mtpp.report import figures as F
+
+WORLD = ["+data.source.world.scenes=3", "+data.source.world.seed=1", "+data.source.world.grid=[4,3]",
+         "+data.source.world.missing_connectors=0.1"]  # = conftest.TINY_WORLD
+
+
+@pytest.fixture(scope="module")
+def cache(tiny_world, tmp_path_factory):
+    data = tmp_path_factory.mktemp("fig-data")
+    return F.open_cache(overrides=[f"paths.data_dir={data}", f"data.dataroot={tiny_world.parent}",
+                                   "data.process_workers=1", *WORLD])
+
+
+def test_lane_processing_figure(cache, tmp_path):
+    row = F.pick_samples(cache, 1)[0]
+    scene = F.load_scene(cache, cache.sample_id(row)[0])
+    steps = F.lane_steps(scene, cache, row)
+    # the recomputed selection is the cached one (frame -> world)
+    a = cache.arrays
+    cached = F.to_world(a["lanes"][row], np.asarray(a["origin"][row]), float(a["rotation"][row]))
+    mask = steps.selection.mask
+    assert np.array_equal(mask, a["lane_mask"][row])
+    assert np.allclose(cached[mask], steps.selection.points[mask], atol=1e-3)
+    assert steps.kept and set(steps.kept).isdisjoint(steps.removed)
+    png = F.plot_lane_processing(steps, tmp_path / "lanes.png", F.sample_title(cache, row))
+    assert png.read_bytes()[:4] == b"\x89PNG" and png.stat().st_size < 150_000
+
+
+def test_prediction_figure(cache, tmp_path):
+    rows = F.pick_samples(cache, 2)
+    cv = F.baseline_predictions("cv", cache, rows)
+    paths, _ = cv[rows[0]]
+    fake = (np.repeat(paths, 3, axis=0) + np.arange(3)[:, None, None], np.array([0.2, 0.5, 0.3]))
+    png = F.plot_predictions(cache, rows[0], {"three paths": fake, "CV": cv[rows[0]]}, tmp_path / "pred.png")
+    assert png.stat().st_size < 150_000
+
+
+def test_plot_cli(cache, tmp_path):
+    F.main(["--cache", str(cache.folder), "--auto", "1", "--kind", "lanes", "predictions", "--out", str(tmp_path)])
+    assert len(list(tmp_path.glob("lanes_*.png"))) == 1 and len(list(tmp_path.glob("predictions_*.png"))) == 1
+    with pytest.raises(Exception, match="out of range"):
+        F.resolve_sample(cache, 10**9)
+    sid = cache.sample_id(3)
+    assert F.resolve_sample(cache, f"{sid[0]}/{sid[1]}/{sid[2]}") == 3

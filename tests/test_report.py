@@ -1,0 +1,148 @@
+"""Tables from hand-made run folders: paper numbers beside ours, bold on the best cells, Trajectron++ 'not run'."""
+from __future__ import annotations
+
+import csv
+import io
+import json
+from pathlib import Path
+
+import pytest
+from omegaconf import OmegaConf
+
+from mtpp.report.build import main as report_main
+from mtpp.report.build import planned_key, run_missing
+from mtpp.report.tables import CSV_COLUMNS
+
+H = range(1, 7)
+
+
+def fake_run(folder: Path, model: str, decoding: str, ade: list[float], fde: list[float], *, alpha: float = 0.5,
+             rotation: bool = True, ups: int = 6, debug: str | None = None, baseline: float | None = None) -> Path:
+    """A run folder as train.py leaves it: metrics.json, .hydra/config.yaml and .hydra/hydra.yaml."""
+    (folder / ".hydra").mkdir(parents=True)
+    metrics = {f"test/ADE_{t}s": a for t, a in zip(H, ade)} | {f"test/FDE_{t}s": f for t, f in zip(H, fde)}
+    metrics |= {f"test/minADE_3_{t}s": a / 2 for t, a in zip(H, ade)} | {f"test/minFDE_3_{t}s": f / 2 for t, f in zip(H, fde)}
+    metrics |= {"test/lane_acc": 0.9, "choice/model": model, "choice/decoding": decoding, "data/kept": 100}
+    if baseline is not None:
+        metrics |= {f"baseline/cv/test/{m}_{t}s": baseline * t for m in ("ADE", "FDE") for t in H}
+    (folder / "metrics.json").write_text(json.dumps(metrics))
+    cfg = {"model": {"map_encoder": model, "decoding": decoding, "alpha": alpha},
+           "data": {"rotation": rotation, "turn_upsampling": ups, "max_train_samples": None,
+                    "process": {"frame": "translation", "extension": "geometric"}},
+           "trainer": {"max_epochs": 3}}
+    OmegaConf.save(cfg, folder / ".hydra" / "config.yaml")
+    choices = {"data": "synthetic", "model": model, "decoding": decoding, "experiment": None, "debug": debug}
+    OmegaConf.save({"hydra": {"runtime": {"choices": choices}}}, folder / ".hydra" / "hydra.yaml")
+    return folder
+
+
+@pytest.fixture
+def runs(tmp_path) -> Path:
+    root = tmp_path / "outputs"
+    # AR wins everywhere but at 1 s, where NAR is better
+    fake_run(root / "ar", "lane", "ar", [0.30, 0.50, 0.70, 1.00, 1.40, 1.80], [0.40, 0.80, 1.40, 2.30, 3.30, 4.50],
+             baseline=0.25)
+    fake_run(root / "ar_seed2", "lane", "ar", [0.30, 0.50, 0.70, 1.00, 1.40, 2.00], [0.40, 0.80, 1.40, 2.30, 3.30, 4.70])
+    fake_run(root / "nar", "lane", "nar", [0.20, 0.60, 0.90, 1.50, 2.20, 3.10], [0.30, 0.90, 2.00, 3.60, 5.90, 8.60])
+    fake_run(root / "none", "none", "ar", [0.3] * 6, [0.35, 0.7, 1.6, 2.4, 3.6, 4.6])
+    fake_run(root / "map", "map", "ar", [0.3] * 6, [0.36, 0.9, 1.3, 2.35, 3.5, 4.55])
+    fake_run(root / "alpha", "lane", "ar", [0.3] * 6, [0.4] * 5 + [9.0], alpha=0.1)
+    fake_run(root / "norot", "lane", "ar", [0.3] * 6, [0.4] * 5 + [3.0], rotation=False, ups=1)
+    fake_run(root / "tiny", "lane", "ar", [5.0] * 6, [6.0] * 6, debug="tiny")
+    (root / "eval").mkdir()
+    (root / "eval" / "metrics.json").write_text(json.dumps({"test/ADE_1s": 9.0, "choice/method": "CV"}))  # eval.py
+    return root
+
+
+def section(md: str, title: str) -> list[str]:
+    part = md.split(f"## {title}:", 1)[1].split("\n## ", 1)[0]
+    return [line for line in part.splitlines() if line.startswith("|")]
+
+
+def cells(line: str) -> list[str]:
+    return [c.strip() for c in line.strip().strip("|").split("|")]
+
+
+def test_tables_markdown(runs, tmp_path):
+    report_main([str(runs), "--out", str(tmp_path / "rep")])
+    md = (tmp_path / "rep" / "tables.md").read_text()
+    t1 = section(md, "Table 1")
+    # the paper's numbers and its bolding, as published
+    assert cells(t1[2]) == ["paper (nuScenes)", "NAR", "**0.26**", "0.48", "0.84", "1.38", "2.10", "3.00", "–"]
+    assert cells(t1[3]) == ["", "AR", "0.26", "**0.45**", "**0.69**", "**0.99**", "**1.35**", "**1.77**", "–"]
+    # ours: two AR seeds averaged (ADE 6 s = 1.90), best per column bold within our group
+    ours = {cells(l)[1]: cells(l) for l in t1[4:6]}
+    assert cells(t1[4])[0] == "ours (synthetic, 3 ep)"
+    assert ours["NAR"][2:] == ["**0.20**", "0.60", "0.90", "1.50", "2.20", "3.10", "1"]
+    assert ours["AR"][2:] == ["0.30", "**0.50**", "**0.70**", "**1.00**", "**1.40**", "**1.90**", "2"]
+    # a second setting (debug=tiny) is its own group with its own bold
+    assert any(cells(l)[0] == "ours (synthetic, tiny, 3 ep)" for l in t1)
+    # Trajectron++: the paper's row, and 'not run' for ours (never invented)
+    t3 = section(md, "Table 3")
+    assert cells(t3[2])[:3] == ["paper (nuScenes)", "Trajectron++", "**0.09**"]
+    tpp = [cells(l) for l in t3 if "Trajectron++" in l and "paper" not in l]
+    assert tpp and all(c == "not run" for row in tpp for c in row[2:8])
+    # Table 5: paper ties bold twice; ours
+    t5 = section(md, "Table 5")
+    assert cells(t5[2])[2] == "**0.29**" and cells(t5[3])[2] == "**0.29**"
+    ours5 = {cells(l)[1]: cells(l) for l in t5[5:8]}
+    assert ours5["MTPP (w/o map)"][2] == "**0.35**" and ours5["MTPP (w/ map)"][4] == "**1.30**"
+    assert ours5["MTPP (w/ lane)"][6] == "**3.30**" and ours5["MTPP (w/ map)"][7] == "**4.55**"
+    # extras: baselines, alpha, augmentation, min-of-3
+    base = section(md, "Baselines")
+    assert any(cells(l)[1] == "CV" and cells(l)[2] == "**0.25**" for l in base)
+    alpha = [cells(l) for l in section(md, "Alpha")[2:]]
+    assert [r[1] for r in alpha[:2]] == ["alpha = 0.1", "alpha = 0.5"] and alpha[1][3] == "**4.60**"
+    aug = [cells(l)[1] for l in section(md, "Augmentation")[2:]]
+    assert "rotation off, turns x1" in aug and "rotation on, turns x6" in aug
+    assert "minADE_3 1s" in section(md, "Multimodal")[0]
+
+
+def test_tables_csv(runs, tmp_path):
+    report_main([str(runs), "--out", str(tmp_path / "rep")])
+    rows = list(csv.DictReader(io.StringIO((tmp_path / "rep" / "tables.csv").read_text())))
+    assert tuple(rows[0]) == CSV_COLUMNS
+    nar = [r for r in rows if r["table"] == "table1" and r["group"] == "ours (synthetic, 3 ep)" and r["row"] == "NAR"]
+    assert [(r["column"], r["value"], r["bold"]) for r in nar[:2]] == [("ADE_1s", "0.2000", "1"), ("ADE_2s", "0.6000", "0")]
+    paper = [r for r in rows if r["table"] == "table2" and r["group"] == "paper (nuScenes)" and r["row"] == "AR"]
+    assert [r["value"] for r in paper] == ["0.3400", "0.7600", "1.3900", "2.2000", "3.2200", "4.3900"]
+    tpp = [r for r in rows if r["table"] == "table4" and r["row"] == "Trajectron++" and r["group"] != "paper (nuScenes)"]
+    assert tpp and all(r["value"] == "" and r["note"] == "not run" for r in tpp)
+
+
+def test_matched_trajectron_comparison(runs, tmp_path):
+    cmp_dir = runs / "compare" / "x"
+    (cmp_dir / ".hydra").mkdir(parents=True)
+    methods = {name: {f"test/{m}_{t}s": v * t for m in ("ADE", "FDE") for t in H} | {"test/samples": 42.0}
+               for name, v in (("Trajectron", 0.1), ("MTPP", 0.2))}
+    (cmp_dir / "compare.json").write_text(json.dumps({"split": "test", "methods": methods}))
+    OmegaConf.save({"hydra": {"runtime": {"choices": {"data": "synthetic"}}}}, cmp_dir / ".hydra" / "hydra.yaml")
+    report_main([str(runs), "--out", str(tmp_path / "rep")])
+    t3 = section((tmp_path / "rep" / "tables.md").read_text(), "Table 3")
+    i = next(i for i, l in enumerate(t3) if "42 matched samples" in l)
+    assert cells(t3[i])[:3] == ["ours (synthetic, 42 matched samples)", "Trajectron++", "**0.10**"]
+    assert cells(t3[i + 1])[1:3] == ["MTPP", "0.20"]
+    assert not any("not run" in l and "synthetic, 3 ep" in l for l in t3)
+
+
+def test_run_missing_plans_only_what_is_absent(tmp_path):
+    """A run made from the real composed config counts as present; the rest of Tables 1, 2, 5 is planned."""
+    from hydra import compose, initialize_config_dir
+
+    from mtpp.cli import CONF_DIR
+
+    folder = tmp_path / "outputs" / "lane_ar"
+    (folder / ".hydra").mkdir(parents=True)
+    with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
+        cfg = compose("train", overrides=["experiment=quick", "model=lane", "decoding=ar"], return_hydra_config=True)
+    OmegaConf.save({"hydra": {"runtime": {"choices": OmegaConf.to_container(cfg.hydra.runtime.choices)}}},
+                   folder / ".hydra" / "hydra.yaml")
+    plain = OmegaConf.to_container(cfg, resolve=False)
+    plain.pop("hydra")
+    OmegaConf.save(plain, folder / ".hydra" / "config.yaml")
+    (folder / "metrics.json").write_text(json.dumps({"test/ADE_1s": 1.0}))
+    assert planned_key(["experiment=quick", "decoding=ar", "model=lane"])[0].experiment == "quick"
+    planned = run_missing([tmp_path / "outputs"], ["decoding", "ablation"], ["experiment=quick"], dry_run=True)
+    assert sorted(" ".join(sorted(p[1:])) for p in planned) == ["decoding=ar model=map", "decoding=ar model=none",
+                                                        "decoding=nar model=lane"]
+    assert all(p[0] == "experiment=quick" for p in planned)
