@@ -6,7 +6,7 @@ BIN := $(VENV)/bin
 TORCH_SPEC ?= torch==2.13.0
 STAMP := $(VENV)/.installed
 
-.PHONY: install run test test-all clean
+.PHONY: install install-trajectron run test test-all clean
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
@@ -16,6 +16,11 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 install: $(STAMP)
+
+# Optional Trajectron++ baseline (PyPI `trajectron`, installed without its ancient pins).
+install-trajectron: $(STAMP)
+	$(BIN)/python -m pip install -q --no-deps trajectron==0.1.3
+	$(BIN)/python -m pip install -q -e ".[dev,trajectron]" "$(TORCH_SPEC)" "numpy<2"
 
 # The main job on the embedded default data (the synthetic nuScenes-format world).
 run: $(STAMP)
