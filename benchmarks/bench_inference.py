@@ -37,7 +37,10 @@ def scene_inputs(tmp: Path, want: int) -> dict:
             xy = tr.xy[t - H : t + 1]
             if tr.is_vehicle and tr.valid[t - H : t + 1].all() and np.isfinite(xy).all():
                 sm = smooth_track(xy, np.ones(len(xy), bool), scene.dt)  # as Predictor(smoothing=True) does
-                sel, _ = index.select(sm[-1], sm[-1] - sm[-2], min_side_offset=cfg.min_side_offset)
+                sel, _ = index.select(
+                    sm[-1], sm[-1] - sm[-2], max_angle_deg=cfg.max_angle_deg, points_ahead=cfg.points_ahead,
+                    on_lane_distance=cfg.on_lane_distance, extension=cfg.extension, radius=cfg.lane_radius,
+                    max_join_distance=cfg.max_join_distance, min_side_offset=cfg.min_side_offset)
                 if sel is not None and len(hist) < want:
                     hist[f"{inst}@{t}"] = xy
     return {"centerlines": scene.lanes.centerlines, "successors": scene.lanes.successors,

@@ -7,6 +7,7 @@ defaults:
   - debug: null
 
 task_name: compare
+world: {}                  # synthetic-world generator parameters (data=synthetic only; see mtpp-world --help)
 seed: 42
 split: test                        # which split to score: train | val | test
 baselines: [cv, ca, ctrv, kalman]  # physics baselines computed on the fly ([] = none)

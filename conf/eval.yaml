@@ -8,6 +8,7 @@ defaults:
   - debug: null
 
 task_name: eval
+world: {}                  # synthetic-world generator parameters (data=synthetic only; see mtpp-world --help)
 seed: 42
 ckpt_path: null            # a trained MTPPModule checkpoint (required unless baseline is set)
 baseline: null             # cv | ca | ctrv | kalman: score a physics baseline instead of a checkpoint

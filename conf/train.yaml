@@ -12,6 +12,7 @@ defaults:
   - debug: null            # fdr | overfit | tiny
 
 task_name: train
+world: {}                  # synthetic-world generator parameters (data=synthetic only; see mtpp-world --help)
 seed: 42                   # seeds torch, numpy, python and dataloader workers
 ckpt_path: null            # resume: a path, or "last" for <run dir>/checkpoints/last.ckpt
 test: true                 # test the best checkpoint after fitting

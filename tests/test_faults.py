@@ -5,7 +5,7 @@ Every case ends either in
              exit code 2 with that line on stderr and no traceback), or
   "dropped": a per-record fault whose record is dropped/ignored, counted in the processing report, while
              the run goes on without NaN in the cached arrays.
-The summary table (case -> outcome) is printed at the end of the module (`pytest -s` or the captured log).
+`test_summary` (last in the file) prints the case -> outcome table of the cases that ran.
 """
 from __future__ import annotations
 
@@ -32,20 +32,6 @@ SCENARIONET = ROOT.parent / "shared" / "data" / "nuscenes-mini-scenarionet"
 needs_scenarionet = pytest.mark.skipif(not SCENARIONET.is_dir(), reason=f"shared ScenarioNet scenes not at {SCENARIONET}")
 
 OUTCOMES: dict[str, str] = {}  # case -> "error: <message>" | "dropped: <report counts>"
-
-
-@pytest.fixture(scope="module", autouse=True)
-def summary(request):
-    yield
-    rows = ["| case | outcome | detail |", "|---|---|---|"]
-    for case, text in OUTCOMES.items():
-        kind, _, detail = text.partition(": ")
-        rows.append(f"| {case} | {kind} | {detail[:150]} |")
-    n_err = sum(t.startswith("error") for t in OUTCOMES.values())
-    rows.append(f"\n{len(OUTCOMES)} cases: {n_err} error, {len(OUTCOMES) - n_err} dropped-and-counted")
-    reporter = request.config.pluginmanager.get_plugin("terminalreporter")
-    text = "\nfault-injection summary\n" + "\n".join(rows)
-    reporter.write_line(text) if reporter is not None else print(text)
 
 
 def error(case: str, exc: pytest.ExceptionInfo, *names: str) -> None:
@@ -315,7 +301,7 @@ def test_empty_and_missing_dataroot(tmp_path, kind):
 
 # ---- through the real CLI: exit code 2, one line on stderr, no traceback --------------------------------
 def cli(tmp_path: Path, *overrides: str) -> subprocess.CompletedProcess:
-    """train.py without debug=tiny: debug/tiny.yaml sets data.source.world, which only data=synthetic takes."""
+    """train.py without debug=tiny: (kept minimal: each CLI case costs seconds)."""
     args = [sys.executable, "train.py", f"paths.data_dir={tmp_path / 'data'}", f"hydra.run.dir={tmp_path / 'run'}",
             "logger=csv", "data.process_workers=1", *overrides]
     return subprocess.run(args, cwd=ROOT, capture_output=True, text=True, timeout=300)
@@ -362,7 +348,15 @@ def test_cli_lane_model_on_scenarionet_without_lanes(tmp_path):
     cli_error("model=lane on ScenarioNet pickles without lanes", r, "no training samples")
 
 
-def test_every_case_is_an_mtpp_error_or_counted():
-    """Guard for the table itself: every recorded outcome is one of the two allowed kinds."""
+def test_summary(capsys):
+    """Last in the file: print the case -> outcome table; every recorded outcome is one of the two kinds."""
+    rows = ["| case | outcome | detail |", "|---|---|---|"]
+    for case, text in OUTCOMES.items():
+        kind, _, detail = text.partition(": ")
+        rows.append(f"| {case} | {kind} | {detail[:160]} |")
+    n_err = sum(t.startswith("error") for t in OUTCOMES.values())
+    rows.append(f"{len(OUTCOMES)} cases: {n_err} error, {len(OUTCOMES) - n_err} dropped-and-counted")
+    with capsys.disabled():
+        print("\nfault-injection summary\n" + "\n".join(rows))
     assert all(t.split(":", 1)[0] in ("error", "dropped") for t in OUTCOMES.values())
     assert issubclass(DataError, MTPPError) and issubclass(ConfigError, MTPPError)

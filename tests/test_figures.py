@@ -6,8 +6,8 @@ import pytest
 
 from mtpp.report import figures as F
 
-WORLD = ["+data.source.world.scenes=3", "+data.source.world.seed=1", "+data.source.world.grid=[4,3]",
-         "+data.source.world.missing_connectors=0.1"]  # = conftest.TINY_WORLD
+WORLD = ["+world.scenes=3", "+world.seed=1", "+world.grid=[4,3]",
+         "+world.missing_connectors=0.1"]  # = conftest.TINY_WORLD
 
 
 @pytest.fixture(scope="module")

@@ -1,4 +1,4 @@
-# Checkpoints (last + best by val/FDE_6s), lr logging, a rich-free progress bar.
+# Checkpoints (best by val/FDE_6s; last.ckpt every epoch and every N steps), non-finite loss guard, lr, progress bar.
 model_checkpoint:
   _target_: lightning.pytorch.callbacks.ModelCheckpoint
   dirpath: ${paths.output_dir}/checkpoints
@@ -6,8 +6,18 @@ model_checkpoint:
   auto_insert_metric_name: false
   monitor: val/FDE_6s          # best model = lowest 6 s final displacement error on val
   mode: min
-  save_last: true              # last.ckpt, for ckpt_path=last
+  save_last: false             # last.ckpt is written by last_checkpoint below
   save_top_k: 1
+last_checkpoint:
+  _target_: lightning.pytorch.callbacks.ModelCheckpoint
+  dirpath: ${paths.output_dir}/checkpoints
+  monitor: null                # no metric: a plain "latest state", for ckpt_path=last
+  save_last: true              # last.ckpt
+  save_top_k: 0
+  every_n_train_steps: 100     # optimizer steps between last.ckpt refreshes (also written at epoch end)
+finite_loss:
+  _target_: mtpp.callbacks.FiniteLossGuard
+  max_ids: 5                   # samples (row and scene/instance/keyframe) named in the error
 lr_monitor:
   _target_: lightning.pytorch.callbacks.LearningRateMonitor
   logging_interval: step

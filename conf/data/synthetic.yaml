@@ -7,4 +7,4 @@ source:
   _target_: mtpp.sources.synthetic.SyntheticSource
   root: ${data.dataroot}
   version: v1.0-trainval             # official scene names, so data.split.kind=challenge works too
-  world: {}                          # generator parameters (see `mtpp-world --help`); {} = defaults
+  world: ${world}                    # generator parameters, from the top-level `world:` ({} = defaults)

@@ -1,8 +1,7 @@
 # @package _global_
 # A tiny world and a tiny model, for tests and smoke runs (seconds on a CPU).
+world: {scenes: 6, grid: [4, 3], density: 12.0}   # a small town, few vehicles (data=synthetic)
 data:
-  source:
-    world: {scenes: 6, grid: [4, 3], density: 12.0}   # a small town, few vehicles
   batch_size: 32
   eval_batch_size: 64
   process_workers: 1

@@ -9,6 +9,8 @@ import tempfile
 from pathlib import Path
 from typing import Callable
 
+from hydra.errors import InstantiationException
+
 from mtpp.errors import MTPPError
 
 CONF_DIR = str(Path(__file__).resolve().parents[2] / "conf")  # the checkout's conf/ (editable install)
@@ -21,10 +23,13 @@ def run_guarded(fn: Callable, cfg) -> object:
     """Run fn(cfg); an MTPPError becomes one line on stderr and exit code 2 (unless debug_tracebacks)."""
     try:
         return fn(cfg)
-    except MTPPError as e:
-        if cfg.get("debug_tracebacks", False):
+    except (MTPPError, InstantiationException) as e:
+        err: BaseException = e
+        while isinstance(err, InstantiationException) and err.__cause__ is not None:
+            err = err.__cause__  # Hydra wraps errors raised while it builds a source
+        if not isinstance(err, MTPPError) or cfg.get("debug_tracebacks", False):
             raise
-        print(f"mtpp: error: {e}", file=sys.stderr)
+        print(f"mtpp: error: {err}", file=sys.stderr)
         sys.exit(2)
 
 

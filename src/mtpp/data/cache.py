@@ -41,6 +41,16 @@ def cache_key(source: dict, cfg: ProcessConfig) -> str:
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
 
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
 def is_complete(folder: Path) -> bool:
     return (folder / MARKER).exists()
 
@@ -62,7 +72,10 @@ def build_cache(
         return folder
     folder.parent.mkdir(parents=True, exist_ok=True)
     tmp = folder.parent / f".tmp-{folder.name}-{os.getpid()}"
-    shutil.rmtree(tmp, ignore_errors=True)
+    for stale in folder.parent.glob(f".tmp-{folder.name}-*"):  # leftovers of killed runs (never read)
+        pid = stale.name.rsplit("-", 1)[-1]
+        if not (pid.isdigit() and _alive(int(pid))) or stale == tmp:
+            shutil.rmtree(stale, ignore_errors=True)
     tmp.mkdir()
     parts: dict[str, list[np.ndarray]] = {k: [] for k in ARRAY_FIELDS}
     scene_names, map_names, instances, drivable = [], [], [], []

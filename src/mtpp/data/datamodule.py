@@ -96,7 +96,12 @@ class MTPPDataModule(L.LightningDataModule):
                 rows = np.sort(np.random.default_rng(0).choice(rows, cap, replace=False))
             self.rows[k] = rows
         if len(self.rows["train"]) == 0:
-            raise DataError(f"no training samples after processing (cache {self.cache_folder}); see its report.json")
+            r = self.cache.report
+            why = ("the source has no vehicle tracks" if r.get("tracks_vehicle", 0) == 0 else
+                   "no vehicle has 2 s of history and 6 s of future" if r.get("candidates", 0) == 0 else
+                   "every candidate was dropped by lane processing (no usable lanes near the vehicles?)"
+                   if r.get("kept", 0) == 0 else "the training split holds no scene with samples")
+            raise DataError(f"no training samples after processing: {why} (report: {self.cache_folder / 'report.json'})")
         log.info("samples per split: %s; processing report: %s", self.split_sizes(), json.dumps(self.cache.report))
 
     def split_sizes(self) -> dict[str, int]:
