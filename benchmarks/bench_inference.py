@@ -1,6 +1,6 @@
 """Benchmark online inference: latency of `Predictor.predict` (lane processing + network + world transform) for
 1 and 32 agents of a synthetic scene, with the eager naive rollout, the eager key/value-cached rollout and the
-torch.export program (`Predictor.export`). Paper sizes; each method in a fresh process (own peak RSS).
+torch.export program (`Predictor.export`). Paper sizes; the three interleaved in one fresh process.
 
     python benchmarks/bench_inference.py [--map lane] [--agents 1 32] [--repeats 20]
 """
@@ -47,29 +47,39 @@ def scene_inputs(tmp: Path, want: int) -> dict:
             "drivable": scene.drivable, "histories": hist}
 
 
-def _time(ckpt: str, inputs_file: str, method: str, agents: list[int], repeats: int) -> dict:
+METHODS = ("naive", "cached", "exported")
+
+
+def _time(ckpt: str, inputs_file: str, agents: list[int], repeats: int) -> dict:
+    """All three methods in one process, calls interleaved round-robin (so load changes hit all alike);
+    median ms per call."""
     import torch
 
     from mtpp.predictor import Predictor
 
     x = pickle.loads(Path(inputs_file).read_bytes())
-    predictor = Predictor.from_checkpoint(ckpt, incremental=method != "naive")
-    if method == "exported":
-        predictor.load_exported(Path(ckpt).with_suffix(".pt2"))
-    predictor.set_map(x["centerlines"], x["successors"], x["drivable"])
+    predictors = {m: Predictor.from_checkpoint(ckpt, incremental=m != "naive") for m in METHODS}
+    predictors["exported"].load_exported(Path(ckpt).with_suffix(".pt2"))
+    for p in predictors.values():
+        p.set_map(x["centerlines"], x["successors"], x["drivable"])
     ids = list(x["histories"])
-    out = {"threads": torch.get_num_threads()}
+    out = {m: {} for m in METHODS}
     for n in agents:
         hist = {k: x["histories"][k] for k in ids[:n]}
-        first = predictor.predict(hist)  # warm-up (and the lane extension memo, as in a running system)
-        reps = repeats if n <= 8 else max(3, repeats // 4)
-        start = time.perf_counter()
-        for _ in range(reps):
-            predictor.predict(hist)
-        out[n] = {"ms": (time.perf_counter() - start) / reps * 1e3,
-                  "paths": np.stack([first[k].paths for k in hist if not first[k].dropped]),
-                  "kept": sum(not p.dropped for p in first.values())}
+        times = {m: [] for m in METHODS}
+        for m, p in predictors.items():
+            first = p.predict(hist)  # warm-up (and the lane extension memo, as in a running system)
+            out[m][n] = {"paths": np.stack([first[k].paths for k in hist if not first[k].dropped]),
+                         "kept": sum(not q.dropped for q in first.values())}
+        for _ in range(repeats if n <= 8 else max(3, repeats // 4)):
+            for m, p in predictors.items():
+                t0 = time.perf_counter()
+                p.predict(hist)
+                times[m].append(time.perf_counter() - t0)
+        for m in METHODS:
+            out[m][n]["ms"] = float(np.median(times[m])) * 1e3
     out["peak"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    out["threads"] = torch.get_num_threads()
     return out
 
 
@@ -106,16 +116,15 @@ def main() -> None:
         t0 = time.perf_counter()
         Predictor.from_checkpoint(ckpt).export(ckpt.with_suffix(".pt2"))
         export_s = time.perf_counter() - t0
-        res = {m: in_subprocess(_time, str(ckpt), str(tmp / "inputs.pkl"), m, args.agents, args.repeats)
-               for m in ("naive", "cached", "exported")}
-    print(f"model {args.map}/ar, paper sizes, torch threads {res['cached']['threads']}; "
-          f"Predictor.export took {export_s:.0f} s")
-    print(f"{'method':<10} {'agents':>6} {'ms/call':>8} {'agents/s':>9} {'peak RSS MiB':>13} {'ratio vs naive':>15} "
-          f"{'max|diff| m':>12}")
+        res = in_subprocess(_time, str(ckpt), str(tmp / "inputs.pkl"), args.agents, args.repeats)
+    print(f"model {args.map}/ar, paper sizes, torch threads {res['threads']}; "
+          f"Predictor.export took {export_s:.0f} s; peak RSS of the process with all three {res['peak']:.0f} MiB")
+    print(f"{'method':<10} {'agents':>6} {'ms/call':>8} {'agents/s':>9} {'ratio vs naive':>15} {'max|diff| m':>12}")
     for n in args.agents:
-        for m, r in res.items():
+        for m in METHODS:
+            r = res[m]
             diff = np.abs(r[n]["paths"] - res["cached"][n]["paths"]).max()
-            print(f"{m:<10} {r[n]['kept']:>6} {r[n]['ms']:>8.1f} {n / r[n]['ms'] * 1e3:>9.0f} {r['peak']:>13.0f} "
+            print(f"{m:<10} {r[n]['kept']:>6} {r[n]['ms']:>8.1f} {n / r[n]['ms'] * 1e3:>9.0f} "
                   f"{res['naive'][n]['ms'] / r[n]['ms']:>15.2f} {diff:>12.1e}")
 
 

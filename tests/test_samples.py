@@ -176,3 +176,13 @@ def test_rotation_keeps_constant_prediction_ade(tmp_path):
             np.testing.assert_allclose(world, np.asarray(cache.arrays["future"][5]) + cache.arrays["origin"][5], atol=1e-4)
     for k in results[0]:
         assert results[0][k] == pytest.approx(results[1][k], rel=1e-5)
+
+
+def test_agent_direction_uses_heading_when_stopped():
+    from mtpp.data.samples import agent_direction
+
+    xy = np.array([[0.0, 0.0], [0.0, 0.0], [3.0, 4.0], [3.01, 4.0]])
+    heading = np.array([0.0, 0.0, 0.0, np.pi / 2])
+    np.testing.assert_allclose(agent_direction(xy, heading, 2, min_step=0.5), [3.0, 4.0])  # moving: X_t
+    np.testing.assert_allclose(agent_direction(xy, heading, 3, min_step=0.5), [0.0, 1.0], atol=1e-12)  # stopped
+    np.testing.assert_allclose(agent_direction(xy, np.full(4, np.nan), 3, min_step=0.5), [0.0, 0.0])  # unknown

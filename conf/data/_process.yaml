@@ -17,3 +17,4 @@ raster_size: 64           # px per side of the drivable-area patch for model=map
 raster_extent: 128.0      # m covered by one patch side (the 6 s reach at 50 km/h is ~83 m)
 raster_resolution: 0.5    # m per cell of the scene grid the patches are sampled from
 turn_threshold_deg: 30.0  # deg of heading change over the future that counts as a turn
+min_direction_speed: 1.0  # m/s; a slower agent's direction X_t is its annotated heading (displacement is noise)

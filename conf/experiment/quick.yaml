@@ -1,5 +1,5 @@
 # @package _global_
-# The README's main job: a CPU-sized training run on the default synthetic world (~15 min on 2 cores).
+# The README's main job: a CPU-sized training run on the default synthetic world (about 10 min on 2 cores).
 model:
   d_model: 64
   encoder_layers: 2
@@ -10,4 +10,4 @@ data:
   max_train_samples: 20000
   max_eval_samples: 3000
 trainer:
-  max_epochs: 3
+  max_epochs: 12

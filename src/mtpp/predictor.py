@@ -18,7 +18,7 @@ from torch import nn
 from mtpp.data.dataset import motion_features
 from mtpp.data.lane_index import LaneIndex
 from mtpp.data.raster import SceneRaster
-from mtpp.data.samples import ProcessConfig, rotate
+from mtpp.data.samples import ProcessConfig, agent_direction, rotate
 from mtpp.data.scene import NUSC_DT
 from mtpp.data.smoothing import smooth_track
 from mtpp.errors import ConfigError
@@ -117,7 +117,7 @@ class Predictor:
         return self.map
 
     # ---- processing (the same steps as mtpp.data.samples.process_scene + SampleDataset) ----
-    def _sample(self, xy: np.ndarray) -> tuple[dict | None, str | None]:
+    def _sample(self, xy: np.ndarray, heading: float = float("nan")) -> tuple[dict | None, str | None]:
         cfg, H = self.cfg, self.cfg.history_steps
         xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
         if len(xy) < H + 1:
@@ -127,27 +127,29 @@ class Predictor:
             return None, HISTORY_NOT_FINITE
         xy = smooth_track(xy, finite, self.dt, enabled=cfg.smoothing, **cfg.smoothing_kwargs)
         pos, d = xy[-1], xy[-1] - xy[-2]
+        direction = agent_direction(xy, np.full(len(xy), heading), len(xy) - 1, cfg.min_direction_speed * self.dt)
         sel, reason = self.map.index.select(
-            pos, d, max_angle_deg=cfg.max_angle_deg, points_ahead=cfg.points_ahead,
+            pos, direction, max_angle_deg=cfg.max_angle_deg, points_ahead=cfg.points_ahead,
             on_lane_distance=cfg.on_lane_distance, extension=cfg.extension, radius=cfg.lane_radius,
             max_join_distance=cfg.max_join_distance, min_side_offset=cfg.min_side_offset,
         )
         if sel is None:
             return None, reason
         rot = 0.0
-        if cfg.frame == "heading" and np.hypot(*d) > 1e-3:
-            rot = float(np.arctan2(d[1], d[0]))  # no annotated heading online: a stopped car keeps rot 0
+        if cfg.frame == "heading":  # as training: the motion direction, or the heading of a stopped car
+            rot = float(np.arctan2(d[1], d[0])) if np.hypot(*d) > 1e-3 else float(np.nan_to_num(heading))
         hist = rotate(xy[-(H + 1):] - pos, -rot).astype(np.float32)  # (H+1, 2), as the cache stores it
         lanes = np.where(sel.mask[:, None, None], rotate(sel.points - pos, -rot), 0.0).astype(np.float32)
         return {"hist": hist, "lanes": lanes, "mask": sel.mask, "pos": pos, "rot": rot, "world_lanes": sel.points}, None
 
-    def prepare(self, histories: Mapping[str, np.ndarray]) -> tuple[list[str], dict, dict[str, str]]:
+    def prepare(self, histories: Mapping[str, np.ndarray],
+                headings: Mapping[str, float] | None = None) -> tuple[list[str], dict, dict[str, str]]:
         """(kept ids, model inputs as tensors + origins/rotations, {dropped id: reason})."""
         if self.map is None:
             raise ConfigError("call Predictor.set_map(centerlines, successors, drivable) before predict")
         kept, rows, dropped = [], [], {}
         for agent, xy in histories.items():
-            s, reason = self._sample(xy)
+            s, reason = self._sample(xy, float((headings or {}).get(agent, np.nan)))
             if s is None:
                 dropped[agent] = reason
             else:
@@ -190,12 +192,14 @@ class Predictor:
 
     def predict(self, histories: Mapping[str, np.ndarray], centerlines: Mapping[str, np.ndarray] | None = None,
                 successors: Mapping[str, Sequence[str]] | None = None,
-                drivable: object | None = None) -> dict[str, Prediction]:
-        """histories: {agent id: (>= H+1, 2) world xy, oldest first, last = now}. Passing `centerlines`
+                drivable: object | None = None, headings: Mapping[str, float] | None = None) -> dict[str, Prediction]:
+        """histories: {agent id: (>= H+1, 2) world xy, oldest first, last = now}; headings: optional
+        {agent id: current heading (rad)}, used like the annotated heading in training for stopped agents
+        (without one, a stopped agent's lanes are not direction-filtered). Passing `centerlines`
         (re)builds the map only when it is a different object than last time (keyed by id)."""
         if centerlines is not None and (self.map is None or id(centerlines) != getattr(self, "_map_key", None)):
             self.set_map(centerlines, successors, drivable)
-        kept, x, dropped = self.prepare(histories)
+        kept, x, dropped = self.prepare(histories, headings)
         result = {a: Prediction(None, None, None, None, r) for a, r in dropped.items()}
         if kept:
             paths, probs = self.run(x["features"], x["lanes"], x["lane_mask"], x["raster"])

@@ -31,7 +31,7 @@ from mtpp.errors import DataError
 
 log = logging.getLogger(__name__)
 
-PROCESSING_VERSION = 3  # bump when processing output changes for the same config
+PROCESSING_VERSION = 4  # bump when processing output changes for the same config
 MARKER = "_COMPLETE"
 
 

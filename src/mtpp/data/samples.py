@@ -53,6 +53,7 @@ class ProcessConfig:
     raster_extent: float = 128.0  # m covered by a patch side (6 s reach at 50 km/h is ~83 m)
     raster_resolution: float = 0.5  # m per cell of the pre-rasterised scene grid
     turn_threshold_deg: float = 30.0  # heading change over the future that makes a "turn"
+    min_direction_speed: float = 1.0  # m/s; slower agents take their direction from the annotated heading
 
     def __post_init__(self) -> None:
         if self.frame not in ("translation", "heading"):
@@ -83,6 +84,16 @@ def heading_change(history: np.ndarray, future: np.ndarray, headings: tuple[floa
         d1 = future[-1] - future[-2]
         a = np.arctan2(d1[1], d1[0]) - np.arctan2(d0[1], d0[0])
     return float(abs((a + np.pi) % (2 * np.pi) - np.pi))
+
+
+def agent_direction(xy: np.ndarray, heading: np.ndarray, t: int, min_step: float) -> np.ndarray:
+    """The paper's X_t = p_t - p_{t-1}; for a (nearly) stopped agent, whose displacement is noise, the unit
+    vector of its annotated heading instead (zero, i.e. no direction filtering, if that is unknown)."""
+    d = xy[t] - xy[t - 1]
+    if np.hypot(*d) >= min_step:
+        return d
+    h = heading[t]
+    return np.array([np.cos(h), np.sin(h)]) if np.isfinite(h) else np.zeros(2)
 
 
 def polyline_distance(points: np.ndarray, line: np.ndarray) -> np.ndarray:
@@ -134,8 +145,9 @@ def process_scene(scene: Scene, cfg: ProcessConfig) -> tuple[dict[str, np.ndarra
         for t in np.flatnonzero(window) + H:
             counts["candidates"] += 1
             pos = xy[t]
+            direction = agent_direction(xy, track.heading, t, cfg.min_direction_speed * scene.dt)
             sel, reason = index.select(
-                pos, xy[t] - xy[t - 1], max_angle_deg=cfg.max_angle_deg, points_ahead=cfg.points_ahead,
+                pos, direction, max_angle_deg=cfg.max_angle_deg, points_ahead=cfg.points_ahead,
                 on_lane_distance=cfg.on_lane_distance, extension=cfg.extension, radius=cfg.lane_radius,
                 max_join_distance=cfg.max_join_distance, min_side_offset=cfg.min_side_offset,
             )
