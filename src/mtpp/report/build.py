@@ -73,12 +73,15 @@ def run_missing(roots: list[Path], sweeps: list[str], base: list[str], dry_run: 
     have = {(g.setting, _freeze(g.variant)) for g in scan_runs(roots)}
     todo = []
     for name, ov in sweep_jobs(sweeps).items():
-        if planned_key(base + ov) not in have:
+        key = planned_key(base + ov)
+        if key not in have:  # also skips a job another sweep already plans (e.g. lane/ar in several)
+            have.add(key)
             todo.append((name, base + ov))
     stamp = time.strftime("%Y-%m-%d_%H-%M-%S")
     done = []
     for i, (name, ov) in enumerate(todo):
-        run_dir = roots[0] / "report" / f"{stamp}_{i}_{name.replace('/', '_')}"
+        safe = "".join(c if c.isalnum() or c in "._-" else "_" for c in name)  # '=' and ',' break overrides
+        run_dir = roots[0] / "report" / f"{stamp}_{i}_{safe}"
         cmd = [sys.executable, "-m", "mtpp.train", *ov, f"hydra.run.dir={run_dir}"]
         print(f"[{i + 1}/{len(todo)}] {' '.join(cmd)}", flush=True)
         if not dry_run:
