@@ -95,7 +95,7 @@ class MTPPDataModule(L.LightningDataModule):
             if cap is not None and len(rows) > cap:
                 rows = np.sort(np.random.default_rng(0).choice(rows, cap, replace=False))
             self.rows[k] = rows
-        if len(self.rows["train"]) == 0:
+        if len(self.rows["train"]) == 0 and stage in (None, "fit"):
             r = self.cache.report
             why = ("the source has no vehicle tracks" if r.get("tracks_vehicle", 0) == 0 else
                    "no vehicle has 2 s of history and 6 s of future" if r.get("candidates", 0) == 0 else
