@@ -143,13 +143,14 @@ def test_nonfinite_loss_stops_naming_samples_and_keeps_checkpoint(tiny_world, tm
 def train_cmd(run_dir: Path, data_dir: Path, *extra: str) -> list[str]:
     return [sys.executable, "train.py", "debug=tiny", "logger=csv", f"paths.data_dir={data_dir}",
             f"hydra.run.dir={run_dir}", "seed=7", "trainer.deterministic=true", "trainer.limit_train_batches=8",
-            "trainer.max_epochs=2", "+callbacks.model_checkpoint.every_n_train_steps=2", "baseline_rows=[]", *extra]
+            "trainer.max_epochs=2", "callbacks.last_checkpoint.every_n_train_steps=2", "baseline_rows=[]", *extra]
 
 
 @pytest.mark.slow
 def test_killed_training_resumes_from_last_ckpt(tmp_path):
-    """Uninterrupted run A vs run B SIGKILLed mid-epoch after its first step checkpoint, resumed with
-    ckpt_path=last. Same seed and deterministic mode."""
+    """Uninterrupted run A vs run B SIGKILLed mid-epoch after its first step checkpoint inside epoch 1, resumed with
+    ckpt_path=last. Same seed and deterministic mode: the resumable training loader (mtpp.data.sampler) continues
+    with the batches and rotation angles A had, so the final weights and their test metrics match A's."""
     data_dir = tmp_path / "data"
     a = subprocess.run(train_cmd(tmp_path / "A", data_dir), cwd=ROOT, capture_output=True, text=True, timeout=600)
     assert a.returncode == 0, a.stderr[-3000:]
@@ -157,38 +158,57 @@ def test_killed_training_resumes_from_last_ckpt(tmp_path):
     run_b = tmp_path / "B"
     proc = subprocess.Popen(train_cmd(run_b, data_dir), cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     last = run_b / "checkpoints" / "last.ckpt"
-    deadline = time.monotonic() + 300
-    while not last.exists():
-        assert proc.poll() is None and time.monotonic() < deadline, "run B ended before its first checkpoint"
-        time.sleep(0.01)
-    os.kill(proc.pid, signal.SIGKILL)  # at once: steps take ~0.5 s (Lightning writes the file in one call)
+    deadline, seen, step = time.monotonic() + 300, None, 0
+    while step <= 8:  # last.ckpt is refreshed every 2 steps: kill at once after the first one inside epoch 1
+        assert proc.poll() is None and time.monotonic() < deadline, "run B ended before a checkpoint in epoch 1"
+        if last.exists() and (mtime := last.stat().st_mtime_ns) != seen:
+            try:
+                step = torch.load(last, map_location="cpu", weights_only=False)["global_step"]
+                seen = mtime
+            except Exception:  # caught mid-write: read it again
+                pass
+        if step <= 8:
+            time.sleep(0.01)
+    os.kill(proc.pid, signal.SIGKILL)
     proc.wait(timeout=30)
     step = torch.load(last, map_location="cpu", weights_only=False)["global_step"]
-    # Lightning 2.6 defers step checkpoints of a ModelCheckpoint whose monitor (val/FDE_6s) is not logged yet,
-    # so the first one is written in epoch 1 (step 10); the kill lands inside that epoch (8 steps per epoch).
-    assert 8 < step < 16 and step % 8, step
+    assert 8 < step < 16 and step % 8, step  # killed inside epoch 1 (8 steps per epoch)
     assert not (run_b / "metrics.json").exists()
 
     b = subprocess.run(train_cmd(run_b, data_dir, "ckpt_path=last"), cwd=ROOT, capture_output=True, text=True,
                        timeout=600)
     assert b.returncode == 0, b.stderr[-3000:]
-    # Compare the final weights, not only metrics.json: test/ uses the "best" checkpoint, and a deferred step
-    # checkpoint scored with the stale val/FDE_6s of epoch 0 (the step-10 one, written before the kill) can be
-    # that best on both sides, which makes equal test metrics meaningless.
+    # Compare the final weights and the test metrics of those final weights, not only metrics.json: train.py tests
+    # the "best" checkpoint, and a deferred step checkpoint scored with the stale val/FDE_6s of epoch 0 (the step-10
+    # one, written before the kill) can be that best on both sides, which makes equal metrics.json meaningless.
     final = [torch.load(r / "checkpoints" / "last.ckpt", map_location="cpu", weights_only=False)
              for r in (tmp_path / "A", run_b)]
     assert final[0]["global_step"] == final[1]["global_step"] == 16
-    ma = json.loads((tmp_path / "A" / "metrics.json").read_text())
-    mb = json.loads((run_b / "metrics.json").read_text())
+    wa, wb = (f["state_dict"] for f in final)
+    assert wa.keys() == wb.keys()
+    weight_diff = max((wa[k].double() - wb[k].double()).abs().max().item() for k in wa)
+    assert weight_diff <= 1e-6, f"after resuming at step {step} the final weights differ by up to {weight_diff:.2e}"
+
+    ma, mb = (fresh_test_metrics(r) for r in (tmp_path / "A", run_b))
     keys = [k for k in ma if k.startswith("test/")]
     assert keys and all(math.isfinite(ma[k]) and math.isfinite(mb[k]) for k in keys)
-    wa, wb = (f["state_dict"] for f in final)
-    weight_diff = max((wa[k].double() - wb[k].double()).abs().max().item() for k in wa)
-    if weight_diff > 1e-6:
-        pytest.xfail(f"known limitation: after resuming at step {step} the final weights differ by up to "
-                     f"{weight_diff:.2e}. Lightning 2.6 restarts a plain DataLoader at its first batch (only loaders "
-                     f"with state_dict/load_state_dict, e.g. torchdata's StatefulDataLoader, are fast-forwarded), "
-                     f"and the torch RNG that draws the shuffle order and the rotation angles is re-seeded by "
-                     f"seed_everything, not restored: the resumed epoch replays epoch 0's first batches and angles")
     diff = {k: (ma[k], mb[k]) for k in keys if not math.isclose(ma[k], mb[k], rel_tol=1e-6, abs_tol=1e-9)}
     assert not diff, f"resumed run differs from the uninterrupted one in {len(diff)}/{len(keys)} metrics: {diff}"
+    ja = json.loads((tmp_path / "A" / "metrics.json").read_text())
+    jb = json.loads((run_b / "metrics.json").read_text())
+    assert ja.keys() == jb.keys() and all(math.isclose(ja[k], jb[k], rel_tol=1e-6, abs_tol=1e-9)
+                                          for k in ja if isinstance(ja[k], float))
+
+
+def fresh_test_metrics(run_dir: Path) -> dict[str, float]:
+    """Test metrics of the run's final weights (last.ckpt), on the run's own data config."""
+    from hydra.utils import instantiate
+    from omegaconf import OmegaConf
+
+    cfg = OmegaConf.load(run_dir / ".hydra" / "config.yaml")
+    OmegaConf.update(cfg, "paths.output_dir", str(run_dir))
+    dm = instantiate(cfg.data)
+    model = MTPPModule.load_from_checkpoint(run_dir / "checkpoints" / "last.ckpt", map_location="cpu")
+    trainer = L.Trainer(accelerator="cpu", logger=False, enable_progress_bar=False, enable_model_summary=False,
+                        deterministic=True)
+    return {k: float(v) for k, v in trainer.test(model, datamodule=dm, verbose=False)[0].items()}

@@ -16,3 +16,4 @@ rotation: true                       # random k*15 deg rotation of training samp
 turn_upsampling: 6                   # turning training samples drawn this many times as often (1 = off)
 max_train_samples: null              # cap per split, for quick runs (null = all)
 max_eval_samples: null
+seed: ${oc.select:seed,0}              # training shuffle and rotation draws (mtpp.data.sampler); the run's seed

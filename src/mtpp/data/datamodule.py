@@ -7,6 +7,7 @@ from pathlib import Path
 
 import lightning as L
 import numpy as np
+import torch
 from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf
 from torch.utils.data import DataLoader
@@ -16,6 +17,7 @@ from mtpp.data.batch import Batch
 from mtpp.data.cache import SampleCache, build_cache, cache_key
 from mtpp.data.dataset import SampleDataset
 from mtpp.data.samples import ProcessConfig
+from mtpp.data.sampler import ResumableDataLoader, ResumableShuffleSampler
 from mtpp.data.split import make_split
 from mtpp.errors import DataError
 
@@ -37,6 +39,8 @@ class MTPPDataModule(L.LightningDataModule):
         split: `{kind: random|challenge, ratios: [0.8, 0.1, 0.1], seed: int}`.
         rotation: random k*15 degree rotation of training samples.
         turn_upsampling: factor by which turning training samples are repeated (1 = off).
+        seed: seed of the training shuffle and rotation draws (per epoch; see mtpp.data.sampler), so that a run
+            resumed mid-epoch from a checkpoint continues with the same batches as an uninterrupted one.
     """
 
     def __init__(
@@ -54,6 +58,7 @@ class MTPPDataModule(L.LightningDataModule):
         turn_upsampling: int = 6,
         max_train_samples: int | None = None,
         max_eval_samples: int | None = None,
+        seed: int | None = 0,
     ):
         super().__init__()
         self.dataroot = dataroot
@@ -65,6 +70,7 @@ class MTPPDataModule(L.LightningDataModule):
         self.num_workers, self.process_workers = num_workers, process_workers
         self.rotation, self.turn_upsampling = rotation, int(turn_upsampling)
         self.max_train_samples, self.max_eval_samples = max_train_samples, max_eval_samples
+        self.seed = int(seed or 0)
         self.cache: SampleCache | None = None
         self.rows: dict[str, np.ndarray] = {}
 
@@ -119,11 +125,37 @@ class MTPPDataModule(L.LightningDataModule):
         return SampleDataset(self.cache, rows, rotate_aug=augment and self.rotation)
 
     def _loader(self, ds: SampleDataset, batch_size: int, shuffle: bool) -> DataLoader:
+        # an own generator: iterating draws the workers' base seed from it, not from torch's global RNG
         return DataLoader(ds, batch_size=batch_size, shuffle=shuffle, num_workers=self.num_workers,
+                          generator=torch.Generator().manual_seed(self.seed),
                           collate_fn=Batch.collate, persistent_workers=False, drop_last=False)
 
-    def train_dataloader(self) -> DataLoader:
-        return self._loader(self.dataset("train", augment=True), self.batch_size, shuffle=True)
+    def _batches_trained(self) -> int | None:
+        """Batches of the current epoch handed to training_step while fitting (None outside fitting). Lightning's
+        fetcher prefetches one batch, so the loader's own count runs ahead of the training step."""
+        trainer = getattr(self, "trainer", None)
+        if trainer is None or trainer.state.fn != "fit":
+            return None
+        return int(trainer.fit_loop.epoch_loop.batch_progress.current.ready)
+
+    def state_dict(self) -> dict:
+        """Saved in every checkpoint: torch's global RNG (dropout), so a run resumed mid-epoch continues its stream
+        where the checkpoint was taken instead of from the re-seeded start."""
+        return {"torch_rng_state": torch.get_rng_state()}
+
+    def load_state_dict(self, state: dict) -> None:
+        trainer = getattr(self, "trainer", None)
+        if "torch_rng_state" in state and trainer is not None and trainer.state.fn == "fit":
+            torch.set_rng_state(state["torch_rng_state"])
+
+    def train_dataloader(self) -> ResumableDataLoader:
+        ds = self.dataset("train", augment=True)
+        # its own generator: the per-iteration base seed of the workers is then not drawn from the global RNG,
+        # whose stream must not depend on when (or how often, after a resume) the loader is iterated
+        gen = torch.Generator().manual_seed(self.seed)
+        return ResumableDataLoader(ds, sampler=ResumableShuffleSampler(len(ds), self.seed), consumed=self._batches_trained,
+                                   generator=gen, batch_size=self.batch_size, num_workers=self.num_workers, collate_fn=Batch.collate,
+                                   persistent_workers=False, drop_last=False)
 
     def val_dataloader(self) -> DataLoader:
         return self._loader(self.dataset("val"), self.eval_batch_size, shuffle=False)

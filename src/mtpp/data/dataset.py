@@ -31,15 +31,21 @@ class SampleDataset(Dataset):
     def __len__(self) -> int:
         return len(self.rows)
 
-    def __getitem__(self, i: int) -> Batch:
-        a, row = self.cache.arrays, int(self.rows[i])
+    def __getitem__(self, i: int | tuple[int, int]) -> Batch:
+        """`i` is a position in `rows`, or a `(position, rotation_draw)` pair (mtpp.data.sampler): the angle of a
+        pair comes from its draw; a plain position draws one from torch's global RNG."""
+        draw = None
+        if isinstance(i, (tuple, list)):
+            i, draw = i
+        a, row = self.cache.arrays, int(self.rows[int(i)])
         hist, fut, lanes = np.array(a["history"][row]), np.array(a["future"][row]), np.array(a["lanes"][row])
         mask, rot = np.array(a["lane_mask"][row]), float(a["rotation"][row])
         R = self.raster_size
         raster = np.unpackbits(a["raster"][row])[: R * R].reshape(R, R) if R else np.zeros((0, 0), np.uint8)
         if self.rotate_aug:
-            # torch's RNG: seeded by Lightning's seed_everything, per worker and per epoch.
-            ang = rotation_angle(torch.randint(0, 2**31 - 1, ()).item())
+            if draw is None:  # torch's RNG: seeded by Lightning's seed_everything, per worker and per epoch.
+                draw = torch.randint(0, 2**31 - 1, ()).item()
+            ang = rotation_angle(int(draw))
             hist, fut = rotate(hist, ang), rotate(fut, ang)
             lanes = np.where(mask[:, None, None], rotate(lanes, ang), 0.0).astype(np.float32)
             raster = rotate_patch(raster, ang) if R else raster
