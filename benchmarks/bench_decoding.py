@@ -12,6 +12,7 @@ import time
 import torch
 from torch import nn
 
+from mtpp.predictor import ExportableNet
 from mtpp.data.batch import Batch
 from mtpp.models import MTPPModule, MTPPNet
 
@@ -78,21 +79,9 @@ def bench_training(map_kind: str, b: int, steps: int, device: torch.device) -> N
         print(f"train {map_kind}/{decoding}{loop}: batch {b}, {elapsed * 1e3:.0f} ms/step, {b / elapsed:.0f} samples/s")
 
 
-class Exportable(nn.Module):
-    """MTPPNet inference (cached rollout) returning plain tensors (paths, probs)."""
-
-    def __init__(self, net: MTPPNet) -> None:
-        super().__init__()
-        self.net = net
-
-    def forward(self, features, lanes, lane_mask, raster):
-        out = self.net(features, lanes, lane_mask, raster)
-        return out.paths, out.probs
-
-
 def export(net: MTPPNet, path: str, device: torch.device) -> None:
     net.incremental = True
-    model = Exportable(net).eval()
+    model = ExportableNet(net).eval()
     x = random_batch(8, device)
     args = (x.features, x.lanes, x.lane_mask, x.raster)
     batch = torch.export.Dim("batch", min=2, max=4096)

@@ -60,7 +60,7 @@ class PredictorMap:
             self.raster = SceneRaster(drivable, raster_bounds, cfg.raster_resolution)
 
 
-class _Exported(nn.Module):
+class ExportableNet(nn.Module):
     """MTPPNet inference returning plain tensors (paths, probs), the signature that is exported."""
 
     def __init__(self, net: MTPPNet) -> None:
@@ -219,7 +219,7 @@ class Predictor:
         """torch.export the inference network (cached rollout unrolled) with a dynamic batch dimension;
         save it to `path` (.pt2) if given, and use it for later `predict` calls. Returns the program."""
         self.net.incremental = True
-        model = _Exported(self.net).eval()
+        model = ExportableNet(self.net).eval()
         P, R = self.cfg.points_ahead + 1, self.cfg.raster_size
         g = torch.Generator().manual_seed(0)
         b = max(example_batch, _EXPORT_MIN_BATCH + 1)
