@@ -10,7 +10,6 @@ import argparse
 import time
 
 import torch
-from torch import nn
 
 from mtpp.predictor import ExportableNet
 from mtpp.data.batch import Batch
