@@ -78,6 +78,7 @@ def train(cfg: DictConfig) -> dict[str, float]:
         results = trainer.test(model, datamodule=dm, ckpt_path="best" if has_best else None)
         metrics.update({k: float(v) for k, v in results[0].items()})
         metrics.update(baseline_metrics(cfg, dm))
+    log_hparams_with_metrics(trainer, hparams, metrics)
     summary = {**metrics, **{f"choice/{k}": v for k, v in choices().items()},
                **{f"data/{k}": v for k, v in dm.report.items()}}
     write_json_atomic(out_dir / "metrics.json", summary)
@@ -89,6 +90,17 @@ def train(cfg: DictConfig) -> dict[str, float]:
         print(metric_table(rows))
         print(f"metrics written to {out_dir / 'metrics.json'}")
     return metrics
+
+
+def log_hparams_with_metrics(trainer: L.Trainer, hparams: dict, metrics: dict[str, float]) -> None:
+    """TensorBoard's HPARAMS tab shows runs side by side only when hparams come with metrics."""
+    from lightning.pytorch.loggers import TensorBoardLogger
+
+    keys = [f"test/{m}_{t}s" for m in ("ADE", "FDE") for t in (1, 3, 6)] + ["test/minFDE_3_6s", "test/lane_acc"]
+    hp_metrics = {f"hp/{k.split('/', 1)[1]}": metrics[k] for k in keys if k in metrics}
+    for lg in trainer.loggers:
+        if isinstance(lg, TensorBoardLogger) and hp_metrics:
+            lg.log_hyperparams(hparams, metrics=hp_metrics)
 
 
 def baseline_metrics(cfg: DictConfig, dm) -> dict[str, float]:
