@@ -22,8 +22,7 @@ import numpy as np
 
 from mtpp.data.lanes import resample_lanes, select_lanes_with_reason
 from mtpp.data.raster import SceneRaster
-from mtpp.data.samples import (ARRAY_FIELDS, ProcessConfig, _stack, heading_change, lane_label, process_scene,
-                               rotate, scene_bounds)
+from mtpp.data.samples import ARRAY_FIELDS, ProcessConfig, _stack, agent_direction, process_scene, sample_row, scene_bounds
 from mtpp.data.scene import Scene
 from mtpp.data.smoothing import smooth_track
 
@@ -51,33 +50,21 @@ def reference_scene(scene: Scene, cfg: ProcessConfig) -> tuple[dict[str, np.ndar
                 continue
             counts["candidates"] += 1
             pos = xy[t]
+            direction = agent_direction(xy, track.heading, t, cfg.min_direction_speed * scene.dt)
             sel, reason = select_lanes_with_reason(
-                pos, xy[t] - xy[t - 1], lanes, cfg.max_angle_deg, cfg.points_ahead, cfg.spacing,
+                pos, direction, lanes, cfg.max_angle_deg, cfg.points_ahead, cfg.spacing,
                 cfg.on_lane_distance, extension=cfg.extension, successors=scene.lanes.successors,
                 radius=cfg.lane_radius, max_join_distance=cfg.max_join_distance, min_side_offset=cfg.min_side_offset)
             if sel is None:
                 counts[f"dropped_{reason}"] += 1
                 continue
-            hist, fut = xy[t - H : t + 1], xy[t + 1 : t + 1 + T]
-            rot = 0.0
-            if cfg.frame == "heading":
-                d = xy[t] - xy[t - 1]
-                rot = float(np.arctan2(d[1], d[0])) if np.hypot(*d) > 1e-3 else float(np.nan_to_num(track.heading[t]))
-            fut_f = rotate(fut - pos, -rot)
-            lanes_f = np.where(sel.mask[:, None, None], rotate(sel.points - pos, -rot), 0.0)
-            rows["history"].append(rotate(hist - pos, -rot))
-            rows["future"].append(fut_f)
-            rows["lanes"].append(lanes_f)
-            rows["lane_mask"].append(sel.mask)
-            rows["lane_label"].append(lane_label(fut_f, lanes_f, sel.mask))
-            rows["origin"].append(pos)
-            rows["rotation"].append(rot)
-            yaw = (float(track.heading[t]), float(track.heading[t + T]))
-            rows["turn"].append(heading_change(hist, fut, yaw) > np.deg2rad(cfg.turn_threshold_deg))
+            row = sample_row(xy, track.heading, t, sel, cfg)
+            for k, v in row.items():
+                rows[k].append(v)
             rows["instance"].append(inst_idx)
             rows["keyframe"].append(t)
             R = cfg.raster_size
-            patch = raster.patch(pos, rot, size=R, extent_m=cfg.raster_extent) if raster is not None \
+            patch = raster.patch(pos, row["rotation"], size=R, extent_m=cfg.raster_extent) if raster is not None \
                 else np.zeros((R, R), np.uint8)
             rows["raster"].append(np.packbits(patch.reshape(-1).astype(bool)))
     counts["kept"] += len(rows["history"])

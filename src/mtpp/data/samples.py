@@ -120,6 +120,24 @@ def scene_bounds(scene: Scene, margin: float) -> tuple[float, float, float, floa
     return (pts[:, 0].min() - margin, pts[:, 1].min() - margin, pts[:, 0].max() + margin, pts[:, 1].max() + margin)
 
 
+def sample_row(xy: np.ndarray, heading: np.ndarray, t: int, sel, cfg: ProcessConfig) -> dict:
+    """The cached values of one kept sample at keyframe t of a (smoothed) track, given its lane selection."""
+    H, T = cfg.history_steps, cfg.future_steps
+    pos, hist, fut = xy[t], xy[t - H : t + 1], xy[t + 1 : t + 1 + T]
+    rot = 0.0
+    if cfg.frame == "heading":
+        d = xy[t] - xy[t - 1]
+        rot = float(np.arctan2(d[1], d[0])) if np.hypot(*d) > 1e-3 else float(np.nan_to_num(heading[t]))
+    fut_f = rotate(fut - pos, -rot)
+    lanes_f = np.where(sel.mask[:, None, None], rotate(sel.points - pos, -rot), 0.0)
+    yaw = (float(heading[t]), float(heading[t + T]))
+    return {
+        "history": rotate(hist - pos, -rot), "future": fut_f, "lanes": lanes_f, "lane_mask": sel.mask,
+        "lane_label": lane_label(fut_f, lanes_f, sel.mask), "origin": pos, "rotation": rot,
+        "turn": heading_change(hist, fut, yaw) > np.deg2rad(cfg.turn_threshold_deg),
+    }
+
+
 def process_scene(scene: Scene, cfg: ProcessConfig) -> tuple[dict[str, np.ndarray], list[str], Counter]:
     """Turn one scene into sample arrays. Returns (arrays, instance ids, drop counts)."""
     counts: Counter = Counter()
@@ -154,22 +172,8 @@ def process_scene(scene: Scene, cfg: ProcessConfig) -> tuple[dict[str, np.ndarra
             if sel is None:
                 counts[f"dropped_{reason}"] += 1
                 continue
-            hist, fut = xy[t - H : t + 1], xy[t + 1 : t + 1 + T]
-            rot = 0.0
-            if cfg.frame == "heading":
-                d = xy[t] - xy[t - 1]
-                rot = float(np.arctan2(d[1], d[0])) if np.hypot(*d) > 1e-3 else float(np.nan_to_num(track.heading[t]))
-            hist_f, fut_f = rotate(hist - pos, -rot), rotate(fut - pos, -rot)
-            lanes_f = np.where(sel.mask[:, None, None], rotate(sel.points - pos, -rot), 0.0)
-            rows["history"].append(hist_f)
-            rows["future"].append(fut_f)
-            rows["lanes"].append(lanes_f)
-            rows["lane_mask"].append(sel.mask)
-            rows["lane_label"].append(lane_label(fut_f, lanes_f, sel.mask))
-            rows["origin"].append(pos)
-            rows["rotation"].append(rot)
-            yaw = (float(track.heading[t]), float(track.heading[t + T]))
-            rows["turn"].append(heading_change(hist, fut, yaw) > np.deg2rad(cfg.turn_threshold_deg))
+            for k, v in sample_row(xy, track.heading, t, sel, cfg).items():
+                rows[k].append(v)
             rows["instance"].append(inst_idx)
             rows["keyframe"].append(t)
     n = len(rows["history"])
