@@ -23,7 +23,7 @@ def test_lane_processing_figure(cache, tmp_path):
     steps = F.lane_steps(scene, cache, row)
     # the recomputed selection is the cached one (frame -> world)
     a = cache.arrays
-    cached = F.to_world(a["lanes"][row], np.asarray(a["origin"][row]), float(a["rotation"][row]))
+    cached = F.frame_to_world(a["lanes"][row], np.asarray(a["origin"][row]), float(a["rotation"][row]))
     mask = steps.selection.mask
     assert np.array_equal(mask, a["lane_mask"][row])
     assert np.allclose(cached[mask], steps.selection.points[mask], atol=1e-3)

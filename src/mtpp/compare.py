@@ -18,21 +18,13 @@ from mtpp.cli import CONF_DIR, HORIZONS, run_guarded, write_json_atomic
 from mtpp.errors import ConfigError, DataError
 from mtpp.metrics import STEPS_PER_SECOND, displacement_metrics
 from mtpp.metrics.offroad import OffRoadRate, offroad_flags
+from mtpp.data.samples import frame_to_world
 
 log = logging.getLogger("mtpp.compare")
 
 TOP_K = 3  # minADE/minFDE over the 3 most probable paths (fewer if a method has fewer)
 PRED_KEYS = ("scene", "instance", "keyframe", "paths", "probs")
 Key = tuple[str, str, int]
-
-
-def frame_to_world(points: np.ndarray, origin: np.ndarray, rotation: np.ndarray) -> np.ndarray:
-    """(N, ..., 2) frame points -> world: R(rotation) @ p + origin, with origin (N, 2), rotation (N,)."""
-    p = np.asarray(points, np.float64)
-    c, s = np.cos(rotation), np.sin(rotation)  # (N,)
-    c, s = c.reshape((-1,) + (1,) * (p.ndim - 2)), s.reshape((-1,) + (1,) * (p.ndim - 2))
-    o = np.asarray(origin, np.float64).reshape((-1,) + (1,) * (p.ndim - 2) + (2,))
-    return np.stack([c * p[..., 0] - s * p[..., 1], s * p[..., 0] + c * p[..., 1]], -1) + o
 
 
 def ground_truth_world(cache, rows: np.ndarray) -> np.ndarray:

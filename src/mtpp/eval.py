@@ -12,17 +12,10 @@ from hydra.utils import instantiate
 from omegaconf import DictConfig
 
 from mtpp.cli import CONF_DIR, metric_table, run_guarded, write_json_atomic
+from mtpp.data.samples import frame_to_world
 from mtpp.errors import ConfigError
 
 log = logging.getLogger("mtpp.eval")
-
-
-def to_world(paths: torch.Tensor, origin: torch.Tensor, rotation: torch.Tensor) -> np.ndarray:
-    """(B, K, T, 2) frame paths -> world coordinates (world = R(rotation) @ p + origin)."""
-    c, s = torch.cos(rotation), torch.sin(rotation)  # (B,)
-    R = torch.stack([torch.stack([c, -s], -1), torch.stack([s, c], -1)], -2)  # (B, 2, 2)
-    world = torch.einsum("bij,bktj->bkti", R, paths.double()) + origin[:, None, None]
-    return world.numpy()
 
 
 def save_predictions(path: Path, dm, index: np.ndarray, paths: np.ndarray, probs: np.ndarray) -> None:
@@ -48,7 +41,7 @@ def evaluate(cfg: DictConfig) -> dict[str, float]:
         metrics = evaluate_baseline(cfg.baseline, loader, prefix="test/")
         name = cfg.baseline.upper()
         batches = [(b, baseline_paths(cfg.baseline, b)) for b in loader] if cfg.save_predictions else []
-        pred = [(b.index, to_world(p, b.origin, b.rotation), torch.ones(p.shape[:2]).numpy()) for b, p in batches]
+        pred = [(b.index, frame_to_world(p.numpy(), b.origin.numpy(), b.rotation.numpy()), torch.ones(p.shape[:2]).numpy()) for b, p in batches]
     else:
         if not cfg.get("ckpt_path"):
             raise ConfigError("eval needs ckpt_path=<checkpoint> or baseline=cv|ca|ctrv|kalman")
@@ -65,9 +58,8 @@ def evaluate(cfg: DictConfig) -> dict[str, float]:
             for out in trainer.predict(model, dataloaders=loader):
                 b_index = out["index"].cpu()
                 rows = dm.cache.arrays
-                origin = torch.as_tensor(np.asarray(rows["origin"])[b_index.numpy()])
-                rotation = torch.as_tensor(np.asarray(rows["rotation"])[b_index.numpy()])
-                pred.append((b_index, to_world(out["paths"].cpu(), origin, rotation), out["probs"].cpu().numpy()))
+                origin, rotation = rows["origin"][b_index.numpy()], rows["rotation"][b_index.numpy()]
+                pred.append((b_index, frame_to_world(out["paths"].cpu().numpy(), origin, rotation), out["probs"].cpu().numpy()))
     if prefix != "test/":
         metrics = {prefix + k.split("/", 1)[1]: v for k, v in metrics.items()}
     if pred:

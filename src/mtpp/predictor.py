@@ -18,7 +18,7 @@ from torch import nn
 from mtpp.data.dataset import motion_features
 from mtpp.data.lane_index import LaneIndex
 from mtpp.data.raster import SceneRaster
-from mtpp.data.samples import ProcessConfig, agent_direction, rotate
+from mtpp.data.samples import ProcessConfig, agent_direction, frame_to_world, rotate
 from mtpp.data.scene import NUSC_DT
 from mtpp.data.smoothing import smooth_track
 from mtpp.errors import ConfigError
@@ -205,9 +205,7 @@ class Predictor:
             paths, probs = self.run(x["features"], x["lanes"], x["lane_mask"], x["raster"])
             paths = paths.double().cpu().numpy()  # (B, K, T, 2) frame
             probs = probs.cpu().numpy()
-            c, s = np.cos(x["rotation"]), np.sin(x["rotation"])
-            rmat = np.stack([np.stack([c, -s], -1), np.stack([s, c], -1)], -2)  # (B, 2, 2) frame -> world
-            world = np.einsum("bij,bktj->bkti", rmat, paths) + x["origin"][:, None, None]  # (B, K, T, 2)
+            world = frame_to_world(paths, x["origin"], x["rotation"])  # (B, K, T, 2)
             mask = x["lane_mask"].numpy()
             for i, a in enumerate(kept):
                 lanes = np.where(mask[i][:, None, None], x["world_lanes"][i], np.nan)

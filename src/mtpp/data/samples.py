@@ -71,6 +71,19 @@ def rotate(points: np.ndarray, angle: float) -> np.ndarray:
     return points @ np.array([[c, s], [-s, c]], dtype=points.dtype)
 
 
+def frame_to_world(points: np.ndarray, origin: np.ndarray, rotation) -> np.ndarray:
+    """Frame -> world, the inverse of the sample frame: world = R(rotation) @ p + origin.
+
+    points (N, ..., 2) with origin (N, 2) and rotation (N,), or one sample: (..., 2), (2,), a float.
+    """
+    p = np.asarray(points, np.float64)
+    rot, o = np.asarray(rotation, np.float64), np.asarray(origin, np.float64)
+    lead = rot.shape + (1,) * (p.ndim - 1 - rot.ndim)  # broadcast one angle per sample over its points
+    c, s = np.cos(rot).reshape(lead), np.sin(rot).reshape(lead)
+    world = np.stack([c * p[..., 0] - s * p[..., 1], s * p[..., 0] + c * p[..., 1]], -1)
+    return world + o.reshape(o.shape[:-1] + (1,) * (p.ndim - o.ndim) + (2,))
+
+
 def heading_change(history: np.ndarray, future: np.ndarray, headings: tuple[float, float] | None = None) -> float:
     """Absolute heading change (radians) between now and the end of the future.
 

@@ -23,7 +23,7 @@ import numpy as np  # noqa: E402
 from mtpp.data.cache import SampleCache  # noqa: E402
 from mtpp.data.lane_index import LaneIndex  # noqa: E402
 from mtpp.data.lanes import cos_limit, direction_ok, point_dist2, virtual_point  # noqa: E402
-from mtpp.data.samples import ProcessConfig  # noqa: E402
+from mtpp.data.samples import ProcessConfig, frame_to_world  # noqa: E402
 from mtpp.data.smoothing import smooth_track  # noqa: E402
 from mtpp.errors import DataError  # noqa: E402
 
@@ -95,13 +95,6 @@ def load_scene(cache: SampleCache, name: str):
         if scene.name == name:
             return scene
     raise DataError(f"scene {name!r} not found in the source {src.get('_target_')}")
-
-
-def to_world(points: np.ndarray, origin: np.ndarray, rotation: float) -> np.ndarray:
-    """(..., 2) frame points of one sample -> world (R(rotation) @ p + origin)."""
-    c, s = np.cos(rotation), np.sin(rotation)
-    p = np.asarray(points, np.float64)
-    return np.stack([c * p[..., 0] - s * p[..., 1], s * p[..., 0] + c * p[..., 1]], -1) + origin
 
 
 # ---- the lane-processing steps of one sample ----
@@ -252,7 +245,7 @@ def _batch(cache: SampleCache, rows: list[int]):
 
 def _world_rows(cache, rows, paths, probs) -> dict[int, Pred]:
     a = cache.arrays
-    return {r: (to_world(paths[i], np.asarray(a["origin"][r]), float(a["rotation"][r])), probs[i])
+    return {r: (frame_to_world(paths[i], np.asarray(a["origin"][r]), float(a["rotation"][r])), probs[i])
             for i, r in enumerate(rows)}
 
 
@@ -293,8 +286,8 @@ def plot_predictions(cache: SampleCache, row: int, methods: dict[str, Pred], pat
     """One panel per method: history, ground truth, its paths labelled with their probabilities."""
     a = cache.arrays
     origin, rot = np.asarray(a["origin"][row]), float(a["rotation"][row])
-    hist, fut = to_world(a["history"][row], origin, rot), to_world(a["future"][row], origin, rot)
-    lanes, mask = to_world(a["lanes"][row], origin, rot), np.asarray(a["lane_mask"][row])
+    hist, fut = frame_to_world(a["history"][row], origin, rot), frame_to_world(a["future"][row], origin, rot)
+    lanes, mask = frame_to_world(a["lanes"][row], origin, rot), np.asarray(a["lane_mask"][row])
     fig, axes = plt.subplots(1, len(methods), figsize=(4.6 * len(methods), 4.6), squeeze=False)
     pts = np.concatenate([hist, fut] + [p.reshape(-1, 2) for p, _ in methods.values()])
     for ax, (name, (paths, probs)) in zip(axes[0], methods.items()):
