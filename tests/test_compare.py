@@ -46,7 +46,7 @@ def test_baseline_matches_evaluate_baseline(dm):
     cv = baseline_predictions(dm, "test", "cv")
     assert cv["paths"].shape == (len(dm.rows["test"]), 1, 12, 2)
     res = score_predictions(dm, "test", {"CV": cv})["CV"]
-    ref = evaluate_baseline("cv", dm._loader(dm.dataset("test"), 64, shuffle=False), prefix="test/")
+    ref = evaluate_baseline("cv", dm.eval_dataloader("test"), prefix="test/")
     for t in range(1, 7):
         assert res[f"test/ADE_{t}s"] == pytest.approx(ref[f"test/ADE_{t}s"], abs=1e-4)
         assert res[f"test/FDE_{t}s"] == pytest.approx(ref[f"test/FDE_{t}s"], abs=1e-4)

@@ -68,7 +68,7 @@ def baseline_predictions(dm, split: str, name: str) -> dict[str, np.ndarray]:
     from mtpp.baselines.evaluate import baseline_paths
 
     index, paths = [], []
-    for batch in dm._loader(dm.dataset(split), dm.eval_batch_size, shuffle=False):
+    for batch in dm.eval_dataloader(split):
         p = baseline_paths(name, batch).double().numpy()  # (B, 1, T, 2) frame
         paths.append(frame_to_world(p, batch.origin.numpy(), batch.rotation.numpy()))
         index.append(batch.index.numpy())

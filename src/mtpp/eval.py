@@ -33,7 +33,7 @@ def evaluate(cfg: DictConfig) -> dict[str, float]:
     dm = instantiate(cfg.data)
     dm.prepare_data()
     dm.setup("test")
-    loader = dm._loader(dm.dataset(cfg.split), dm.eval_batch_size, shuffle=False)
+    loader = dm.eval_dataloader(cfg.split)
     prefix = f"{cfg.split}/"
     if cfg.get("baseline"):
         from mtpp.baselines.evaluate import baseline_paths, evaluate_baseline

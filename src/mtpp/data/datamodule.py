@@ -124,9 +124,10 @@ class MTPPDataModule(L.LightningDataModule):
             rows = upsample_indices(rows, np.asarray(self.cache.arrays["turn"]), self.turn_upsampling)
         return SampleDataset(self.cache, rows, rotate_aug=augment and self.rotation)
 
-    def _loader(self, ds: SampleDataset, batch_size: int, shuffle: bool) -> DataLoader:
+    def eval_dataloader(self, split: str) -> DataLoader:
+        """The samples of `split` in cache order, unaugmented (val, test, predict, eval.py, compare)."""
         # an own generator: iterating draws the workers' base seed from it, not from torch's global RNG
-        return DataLoader(ds, batch_size=batch_size, shuffle=shuffle, num_workers=self.num_workers,
+        return DataLoader(self.dataset(split), batch_size=self.eval_batch_size, shuffle=False, num_workers=self.num_workers,
                           generator=torch.Generator().manual_seed(self.seed),
                           collate_fn=Batch.collate, persistent_workers=False, drop_last=False)
 
@@ -158,10 +159,10 @@ class MTPPDataModule(L.LightningDataModule):
                                    persistent_workers=False, drop_last=False)
 
     def val_dataloader(self) -> DataLoader:
-        return self._loader(self.dataset("val"), self.eval_batch_size, shuffle=False)
+        return self.eval_dataloader("val")
 
     def test_dataloader(self) -> DataLoader:
-        return self._loader(self.dataset("test"), self.eval_batch_size, shuffle=False)
+        return self.eval_dataloader("test")
 
     def predict_dataloader(self) -> DataLoader:
         return self.test_dataloader()
