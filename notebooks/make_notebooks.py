@@ -177,12 +177,13 @@ plt.show()'''),
     new_markdown_cell("## A few predictions\nThe best and the worst sample by 6 s error, MTPP beside CV "
                       "(paths labelled with their probabilities)."),
     new_code_cell('''\
-from mtpp.report.figures import baseline_predictions, load_scene, plot_predictions, sample_title, to_world
+from mtpp.data.samples import frame_to_world
+from mtpp.report.figures import baseline_predictions, load_scene, plot_predictions, sample_title
 
 a = dm.cache.arrays
 for i in (int(err[:, -1].argmin()), int(err[:, -1].argmax())):
     row = int(rows[i])
-    world = to_world(paths[i], np.asarray(a["origin"][row]), float(a["rotation"][row]))
+    world = frame_to_world(paths[i], np.asarray(a["origin"][row]), float(a["rotation"][row]))
     methods = {"MTPP" + (" (3-batch tiny run)" if TINY else ""): (world, probs[i]),
                "CV": baseline_predictions("cv", dm.cache, [row])[row]}
     scene = load_scene(dm.cache, dm.cache.sample_id(row)[0])
