@@ -22,9 +22,9 @@ import numpy as np
 
 from mtpp.data.lanes import resample_lanes, select_lanes_with_reason
 from mtpp.data.raster import SceneRaster
-from mtpp.data.samples import ARRAY_FIELDS, ProcessConfig, _stack, agent_direction, process_scene, sample_row, scene_bounds
+from mtpp.data.samples import (ARRAY_FIELDS, ProcessConfig, SampleInputs, _stack, agent_direction, process_scene,
+                               sample_row, scene_bounds, track_series)
 from mtpp.data.scene import Scene
-from mtpp.data.smoothing import smooth_track
 
 TRAINVAL_SCENES, KEYFRAMES, VEHICLES = 850, 40, 30  # assumption for the extrapolation (see README)
 
@@ -42,8 +42,7 @@ def reference_scene(scene: Scene, cfg: ProcessConfig) -> tuple[dict[str, np.ndar
     for track in scene.tracks.values():
         if not track.is_vehicle or track.category == "vehicle.ego":
             continue
-        finite = track.valid & np.isfinite(track.xy).all(1)
-        xy = smooth_track(track.xy, finite, scene.dt, enabled=cfg.smoothing, **cfg.smoothing_kwargs)
+        finite, xy, xy_target = track_series(track, scene.dt, cfg)
         inst_idx += 1
         for t in range(H, scene.num_steps - T):
             if not finite[t - H : t + 1 + T].all():
@@ -58,7 +57,12 @@ def reference_scene(scene: Scene, cfg: ProcessConfig) -> tuple[dict[str, np.ndar
             if sel is None:
                 counts[f"dropped_{reason}"] += 1
                 continue
-            row = sample_row(xy, track.heading, t, sel, cfg)
+            rot = 0.0
+            if cfg.frame == "heading":
+                d = xy[t] - xy[t - 1]
+                rot = float(np.arctan2(d[1], d[0])) if np.hypot(*d) > 1e-3 else float(np.nan_to_num(track.heading[t]))
+            inputs = SampleInputs(pos, rot, direction, xy[t - H : t + 1], sel)
+            row = sample_row(inputs, xy_target[t + 1 : t + 1 + T], (track.heading[t], track.heading[t + T]), cfg)
             for k, v in row.items():
                 rows[k].append(v)
             rows["instance"].append(inst_idx)

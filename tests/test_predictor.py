@@ -15,13 +15,13 @@ from mtpp.data.dataset import SampleDataset
 from mtpp.data.lanes import OFF_LANE
 from mtpp.data.samples import ProcessConfig, scene_bounds
 from mtpp.data.scene import LaneGraph, Scene, Track
-from mtpp.data.smoothing import smooth_track
+from mtpp.data.smoothing import filter_track
 from mtpp.errors import ConfigError
 from mtpp.models import MTPPModule
 from mtpp.predictor import HISTORY_NOT_FINITE, HISTORY_TOO_SHORT, Predictor
 
 R = 16  # raster px
-CFG = dict(smoothing=False, raster_size=R, raster_extent=32.0, raster_resolution=0.5)
+CFG = dict(raster_size=R, raster_extent=32.0, raster_resolution=0.5)
 NOW = 10  # the keyframe all agents are predicted at
 
 
@@ -41,8 +41,10 @@ def road_scene(T: int = 40) -> Scene:
     ts = np.arange(T) * 0.5
     ones, nan = np.ones(T, bool), np.full(T, np.nan)
 
-    def car(x, y):
-        return Track(xy=np.stack([x, y], 1), valid=ones, heading=nan, category="vehicle.car")
+    rng = np.random.default_rng(1)
+
+    def car(x, y):  # with annotation noise, so that the causal filter changes every input
+        return Track(xy=np.stack([x, y], 1) + rng.normal(0, 0.05, (T, 2)), valid=ones, heading=nan, category="vehicle.car")
 
     tracks = {
         "east": car(20 + 10 * ts, 0.02 * ts**2),
@@ -95,8 +97,9 @@ def training_pipeline(scene: Scene, cfg: ProcessConfig, module: MTPPModule, tmp_
     return {cache.sample_id(r)[1]: (world[i], out.probs[i].numpy()) for i, r in enumerate(rows)}
 
 
-def histories(scene: Scene, H: int = 4) -> dict[str, np.ndarray]:
-    return {k: t.xy[NOW - H : NOW + 1] for k, t in scene.tracks.items()}
+def histories(scene: Scene) -> dict[str, np.ndarray]:
+    """Each agent's whole observed past up to NOW, as an online tracker has it."""
+    return {k: t.xy[: NOW + 1] for k, t in scene.tracks.items()}
 
 
 @pytest.mark.parametrize("frame", ["translation", "heading"])
@@ -127,18 +130,20 @@ def test_predict_equals_training_pipeline(checkpoint, frame, tmp_path):
     assert got["short"].reason == HISTORY_TOO_SHORT and got["broken"].reason == HISTORY_NOT_FINITE
 
 
-def test_smoothing_applies_smooth_track_to_the_history(checkpoint):
+def test_default_inputs_are_the_causal_filter_of_the_past(checkpoint):
     scene = road_scene()
     rng = np.random.default_rng(0)
     noisy = {k: v + rng.normal(0, 0.2, v.shape) for k, v in histories(scene).items() if k != "parked"}
-    smooth = Predictor.from_checkpoint(checkpoint, **{**CFG, "smoothing": True})
-    plain = Predictor.from_checkpoint(checkpoint, **CFG)
-    for p in (smooth, plain):
+    filtered = Predictor.from_checkpoint(checkpoint, **CFG)
+    plain = Predictor.from_checkpoint(checkpoint, **{**CFG, "smoothing": "none"})
+    for p in (filtered, plain):
         p.set_map(scene.lanes.centerlines, scene.lanes.successors, scene.drivable)
-    got = smooth.predict(noisy)
-    want = plain.predict({k: smooth_track(v, np.ones(len(v), bool), 0.5) for k, v in noisy.items()})
+    got = filtered.predict(noisy)
+    want = plain.predict({k: filter_track(v, np.ones(len(v), bool), 0.5) for k, v in noisy.items()})
+    raw = plain.predict(noisy)
     for k in noisy:
         np.testing.assert_allclose(got[k].paths, want[k].paths, atol=1e-9)
+        assert np.abs(got[k].paths - raw[k].paths).max() > 1e-4  # the filter really changed the inputs
 
 
 def test_map_is_built_once_per_centerline_set(checkpoint):

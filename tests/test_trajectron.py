@@ -12,7 +12,7 @@ from mtpp.baselines.trajectron.config import DT, VEHICLE_COLUMNS
 from mtpp.baselines.trajectron.convert import sample_keys, scene_arrays, vehicle_state
 from mtpp.baselines.trajectron.external import load_external_predictions, write_predictions
 from mtpp.data.scene import LaneGraph, Scene, Track
-from mtpp.data.smoothing import smooth_track
+from mtpp.data.smoothing import filter_track
 from mtpp.errors import DataError
 
 COL = {c: i for i, c in enumerate(VEHICLE_COLUMNS)}
@@ -64,7 +64,7 @@ def _demo_scene(T=30):
 
 def test_scene_arrays_nodes_and_columns_match_our_tracks():
     scene = _demo_scene()
-    sa = scene_arrays(scene, smoothing=False)
+    sa = scene_arrays(scene, smoothing="none")
     ids = [n.node_id for n in sa.nodes]
     assert ids == ["car", "curve", "gap#0", "gap#13"]  # no pedestrian, no ego, one node per valid run
     assert [n.first_timestep for n in sa.nodes] == [0, 0, 0, 13]
@@ -98,11 +98,11 @@ def test_scene_arrays_nodes_and_columns_match_our_tracks():
     np.testing.assert_allclose(curve[2:-2, COL["heading", "d°"]], 0.2, atol=0.01)  # rad/s of the circle
 
 
-def test_scene_arrays_smoothing_is_our_pipeline_smoothing():
+def test_scene_arrays_use_our_causal_input_positions():
     scene = _demo_scene()
-    sa = scene_arrays(scene, smoothing=True)
+    sa = scene_arrays(scene)  # default: the causal forward filter, as MTPP's samples
     tr = scene.tracks["car"]
-    expected = smooth_track(tr.xy, tr.valid, DT) - sa.offset
+    expected = filter_track(tr.xy, tr.valid, DT) - sa.offset
     np.testing.assert_allclose(sa.nodes[0].data[:, :2], expected, atol=1e-9)
 
 
@@ -235,7 +235,7 @@ def test_trajectron_nodes_from_our_arrays():
     from mtpp.baselines.trajectron.config import hyperparams
     from mtpp.baselines.trajectron.convert import to_environment
 
-    sa = scene_arrays(_demo_scene(), smoothing=False)
+    sa = scene_arrays(_demo_scene(), smoothing="none")
     env = to_environment(tt, [sa], hyperparams(), augment=True)
     scene = env.scenes[0]
     assert len(scene.nodes) == len(sa.nodes) and len(scene.augmented) == 24

@@ -2,8 +2,11 @@
 history_steps: 4          # past keyframes besides the current one (2 s at 2 Hz)
 future_steps: 12          # predicted keyframes (6 s at 2 Hz), all must be annotated
 frame: translation        # translation (paper: relative to the current position) | heading
-smoothing: true           # Kalman (constant velocity) + RTS smoothing with filterpy
-smoothing_kwargs: {}      # noise levels for mtpp.data.smoothing.smooth_track
+smoothing: filter         # input positions: filter (causal constant-velocity Kalman filter, filterpy-checked)
+                          # | none (raw annotations) | track (RTS over the whole track: the paper-literal
+                          # reading, LEAKS THE FUTURE into the inputs; warns, metrics.json choice/leaks_future)
+smoothing_kwargs: {}      # Kalman noise: process_noise (m/s², default 1.0), measurement_noise (m, default 0.3)
+target: raw               # future to learn and score: raw (annotations, as benchmarks score) | smoothed (RTS)
 max_angle_deg: 30.0       # deg, direction filter: lanes deviating more are removed
 points_ahead: 17          # lane points after the nearest one (18 points, 85 m)
 spacing: 5.0              # m between lane centre points

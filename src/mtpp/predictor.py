@@ -18,9 +18,9 @@ from torch import nn
 from mtpp.data.dataset import motion_features
 from mtpp.data.lane_index import LaneIndex
 from mtpp.data.raster import SceneRaster
-from mtpp.data.samples import ProcessConfig, agent_direction, frame_to_world, rotate
+from mtpp.data.samples import ProcessConfig, frame_inputs, frame_to_world, sample_inputs
 from mtpp.data.scene import NUSC_DT
-from mtpp.data.smoothing import smooth_track
+from mtpp.data.smoothing import input_positions
 from mtpp.errors import ConfigError
 from mtpp.models.module import MTPPModule
 from mtpp.models.network import MTPPNet
@@ -125,22 +125,13 @@ class Predictor:
         finite = np.isfinite(xy).all(1)
         if not finite[-(H + 1):].all():
             return None, HISTORY_NOT_FINITE
-        xy = smooth_track(xy, finite, self.dt, enabled=cfg.smoothing, **cfg.smoothing_kwargs)
-        pos, d = xy[-1], xy[-1] - xy[-2]
-        direction = agent_direction(xy, np.full(len(xy), heading), len(xy) - 1, cfg.min_direction_speed * self.dt)
-        sel, reason = self.map.index.select(
-            pos, direction, max_angle_deg=cfg.max_angle_deg, points_ahead=cfg.points_ahead,
-            on_lane_distance=cfg.on_lane_distance, extension=cfg.extension, radius=cfg.lane_radius,
-            max_join_distance=cfg.max_join_distance, min_side_offset=cfg.min_side_offset,
-        )
-        if sel is None:
+        xy = input_positions(xy, finite, self.dt, cfg.smoothing, **cfg.smoothing_kwargs)
+        s, reason = sample_inputs(xy, np.full(len(xy), heading), self.map.index, cfg, self.dt)
+        if s is None:
             return None, reason
-        rot = 0.0
-        if cfg.frame == "heading":  # as training: the motion direction, or the heading of a stopped car
-            rot = float(np.arctan2(d[1], d[0])) if np.hypot(*d) > 1e-3 else float(np.nan_to_num(heading))
-        hist = rotate(xy[-(H + 1):] - pos, -rot).astype(np.float32)  # (H+1, 2), as the cache stores it
-        lanes = np.where(sel.mask[:, None, None], rotate(sel.points - pos, -rot), 0.0).astype(np.float32)
-        return {"hist": hist, "lanes": lanes, "mask": sel.mask, "pos": pos, "rot": rot, "world_lanes": sel.points}, None
+        hist, lanes = frame_inputs(s)  # (H+1, 2), (3, P, 2), as the cache stores them
+        return {"hist": hist.astype(np.float32), "lanes": lanes.astype(np.float32), "mask": s.selection.mask,
+                "pos": s.position, "rot": s.rotation, "world_lanes": s.selection.points}, None
 
     def prepare(self, histories: Mapping[str, np.ndarray],
                 headings: Mapping[str, float] | None = None) -> tuple[list[str], dict, dict[str, str]]:
@@ -193,7 +184,9 @@ class Predictor:
     def predict(self, histories: Mapping[str, np.ndarray], centerlines: Mapping[str, np.ndarray] | None = None,
                 successors: Mapping[str, Sequence[str]] | None = None,
                 drivable: object | None = None, headings: Mapping[str, float] | None = None) -> dict[str, Prediction]:
-        """histories: {agent id: (>= H+1, 2) world xy, oldest first, last = now}; headings: optional
+        """histories: {agent id: (>= H+1, 2) world xy, oldest first, last = now}; pass the agent's whole observed
+        past: with the default causal filter (`smoothing: filter`) the estimate at now depends on all of it, as
+        in training, where the filter starts at the track's first annotation. headings: optional
         {agent id: current heading (rad)}, used like the annotated heading in training for stopped agents
         (without one, a stopped agent's lanes are not direction-filtered). Passing `centerlines`
         (re)builds the map only when it is a different object than last time (keyed by id)."""

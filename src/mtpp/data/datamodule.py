@@ -64,6 +64,9 @@ class MTPPDataModule(L.LightningDataModule):
         self.dataroot = dataroot
         self.source_cfg = _plain(source)
         self.process = ProcessConfig(**_plain(process or {}))
+        if self.process.leaks_future:
+            log.warning("data.process.smoothing=track smooths whole tracks: every sample's inputs depend on its "
+                        "future (paper-literal, optimistic). Results are labelled choice/leaks_future=true.")
         self.cache_dir = Path(cache_dir)
         self.split_cfg = {"kind": "random", "ratios": (0.8, 0.1, 0.1), "seed": 0, **_plain(split or {})}
         self.batch_size, self.eval_batch_size = batch_size, eval_batch_size or batch_size
@@ -112,6 +115,12 @@ class MTPPDataModule(L.LightningDataModule):
 
     def split_sizes(self) -> dict[str, int]:
         return {k: int(len(v)) for k, v in self.rows.items()}
+
+    @property
+    def evaluation_choices(self) -> dict:
+        """How inputs and targets were made, for metrics.json: a leaky run must never pass for an honest one."""
+        p = self.process
+        return {"choice/smoothing": p.smoothing, "choice/target": p.target, "choice/leaks_future": p.leaks_future}
 
     @property
     def report(self) -> dict:

@@ -1,7 +1,10 @@
-"""Scene -> training samples: smoothing, lane processing, lane label, raster, with drop counts.
+"""Scene -> training samples: causal input positions, lane processing, lane label, raster, with drop counts.
 
 A sample is one vehicle at one current keyframe t with `history_steps` past keyframes and
-`future_steps` future keyframes, all valid. Everything here is numpy; nothing imports a source.
+`future_steps` future keyframes, all valid. Its inputs (history, position, direction X_t, lanes, frame,
+raster) come from `sample_inputs`, which is handed only the track up to t, so they cannot see the future;
+training, the Predictor and the figures share it. The target (future) is the raw annotation by default.
+Everything here is numpy; nothing imports a source.
 """
 from __future__ import annotations
 
@@ -13,7 +16,9 @@ import numpy as np
 from mtpp.data.lane_index import LaneIndex
 from mtpp.data.raster import SceneRaster
 from mtpp.data.scene import Scene
-from mtpp.data.smoothing import smooth_track
+from mtpp.data.smoothing import INPUT_MODES, input_positions, smooth_track
+
+TARGET_MODES = ("raw", "smoothed")
 
 # Array names and per-sample shapes written to the cache (N = number of samples).
 ARRAY_FIELDS = (
@@ -39,8 +44,9 @@ class ProcessConfig:
     history_steps: int = 4  # past keyframes (2 s at 2 Hz) besides the current one
     future_steps: int = 12  # future keyframes (6 s), all must be valid
     frame: str = "translation"  # "translation" (paper) | "heading" (agent heading along +x)
-    smoothing: bool = True  # Kalman/RTS smoothing of every vehicle track
-    smoothing_kwargs: dict = field(default_factory=dict)  # noise levels for smooth_track
+    smoothing: str = "filter"  # input positions: "filter" (causal Kalman) | "none" (raw) | "track" (RTS, leaks!)
+    smoothing_kwargs: dict = field(default_factory=dict)  # noise levels of the Kalman model (smoothing.py)
+    target: str = "raw"  # future the model learns and is scored on: "raw" annotations | "smoothed" (RTS)
     max_angle_deg: float = 30.0  # direction filter threshold
     points_ahead: int = 17  # lane points after the nearest one (18 in all, 85 m)
     spacing: float = 5.0  # m between lane centre points
@@ -56,6 +62,14 @@ class ProcessConfig:
     min_direction_speed: float = 1.0  # m/s; slower agents take their direction from the annotated heading
 
     def __post_init__(self) -> None:
+        if self.smoothing is False:  # YAML `false`, the old switch: raw inputs
+            object.__setattr__(self, "smoothing", "none")
+        if self.smoothing not in INPUT_MODES:
+            raise ValueError(f"data.process.smoothing must be one of {list(INPUT_MODES)}, got {self.smoothing!r} "
+                             f"('true' used to mean whole-track smoothing, which leaks the future: say 'track' "
+                             f"to get it, or 'filter' for the causal default)")
+        if self.target not in TARGET_MODES:
+            raise ValueError(f"data.process.target must be one of {list(TARGET_MODES)}, got {self.target!r}")
         if self.frame not in ("translation", "heading"):
             raise ValueError(f"data.frame must be 'translation' or 'heading', got {self.frame!r}")
         if self.extension not in ("geometric", "graph"):
@@ -63,6 +77,17 @@ class ProcessConfig:
 
     def to_dict(self) -> dict:
         return asdict(self)
+
+    @property
+    def leaks_future(self) -> bool:
+        """True for the paper-literal whole-track smoothing, whose inputs depend on later positions."""
+        return self.smoothing == "track"
+
+    def select_kwargs(self) -> dict:
+        """The lane-selection knobs, as `LaneIndex.select` / `select_lanes` take them."""
+        return dict(max_angle_deg=self.max_angle_deg, points_ahead=self.points_ahead,
+                    on_lane_distance=self.on_lane_distance, extension=self.extension, radius=self.lane_radius,
+                    max_join_distance=self.max_join_distance, min_side_offset=self.min_side_offset)
 
 
 def rotate(points: np.ndarray, angle: float) -> np.ndarray:
@@ -125,30 +150,79 @@ def lane_label(future: np.ndarray, lanes: np.ndarray, mask: np.ndarray) -> int:
     return int(np.argmin(costs))
 
 
+RASTER_LATTICE_M = 64.0  # m; raster grids start and end on this lattice (a multiple of every resolution used)
+
+
 def scene_bounds(scene: Scene, margin: float) -> tuple[float, float, float, float]:
+    """Bounds of the scene's raster grid: every track point plus `margin`, snapped outwards to a fixed
+    lattice, so that cell boundaries (and so every patch) do not move when positions elsewhere in the scene
+    change: a sample's raster must not depend on where cars are in the future."""
     pts = np.concatenate([t.xy[t.valid] for t in scene.tracks.values() if t.valid.any()] or [np.zeros((1, 2))])
     pts = pts[np.isfinite(pts).all(1)]
     if len(pts) == 0:
         pts = np.zeros((1, 2))
-    return (pts[:, 0].min() - margin, pts[:, 1].min() - margin, pts[:, 0].max() + margin, pts[:, 1].max() + margin)
+    lo = np.floor((pts.min(0) - margin) / RASTER_LATTICE_M) * RASTER_LATTICE_M
+    hi = np.ceil((pts.max(0) + margin) / RASTER_LATTICE_M) * RASTER_LATTICE_M
+    return (float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1]))
 
 
-def sample_row(xy: np.ndarray, heading: np.ndarray, t: int, sel, cfg: ProcessConfig) -> dict:
-    """The cached values of one kept sample at keyframe t of a (smoothed) track, given its lane selection."""
-    H, T = cfg.history_steps, cfg.future_steps
-    pos, hist, fut = xy[t], xy[t - H : t + 1], xy[t + 1 : t + 1 + T]
+@dataclass(frozen=True)
+class SampleInputs:
+    """What a sample's inputs are made of, all known at its current keyframe."""
+
+    position: np.ndarray  # (2,) world position p_t (the frame origin)
+    rotation: float  # frame -> world rotation (radians), 0 in the translation frame
+    direction: np.ndarray  # (2,) X_t used by the direction filter
+    history: np.ndarray  # (H+1, 2) world positions, oldest first, last = p_t
+    selection: object  # LaneSelection: (3, P, 2) world points, (3,) mask, lane ids
+
+
+def sample_inputs(xy_past: np.ndarray, heading_past: np.ndarray, index: LaneIndex, cfg: ProcessConfig,
+                  dt: float) -> tuple[SampleInputs | None, str | None]:
+    """Inputs of the sample whose current keyframe is the LAST row of `xy_past` (input positions, see
+    `input_positions`) and `heading_past` (annotated headings, rad). Rows after now are never passed in,
+    so nothing here can depend on them. Returns (inputs, None) or (None, drop reason)."""
+    t, H = len(xy_past) - 1, cfg.history_steps
+    if t < max(H, 1):
+        return None, "history_too_short"
+    pos = xy_past[t]
+    direction = agent_direction(xy_past, heading_past, t, cfg.min_direction_speed * dt)
+    sel, reason = index.select(pos, direction, **cfg.select_kwargs())
+    if sel is None:
+        return None, reason
     rot = 0.0
-    if cfg.frame == "heading":
-        d = xy[t] - xy[t - 1]
-        rot = float(np.arctan2(d[1], d[0])) if np.hypot(*d) > 1e-3 else float(np.nan_to_num(heading[t]))
-    fut_f = rotate(fut - pos, -rot)
-    lanes_f = np.where(sel.mask[:, None, None], rotate(sel.points - pos, -rot), 0.0)
-    yaw = (float(heading[t]), float(heading[t + T]))
+    if cfg.frame == "heading":  # the motion direction, or the annotated heading of a stopped car
+        d = xy_past[t] - xy_past[t - 1]
+        rot = float(np.arctan2(d[1], d[0])) if np.hypot(*d) > 1e-3 else float(np.nan_to_num(heading_past[t]))
+    return SampleInputs(pos, rot, direction, xy_past[t - H:], sel), None
+
+
+def frame_inputs(s: SampleInputs) -> tuple[np.ndarray, np.ndarray]:
+    """(history (H+1, 2), lanes (3, P, 2) zeros where padded) in the sample frame."""
+    lanes = np.where(s.selection.mask[:, None, None], rotate(s.selection.points - s.position, -s.rotation), 0.0)
+    return rotate(s.history - s.position, -s.rotation), lanes
+
+
+def sample_row(s: SampleInputs, future: np.ndarray, headings: tuple[float, float], cfg: ProcessConfig) -> dict:
+    """The cached values of one kept sample: its inputs plus the target `future` (T, 2) world positions and
+    the annotated headings (now, end of future), which only the turn label (upsampling) uses."""
+    fut_f = rotate(future - s.position, -s.rotation)
+    hist_f, lanes_f = frame_inputs(s)
+    mask = s.selection.mask
     return {
-        "history": rotate(hist - pos, -rot), "future": fut_f, "lanes": lanes_f, "lane_mask": sel.mask,
-        "lane_label": lane_label(fut_f, lanes_f, sel.mask), "origin": pos, "rotation": rot,
-        "turn": heading_change(hist, fut, yaw) > np.deg2rad(cfg.turn_threshold_deg),
+        "history": hist_f, "future": fut_f, "lanes": lanes_f, "lane_mask": mask,
+        "lane_label": lane_label(fut_f, lanes_f, mask), "origin": s.position, "rotation": s.rotation,
+        "turn": heading_change(s.history, future, headings) > np.deg2rad(cfg.turn_threshold_deg),
     }
+
+
+def track_series(track, dt: float, cfg: ProcessConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(finite (T,) bool, input positions (T, 2), target positions (T, 2)) of one track."""
+    finite = track.valid & np.isfinite(track.xy).all(1)
+    xy_in = input_positions(track.xy, finite, dt, cfg.smoothing, **cfg.smoothing_kwargs)
+    raw = np.asarray(track.xy, dtype=np.float64)
+    xy_target = raw if cfg.target == "raw" else smooth_track(raw, finite, dt, **cfg.smoothing_kwargs)
+    return finite, xy_in, xy_target
 
 
 def process_scene(scene: Scene, cfg: ProcessConfig) -> tuple[dict[str, np.ndarray], list[str], Counter]:
@@ -166,26 +240,20 @@ def process_scene(scene: Scene, cfg: ProcessConfig) -> tuple[dict[str, np.ndarra
         if not track.is_vehicle or track.category == "vehicle.ego":
             counts["tracks_not_vehicle"] += 1
             continue
-        finite = track.valid & np.isfinite(track.xy).all(1)
+        finite, xy_in, xy_target = track_series(track, scene.dt, cfg)
         counts["points_not_finite"] += int((track.valid & ~finite).sum())
         counts["tracks_vehicle"] += 1
-        xy = smooth_track(track.xy, finite, scene.dt, enabled=cfg.smoothing, **cfg.smoothing_kwargs)
         window = np.convolve(finite.astype(int), np.ones(H + 1 + T, int), "valid") == H + 1 + T  # (T-H-T_f,)
         inst_idx = len(instances)
         instances.append(inst)
         for t in np.flatnonzero(window) + H:
             counts["candidates"] += 1
-            pos = xy[t]
-            direction = agent_direction(xy, track.heading, t, cfg.min_direction_speed * scene.dt)
-            sel, reason = index.select(
-                pos, direction, max_angle_deg=cfg.max_angle_deg, points_ahead=cfg.points_ahead,
-                on_lane_distance=cfg.on_lane_distance, extension=cfg.extension, radius=cfg.lane_radius,
-                max_join_distance=cfg.max_join_distance, min_side_offset=cfg.min_side_offset,
-            )
-            if sel is None:
+            s, reason = sample_inputs(xy_in[: t + 1], track.heading[: t + 1], index, cfg, scene.dt)
+            if s is None:
                 counts[f"dropped_{reason}"] += 1
                 continue
-            for k, v in sample_row(xy, track.heading, t, sel, cfg).items():
+            row = sample_row(s, xy_target[t + 1 : t + 1 + T], (float(track.heading[t]), float(track.heading[t + T])), cfg)
+            for k, v in row.items():
                 rows[k].append(v)
             rows["instance"].append(inst_idx)
             rows["keyframe"].append(t)

@@ -1,4 +1,4 @@
-"""Kalman (RTS) smoothing of track positions with a constant-velocity model.
+"""Kalman filtering (causal, the default for inputs) and RTS smoothing of track positions, constant-velocity model.
 
 Model, per axis (x and y are independent and identical): state (position m, velocity m/s),
 white-acceleration process noise of std `process_noise` m/s² (Q from filterpy's
@@ -6,10 +6,12 @@ Q_discrete_white_noise), position measurements of std `measurement_noise` m. Ini
 two-point: position z0, velocity (z1 - z0) / dt with the covariance that those measurements imply,
 so an exact constant-velocity line is reproduced exactly.
 
-Because every covariance and gain depends only on the segment length (not the data), the smoother is
-a fixed linear map z -> S_T z for each length T. `smooth_track` builds S_T once per (T, dt, noise)
-with a batched numpy RTS pass and caches it; `rts_smooth_filterpy` is the filterpy reference
-(KalmanFilter + rts_smoother) that the tests compare against to 1e-8.
+Because every covariance and gain depends only on the segment length (not the data), the filter and the
+smoother are fixed linear maps z -> M_T z for each length T, built once per (T, dt, noise) with a batched
+numpy pass and cached. The forward filter's map is lower triangular: the estimate at step k uses only
+measurements 0..k, which is what makes `filter_track` safe for model inputs. `smooth_track` (RTS) uses
+the whole segment, future included: only for targets, or the labelled paper-literal option.
+`kf_filter_filterpy` / `rts_smooth_filterpy` are the filterpy references the tests compare against to 1e-8.
 """
 from __future__ import annotations
 
@@ -98,6 +100,18 @@ def smoother_matrix(T: int, dt: float, process_noise: float, measurement_noise: 
     return S
 
 
+@lru_cache(maxsize=512)
+def filter_matrix(T: int, dt: float, process_noise: float, measurement_noise: float) -> np.ndarray:
+    """(T, T) lower-triangular map from measured to forward-filtered positions of a length-T segment (one axis)."""
+    if T == 1:
+        M = np.ones((1, 1))
+    else:
+        M = cv_filter_batch(np.eye(T), dt, process_noise, measurement_noise)[0][:, 0, :]  # (T, T)
+        M = np.tril(M)  # exact zeros above the diagonal (they are zero up to rounding already)
+    M.setflags(write=False)
+    return M
+
+
 def make_cv_kalman_filter(
     z0: np.ndarray,  # (2,) first position, m
     z1: np.ndarray,  # (2,) second position, m
@@ -136,6 +150,22 @@ def rts_smooth_filterpy(
     return xs[:, :2, 0]
 
 
+def kf_filter_filterpy(
+    z: np.ndarray,  # (T, 2) positions, m, all valid, T >= 2
+    dt: float = 0.5,
+    process_noise: float = DEFAULT_PROCESS_NOISE,
+    measurement_noise: float = DEFAULT_MEASUREMENT_NOISE,
+) -> np.ndarray:
+    """Reference: filterpy KalmanFilter forward pass only; filtered positions (T, 2)."""
+    kf = make_cv_kalman_filter(z[0], z[1], dt, process_noise, measurement_noise)
+    out = [kf.x[:2, 0].copy()]
+    for zk in z[1:]:
+        kf.predict()
+        kf.update(zk)
+        out.append(kf.x[:2, 0].copy())
+    return np.array(out)
+
+
 def valid_segments(valid: np.ndarray) -> list[tuple[int, int]]:
     """Half-open [start, stop) index ranges of the contiguous True runs of a (T,) bool mask."""
     v = np.concatenate([[False], np.asarray(valid, dtype=bool), [False]])
@@ -162,3 +192,42 @@ def smooth_track(
             S = smoother_matrix(b - a, float(dt), float(process_noise), float(measurement_noise))
             out[a:b] = S @ xy[a:b]  # (n, n) @ (n, 2)
     return out
+
+
+def filter_track(
+    xy: np.ndarray,  # (T, 2) positions, m; values at invalid steps are left as they are
+    valid: np.ndarray,  # (T,) bool
+    dt: float = 0.5,  # s between steps
+    *,
+    process_noise: float = DEFAULT_PROCESS_NOISE,  # m/s², white-acceleration std
+    measurement_noise: float = DEFAULT_MEASUREMENT_NOISE,  # m, position std
+) -> np.ndarray:
+    """Causal copy of xy: forward Kalman-filtered positions, each contiguous valid segment on its own.
+
+    Row k depends only on the observations of its segment at steps <= k (an online tracker's estimate).
+    """
+    xy = np.asarray(xy, dtype=np.float64)
+    out = xy.copy()
+    for a, b in valid_segments(valid):
+        M = filter_matrix(b - a, float(dt), float(process_noise), float(measurement_noise))
+        out[a:b] = M @ xy[a:b]  # (n, n) lower triangular @ (n, 2)
+    return out
+
+
+INPUT_MODES: Final[tuple[str, ...]] = ("filter", "none", "track")
+LEAKY_INPUT_MODES: Final[frozenset[str]] = frozenset({"track"})
+
+
+def input_positions(xy: np.ndarray, valid: np.ndarray, dt: float, mode: str = "filter", **noise) -> np.ndarray:
+    """The positions every model input is made of (MTPP samples, physics baselines, Trajectron++, Predictor).
+
+    mode "filter" (default): forward Kalman filter, causal; "none": the raw annotations, causal;
+    "track": RTS over the whole track, the paper-literal reading, which LEAKS THE FUTURE into the inputs.
+    """
+    if mode == "filter":
+        return filter_track(xy, valid, dt, **noise)
+    if mode == "none":
+        return np.asarray(xy, dtype=np.float64)
+    if mode == "track":
+        return smooth_track(xy, valid, dt, **noise)
+    raise ValueError(f"smoothing mode must be one of {INPUT_MODES}, got {mode!r}")

@@ -23,8 +23,7 @@ import numpy as np  # noqa: E402
 from mtpp.data.cache import SampleCache  # noqa: E402
 from mtpp.data.lane_index import LaneIndex  # noqa: E402
 from mtpp.data.lanes import cos_limit, direction_ok, point_dist2, virtual_point  # noqa: E402
-from mtpp.data.samples import ProcessConfig, frame_to_world  # noqa: E402
-from mtpp.data.smoothing import smooth_track  # noqa: E402
+from mtpp.data.samples import ProcessConfig, frame_to_world, sample_inputs, track_series  # noqa: E402
 from mtpp.errors import DataError  # noqa: E402
 
 log = logging.getLogger("mtpp.figures")
@@ -103,8 +102,8 @@ class LaneSteps:
     """Everything the lane-processing picture shows, in world coordinates."""
 
     position: np.ndarray  # (2,) p_t
-    history: np.ndarray  # (H+1, 2) smoothed past positions, oldest first
-    direction: np.ndarray  # (2,) X_t = p_t - p_{t-1}
+    history: np.ndarray  # (H+1, 2) input past positions (causal, as the sample's), oldest first
+    direction: np.ndarray  # (2,) X_t = p_t - p_{t-1}, or the heading of a stopped agent (agent_direction)
     lanes: dict[str, np.ndarray]  # every usable lane, resampled (id -> (M, 2))
     kept: list[str]  # lanes within the radius that pass the direction filter
     removed: list[str]  # lanes within the radius in the wrong direction
@@ -119,17 +118,14 @@ def lane_steps(scene, cache: SampleCache, row: int) -> LaneSteps:
     p = ProcessConfig(**cache.meta["process"])
     _, inst, t = cache.sample_id(row)
     track = scene.tracks[inst]
-    finite = track.valid & np.isfinite(track.xy).all(1)
-    xy = smooth_track(track.xy, finite, scene.dt, enabled=p.smoothing, **p.smoothing_kwargs)
-    pos, d = xy[t], xy[t] - xy[t - 1]
+    _, xy, _ = track_series(track, scene.dt, p)
+    index = LaneIndex(scene.lanes.centerlines, scene.lanes.successors, spacing=p.spacing)
+    s, reason = sample_inputs(xy[: t + 1], track.heading[: t + 1], index, p, scene.dt)  # the sample's own inputs
+    if s is None:
+        raise DataError(f"row {row}: the lane selection now drops the sample ({reason})")
+    pos, d, sel = s.position, s.direction, s.selection
     if np.hypot(*(pos - np.asarray(cache.arrays["origin"][row]))) > 1e-3:
         log.warning("row %d: recomputed position differs from the cache (source changed?)", row)
-    index = LaneIndex(scene.lanes.centerlines, scene.lanes.successors, spacing=p.spacing)
-    sel, reason = index.select(pos, d, max_angle_deg=p.max_angle_deg, points_ahead=p.points_ahead,
-                               on_lane_distance=p.on_lane_distance, extension=p.extension, radius=p.lane_radius,
-                               max_join_distance=p.max_join_distance, min_side_offset=p.min_side_offset)
-    if sel is None:
-        raise DataError(f"row {row}: the lane selection now drops the sample ({reason})")
     kept, removed, cmin = [], [], cos_limit(p.max_angle_deg)
     mid_dir = np.zeros(2)
     for lane_id, line in index.resampled.items():
@@ -148,7 +144,7 @@ def lane_steps(scene, cache: SampleCache, row: int) -> LaneSteps:
             L = last[-1] - last[-2]
             vx, vy, _ = virtual_point(last[-1, 0], last[-1, 1], L[0], L[1], p.spacing)
             virtual.append((k, np.array([vx, vy])))
-    return LaneSteps(pos, xy[t - p.history_steps:t + 1], d, index.resampled, kept, removed, sel, mid_dir, virtual,
+    return LaneSteps(pos, s.history, d, index.resampled, kept, removed, sel, mid_dir, virtual,
                      p.lane_radius)
 
 

@@ -52,7 +52,7 @@ HYPERPARAMS: Final[dict] = {
     "learning_decay_rate": 0.9999,
     "prediction_horizon": 12,  # official: 6 (3 s); MTPP evaluates 6 s
     "minimum_history_length": 1,
-    "maximum_history_length": 8,  # 4 s of history (MTPP uses 2 s)
+    "maximum_history_length": 4,  # 2 s, MTPP's history (data.process.history_steps); official: 8 (4 s)
     "map_encoder": {"VEHICLE": {"heading_state_index": 6, "patch_size": [50, 10, 50, 90], "map_channels": 3,
                                 "hidden_channels": [10, 20, 10, 1], "output_size": 32, "masks": [5, 5, 5, 3],
                                 "strides": [2, 2, 1, 1], "dropout": 0.5}},

@@ -2,9 +2,10 @@
 
 Two layers. The first is plain numpy (no `trajectron` import, tested on its own):
 
-- `scene_arrays(scene)`: every vehicle track (category vehicle.*, not 'vehicle.ego') is smoothed with
-  our pipeline's `smooth_track` (RTS, per contiguous valid segment; this replaces process_data.py's
-  NonlinearKinematicBicycle Kalman filter), then each contiguous finite-valid segment of >= 2 keyframes
+- `scene_arrays(scene)`: every vehicle track (category vehicle.*, not 'vehicle.ego') goes through
+  our pipeline's `input_positions` (default: the causal forward Kalman filter, per contiguous valid segment,
+  so the history Trajectron++ sees at t uses only observations up to t, as MTPP's; this replaces
+  process_data.py's NonlinearKinematicBicycle Kalman filter), then each contiguous finite-valid segment of >= 2 keyframes
   becomes one node (process_data.py drops occluded tracks instead; we keep each run). Node id = the
   instance token, or `token#start` when a track has several segments.
 - `vehicle_state(xy, heading, dt)`: the 12 columns of `config.VEHICLE_COLUMNS` exactly as process_data.py
@@ -29,7 +30,7 @@ import numpy as np
 from mtpp.baselines.trajectron.config import (ATTENTION_RADIUS_VEHICLE, AUGMENT_ANGLES_DEG, DT,
                                               VEHICLE_COLUMNS, standardization)
 from mtpp.data.scene import Scene
-from mtpp.data.smoothing import smooth_track, valid_segments
+from mtpp.data.smoothing import input_positions, valid_segments
 
 EGO_CATEGORY = "vehicle.ego"
 STATIONARY_PATH_M = 1.0  # process_data.py: path length below this -> "not moving"
@@ -141,19 +142,19 @@ class CurvatureCounter:
         return 1
 
 
-def vehicle_segments(scene: Scene, *, smoothing: bool = True, smoothing_kwargs: dict | None = None):
-    """Yield (instance, segment start, smoothed xy (n,2), yaw (n,)) per contiguous finite-valid run >= 2."""
+def vehicle_segments(scene: Scene, *, smoothing: str = "filter", smoothing_kwargs: dict | None = None):
+    """Yield (instance, segment start, input xy (n,2), yaw (n,)) per contiguous finite-valid run >= 2."""
     for inst, track in scene.tracks.items():
         if not is_target_vehicle(track.category):
             continue
         finite = np.asarray(track.valid, bool) & np.isfinite(track.xy).all(1)
-        xy = smooth_track(track.xy, finite, scene.dt, enabled=smoothing, **(smoothing_kwargs or {}))
+        xy = input_positions(track.xy, finite, scene.dt, smoothing, **(smoothing_kwargs or {}))
         segs = [(a, b) for a, b in valid_segments(finite) if b - a >= 2]
         for a, b in segs:
             yield inst, a, len(segs), xy[a:b], np.asarray(track.heading, np.float64)[a:b]
 
 
-def scene_arrays(scene: Scene, *, smoothing: bool = True, smoothing_kwargs: dict | None = None,
+def scene_arrays(scene: Scene, *, smoothing: str = "filter", smoothing_kwargs: dict | None = None,
                  counter: CurvatureCounter | None = None, hold_stationary: bool = True) -> SceneArrays:
     """Plain-array version of the Trajectron++ scene (see the module docstring)."""
     if abs(scene.dt - DT) > 1e-6:

@@ -26,6 +26,7 @@ from mtpp.baselines.trajectron.config import hyperparams as default_hyperparams
 from mtpp.baselines.trajectron.convert import CurvatureCounter, sample_keys, scene_arrays, to_environment
 from mtpp.baselines.trajectron.external import load_external_predictions, write_predictions
 from mtpp.data.scene import Scene
+from mtpp.data.smoothing import INPUT_MODES, LEAKY_INPUT_MODES
 from mtpp.errors import ConfigError, DataError, MTPPError
 
 log = logging.getLogger(__name__)
@@ -49,7 +50,7 @@ def seed_everything(seed: int) -> None:
 
 def train(scenes: list[Scene], *, epochs: int = 1, max_train_batches: int | None = None,
           batch_size: int | None = None, seed: int = 0, hyperparams: dict | None = None,
-          augment: bool | None = None, smoothing: bool = True, device: str = "cpu",
+          augment: bool | None = None, smoothing: str = "filter", device: str = "cpu",
           print_every: int = 50) -> TrainedTrajectron:
     """Train on `scenes` (their vehicles); `max_train_batches` caps the iterations of each epoch."""
     tt = compat.load()
@@ -157,7 +158,7 @@ def _bind(trained_or_path, env, device: str = "cpu"):
 
 @torch.no_grad()
 def predict(trained, scenes: list[Scene], samples: dict[str, list[tuple[str, int]]] | None = None, *,
-            smoothing: bool = True, device: str = "cpu") -> dict[str, np.ndarray]:
+            smoothing: str = "filter", device: str = "cpu") -> dict[str, np.ndarray]:
     """Most-likely path of each requested sample, in world coordinates.
 
     samples: scene name -> [(instance, keyframe)]; default: every `sample_keys` window of each scene.
@@ -208,9 +209,10 @@ def predict(trained, scenes: list[Scene], samples: dict[str, list[tuple[str, int
             "probs": np.ones((n, 1)), "missing": missing}
 
 
-def constant_velocity_paths(scenes: list[Scene], pred: dict, steps: int, smoothing: bool = True) -> tuple[np.ndarray, np.ndarray]:
-    """(CV prediction, ground truth) (N, steps, 2) world, from our smoothed tracks, for the sanity print."""
-    from mtpp.data.smoothing import smooth_track
+def constant_velocity_paths(scenes: list[Scene], pred: dict, steps: int, smoothing: str = "filter") -> tuple[np.ndarray, np.ndarray]:
+    """(CV prediction from the same input positions, raw annotated ground truth) (N, steps, 2) world, for the
+    sanity print. The scored numbers come from `mtpp.compare` on MTPP's samples, not from this."""
+    from mtpp.data.smoothing import input_positions
 
     by_name = {s.name: s for s in scenes}
     cache: dict = {}
@@ -219,11 +221,11 @@ def constant_velocity_paths(scenes: list[Scene], pred: dict, steps: int, smoothi
         tr = by_name[sc].tracks[inst]
         if (sc, inst) not in cache:
             fin = tr.valid & np.isfinite(tr.xy).all(1)
-            cache[(sc, inst)] = smooth_track(tr.xy, fin, by_name[sc].dt, enabled=smoothing)
+            cache[(sc, inst)] = input_positions(tr.xy, fin, by_name[sc].dt, smoothing)
         xy = cache[(sc, inst)]
         v = xy[t] - xy[t - 1]
         cv.append(xy[t] + v * np.arange(1, steps + 1)[:, None])
-        gt.append(xy[t + 1:t + 1 + steps])
+        gt.append(np.asarray(tr.xy, np.float64)[t + 1:t + 1 + steps])
     return np.asarray(cv).reshape(-1, steps, 2), np.asarray(gt).reshape(-1, steps, 2)
 
 
@@ -286,8 +288,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--eval-split", choices=("test", "val"), default="test")
     p.add_argument("--samples", default=None, help="npz with scene/instance/keyframe to predict (default: all windows)")
     p.add_argument("--no-augment", action="store_true", help="turn off the 15° rotation augmentation")
-    p.add_argument("--no-smoothing", action="store_true")
-    p.add_argument("--max-history", type=int, default=None, help="maximum_history_length (default 8, official)")
+    p.add_argument("--smoothing", choices=INPUT_MODES, default="filter",
+                   help="input positions, as data.process.smoothing: filter (causal, default) | none | track (leaks the future)")
+    p.add_argument("--max-history", type=int, default=None,
+                   help="maximum_history_length in keyframes (default 4: MTPP's 2 s; the official config has 8)")
     p.add_argument("--save-model", default=None, help="write the trained parameters here (.pt)")
     p.add_argument("--world-scenes", type=int, default=60, help="synthetic: scenes to generate if dataroot is empty")
     p.add_argument("--world-seed", type=int, default=0)
@@ -305,6 +309,8 @@ def main(argv: list[str] | None = None) -> int:
             write_predictions(args.out, pred["scene"], pred["instance"], pred["keyframe"], pred["paths"], pred["probs"])
             print(f"imported {len(pred['paths'])} external predictions from {args.import_path} -> {args.out}")
             return 0
+        if args.smoothing in LEAKY_INPUT_MODES:
+            log.warning("--smoothing %s smooths whole tracks: the inputs see the future", args.smoothing)
         if not args.dataroot:
             raise ConfigError("--dataroot is required")
         compat.load()  # fail early with the install hint
@@ -322,7 +328,7 @@ def main(argv: list[str] | None = None) -> int:
             hp["maximum_history_length"] = args.max_history
         trained = train(train_scenes, epochs=args.epochs, max_train_batches=args.max_train_batches,
                         batch_size=args.batch_size, seed=args.seed, hyperparams=hp, augment=not args.no_augment,
-                        smoothing=not args.no_smoothing)
+                        smoothing=args.smoothing)
         print(f"trained Trajectron++ (int_ee config, ph {hp['prediction_horizon']}, max history "
               f"{hp['maximum_history_length']}) on {trained.train_samples} indexed node-timesteps of "
               f"{len(train_scenes)} scenes: {trained.iterations} iterations, batch {hp['batch_size']}, "
@@ -330,7 +336,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.save_model:
             save_model(trained, args.save_model)
         t1 = time.perf_counter()
-        pred = predict(trained, eval_scenes, _requested(args.samples, eval_scenes), smoothing=not args.no_smoothing)
+        pred = predict(trained, eval_scenes, _requested(args.samples, eval_scenes), smoothing=args.smoothing)
         n = len(pred["paths"])
         write_predictions(args.out, pred["scene"], pred["instance"], pred["keyframe"], pred["paths"], pred["probs"])
         msg = f"predicted {n} samples of {len(eval_scenes)} {args.eval_split} scenes in {time.perf_counter() - t1:.1f} s -> {args.out}"
@@ -338,10 +344,10 @@ def main(argv: list[str] | None = None) -> int:
             msg += f" ({len(pred['missing'])} requested samples could not be predicted, e.g. {pred['missing'][0]})"
         print(msg)
         if n:
-            cv, gt = constant_velocity_paths(eval_scenes, pred, hp["prediction_horizon"], smoothing=not args.no_smoothing)
+            cv, gt = constant_velocity_paths(eval_scenes, pred, hp["prediction_horizon"], smoothing=args.smoothing)
             d = np.linalg.norm(pred["paths"][:, 0] - gt, axis=-1)
             dcv = np.linalg.norm(cv - gt, axis=-1)
-            print(f"sanity (vs smoothed ground truth): Trajectron++ ADE {d.mean():.2f} m FDE {d[:, -1].mean():.2f} m; "
+            print(f"sanity on all {n} windows (vs raw annotations; score with mtpp.compare on MTPP's samples): Trajectron++ ADE {d.mean():.2f} m FDE {d[:, -1].mean():.2f} m; "
                   f"constant velocity ADE {dcv.mean():.2f} m FDE {dcv[:, -1].mean():.2f} m")
         print(f"total {time.perf_counter() - t0:.1f} s")
         return 0
