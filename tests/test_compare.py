@@ -91,6 +91,30 @@ def test_multimodal_uses_top3_by_probability(dm):
     assert res["test/minFDE_3_1s"] == pytest.approx(1.0, abs=1e-4)
 
 
+def test_zero_probability_paths_do_not_exist(dm):
+    rows = dm.rows["test"]
+    gt = ground_truth_world(dm.cache, rows)  # (n, 12, 2)
+    offsets = np.array([2.0, 1.0, 0.0])  # m; the exact path has probability 0 (a padded lane)
+    paths = gt[:, None] + offsets[None, :, None, None] * np.array([1.0, 0.0])  # (n, 3, 12, 2)
+    probs = np.tile([0.6, 0.4, 0.0], (len(rows), 1))  # 2 real paths, fewer than TOP_K = 3
+    res = score_predictions(dm, "test", {"M": as_predictions(dm, rows, paths, probs)})["M"]
+    assert res["test/ADE_6s"] == pytest.approx(2.0, abs=1e-4)  # most probable = the 2 m offset
+    assert res["test/minADE_3_6s"] == pytest.approx(1.0, abs=1e-4)  # min over the 2 real paths, not 0
+    assert res["test/minFDE_3_1s"] == pytest.approx(1.0, abs=1e-4)
+    # the same paths with the exact one made real (tiny probability) would win the min
+    real = score_predictions(dm, "test", {"M": as_predictions(dm, rows, paths, probs + [0, 0, 1e-3])})["M"]
+    assert real["test/minADE_3_6s"] < 1e-4
+    # a method's sample without any real path cannot be scored
+    probs[3] = 0.0
+    with pytest.raises(DataError, match="no path with probability > 0"):
+        score_predictions(dm, "test", {"M": as_predictions(dm, rows, paths, probs)})
+
+
+def test_evaluate_baseline_has_no_min_keys(dm):
+    ref = evaluate_baseline("cv", dm.eval_dataloader("test"), prefix="test/")
+    assert set(ref) == {f"test/{m}_{t}s" for m in ("ADE", "FDE") for t in range(1, 7)}
+
+
 def test_errors(dm):
     rows = dm.rows["test"][:4]
     p = as_predictions(dm, np.r_[rows, rows[:1]], ground_truth_world(dm.cache, np.r_[rows, rows[:1]])[:, None])

@@ -155,7 +155,8 @@ def test_extension_across_a_missing_connector():
     raw = {"A": line(0, 0, 30, 0), "B": line(33, 0, 130, 0)}  # 3 m gap and no successor link
     sel, _ = both(raw, (1, 0.2), E, successors={"A": []})
     assert sel.lane_ids[1] == ("A", "B")
-    np.testing.assert_allclose(sel.points[1, 6:9, 0], [30, 33, 38], atol=1e-9)
+    # the 3 m gap is a segment of the stitched polyline: points stay 5 m apart along it (was 30, 33, 38)
+    np.testing.assert_allclose(sel.points[1, 6:9, 0], [30, 35, 40], atol=1e-9)
     assert both(raw, (1, 0.2), E, successors={"A": []}, extension="graph") == (None, "extension_failed")
 
 

@@ -10,33 +10,45 @@ from mtpp.metrics import ADE, FDE, LaneAccuracy, MinADE, MinFDE, displacement_me
 
 
 def naive(batches, horizon_steps):
-    """(ADE, FDE, minADE, minFDE) by explicit loops over samples, paths and steps."""
+    """(ADE, FDE, minADE, minFDE) by explicit loops over samples, paths and steps. A batch is
+    (paths, probs, target) or (paths, probs, target, valid); only valid paths count (None: all)."""
     ade = fde = min_ade = min_fde = 0.0
     n = 0
-    for paths, probs, target in batches:
+    for paths, probs, target, *rest in batches:
+        valid = rest[0] if rest else None
         for b in range(paths.shape[0]):
-            per_path = []
+            per_path = {}
             for k in range(paths.shape[1]):
+                if valid is not None and not valid[b, k]:
+                    continue
                 d = [math.dist(paths[b, k, t].tolist(), target[b, t].tolist()) for t in range(horizon_steps)]
-                per_path.append((sum(d) / len(d), d[-1]))
-            probs_b = probs[b].tolist()
-            top = probs_b.index(max(probs_b))
+                per_path[k] = (sum(d) / len(d), d[-1])
+            top = max(per_path, key=lambda k: probs[b, k].item())  # first of ties, as argmax
             ade += per_path[top][0]
             fde += per_path[top][1]
-            min_ade += min(p[0] for p in per_path)
-            min_fde += min(p[1] for p in per_path)
+            min_ade += min(p[0] for p in per_path.values())
+            min_fde += min(p[1] for p in per_path.values())
             n += 1
     return ade / n, fde / n, min_ade / n, min_fde / n
 
 
-def random_batches(k, sizes=(5, 3, 7), seed=0):
+def random_batches(k, sizes=(5, 3, 7), seed=0, masked=False):
+    """Random batches; masked=True adds a valid (B, K) mask like MTPP's lane mask (at least one lane,
+    padded lanes of probability exactly 0)."""
     g = torch.Generator().manual_seed(seed)
     out = []
     for b in sizes:
         target = torch.randn(b, 12, 2, generator=g).cumsum(1)
         paths = target[:, None] + torch.randn(b, k, 12, 2, generator=g) * 2.0
         probs = torch.ones(b, 1) if k == 1 else torch.rand(b, k, generator=g).softmax(-1)
-        out.append((paths, probs, target))
+        if not masked:
+            out.append((paths, probs, target))
+            continue
+        valid = torch.rand(b, k, generator=g) < 0.5
+        valid[torch.arange(b), torch.randint(k, (b,), generator=g)] = True
+        probs = probs.masked_fill(~valid, 0.0)
+        probs = probs / probs.sum(-1, keepdim=True)
+        out.append((paths, probs, target, valid))
     return out
 
 
@@ -83,7 +95,10 @@ def test_collection_keys_and_horizons():
         assert res[f"test/minFDE_3_{t}s"].item() == pytest.approx(min_fde, rel=1e-5)
     coll.reset()
     assert all(m.count.item() == 0 for m in coll.values())
-    assert set(displacement_metrics("val/", num_paths=1).keys()) >= {"val/minADE_1_6s", "val/FDE_6s"}
+    single = set(displacement_metrics("val/", num_paths=1).keys())  # one path: no min keys, as compare
+    assert single == {f"val/{name}_{t}s" for t in range(1, 7) for name in ("ADE", "FDE")}
+    with pytest.raises(ValueError, match="num_paths"):
+        displacement_metrics("val/", num_paths=0)
 
 
 def test_lane_accuracy():
@@ -106,3 +121,77 @@ def test_metric_attributes_and_validation():
     with pytest.raises(ValueError, match="expected"):
         ADE(12).update(torch.zeros(3, 12, 2), torch.ones(1, 3), torch.zeros(1, 12, 2))
     assert LaneAccuracy.higher_is_better is True
+
+
+def padded_lane_batch():
+    """One sample whose padded (invalid) right lane is the exact future; the real lanes are off by 1 m
+    (left, most probable) and 2 m (middle) everywhere, with the padded lane's probability exactly 0."""
+    target = torch.stack([torch.arange(12.0), torch.zeros(12)], dim=-1)[None]  # (1, 12, 2)
+    offsets = torch.tensor([1.0, 2.0, 0.0])  # m, lateral
+    paths = target[:, None] + torch.stack([torch.zeros(3), offsets], dim=-1)[None, :, None]  # (1, 3, 12, 2)
+    probs = torch.tensor([[0.7, 0.3, 0.0]])
+    valid = torch.tensor([[True, True, False]])
+    return paths, probs, target, valid
+
+
+def test_padded_lane_never_counts():
+    paths, probs, target, valid = padded_lane_batch()
+    for cls in (MinADE, MinFDE):
+        m = cls(12)
+        m.update(paths, probs, target, valid)
+        assert m.compute().item() == pytest.approx(1.0)  # min over the left (1 m) and middle (2 m) lanes
+        m = cls(12)
+        m.update(paths, probs, target)  # without valid every path counts: the padded one wins (old value)
+        assert m.compute().item() == 0.0
+    # the most probable path among the valid ones, even if probs would favour an invalid path
+    m = ADE(12)
+    m.update(paths, torch.tensor([[0.2, 0.3, 0.5]]), target, valid)
+    assert m.compute().item() == pytest.approx(2.0)
+    m = ADE(12)
+    m.update(paths, torch.tensor([[0.2, 0.3, 0.5]]), target)
+    assert m.compute().item() == 0.0
+    coll = displacement_metrics("test/")
+    coll.update(paths, probs, target, valid=valid)
+    res = coll.compute()
+    for t in range(1, 7):
+        assert res[f"test/ADE_{t}s"].item() == pytest.approx(1.0)
+        assert res[f"test/minADE_3_{t}s"].item() == pytest.approx(1.0)
+        assert res[f"test/minFDE_3_{t}s"].item() == pytest.approx(1.0)
+    assert naive([(paths, probs, target, valid)], 12) == pytest.approx((1.0, 1.0, 1.0, 1.0))
+
+
+@pytest.mark.parametrize("horizon_steps", [2, 7, 12])
+def test_masked_metrics_match_naive_loop(horizon_steps):
+    batches = random_batches(3, masked=True)
+    assert any(not v.all() for *_, v in batches) and all(v.any(-1).all() for *_, v in batches)
+    metrics = [ADE(horizon_steps), FDE(horizon_steps), MinADE(horizon_steps), MinFDE(horizon_steps)]
+    unmasked = [MinADE(horizon_steps), MinFDE(horizon_steps)]
+    for paths, probs, target, valid in batches:
+        for m in metrics:
+            m.update(paths, probs, target, valid)
+        for m in unmasked:
+            m.update(paths, probs, target)
+    got = [m.compute().item() for m in metrics]
+    want = naive(batches, horizon_steps)
+    assert got == pytest.approx(want, rel=1e-5)
+    old = naive([b[:3] for b in batches], horizon_steps)
+    assert [m.compute().item() for m in unmasked] == pytest.approx(old[2:], rel=1e-5)
+    assert old[2] < want[2]  # counting the padded lanes' paths made minADE look better than it is
+    # an all-True mask is the same as none
+    ref = MinADE(horizon_steps)
+    paths, probs, target, valid = batches[0]
+    ref.update(paths, probs, target, torch.ones_like(valid))
+    m = MinADE(horizon_steps)
+    m.update(paths, probs, target)
+    assert ref.compute().item() == m.compute().item()
+
+
+def test_valid_validation():
+    paths, probs, target, valid = padded_lane_batch()
+    for cls in (ADE, FDE, MinADE, MinFDE):
+        with pytest.raises(ValueError, match="no valid path"):
+            cls(12).update(paths, probs, target, torch.zeros_like(valid))
+        with pytest.raises(ValueError, match="bool"):
+            cls(12).update(paths, probs, target, valid.float())
+        with pytest.raises(ValueError, match="valid must be"):
+            cls(12).update(paths, probs, target, valid[:, :2])

@@ -98,6 +98,31 @@ def test_padded_lanes_get_probability_zero():
     assert torch.isneginf(out.logits[:, 2]).all() and torch.isfinite(out.probs).all()
 
 
+@pytest.mark.parametrize("map_kind", ["lane", "none"])
+def test_metrics_ignore_padded_lanes_paths(map_kind):
+    """Lane mode: a padded lane's path (probability 0) is left out of minADE/minFDE even where it is the
+    ground truth; a lane-less sample keeps all K, as the network's mask. Learned modes all count."""
+    from mtpp.metrics import MinADE, MinFDE
+
+    module = tiny(map_kind).eval()
+    x = batch(6)
+    x.lane_mask[:, 2] = False
+    x.lane_mask[1] = False  # no lane at all (should not happen): every path counts
+    with torch.no_grad():
+        x.future = module(x).paths[:, 2].clone()  # the padded lane's path is exact (AR eval ignores future)
+        _, out = module.model_step(x, "val")
+    res = {k: v.item() for k, v in module.val_metrics.compute().items()}
+    valid = x.lane_mask | ~x.lane_mask.any(-1, keepdim=True) if map_kind == "lane" else None
+    for key, cls in (("val/minADE_3_6s", MinADE), ("val/minFDE_3_6s", MinFDE)):
+        ref = cls(12)
+        ref.update(out.paths, out.probs, x.future, valid)
+        assert res[key] == pytest.approx(ref.compute().item(), rel=1e-5)
+    if map_kind == "lane":
+        assert res["val/minADE_3_6s"] > 0.1  # only sample 1 may use its third path
+    else:
+        assert res["val/minADE_3_6s"] < 1e-5
+
+
 def test_nar_teacher_forcing_uses_ground_truth_ar_does_not():
     x = batch(2)
     other = x.future + 3.0

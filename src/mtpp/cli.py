@@ -4,6 +4,7 @@ from __future__ import annotations
 import json
 import logging
 import os
+import subprocess
 import sys
 import tempfile
 from pathlib import Path
@@ -51,3 +52,29 @@ def metric_table(rows: dict[str, dict[str, float]], prefix: str = "test/") -> st
         vals = [m.get(prefix + c, float("nan")) for c in cols]
         lines.append(f"| {name} | " + " | ".join(f"{v:.2f}" for v in vals) + " |")
     return "\n".join(lines)
+
+
+def summary_table(metrics: dict[str, float], baseline_rows=()) -> str:
+    """The table train.py prints after testing: MTPP, then each baseline scored on the same batches."""
+    rows = {"MTPP": metrics}
+    for name in baseline_rows or []:
+        rows[str(name).upper()] = {k.split(f"baseline/{name}/", 1)[1]: v for k, v in metrics.items()
+                                   if k.startswith(f"baseline/{name}/")}
+    return metric_table(rows)
+
+
+def provenance() -> dict:
+    """The code a result came from: `code/commit` (git HEAD of the checkout) and `code/dirty` (tracked files
+    changed since), or "unknown" outside a git checkout. Written into every metrics.json / compare.json."""
+    root = Path(__file__).resolve().parents[2]
+
+    def git(*args: str) -> str:
+        return subprocess.run(["git", "-C", str(root), *args], capture_output=True, text=True, timeout=10,
+                              check=True).stdout.strip()
+
+    try:
+        commit = git("rev-parse", "--short=12", "HEAD")
+        dirty = bool(git("status", "--porcelain", "--untracked-files=no", "--", "src", "conf", "train.py", "eval.py"))
+    except (OSError, subprocess.SubprocessError):
+        return {"code/commit": "unknown", "code/dirty": False}
+    return {"code/commit": commit, "code/dirty": dirty}

@@ -3,6 +3,12 @@ prediction files (eval.py's predictions.npz format) on the same test samples of 
 
 Rows are matched by (scene, instance, keyframe); only the samples every method covers are scored. The
 ground truth is the cache's future in world coordinates (world = R(rotation) @ p + origin).
+
+A path whose probability is not > 0 does not exist: MTPP writes one path per candidate lane, and a padded
+lane's path has probability exactly 0. Such paths are never the most probable path and never enter
+minADE/minFDE, which take the top min(TOP_K, K) paths among those with probability > 0 (fewer for a
+sample with fewer real paths); a sample without any real path is a DataError. A single-path method
+(K = 1) has no min keys.
 """
 from __future__ import annotations
 
@@ -14,7 +20,7 @@ import numpy as np
 import torch
 from omegaconf import DictConfig, OmegaConf
 
-from mtpp.cli import CONF_DIR, HORIZONS, run_guarded, write_json_atomic
+from mtpp.cli import CONF_DIR, HORIZONS, provenance, run_guarded, write_json_atomic
 from mtpp.errors import ConfigError, DataError
 from mtpp.metrics import STEPS_PER_SECOND, displacement_metrics
 from mtpp.metrics.offroad import OffRoadRate, offroad_flags
@@ -41,7 +47,10 @@ def sample_keys(cache, rows: np.ndarray) -> list[Key]:
 
 
 def load_predictions(path: str | Path) -> dict[str, np.ndarray]:
-    """A predictions.npz (scene, instance, keyframe (N,), paths (N, K, T, 2) world, probs (N, K)), checked."""
+    """A predictions.npz (scene, instance, keyframe (N,), paths (N, K, T, 2) world, probs (N, K)), checked.
+
+    probs are the paths' probabilities; a path with probability 0 (e.g. MTPP's path for a padded lane) is
+    not a prediction and is left out of scoring, so each sample needs at least one path with probs > 0."""
     path = Path(path)
     if not path.is_file():
         raise DataError(f"{path}: predictions file not found")
@@ -96,18 +105,29 @@ def _match(pred: dict[str, np.ndarray], row_of: dict[Key, int], name: str) -> di
 def score_method(cache, rows: np.ndarray, paths: np.ndarray, probs: np.ndarray, prefix: str = "test/",
                  top_k: int = TOP_K) -> dict[str, float]:
     """Metrics of (N, K, T, 2) world paths on cache rows `rows` (N,): ADE/FDE at 1-6 s of the most
-    probable path, minADE/minFDE over the top min(top_k, K) paths where K > 1, and the off-road rate."""
+    probable path, minADE/minFDE over the top min(top_k, K) paths where K > 1, and the off-road rate.
+
+    Only paths with probability > 0 exist: the top-k and the min are taken among them (a sample with
+    fewer than k real paths uses the ones it has), keyed minADE_{k} with k = min(top_k, K) all the same.
+    Raises DataError if a sample has no path with probability > 0."""
     target = torch.as_tensor(ground_truth_world(cache, rows))  # (N, T, 2)
     paths_t, probs_t = torch.as_tensor(paths, dtype=torch.float64), torch.as_tensor(probs, dtype=torch.float64)
     horizons = tuple(t for t in HORIZONS if t * STEPS_PER_SECOND <= min(paths.shape[2], target.shape[1]))
     if not horizons:
         raise DataError(f"paths of {paths.shape[2]} steps are shorter than the 1 s horizon")
+    real = probs_t > 0  # (N, K): a path of probability 0 (a padded lane's) does not exist
+    empty = np.flatnonzero(~real.any(dim=1).numpy())
+    if len(empty):
+        raise DataError(f"{len(empty)} sample(s) have no path with probability > 0 (cache rows "
+                        f"{np.asarray(rows)[empty[:5]].tolist()}{' ...' if len(empty) > 5 else ''})")
     K = paths.shape[1]
     k = min(top_k, K)
-    order = torch.argsort(probs_t, dim=1, descending=True)[:, :k]  # (N, k)
+    rank = probs_t.masked_fill(~real, float("-inf"))  # real paths first, most probable first
+    order = torch.argsort(rank, dim=1, descending=True, stable=True)[:, :k]  # (N, k)
     top = torch.take_along_dim(paths_t, order[:, :, None, None], dim=1)  # (N, k, T, 2)
     metrics = displacement_metrics(prefix, num_paths=k, horizons_s=horizons)
-    metrics.update(top, torch.take_along_dim(probs_t, order, dim=1), target)
+    metrics.update(top, torch.take_along_dim(probs_t, order, dim=1), target,
+                   valid=torch.take_along_dim(real, order, dim=1))
     out = {name: float(v) for name, v in metrics.compute().items() if K > 1 or "min" not in name}
     best = top[:, 0].numpy()  # (N, T, 2), the most probable path
     offroad, known = offroad_flags(best, np.asarray(cache.arrays["scene"])[rows], cache)
@@ -127,7 +147,8 @@ def score_predictions(dm, split: str, named_predictions: dict[str, dict[str, np.
         named_predictions: {method: {scene, instance, keyframe (N,), paths (N, K, T, 2) world, probs (N, K)}}.
 
     Returns:
-        {method: {f"{split}/ADE_1s": m, ..., f"{split}/minADE_3_6s" (K > 1), f"{split}/offroad_rate": r,
+        {method: {f"{split}/ADE_1s": m, ..., f"{split}/minADE_3_6s" (K > 1; over the paths with probs > 0),
+        f"{split}/offroad_rate": r,
         f"{split}/offroad_excluded": samples without drivable geometry, f"{split}/samples": n (scored, common
         to all), f"{split}/predictions": rows in the method's file, f"{split}/matched": samples of the split
         it covers, f"{split}/coverage": matched / split size}}.
@@ -224,6 +245,7 @@ def compare(cfg: DictConfig) -> dict[str, dict[str, float]]:
     tmp.replace(out_dir / "compare.md")
     write_json_atomic(out_dir / "compare.json", {
         "split": cfg.split, "samples_in_split": int(len(dm.rows[cfg.split])), "methods": results,
+        **dm.evaluation_choices, **provenance(),
         "sources": {**{b.upper(): f"baseline:{b}" for b in baselines}, **{str(k): str(v) for k, v in files.items()}},
         "table": table})
     print(table)

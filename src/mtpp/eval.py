@@ -11,7 +11,7 @@ import torch
 from hydra.utils import instantiate
 from omegaconf import DictConfig
 
-from mtpp.cli import CONF_DIR, metric_table, run_guarded, write_json_atomic
+from mtpp.cli import CONF_DIR, metric_table, provenance, run_guarded, write_json_atomic
 from mtpp.data.samples import frame_to_world
 from mtpp.errors import ConfigError
 
@@ -66,7 +66,7 @@ def evaluate(cfg: DictConfig) -> dict[str, float]:
         save_predictions(out_dir / "predictions.npz", dm, torch.cat([p[0] for p in pred]).numpy(),
                          np.concatenate([p[1] for p in pred]), np.concatenate([p[2] for p in pred]))
     write_json_atomic(out_dir / "metrics.json", {**metrics, "choice/method": name, "choice/split": cfg.split,
-                                                   **dm.evaluation_choices})
+                                                   **dm.evaluation_choices, **provenance()})
     print(metric_table({name: metrics}, prefix=prefix))
     return metrics
 

@@ -10,7 +10,7 @@ from hydra.core.hydra_config import HydraConfig
 from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf
 
-from mtpp.cli import CONF_DIR, metric_table, run_guarded, write_json_atomic
+from mtpp.cli import CONF_DIR, provenance, run_guarded, summary_table, write_json_atomic
 from mtpp.errors import ConfigError
 
 log = logging.getLogger("mtpp.train")
@@ -79,15 +79,12 @@ def train(cfg: DictConfig) -> dict[str, float]:
         metrics.update({k: float(v) for k, v in results[0].items()})
         metrics.update(baseline_metrics(cfg, dm))
     log_hparams_with_metrics(trainer, hparams, metrics)
-    summary = {**metrics, **{f"choice/{k}": v for k, v in choices().items()},
-               **{f"data/{k}": v for k, v in dm.report.items()}}
+    summary = {**metrics, **{f"choice/{k}": v for k, v in choices().items()}, **dm.evaluation_choices,
+               **{f"data/{k}": v for k, v in dm.report.items()}, **provenance(),
+               "run/baseline_rows": [str(b) for b in cfg.get("baseline_rows") or []]}
     write_json_atomic(out_dir / "metrics.json", summary)
     if metrics:
-        rows = {"MTPP": metrics}
-        for name in cfg.get("baseline_rows") or []:
-            rows[name.upper()] = {k.split(f"baseline/{name}/", 1)[1]: v for k, v in metrics.items()
-                                  if k.startswith(f"baseline/{name}/")}
-        print(metric_table(rows))
+        print(summary_table(metrics, cfg.get("baseline_rows")))
         print(f"metrics written to {out_dir / 'metrics.json'}")
     return metrics
 

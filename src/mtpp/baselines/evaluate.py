@@ -28,7 +28,9 @@ def baseline_paths(name: str, batch: Batch) -> torch.Tensor:
 
 @torch.no_grad()
 def evaluate_baseline(name: str, batches: Iterable[Batch], prefix: str = "test/") -> dict[str, float]:
-    metrics = displacement_metrics(prefix)
+    """ADE_{t}s / FDE_{t}s of baseline `name`'s single path at 1-6 s, keys prefixed. A single-path method
+    has no minADE/minFDE keys (they would equal ADE/FDE), as in mtpp.compare."""
+    metrics = displacement_metrics(prefix, num_paths=1)
     for batch in batches:
         paths = baseline_paths(name, batch)
         metrics.update(paths, torch.ones(paths.shape[:2]), batch.future.float())

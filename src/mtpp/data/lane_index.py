@@ -23,6 +23,7 @@ from mtpp.data.lanes import (
     Extension,
     LaneSelection,
     ahead_of,
+    arc_length,
     build_selection,
     check_args,
     cos_between,
@@ -30,8 +31,10 @@ from mtpp.data.lanes import (
     direction_ok,
     point_dist2,
     resample_lanes,
+    resample_polyline,
     segment_dist2,
     side_cross,
+    stitch_reach,
     virtual_point,
 )
 
@@ -56,6 +59,7 @@ class LaneIndex:
         self._count = np.array([len(line) for line in lines], dtype=np.int64)  # (L,)
         self._start = np.concatenate([[0], np.cumsum(self._count)[:-1]]).astype(np.int64)  # (L,)
         pts = np.concatenate(lines)  # (P, 2)
+        self._xy = np.ascontiguousarray(pts)  # (P, 2), lanes' points are slices of it
         self._x, self._y = pts[:, 0].copy(), pts[:, 1].copy()  # (P,)
         self._dx, self._dy = np.zeros(len(pts)), np.zeros(len(pts))  # (P,) L_i = l_i - l_{i-1}
         self._dx[1:], self._dy[1:] = self._x[1:] - self._x[:-1], self._y[1:] - self._y[:-1]
@@ -128,18 +132,20 @@ class LaneIndex:
 
     def _extend(self, lane: int, a: int, n_points: int, extension: str,
                 max_join: float) -> tuple[np.ndarray, tuple[str, ...]] | None:
-        """Lane `lane` from its point a on, stitched to n_points: ((n, 2), lane ids) or None; memoised."""
+        """Lane `lane` from its point a on, stitched until long enough and resampled to n_points exactly
+        `spacing` apart along the polyline: ((n, 2), lane ids) or None; memoised."""
         key = (lane, a, n_points, extension, max_join)
         if key in self._ext_cache:
             return self._ext_cache[key]
-        s = self._start[lane]
-        stop = s + min(self._count[lane], a + n_points)
-        pieces = [np.stack([self._x[s + a:stop], self._y[s + a:stop]], axis=1)]
-        have, stitched = len(pieces[0]), [lane]
+        s, stop = self._start[lane], self._start[lane] + self._count[lane]
+        pieces = [self._xy[s + a:stop]]
+        stitched = [lane]
+        reach = stitch_reach(n_points, self.spacing)
         result = None
         while True:
-            if have >= n_points:
-                result = (np.concatenate(pieces), tuple(self.ids[i] for i in stitched))
+            line = np.concatenate(pieces)
+            if arc_length(line)[-1] >= reach:
+                result = (resample_polyline(line, self.spacing, n_points), tuple(self.ids[i] for i in stitched))
                 break
             nxt = next((c for c in self._next_candidates(stitched[-1], extension, max_join)
                         if c not in stitched), None)
@@ -148,9 +154,8 @@ class LaneIndex:
             end = self._start[stitched[-1]] + self._count[stitched[-1]] - 1
             c0 = self._start[nxt]
             skip = int(point_dist2(self._x[c0], self._y[c0], self._x[end], self._y[end]) <= JOIN_TOL_M**2)
-            stop = c0 + min(self._count[nxt], skip + n_points - have)
-            pieces.append(np.stack([self._x[c0 + skip:stop], self._y[c0 + skip:stop]], axis=1))
-            have += len(pieces[-1])
+            stop = c0 + self._count[nxt]
+            pieces.append(self._xy[c0 + skip:stop])
             stitched.append(nxt)
         self._ext_cache[key] = result
         return result

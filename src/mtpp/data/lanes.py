@@ -19,6 +19,13 @@ Choices where the paper is ambiguous (each one has a test in tests/test_lanes.py
   `min_side_offset` (default 0 = the paper) excludes lanes whose l_a lies closer than that to the
   line; with chunked maps the middle lane's own successor/predecessor chunk lies on that line and,
   by the paper's rule, wins a side (see the module test), so 1-2 m is a sensible non-default.
+- Output points (`points`) are exactly `spacing` apart along the stitched polyline: the chosen lane's
+  resampled points from l_a on, then those of each stitched lane (a join between chunks, or the gap of a
+  missing connector, is a straight segment of that polyline), resampled at 0, spacing, ...,
+  points_ahead * spacing m of arc length from l_a (`resample_polyline`). Lanes are stitched until the
+  polyline is that long, so a chunk's dropped partial step no longer shortens a step at the join.
+  Direction filter, nearest point, sides and the extension's candidates use the per-lane points.
+  (Tests: tests/test_lane_spacing.py.)
 - Extension ("geometric", the paper): v = l_k + spacing * L_k / |L_k|, L_k the last direction of the
   last stitched lane. Candidates are all usable lanes not yet stitched into this input with a centre
   point within `max_join_distance` (10 m) of v, ordered by that distance (ties by id). A candidate with
@@ -113,6 +120,30 @@ def ahead_of(x: Num, y: Num, vx: Num, vy: Num, lx: Num, ly: Num, norm: Num) -> N
 def cos_between(ax: Num, ay: Num, bx: Num, by: Num) -> Num:
     """Cosine of the angle between two non-zero directions."""
     return (ax * bx + ay * by) / (np.sqrt(ax * ax + ay * ay) * np.sqrt(bx * bx + by * by))
+
+
+def arc_length(points: np.ndarray) -> np.ndarray:
+    """(n, 2) polyline -> (n,) cumulative arc length from its first point, metres."""
+    dx = points[1:, 0] - points[:-1, 0]  # (n-1,)
+    dy = points[1:, 1] - points[:-1, 1]
+    out = np.zeros(len(points))
+    np.cumsum(np.sqrt(dx * dx + dy * dy), out=out[1:])
+    return out
+
+
+def stitch_reach(n_points: int, spacing: float) -> float:
+    """Arc length a stitched polyline needs for n_points spacing apart (with rounding slack)."""
+    return (n_points - 1) * spacing * (1.0 - _STEP_SLACK)
+
+
+def resample_polyline(points: np.ndarray, spacing: float, n_points: int) -> np.ndarray:
+    """(n, 2) polyline -> (n_points, 2) at arc length 0, spacing, 2 spacing, ... from its first point.
+
+    The polyline must be at least stitch_reach(n_points, spacing) long; the slack is clamped to its end.
+    """
+    s = arc_length(points)  # (n,)
+    t = np.arange(n_points) * spacing  # (n_points,)
+    return np.stack([np.interp(t, s, points[:, 0]), np.interp(t, s, points[:, 1])], axis=1)
 
 
 # ---- centrelines ----
@@ -220,10 +251,11 @@ def _next_graph(lanes: dict[str, np.ndarray], lane_id: str, exclude: set[str],
 def _extend(lanes: dict[str, np.ndarray], lane_id: str, start: int, n_points: int, spacing: float,
             extension: str, successors: Mapping[str, Sequence[str]] | None,
             max_join: float) -> tuple[np.ndarray, tuple[str, ...]] | None:
-    """Points of lane_id from index start on, stitched to n_points; (points (n, 2), ids) or None."""
-    pieces = [lanes[lane_id][start:start + n_points]]
-    have, ids = len(pieces[0]), [lane_id]
-    while have < n_points:
+    """Lane lane_id from its point start on, stitched with following lanes until the polyline is long
+    enough, resampled to n_points exactly spacing apart along it; (points (n, 2), ids) or None."""
+    pieces, ids = [lanes[lane_id][start:]], [lane_id]
+    reach = stitch_reach(n_points, spacing)
+    while arc_length(np.concatenate(pieces))[-1] < reach:
         last = lanes[ids[-1]]
         if extension == "geometric":
             nxt = _next_geometric(lanes, last, set(ids), spacing, max_join)
@@ -233,10 +265,9 @@ def _extend(lanes: dict[str, np.ndarray], lane_id: str, start: int, n_points: in
             return None
         cand = lanes[nxt]
         skip = int(point_dist2(cand[0, 0], cand[0, 1], last[-1, 0], last[-1, 1]) <= JOIN_TOL_M**2)
-        pieces.append(cand[skip:skip + n_points - have])
-        have += len(pieces[-1])
+        pieces.append(cand[skip:])
         ids.append(nxt)
-    return np.concatenate(pieces), tuple(ids)
+    return resample_polyline(np.concatenate(pieces), spacing, n_points), tuple(ids)
 
 
 def build_selection(slots: Sequence, n_points: int) -> LaneSelection:

@@ -1,4 +1,4 @@
-"""Evaluation metrics: ADE/FDE per horizon, min-over-paths variants, lane accuracy, off-road rate."""
+"""Evaluation metrics: ADE/FDE per horizon, min-over-(valid)-paths variants, lane accuracy, off-road rate."""
 from mtpp.metrics.displacement import (
     ADE,
     FDE,

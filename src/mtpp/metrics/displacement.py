@@ -1,9 +1,16 @@
 """Displacement metrics per horizon (ADE/FDE of the most probable path, minADE/minFDE over the K paths)
 and lane accuracy, as tiny torchmetrics classes with summed states.
 
-update(paths (B, K, T, 2), probs (B, K), target (B, T, 2)); a single-path baseline passes K = 1 and
-probs of ones. At 2 Hz, the t-second horizon is the first 2t steps: ADE averages their displacements,
-FDE takes the displacement at step 2t.
+update(paths (B, K, T, 2), probs (B, K), target (B, T, 2), valid (B, K) bool | None = None); a
+single-path baseline passes K = 1 and probs of ones. At 2 Hz, the t-second horizon is the first 2t
+steps: ADE averages their displacements, FDE takes the displacement at step 2t.
+
+`valid` says which of the K paths exist. MTPP decodes one path per candidate lane, and a padded lane
+(lane_mask False, probability exactly 0) still gets a decoded path: it is not a prediction and must not
+count. minADE/minFDE take the minimum over the valid paths only (an invalid path's error is +inf), and
+ADE/FDE take the most probable *valid* path. valid=None means every path counts (learned modes,
+baselines). A sample with no valid path has no error to score and raises ValueError (rather than being
+skipped or counted as infinite), naming the offending batch rows.
 """
 from __future__ import annotations
 
@@ -28,6 +35,22 @@ def _errors(paths: torch.Tensor, target: torch.Tensor, horizon_steps: int) -> to
     return diff.float().norm(dim=-1)  # (B, K, h)
 
 
+def _check_valid(valid: torch.Tensor | None, shape: torch.Size, device: torch.device) -> torch.Tensor | None:
+    """valid (B, K) bool on `device`, or None; ValueError if malformed or a sample has no valid path."""
+    if valid is None:
+        return None
+    if valid.dtype != torch.bool or valid.shape != shape:
+        raise ValueError(f"valid must be a (B, K) = {tuple(shape)} bool tensor, got {tuple(valid.shape)} "
+                         f"{valid.dtype}")
+    valid = valid.to(device)
+    empty = (~valid.any(dim=-1)).nonzero().flatten()
+    if empty.numel():
+        rows = empty[:5].tolist()
+        raise ValueError(f"{empty.numel()} sample(s) have no valid path (batch rows {rows}"
+                         f"{' ...' if empty.numel() > 5 else ''}): there is no prediction to score")
+    return valid
+
+
 class _Displacement(Metric):
     is_differentiable = False
     higher_is_better = False
@@ -43,15 +66,24 @@ class _Displacement(Metric):
         self.add_state("sum", default=torch.tensor(0.0), dist_reduce_fx="sum")
         self.add_state("count", default=torch.tensor(0, dtype=torch.long), dist_reduce_fx="sum")
 
-    def update(self, paths: torch.Tensor, probs: torch.Tensor, target: torch.Tensor) -> None:
+    def update(self, paths: torch.Tensor, probs: torch.Tensor, target: torch.Tensor,
+               valid: torch.Tensor | None = None) -> None:
+        """paths (B, K, T, 2), probs (B, K), target (B, T, 2); valid (B, K) bool marks the paths that
+        exist (None: all). Raises ValueError if a sample has no valid path."""
         err = _errors(paths, target, self.horizon_steps)  # (B, K, h)
         err = err[..., -1] if self.final else err.mean(dim=-1)  # (B, K)
+        valid = _check_valid(valid, err.shape, err.device)  # (B, K) bool | None
         if self.best_of_k:
+            if valid is not None:
+                err = err.masked_fill(~valid, float("inf"))  # a path that does not exist never wins
             per_sample = err.min(dim=-1).values  # (B,)
         else:
             if probs.shape != err.shape:
                 raise ValueError(f"probs {tuple(probs.shape)} must be (B, K) = {tuple(err.shape)}")
-            per_sample = err.gather(1, probs.argmax(dim=-1, keepdim=True)).squeeze(1)  # (B,)
+            if valid is not None:  # the most probable among the valid paths
+                probs = probs.to(err.device)
+                probs = (probs if probs.is_floating_point() else probs.float()).masked_fill(~valid, float("-inf"))
+            per_sample = err.gather(1, probs.argmax(dim=-1, keepdim=True).to(err.device)).squeeze(1)  # (B,)
         self.sum += per_sample.sum()
         self.count += per_sample.numel()
 
@@ -60,23 +92,23 @@ class _Displacement(Metric):
 
 
 class ADE(_Displacement):
-    """Average displacement error (m) of the most probable path over the first horizon_steps steps."""
+    """Average displacement error (m) of the most probable (valid) path over the first horizon_steps steps."""
 
 
 class FDE(_Displacement):
-    """Final displacement error (m) of the most probable path at step horizon_steps."""
+    """Final displacement error (m) of the most probable (valid) path at step horizon_steps."""
 
     final = True
 
 
 class MinADE(_Displacement):
-    """Minimum over the K paths of the ADE (m)."""
+    """Minimum over the K paths (the valid ones, where `valid` is given) of the ADE (m)."""
 
     best_of_k = True
 
 
 class MinFDE(_Displacement):
-    """Minimum over the K paths of the FDE (m)."""
+    """Minimum over the K paths (the valid ones, where `valid` is given) of the FDE (m)."""
 
     final = True
     best_of_k = True
@@ -107,12 +139,18 @@ class LaneAccuracy(Metric):
 
 def displacement_metrics(prefix: str = "", num_paths: int = 3, horizons_s: tuple[int, ...] = HORIZONS_S,
                          steps_per_second: int = STEPS_PER_SECOND) -> MetricCollection:
-    """ADE_{t}s, FDE_{t}s, minADE_{K}_{t}s, minFDE_{K}_{t}s for each horizon t (s), keys prefixed."""
+    """ADE_{t}s, FDE_{t}s, minADE_{K}_{t}s, minFDE_{K}_{t}s for each horizon t (s), keys prefixed.
+
+    With num_paths == 1 (a single-path method) there are no min keys: minADE_1 would equal ADE. Update the
+    collection as one metric: update(paths, probs, target, valid=None)."""
+    if not isinstance(num_paths, int) or num_paths < 1:
+        raise ValueError(f"num_paths must be a positive int, got {num_paths!r}")
     metrics: dict[str, Metric] = {}
     for t in horizons_s:
         steps = t * steps_per_second
         metrics[f"ADE_{t}s"] = ADE(steps)
         metrics[f"FDE_{t}s"] = FDE(steps)
-        metrics[f"minADE_{num_paths}_{t}s"] = MinADE(steps)
-        metrics[f"minFDE_{num_paths}_{t}s"] = MinFDE(steps)
+        if num_paths > 1:
+            metrics[f"minADE_{num_paths}_{t}s"] = MinADE(steps)
+            metrics[f"minFDE_{num_paths}_{t}s"] = MinFDE(steps)
     return MetricCollection(metrics, prefix=prefix, compute_groups=False)

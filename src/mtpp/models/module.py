@@ -76,7 +76,11 @@ class MTPPModule(L.LightningModule):
         if stage != "train":
             metrics = self.val_metrics if stage == "val" else self.test_metrics
             lane_acc = self.val_lane_acc if stage == "val" else self.test_lane_acc
-            metrics.update(out.paths, out.probs, batch.future)
+            # Lane mode: one path per candidate lane, and a padded lane's path does not exist (the mask
+            # the network applies to the logits, all K for a lane-less sample). Learned modes: all valid.
+            valid = (batch.lane_mask | ~batch.lane_mask.any(dim=-1, keepdim=True)
+                     if self.hparams.map_encoder == "lane" else None)
+            metrics.update(out.paths, out.probs, batch.future, valid=valid)
             lane_acc.update(out.probs, label)
             self.log_dict(metrics, batch_size=b)
             self.log(f"{stage}/lane_acc", lane_acc, batch_size=b)

@@ -1,0 +1,119 @@
+"""`python -m mtpp.report.readme [--run]` (`make results`): run the README's result commands into fixed folders
+under outputs/results/, then rewrite every results block of README.md from what those runs wrote.
+
+A block is the text between `<!-- results:NAME -->` and `<!-- /results:NAME -->`. Each one is regenerated with
+the exact commands that made it and the commit (`code/commit` in the run's metrics.json / compare.json), so no
+number in the README is typed by hand. Without `--run`, the blocks are rebuilt from existing runs only.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import re
+import shlex
+import subprocess
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+from mtpp.cli import summary_table
+
+ROOT = Path("outputs/results")
+REAL = "../shared/data/nuscenes-mini-scenarionet"
+REAL_DATA = ["data=scenarionet", f"data.dataroot={REAL}", "data.split.ratios=[0,0,1]"]
+BASELINES = "baselines=[cv,ca,ctrv,kalman]"
+
+
+@dataclass(frozen=True)
+class Step:
+    name: str  # folder under ROOT
+    argv: tuple[str, ...]  # the command, as a user types it (with {best} for the main job's best checkpoint)
+
+    def command(self) -> str:
+        return " ".join(shlex.quote(a) if any(c in a for c in " {}[]") else a for a in self.argv) + \
+            f" hydra.run.dir={ROOT / self.name}"
+
+
+STEPS = (
+    Step("main", ("python", "train.py", "experiment=quick")),
+    Step("eval-synthetic", ("python", "eval.py", "ckpt_path={best}", "data.max_eval_samples=3000")),
+    Step("compare-synthetic", ("python", "-m", "mtpp.compare", "data.max_eval_samples=3000",
+                               f"predictions={{MTPP: {ROOT}/eval-synthetic/predictions.npz}}", BASELINES)),
+    Step("eval-real", ("python", "eval.py", "ckpt_path={best}", *REAL_DATA)),
+    Step("compare-real", ("python", "-m", "mtpp.compare", *REAL_DATA,
+                          f"predictions={{'MTPP (synthetic-trained)': {ROOT}/eval-real/predictions.npz}}", BASELINES)),
+)
+
+
+def best_checkpoint(run: Path) -> Path:
+    found = sorted((run / "checkpoints").glob("epoch*.ckpt"))
+    if not found:
+        raise SystemExit(f"mtpp: error: no best checkpoint under {run / 'checkpoints'}: run the main job first")
+    return found[-1]
+
+
+def run_steps(steps: tuple[Step, ...]) -> None:
+    for step in steps:
+        argv = [sys.executable if a == "python" else a for a in step.argv]
+        if any("{best}" in a for a in argv):
+            argv = [a.replace("{best}", str(best_checkpoint(ROOT / "main"))) for a in argv]
+        argv.append(f"hydra.run.dir={ROOT / step.name}")
+        print("+", step.command(), flush=True)
+        if subprocess.run(argv).returncode != 0:
+            raise SystemExit(f"mtpp: error: step {step.name!r} failed: {step.command()}")
+
+
+def _read(path: Path) -> dict:
+    if not path.is_file():
+        raise SystemExit(f"mtpp: error: {path} not found: run `python -m mtpp.report.readme --run` (make results)")
+    return json.loads(path.read_text())
+
+
+def _stamp(meta: dict, commands: list[str]) -> str:
+    commit = meta.get("code/commit", "unknown")
+    dirty = " (with uncommitted changes)" if meta.get("code/dirty") else ""
+    leak = " **LEAKS THE FUTURE (smoothing=track)**" if meta.get("choice/leaks_future") else ""
+    how = (f"inputs `smoothing={meta.get('choice/smoothing', '?')}`, targets `{meta.get('choice/target', '?')}`"
+           f"{leak}")
+    cmds = "\n".join(commands)
+    return (f"Made by `make results` at commit `{commit}`{dirty}; {how}. The steps:\n\n```bash\n{cmds}\n```\n")
+
+
+def blocks() -> dict[str, str]:
+    """{block name: markdown} from the runs under ROOT."""
+    main = _read(ROOT / "main" / "metrics.json")
+    out = {"main": _stamp(main, [STEPS[0].command()]) + "\n" + summary_table(main, main.get("run/baseline_rows", []))}
+    for kind, eval_step, cmp_step in (("synthetic", STEPS[1], STEPS[2]), ("real", STEPS[3], STEPS[4])):
+        res = _read(ROOT / cmp_step.name / "compare.json")
+        n = int(next(iter(res["methods"].values()))[f"{res['split']}/samples"])
+        out[f"compare-{kind}"] = (_stamp(res, [STEPS[0].command(), eval_step.command(), cmp_step.command()])
+                                  + f"\n{n} samples of the {res['split']} split, every method on the same ones.\n\n"
+                                  + res["table"])
+    return out
+
+
+def fill(readme: str, new: dict[str, str]) -> str:
+    for name, body in new.items():
+        pat = re.compile(rf"(<!-- results:{re.escape(name)} -->\n).*?(<!-- /results:{re.escape(name)} -->)", re.S)
+        if not pat.search(readme):
+            raise SystemExit(f"mtpp: error: README.md has no block <!-- results:{name} --> ... <!-- /results:{name} -->")
+        readme = pat.sub(lambda m: m.group(1) + body.rstrip() + "\n" + m.group(2), readme)
+    return readme
+
+
+def main(argv: list[str] | None = None) -> None:
+    p = argparse.ArgumentParser(prog="mtpp-results", description=__doc__.split("\n")[0])
+    p.add_argument("--run", action="store_true", help="run every step first (about 15 min on 2 cores)")
+    p.add_argument("--readme", type=Path, default=Path("README.md"))
+    args = p.parse_args(argv)
+    if args.run:
+        run_steps(STEPS)
+    text = fill(args.readme.read_text(), blocks())
+    tmp = args.readme.with_suffix(".md.tmp")
+    tmp.write_text(text)
+    tmp.replace(args.readme)
+    print(f"rewrote {len(STEPS)} steps' results into {args.readme}")
+
+
+if __name__ == "__main__":
+    main()
