@@ -5,7 +5,7 @@ frame: translation        # translation (paper: relative to the current position
 smoothing: filter         # input positions: filter (causal constant-velocity Kalman filter, filterpy-checked)
                           # | none (raw annotations) | track (RTS over the whole track: the paper-literal
                           # reading, LEAKS THE FUTURE into the inputs; warns, metrics.json choice/leaks_future)
-smoothing_kwargs: {}      # Kalman noise: process_noise (m/s², default 1.0), measurement_noise (m, default 0.3)
+smoothing_kwargs: {}      # Kalman noise: process_noise (m/s², default 2.0), measurement_noise (m, default 0.1)
 target: raw               # future to learn and score: raw (annotations, as benchmarks score) | smoothed (RTS)
 max_angle_deg: 30.0       # deg, direction filter: lanes deviating more are removed
 points_ahead: 17          # lane points after the nearest one (18 points, 85 m)
