@@ -6,7 +6,7 @@ BIN := $(VENV)/bin
 TORCH_SPEC ?= torch==2.13.0
 STAMP := $(VENV)/.installed
 
-.PHONY: install install-trajectron run test test-all clean
+.PHONY: install install-trajectron run results test test-all clean
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
@@ -25,6 +25,10 @@ install-trajectron: $(STAMP)
 # The main job on the embedded default data (the synthetic nuScenes-format world).
 run: $(STAMP)
 	$(BIN)/python train.py experiment=quick $(ARGS)
+
+# Every results table of the README, regenerated from runs of this commit (~45 min on 2 cores).
+results: $(STAMP)
+	$(BIN)/python -m mtpp.report.readme --run --tables $(ARGS)
 
 # The test suite CI runs (slow tests excluded; `make test-all` runs them too).
 test: $(STAMP)

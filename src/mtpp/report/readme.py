@@ -11,6 +11,7 @@ import argparse
 import json
 import re
 import shlex
+import shutil
 import subprocess
 import sys
 from dataclasses import dataclass
@@ -29,9 +30,13 @@ class Step:
     name: str  # folder under ROOT
     argv: tuple[str, ...]  # the command, as a user types it (with {best} for the main job's best checkpoint)
 
+    @property
+    def hydra(self) -> bool:
+        return self.name != "tables"  # mtpp.report is a plain CLI: its folders are in argv
+
     def command(self) -> str:
-        return " ".join(shlex.quote(a) if any(c in a for c in " {}[]") else a for a in self.argv) + \
-            f" hydra.run.dir={ROOT / self.name}"
+        cmd = " ".join(shlex.quote(a) if any(c in a for c in " {}[]") else a for a in self.argv)
+        return cmd + (f" hydra.run.dir={ROOT / self.name}" if self.hydra else "")
 
 
 STEPS = (
@@ -43,6 +48,8 @@ STEPS = (
     Step("compare-real", ("python", "-m", "mtpp.compare", *REAL_DATA,
                           f"predictions={{'MTPP (synthetic-trained)': {ROOT}/eval-real/predictions.npz}}", BASELINES)),
 )
+TABLES = Step("tables", ("python", "-m", "mtpp.report", f"{ROOT}/tables", "--run-missing", "--experiment", "tables",
+                         "--sweeps", "decoding", "ablation", "alpha", "augmentation", "--out", f"{ROOT}/tables"))
 
 
 def best_checkpoint(run: Path) -> Path:
@@ -57,7 +64,8 @@ def run_steps(steps: tuple[Step, ...]) -> None:
         argv = [sys.executable if a == "python" else a for a in step.argv]
         if any("{best}" in a for a in argv):
             argv = [a.replace("{best}", str(best_checkpoint(ROOT / "main"))) for a in argv]
-        argv.append(f"hydra.run.dir={ROOT / step.name}")
+        if step.hydra:
+            argv.append(f"hydra.run.dir={ROOT / step.name}")
         print("+", step.command(), flush=True)
         if subprocess.run(argv).returncode != 0:
             raise SystemExit(f"mtpp: error: step {step.name!r} failed: {step.command()}")
@@ -82,6 +90,17 @@ def _stamp(meta: dict, commands: list[str]) -> str:
 def blocks() -> dict[str, str]:
     """{block name: markdown} from the runs under ROOT."""
     main = _read(ROOT / "main" / "metrics.json")
+    runs = sorted((ROOT / "tables").glob("report/*/metrics.json"))
+    if runs:
+        metas = [json.loads(p.read_text()) for p in runs]
+        commits = sorted({m.get("code/commit", "unknown") for m in metas})
+        meta = {**metas[0], "code/commit": ", ".join(commits), "code/dirty": any(m.get("code/dirty") for m in metas)}
+        lines = (ROOT / "tables" / "tables.md").read_text().splitlines()
+        first = next((i for i, line in enumerate(lines) if line.startswith("## ")), len(lines))
+        table = "\n".join("####" + line[2:] if line.startswith("## ") else line for line in lines[first:])
+        tables_block = _stamp(meta, [TABLES.command()]) + f"\n{len(runs)} training runs.\n\n" + table
+    else:
+        tables_block = None
     out = {"main": _stamp(main, [STEPS[0].command()]) + "\n" + summary_table(main, main.get("run/baseline_rows", []))}
     for kind, eval_step, cmp_step in (("synthetic", STEPS[1], STEPS[2]), ("real", STEPS[3], STEPS[4])):
         res = _read(ROOT / cmp_step.name / "compare.json")
@@ -89,6 +108,8 @@ def blocks() -> dict[str, str]:
         out[f"compare-{kind}"] = (_stamp(res, [STEPS[0].command(), eval_step.command(), cmp_step.command()])
                                   + f"\n{n} samples of the {res['split']} split, every method on the same ones.\n\n"
                                   + res["table"])
+    if tables_block is not None:
+        out["tables"] = tables_block
     return out
 
 
@@ -103,11 +124,15 @@ def fill(readme: str, new: dict[str, str]) -> str:
 
 def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(prog="mtpp-results", description=__doc__.split("\n")[0])
-    p.add_argument("--run", action="store_true", help="run every step first (about 15 min on 2 cores)")
+    p.add_argument("--run", action="store_true", help=f"delete {ROOT}, then run every step (about 15 min on 2 cores)")
+    p.add_argument("--tables", action="store_true", help="with --run: also the paper's tables (11 runs, ~30 min more)")
     p.add_argument("--readme", type=Path, default=Path("README.md"))
     args = p.parse_args(argv)
     if args.run:
-        run_steps(STEPS)
+        if ROOT.exists():
+            print(f"removing the previous results in {ROOT}")
+            shutil.rmtree(ROOT)
+        run_steps(STEPS + ((TABLES,) if args.tables else ()))
     text = fill(args.readme.read_text(), blocks())
     tmp = args.readme.with_suffix(".md.tmp")
     tmp.write_text(text)

@@ -1,0 +1,47 @@
+"""mtpp.report.readme: README result blocks are rebuilt from run outputs, with commands and commit, never typed."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from mtpp.cli import summary_table
+from mtpp.report import readme
+
+
+def _metrics(scale: float) -> dict:
+    m = {f"test/{k}_{t}s": scale * t for k in ("ADE", "FDE") for t in range(1, 7)}
+    m |= {f"baseline/cv/test/{k}_{t}s": 2 * scale * t for k in ("ADE", "FDE") for t in range(1, 7)}
+    return m
+
+
+def test_blocks_and_fill(tmp_path: Path, monkeypatch):
+    monkeypatch.setattr(readme, "ROOT", tmp_path)
+    main = {**_metrics(0.123), "code/commit": "abc123", "code/dirty": False, "choice/smoothing": "filter",
+            "choice/target": "raw", "choice/leaks_future": False, "run/baseline_rows": ["cv"]}
+    (tmp_path / "main").mkdir()
+    (tmp_path / "main" / "metrics.json").write_text(json.dumps(main))
+    for kind in ("synthetic", "real"):
+        d = tmp_path / f"compare-{kind}"
+        d.mkdir()
+        d.joinpath("compare.json").write_text(json.dumps({
+            "split": "test", "methods": {"CV": {"test/samples": 42.0}}, "table": f"| {kind} table |",
+            "code/commit": "abc123", "choice/smoothing": "track", "choice/target": "raw", "choice/leaks_future": True}))
+    out = readme.blocks()
+    assert set(out) == {"main", "compare-synthetic", "compare-real"}  # no tables runs: no tables block
+    assert summary_table(main, ["cv"]) in out["main"] and "| CV | 0.25 |" in out["main"]
+    assert "`abc123`" in out["main"] and "python train.py experiment=quick" in out["main"]
+    assert "LEAKS THE FUTURE" in out["compare-real"] and "42 samples" in out["compare-real"]
+    text = "a\n<!-- results:main -->\nold 9.99\n<!-- /results:main -->\nb\n"
+    new = readme.fill(text, {"main": out["main"]})
+    assert "old 9.99" not in new and new.startswith("a\n<!-- results:main -->\n") and new.endswith("<!-- /results:main -->\nb\n")
+    assert readme.fill(new, {"main": out["main"]}) == new  # idempotent
+    with pytest.raises(SystemExit, match="no block"):
+        readme.fill("nothing here", {"main": "x"})
+
+
+def test_readme_has_every_block():
+    text = (Path(__file__).parents[1] / "README.md").read_text()
+    for name in ("main", "compare-synthetic", "compare-real", "tables"):
+        assert f"<!-- results:{name} -->" in text and f"<!-- /results:{name} -->" in text
