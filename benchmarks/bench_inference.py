@@ -23,8 +23,8 @@ H = 4  # history steps besides the current one (conf/data/_process.yaml)
 def scene_inputs(tmp: Path, want: int) -> dict:
     """Centrelines, successors, drivable area and >= `want` histories that pass lane processing."""
     from mtpp.data.lane_index import LaneIndex
-    from mtpp.data.samples import ProcessConfig
-    from mtpp.data.smoothing import smooth_track
+    from mtpp.data.samples import ProcessConfig, sample_inputs
+    from mtpp.data.smoothing import input_positions
     from mtpp.sources.nusc import NuScenesSource
     from mtpp.sources.world import generate_world
 
@@ -36,12 +36,9 @@ def scene_inputs(tmp: Path, want: int) -> dict:
         for inst, tr in scene.tracks.items():
             xy = tr.xy[t - H : t + 1]
             if tr.is_vehicle and tr.valid[t - H : t + 1].all() and np.isfinite(xy).all():
-                sm = smooth_track(xy, np.ones(len(xy), bool), scene.dt)  # as Predictor(smoothing=True) does
-                sel, _ = index.select(
-                    sm[-1], sm[-1] - sm[-2], max_angle_deg=cfg.max_angle_deg, points_ahead=cfg.points_ahead,
-                    on_lane_distance=cfg.on_lane_distance, extension=cfg.extension, radius=cfg.lane_radius,
-                    max_join_distance=cfg.max_join_distance, min_side_offset=cfg.min_side_offset)
-                if sel is not None and len(hist) < want:
+                past = input_positions(xy, np.ones(len(xy), bool), scene.dt, cfg.smoothing)  # as Predictor does
+                s, _ = sample_inputs(past, np.full(len(xy), np.nan), index, cfg, scene.dt)
+                if s is not None and len(hist) < want:
                     hist[f"{inst}@{t}"] = xy
     return {"centerlines": scene.lanes.centerlines, "successors": scene.lanes.successors,
             "drivable": scene.drivable, "histories": hist}

@@ -152,12 +152,13 @@ rows, paths, probs = np.concatenate(rows), np.concatenate(paths), np.concatenate
 cv, future = np.concatenate(cv), np.concatenate(future)
 print(f"{len(rows)} test samples; model: map_encoder={model.hparams.map_encoder}, decoding={model.hparams.decoding}")'''),
     new_markdown_cell("## Per-horizon errors\nADE/FDE of the most probable path at 1–6 s (2 keyframes per second), "
-                      "minFDE over the 3 paths, and the constant-velocity baseline."),
+                      "the per-step best of the real paths (padded lanes excluded), and the constant-velocity baseline."),
     new_code_cell('''\
 top = paths[np.arange(len(paths)), probs.argmax(1)]  # (N, T, 2)
 err = np.linalg.norm(top - future, axis=-1)  # (N, T)
 err_cv = np.linalg.norm(cv[:, 0] - future, axis=-1)
-err_min = np.linalg.norm(paths - future[:, None], axis=-1).min(1)  # (N, T) per-step best of 3
+real = probs > 0  # (N, 3): a padded lane's path has probability 0 and does not exist
+err_min = np.where(real[:, :, None], np.linalg.norm(paths - future[:, None], axis=-1), np.inf).min(1)  # (N, T)
 steps = np.arange(2, 13, 2) - 1  # keyframe index of 1 s ... 6 s
 table = {
     "ADE MTPP": [err[:, : s + 1].mean() for s in steps],
@@ -170,7 +171,7 @@ for name, vals in table.items():
 fig, (a1, a2) = plt.subplots(1, 2, figsize=(10, 3.5))
 for name, vals in table.items():
     a1.plot(range(1, 7), vals, "o-", label=name)
-a1.plot(range(1, 7), err_min[:, steps].mean(0), "o--", label="best-of-3 distance")
+a1.plot(range(1, 7), err_min[:, steps].mean(0), "o--", label="best-of-real-paths distance")
 a1.set_xlabel("horizon (s)"); a1.set_ylabel("m"); a1.legend()
 a2.hist([err[:, -1], err_cv[:, -1]], bins=30, label=["MTPP", "CV"]); a2.set_xlabel("FDE 6 s (m)"); a2.legend()
 plt.show()'''),
