@@ -66,7 +66,8 @@ def evaluate(cfg: DictConfig) -> dict[str, float]:
         save_predictions(out_dir / "predictions.npz", dm, torch.cat([p[0] for p in pred]).numpy(),
                          np.concatenate([p[1] for p in pred]), np.concatenate([p[2] for p in pred]))
     write_json_atomic(out_dir / "metrics.json", {**metrics, "choice/method": name, "choice/split": cfg.split,
-                                                   **dm.evaluation_choices, **provenance()})
+                                                   **dm.evaluation_choices, **provenance(),
+                                                   **{f"data/{k}": v for k, v in dm.report.items()}})
     print(metric_table({name: metrics}, prefix=prefix))
     return metrics
 
