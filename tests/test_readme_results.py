@@ -28,8 +28,13 @@ def test_blocks_and_fill(tmp_path: Path, monkeypatch):
         d.joinpath("compare.json").write_text(json.dumps({
             "split": "test", "methods": {"CV": {"test/samples": 42.0}}, "table": f"| {kind} table |",
             "code/commit": "abc123", "choice/smoothing": "track", "choice/target": "raw", "choice/leaks_future": True}))
+    (tmp_path / "eval-real").mkdir()
+    (tmp_path / "eval-real" / "metrics.json").write_text(json.dumps({"data/kept": 698, "data/dropped_off_lane": 822}))
+    main |= {"data/kept": 27040, "data/candidates": 33976}
+    (tmp_path / "main" / "metrics.json").write_text(json.dumps(main))
     out = readme.blocks()
-    assert set(out) == {"main", "compare-synthetic", "compare-real"}  # no tables runs: no tables block
+    assert set(out) == {"main", "compare-synthetic", "compare-real", "processing"}
+    assert "| kept | 27,040 | 698 |" in out["processing"] and "| dropped_off_lane | – | 822 |" in out["processing"]  # no tables runs: no tables block
     assert summary_table(main, ["cv"]) in out["main"] and "| CV | 0.25 |" in out["main"]
     assert "`abc123`" in out["main"] and "python train.py experiment=quick" in out["main"]
     assert "LEAKS THE FUTURE" in out["compare-real"] and "42 samples" in out["compare-real"]
@@ -43,5 +48,5 @@ def test_blocks_and_fill(tmp_path: Path, monkeypatch):
 
 def test_readme_has_every_block():
     text = (Path(__file__).parents[1] / "README.md").read_text()
-    for name in ("main", "compare-synthetic", "compare-real", "tables"):
+    for name in ("main", "compare-synthetic", "compare-real", "processing", "tables"):
         assert f"<!-- results:{name} -->" in text and f"<!-- /results:{name} -->" in text

@@ -87,6 +87,18 @@ def _stamp(meta: dict, commands: list[str]) -> str:
     return (f"Made by `make results` at commit `{commit}`{dirty}; {how}. The steps:\n\n```bash\n{cmds}\n```\n")
 
 
+def processing_table(world: dict, real: dict) -> str:
+    """Markdown: the processing report (`data/*` of metrics.json) of the default world beside the real scenes."""
+    keys = ["tracks_vehicle", "tracks_not_vehicle", "candidates"]
+    keys += sorted({k[5:] for m in (world, real) for k in m if k.startswith("data/dropped_")})
+    keys += ["kept", "samples_train", "samples_val", "samples_test"]
+    lines = ["| step | default world | 5 real scenes |", "|---|---:|---:|"]
+    for k in keys:
+        vals = [m.get(f"data/{k}") for m in (world, real)]
+        lines.append(f"| {k} | " + " | ".join("–" if v is None else f"{int(v):,}" for v in vals) + " |")
+    return "\n".join(lines)
+
+
 def blocks() -> dict[str, str]:
     """{block name: markdown} from the runs under ROOT."""
     main = _read(ROOT / "main" / "metrics.json")
@@ -108,6 +120,9 @@ def blocks() -> dict[str, str]:
         out[f"compare-{kind}"] = (_stamp(res, [STEPS[0].command(), eval_step.command(), cmp_step.command()])
                                   + f"\n{n} samples of the {res['split']} split, every method on the same ones.\n\n"
                                   + res["table"])
+    real = _read(ROOT / "eval-real" / "metrics.json")
+    out["processing"] = (_stamp(main, [STEPS[0].command(), STEPS[3].command()]) + "\n"
+                         + processing_table(main, real))
     if tables_block is not None:
         out["tables"] = tables_block
     return out
