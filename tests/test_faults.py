@@ -358,5 +358,5 @@ def test_summary(capsys):
     rows.append(f"{len(OUTCOMES)} cases: {n_err} error, {len(OUTCOMES) - n_err} dropped-and-counted")
     with capsys.disabled():
         print("\nfault-injection summary\n" + "\n".join(rows))
-    assert all(t.split(":", 1)[0] in ("error", "dropped") for t in OUTCOMES.values())
+    assert all(t.split(":", 1)[0] in ("error", "dropped", "tolerated") for t in OUTCOMES.values())
     assert issubclass(DataError, MTPPError) and issubclass(ConfigError, MTPPError)

@@ -8,7 +8,7 @@ import subprocess
 import sys
 import tempfile
 from pathlib import Path
-from typing import Callable
+from typing import Callable, NoReturn
 
 from hydra.errors import InstantiationException
 
@@ -20,18 +20,66 @@ HORIZONS = (1, 2, 3, 4, 5, 6)  # s
 log = logging.getLogger("mtpp")
 
 
+def fail(message: str) -> NoReturn:
+    """One line on stderr, exit code 2."""
+    print(f"mtpp: error: {' '.join(str(message).split())}", file=sys.stderr)
+    sys.exit(2)
+
+
 def run_guarded(fn: Callable, cfg) -> object:
-    """Run fn(cfg); an MTPPError becomes one line on stderr and exit code 2 (unless debug_tracebacks)."""
+    """Run fn(cfg); an MTPPError, a config object Hydra cannot build, or a file-system error (not writable, disk
+    full) becomes one line on stderr and exit code 2 (unless debug_tracebacks)."""
     try:
         return fn(cfg)
-    except (MTPPError, InstantiationException) as e:
+    except (MTPPError, InstantiationException, OSError) as e:
         err: BaseException = e
         while isinstance(err, InstantiationException) and err.__cause__ is not None:
             err = err.__cause__  # Hydra wraps errors raised while it builds a source
-        if not isinstance(err, MTPPError) or cfg.get("debug_tracebacks", False):
+        if cfg.get("debug_tracebacks", False):
             raise
-        print(f"mtpp: error: {err}", file=sys.stderr)
-        sys.exit(2)
+        if isinstance(err, MTPPError):
+            fail(str(err))
+        if isinstance(err, OSError):
+            where = err.filename or "a file"
+            fail(f"{where}: {err.strerror or err} (check that the folder is writable and the disk has space)")
+        if isinstance(e, InstantiationException):  # e.g. an unknown or mistyped constructor argument
+            fail(f"{e} (rerun with debug_tracebacks=true for the traceback)")
+        raise
+
+
+def check_group_options(config_name: str, argv: list[str] | None = None) -> None:
+    """Before Hydra composes: every `group=option` override must name a file conf/<group>/<option>.yaml, and an
+    explicit hydra.run.dir must be creatable; else one line and exit code 2 (Hydra's own error exits with 1)."""
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+
+    args = [a for a in (sys.argv[1:] if argv is None else argv) if not a.startswith("-")]
+    try:
+        overrides = OverridesParser.create().parse_overrides(args)
+    except Exception:  # Hydra reports malformed overrides itself
+        return
+    conf = Path(CONF_DIR)
+    for o in overrides:
+        key = o.key_or_group
+        if o.is_delete() or key.startswith("hydra") or "." in key or not (conf / key).is_dir():
+            if key in ("hydra.run.dir", "paths.output_dir") and not o.is_sweep_override():
+                _check_creatable(key, Path(o.get_value_element_as_str()))
+            continue
+        values = list(o.sweep_string_iterator()) if o.is_sweep_override() else [o.get_value_element_as_str()]
+        options = sorted(p.stem for p in (conf / key).glob("*.yaml") if not p.stem.startswith("_"))
+        for v in values:
+            if v != "null" and not (conf / key / f"{v}.yaml").is_file():
+                fail(f"{key}={v}: no such option in conf/{key}/ ({config_name}); choose one of {', '.join(options)}")
+
+
+def _check_creatable(key: str, folder: Path) -> None:
+    """Create the run folder now (Hydra would, with a traceback on failure) and check it takes a file."""
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        fd, probe = tempfile.mkstemp(dir=folder, prefix=".write-test-")
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as e:
+        fail(f"{key}={folder}: cannot create or write the folder ({e.strerror or e}: {e.filename or folder})")
 
 
 def write_json_atomic(path: Path, obj: dict) -> None:

@@ -11,9 +11,10 @@ import torch
 from hydra.utils import instantiate
 from omegaconf import DictConfig
 
-from mtpp.cli import CONF_DIR, metric_table, provenance, run_guarded, write_json_atomic
+from mtpp.cli import CONF_DIR, check_group_options, metric_table, provenance, run_guarded, write_json_atomic
+from mtpp.config_checks import check_checkpoint, check_config
 from mtpp.data.samples import frame_to_world
-from mtpp.errors import ConfigError
+from mtpp.errors import ConfigError, DataError
 
 log = logging.getLogger("mtpp.eval")
 
@@ -27,12 +28,41 @@ def save_predictions(path: Path, dm, index: np.ndarray, paths: np.ndarray, probs
     tmp.replace(path)
 
 
+def load_module(path: str, dm):
+    """The MTPPModule of checkpoint `path`, rebuilt from its own hyper-parameters; one-line errors for a missing,
+    folder, truncated or foreign file, tensors that do not fit those hyper-parameters, or a lane size that
+    differs from the data's."""
+    from mtpp.models.module import MTPPModule
+
+    ckpt = check_checkpoint(path)
+    hp = ckpt.get("hyper_parameters")
+    if not isinstance(hp, dict):
+        raise DataError(f"{path}: not an MTPP checkpoint (no hyper_parameters to rebuild the model from)")
+    try:
+        model = MTPPModule.load_from_checkpoint(path, map_location="cpu")
+    except (RuntimeError, TypeError, KeyError, ValueError) as e:
+        first = str(e).strip().splitlines()
+        raise DataError(f"{path}: not a checkpoint of this MTPP version or its tensors do not fit its own "
+                        f"hyper-parameters ({type(e).__name__}: {' '.join(first[:2])[:300]})") from None
+    lane_points = hp.get("lane_points")
+    if lane_points is not None and lane_points != dm.process.points_ahead + 1:
+        raise ConfigError(f"{path}: the model takes {lane_points} lane points but data.process.points_ahead="
+                          f"{dm.process.points_ahead} gives {dm.process.points_ahead + 1}; pass the training settings")
+    return model
+
+
 def evaluate(cfg: DictConfig) -> dict[str, float]:
+    check_config(cfg, "eval")
     out_dir = Path(cfg.paths.output_dir)
     L.seed_everything(cfg.seed, workers=True)
     dm = instantiate(cfg.data)
     dm.prepare_data()
     dm.setup("test")
+    if cfg.split not in ("train", "val", "test"):
+        raise ConfigError(f"split={cfg.split!r}: must be train, val or test")
+    if len(dm.rows[cfg.split]) == 0:
+        raise DataError(f"the {cfg.split} split is empty (samples per split: {dm.split_sizes()}); change "
+                        f"data.split.ratios or split=")
     loader = dm.eval_dataloader(cfg.split)
     prefix = f"{cfg.split}/"
     if cfg.get("baseline"):
@@ -45,11 +75,7 @@ def evaluate(cfg: DictConfig) -> dict[str, float]:
     else:
         if not cfg.get("ckpt_path"):
             raise ConfigError("eval needs ckpt_path=<checkpoint> or baseline=cv|ca|ctrv|kalman")
-        from mtpp.models.module import MTPPModule
-
-        if not Path(cfg.ckpt_path).exists():
-            raise ConfigError(f"checkpoint not found: {cfg.ckpt_path}")
-        model = MTPPModule.load_from_checkpoint(cfg.ckpt_path, map_location="cpu")
+        model = load_module(cfg.ckpt_path, dm)
         trainer = instantiate(cfg.trainer, default_root_dir=str(out_dir))
         metrics = {k: float(v) for k, v in trainer.test(model, dataloaders=loader)[0].items()}
         name = "MTPP"
@@ -73,8 +99,14 @@ def evaluate(cfg: DictConfig) -> dict[str, float]:
 
 
 @hydra.main(version_base="1.3", config_path=CONF_DIR, config_name="eval")
-def main(cfg: DictConfig) -> None:
+def _hydra_main(cfg: DictConfig) -> None:
     run_guarded(evaluate, cfg)
+
+
+def main() -> None:
+    """`mtpp-eval` / `python eval.py`: an unknown group option (data=foo) is one line and exit code 2 too."""
+    check_group_options("eval")
+    _hydra_main()
 
 
 if __name__ == "__main__":

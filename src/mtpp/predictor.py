@@ -21,7 +21,7 @@ from mtpp.data.raster import SceneRaster
 from mtpp.data.samples import ProcessConfig, frame_inputs, frame_to_world, sample_inputs
 from mtpp.data.scene import NUSC_DT
 from mtpp.data.smoothing import input_positions
-from mtpp.errors import ConfigError
+from mtpp.errors import ConfigError, DataError
 from mtpp.models.module import MTPPModule
 from mtpp.models.network import MTPPNet
 
@@ -43,6 +43,21 @@ class Prediction:
     @property
     def dropped(self) -> bool:
         return self.reason is not None
+
+
+def check_history(xy, agent: str | None = None) -> np.ndarray:
+    """An agent's history as (N, 2) float64 world xy; DataError for any other shape (xyz, transposed, flat),
+    never a silent reshape."""
+    name = f"histories[{agent!r}]" if agent is not None else "history"
+    try:
+        a = np.asarray(xy, dtype=np.float64)
+    except (TypeError, ValueError) as e:
+        raise DataError(f"{name}: not an array of numbers ({e})") from None
+    if a.ndim != 2 or a.shape[1] != 2:
+        hint = " (transposed? pass xy.T)" if a.ndim == 2 and a.shape[0] == 2 else \
+            " (xyz? pass xy[:, :2])" if a.ndim == 2 and a.shape[1] == 3 else ""
+        raise DataError(f"{name}: must have shape (N, 2), x and y in metres, oldest first; got {a.shape}{hint}")
+    return a
 
 
 class PredictorMap:
@@ -119,7 +134,7 @@ class Predictor:
     # ---- processing (the same steps as mtpp.data.samples.process_scene + SampleDataset) ----
     def _sample(self, xy: np.ndarray, heading: float = float("nan")) -> tuple[dict | None, str | None]:
         cfg, H = self.cfg, self.cfg.history_steps
-        xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
+        xy = check_history(xy)
         if len(xy) < H + 1:
             return None, HISTORY_TOO_SHORT
         finite = np.isfinite(xy).all(1)
@@ -190,6 +205,13 @@ class Predictor:
         {agent id: current heading (rad)}, used like the annotated heading in training for stopped agents
         (without one, a stopped agent's lanes are not direction-filtered). Passing `centerlines`
         (re)builds the map only when it is a different object than last time (keyed by id)."""
+        if not isinstance(histories, Mapping):
+            raise DataError(f"histories must be a mapping {{agent id: (N, 2) xy}}, got a {type(histories).__name__}")
+        for agent, xy in histories.items():
+            check_history(xy, agent)
+        for agent, h in (headings or {}).items():
+            if np.ndim(h) != 0:
+                raise DataError(f"headings[{agent!r}]: must be one number (rad), got shape {np.shape(h)}")
         if centerlines is not None and (self.map is None or id(centerlines) != getattr(self, "_map_key", None)):
             self.set_map(centerlines, successors, drivable)
         kept, x, dropped = self.prepare(histories, headings)

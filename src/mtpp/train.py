@@ -10,7 +10,8 @@ from hydra.core.hydra_config import HydraConfig
 from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf
 
-from mtpp.cli import CONF_DIR, provenance, run_guarded, summary_table, write_json_atomic
+from mtpp.cli import CONF_DIR, check_group_options, provenance, run_guarded, summary_table, write_json_atomic
+from mtpp.config_checks import check_checkpoint, check_config, check_state_fits
 from mtpp.errors import ConfigError
 
 log = logging.getLogger("mtpp.train")
@@ -49,33 +50,57 @@ def build_trainer(cfg: DictConfig, out_dir: Path) -> L.Trainer:
     return instantiate(cfg.trainer, callbacks=callbacks, logger=loggers or False, default_root_dir=str(out_dir))
 
 
-def resolve_ckpt(ckpt_path: str | None, out_dir: Path) -> str | None:
+def resolve_ckpt(ckpt_path: str | None, out_dir: Path, model=None) -> str | None:
+    """The checkpoint to resume from: "last" is <run dir>/checkpoints/last.ckpt. A file that is missing, a folder,
+    unreadable, or whose tensors do not fit `model` is refused with one line."""
     if ckpt_path == "last":
         last = out_dir / "checkpoints" / "last.ckpt"
         if not last.exists():
             raise ConfigError(f"ckpt_path=last but {last} does not exist; rerun in that run's folder with hydra.run.dir=<run dir>")
-        return str(last)
+        ckpt_path = str(last)
+    if ckpt_path is not None:
+        ckpt = check_checkpoint(ckpt_path)
+        if model is not None:
+            check_state_fits(ckpt, ckpt_path, model)
     return ckpt_path
 
 
+def wants_test(cfg: DictConfig, dm) -> bool:
+    """cfg.test, unless the random split gives the test split no share (then testing is skipped, with a warning)."""
+    if not cfg.get("test", True):
+        return False
+    if dm.split_cfg["kind"] == "random" and float(list(dm.split_cfg["ratios"])[2]) == 0:
+        log.warning("data.split.ratios=%s gives the test split no share: testing is skipped, metrics.json holds no "
+                    "test metrics", list(dm.split_cfg["ratios"]))
+        return False
+    return True
+
+
 def train(cfg: DictConfig) -> dict[str, float]:
+    check_config(cfg, "train")
     out_dir = Path(cfg.paths.output_dir)
     L.seed_everything(cfg.seed, workers=True)
     dm = instantiate(cfg.data)
     dm.prepare_data()
     dm.setup("fit")
     check_combination(cfg, dm)
+    run_test = wants_test(cfg, dm)
+    dm.check_splits(test=run_test)  # before training: an empty val/test split must not cost a training run
     log.info("data: %s", dm.report)
     model = instantiate(cfg.model)
+    ckpt_path = resolve_ckpt(cfg.get("ckpt_path"), out_dir, model)
     trainer = build_trainer(cfg, out_dir)
     hparams = {"choices": choices(), "data_report": dm.report, "seed": cfg.seed}
     for lg in trainer.loggers:
         lg.log_hyperparams(hparams)
-    trainer.fit(model, datamodule=dm, ckpt_path=resolve_ckpt(cfg.get("ckpt_path"), out_dir))
+    trainer.fit(model, datamodule=dm, ckpt_path=ckpt_path)
     metrics: dict[str, float] = {}
-    if cfg.get("test", True):
+    if run_test:
         has_best = trainer.checkpoint_callback is not None and trainer.checkpoint_callback.best_model_path
         results = trainer.test(model, datamodule=dm, ckpt_path="best" if has_best else None)
+        if not results:
+            raise ConfigError(f"testing returned no metrics (test split sizes: {dm.split_sizes()}); check "
+                              f"trainer.limit_test_batches")
         metrics.update({k: float(v) for k, v in results[0].items()})
         metrics.update(baseline_metrics(cfg, dm))
     log_hparams_with_metrics(trainer, hparams, metrics)
@@ -112,8 +137,14 @@ def baseline_metrics(cfg: DictConfig, dm) -> dict[str, float]:
 
 
 @hydra.main(version_base="1.3", config_path=CONF_DIR, config_name="train")
-def main(cfg: DictConfig) -> None:
+def _hydra_main(cfg: DictConfig) -> None:
     run_guarded(train, cfg)
+
+
+def main() -> None:
+    """`mtpp-train` / `python train.py`: an unknown group option (model=foo) is one line and exit code 2 too."""
+    check_group_options("train")
+    _hydra_main()
 
 
 if __name__ == "__main__":

@@ -3,10 +3,15 @@
 Layout of one cache folder (`<root>/<key>/`):
     <field>.npy      one array per samples.ARRAY_FIELDS entry (loaded with mmap)
     drivable.npy     per scene: WKB bytes of the drivable-area geometry (b"" if unknown), for off-road rates
-    meta.json        scene names, instance ids, map names, the config that made it
-    report.json      drop counts per step
+    meta.json        scene names, instance ids, map names, the config that made it, the input fingerprint
+    report.json      drop counts per step (plus the sources' repairs: timeline gaps, invalid headings)
     _COMPLETE        written last; a folder without it is never read
-Everything is first written into `<root>/.tmp-<key>-<pid>/` and renamed into place.
+Everything is first written into `<root>/.tmp-<key>-<pid>/` and renamed into place; an error removes it, and
+the temporaries of dead processes are removed by the next build.
+
+The key covers the configs; the input files are covered by a fingerprint (`input_fingerprint`: every input
+file's relative path, size and modification time) stored in meta.json and compared before a cache is reused:
+a deleted, added, emptied or rewritten file makes the cache stale, and it is rebuilt.
 """
 from __future__ import annotations
 
@@ -31,8 +36,53 @@ from mtpp.errors import DataError
 
 log = logging.getLogger(__name__)
 
-PROCESSING_VERSION = 4  # bump when processing output changes for the same config
+PROCESSING_VERSION = 5  # bump when processing output changes for the same config (5: gap and heading repairs)
 MARKER = "_COMPLETE"
+
+
+def input_fingerprint(source: dict) -> dict[str, list[int]] | None:
+    """{relative path: [size B, mtime ns]} of the files the source config reads, or None when the source does
+    not say (its `_target_` has no `input_files(**kwargs) -> (base folder, files)`)."""
+    from hydra.utils import get_object
+
+    try:
+        target = get_object(source["_target_"])
+    except Exception:  # an unknown target fails later, where it is instantiated
+        return None
+    lister = getattr(target, "input_files", None)
+    if lister is None:
+        return None
+    listed = lister(**{k: v for k, v in source.items() if not k.startswith("_")})
+    if listed is None:
+        return None
+    base, files = listed
+    out = {}
+    for f in sorted(files):
+        try:
+            st = f.stat()
+        except OSError:
+            continue
+        out[str(f.relative_to(base))] = [int(st.st_size), int(st.st_mtime_ns)]
+    return out
+
+
+def stale_reason(folder: Path, inputs: dict[str, list[int]] | None) -> str | None:
+    """Why the complete cache `folder` does not match the current input files (None if it does)."""
+    if inputs is None:
+        return None
+    try:
+        built = json.loads((folder / "meta.json").read_text()).get("inputs")
+    except (OSError, ValueError) as e:
+        return f"its meta.json cannot be read ({e})"
+    if built is None:
+        return "it has no input fingerprint (built by an older mtpp)"
+    gone = sorted(set(built) - set(inputs))
+    new = sorted(set(inputs) - set(built))
+    changed = sorted(f for f in set(built) & set(inputs) if built[f] != inputs[f])
+    if not (gone or new or changed):
+        return None
+    parts = [f"{len(v)} {what} (e.g. {v[0]})" for what, v in (("deleted", gone), ("added", new), ("changed", changed)) if v]
+    return "input files changed since it was built: " + ", ".join(parts)
 
 
 def cache_key(source: dict, cfg: ProcessConfig) -> str:
@@ -58,25 +108,55 @@ def is_complete(folder: Path) -> bool:
 def _work(args: tuple[Scene, ProcessConfig]):
     scene, cfg = args
     arrays, instances, counts = process_scene(scene, cfg)
+    counts.update({k: v for k, v in scene.counts.items() if v})  # the source's repairs (gaps, headings)
     wkb = shapely.to_wkb(scene.drivable) if scene.drivable is not None else b""
     return scene.name, scene.map_name, arrays, instances, counts, wkb
 
 
+def remove_stale_temporaries(root: Path, pattern: str = ".tmp-*-*") -> None:
+    """Remove `<root>/<pattern>` folders whose name ends in the pid of a dead process (never read)."""
+    for stale in Path(root).glob(pattern):
+        pid = stale.name.rsplit("-", 1)[-1]
+        if pid.isdigit() and int(pid) != os.getpid() and not _alive(int(pid)):
+            log.info("removing %s, left by the dead process %s", stale, pid)
+            shutil.rmtree(stale, ignore_errors=True)
+
+
 def build_cache(
     scenes: Iterable[Scene], cfg: ProcessConfig, folder: Path, *, source: dict, num_workers: int = 2,
-    total: int | None = None,
+    total: int | None = None, inputs: dict[str, list[int]] | None = None, force: bool = False,
 ) -> Path:
-    """Process every scene (in `num_workers` processes) and write the cache folder atomically."""
+    """Process every scene (in `num_workers` processes) and write the cache folder atomically. `inputs` (the
+    input fingerprint) goes into meta.json; `force` rebuilds a complete folder (stale inputs)."""
     folder = Path(folder)
-    if is_complete(folder):
+    if is_complete(folder) and not force:
         return folder
-    folder.parent.mkdir(parents=True, exist_ok=True)
-    tmp = folder.parent / f".tmp-{folder.name}-{os.getpid()}"
-    for stale in folder.parent.glob(f".tmp-{folder.name}-*"):  # leftovers of killed runs (never read)
-        pid = stale.name.rsplit("-", 1)[-1]
-        if not (pid.isdigit() and _alive(int(pid))) or stale == tmp:
-            shutil.rmtree(stale, ignore_errors=True)
-    tmp.mkdir()
+    try:
+        folder.parent.mkdir(parents=True, exist_ok=True)
+        tmp = folder.parent / f".tmp-{folder.name}-{os.getpid()}"
+        remove_stale_temporaries(folder.parent)
+        shutil.rmtree(tmp, ignore_errors=True)
+        tmp.mkdir()
+    except OSError as e:
+        raise DataError(f"{e.filename or folder.parent}: cannot write the cache ({e.strerror or e}); "
+                        f"set paths.cache_dir to a writable folder") from e
+    try:
+        _build_into(tmp, scenes, cfg, source=source, num_workers=num_workers, total=total, inputs=inputs)
+        if folder.exists():  # an incomplete leftover from an interrupted run, or a stale cache
+            shutil.rmtree(folder)
+        os.replace(tmp, folder)
+    except OSError as e:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise DataError(f"{e.filename or tmp}: cannot write the cache ({e.strerror or e}); free disk space or "
+                        f"set paths.cache_dir to a writable folder") from e
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return folder
+
+
+def _build_into(tmp: Path, scenes: Iterable[Scene], cfg: ProcessConfig, *, source: dict, num_workers: int,
+                total: int | None, inputs: dict | None) -> None:
     parts: dict[str, list[np.ndarray]] = {k: [] for k in ARRAY_FIELDS}
     scene_names, map_names, instances, drivable = [], [], [], []
     counts: Counter = Counter()
@@ -101,7 +181,7 @@ def build_cache(
             counts["scenes"] += 1
     finally:
         if pool is not None:
-            pool.close()
+            pool.terminate()  # on an error, do not wait for the other scenes
             pool.join()
     if not scene_names:
         raise DataError(f"the data source yielded no scenes ({source})")
@@ -110,13 +190,11 @@ def build_cache(
     np.save(tmp / "drivable.npy", np.array(drivable + [None], dtype=object)[:-1], allow_pickle=True)
     meta = {"scenes": scene_names, "maps": map_names, "instances": instances, "source": source,
             "process": cfg.to_dict(), "mtpp_version": __version__, "processing_version": PROCESSING_VERSION}
+    if inputs is not None:
+        meta["inputs"] = inputs
     (tmp / "meta.json").write_text(json.dumps(meta, default=str))
     (tmp / "report.json").write_text(json.dumps(dict(sorted(counts.items())), indent=1))
     (tmp / MARKER).write_text("ok\n")
-    if folder.exists():  # an incomplete leftover from an interrupted run
-        shutil.rmtree(folder)
-    os.replace(tmp, folder)
-    return folder
 
 
 class SampleCache:
@@ -126,9 +204,31 @@ class SampleCache:
         self.folder = Path(folder)
         if not is_complete(self.folder):
             raise DataError(f"cache folder {self.folder} is incomplete (no {MARKER}); delete it to rebuild")
-        self.meta = json.loads((self.folder / "meta.json").read_text())
-        self.report = json.loads((self.folder / "report.json").read_text())
-        self.arrays = {k: np.load(self.folder / f"{k}.npy", mmap_mode="r") for k in ARRAY_FIELDS}
+        self.meta = self._json("meta.json")
+        self.report = self._json("report.json")
+        self.arrays = {k: self._array(f"{k}.npy") for k in ARRAY_FIELDS}
+        n = len(self.arrays["history"])
+        for k, a in self.arrays.items():
+            if len(a) != n:
+                raise DataError(f"{self.folder / (k + '.npy')}: {len(a)} rows, history.npy {n}; the cache is "
+                                f"corrupt, delete {self.folder} to rebuild")
+        if n and int(np.max(self.arrays["scene"])) >= len(self.meta.get("scenes", [])):
+            raise DataError(f"{self.folder / 'meta.json'}: fewer scenes than scene.npy refers to; the cache is "
+                            f"corrupt, delete {self.folder} to rebuild")
+
+    def _json(self, name: str) -> dict:
+        try:
+            return json.loads((self.folder / name).read_text())
+        except (OSError, ValueError) as e:
+            raise DataError(f"{self.folder / name}: cannot read the cache ({e}); delete {self.folder} to rebuild") \
+                from e
+
+    def _array(self, name: str, **kw) -> np.ndarray:
+        try:
+            return np.load(self.folder / name, mmap_mode=None if kw else "r", **kw)
+        except (OSError, ValueError, EOFError) as e:
+            raise DataError(f"{self.folder / name}: truncated or corrupt cache array ({e}); delete {self.folder} "
+                            f"to rebuild") from e
 
     def __len__(self) -> int:
         return len(self.arrays["history"])
@@ -136,7 +236,7 @@ class SampleCache:
     def drivable(self, scene: int):
         """The drivable-area geometry (shapely) of scene index `scene`, or None where the source had none."""
         if not hasattr(self, "_drivable"):
-            self._drivable = np.load(self.folder / "drivable.npy", allow_pickle=True)
+            self._drivable = self._array("drivable.npy", allow_pickle=True)
         wkb = self._drivable[scene]
         return shapely.from_wkb(wkb) if wkb else None
 

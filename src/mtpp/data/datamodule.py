@@ -14,7 +14,7 @@ from torch.utils.data import DataLoader
 
 from mtpp.data.augment import upsample_indices
 from mtpp.data.batch import Batch
-from mtpp.data.cache import SampleCache, build_cache, cache_key
+from mtpp.data.cache import SampleCache, build_cache, cache_key, input_fingerprint, is_complete, stale_reason
 from mtpp.data.dataset import SampleDataset
 from mtpp.data.samples import ProcessConfig
 from mtpp.data.sampler import ResumableDataLoader, ResumableShuffleSampler
@@ -82,14 +82,24 @@ class MTPPDataModule(L.LightningDataModule):
         return self.cache_dir / cache_key(self.source_cfg, self.process)
 
     def prepare_data(self) -> None:
-        """Process the source once into the cache (reused when complete)."""
+        """Process the source once into the cache; reused while complete, readable and built from the same input
+        files (names, sizes, modification times), else rebuilt."""
         folder = self.cache_folder
-        if (folder / "_COMPLETE").exists():
-            return
+        stale = None
+        if is_complete(folder):
+            stale = stale_reason(folder, input_fingerprint(self.source_cfg))
+            if stale is None:
+                try:
+                    SampleCache(folder)
+                    return
+                except DataError as e:
+                    stale = str(e)
+            log.warning("rebuilding the cache %s: %s", folder, stale)
         source = instantiate(self.source_cfg)
         total = len(source) if hasattr(source, "__len__") else None
+        inputs = input_fingerprint(self.source_cfg)  # after instantiating: the synthetic world exists now
         build_cache(source.scenes(), self.process, folder, source=self.source_cfg,
-                    num_workers=self.process_workers, total=total)
+                    num_workers=self.process_workers, total=total, inputs=inputs, force=stale is not None)
 
     def setup(self, stage: str | None = None) -> None:
         if self.cache is not None:
@@ -112,6 +122,29 @@ class MTPPDataModule(L.LightningDataModule):
                    if r.get("kept", 0) == 0 else "the training split holds no scene with samples")
             raise DataError(f"no training samples after processing: {why} (report: {self.cache_folder / 'report.json'})")
         log.info("samples per split: %s; processing report: %s", self.split_sizes(), json.dumps(self.cache.report))
+
+    def check_splits(self, test: bool = True) -> None:
+        """Before training: refuse an empty validation split, and an empty test split when `test` (set
+        data.split.ratios' test share to 0 and test=false to train without one), naming the split and why."""
+        ratios = list(self.split_cfg["ratios"])
+        names = {"val": 1, "test": 2}
+        for k, i in names.items():
+            if k == "test" and not test:
+                continue
+            if len(self.rows.get(k, ())) > 0:
+                continue
+            scenes = make_split(self.split_cfg["kind"], self.cache.meta["scenes"], ratios, self.split_cfg["seed"])[k]
+            n = len(self.cache.meta["scenes"])
+            if self.split_cfg["kind"] == "random" and ratios[i] == 0:
+                why = f"data.split.ratios={ratios} gives it no share"
+            elif not scenes:
+                why = f"{n} scenes are too few for data.split.ratios={ratios}"
+            else:
+                why = f"its {len(scenes)} scenes ({', '.join(scenes[:3])}{', ...' if len(scenes) > 3 else ''}) have no samples"
+            fix = ("or set test=false to train without testing" if k == "test" else
+                   "every epoch is validated and the best checkpoint is chosen on it")
+            raise DataError(f"the {k} split is empty: {why}; change data.split.ratios or data.split.seed ({fix}); "
+                            f"samples per split: {self.split_sizes()}")
 
     def split_sizes(self) -> dict[str, int]:
         return {k: int(len(v)) for k, v in self.rows.items()}

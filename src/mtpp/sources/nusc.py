@@ -8,9 +8,14 @@ Rules, stated once:
 - A scene's timeline is its `sample` records (by `scene_token`) sorted by timestamp; tracks are built from
   the annotations of those samples by `instance_token`. The `prev`/`next` pointers are not trusted: a
   broken chain only logs a warning.
+- The timeline is checked against the 2 Hz keyframe rate (`mtpp.data.scene.timeline_slots`): missing
+  keyframes become empty slots, off-rate keyframes are dropped, a jump of more than 10 s (a sample moved to
+  another scene) cuts the timeline; all counted in `Scene.counts` and warned about.
 - A non-finite (NaN/inf/null) translation stays `valid` with NaN xy, so the sample stage counts it as
-  `points_not_finite`. Lanes whose centreline has fewer than 2 distinct points stay in the lane graph,
-  without links, so the lane stage counts them as `lanes_unusable`.
+  `points_not_finite`. A NaN/inf or all-zero rotation quaternion is an invalid heading: counted, replaced by
+  the past displacement direction (`mtpp.data.scene.fill_headings`), warned about.
+- Lanes whose centreline has fewer than 2 distinct points, or whose `arcline_path_3` list is empty, stay in
+  the lane graph without links (placed by their polygon), so the lane stage counts them as `lanes_unusable`.
 """
 from __future__ import annotations
 
@@ -26,7 +31,7 @@ import numpy as np
 from shapely.geometry import box
 from shapely.ops import unary_union
 
-from mtpp.data.scene import NUSC_DT, LaneGraph, Scene, Track
+from mtpp.data.scene import NUSC_DT, LaneGraph, Scene, Track, fill_headings, regular_timestamps, timeline_slots
 from mtpp.errors import DataError
 
 log = logging.getLogger(__name__)
@@ -44,8 +49,14 @@ MAP_MARGIN = 100.0  # m around the scene's tracks for lanes and the drivable are
 
 
 def _yaw(q: list[float]) -> float:
-    """Yaw (rad, CCW from +x) of a [w, x, y, z] quaternion, as nuscenes.eval.common.utils.quaternion_yaw."""
-    w, x, y, z = q
+    """Yaw (rad, CCW from +x) of a [w, x, y, z] quaternion, as nuscenes.eval.common.utils.quaternion_yaw;
+    NaN for a quaternion that is no rotation (a NaN/inf/null component, or all zeros)."""
+    w, x, y, z = (math.nan if v is None else float(v) for v in q)
+    norm = math.sqrt(w * w + x * x + y * y + z * z)
+    if not math.isfinite(norm) or norm < 1e-6:
+        return math.nan
+    if abs(norm - 1.0) > 1e-3:  # not normalised: the devkit's Quaternion normalises too
+        w, x, y, z = w / norm, x / norm, y / norm, z / norm
     return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
 
 
@@ -100,6 +111,12 @@ class NuScenesSource:
             v.sort(key=lambda s: s["timestamp"])
         self._maps: dict[str, object] = {}
         self._lanes: dict[str, dict] = {}
+
+    @staticmethod
+    def input_files(dataroot: str | os.PathLike, version: str = "v1.0-trainval", **_ignored) -> tuple[Path, list[Path]]:
+        """(dataroot, the files this source reads: the version's tables and the map expansion), for the cache."""
+        root = Path(dataroot)
+        return root, sorted((root / version).glob("*.json")) + sorted((root / "maps" / "expansion").glob("*.json"))
 
     def _file(self, table: str) -> Path:
         return self.dataroot / self.version / f"{table}.json"
@@ -196,21 +213,31 @@ class NuScenesSource:
         ids = [r["token"] for r in nmap.lane] + [r["token"] for r in nmap.lane_connector]
         lines: dict[str, np.ndarray] = {}  # usable: >= 2 distinct points
         degenerate: dict[str, np.ndarray] = {}  # 1 point: kept, without links, to be counted downstream
+        placed: dict[str, np.ndarray] = {}  # (2, 2) bounds of a lane without centreline points, from its polygon
+        no_arcs = []
         for t in ids:
             arcs = nmap.arcline_path_3.get(t, [])
             if not arcs:
-                continue
-            try:
-                pts = _centerline(discretize_lane(arcs, self.lane_resolution))
-            except (KeyError, TypeError, ValueError, ZeroDivisionError) as e:
-                raise DataError(f"{path}: arcline_path_3[{t!r}] is malformed ({type(e).__name__}: {e})") from e
+                no_arcs.append(t)
+                pts = np.zeros((0, 2))
+            else:
+                try:
+                    pts = _centerline(discretize_lane(arcs, self.lane_resolution))
+                except (KeyError, TypeError, ValueError, ZeroDivisionError) as e:
+                    raise DataError(f"{path}: arcline_path_3[{t!r}] is malformed ({type(e).__name__}: {e})") from e
             if len(pts) >= 2 and np.isfinite(pts).all():
                 lines[t] = pts
             elif len(pts) and np.isfinite(pts).all():
                 degenerate[t] = pts
+            else:  # no (finite) point: placed by its polygon, if it has one, so that the scene counts it
+                degenerate[t] = np.zeros((0, 2))
+                where = self._polygon_bounds(nmap, t)
+                if where is not None:
+                    placed[t] = where
         if degenerate:
-            log.warning("%s: %d lanes have a centreline of fewer than 2 distinct points (e.g. %s)", path,
-                        len(degenerate), next(iter(degenerate)))
+            log.warning("%s: %d lanes have a centreline of fewer than 2 distinct points (e.g. %s; %d with an empty "
+                        "arcline_path_3 list); they are counted as lanes_unusable", path, len(degenerate),
+                        next(iter(degenerate)), len(no_arcs))
         succ, pred = {}, {}
         for t in lines:
             c = nmap.connectivity.get(t, {})
@@ -219,7 +246,10 @@ class NuScenesSource:
         for t in degenerate:
             succ[t], pred[t] = [], []
         everything = {**lines, **degenerate}
-        bounds = np.array([np.r_[v.min(0), v.max(0)] for v in everything.values()]).reshape(-1, 4)
+        far = np.full(4, np.inf) * np.array([1, 1, -1, -1])  # bounds that no window hits
+        bounds = np.array([np.r_[v.min(0), v.max(0)] if len(v) else
+                           np.r_[placed[t][0], placed[t][1]] if t in placed else far
+                           for t, v in everything.items()]).reshape(-1, 4)
         polys = None
         if self.lane_polygons:
             polys = {}
@@ -231,28 +261,43 @@ class NuScenesSource:
         return {"ids": list(everything), "lines": everything, "succ": succ, "pred": pred, "bounds": bounds,
                 "polys": polys, "drivable": unary_union(drivable) if drivable else None}
 
+    @staticmethod
+    def _polygon_bounds(nmap, token: str) -> np.ndarray | None:
+        """(2, 2) [min xy, max xy] of a lane's polygon, or None."""
+        try:
+            rec = nmap.get("lane", token) if token in nmap._token2ind["lane"] else nmap.get("lane_connector", token)
+            b = nmap.extract_polygon(rec["polygon_token"]).bounds
+        except Exception:  # no polygon token / a broken polygon: the lane stays unplaced
+            return None
+        return np.array([b[:2], b[2:]], dtype=np.float64) if len(b) == 4 else None
+
     def _get(self, table: str, token: str, where: str) -> dict:
         try:
             return self.nusc.get(table, token)
         except KeyError:
             raise DataError(f"{where}: {token!r} is not a token of {self._file(table).name}") from None
 
-    def _tracks(self, rec: dict, samples: list[dict]) -> dict[str, Track]:
-        """Tracks by instance on the sample timeline; warns about prev/next pointers that disagree."""
-        T = len(samples)
+    def _tracks(self, rec: dict, samples: list[dict], slots: np.ndarray, T: int) -> tuple[dict[str, Track], Counter]:
+        """Tracks by instance on the T-slot timeline (sample k at slot slots[k]); warns about prev/next pointers
+        that disagree. Returns (tracks, counts of invalid headings)."""
         tracks: dict[str, Track] = {}
+        bad: dict[str, np.ndarray] = {}  # instance -> (T,) invalid rotation quaternion
         anns = self.nusc._token2ind["sample_annotation"]
         broken = Counter()
-        for k, s in enumerate(samples):
+        for s, k in zip(samples, slots):
             for at in s["anns"]:
                 ann = self._get("sample_annotation", at, f"{self._file('sample')}: sample {s['token']!r}")
                 inst = ann["instance_token"]
                 if inst not in tracks:
                     tracks[inst] = Track(np.zeros((T, 2)), np.zeros(T, bool), np.full(T, np.nan),
                                          ann["category_name"])
+                    bad[inst] = np.zeros(T, bool)
                 try:
                     xy = np.asarray(ann["translation"][:2], dtype=np.float64)  # null -> NaN
-                    yaw = _yaw(ann["rotation"])
+                    rot = ann["rotation"]
+                    if len(rot) != 4:
+                        raise ValueError(f"rotation has {len(rot)} components, not 4")
+                    yaw = _yaw(rot)
                 except (KeyError, TypeError, ValueError) as e:
                     raise DataError(f"{self._file('sample_annotation')}: record {at!r} has a malformed "
                                     f"translation/rotation ({type(e).__name__}: {e})") from e
@@ -260,13 +305,27 @@ class NuScenesSource:
                 tr.xy[k] = xy if xy.shape == (2,) else np.nan
                 tr.valid[k] = True
                 tr.heading[k] = yaw
+                bad[inst][k] = not math.isfinite(yaw)
                 for key in ("prev", "next"):
                     if ann.get(key) and ann[key] not in anns:
                         broken[key] += 1
         if broken:
             log.warning("scene %s: %d annotations have dangling prev/next pointers (%s); tracks are built "
                         "from the sample order and ignore them", rec["name"], sum(broken.values()), dict(broken))
-        return tracks
+        counts: Counter = Counter()
+        for inst, b in bad.items():
+            if b.any():
+                filled, unknown = fill_headings(tracks[inst].xy, tracks[inst].valid, tracks[inst].heading, b)
+                counts["headings_invalid"] += int(b.sum())
+                counts["headings_from_displacement"] += filled
+                counts["headings_unknown"] += unknown
+        if counts:
+            log.warning("scene %s: %d of %d annotations have an invalid rotation (NaN/inf or all-zero quaternion) "
+                        "in %s; %d headings taken from the past displacement, %d left unknown", rec["name"],
+                        counts["headings_invalid"], sum(len(s["anns"]) for s in samples),
+                        self._file("sample_annotation"), counts["headings_from_displacement"],
+                        counts["headings_unknown"])
+        return tracks, counts
 
     def _scene(self, rec: dict) -> Scene:
         samples = self._samples.get(rec["token"], [])
@@ -277,7 +336,14 @@ class NuScenesSource:
             raise DataError(f"{self._file('sample')}: scene {rec['name']!r} has two samples with the same "
                             f"timestamp {int(ts[np.flatnonzero(np.diff(ts) <= 0)[0]])}")
         ts = (ts - ts[0]) / 1e6
-        tracks = self._tracks(rec, samples)
+        kept, slots, counts = timeline_slots(ts, NUSC_DT)
+        if counts:
+            log.warning("scene %s: the timeline of %s does not follow the %.1f s keyframe rate (%s); windows "
+                        "never span a gap", rec["name"], self._file("sample"), NUSC_DT, dict(counts))
+        samples = [s for s, k in zip(samples, kept) if k]
+        ts, slots = regular_timestamps(ts, kept, slots, NUSC_DT), slots[kept]
+        tracks, heading_counts = self._tracks(rec, samples, slots, len(ts))
+        counts.update(heading_counts)
         log_rec = self._get("log", rec["log_token"], f"{self._file('scene')}: scene {rec['name']!r}")
         map_name = log_rec.get("location")
         if not isinstance(map_name, str) or not map_name:
@@ -301,7 +367,8 @@ class NuScenesSource:
             successors={t: [o for o in data["succ"][t] if o in keep] for t in ids},
             predecessors={t: [i for i in data["pred"][t] if i in keep] for t in ids},
             polygons={t: data["polys"][t] for t in ids if t in data["polys"]} if data["polys"] is not None else None)
-        return Scene(rec["name"], map_name, NUSC_DT, ts, tracks, lanes, drivable)
+        return Scene(rec["name"], map_name, NUSC_DT, ts, tracks, lanes, drivable,
+                     counts={k: int(v) for k, v in counts.items() if v})
 
     def scenes(self) -> Iterator[Scene]:
         """Scenes in table (or requested) order."""

@@ -4,6 +4,15 @@ Rules, stated once:
 - Time: the converter writes nuScenes at 10 Hz, linearly interpolated from the 2 Hz keyframes, so
   every `stride`-th step from index 0 is an original annotation, stride = round(0.5 s / sample_rate).
   Only those steps are kept; timestamps are `metadata.ts[::stride]` made relative to the first one.
+- Trust: pickles can run code when loaded, so they are read with `SafeUnpickler`, which builds only plain
+  builtins (dict, list, str, numbers, ...) and numpy arrays, dtypes and scalars. Anything else (a class, a
+  function such as `os.system` behind a `__reduce__`) is refused with a `DataError` naming the file and the
+  type, before any of it runs. Still, only read ScenarioNet data from a source you trust.
+- Timeline: `metadata.ts` is checked against `sample_rate` (`mtpp.data.scene.timeline_slots`): missing steps
+  become invalid steps, off-rate steps are dropped, a jump of more than 10 s cuts the timeline (the longest
+  part is kept); counted in `Scene.counts` and warned about.
+- Headings: a NaN/inf heading at a valid step is replaced by the past displacement direction
+  (`mtpp.data.scene.fill_headings`), counted and warned about.
 - Tracks: every object becomes a `Track` (cones and barriers too; later stages filter on category).
   Positions/headings at invalid steps are set to NaN (the pickle stores zeros there). Tracks with no
   valid keyframe are dropped. The category is the nuScenes name in `tracks[id].metadata.type`, else the
@@ -21,8 +30,8 @@ Rules, stated once:
   polygon in this export). The export has no nuScenes drivable_area layer, so parking lots etc. are
   missing.
 - Files: a pickle that is not a dict with any of `tracks`/`map_features`/`metadata` (for example
-  dataset_summary.pkl, dataset_mapping.pkl), or that needs modules we do not have to unpickle, is
-  another format: it is skipped with a warning and recorded in `source.skipped`. A pickle that has some
+  dataset_summary.pkl, dataset_mapping.pkl) is another format: it is skipped with a warning and recorded in
+  `source.skipped`. A pickle that has some
   of those keys but misses one, has a malformed entry, or cannot be unpickled at all (truncated,
   corrupt) is a broken scenario: `DataError` naming the file and key.
 """
@@ -30,6 +39,7 @@ from __future__ import annotations
 
 import logging
 import pickle
+from collections import Counter
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any, Final
@@ -38,7 +48,7 @@ import numpy as np
 import shapely
 from scipy.spatial import cKDTree
 
-from mtpp.data.scene import NUSC_DT, LaneGraph, Scene, Track
+from mtpp.data.scene import NUSC_DT, LaneGraph, Scene, Track, fill_headings, regular_timestamps, timeline_slots
 from mtpp.errors import DataError
 
 log = logging.getLogger(__name__)
@@ -53,6 +63,43 @@ SCENARIONET_TYPE_TO_CATEGORY: Final[dict[str, str]] = {
     "TRAFFIC_CONE": "movable_object.trafficcone",
     "TRAFFIC_BARRIER": "movable_object.barrier",
 }
+
+# (module, name) pairs a scenario pickle may reference: plain containers and numpy arrays/dtypes/scalars
+# (numpy 1 writes numpy.core.*, numpy 2 numpy._core.*).
+SAFE_GLOBALS: Final[frozenset[tuple[str, str]]] = frozenset(
+    [("builtins", n) for n in ("dict", "list", "tuple", "set", "frozenset", "str", "bytes", "bytearray", "int",
+                               "float", "complex", "bool", "slice", "range")]
+    + [("collections", "OrderedDict"), ("collections", "defaultdict"), ("numpy", "ndarray"), ("numpy", "dtype")]
+    + [(f"numpy.{core}.{mod}", n) for core in ("core", "_core")
+       for mod, n in (("multiarray", "_reconstruct"), ("multiarray", "scalar"), ("numeric", "_frombuffer"))]
+)
+
+
+class UnsafePickleError(pickle.UnpicklingError):
+    """A pickle references a type outside SAFE_GLOBALS."""
+
+
+class SafeUnpickler(pickle.Unpickler):
+    """Unpickler that resolves only SAFE_GLOBALS; anything else raises UnsafePickleError before it is built."""
+
+    def find_class(self, module: str, name: str):
+        if (module, name) in SAFE_GLOBALS:
+            return super().find_class(module, name)
+        raise UnsafePickleError(f"{module}.{name}")
+
+
+def safe_load(path: Path) -> Any:
+    """Unpickle one file with SafeUnpickler; DataError naming the file (and the refused type)."""
+    try:
+        with path.open("rb") as f:
+            return SafeUnpickler(f).load()
+    except UnsafePickleError as exc:
+        raise DataError(f"{path}: refusing to unpickle type '{exc}' (a ScenarioNet scenario holds only builtins and "
+                        f"numpy arrays; a pickle can run code, so only plain data is loaded)") from None
+    except OSError as exc:
+        raise DataError(f"{path}: cannot read ({exc.strerror or exc})") from exc
+    except Exception as exc:  # truncated or corrupt: a scenario we cannot read
+        raise DataError(f"{path}: cannot unpickle ({type(exc).__name__}: {exc})") from exc
 
 
 class ScenarioNetSource:
@@ -79,6 +126,11 @@ class ScenarioNetSource:
             raise DataError(f"no ScenarioNet scenario pickles under {self.root}")
         self.skipped: list[tuple[Path, str]] = []  # (file, reason) of pickles that are not scenarios
 
+    @staticmethod
+    def input_files(root: str | Path, **_ignored) -> tuple[Path, list[Path]]:
+        """(root, every `*.pkl` under it): the files this source reads, for the cache's input fingerprint."""
+        return Path(root), sorted(Path(root).rglob("*.pkl"))
+
     def scenes(self) -> Iterator[Scene]:
         """Yield one `Scene` per scenario pickle; raises DataError if none of the pickles is one."""
         self.skipped = []
@@ -97,13 +149,7 @@ class ScenarioNetSource:
     def load(self, path: str | Path) -> Scene | None:
         """One file as a Scene; None (and an entry in `skipped`) if it is not a scenario pickle."""
         path = Path(path)
-        try:
-            with path.open("rb") as f:
-                data = pickle.load(f)
-        except (ModuleNotFoundError, ImportError, AttributeError) as exc:
-            return self._skip(path, f"pickle needs code we do not have ({exc}); not a ScenarioNet scenario")
-        except Exception as exc:  # truncated or corrupt: a scenario we cannot read
-            raise DataError(f"{path}: cannot unpickle ({type(exc).__name__}: {exc})") from exc
+        data = safe_load(path)
         if not isinstance(data, dict):
             return self._skip(path, f"holds a {type(data).__name__}, not a scenario dict")
         present = [k for k in SCENARIO_KEYS if k in data]
@@ -150,30 +196,45 @@ def scene_from_scenario(
     stride = keyframe_stride if keyframe_stride is not None else max(1, round(NUSC_DT / sample_rate))
     dt = stride * sample_rate  # s between kept steps
     sdc_id = str(meta.get("sdc_id", "ego"))
-
-    tracks: dict[str, Track] = {}
-    num_raw = None
     raw_tracks = _get(data, "tracks", path, "")
     if not isinstance(raw_tracks, dict):
         raise DataError(f"{path}: 'tracks' is a {type(raw_tracks).__name__}, not a dict")
-    for tid, rec in raw_tracks.items():
-        state = _get(rec, "state", path, f"tracks.{tid}.")
-        where = f"tracks.{tid}.state."
+    states = {tid: _state(rec, tid, path) for tid, rec in raw_tracks.items()}  # tid -> (pos, valid, heading)
+    lengths = {len(v[0]) for v in states.values()}
+    if len(lengths) > 1:
+        tid = next(t for t, v in states.items() if len(v[0]) != len(next(iter(states.values()))[0]))
+        raise DataError(f"{path}: 'tracks.{tid}.state.position' has {len(states[tid][0])} steps, other tracks "
+                        f"{len(next(iter(states.values()))[0])}")
+    num_raw = lengths.pop() if lengths else None
+
+    counts: Counter = Counter()
+    ts_raw = meta.get("ts")
+    if ts_raw is not None and len(ts_raw) > 0:
         try:
-            pos = np.asarray(_get(state, "position", path, where), dtype=np.float64)
-            valid = np.asarray(_get(state, "valid", path, where)).astype(bool)
-            heading = np.asarray(_get(state, "heading", path, where), dtype=np.float64).reshape(-1)
+            ts_raw = np.asarray(ts_raw, dtype=np.float64).reshape(-1)  # (R,) s
         except (TypeError, ValueError) as exc:
-            raise DataError(f"{path}: malformed '{where}': {exc}") from exc
-        if pos.ndim != 2 or pos.shape[1] < 2 or len(valid) != len(pos) or len(heading) != len(pos):
-            raise DataError(
-                f"{path}: '{where}' shapes disagree: position {pos.shape}, valid {valid.shape}, "
-                f"heading {heading.shape}"
-            )
-        if num_raw is None:
-            num_raw = len(pos)
-        elif len(pos) != num_raw:
-            raise DataError(f"{path}: '{where}position' has {len(pos)} steps, other tracks {num_raw}")
+            raise DataError(f"{path}: malformed 'metadata.ts': {exc}") from exc
+        if num_raw is not None and len(ts_raw) != num_raw:
+            raise DataError(f"{path}: 'metadata.ts' has {len(ts_raw)} steps, tracks have {num_raw}")
+        if not np.isfinite(ts_raw).all() or np.any(np.diff(ts_raw) <= 0):
+            raise DataError(f"{path}: 'metadata.ts' must be finite and increasing")
+        kept, slots, counts = timeline_slots(ts_raw, sample_rate)
+        if counts:
+            log.warning("%s: 'metadata.ts' does not follow sample_rate %.3g s (%s); windows never span a gap",
+                        path, sample_rate, dict(counts))
+        ts = regular_timestamps(ts_raw, kept, slots, sample_rate)[::stride]  # (T,) s
+        slots = slots[kept]
+    else:
+        kept = slots = None
+        ts = np.arange(0 if num_raw is None else len(range(0, num_raw, stride))) * dt
+
+    tracks: dict[str, Track] = {}
+    for tid, (pos, valid, heading) in states.items():
+        if kept is not None:  # onto the regular grid of raw steps, invalid at missing ones
+            grid = int(slots.max()) + 1
+            p, v, h = np.zeros((grid, pos.shape[1])), np.zeros(grid, bool), np.zeros(grid)
+            p[slots], v[slots], h[slots] = pos[kept], valid[kept], heading[kept]
+            pos, valid, heading = p, v, h
         xy = pos[::stride, :2].copy()  # (T, 2) m
         v = valid[::stride].copy()  # (T,)
         hd = heading[::stride].copy()  # (T,) rad
@@ -181,16 +242,17 @@ def scene_from_scenario(
             continue
         xy[~v] = np.nan
         hd[~v] = np.nan
-        tracks[str(tid)] = Track(xy=xy, valid=v, heading=hd, category=_category(str(tid), rec, sdc_id))
-
-    ts_raw = meta.get("ts")
-    if ts_raw is not None and len(ts_raw) > 0:
-        ts = np.asarray(ts_raw, dtype=np.float64)[::stride]
-        ts = ts - ts[0]  # (T,) s
-    else:
-        ts = np.arange(0 if num_raw is None else len(range(0, num_raw, stride))) * dt
-    if num_raw is not None and len(ts) != len(range(0, num_raw, stride)):
-        raise DataError(f"{path}: 'metadata.ts' has {len(ts_raw)} steps, tracks have {num_raw}")
+        bad = v & ~np.isfinite(hd)
+        if bad.any():
+            filled, unknown = fill_headings(xy, v, hd, bad)
+            counts["headings_invalid"] += int(bad.sum())
+            counts["headings_from_displacement"] += filled
+            counts["headings_unknown"] += unknown
+        tracks[str(tid)] = Track(xy=xy, valid=v, heading=hd, category=_category(str(tid), raw_tracks[tid], sdc_id))
+    if counts["headings_invalid"]:
+        log.warning("%s: %d of %d keyframe headings are NaN/inf; %d taken from the past displacement, %d left "
+                    "unknown", path, counts["headings_invalid"], sum(int(t.valid.sum()) for t in tracks.values()),
+                    counts["headings_from_displacement"], counts["headings_unknown"])
 
     lanes = _lane_graph(_get(data, "map_features", path, ""), path, connect_tol_m, connect_max_angle_deg)
     return Scene(
@@ -201,7 +263,26 @@ def scene_from_scenario(
         tracks=tracks,
         lanes=lanes,
         drivable=_drivable(lanes),
+        counts={k: int(v) for k, v in counts.items() if v},
     )
+
+
+def _state(rec: Any, tid: Any, path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(position (R, >=2), valid (R,) bool, heading (R,)) of one raw track, checked."""
+    state = _get(rec, "state", path, f"tracks.{tid}.")
+    where = f"tracks.{tid}.state."
+    try:
+        pos = np.asarray(_get(state, "position", path, where), dtype=np.float64)
+        valid = np.asarray(_get(state, "valid", path, where)).astype(bool).reshape(-1)
+        heading = np.asarray(_get(state, "heading", path, where), dtype=np.float64).reshape(-1)
+    except (TypeError, ValueError) as exc:
+        raise DataError(f"{path}: malformed '{where}': {exc}") from exc
+    if pos.ndim != 2 or pos.shape[1] < 2 or len(valid) != len(pos) or len(heading) != len(pos):
+        raise DataError(
+            f"{path}: '{where}' shapes disagree: position {pos.shape}, valid {valid.shape}, "
+            f"heading {heading.shape}"
+        )
+    return pos, valid, heading
 
 
 def _category(tid: str, rec: dict, sdc_id: str) -> str:

@@ -3,6 +3,7 @@ real devkit (`NuScenes`, `NuScenesMap`, `PredictHelper`) loads it. Knows nothing
 
     generate_world(out_dir, scenes=60, seed=0) -> summary dict
     ensure_world(root, **params) -> dataroot (generated once per parameter set, atomically)
+    check_world_params(params) -> None (ConfigError naming `world.<key>` and its allowed range)
 """
 from __future__ import annotations
 
@@ -21,9 +22,41 @@ from mtpp.sources.world.shapes import town_shapes
 from mtpp.sources.world.traffic import simulate_scene
 from mtpp.sources.world.writer import CANVAS, MAP_NAMES, write_maps, write_tables
 
-__all__ = ["generate_world", "ensure_world", "scene_names", "MAP_NAMES"]
+__all__ = ["generate_world", "ensure_world", "world_folder", "check_world_params", "scene_names", "MAP_NAMES"]
 
 COMPLETE_MARKER = "_COMPLETE"
+MAX_SCENES = 624  # most scenes `scene_names` can name: 80% of them come from the 500 official train[200:]
+# key -> (lowest, highest, integer): the allowed range of each numeric generator parameter
+WORLD_RANGES = {"scenes": (1, MAX_SCENES, True), "seed": (0, None, True), "keyframes": (2, None, True),
+                "density": (0.0, None, False), "missing_connectors": (0.0, 1.0, False),
+                "turn_ratio": (0.0, None, False), "noise": (0.0, None, False), "lane_change_prob": (0.0, 1.0, False)}
+
+
+def check_world_params(params: dict, prefix: str = "world.") -> None:
+    """Raise ConfigError for an unknown key or a value outside its range (names `<prefix><key>`)."""
+    from mtpp.errors import ConfigError
+
+    known = [k for k in inspect.signature(generate_world).parameters if k != "out_dir"]
+    for key, value in params.items():
+        name = key.replace("_", "-") if prefix == "--" else key  # command-line flags have dashes
+        if key not in known:
+            raise ConfigError(f"{prefix}{name}: unknown world parameter; known: {', '.join(known)}")
+        if key in WORLD_RANGES:
+            lo, hi, integer = WORLD_RANGES[key]
+            ok = isinstance(value, (int, float)) and not isinstance(value, bool) and (not integer or int(value) == value)
+            strict = key == "density"  # vehicles per km: 0 would make scenes without traffic
+            if not ok or value < lo or (strict and value == lo) or (hi is not None and value > hi):
+                kind = "an integer" if integer else "a number"
+                span = f"{'>' if strict else '>='} {lo}" if hi is None else f"in [{lo}, {hi}]"
+                raise ConfigError(f"{prefix}{name}={value!r}: must be {kind} {span}")
+    if "maps" in params:
+        maps = params["maps"]
+        if isinstance(maps, str) or not maps or any(m not in MAP_NAMES for m in maps):
+            raise ConfigError(f"{prefix}maps={maps!r}: must be a non-empty list of {list(MAP_NAMES)}")
+    if "grid" in params:
+        g = params["grid"]
+        if isinstance(g, str) or len(g) != 2 or any(not isinstance(n, int) or isinstance(n, bool) or n < 2 for n in g):
+            raise ConfigError(f"{prefix}grid={g!r}: must be two integers >= 2 (junctions along x and y)")
 
 
 def scene_names(n: int, rng: np.random.Generator) -> list[str]:
@@ -101,19 +134,55 @@ def _params_key(params: dict) -> str:
     return hashlib.md5(blob.encode()).hexdigest()[:10]
 
 
+def world_folder(root: str | os.PathLike, **params) -> Path:
+    """Where `ensure_world(root, **params)` puts (or finds) the world."""
+    check_world_params(params)
+    return Path(root) / f"world-{_params_key(params)}"
+
+
+def _remove_dead_temporaries(root: Path) -> None:
+    """Remove `.world-*.tmp-<pid>` folders of processes that no longer run (a killed generation)."""
+    for stale in root.glob(".world-*.tmp-*"):
+        pid = stale.name.rsplit("-", 1)[-1]
+        if not pid.isdigit() or int(pid) == os.getpid():
+            continue
+        try:
+            os.kill(int(pid), 0)
+        except ProcessLookupError:
+            shutil.rmtree(stale, ignore_errors=True)
+        except PermissionError:  # alive, another user's
+            pass
+
+
 def ensure_world(root: str | os.PathLike, **params) -> Path:
     """Dataroot `root/world-<hash of params>`, generated only if it has no `_COMPLETE` marker.
 
     Generation goes into a temporary sibling folder that is renamed into place after the marker is written,
-    so an interrupted run never leaves a folder that looks complete.
+    so an interrupted run never leaves a folder that looks complete; an error removes it, and the temporaries
+    of dead processes are removed by the next call.
     """
+    from mtpp.errors import DataError
+
     root = Path(root)
-    root.mkdir(parents=True, exist_ok=True)
-    final = root / f"world-{_params_key(params)}"
+    final = world_folder(root, **params)
     if (final / COMPLETE_MARKER).exists():
         return final
     tmp = root / f".{final.name}.tmp-{os.getpid()}"
-    shutil.rmtree(tmp, ignore_errors=True)
+    try:
+        root.mkdir(parents=True, exist_ok=True)
+        _remove_dead_temporaries(root)
+        shutil.rmtree(tmp, ignore_errors=True)
+        return _generate_into(tmp, final, params)
+    except OSError as e:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise DataError(f"{e.filename or root}: cannot write the synthetic world ({e.strerror or e}); set "
+                        f"paths.data_dir to a writable folder with free space") from e
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+
+
+def _generate_into(tmp: Path, final: Path, params: dict) -> Path:
     summary = generate_world(tmp, **params)
     summary["dataroot"] = str(final)
     (tmp / COMPLETE_MARKER).write_text(json.dumps(summary, indent=1))

@@ -9,7 +9,8 @@ from pathlib import Path
 
 import numpy as np
 
-from mtpp.sources.world import MAP_NAMES, generate_world
+from mtpp.errors import MTPPError
+from mtpp.sources.world import MAP_NAMES, check_world_params, generate_world
 
 
 def plot_world(dataroot: str | Path, out_png: str | Path, *, map_name: str | None = None,
@@ -85,9 +86,21 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--version", default="v1.0-trainval")
     ap.add_argument("--plot", default=None, help="also save a PNG of the first map with lanes and tracks")
     args = ap.parse_args(argv)
-    s = generate_world(args.out, scenes=args.scenes, seed=args.seed, keyframes=args.keyframes,
-                       density=args.density, missing_connectors=args.missing_connectors,
-                       turn_ratio=args.turn_ratio, noise=args.noise, maps=tuple(args.maps), version=args.version)
+    params = dict(scenes=args.scenes, seed=args.seed, keyframes=args.keyframes, density=args.density,
+                  missing_connectors=args.missing_connectors, turn_ratio=args.turn_ratio, noise=args.noise,
+                  maps=tuple(args.maps), version=args.version)
+    try:
+        check_world_params(params, prefix="--")
+        out = Path(args.out)
+        if out.exists() and not out.is_dir():
+            raise MTPPError(f"--out {out}: exists and is not a folder")
+        try:
+            s = generate_world(out, **params)
+        except OSError as e:
+            raise MTPPError(f"{e.filename or out}: cannot write the world ({e.strerror or e})") from e
+    except MTPPError as e:
+        print(f"mtpp: error: {e}", file=sys.stderr)
+        return 2
     print(f"mtpp-world: wrote {s['dataroot']} ({s['version']}) in {s['seconds']:.1f} s")
     print(f"  scenes        {s['scenes']} x {s['keyframes']} keyframes on {', '.join(s['maps'])}")
     print(f"  map           {s['lanes']} lanes, {s['connectors']} connectors ({s['connectors_missing']} left out)")

@@ -1,0 +1,180 @@
+"""Checks of the composed config, before anything is built: every numeric knob against its allowed range
+(a `ConfigError` naming the key and the range), and checkpoint files (`ConfigError`/`DataError` naming the file).
+
+A rule is one row of `RANGES`: key -> (kind, low, high), where kind is "int" or "float", low/high are
+inclusive bounds (None = open), and a "(" prefix on the kind makes the low bound exclusive (> low).
+"""
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+from omegaconf import DictConfig, ListConfig, OmegaConf
+
+from mtpp.errors import ConfigError, DataError
+
+INT, FLOAT, POS_FLOAT = "int", "float", "(float"  # POS_FLOAT: > low
+RANGES: dict[str, tuple[str, float | None, float | None]] = {
+    "data.batch_size": (INT, 1, None),
+    "data.eval_batch_size": (INT, 1, None),
+    "data.num_workers": (INT, 0, None),
+    "data.process_workers": (INT, 1, None),
+    "data.turn_upsampling": (INT, 1, None),
+    "data.max_train_samples": (INT, 1, None),
+    "data.max_eval_samples": (INT, 1, None),
+    "data.process.history_steps": (INT, 1, None),
+    "data.process.future_steps": (INT, 1, None),
+    "data.process.max_angle_deg": (FLOAT, 0, 180),
+    "data.process.points_ahead": (INT, 1, None),
+    "data.process.spacing": (POS_FLOAT, 0, None),
+    "data.process.on_lane_distance": (FLOAT, 0, None),
+    "data.process.lane_radius": (POS_FLOAT, 0, None),
+    "data.process.max_join_distance": (POS_FLOAT, 0, None),
+    "data.process.min_side_offset": (FLOAT, 0, None),
+    "data.process.raster_size": (INT, 0, None),
+    "data.process.raster_extent": (POS_FLOAT, 0, None),
+    "data.process.raster_resolution": (POS_FLOAT, 0, None),
+    "data.process.turn_threshold_deg": (FLOAT, 0, 180),
+    "data.process.min_direction_speed": (FLOAT, 0, None),
+    "model.d_model": (INT, 1, None),
+    "model.encoder_layers": (INT, 1, None),
+    "model.decoder_layers": (INT, 1, None),
+    "model.heads": (INT, 1, None),
+    "model.ff_dim": (INT, 1, None),
+    "model.dropout": (FLOAT, 0, 0.99),
+    "model.fusion_dim": (INT, 1, None),
+    "model.map_dim": (INT, 1, None),
+    "model.history_features": (INT, 1, None),
+    "model.future_steps": (INT, 1, None),
+    "model.num_paths": (INT, 1, None),
+    "model.lane_points": (INT, 2, None),
+    "model.raster_size": (INT, 0, None),
+    "model.classifier_dim": (INT, 1, None),
+    "model.generator_dim": (INT, 1, None),
+    "model.position_scale": (POS_FLOAT, 0, None),
+    "model.alpha": (FLOAT, 0, 1),
+    "model.lr": (POS_FLOAT, 0, None),
+    "model.lr_decay": (POS_FLOAT, 0, 1),
+    "model.plot_every_n_epochs": (INT, 0, None),
+    "trainer.max_epochs": (INT, -1, None),
+    "trainer.max_steps": (INT, -1, None),
+    "trainer.gradient_clip_val": (FLOAT, 0, None),
+    "trainer.log_every_n_steps": (INT, 1, None),
+    "trainer.check_val_every_n_epoch": (INT, 1, None),
+    "seed": (INT, 0, 2**32 - 1),
+}
+
+CHOICES: dict[str, tuple] = {
+    "data.process.smoothing": ("filter", "none", "track", False),
+    "data.process.target": ("raw", "smoothed"),
+    "data.process.frame": ("translation", "heading"),
+    "data.process.extension": ("geometric", "graph"),
+    "data.split.kind": ("random", "challenge"),
+    "model.map_encoder": ("none", "map", "lane"),
+    "model.decoding": ("ar", "nar"),
+}
+
+
+def _span(kind: str, lo, hi) -> str:
+    word = "an integer" if kind == INT else "a number"
+    if hi is None:
+        return f"{word} {'>' if kind.startswith('(') else '>='} {lo}"
+    return f"{word} in {'(' if kind.startswith('(') else '['}{lo}, {hi}]"
+
+
+def check_value(key: str, value, kind: str, lo, hi) -> None:
+    """ConfigError naming `key` and the allowed range when `value` is outside it (None passes: 'unset')."""
+    if value is None:
+        return
+    number = isinstance(value, (int, float)) and not isinstance(value, bool)
+    ok = number and math.isfinite(value) and (kind != INT or float(value).is_integer())
+    if ok:
+        ok = (value > lo if kind.startswith("(") else value >= lo) if lo is not None else True
+        ok = ok and (hi is None or value <= hi)
+    if not ok:
+        raise ConfigError(f"{key}={value!r}: must be {_span(kind, lo, hi)}")
+
+
+def check_config(cfg: DictConfig, task: str = "train") -> None:
+    """Every knob of RANGES present in `cfg`, plus the rules that span keys; `task` is train | eval | compare."""
+    for key, (kind, lo, hi) in RANGES.items():
+        try:
+            value = OmegaConf.select(cfg, key, throw_on_missing=False)
+        except Exception as e:  # an interpolation that cannot be resolved
+            raise ConfigError(f"{key}: cannot be resolved ({e})".replace("\n", " ")) from None
+        if isinstance(value, (DictConfig, ListConfig)):
+            raise ConfigError(f"{key}: must be {_span(kind, lo, hi)}, got a {type(value).__name__}")
+        check_value(key, value, kind, lo, hi)
+    for key, allowed in CHOICES.items():
+        value = OmegaConf.select(cfg, key, default=None)
+        if value is not None and value not in allowed:
+            raise ConfigError(f"{key}={value!r}: must be one of {', '.join(str(a) for a in allowed if a is not False)}")
+    model = cfg.get("model")
+    if model is not None and model.get("d_model") and model.get("heads") and model.d_model % model.heads:
+        raise ConfigError(f"model.heads={model.heads} must divide model.d_model={model.d_model} "
+                          f"(each attention head gets d_model / heads channels)")
+    split = OmegaConf.select(cfg, "data.split.ratios", default=None)
+    if split is not None:
+        r = list(split)
+        if len(r) != 3 or not all(isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
+                                  and x >= 0 for x in r) or sum(r) <= 0:
+            raise ConfigError(f"data.split.ratios={r}: must be three numbers >= 0 (train, val, test) with a "
+                              f"positive sum")
+        if r[0] == 0 and task == "train":
+            raise ConfigError(f"data.split.ratios={r}: the train share is 0, so there is nothing to train on")
+    if task == "train":
+        trainer = cfg.get("trainer") or {}
+        if trainer.get("max_epochs") == 0 or trainer.get("max_steps") == 0:
+            key = "trainer.max_epochs" if trainer.get("max_epochs") == 0 else "trainer.max_steps"
+            raise ConfigError(f"{key}=0 trains nothing, and the untrained model would be reported as MTPP; "
+                              f"train at least one epoch, or score a checkpoint with eval.py ckpt_path=...")
+    if OmegaConf.select(cfg, "data._target_", default="").endswith("MTPPDataModule") and \
+            str(OmegaConf.select(cfg, "data.source._target_", default="")).endswith("SyntheticSource"):
+        from mtpp.sources.world import check_world_params
+
+        world = OmegaConf.select(cfg, "world", default=None)
+        check_world_params(OmegaConf.to_container(world, resolve=True) if world is not None else {})
+
+
+def check_checkpoint(path: str | Path, key: str = "ckpt_path") -> dict:
+    """Load the checkpoint file `path` (the value of config key `key`) on the CPU; one-line errors for a missing
+    file, a folder, a truncated file or a file that is not a Lightning checkpoint. Returns the loaded dict."""
+    import torch
+
+    p = Path(path)
+    if not p.exists():
+        raise ConfigError(f"{key}={path}: no such checkpoint file")
+    if p.is_dir():
+        found = sorted(q.name for q in p.rglob("*.ckpt"))[:3]
+        hint = f" (it holds {', '.join(found)})" if found else ""
+        raise ConfigError(f"{key}={path}: is a folder, not a checkpoint file{hint}")
+    try:
+        ckpt = torch.load(p, map_location="cpu", weights_only=False)
+    except Exception as e:  # truncated zip, not a torch file at all, unpickling errors
+        msg = str(e).splitlines()[0] if str(e) else ""
+        raise DataError(f"{p}: not a readable checkpoint, truncated or of another format "
+                        f"({type(e).__name__}: {msg[:200]})") from None
+    if not isinstance(ckpt, dict) or "state_dict" not in ckpt:
+        raise DataError(f"{p}: not a Lightning checkpoint (no 'state_dict')")
+    return ckpt
+
+
+def check_state_fits(ckpt: dict, path: str | Path, model) -> None:
+    """ConfigError when the checkpoint's tensors do not fit `model` (built from the config), naming the first."""
+    own = model.state_dict()
+    theirs = ckpt["state_dict"]
+    missing = [k for k in own if k not in theirs]
+    unexpected = [k for k in theirs if k not in own]
+    wrong = [k for k in own if k in theirs and tuple(own[k].shape) != tuple(theirs[k].shape)]
+    if not (missing or unexpected or wrong):
+        return
+    if wrong:
+        k = wrong[0]
+        detail = f"{len(wrong)} tensors differ in shape, e.g. {k}: checkpoint {tuple(theirs[k].shape)}, " \
+                 f"config {tuple(own[k].shape)}"
+    else:
+        detail = f"{len(missing)} tensors missing, {len(unexpected)} unexpected (e.g. {(missing or unexpected)[0]})"
+    hp = ckpt.get("hyper_parameters") or {}
+    shown = {k: hp[k] for k in ("map_encoder", "d_model", "encoder_layers", "decoder_layers", "heads") if k in hp}
+    raise ConfigError(f"{path}: the checkpoint does not fit the model config: {detail}; use the model settings it "
+                      f"was trained with ({shown})")
