@@ -62,7 +62,8 @@ def reference_scene(scene: Scene, cfg: ProcessConfig) -> tuple[dict[str, np.ndar
                 d = xy[t] - xy[t - 1]
                 rot = float(np.arctan2(d[1], d[0])) if np.hypot(*d) > 1e-3 else float(np.nan_to_num(track.heading[t]))
             inputs = SampleInputs(pos, rot, direction, xy[t - H : t + 1], sel)
-            row = sample_row(inputs, xy_target[t + 1 : t + 1 + T], (track.heading[t], track.heading[t + T]), cfg)
+            row = sample_row(inputs, xy_target[t + 1 : t + 1 + T], (track.heading[t], track.heading[t + T]), cfg,
+                             scene.dt)
             for k, v in row.items():
                 rows[k].append(v)
             rows["instance"].append(inst_idx)

@@ -274,6 +274,7 @@ def test_invalid_quaternions_counted_and_repaired(world, tiny_world, tmp_path, k
         k, s = repaired_agree(c, b)
         known, same = known + k, same + s
     assert known > 0 and same >= 0.9 * known, (same, known)  # the repaired headings give the clean turn labels
+    assert turns <= 1.3 * clean_turns, (turns, clean_turns)  # stopped cars without a heading are no "turns"
     OUTCOMES[f"{kind} rotation quaternions"] = (f"dropped: headings_invalid={n}, headings_from_displacement="
                                                 f"{rep['headings_from_displacement']}, turns {clean_turns} -> {turns}, "
                                                 f"kept {clean['kept']} -> {rep['kept']}, turn label as clean on "
@@ -294,6 +295,7 @@ def test_scenarionet_all_nan_headings(tmp_path):
     b, _, cb = process_scene(broken, ProcessConfig())
     known, same = repaired_agree(clean, broken)
     assert known > 0 and same >= 0.9 * known, (same, known)
+    assert b["turn"].sum() <= 1.3 * a["turn"].sum(), (int(b["turn"].sum()), int(a["turn"].sum()))
     OUTCOMES["ScenarioNet all-NaN headings"] = (f"dropped: headings_invalid={broken.counts['headings_invalid']}, "
                                                 f"from displacement {broken.counts['headings_from_displacement']}, "
                                                 f"turns {int(a['turn'].sum())} -> {int(b['turn'].sum())}, kept "

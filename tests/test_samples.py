@@ -92,6 +92,9 @@ def test_helpers_known_answers():
     assert heading_change(h, f, (0.1, -0.2)) == pytest.approx(0.3)  # annotated headings win
     assert heading_change(h, f, (3.0, -3.0)) == pytest.approx(2 * np.pi - 6.0)  # wrapped
     assert heading_change(h, f, (np.nan, 0.0)) == pytest.approx(np.pi / 2)
+    jitter = np.array([[0.0, 0.0], [0.05, 0.0]])  # a stopped car without a heading: its direction is noise
+    assert heading_change(jitter, np.array([[0.0, 0.0], [0.0, -0.04]]), (np.nan, np.nan), min_step=0.5) == 0.0
+    assert heading_change(h, f, (np.nan, np.nan), min_step=0.5) == pytest.approx(np.pi / 2)  # moving: kept
     np.testing.assert_allclose(rotate(np.array([[1.0, 0.0]]), np.pi / 2), [[0.0, 1.0]], atol=1e-12)
     feats = motion_features(np.stack([np.arange(5.0) * 2, np.zeros(5)], 1), dt=0.5)
     np.testing.assert_allclose(feats[:, 2], 4.0)  # vx = 2 m / 0.5 s

@@ -109,17 +109,21 @@ def frame_to_world(points: np.ndarray, origin: np.ndarray, rotation) -> np.ndarr
     return world + o.reshape(o.shape[:-1] + (1,) * (p.ndim - o.ndim) + (2,))
 
 
-def heading_change(history: np.ndarray, future: np.ndarray, headings: tuple[float, float] | None = None) -> float:
+def heading_change(history: np.ndarray, future: np.ndarray, headings: tuple[float, float] | None = None,
+                   min_step: float = 0.0) -> float:
     """Absolute heading change (radians) between now and the end of the future.
 
     Uses the annotated headings (now, end) when both are finite: displacement directions of a stopped
-    car are noise. Otherwise the directions of the last history step and the last future step.
+    car are noise. Otherwise the directions of the last history step and the last future step; if either
+    step is shorter than `min_step` m (a stopped car without a heading), there is no direction: 0.
     """
     if headings is not None and np.isfinite(headings).all():
         a = headings[1] - headings[0]
     else:
         d0 = history[-1] - history[-2]
         d1 = future[-1] - future[-2]
+        if min(np.hypot(*d0), np.hypot(*d1)) < min_step:
+            return 0.0
         a = np.arctan2(d1[1], d1[0]) - np.arctan2(d0[1], d0[0])
     return float(abs((a + np.pi) % (2 * np.pi) - np.pi))
 
@@ -203,7 +207,8 @@ def frame_inputs(s: SampleInputs) -> tuple[np.ndarray, np.ndarray]:
     return rotate(s.history - s.position, -s.rotation), lanes
 
 
-def sample_row(s: SampleInputs, future: np.ndarray, headings: tuple[float, float], cfg: ProcessConfig) -> dict:
+def sample_row(s: SampleInputs, future: np.ndarray, headings: tuple[float, float], cfg: ProcessConfig,
+               dt: float = 0.5) -> dict:
     """The cached values of one kept sample: its inputs plus the target `future` (T, 2) world positions and
     the annotated headings (now, end of future), which only the turn label (upsampling) uses."""
     fut_f = rotate(future - s.position, -s.rotation)
@@ -212,7 +217,8 @@ def sample_row(s: SampleInputs, future: np.ndarray, headings: tuple[float, float
     return {
         "history": hist_f, "future": fut_f, "lanes": lanes_f, "lane_mask": mask,
         "lane_label": lane_label(fut_f, lanes_f, mask), "origin": s.position, "rotation": s.rotation,
-        "turn": heading_change(s.history, future, headings) > np.deg2rad(cfg.turn_threshold_deg),
+        "turn": heading_change(s.history, future, headings, cfg.min_direction_speed * dt)
+        > np.deg2rad(cfg.turn_threshold_deg),
     }
 
 
@@ -252,7 +258,8 @@ def process_scene(scene: Scene, cfg: ProcessConfig) -> tuple[dict[str, np.ndarra
             if s is None:
                 counts[f"dropped_{reason}"] += 1
                 continue
-            row = sample_row(s, xy_target[t + 1 : t + 1 + T], (float(track.heading[t]), float(track.heading[t + T])), cfg)
+            row = sample_row(s, xy_target[t + 1 : t + 1 + T], (float(track.heading[t]), float(track.heading[t + T])),
+                             cfg, scene.dt)
             for k, v in row.items():
                 rows[k].append(v)
             rows["instance"].append(inst_idx)
