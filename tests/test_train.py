@@ -79,3 +79,33 @@ def test_cli_config_error_exits_2(data_dir, tmp_path):
                         f"hydra.run.dir={tmp_path}"], capture_output=True, text=True, cwd=tmp_path, timeout=300)
     assert r.returncode == 2, r.stderr[-2000:]
     assert "ckpt_path" in r.stderr and "Traceback" not in r.stderr
+
+
+TINY_WITHOUT_DEBUG = ["+world.scenes=6", "+world.grid=[4,3]", "+world.density=12.0", "data.batch_size=32",
+                      "data.eval_batch_size=64", "data.process_workers=1", "model.d_model=32", "model.encoder_layers=1",
+                      "model.decoder_layers=1", "model.heads=2", "model.ff_dim=64", "model.fusion_dim=64"]
+
+
+@pytest.mark.parametrize("mode", ["fdr", "overfit"])
+def test_debug_modes_run(data_dir, tmp_path, mode):
+    """debug=fdr (recommended to build the cache before a parallel sweep) and debug=overfit, as documented."""
+    extra = ["trainer.max_epochs=3", "trainer.limit_val_batches=1", "trainer.limit_test_batches=1",
+             "trainer.overfit_batches=1"] if mode == "overfit" else []
+    with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
+        cfg = compose("train", overrides=[f"paths.data_dir={data_dir}", f"paths.output_dir={tmp_path}",
+                                          f"debug={mode}", "logger=csv", *TINY_WITHOUT_DEBUG, *extra])
+    metrics = train(cfg)
+    if mode == "fdr":
+        assert metrics == {} and json.loads((tmp_path / "metrics.json").read_text())["data/kept"] > 0
+    else:
+        assert metrics["test/FDE_6s"] > 0
+
+
+def test_debug_tracebacks_shows_the_full_traceback(tmp_path):
+    base = [sys.executable, str(ROOT / "train.py"), "data=nuscenes", f"data.dataroot={tmp_path / 'missing'}",
+            f"hydra.run.dir={tmp_path / 'run'}"]
+    short = subprocess.run(base, capture_output=True, text=True, timeout=300)
+    assert short.returncode == 2 and "Traceback" not in short.stderr and "mtpp: error:" in short.stderr
+    full = subprocess.run(base + ["debug_tracebacks=true"], capture_output=True, text=True, timeout=300)
+    assert full.returncode != 0 and "Traceback (most recent call last)" in full.stderr
+    assert "HYDRA_FULL_ERROR=1 for a complete" not in full.stderr

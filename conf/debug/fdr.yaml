@@ -5,6 +5,8 @@ trainer:
   enable_checkpointing: false
 callbacks:
   model_checkpoint: null
+  last_checkpoint: null
+  lr_monitor: null             # no logger to monitor with
 logger: null
 test: false
 debug_tracebacks: true

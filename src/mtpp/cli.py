@@ -28,7 +28,10 @@ def fail(message: str) -> NoReturn:
 
 def run_guarded(fn: Callable, cfg) -> object:
     """Run fn(cfg); an MTPPError, a config object Hydra cannot build, or a file-system error (not writable, disk
-    full) becomes one line on stderr and exit code 2 (unless debug_tracebacks)."""
+    full) becomes one line on stderr and exit code 2. With debug_tracebacks=true every error shows its full
+    traceback (Hydra's full-error mode, instead of its one-line "set HYDRA_FULL_ERROR=1" hint)."""
+    if cfg.get("debug_tracebacks", False):
+        os.environ["HYDRA_FULL_ERROR"] = "1"  # read by Hydra when it reports the exception we re-raise
     try:
         return fn(cfg)
     except (MTPPError, InstantiationException, OSError) as e:

@@ -102,7 +102,7 @@ def train(cfg: DictConfig) -> dict[str, float]:
             raise ConfigError(f"testing returned no metrics (test split sizes: {dm.split_sizes()}); check "
                               f"trainer.limit_test_batches")
         metrics.update({k: float(v) for k, v in results[0].items()})
-        metrics.update(baseline_metrics(cfg, dm))
+        metrics.update(baseline_metrics(cfg, dm, trainer))
     log_hparams_with_metrics(trainer, hparams, metrics)
     summary = {**metrics, **{f"choice/{k}": v for k, v in choices().items()}, **dm.evaluation_choices,
                **{f"data/{k}": v for k, v in dm.report.items()}, **provenance(),
@@ -125,13 +125,20 @@ def log_hparams_with_metrics(trainer: L.Trainer, hparams: dict, metrics: dict[st
             lg.log_hyperparams(hparams, metrics=hp_metrics)
 
 
-def baseline_metrics(cfg: DictConfig, dm) -> dict[str, float]:
-    """Physics baselines on exactly the test samples MTPP was scored on."""
+def baseline_metrics(cfg: DictConfig, dm, trainer: L.Trainer | None = None) -> dict[str, float]:
+    """Physics baselines on exactly the test batches MTPP was scored on (the first `trainer.num_test_batches`
+    of the unshuffled test loader, so `limit_test_batches` applies to both)."""
+    import itertools
+
     from mtpp.baselines.evaluate import evaluate_baseline
 
+    limit = None
+    if trainer is not None and trainer.num_test_batches:
+        n = trainer.num_test_batches[0]
+        limit = None if n == float("inf") else int(n)
     out = {}
     for name in cfg.get("baseline_rows") or []:
-        for k, v in evaluate_baseline(name, dm.test_dataloader()).items():
+        for k, v in evaluate_baseline(name, itertools.islice(dm.test_dataloader(), limit)).items():
             out[f"baseline/{name}/{k}"] = v
     return out
 

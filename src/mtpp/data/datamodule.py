@@ -191,8 +191,11 @@ class MTPPDataModule(L.LightningDataModule):
         if "torch_rng_state" in state and trainer is not None and trainer.state.fn == "fit":
             torch.set_rng_state(state["torch_rng_state"])
 
-    def train_dataloader(self) -> ResumableDataLoader:
+    def train_dataloader(self) -> DataLoader:
         ds = self.dataset("train", augment=True)
+        if self.trainer is not None and self.trainer.overfit_batches:  # debug=overfit: Lightning swaps in its own
+            return DataLoader(ds, batch_size=self.batch_size, shuffle=False,  # sequential sampler, so no resumable one
+                              num_workers=self.num_workers, collate_fn=Batch.collate)
         # its own generator: the per-iteration base seed of the workers is then not drawn from the global RNG,
         # whose stream must not depend on when (or how often, after a resume) the loader is iterated
         gen = torch.Generator().manual_seed(self.seed)
