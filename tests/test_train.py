@@ -109,3 +109,25 @@ def test_debug_tracebacks_shows_the_full_traceback(tmp_path):
     full = subprocess.run(base + ["debug_tracebacks=true"], capture_output=True, text=True, timeout=300)
     assert full.returncode != 0 and "Traceback (most recent call last)" in full.stderr
     assert "HYDRA_FULL_ERROR=1 for a complete" not in full.stderr
+
+
+def test_readme_resume_command_uses_the_runs_own_config(data_dir, tmp_path):
+    """The README's `python train.py hydra.run.dir=<run> ckpt_path=last` on a run made with experiment=quick."""
+    run = tmp_path / "run"
+    common = [sys.executable, str(ROOT / "train.py")]
+    first = subprocess.run(common + ["experiment=quick", "debug=tiny", f"paths.data_dir={data_dir}", "logger=csv",
+                                     "trainer.max_epochs=1", f"hydra.run.dir={run}"],
+                           capture_output=True, text=True, timeout=600)
+    assert first.returncode == 0, first.stderr[-2000:]
+    saved = {f: (run / ".hydra" / f).read_text() for f in ("config.yaml", "overrides.yaml")}
+    conflict = subprocess.run(common + [f"hydra.run.dir={run}", "ckpt_path=last", "model=none"],
+                              capture_output=True, text=True, timeout=300)
+    assert conflict.returncode == 2 and conflict.stderr.count("\n") == 1 and "conflicts with the run's own" in conflict.stderr
+    resumed = subprocess.run(common + [f"hydra.run.dir={run}", "ckpt_path=last", "trainer.max_epochs=2"],
+                             capture_output=True, text=True, timeout=600)
+    assert resumed.returncode == 0, resumed.stderr[-2000:]
+    assert {f: (run / ".hydra" / f).read_text() for f in saved} == saved  # the run's own files are untouched
+    again = (run / ".hydra" / "resume-1" / "overrides.yaml").read_text()
+    assert "experiment=quick" in again and "trainer.max_epochs=2" in again
+    ckpt = torch.load(run / "checkpoints" / "last.ckpt", map_location="cpu", weights_only=False)
+    assert ckpt["epoch"] >= 1 and ckpt["hyper_parameters"]["d_model"] == 32  # debug=tiny's size, kept

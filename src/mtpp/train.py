@@ -149,7 +149,13 @@ def _hydra_main(cfg: DictConfig) -> None:
 
 
 def main() -> None:
-    """`mtpp-train` / `python train.py`: an unknown group option (model=foo) is one line and exit code 2 too."""
+    """`mtpp-train` / `python train.py`: an unknown group option (model=foo) is one line and exit code 2 too;
+    `hydra.run.dir=<run> ckpt_path=last` resumes with that run's own saved overrides (mtpp.resume)."""
+    import sys
+
+    from mtpp.resume import resume_argv
+
+    sys.argv[1:] = resume_argv(sys.argv[1:])
     check_group_options("train")
     _hydra_main()
 
