@@ -48,3 +48,15 @@ def test_plot_cli(cache, tmp_path):
         F.resolve_sample(cache, 10**9)
     sid = cache.sample_id(3)
     assert F.resolve_sample(cache, f"{sid[0]}/{sid[1]}/{sid[2]}") == 3
+
+
+SCENARIONET = __import__("pathlib").Path(__file__).parents[2] / "shared" / "data" / "nuscenes-mini-scenarionet"
+
+
+@pytest.mark.skipif(not SCENARIONET.is_dir(), reason="shared ScenarioNet scenes not found")
+def test_plot_cli_on_a_scenarionet_cache(tmp_path):
+    """mtpp-plot works on any source, including one without a scene filter (ScenarioNet)."""
+    cache = F.open_cache(overrides=[f"paths.data_dir={tmp_path / 'data'}", "data=scenarionet",
+                                    f"data.dataroot={SCENARIONET}", "data.process_workers=1"])
+    F.main(["--cache", str(cache.folder), "--auto", "1", "--kind", "lanes", "--out", str(tmp_path)])
+    assert len(list(tmp_path.glob("lanes_*.png"))) == 1

@@ -83,13 +83,13 @@ def pick_samples(cache: SampleCache, n: int, rows: np.ndarray | None = None) -> 
 
 def load_scene(cache: SampleCache, name: str):
     """The source Scene `name`, re-read through the cache's source config."""
-    from hydra.utils import instantiate
+    import inspect
+
+    from hydra.utils import get_class, instantiate
 
     src = dict(cache.meta["source"])
-    try:
-        source = instantiate({**src, "scenes": [name]})
-    except TypeError:  # a source without a scene filter
-        source = instantiate(src)
+    takes_filter = "scenes" in inspect.signature(get_class(src["_target_"])).parameters
+    source = instantiate({**src, "scenes": [name]} if takes_filter else src)  # ScenarioNet has no scene filter
     for scene in source.scenes():
         if scene.name == name:
             return scene
