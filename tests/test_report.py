@@ -146,3 +146,29 @@ def test_run_missing_plans_only_what_is_absent(tmp_path):
     assert sorted(" ".join(sorted(p[1:])) for p in planned) == ["decoding=ar model=map", "decoding=ar model=none",
                                                         "decoding=nar model=lane"]
     assert all(p[0] == "experiment=quick" for p in planned)
+
+
+def test_split_and_leaky_runs_are_never_averaged_with_honest_ones(tmp_path):
+    from mtpp.report.runs import scan_runs
+
+    root = tmp_path / "outputs"
+    fake_run(root / "honest", "lane", "ar", [0.3] * 6, [0.4] * 6)
+    leaky = fake_run(root / "leaky", "lane", "ar", [0.1] * 6, [0.2] * 6)
+    challenge = fake_run(root / "challenge", "lane", "ar", [0.5] * 6, [0.6] * 6)
+    for folder, process, split in ((leaky, {"smoothing": "track"}, None), (challenge, {}, {"kind": "challenge"})):
+        cfg = OmegaConf.load(folder / ".hydra" / "config.yaml")
+        cfg.data.process.update(process)
+        if split:
+            cfg.data.split = split
+        OmegaConf.save(cfg, folder / ".hydra" / "config.yaml")
+    groups = scan_runs([root])
+    assert len(groups) == 3 and all(len(g.paths) == 1 for g in groups)
+    labels = {g.paths[0].name: g.setting.label for g in groups}
+    assert labels["honest"] == "ours (synthetic, 3 ep)"
+    assert "smoothing=track LEAKS THE FUTURE" in labels["leaky"] and "split=challenge" in labels["challenge"]
+
+
+def test_dry_run_writes_nothing(runs, tmp_path):
+    out = tmp_path / "reports"
+    report_main([str(runs), "--run-missing", "--dry-run", "--out", str(out), "--sweeps", "decoding"])
+    assert not out.exists()

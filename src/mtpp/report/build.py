@@ -125,6 +125,8 @@ def main(argv: list[str] | None = None) -> None:
             sys.exit(2)
     if args.run_missing:
         run_missing(roots, args.sweeps, base, args.dry_run)
+    if args.dry_run:
+        return  # a dry run writes nothing
     md, csv = write_report(roots, args.out)
     print(f"wrote {md} and {csv}")
 

@@ -32,7 +32,12 @@ VARIANT_PATHS: dict[str, tuple[str, ...]] = {
 SETTING_PATHS: dict[str, tuple[str, ...]] = {
     "epochs": ("trainer", "max_epochs"),
     "max_train_samples": ("data", "max_train_samples"),
+    "split": ("data", "split", "kind"),  # random (8:1:1) | challenge: different test samples
+    "smoothing": ("data", "process", "smoothing"),  # filter | none | track (leaks the future)
+    "target": ("data", "process", "target"),  # raw | smoothed
 }
+# The values a label leaves out because they are the honest defaults.
+SETTING_DEFAULTS = {"split": "random", "smoothing": "filter", "target": "raw"}
 # Used when the real config cannot be composed (the values of conf/ at the time of writing).
 FALLBACK_DEFAULTS = {"alpha": 0.5, "rotation": True, "turn_upsampling": 6, "frame": "translation",
                      "extension": "geometric"}
@@ -47,12 +52,20 @@ class Setting:
     debug: str | None = None
     epochs: int | None = None
     max_train_samples: int | None = None
+    split: str | None = None
+    smoothing: str | None = None
+    target: str | None = None
 
     @property
     def label(self) -> str:
         parts = [self.data] + [p for p in (self.experiment, self.debug) if p]
         if self.epochs is not None:
             parts.append(f"{self.epochs} ep")
+        for k, honest in SETTING_DEFAULTS.items():
+            v = getattr(self, k)
+            if v is not None and str(v) != honest:
+                parts.append(f"{k}={v}" + (" LEAKS THE FUTURE" if k == "smoothing" and str(v) in ("track", "True")
+                                           else ""))
         return f"ours ({', '.join(parts)})"
 
 
@@ -89,8 +102,16 @@ def key_of(config: dict, choices: dict) -> tuple[Setting, dict]:
     if variant["decoding"] is None:
         variant["decoding"] = choices.get("decoding")
     s = {k: _get(config, p) for k, p in SETTING_PATHS.items()}
+    for k in SETTING_DEFAULTS:  # runs without the key in their config: metrics.json's choice/*, else the default
+        if s[k] is None:
+            s[k] = choices.get(k, SETTING_DEFAULTS[k])
+    if s["smoothing"] is True:  # configs before causal inputs: `smoothing: true` smoothed whole tracks
+        s["smoothing"] = "track"
+    if s["smoothing"] is False:
+        s["smoothing"] = "none"
     setting = Setting(data=str(choices.get("data") or "synthetic"), experiment=choices.get("experiment") or None,
-                      debug=choices.get("debug") or None, epochs=s["epochs"], max_train_samples=s["max_train_samples"])
+                      debug=choices.get("debug") or None, epochs=s["epochs"], max_train_samples=s["max_train_samples"],
+                      split=str(s["split"]), smoothing=str(s["smoothing"]), target=str(s["target"]))
     return setting, variant
 
 
