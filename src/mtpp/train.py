@@ -95,9 +95,15 @@ def train(cfg: DictConfig) -> dict[str, float]:
         lg.log_hyperparams(hparams)
     trainer.fit(model, datamodule=dm, ckpt_path=ckpt_path)
     metrics: dict[str, float] = {}
+    metrics_ckpt: dict = {}
     if run_test:
         has_best = trainer.checkpoint_callback is not None and trainer.checkpoint_callback.best_model_path
+        if not has_best:
+            log.warning("no best checkpoint was written (no validation ran after a checkpoint step?): testing the "
+                        "final weights; metrics.json records ckpt/tested=final")
         results = trainer.test(model, datamodule=dm, ckpt_path="best" if has_best else None)
+        metrics_ckpt = {"ckpt/tested": str(trainer.checkpoint_callback.best_model_path) if has_best else "final",
+                        "ckpt/best": str(trainer.checkpoint_callback.best_model_path) if has_best else None}
         if not results:
             raise ConfigError(f"testing returned no metrics (test split sizes: {dm.split_sizes()}); check "
                               f"trainer.limit_test_batches")
@@ -106,7 +112,7 @@ def train(cfg: DictConfig) -> dict[str, float]:
     log_hparams_with_metrics(trainer, hparams, metrics)
     summary = {**metrics, **{f"choice/{k}": v for k, v in choices().items()}, **dm.evaluation_choices,
                **{f"data/{k}": v for k, v in dm.report.items()}, **provenance(),
-               "run/baseline_rows": [str(b) for b in cfg.get("baseline_rows") or []]}
+               "run/baseline_rows": [str(b) for b in cfg.get("baseline_rows") or []], **metrics_ckpt}
     write_json_atomic(out_dir / "metrics.json", summary)
     if metrics:
         print(summary_table(metrics, cfg.get("baseline_rows")))
