@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import logging
+import time
 from pathlib import Path
 
 import hydra
@@ -77,6 +78,7 @@ def wants_test(cfg: DictConfig, dm) -> bool:
 
 
 def train(cfg: DictConfig) -> dict[str, float]:
+    started = time.perf_counter()
     check_config(cfg, "train")
     out_dir = Path(cfg.paths.output_dir)
     L.seed_everything(cfg.seed, workers=True)
@@ -112,7 +114,8 @@ def train(cfg: DictConfig) -> dict[str, float]:
     log_hparams_with_metrics(trainer, hparams, metrics)
     summary = {**metrics, **{f"choice/{k}": v for k, v in choices().items()}, **dm.evaluation_choices,
                **{f"data/{k}": v for k, v in dm.report.items()}, **provenance(),
-               "run/baseline_rows": [str(b) for b in cfg.get("baseline_rows") or []], **metrics_ckpt}
+               "run/baseline_rows": [str(b) for b in cfg.get("baseline_rows") or []], **metrics_ckpt,
+               "run/seconds": round(time.perf_counter() - started, 1)}
     write_json_atomic(out_dir / "metrics.json", summary)
     if metrics:
         print(summary_table(metrics, cfg.get("baseline_rows")))

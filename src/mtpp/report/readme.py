@@ -113,7 +113,10 @@ def blocks() -> dict[str, str]:
         tables_block = _stamp(meta, [TABLES.command()]) + f"\n{len(runs)} training runs.\n\n" + table
     else:
         tables_block = None
-    out = {"main": _stamp(main, [STEPS[0].command()]) + "\n" + summary_table(main, main.get("run/baseline_rows", []))}
+    secs = main.get("run/seconds")
+    took = f"It took {secs / 60:.1f} min on the machine that made it (data processing included).\n\n" if secs else ""
+    out = {"main": _stamp(main, [STEPS[0].command()]) + "\n" + took
+           + summary_table(main, main.get("run/baseline_rows", []))}
     for kind, eval_step, cmp_step in (("synthetic", STEPS[1], STEPS[2]), ("real", STEPS[3], STEPS[4])):
         res = _read(ROOT / cmp_step.name / "compare.json")
         n = int(next(iter(res["methods"].values()))[f"{res['split']}/samples"])
