@@ -2,8 +2,11 @@
 PY ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
-# CPU build of torch by default; for CUDA: make install TORCH_SPEC="torch --index-url https://download.pytorch.org/whl/cu124"
+# CPU build of torch by default; for CUDA: make install TORCH_SPEC=torch TORCH_INDEX=https://download.pytorch.org/whl/cu124
+# (TORCH_SPEC is one pip requirement; TORCH_INDEX, if set, is the package index torch alone is installed from).
 TORCH_SPEC ?= torch==2.13.0
+TORCH_INDEX ?=
+TORCH_INDEX_ARG := $(if $(strip $(TORCH_INDEX)),--index-url "$(strip $(TORCH_INDEX))")
 STAMP := $(VENV)/.installed
 
 .PHONY: install install-trajectron run results test test-all clean
@@ -11,8 +14,8 @@ STAMP := $(VENV)/.installed
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
 	$(BIN)/python -m pip install -q --upgrade pip
-	$(BIN)/python -m pip install -q "$(TORCH_SPEC)"
-	$(BIN)/python -m pip install -q -e ".[dev]"
+	$(BIN)/python -m pip install -q "$(TORCH_SPEC)" $(TORCH_INDEX_ARG)
+	$(BIN)/python -m pip install -q -e ".[dev,sweep]"
 	touch $(STAMP)
 
 install: $(STAMP)

@@ -4,6 +4,7 @@ from __future__ import annotations
 import json
 import logging
 import os
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -29,12 +30,16 @@ def fail(message: str) -> NoReturn:
 def run_guarded(fn: Callable, cfg) -> object:
     """Run fn(cfg); an MTPPError, a config object Hydra cannot build, or a file-system error (not writable, disk
     full) becomes one line on stderr and exit code 2. With debug_tracebacks=true every error shows its full
-    traceback (Hydra's full-error mode, instead of its one-line "set HYDRA_FULL_ERROR=1" hint)."""
+    traceback (Hydra's full-error mode, instead of its one-line "set HYDRA_FULL_ERROR=1" hint). On any failure,
+    a run folder that holds nothing but Hydra's own files is removed (`_remove_empty_run_dir`)."""
     if cfg.get("debug_tracebacks", False):
         os.environ["HYDRA_FULL_ERROR"] = "1"  # read by Hydra when it reports the exception we re-raise
     try:
         return fn(cfg)
-    except (MTPPError, InstantiationException, OSError) as e:
+    except BaseException as e:
+        _remove_empty_run_dir()
+        if not isinstance(e, (MTPPError, InstantiationException, OSError)):
+            raise
         err: BaseException = e
         while isinstance(err, InstantiationException) and err.__cause__ is not None:
             err = err.__cause__  # Hydra wraps errors raised while it builds a source
@@ -48,6 +53,23 @@ def run_guarded(fn: Callable, cfg) -> object:
         if isinstance(e, InstantiationException):  # e.g. an unknown or mistyped constructor argument
             fail(f"{e} (rerun with debug_tracebacks=true for the traceback)")
         raise
+
+
+def _remove_empty_run_dir() -> None:
+    """After a failure: remove this job's run folder if it holds nothing but Hydra's own files (.hydra/ and the
+    job's .log), so failed runs leave no empty outputs/<task>/<time>/ behind. Never masks the run's own error."""
+    try:
+        from hydra.core.hydra_config import HydraConfig
+
+        if not HydraConfig.initialized():
+            return  # composed outside @hydra.main (tests): no run folder of ours
+        hc = HydraConfig.get()
+        run_dir = Path(hc.runtime.output_dir)
+        own = {".hydra", f"{hc.job.name}.log"}
+        if run_dir.is_dir() and all(p.name in own for p in run_dir.iterdir()):
+            shutil.rmtree(run_dir)
+    except Exception:  # noqa: BLE001 - cleanup is best effort
+        pass
 
 
 def check_group_options(config_name: str, argv: list[str] | None = None) -> None:
