@@ -29,7 +29,7 @@ install-trajectron: $(STAMP)
 run: $(STAMP)
 	$(BIN)/python train.py experiment=quick $(ARGS)
 
-# Every results table of the README, regenerated from runs of this commit (~45 min on 2 cores).
+# Every results table of the README, regenerated from runs of this commit (~25 min on an idle 2-core machine).
 results: $(STAMP)
 	$(BIN)/python -m mtpp.report.readme --run --tables $(ARGS)
 

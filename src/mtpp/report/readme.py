@@ -49,7 +49,7 @@ STEPS = (
                           f"predictions={{'MTPP (synthetic-trained)': {ROOT}/eval-real/predictions.npz}}", BASELINES)),
 )
 TABLES = Step("tables", ("python", "-m", "mtpp.report", f"{ROOT}/tables", "--run-missing", "--experiment", "tables",
-                         "--sweeps", "decoding", "ablation", "alpha", "augmentation", "--out", f"{ROOT}/tables"))
+                         "--sweeps", "decoding", "ablation", "--out", f"{ROOT}/tables"))  # Tables 1, 2, 5
 
 
 def best_checkpoint(run: Path) -> Path:
@@ -143,7 +143,7 @@ def fill(readme: str, new: dict[str, str]) -> str:
 def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(prog="mtpp-results", description=__doc__.split("\n")[0])
     p.add_argument("--run", action="store_true", help=f"delete {ROOT}, then run every step (about 15 min on 2 cores)")
-    p.add_argument("--tables", action="store_true", help="with --run: also the paper's tables (11 runs, ~30 min more)")
+    p.add_argument("--tables", action="store_true", help="with --run: also the paper's Tables 1, 2 and 5 (4 runs, ~10 min more)")
     p.add_argument("--readme", type=Path, default=Path("README.md"))
     args = p.parse_args(argv)
     if args.run:
