@@ -1,8 +1,9 @@
 """Benchmark online inference: latency of `Predictor.predict` (lane processing + network + world transform) for
 1 and 32 agents of a synthetic scene, with the eager naive rollout, the eager key/value-cached rollout and the
-torch.export program (`Predictor.export`). Paper sizes; the three interleaved in one fresh process.
+torch.export program (`Predictor.export`). Paper sizes; the three interleaved call by call in one fresh process
+(benchmarks/_timing.py): medians with the p10-p90 spread, and one RATIO line per method and agent count.
 
-    python benchmarks/bench_inference.py [--map lane] [--agents 1 32] [--repeats 20]
+    python benchmarks/bench_inference.py [--map lane] [--agents 1 32] [--repeats 20] [--threads N]
 """
 from __future__ import annotations
 
@@ -16,6 +17,8 @@ from multiprocessing import get_context
 from pathlib import Path
 
 import numpy as np
+
+from _timing import load, load_note, ratio_line, spread
 
 H = 4  # history steps besides the current one (conf/data/_process.yaml)
 
@@ -47,13 +50,15 @@ def scene_inputs(tmp: Path, want: int) -> dict:
 METHODS = ("naive", "cached", "exported")
 
 
-def _time(ckpt: str, inputs_file: str, agents: list[int], repeats: int) -> dict:
-    """All three methods in one process, calls interleaved round-robin (so load changes hit all alike);
-    median ms per call."""
+def _time(ckpt: str, inputs_file: str, agents: list[int], repeats: int, threads: int | None) -> dict:
+    """All three methods in one process, calls interleaved round-robin, the order reversed every other round
+    (so load changes hit all alike); seconds per call, and the load average before and after."""
     import torch
 
     from mtpp.predictor import Predictor
 
+    if threads:
+        torch.set_num_threads(threads)
     x = pickle.loads(Path(inputs_file).read_bytes())
     predictors = {m: Predictor.from_checkpoint(ckpt, incremental=m != "naive") for m in METHODS}
     predictors["exported"].load_exported(Path(ckpt).with_suffix(".pt2"))
@@ -68,13 +73,14 @@ def _time(ckpt: str, inputs_file: str, agents: list[int], repeats: int) -> dict:
             first = p.predict(hist)  # warm-up (and the lane extension memo, as in a running system)
             out[m][n] = {"paths": np.stack([first[k].paths for k in hist if not first[k].dropped]),
                          "kept": sum(not q.dropped for q in first.values())}
-        for _ in range(repeats if n <= 8 else max(3, repeats // 4)):
-            for m, p in predictors.items():
+        before = load()
+        for r in range(repeats if n <= 8 else max(3, repeats // 4)):
+            for m in METHODS if r % 2 == 0 else reversed(METHODS):
                 t0 = time.perf_counter()
-                p.predict(hist)
+                predictors[m].predict(hist)
                 times[m].append(time.perf_counter() - t0)
         for m in METHODS:
-            out[m][n]["ms"] = float(np.median(times[m])) * 1e3
+            out[m][n]["s"], out[m][n]["load"] = times[m], (before, load())
     out["peak"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     out["threads"] = torch.get_num_threads()
     return out
@@ -90,6 +96,7 @@ def main() -> None:
     parser.add_argument("--map", default="lane", choices=["none", "map", "lane"])
     parser.add_argument("--agents", type=int, nargs="+", default=[1, 32])
     parser.add_argument("--repeats", type=int, default=20)
+    parser.add_argument("--threads", type=int, help="torch intra-op threads (default: torch's, one per core)")
     args = parser.parse_args()
     import lightning as L
     import torch
@@ -113,16 +120,24 @@ def main() -> None:
         t0 = time.perf_counter()
         Predictor.from_checkpoint(ckpt).export(ckpt.with_suffix(".pt2"))
         export_s = time.perf_counter() - t0
-        res = in_subprocess(_time, str(ckpt), str(tmp / "inputs.pkl"), args.agents, args.repeats)
-    print(f"model {args.map}/ar, paper sizes, torch threads {res['threads']}; "
+        res = in_subprocess(_time, str(ckpt), str(tmp / "inputs.pkl"), args.agents, args.repeats, args.threads)
+    print(f"model {args.map}/ar, paper sizes, torch threads {res['threads']}; {load_note()}; "
           f"Predictor.export took {export_s:.0f} s; peak RSS of the process with all three {res['peak']:.0f} MiB")
-    print(f"{'method':<10} {'agents':>6} {'ms/call':>8} {'agents/s':>9} {'ratio vs naive':>15} {'max|diff| m':>12}")
+    print(f"{'method':<10} {'agents':>6} {'ms/call [p10-p90]':>20} {'agents/s':>9} {'ratio vs naive':>15} "
+          f"{'max|diff| m':>12}")
+    lines = []
     for n in args.agents:
+        base = res["naive"][n]["s"]
         for m in METHODS:
-            r = res[m]
-            diff = np.abs(r[n]["paths"] - res["cached"][n]["paths"]).max()
-            print(f"{m:<10} {r[n]['kept']:>6} {r[n]['ms']:>8.1f} {n / r[n]['ms'] * 1e3:>9.0f} "
-                  f"{res['naive'][n]['ms'] / r[n]['ms']:>15.2f} {diff:>12.1e}")
+            r = res[m][n]
+            med, lo, hi = spread(r["s"])
+            diff = np.abs(r["paths"] - res["cached"][n]["paths"]).max()
+            ratio = spread([b / t for b, t in zip(base, r["s"])])[0]
+            print(f"{m:<10} {r['kept']:>6} {f'{med * 1e3:.1f} [{lo * 1e3:.1f}-{hi * 1e3:.1f}]':>20} "
+                  f"{n / med:>9.0f} {ratio:>15.2f} {diff:>12.1e}")
+            if m != "naive":
+                lines.append(ratio_line(f"inference agents={n}", m, "naive", base, r["s"], *r["load"]))
+    print("\n".join(lines))
 
 
 if __name__ == "__main__":

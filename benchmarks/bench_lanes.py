@@ -1,7 +1,11 @@
 """Benchmark lane selection: the per-agent reference `select_lanes` vs `LaneIndex.select`, on a synthetic
 grid city of a few hundred chunked lanes; checks that both give identical selections and drop reasons.
+The agents are taken in chunks, and each chunk is timed with every method in turn (the order reversed every
+other chunk, benchmarks/_timing.py), so load from other jobs hits all alike: "cold" is a fresh index meeting
+each chunk for the first time, "warm" an index that has seen every agent once. Rates are totals over the
+chunks; each method prints one RATIO line (per-chunk speed-ups: median and p10-p90).
 
-    python benchmarks/bench_lanes.py [--blocks 3] [--agents 1000] [--extension geometric graph]
+    python benchmarks/bench_lanes.py [--blocks 3] [--agents 1000] [--chunks 10] [--extension geometric graph]
 
 `make_grid_map` and `random_agents` are also used by tests/test_lanes.py.
 """
@@ -126,9 +130,12 @@ def same_result(a: tuple[LaneSelection | None, str | None], b: tuple[LaneSelecti
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--blocks", type=int, default=3)
+    from _timing import load, load_note, ratio_line  # here, not at the top: tests import this file for its map helpers
+
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--blocks", type=int, default=3, help="grid blocks per side of the synthetic city")
     parser.add_argument("--agents", type=int, default=1000)
+    parser.add_argument("--chunks", type=int, default=10, help="agent chunks, each timed with every method in turn")
     parser.add_argument("--extension", nargs="+", default=["geometric", "graph"])
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args()
@@ -138,32 +145,51 @@ def main() -> None:
     index = LaneIndex(raw, successors=succ)
     build_s = time.perf_counter() - t0
     pos, vel = random_agents(raw, args.agents, seed=args.seed)
+    chunks = np.array_split(np.arange(args.agents), args.chunks)
     print(f"map: {len(index)} lanes ({sum(len(v) for v in index.resampled.values())} centre points), "
-          f"index built in {build_s * 1e3:.1f} ms; {args.agents} agents")
+          f"index built in {build_s * 1e3:.1f} ms; {args.agents} agents in {args.chunks} interleaved chunks; "
+          f"{load_note()}")
     print(f"{'extension':<10} {'method':<18} {'agents/s':>10} {'ms/agent':>9} {'x naive':>8}")
+    lines = []
     for ext in args.extension:
         kw = dict(extension=ext, successors=succ)
-        t0 = time.perf_counter()
-        naive = [select_lanes_with_reason(p, v, index.resampled, **kw) for p, v in zip(pos, vel)]
-        t_naive = time.perf_counter() - t0
-        rows = [("select_lanes", t_naive)]
-        fresh = LaneIndex(raw, successors=succ)
-        for label in ("LaneIndex (cold)", "LaneIndex (warm)"):
-            t0 = time.perf_counter()
-            fast = [fresh.select(p, v, extension=ext) for p, v in zip(pos, vel)]
-            rows.append((label, time.perf_counter() - t0))
-            bad = sum(not same_result(a, b) for a, b in zip(naive, fast))
+        cold, warm = LaneIndex(raw, successors=succ), LaneIndex(raw, successors=succ)
+        for p, v in zip(pos, vel):  # warm: every agent's lanes already met once
+            warm.select(p, v, extension=ext)
+        methods = {"select_lanes": lambda p, v: select_lanes_with_reason(p, v, index.resampled, **kw),
+                   "LaneIndex (cold)": lambda p, v: cold.select(p, v, extension=ext),
+                   "LaneIndex (warm)": lambda p, v: warm.select(p, v, extension=ext)}
+        times = {m: [] for m in methods}
+        results: dict[str, list] = {m: [None] * args.agents for m in methods}
+        before = load()
+        for i, chunk in enumerate(chunks):
+            for m in methods if i % 2 == 0 else reversed(methods):
+                t0 = time.perf_counter()
+                out = [methods[m](pos[a], vel[a]) for a in chunk]
+                times[m].append(time.perf_counter() - t0)
+                for a, res in zip(chunk, out):
+                    results[m][a] = res
+        after = load()
+        naive = results["select_lanes"]
+        for m in methods:
+            bad = sum(not same_result(a, b) for a, b in zip(naive, results[m]))
             if bad:
-                raise SystemExit(f"{label} differs from select_lanes on {bad} agents ({ext})")
-        for label, t in rows:
-            print(f"{ext:<10} {label:<18} {args.agents / t:>10.0f} {t / args.agents * 1e3:>9.3f} "
-                  f"{t_naive / t:>8.1f}")
+                raise SystemExit(f"{m} differs from select_lanes on {bad} agents ({ext})")
+        total = {m: sum(t) for m, t in times.items()}
+        for m, t in total.items():
+            print(f"{ext:<10} {m:<18} {args.agents / t:>10.0f} {t / args.agents * 1e3:>9.3f} "
+                  f"{total['select_lanes'] / t:>8.1f}")
+            if m != "select_lanes":
+                short = "index-" + m.split("(")[1].rstrip(")")
+                lines.append(ratio_line(f"lanes {ext}", short, "select_lanes", times["select_lanes"], times[m],
+                                        before, after))
         reasons = Counter(r or "selected" for _, r in naive)
         print(f"{'':<10} outcomes: {dict(sorted(reasons.items()))}; all {args.agents} identical")
     for offset in (0.0, 1.5):
         share = chained_side_share(index, succ, pos, vel, offset)
         print(f"min_side_offset={offset}: {share:.0%} of selected agents have a side lane that is the "
               f"middle lane's own successor/predecessor chunk")
+    print("\n".join(lines))
 
 
 def chained_side_share(index: LaneIndex, succ: dict[str, list[str]], pos: np.ndarray, vel: np.ndarray,

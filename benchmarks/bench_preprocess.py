@@ -2,13 +2,16 @@
 (a) the reference path, written here as a plain loop (select_lanes per agent on the resampled centrelines,
 one SceneRaster.patch per sample) vs (b) production `process_scene` (LaneIndex, batched raster), each in a
 fresh process (own peak RSS), single core; checks equal outputs; (c) `build_cache` with 2 workers end to end.
-Extrapolates to nuScenes trainval.
+Extrapolates to nuScenes trainval. Every figure is printed with the 1-minute load average it was measured
+under (before-after; compare with the core count): on a shared machine a "missed" goal under load is not a
+verdict, and the RATIO lines (benchmarks/_timing.py) carry the load too.
 
     python benchmarks/bench_preprocess.py [--scenes 16] [--reference-scenes 4] [--dataroot DIR]
 """
 from __future__ import annotations
 
 import argparse
+import os
 import pickle
 import resource
 import tempfile
@@ -19,6 +22,8 @@ from multiprocessing import get_context
 from pathlib import Path
 
 import numpy as np
+
+from _timing import load, load_note, ratio_line
 
 from mtpp.data.lanes import resample_lanes, select_lanes_with_reason
 from mtpp.data.raster import SceneRaster
@@ -111,8 +116,11 @@ def _build_cache(scenes_file: str, cfg: dict, folder: str, workers: int) -> dict
 
 
 def in_subprocess(fn, *args):
+    """fn(*args) in a fresh process; its result dict gains "load": (load average before, after)."""
+    before = load()
     with ProcessPoolExecutor(1, mp_context=get_context("spawn")) as pool:
-        return pool.submit(fn, *args).result()
+        out = pool.submit(fn, *args).result()
+    return {**out, "load": (before, load())}
 
 
 def compare(a: list[dict], b: list[dict]) -> float:
@@ -150,6 +158,7 @@ def main() -> None:
                   f"vehicles) in {time.perf_counter() - t0:.0f} s")
         root = args.dataroot or tmp / "world"
         scenes = list(NuScenesSource(root, version=args.version).scenes())
+        print(load_note())
         (tmp / "scenes.pkl").write_bytes(pickle.dumps(scenes))
         n_ref = min(args.reference_scenes, len(scenes))
         ref = in_subprocess(_run, "reference", str(tmp / "scenes.pkl"), n_ref, cfg)
@@ -166,21 +175,28 @@ def main() -> None:
     ]
     print(f"\n{len(scenes)} scenes; {n_all} candidate agent-samples ({prod['kept']} kept); outputs of (a) and (b) "
           f"on {n_ref} scenes: max |diff| {diff:.1e}, counts {ref['kept']} vs {prod_ref['kept']} kept")
-    print(f"{'method':<44} {'cand/s':>9} {'cand/s/core':>11} {'ms/scene':>9} {'peak RSS MiB':>13} {'ratio':>7}")
+    cores = len(os.sched_getaffinity(0))
+    print(f"{'method':<44} {'cand/s':>9} {'cand/s/core':>11} {'ms/scene':>9} {'peak RSS MiB':>13} {'ratio':>7} "
+          f"{'load':>9}")
     base = ref["candidates"] / ref["seconds"]
-    for name, r, n, cores in rows:
+    for name, r, n, workers in rows:
         rate = n / r["seconds"]
         n_sc = n_ref if "(a)" in name or f"{n_ref} scenes" in name else len(scenes)
-        print(f"{name:<44} {rate:>9.0f} {rate / cores:>11.0f} {r['seconds'] / n_sc * 1e3:>9.0f} "
-              f"{r['peak_mib']:>13.0f} {rate / base:>7.1f}")
+        print(f"{name:<44} {rate:>9.0f} {rate / workers:>11.0f} {r['seconds'] / n_sc * 1e3:>9.0f} "
+              f"{r['peak_mib']:>13.0f} {rate / base:>7.1f} {'%.1f-%.1f' % r['load']:>9}")
     total = TRAINVAL_SCENES * VEHICLES * (KEYFRAMES - cfg["history_steps"] - cfg["future_steps"])
     per_core = n_all / prod["seconds"]
     for name, rate in (("reference", 2 * base), ("process_scene", 2 * per_core),
                        ("build_cache 2 workers (measured)", n_all / cache2["seconds"])):
         print(f"trainval extrapolation, {name} on 2 cores: {total} candidates -> {total / rate / 60:.1f} min")
-    print(f"goal >= 2000 candidate agent-samples/s per core: {'met' if per_core >= 2000 else 'missed'} "
-          f"({per_core:.0f}); trainval < 10 min on 2 cores: "
-          f"{'met' if total / (n_all / cache2['seconds']) < 600 else 'missed'}")
+    busy = max(prod["load"]) > cores - 0.5  # other jobs shared the cores (the run itself adds 1)
+    verdict = "met" if per_core >= 2000 else "not met here (under load: rerun on a quiet machine)" if busy else "missed"
+    print(f"goal >= 2000 candidate agent-samples/s per core: {verdict} ({per_core:.0f}/core, measured at load "
+          f"{'%.1f-%.1f' % prod['load']} on {cores} cores); trainval < 10 min on 2 cores: "
+          f"{'met' if total / (n_all / cache2['seconds']) < 600 else 'missed'} (load {'%.1f-%.1f' % cache2['load']})")
+    t_ref, t_prod = [ref["seconds"] / ref["candidates"]], [prod_ref["seconds"] / prod_ref["candidates"]]
+    print(ratio_line("preprocess per candidate", "process_scene", "reference", t_ref, t_prod,
+                     min(ref["load"][0], prod_ref["load"][0]), max(ref["load"][1], prod_ref["load"][1])))
     if diff > 0 or ref["kept"] != prod_ref["kept"]:
         raise SystemExit("reference and production outputs differ")
 

@@ -1,5 +1,6 @@
 """MTPP model: the composed configs carry the paper's sizes, forward shapes, lane masking, AR vs NAR,
-incremental == naive decoding, the loss formula, overfitting a tiny batch, checkpoint round-trip."""
+incremental == naive decoding (the training loop and the fast inference loop), the loss formula, overfitting a
+tiny batch, checkpoint round-trip."""
 from __future__ import annotations
 
 import itertools
@@ -16,7 +17,8 @@ from torch.utils.data import DataLoader
 from mtpp.data.batch import Batch
 from mtpp.errors import TrainingError
 from mtpp.models import LaneEncoder, MTPPModule, RasterEncoder
-from mtpp.models.layers import cached_layer_step, causal_mask, project_memory
+from mtpp.models import MTPPNet
+from mtpp.models.layers import LayerRollout, cached_layer_step, causal_mask, project_memory
 
 CONF_DIR = str(Path(__file__).resolve().parents[1] / "conf")
 COMBOS = list(itertools.product(["none", "map", "lane"], ["ar", "nar"]))
@@ -137,10 +139,12 @@ def test_nar_teacher_forcing_uses_ground_truth_ar_does_not():
 def test_incremental_matches_naive(map_kind):
     module = tiny(map_kind, dropout=0.1, decoder_layers=3).eval()
     x = batch(5)
-    fast = module(x).paths
-    module.net.incremental = False
-    naive = module(x).paths
-    assert (fast - naive).abs().max() < 1e-4
+    cached = module(x).paths  # gradients on: the autograd loop
+    with torch.no_grad():
+        fast = module(x).paths  # the inference loop
+        module.net.incremental = False
+        naive = module(x).paths
+    assert (cached - naive).abs().max() < 1e-5 and (fast - naive).abs().max() < 1e-5
 
 
 def test_cached_layer_step_matches_layer_pre_and_post_norm():
@@ -154,6 +158,56 @@ def test_cached_layer_step_matches_layer_pre_and_post_norm():
             y, cache = cached_layer_step(layer, tgt[:, t : t + 1], cache, kv)
             steps.append(y)
         assert (torch.cat(steps, 1) - full).abs().max() < 1e-5
+
+
+@pytest.mark.parametrize("norm_first,activation,memory_len", [(False, "relu", 2), (True, "gelu", 3)])
+def test_layer_rollout_matches_layer(norm_first, activation, memory_len):
+    """The inference step over its preallocated cache gives the layer's causal output position by position
+    (MTPP's two memory tokens take the sigmoid form of the cross-attention, other lengths the softmax)."""
+    torch.manual_seed(0)
+    layer = nn.TransformerDecoderLayer(16, 4, 32, 0.1, activation=activation, batch_first=True,
+                                       norm_first=norm_first).eval()
+    tgt, mem = torch.randn(3, 7, 16), torch.randn(3, memory_len, 16)
+    with torch.no_grad():
+        full = layer(tgt, mem, tgt_mask=causal_mask(7, tgt.device))  # (3, 7, 16)
+        rollout = LayerRollout(layer, mem, steps=7)
+        steps = torch.stack([rollout.step(tgt[:, t], t) for t in range(7)], dim=1)  # (3, 7, 16)
+    assert (steps - full).abs().max() < 1e-5
+
+
+def test_fast_rollout_equals_naive_at_paper_sizes():
+    """Inference (eval, no grad) takes the fast loop; at the paper's sizes its paths equal the naive rollout's
+    to 1e-5 m, and it leaves the parameters untouched."""
+    torch.manual_seed(0)
+    net = MTPPNet("lane").eval()  # paper sizes, dropout 0.1 (off in eval)
+    before = {k: v.clone() for k, v in net.state_dict().items()}
+    x = Batch.collate([sample(r=64, seed=i) for i in range(4)])  # the paper's 64x64 raster
+    args = (x.features, x.lanes, x.lane_mask, x.raster)
+    with torch.no_grad():
+        fast = net(*args).paths
+        net.incremental = False
+        naive = net(*args).paths
+    assert fast.shape == (4, 3, 12, 2) and (fast - naive).abs().max() < 1e-5
+    assert all(torch.equal(v, net.state_dict()[k]) for k, v in before.items())
+
+
+def test_fast_rollout_only_without_grad_and_dropout():
+    """The decoder picks the autograd/dropout loop whenever it trains or gradients are on; both loops agree."""
+    module = tiny("lane", "ar", dropout=0.2)
+    dec, memory = module.net.decoder, torch.randn(6, 2, TINY["d_model"])
+    calls = []
+    for name in ("_rollout_autograd", "_rollout_fast"):
+        original = getattr(dec, name)
+        setattr(dec, name, lambda m, s, original=original, name=name: calls.append(name) or original(m, s))
+    dec.eval()
+    with torch.no_grad():
+        fast = dec.rollout_cached(memory, 12)
+    slow = dec.rollout_cached(memory, 12)  # eval, but gradients on: the autograd loop
+    dec.train()
+    with torch.no_grad():
+        dropped = dec.rollout_cached(memory, 12)  # training: dropout applies
+    assert calls == ["_rollout_fast", "_rollout_autograd", "_rollout_autograd"]
+    assert (fast - slow).abs().max() < 1e-5 and not torch.allclose(dropped, slow)
 
 
 def test_ar_training_cached_loop_matches_naive_and_keeps_gradients():

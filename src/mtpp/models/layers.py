@@ -1,5 +1,6 @@
-"""Generic blocks: sinusoidal positional encoding, a small MLP, and a key/value-cached step of
-`nn.TransformerDecoderLayer` (the same weights and math, one target token at a time)."""
+"""Generic blocks: sinusoidal positional encoding, a small MLP, and two key/value-cached steps of
+`nn.TransformerDecoderLayer` (its weights and math, one target token at a time): `cached_layer_step`
+(autograd and dropout, for AR training) and `LayerRollout` (no-grad inference over a preallocated cache)."""
 from __future__ import annotations
 
 import math
@@ -110,3 +111,79 @@ def cached_layer_step(layer: nn.TransformerDecoderLayer, x: torch.Tensor,
         x = layer.norm2(x + cross_block(x))
         x = layer.norm3(x + ff_block(x))
     return x, new_cache
+
+
+# ---- the inference step: no autograd, no dropout, few and large ops ----
+
+class LayerRollout:
+    """One `nn.TransformerDecoderLayer` set up for one no-grad rollout of `steps` tokens over `memory`:
+    its parameters read once (views; the 1/sqrt(head dim) attention scale folded into the query
+    projections), the memory's cross-attention keys/values projected once, and a preallocated
+    (T, N, 3D) cache that each step's q/k/v projection is written straight into. `step(x, t)` is then
+    the layer's eval-mode output at position t under the causal mask (post- and pre-norm alike)."""
+
+    def __init__(self, layer: nn.TransformerDecoderLayer, memory: torch.Tensor, steps: int) -> None:
+        sa, ca = layer.self_attn, layer.multihead_attn
+        n, s, d = memory.shape
+        h = sa.num_heads
+        hd, c = d // h, 1.0 / math.sqrt(d // h)
+        self.d, self.norm_first, self.activation = d, layer.norm_first, layer.activation
+        self.norms = [(m.weight, m.bias, m.eps) for m in (layer.norm1, layer.norm2, layer.norm3)]
+        self.qkv_w = torch.cat([sa.in_proj_weight[:d] * c, sa.in_proj_weight[d:]]).t()  # (D, 3D)
+        self.qkv_b = torch.cat([sa.in_proj_bias[:d] * c, sa.in_proj_bias[d:]])  # (3D,)
+        self.sa_out = (sa.out_proj.weight.t(), sa.out_proj.bias)  # (D, D), (D,)
+        self.ca_q = ((ca.in_proj_weight[:d] * c).t(), ca.in_proj_bias[:d] * c)  # (D, D), (D,)
+        self.ca_out = (ca.out_proj.weight.t(), ca.out_proj.bias)
+        self.ff = (layer.linear1.weight.t(), layer.linear1.bias, layer.linear2.weight.t(), layer.linear2.bias)
+        kv = F.linear(memory.transpose(0, 1), ca.in_proj_weight[d:], ca.in_proj_bias[d:])  # (S, N, 2D)
+        kv = kv.view(s, n, 2, h, hd)  # (S, N, 2, h, hd)
+        self.memory_k, self.memory_v = kv[:, :, 0], kv[:, :, 1]  # (S, N, h, hd) each
+        # MTPP's memory is 2 tokens (fused encoding, lane/mode token): keep what `_attend_two` needs
+        self.two = (self.memory_k[0] - self.memory_k[1], self.memory_v[1], self.memory_v[0] - self.memory_v[1]) \
+            if s == 2 else None  # (N, h, hd) each
+        self.cache = memory.new_empty(steps, n, 3 * d)  # (T, N, 3D) q, k, v of every step
+        self.q = self.cache[:, :, :d].view(steps, n, h, hd)  # (T, N, h, hd) views into the cache
+        self.k = self.cache[:, :, d : 2 * d].view(steps, n, h, hd)
+        self.v = self.cache[:, :, 2 * d :].view(steps, n, h, hd)
+
+    def step(self, x: torch.Tensor, t: int) -> torch.Tensor:
+        """x: (N, D) the input of token t (tokens < t already went through) -> its output (N, D)."""
+        d = self.d
+        (n1w, n1b, e1), (n2w, n2b, e2), (n3w, n3b, e3) = self.norms
+
+        def self_block(y: torch.Tensor) -> torch.Tensor:
+            torch.addmm(self.qkv_b, y, self.qkv_w, out=self.cache[t])  # (N, 3D) q/k/v of token t
+            a = _attend_one(self.q[t], self.k[: t + 1], self.v[: t + 1])  # (N, D) over tokens 0..t
+            return torch.addmm(self.sa_out[1], a, self.sa_out[0])  # (N, D)
+
+        def cross_block(y: torch.Tensor) -> torch.Tensor:
+            q = torch.addmm(self.ca_q[1], y, self.ca_q[0]).view(self.memory_k.shape[1:])  # (N, h, hd)
+            a = _attend_two(q, *self.two) if self.two else _attend_one(q, self.memory_k, self.memory_v)  # (N, D)
+            return torch.addmm(self.ca_out[1], a, self.ca_out[0])
+
+        def ff_block(y: torch.Tensor) -> torch.Tensor:
+            w1, b1, w2, b2 = self.ff
+            return torch.addmm(b2, self.activation(torch.addmm(b1, y, w1)), w2)  # (N, D)
+
+        if self.norm_first:
+            x = x + self_block(torch.layer_norm(x, (d,), n1w, n1b, e1))
+            x = x + cross_block(torch.layer_norm(x, (d,), n2w, n2b, e2))
+            return x + ff_block(torch.layer_norm(x, (d,), n3w, n3b, e3))
+        x = torch.layer_norm(x + self_block(x), (d,), n1w, n1b, e1)
+        x = torch.layer_norm(x + cross_block(x), (d,), n2w, n2b, e2)
+        return torch.layer_norm(x + ff_block(x), (d,), n3w, n3b, e3)
+
+
+def _attend_one(q: torch.Tensor, keys: torch.Tensor, values: torch.Tensor) -> torch.Tensor:
+    """One pre-scaled query per sequence and head over L keys: q (N, h, hd), keys/values (L, N, h, hd)
+    -> (N, h*hd). Elementwise products and sums: for a single query on CPU as fast as SDPA at batch 1 and
+    faster at batch 256 (SDPA's kernel is tuned for long queries), with no head-major copy of the cache."""
+    p = (keys * q).sum(-1, keepdim=True).softmax(0)  # (L, N, h, 1) attention weights over the L keys
+    return (p * values).sum(0).view(q.shape[0], -1)  # (N, D)
+
+
+def _attend_two(q: torch.Tensor, k_diff: torch.Tensor, v1: torch.Tensor, v_diff: torch.Tensor) -> torch.Tensor:
+    """`_attend_one` over exactly two keys: softmax([s0, s1]) = [sigmoid(s0 - s1), 1 - sigmoid(s0 - s1)], so
+    out = v1 + sigmoid(q.(k0 - k1)) (v0 - v1). q, k_diff = k0 - k1, v1, v_diff = v0 - v1: (N, h, hd) -> (N, h*hd)."""
+    p0 = (k_diff * q).sum(-1, keepdim=True).sigmoid()  # (N, h, 1) weight of key 0
+    return torch.addcmul(v1, p0, v_diff).view(q.shape[0], -1)  # (N, D)

@@ -29,7 +29,8 @@ class MTPPNet(nn.Module):
 
     Decoding: NAR with `future` given is one teacher-forced causal pass; otherwise (AR training, all
     inference) the model's own outputs are fed back for future_steps steps, without detaching, through
-    the key/value-cached loop (`incremental`, the default) or the naive re-run (reference).
+    the key/value-cached loop (`incremental`, the default; its no-grad eval form is the fast inference loop,
+    see MotionDecoder.rollout_cached) or the naive re-run (reference).
     """
 
     def __init__(self, map_encoder: str = "lane", decoding: str = "ar", d_model: int = 128,
