@@ -35,7 +35,8 @@ class Step:
         return self.name != "tables"  # mtpp.report is a plain CLI: its folders are in argv
 
     def command(self) -> str:
-        cmd = " ".join(shlex.quote(a) if any(c in a for c in " {}[]") else a for a in self.argv)
+        argv = [a.replace("{best}", f"{ROOT}/main/checkpoints/<best>.ckpt") for a in self.argv]
+        cmd = " ".join(shlex.quote(a) if any(c in a for c in " {}[]") else a for a in argv)
         return cmd + (f" hydra.run.dir={ROOT / self.name}" if self.hydra else "")
 
 
@@ -46,7 +47,7 @@ STEPS = (
                                f"predictions={{MTPP: {ROOT}/eval-synthetic/predictions.npz}}", BASELINES)),
     Step("eval-real", ("python", "eval.py", "ckpt_path={best}", *REAL_DATA)),
     Step("compare-real", ("python", "-m", "mtpp.compare", *REAL_DATA,
-                          f"predictions={{'MTPP (synthetic-trained)': {ROOT}/eval-real/predictions.npz}}", BASELINES)),
+                          f"predictions={{MTPP-synthetic: {ROOT}/eval-real/predictions.npz}}", BASELINES)),
 )
 TABLES = Step("tables", ("python", "-m", "mtpp.report", f"{ROOT}/tables", "--run-missing", "--experiment", "tables",
                          "--sweeps", "decoding", "ablation", "--out", f"{ROOT}/tables"))  # Tables 1, 2, 5
@@ -84,7 +85,8 @@ def _stamp(meta: dict, commands: list[str]) -> str:
     how = (f"inputs `smoothing={meta.get('choice/smoothing', '?')}`, targets `{meta.get('choice/target', '?')}`"
            f"{leak}")
     cmds = "\n".join(commands)
-    return (f"Made by `make results` at commit `{commit}`{dirty}; {how}. The steps:\n\n```bash\n{cmds}\n```\n")
+    # a `text` fence: these are make results' own steps (tests/test_docs_commands.py runs the ```bash blocks)
+    return (f"Made by `make results` at commit `{commit}`{dirty}; {how}. The steps:\n\n```text\n{cmds}\n```\n")
 
 
 def processing_table(world: dict, real: dict) -> str:
