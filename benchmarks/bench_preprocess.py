@@ -27,7 +27,8 @@ from _timing import load, load_note, ratio_line
 
 from mtpp.data.lanes import resample_lanes, select_lanes_with_reason
 from mtpp.data.raster import SceneRaster
-from mtpp.data.samples import (ARRAY_FIELDS, ProcessConfig, SampleInputs, _stack, agent_direction, process_scene,
+from mtpp.data.samples import (ARRAY_FIELDS, ProcessConfig, SampleInputs, _stack, agent_direction, frame_rotation,
+                               process_scene,
                                sample_row, scene_bounds, track_series)
 from mtpp.data.scene import Scene
 
@@ -62,11 +63,7 @@ def reference_scene(scene: Scene, cfg: ProcessConfig) -> tuple[dict[str, np.ndar
             if sel is None:
                 counts[f"dropped_{reason}"] += 1
                 continue
-            rot = 0.0
-            if cfg.frame == "heading":
-                d = xy[t] - xy[t - 1]
-                rot = float(np.arctan2(d[1], d[0])) if np.hypot(*d) > 1e-3 else float(np.nan_to_num(track.heading[t]))
-            inputs = SampleInputs(pos, rot, direction, xy[t - H : t + 1], sel)
+            inputs = SampleInputs(pos, frame_rotation(xy, track.heading, t, cfg), direction, xy[t - H : t + 1], sel)
             row = sample_row(inputs, xy_target[t + 1 : t + 1 + T], (track.heading[t], track.heading[t + T]), cfg,
                              scene.dt)
             for k, v in row.items():

@@ -33,6 +33,7 @@ from mtpp import __version__
 from mtpp.data.samples import ARRAY_FIELDS, ProcessConfig, process_scene
 from mtpp.data.scene import Scene
 from mtpp.errors import DataError
+from mtpp.fsutil import remove_stale_temporaries
 
 log = logging.getLogger(__name__)
 
@@ -91,16 +92,6 @@ def cache_key(source: dict, cfg: ProcessConfig) -> str:
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
 
-def _alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
-
-
 def is_complete(folder: Path) -> bool:
     return (folder / MARKER).exists()
 
@@ -111,15 +102,6 @@ def _work(args: tuple[Scene, ProcessConfig]):
     counts.update({k: v for k, v in scene.counts.items() if v})  # the source's repairs (gaps, headings)
     wkb = shapely.to_wkb(scene.drivable) if scene.drivable is not None else b""
     return scene.name, scene.map_name, arrays, instances, counts, wkb
-
-
-def remove_stale_temporaries(root: Path, pattern: str = ".tmp-*-*") -> None:
-    """Remove `<root>/<pattern>` folders whose name ends in the pid of a dead process (never read)."""
-    for stale in Path(root).glob(pattern):
-        pid = stale.name.rsplit("-", 1)[-1]
-        if pid.isdigit() and int(pid) != os.getpid() and not _alive(int(pid)):
-            log.info("removing %s, left by the dead process %s", stale, pid)
-            shutil.rmtree(stale, ignore_errors=True)
 
 
 def build_cache(
@@ -134,7 +116,7 @@ def build_cache(
     try:
         folder.parent.mkdir(parents=True, exist_ok=True)
         tmp = folder.parent / f".tmp-{folder.name}-{os.getpid()}"
-        remove_stale_temporaries(folder.parent)
+        remove_stale_temporaries(folder.parent, ".tmp-*-*")
         shutil.rmtree(tmp, ignore_errors=True)
         tmp.mkdir()
     except OSError as e:

@@ -181,6 +181,15 @@ class SampleInputs:
     selection: object  # LaneSelection: (3, P, 2) world points, (3,) mask, lane ids
 
 
+def frame_rotation(xy: np.ndarray, heading: np.ndarray, t: int, cfg: ProcessConfig) -> float:
+    """Frame -> world rotation of the sample at t: 0 in the translation frame; in the heading frame the motion
+    direction p_t - p_{t-1}, or the annotated heading of a stopped car. Reads rows <= t only."""
+    if cfg.frame != "heading":
+        return 0.0
+    d = xy[t] - xy[t - 1]
+    return float(np.arctan2(d[1], d[0])) if np.hypot(*d) > 1e-3 else float(np.nan_to_num(heading[t]))
+
+
 def sample_inputs(xy_past: np.ndarray, heading_past: np.ndarray, index: LaneIndex, cfg: ProcessConfig,
                   dt: float) -> tuple[SampleInputs | None, str | None]:
     """Inputs of the sample whose current keyframe is the LAST row of `xy_past` (input positions, see
@@ -194,11 +203,7 @@ def sample_inputs(xy_past: np.ndarray, heading_past: np.ndarray, index: LaneInde
     sel, reason = index.select(pos, direction, **cfg.select_kwargs())
     if sel is None:
         return None, reason
-    rot = 0.0
-    if cfg.frame == "heading":  # the motion direction, or the annotated heading of a stopped car
-        d = xy_past[t] - xy_past[t - 1]
-        rot = float(np.arctan2(d[1], d[0])) if np.hypot(*d) > 1e-3 else float(np.nan_to_num(heading_past[t]))
-    return SampleInputs(pos, rot, direction, xy_past[t - H:], sel), None
+    return SampleInputs(pos, frame_rotation(xy_past, heading_past, t, cfg), direction, xy_past[t - H:], sel), None
 
 
 def frame_inputs(s: SampleInputs) -> tuple[np.ndarray, np.ndarray]:

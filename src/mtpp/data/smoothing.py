@@ -134,13 +134,8 @@ def make_cv_kalman_filter(
     return kf
 
 
-def rts_smooth_filterpy(
-    z: np.ndarray,  # (T, 2) positions, m, all valid, T >= 2
-    dt: float = 0.5,
-    process_noise: float = DEFAULT_PROCESS_NOISE,
-    measurement_noise: float = DEFAULT_MEASUREMENT_NOISE,
-) -> np.ndarray:
-    """Reference: filterpy KalmanFilter forward pass + kf.rts_smoother; smoothed positions (T, 2)."""
+def _filterpy_forward(z: np.ndarray, dt: float, process_noise: float, measurement_noise: float):
+    """filterpy forward pass over z (T, 2): (the filter, state means (T, 4, 1), covariances (T, 4, 4))."""
     kf = make_cv_kalman_filter(z[0], z[1], dt, process_noise, measurement_noise)
     means, covs = [kf.x.copy()], [kf.P.copy()]
     for zk in z[1:]:
@@ -148,7 +143,18 @@ def rts_smooth_filterpy(
         kf.update(zk)
         means.append(kf.x.copy())
         covs.append(kf.P.copy())
-    xs, _, _, _ = kf.rts_smoother(np.array(means), np.array(covs))
+    return kf, np.array(means), np.array(covs)
+
+
+def rts_smooth_filterpy(
+    z: np.ndarray,  # (T, 2) positions, m, all valid, T >= 2
+    dt: float = 0.5,
+    process_noise: float = DEFAULT_PROCESS_NOISE,
+    measurement_noise: float = DEFAULT_MEASUREMENT_NOISE,
+) -> np.ndarray:
+    """Reference: filterpy KalmanFilter forward pass + kf.rts_smoother; smoothed positions (T, 2)."""
+    kf, means, covs = _filterpy_forward(z, dt, process_noise, measurement_noise)
+    xs, _, _, _ = kf.rts_smoother(means, covs)
     return xs[:, :2, 0]
 
 
@@ -159,13 +165,7 @@ def kf_filter_filterpy(
     measurement_noise: float = DEFAULT_MEASUREMENT_NOISE,
 ) -> np.ndarray:
     """Reference: filterpy KalmanFilter forward pass only; filtered positions (T, 2)."""
-    kf = make_cv_kalman_filter(z[0], z[1], dt, process_noise, measurement_noise)
-    out = [kf.x[:2, 0].copy()]
-    for zk in z[1:]:
-        kf.predict()
-        kf.update(zk)
-        out.append(kf.x[:2, 0].copy())
-    return np.array(out)
+    return _filterpy_forward(z, dt, process_noise, measurement_noise)[1][:, :2, 0]
 
 
 def valid_segments(valid: np.ndarray) -> list[tuple[int, int]]:

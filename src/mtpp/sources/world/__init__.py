@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
+from mtpp.fsutil import remove_stale_temporaries
 from mtpp.sources.world.roads import build_town
 from mtpp.sources.world.shapes import town_shapes
 from mtpp.sources.world.traffic import simulate_scene
@@ -140,20 +141,6 @@ def world_folder(root: str | os.PathLike, **params) -> Path:
     return Path(root) / f"world-{_params_key(params)}"
 
 
-def _remove_dead_temporaries(root: Path) -> None:
-    """Remove `.world-*.tmp-<pid>` folders of processes that no longer run (a killed generation)."""
-    for stale in root.glob(".world-*.tmp-*"):
-        pid = stale.name.rsplit("-", 1)[-1]
-        if not pid.isdigit() or int(pid) == os.getpid():
-            continue
-        try:
-            os.kill(int(pid), 0)
-        except ProcessLookupError:
-            shutil.rmtree(stale, ignore_errors=True)
-        except PermissionError:  # alive, another user's
-            pass
-
-
 def ensure_world(root: str | os.PathLike, **params) -> Path:
     """Dataroot `root/world-<hash of params>`, generated only if it has no `_COMPLETE` marker.
 
@@ -170,7 +157,7 @@ def ensure_world(root: str | os.PathLike, **params) -> Path:
     tmp = root / f".{final.name}.tmp-{os.getpid()}"
     try:
         root.mkdir(parents=True, exist_ok=True)
-        _remove_dead_temporaries(root)
+        remove_stale_temporaries(root, ".world-*.tmp-*")  # a killed generation's folders
         shutil.rmtree(tmp, ignore_errors=True)
         return _generate_into(tmp, final, params)
     except OSError as e:
