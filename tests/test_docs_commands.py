@@ -207,6 +207,8 @@ COMMANDS: list[tuple[str, Run | Skip]] = [
     (r"^python -m mtpp\.report( |$)", Run()),
     (r"^mtpp-world ", Run(append=("--scenes", "2"))),
     (r"^mtpp-data ", Run()),
+    (r"^python -m mtpp\.sources\.realism default ",
+     Skip("reads the full default world (~30 s); tests/test_realism.py runs the same command on a small world")),
 ]
 
 

@@ -10,7 +10,7 @@ import pytest
 
 from mtpp.sources.world import MAP_NAMES, ensure_world, generate_world
 from mtpp.sources.world.roads import build_town
-from mtpp.sources.world.traffic import simulate_scene
+from mtpp.sources.world.traffic import Behaviour, simulate_scene
 from mtpp.sources.world.writer import CANVAS
 
 
@@ -80,7 +80,7 @@ def test_predict_helper_and_split(tiny_world, nusc):
         ann = helper.get_sample_annotation(inst, sample)
         assert nusc.get("category", nusc.get("instance", inst)["category_token"])["name"].startswith("vehicle.")
         assert _attr(nusc, ann) != "vehicle.parked"
-        assert np.linalg.norm(fut[0] - ann["translation"][:2]) < 8.0  # <= 14 m/s * 0.5 s + noise
+        assert np.linalg.norm(fut[0] - ann["translation"][:2]) < 11.0  # <= 20 m/s * 0.5 s + noise
 
 
 def test_map_api(nusc, maps, lanes):
@@ -159,8 +159,8 @@ def test_turn_ratio_follows_config():
     for ratio in (1 / 6, 0.5):
         turns = straights = 0
         for seed in range(2):
-            sim = simulate_scene(town, np.random.default_rng(seed), num_keyframes=20, density=20.0,
-                                 turn_ratio=ratio, noise=0.1)
+            sim = simulate_scene(town, np.random.default_rng(seed), num_keyframes=20,
+                                 behaviour=Behaviour(density=20.0, turn_ratio=ratio))
             turns, straights = turns + sim.turns, straights + sim.straights
         assert abs(turns / straights - ratio) < 0.25 * ratio
 

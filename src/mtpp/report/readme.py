@@ -18,6 +18,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from mtpp.cli import summary_table
+from mtpp.sources.realism import table as realism_table
 
 ROOT = Path("outputs/results")
 REAL = "../shared/data/nuscenes-mini-scenarionet"
@@ -29,10 +30,7 @@ BASELINES = "baselines=[cv,ca,ctrv,kalman]"
 class Step:
     name: str  # folder under ROOT
     argv: tuple[str, ...]  # the command, as a user types it (with {best} for the main job's best checkpoint)
-
-    @property
-    def hydra(self) -> bool:
-        return self.name != "tables"  # mtpp.report is a plain CLI: its folders are in argv
+    hydra: bool = True  # a Hydra app (its run folder is appended); plain CLIs name their outputs in argv
 
     def command(self) -> str:
         argv = [a.replace("{best}", f"{ROOT}/main/checkpoints/<best>.ckpt") for a in self.argv]
@@ -41,6 +39,8 @@ class Step:
 
 
 STEPS = (
+    Step("realism", ("python", "-m", "mtpp.sources.realism", "default", f"real={REAL}",
+                     "--json", f"{ROOT}/realism/realism.json"), hydra=False),
     Step("main", ("python", "train.py", "experiment=quick")),
     Step("eval-synthetic", ("python", "eval.py", "ckpt_path={best}", "data.max_eval_samples=3000")),
     Step("compare-synthetic", ("python", "-m", "mtpp.compare", "data.max_eval_samples=3000",
@@ -50,7 +50,7 @@ STEPS = (
                           f"predictions={{MTPP-synthetic: {ROOT}/eval-real/predictions.npz}}", BASELINES)),
 )
 TABLES = Step("tables", ("python", "-m", "mtpp.report", f"{ROOT}/tables", "--run-missing", "--experiment", "tables",
-                         "--sweeps", "decoding", "ablation", "--out", f"{ROOT}/tables"))  # Tables 1, 2, 5
+                         "--sweeps", "decoding", "ablation", "--out", f"{ROOT}/tables"), hydra=False)  # Tables 1, 2, 5
 
 
 def best_checkpoint(run: Path) -> Path:
@@ -78,15 +78,15 @@ def _read(path: Path) -> dict:
     return json.loads(path.read_text())
 
 
-def _stamp(meta: dict, commands: list[str]) -> str:
+def _stamp(meta: dict, commands: list[str], choices: bool = True) -> str:
     commit = meta.get("code/commit", "unknown")
     dirty = " (with uncommitted changes)" if meta.get("code/dirty") else ""
     leak = " **LEAKS THE FUTURE (smoothing=track)**" if meta.get("choice/leaks_future") else ""
-    how = (f"inputs `smoothing={meta.get('choice/smoothing', '?')}`, targets `{meta.get('choice/target', '?')}`"
-           f"{leak}")
+    how = (f"; inputs `smoothing={meta.get('choice/smoothing', '?')}`, targets `{meta.get('choice/target', '?')}`"
+           f"{leak}") if choices else ""
     cmds = "\n".join(commands)
     # a `text` fence: these are make results' own steps (tests/test_docs_commands.py runs the ```bash blocks)
-    return (f"Made by `make results` at commit `{commit}`{dirty}; {how}. The steps:\n\n```text\n{cmds}\n```\n")
+    return (f"Made by `make results` at commit `{commit}`{dirty}{how}. The steps:\n\n```text\n{cmds}\n```\n")
 
 
 def processing_table(world: dict, real: dict) -> str:
@@ -117,16 +117,22 @@ def blocks() -> dict[str, str]:
         tables_block = None
     secs = main.get("run/seconds")
     took = f"It took {secs / 60:.1f} min on the machine that made it (data processing included).\n\n" if secs else ""
-    out = {"main": _stamp(main, [STEPS[0].command()]) + "\n" + took
+    step = {s.name: s for s in STEPS}
+    out = {"main": _stamp(main, [step["main"].command()]) + "\n" + took
            + summary_table(main, main.get("run/baseline_rows", []))}
-    for kind, eval_step, cmp_step in (("synthetic", STEPS[1], STEPS[2]), ("real", STEPS[3], STEPS[4])):
+    realism = _read(ROOT / "realism" / "realism.json")
+    out["realism"] = (_stamp(realism, [step["realism"].command()], choices=False)
+                      + "\nRaw annotations (no smoothing); the last column is the ratio the issue bounds.\n\n"
+                      + realism_table(realism["sources"], realism["reference"]))
+    for kind in ("synthetic", "real"):
+        eval_step, cmp_step = step[f"eval-{kind}"], step[f"compare-{kind}"]
         res = _read(ROOT / cmp_step.name / "compare.json")
         n = int(next(iter(res["methods"].values()))[f"{res['split']}/samples"])
-        out[f"compare-{kind}"] = (_stamp(res, [STEPS[0].command(), eval_step.command(), cmp_step.command()])
+        out[f"compare-{kind}"] = (_stamp(res, [step["main"].command(), eval_step.command(), cmp_step.command()])
                                   + f"\n{n} samples of the {res['split']} split, every method on the same ones.\n\n"
                                   + res["table"])
     real = _read(ROOT / "eval-real" / "metrics.json")
-    out["processing"] = (_stamp(main, [STEPS[0].command(), STEPS[3].command()]) + "\n"
+    out["processing"] = (_stamp(main, [step["main"].command(), step["eval-real"].command()]) + "\n"
                          + processing_table(main, real))
     if tables_block is not None:
         out["tables"] = tables_block

@@ -20,17 +20,21 @@ import numpy as np
 from mtpp.fsutil import remove_stale_temporaries
 from mtpp.sources.world.roads import build_town
 from mtpp.sources.world.shapes import town_shapes
-from mtpp.sources.world.traffic import simulate_scene
+from mtpp.sources.world.traffic import Behaviour, simulate_scene
 from mtpp.sources.world.writer import CANVAS, MAP_NAMES, write_maps, write_tables
 
 __all__ = ["generate_world", "ensure_world", "world_folder", "check_world_params", "scene_names", "MAP_NAMES"]
 
 COMPLETE_MARKER = "_COMPLETE"
+GENERATOR_VERSION = 2  # part of a world's folder key: bump when the same parameters would give another world
 MAX_SCENES = 624  # most scenes `scene_names` can name: 80% of them come from the 500 official train[200:]
 # key -> (lowest, highest, integer): the allowed range of each numeric generator parameter
 WORLD_RANGES = {"scenes": (1, MAX_SCENES, True), "seed": (0, None, True), "keyframes": (2, None, True),
                 "density": (0.0, None, False), "missing_connectors": (0.0, 1.0, False),
-                "turn_ratio": (0.0, None, False), "noise": (0.0, None, False), "lane_change_prob": (0.0, 1.0, False)}
+                "turn_ratio": (0.0, None, False), "noise": (0.0, None, False), "lane_change_prob": (0.0, 1.0, False),
+                "signalised": (0.0, 1.0, False), "lateral_offset": (0.0, 2.0, False), "lateral_drift": (0.0, 2.0, False),
+                "corner_cut": (0.0, 3.0, False), "noise_bias": (0.0, 2.0, False), "fixed_when_stopped": (0.0, 1.0, False),
+                "stationary_noise": (0.0, None, False), "parked": (0.0, 200.0, False), "pedestrians": (0.0, 200.0, False)}
 
 
 def check_world_params(params: dict, prefix: str = "world.") -> None:
@@ -54,6 +58,12 @@ def check_world_params(params: dict, prefix: str = "world.") -> None:
         maps = params["maps"]
         if isinstance(maps, str) or not maps or any(m not in MAP_NAMES for m in maps):
             raise ConfigError(f"{prefix}maps={maps!r}: must be a non-empty list of {list(MAP_NAMES)}")
+    for key, what in (("speed", "desired speeds in m/s"), ("accel", "largest accelerations in m/s^2")):
+        v = params.get(key)
+        if v is not None and (isinstance(v, str) or not hasattr(v, "__len__") or len(v) != 2
+                              or any(not isinstance(x, (int, float)) or isinstance(x, bool) for x in v)
+                              or not 0 < v[0] <= v[1] <= 30):
+            raise ConfigError(f"{prefix}{key}={v!r}: must be [low, high] {what}, 0 < low <= high <= 30")
     if "grid" in params:
         g = params["grid"]
         if isinstance(g, str) or len(g) != 2 or any(not isinstance(n, int) or isinstance(n, bool) or n < 2 for n in g):
@@ -76,15 +86,20 @@ def scene_names(n: int, rng: np.random.Generator) -> list[str]:
 
 
 def generate_world(out_dir: str | os.PathLike, *, scenes: int = 60, seed: int = 0, keyframes: int = 40,
-                   density: float = 20.0, missing_connectors: float = 0.05, turn_ratio: float = 1 / 6,
-                   noise: float = 0.3, lane_change_prob: float = 0.3,
+                   density: float = 9.0, missing_connectors: float = 0.05, turn_ratio: float = 0.35,
+                   noise: float = 0.04, lane_change_prob: float = 0.3, speed: tuple[float, float] = (7.0, 20.0),
+                   accel: tuple[float, float] = (0.8, 1.6),
+                   signalised: float = 0.4, lateral_offset: float = 0.5, lateral_drift: float = 0.25,
+                   corner_cut: float = 1.0, noise_bias: float = 0.1, fixed_when_stopped: float = 0.6,
+                   stationary_noise: float = 0.012, parked: float = 28.0, pedestrians: float = 8.0,
                    maps: tuple[str, ...] = ("boston-seaport", "singapore-onenorth"), grid: tuple[int, int] = (5, 4),
                    version: str = "v1.0-trainval") -> dict:
     """Write a world of `scenes` scenes of `keyframes` samples (0.5 s apart) into out_dir (the dataroot).
 
-    density: vehicles per km of lane; missing_connectors: fraction of lane connectors left out of the map;
-    turn_ratio: planned turns per straight junction crossing; noise: largest per-track std (m) of the
-    annotation noise (each track draws 20-100% of it). Scenes are spread over `maps` (round robin); the other
+    missing_connectors: fraction of lane connectors left out of the map. The traffic and annotation
+    parameters (density, turn_ratio, noise, lane_change_prob, speed, signalised, lateral_offset,
+    lateral_drift, corner_cut, noise_bias, fixed_when_stopped, stationary_noise, parked, pedestrians) are
+    those of `traffic.Behaviour`, which documents each. Scenes are spread over `maps` (round robin); the other
     map names get empty but valid expansion files. Returns a summary dict.
     """
     t_start = time.perf_counter()
@@ -103,11 +118,17 @@ def generate_world(out_dir: str | os.PathLike, *, scenes: int = 60, seed: int = 
         towns[m] = (town, town_shapes(town))
     write_maps(out, towns, salt)
     names = scene_names(scenes, np.random.default_rng([seed, 2]))
+    behaviour = Behaviour(density=density, turn_ratio=turn_ratio, lane_change_prob=lane_change_prob,
+                          speed=(float(speed[0]), float(speed[1])), accel=(float(accel[0]), float(accel[1])),
+                          signalised=signalised,
+                          lateral_offset=lateral_offset, lateral_drift=lateral_drift, corner_cut=corner_cut, noise=noise,
+                          noise_bias=noise_bias, fixed_when_stopped=fixed_when_stopped,
+                          stationary_noise=stationary_noise, parked=parked, pedestrians=pedestrians)
     sims = []
     for si, name in enumerate(names):
         m = maps[si % len(maps)]
         sim = simulate_scene(towns[m][0], np.random.default_rng([seed, 3, si]), num_keyframes=keyframes,
-                             density=density, turn_ratio=turn_ratio, noise=noise, lane_change_prob=lane_change_prob)
+                             behaviour=behaviour)
         sims.append((name, m, sim))
     stats = write_tables(out, version, sims, salt)
     agents = [a for _n, _m, s in sims for a in s.agents]
@@ -132,6 +153,8 @@ def _params_key(params: dict) -> str:
     bound.apply_defaults()
     args = {k: v for k, v in bound.arguments.items() if k != "out_dir"}
     blob = json.dumps(args, sort_keys=True, default=list)
+    if GENERATOR_VERSION > 1:  # version 1 worlds kept their keys
+        blob += f"|generator-{GENERATOR_VERSION}"
     return hashlib.md5(blob.encode()).hexdigest()[:10]
 
 

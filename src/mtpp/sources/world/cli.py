@@ -3,7 +3,9 @@ one map with its lanes (arrows give the direction) and the annotated tracks."""
 from __future__ import annotations
 
 import argparse
+import inspect
 import json
+import re
 import sys
 from pathlib import Path
 
@@ -11,6 +13,13 @@ import numpy as np
 
 from mtpp.errors import MTPPError
 from mtpp.sources.world import MAP_NAMES, check_world_params, generate_world
+from mtpp.sources.world.traffic import Behaviour
+
+_HELP = {"scenes": "scenes to write", "seed": "random seed", "keyframes": "samples per scene (0.5 s apart)",
+         "missing_connectors": "fraction of lane connectors left out of the map"}
+# the help of each traffic parameter is its comment in `Behaviour` (one place documents it)
+_COMMENTS = re.findall(r"^    (\w+): [^=]+= [^#]+#\s*(.+)$", inspect.getsource(Behaviour), re.M)
+_HELP.update((k, h.replace("%", "%%")) for k, h in _COMMENTS)
 
 
 def plot_world(dataroot: str | Path, out_png: str | Path, *, map_name: str | None = None,
@@ -75,20 +84,25 @@ def plot_world(dataroot: str | Path, out_png: str | Path, *, map_name: str | Non
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="mtpp-world", description=__doc__)
     ap.add_argument("--out", required=True, help="dataroot folder to write")
-    ap.add_argument("--scenes", type=int, default=60)
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--keyframes", type=int, default=40, help="samples per scene (0.5 s apart)")
-    ap.add_argument("--density", type=float, default=20.0, help="vehicles per km of lane")
-    ap.add_argument("--missing-connectors", type=float, default=0.05, help="fraction left out of the map")
-    ap.add_argument("--turn-ratio", type=float, default=1 / 6, help="planned turns per straight crossing")
-    ap.add_argument("--noise", type=float, default=0.3, help="largest annotation noise std (m)")
+    for name, param in inspect.signature(generate_world).parameters.items():  # one flag per world parameter
+        if name in ("out_dir", "maps", "version", "grid"):
+            continue
+        flag, default = "--" + name.replace("_", "-"), param.default
+        if isinstance(default, tuple):
+            ap.add_argument(flag, type=float, nargs=2, default=list(default), metavar=("LOW", "HIGH"),
+                            help=f"{_HELP.get(name, name)} (default: {default[0]:g} {default[1]:g})")
+        else:
+            ap.add_argument(flag, type=type(default), default=default,
+                            help=f"{_HELP.get(name, name)} (default: {default:g})")
+    ap.add_argument("--grid", type=int, nargs=2, default=[5, 4], metavar=("NX", "NY"), help="junctions along x, y")
     ap.add_argument("--maps", nargs="+", default=["boston-seaport", "singapore-onenorth"], choices=MAP_NAMES)
     ap.add_argument("--version", default="v1.0-trainval")
     ap.add_argument("--plot", default=None, help="also save a PNG of the first map with lanes and tracks")
     args = ap.parse_args(argv)
-    params = dict(scenes=args.scenes, seed=args.seed, keyframes=args.keyframes, density=args.density,
-                  missing_connectors=args.missing_connectors, turn_ratio=args.turn_ratio, noise=args.noise,
-                  maps=tuple(args.maps), version=args.version)
+    params = {k: v for k, v in vars(args).items() if k not in ("out", "plot")}
+    params["maps"], params["grid"] = tuple(args.maps), tuple(args.grid)
+    for key in ("speed", "accel"):
+        params[key] = tuple(params[key])
     try:
         check_world_params(params, prefix="--")
         out = Path(args.out)

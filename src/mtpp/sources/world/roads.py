@@ -19,8 +19,8 @@ ARM_ANGLES = {"E": 0.0, "N": math.pi / 2, "W": math.pi, "S": -math.pi / 2}  # ra
 OPPOSITE = {"E": "W", "W": "E", "N": "S", "S": "N"}
 PARKING_WIDTH = 2.8  # m, parking strip beyond the outer lane (drivable, no lane)
 WALKWAY_WIDTH = 2.5  # m, sidewalk beyond the parking strip
-LATERAL_ACCEL = 2.5  # m/s^2, comfortable lateral acceleration: speed limit sqrt(a * R) on arcs
-MAX_SPEED = 14.0  # m/s (50 km/h)
+LATERAL_ACCEL = 1.8  # m/s^2, comfortable lateral acceleration: speed limit sqrt(a * R) on arcs
+MAX_SPEED = 20.0  # m/s (72 km/h), the cap of the curvature speed limit; drivers' own speeds are lower
 SIM_STEP = 0.5  # m, spacing of the sampled path geometry used by the simulator
 
 

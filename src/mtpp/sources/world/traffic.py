@@ -11,6 +11,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from mtpp.sources.world.roads import PARKING_WIDTH, WALKWAY_WIDTH, Town
 
@@ -18,7 +19,9 @@ DT = 0.1  # s, simulation step
 STEPS_PER_KEYFRAME = 5  # 0.5 s keyframes
 ALL_RED = 3.0  # s, amber + all-red between signal phases
 STOP_DECEL = 3.5  # m/s^2, a vehicle stops for a red light if it can within this deceleration
+DRIFT_TAU = 4.0  # s, time constant of a driver's lateral wander
 APPROACH_DECEL = 1.5  # m/s^2, comfortable slowing before a slower (curved) path
+STILL_MPS = 0.2  # m/s, a box slower than this is standing (its annotation may stay fixed)
 SIZES = {"vehicle.car": (1.9, 4.6, 1.6), "vehicle.truck": (2.5, 7.2, 3.0), "vehicle.bus.rigid": (2.9, 11.0, 3.3)}
 
 
@@ -74,7 +77,7 @@ class _Fleet:
     """Vehicle state arrays with room to grow."""
 
     FIELDS = ("path", "s", "v", "v0", "len", "T", "amax", "b", "lat", "lc_from", "lc_to", "lc_s0", "lc_len",
-              "lc_at", "lc_target", "nxt")
+              "lc_at", "lc_target", "nxt", "off", "drift")
 
     def __init__(self, cap: int, K: int):
         self.n = 0
@@ -96,10 +99,32 @@ class _Fleet:
         return self.n - 1
 
 
-def simulate_scene(town: Town, rng: np.random.Generator, *, num_keyframes: int, density: float,
-                   turn_ratio: float, noise: float, lane_change_prob: float = 0.3, warmup: float = 20.0,
-                   obs_radius: float = 90.0, parked_mean: float = 6.0, peds_mean: float = 8.0) -> SceneSim:
-    """Simulate one scene on `town` (density: vehicles per km of lane; turn_ratio: turns per straight)."""
+@dataclass(frozen=True)
+class Behaviour:
+    """Driver and annotation parameters of a scene (the world generator's knobs; see generate_world)."""
+
+    density: float = 9.0  # moving vehicles per km of lane at the start
+    turn_ratio: float = 0.35  # planned turns per straight junction crossing
+    lane_change_prob: float = 0.3  # a straight crossing is preceded by a lane change
+    speed: tuple[float, float] = (7.0, 20.0)  # m/s, range of the drivers' desired speeds
+    accel: tuple[float, float] = (0.8, 1.6)  # m/s^2, range of the drivers' largest (IDM) accelerations
+    signalised: float = 0.4  # share of junctions with traffic signals (the others: no stopping)
+    lateral_offset: float = 0.5  # m, std of a driver's constant offset from the lane centreline
+    lateral_drift: float = 0.25  # m, std of a slow (Ornstein-Uhlenbeck, 4 s) wander around that offset
+    corner_cut: float = 1.0  # m, largest shift towards the inside of a turn, at the connector's middle
+    noise: float = 0.04  # m, largest per-keyframe annotation noise std of a moving box (each track: 20-100%)
+    noise_bias: float = 0.1  # m, std of a track's constant box offset
+    fixed_when_stopped: float = 0.6  # probability that a track's box stays fixed while it stands still
+    stationary_noise: float = 0.012  # m, per-keyframe noise std of a standing box that is not fixed
+    parked: float = 28.0  # mean number of parked cars per scene (fewer where the strips near the ego are full)
+    pedestrians: float = 8.0  # mean number of pedestrians per scene
+
+
+def simulate_scene(town: Town, rng: np.random.Generator, *, num_keyframes: int, behaviour: Behaviour = Behaviour(),
+                   warmup: float = 20.0, obs_radius: float = 90.0) -> SceneSim:
+    """Simulate one scene on `town` with the driver and annotation parameters `behaviour`."""
+    bh = behaviour
+    density, turn_ratio, lane_change_prob = bh.density, bh.turn_ratio, bh.lane_change_prob
     G = pack_geoms(town)
     paths = town.paths
     P_len = np.array([p.length for p in paths])
@@ -107,7 +132,11 @@ def simulate_scene(town: Town, rng: np.random.Generator, *, num_keyframes: int, 
     P_vlim = np.array([p.vlim for p in paths])
     P_lane = np.array([p.kind == "lane" for p in paths])
     P_dst = np.array([p.dst for p in paths])
-    P_lightJ = np.array([p.end[0] if p.kind == "lane" and p.end is not None else -1 for p in paths])
+    P_cut = np.array([{"left": 1.0, "right": -1.0}.get(p.turn, 0.0) if p.kind == "connector" else 0.0
+                      for p in paths]) * bh.corner_cut  # m, shift to the inside at a turning connector's middle
+    signal = rng.random(len(town.junctions)) < bh.signalised  # junctions with traffic signals
+    P_lightJ = np.array([p.end[0] if p.kind == "lane" and p.end is not None and signal[p.end[0]] else -1
+                         for p in paths])
     P_phase = np.array([int(p.end[1] in "NS") if P_lightJ[i] >= 0 else 0 for i, p in enumerate(paths)])
     sibs: dict[tuple[int, int], list[int]] = {}
     for i, p in enumerate(paths):
@@ -133,10 +162,8 @@ def simulate_scene(town: Town, rng: np.random.Generator, *, num_keyframes: int, 
         lanes = sibs[(path.road, path.direction)]
         moves = sorted({m for q in lanes for m in paths[q].outgoing})
         turns = [m for m in moves if m != "straight"]
-        c = counts["turn"] / max(1, counts["turn"] + counts["straight"])
         if "straight" in moves and turns:
-            go_turn = rng.random() < (p_turn if c <= p_turn else 0.25 * p_turn)
-            move = str(rng.choice(turns)) if go_turn else "straight"
+            move = str(rng.choice(turns)) if rng.random() < p_turn else "straight"
         else:
             move = str(rng.choice(moves))
         counts["turn" if move != "straight" else "straight"] += 1
@@ -153,6 +180,11 @@ def simulate_scene(town: Town, rng: np.random.Generator, *, num_keyframes: int, 
             fleet.plan[i] = move = "straight" if "straight" in path.outgoing else next(iter(path.outgoing))
         fleet.nxt[i] = path.outgoing.get(move, -1)  # -1 until a mandatory lane change starts
 
+    def own_lateral(A: np.ndarray, pa: np.ndarray, sa: np.ndarray) -> np.ndarray:
+        """(len(A),) m of lateral offset that is the driver's, not the lane's."""
+        u = np.clip(sa / np.maximum(P_len[pa], 1e-6), 0.0, 1.0)
+        return fleet.off[A] + fleet.drift[A] + P_cut[pa] * np.sin(np.pi * u)
+
     def spawn(p: int, s: float, v: float) -> None:
         i = fleet.add()
         r = rng.random()
@@ -161,10 +193,11 @@ def simulate_scene(town: Town, rng: np.random.Generator, *, num_keyframes: int, 
         fleet.plan.append("")
         fleet.alive[i] = True
         fleet.path[i], fleet.s[i] = p, s
-        fleet.v0[i] = rng.uniform(10.5, 14.0) * (0.85 if cat != "vehicle.car" else 1.0)
+        fleet.v0[i] = rng.uniform(*bh.speed) * (0.85 if cat != "vehicle.car" else 1.0)
+        fleet.off[i], fleet.drift[i] = rng.normal(0.0, bh.lateral_offset), rng.normal(0.0, bh.lateral_drift)
         fleet.v[i] = min(v, fleet.v0[i], P_vlim[p])
         fleet.len[i] = SIZES[cat][1] + rng.uniform(-0.3, 0.3)
-        fleet.T[i], fleet.amax[i], fleet.b[i] = rng.uniform(1.1, 1.8), rng.uniform(1.5, 2.5), rng.uniform(1.8, 2.8)
+        fleet.T[i], fleet.amax[i], fleet.b[i] = rng.uniform(1.1, 1.8), rng.uniform(*bh.accel), rng.uniform(1.8, 2.8)
         decide(i, p, s)
 
     lane_ids = town.lanes()
@@ -227,8 +260,13 @@ def simulate_scene(town: Town, rng: np.random.Generator, *, num_keyframes: int, 
         acc = amax * (1 - (va / v0e) ** 4 - (s_star / np.maximum(gap, 0.2)) ** 2)
         acc = np.clip(acc, -9.0, amax)
         vn = np.maximum(0.0, va + acc * DT)
-        geo = _lerp_geom(G, P_geom[pa], sa, fleet.lat[A])
-        factor = np.where(P_lane[pa], np.maximum(1 - geo[:, 3] * fleet.lat[A], 0.3), 1.0)
+        # lateral position: the lane's offset (and lane-change blend), the driver's own offset and wander,
+        # and the cut towards the inside of a turning connector
+        fleet.drift[A] += -fleet.drift[A] * DT / DRIFT_TAU + bh.lateral_drift * math.sqrt(2 * DT / DRIFT_TAU) \
+            * rng.standard_normal(len(A))
+        lat_a = fleet.lat[A] + own_lateral(A, pa, sa)
+        geo = _lerp_geom(G, P_geom[pa], sa, lat_a)
+        factor = np.where(P_lane[pa], np.maximum(1 - geo[:, 3] * lat_a, 0.3), 1.0)
         fleet.v[A] = vn
         fleet.s[A] = sa + 0.5 * (va + vn) * DT / factor
         # lane changes: start scheduled ones if the target lane is clear; lateral blend over distance
@@ -265,7 +303,7 @@ def simulate_scene(town: Town, rng: np.random.Generator, *, num_keyframes: int, 
             k = (m - warm) // STEPS_PER_KEYFRAME
             A = np.flatnonzero(fleet.alive[:fleet.n])
             pa = fleet.path[A].astype(np.int64)
-            pose = _lerp_geom(G, P_geom[pa], fleet.s[A], fleet.lat[A])
+            pose = _lerp_geom(G, P_geom[pa], fleet.s[A], fleet.lat[A] + own_lateral(A, pa, fleet.s[A]))
             yaw = pose[:, 2].copy()
             lcm = fleet.lc_len[A] > 0
             if lcm.any():
@@ -273,12 +311,11 @@ def simulate_scene(town: Town, rng: np.random.Generator, *, num_keyframes: int, 
                 tau_lc = np.clip((fleet.s[i] - fleet.lc_s0[i]) / fleet.lc_len[i], 0, 1)
                 yaw[lcm] += np.arctan((fleet.lc_to[i] - fleet.lc_from[i]) * _smooth(tau_lc)[1] / fleet.lc_len[i])
             fleet.rec[A, k] = np.stack([pose[:, 0], pose[:, 1], yaw, fleet.v[A]], axis=1)
-    return _observe(town, G, rng, fleet, counts, K=K, noise=noise, obs_radius=obs_radius,
-                    parked_mean=parked_mean, peds_mean=peds_mean)
+    return _observe(town, G, rng, fleet, counts, K=K, bh=bh, obs_radius=obs_radius)
 
 
 def _observe(town: Town, G: dict, rng: np.random.Generator, fleet: _Fleet, counts: dict, *, K: int,
-             noise: float, obs_radius: float, parked_mean: float, peds_mean: float) -> SceneSim:
+             bh: Behaviour, obs_radius: float) -> SceneSim:
     """Agents seen from a static ego point, with annotation noise; adds parked cars and pedestrians."""
     if rng.random() < 0.6:
         focal = town.junctions[int(rng.integers(len(town.junctions)))].center + rng.uniform(-12, 12, 2)
@@ -288,9 +325,19 @@ def _observe(town: Town, G: dict, rng: np.random.Generator, fleet: _Fleet, count
     ego = np.tile([focal[0], focal[1], float(rng.uniform(-math.pi, math.pi))], (K, 1))
     agents: list[Agent] = []
 
-    def noisy(xy: np.ndarray, yaw: np.ndarray, scale: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
-        sigma = noise * scale * rng.uniform(0.2, 1.0)
-        return xy + rng.normal(0.0, sigma, xy.shape), yaw + rng.normal(0.0, 0.01 + 0.05 * sigma, yaw.shape)
+    def noisy(xy: np.ndarray, yaw: np.ndarray, speed: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Annotated boxes of one track: a constant offset, per-keyframe noise while moving, and while standing
+        either a box that stays where it was (a `fixed_when_stopped` share of tracks) or small noise."""
+        sigma = bh.noise * rng.uniform(0.2, 1.0)
+        still = speed < STILL_MPS
+        sig = np.where(still, bh.stationary_noise, sigma)[:, None]
+        xy = xy + rng.normal(0.0, bh.noise_bias, 2) + rng.normal(0.0, 1.0, xy.shape) * sig
+        yaw = yaw + rng.normal(0.0, 1.0, yaw.shape) * (0.01 + 0.05 * sig[:, 0])
+        if rng.random() < bh.fixed_when_stopped:
+            for k in range(1, len(xy)):  # a standing box keeps its previous annotation
+                if still[k] and still[k - 1]:
+                    xy[k], yaw[k] = xy[k - 1], yaw[k - 1]
+        return xy, yaw
 
     for i in range(fleet.n):
         rec = fleet.rec[i]
@@ -299,7 +346,7 @@ def _observe(town: Town, G: dict, rng: np.random.Generator, fleet: _Fleet, count
         w, length, h = SIZES[fleet.cat[i]]
         size = (w + float(rng.uniform(-0.1, 0.1)), float(fleet.len[i]), h + float(rng.uniform(-0.1, 0.1)))
         for a, b in zip(edges[::2], edges[1::2]):
-            xy, yaw = noisy(rec[a:b, :2], rec[a:b, 2])
+            xy, yaw = noisy(rec[a:b, :2], rec[a:b, 2], rec[a:b, 3])
             agents.append(Agent(fleet.cat[i], size, int(a), xy, yaw, rec[a:b, 3].copy()))
 
     # parked cars: in the parking strip on the right of a road direction, away from junctions and lanes
@@ -307,29 +354,33 @@ def _observe(town: Town, G: dict, rng: np.random.Generator, fleet: _Fleet, count
         [town.geoms[p.geom].poses[:, :2] + p.d * np.stack([-np.sin(town.geoms[p.geom].poses[:, 2]),
                                                           np.cos(town.geoms[p.geom].poses[:, 2])], axis=1)
          for p in town.paths])  # lane and connector centrelines
+    lane_tree = cKDTree(lane_pts)
+    # candidate spots: random points in the strips of long lanes near the ego, then taken in turn if 7 m apart
+    long_lanes = [p for p in town.paths if p.kind == "lane" and p.length >= 60.0]
+    n_cand = 400 + 40 * int(bh.parked)
+    pick = rng.integers(len(long_lanes), size=n_cand)
+    lane_len = np.array([p.length for p in long_lanes])[pick]
+    s_c = rng.uniform(25.0, lane_len - 25.0)
+    d_c = np.array([-(p.n_lanes * town.lane_width + PARKING_WIDTH - 1.2) for p in long_lanes])[pick]
+    cand = _lerp_geom(G, np.array([p.geom for p in long_lanes])[pick], s_c, d_c)  # (n_cand, 4)
+    ok = (np.hypot(cand[:, 0] - focal[0], cand[:, 1] - focal[1]) <= obs_radius * 0.9) \
+        & (lane_tree.query(cand[:, :2])[0] >= 3.0)
+    n_parked = int(rng.poisson(bh.parked))
     placed: list[np.ndarray] = []
-    for _ in range(int(rng.poisson(parked_mean))):
-        for _try in range(30):
-            p = town.paths[int(rng.choice(town.lanes()))]
-            if p.length < 60.0:
-                continue
-            s = rng.uniform(25.0, p.length - 25.0)
-            d = -(p.n_lanes * town.lane_width + PARKING_WIDTH - 1.2)
-            x, y, yaw, _k = _lerp_geom(G, np.array([p.geom]), np.array([s]), np.array([d]))[0]
-            xy = np.array([x, y])
-            if np.hypot(*(xy - focal)) > obs_radius * 0.9 or any(np.hypot(*(xy - q)) < 7.0 for q in placed):
-                continue
-            if np.min(np.hypot(lane_pts[:, 0] - x, lane_pts[:, 1] - y)) < 3.0:
-                continue
-            placed.append(xy)
-            xyn, yawn = noisy(np.tile(xy, (K, 1)), np.full(K, yaw), scale=0.3)  # parked: easy to box
-            agents.append(Agent("vehicle.car", (1.9, float(rng.uniform(4.2, 4.9)), 1.6), 0, xyn, yawn,
-                                np.zeros(K), parked=True))
+    for x, y, yaw, _k in cand[ok]:
+        if len(placed) >= n_parked:
             break
+        xy = np.array([x, y])
+        if placed and np.min(np.hypot(*(np.array(placed) - xy).T)) < 7.0:
+            continue
+        placed.append(xy)
+        xyn, yawn = noisy(np.tile(xy, (K, 1)), np.full(K, yaw), np.zeros(K))
+        agents.append(Agent("vehicle.car", (1.9, float(rng.uniform(4.2, 4.9)), 1.6), 0, xyn, yawn,
+                            np.zeros(K), parked=True))
 
     # pedestrians: walk back and forth along a sidewalk
     kt = np.arange(K) * 0.5
-    for _ in range(int(rng.poisson(peds_mean))):
+    for _ in range(int(rng.poisson(bh.pedestrians))):
         for _try in range(30):  # start near the ego
             road = town.roads[int(rng.integers(len(town.roads)))]
             g = road.geoms[1]
@@ -348,7 +399,7 @@ def _observe(town: Town, G: dict, rng: np.random.Generator, fleet: _Fleet, count
         vis = np.hypot(pose[:, 0] - focal[0], pose[:, 1] - focal[1]) <= obs_radius
         edges = np.flatnonzero(np.diff(np.r_[0, vis.astype(int), 0]))
         for a, b in zip(edges[::2], edges[1::2]):
-            xy, yw = noisy(pose[a:b, :2], yaw[a:b])
+            xy, yw = noisy(pose[a:b, :2], yaw[a:b], np.full(b - a, abs(speed)))
             agents.append(Agent("human.pedestrian.adult", (0.7, 0.7, 1.75), int(a), xy, yw,
                                 np.full(b - a, abs(speed))))
     return SceneSim(agents, ego, counts["turn"], counts["straight"])

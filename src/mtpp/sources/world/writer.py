@@ -45,8 +45,8 @@ def map_token(*parts: object) -> str:
 
 def _dump(path: Path, obj: object) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
-    with open(path, "w") as f:
-        json.dump(obj, f, separators=(",", ":"))
+    with open(path, "w") as f:  # dumps, not dump: only the one-shot encoder is the fast C one
+        f.write(json.dumps(obj, separators=(",", ":")))
 
 
 class _MapBuilder:

@@ -1,0 +1,121 @@
+"""The realism report: statistics with known answers on hand-built scenes, the world's knobs move them the
+right way, and the command prints and checks the table (the calibrated default world is a slow test)."""
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from mtpp.data.scene import LaneGraph, Scene, Track
+from mtpp.sources import realism
+from mtpp.sources.nusc import NuScenesSource
+from mtpp.sources.world import generate_world
+
+REAL = Path(__file__).resolve().parents[2] / "shared" / "data" / "nuscenes-mini-scenarionet"
+T = 20  # keyframes of the hand-built scene: 20 - 16 = 4 windows per full track
+
+
+def _scene(tracks: dict[str, Track]) -> Scene:
+    lane = np.stack([np.linspace(-100, 400, 501), np.zeros(501)], axis=1)  # along +x, y = 0
+    return Scene("s", "m", 0.5, np.arange(T) * 0.5, tracks, LaneGraph({"lane": lane}))
+
+
+def _track(xy: np.ndarray, heading: np.ndarray | float = 0.0) -> Track:
+    heading = np.broadcast_to(np.asarray(heading, float), (len(xy),)).copy()
+    return Track(np.asarray(xy, float), np.ones(len(xy), bool), heading, "vehicle.car")
+
+
+def test_statistics_have_known_values():
+    k = np.arange(T)
+    jitter = np.zeros((T, 2))
+    jitter[::2, 0] = 0.01  # alternate 0.01 / 0: every second difference is 0.02 m
+    turn_heading = np.where(k < 8, 0.0, np.pi / 2)
+    tracks = {
+        "parked": _track(np.tile([5.0, 8.0], (T, 1))),  # fixed box, off the lane
+        "jitter": _track(np.array([20.0, 9.0]) + jitter),
+        "cruise": _track(np.stack([10.0 * 0.5 * k, np.full(T, 0.5)], axis=1)),  # 10 m/s, 0.5 m left of the lane
+        "turner": _track(np.stack([6.0 * 0.5 * k, np.zeros(T)], axis=1), turn_heading),  # 6 m/s, heading turns 90°
+        "ego": Track(np.zeros((T, 2)), np.ones(T, bool), np.zeros(T), "vehicle.ego"),  # never counted
+    }
+    st = realism.statistics([_scene(tracks)])
+    assert st["windows"] == 4 * 4 and st["vehicles_per_scene"] == 4
+    assert st["stationary_share"] == 0.5 and st["moving_share"] == 0.5
+    assert st["noise_p50"] == pytest.approx(0.01, abs=1e-9)  # half the stationary windows are exact, half 0.02
+    assert st["speed_p50"] == pytest.approx(8.0) and st["speed_p90"] == pytest.approx(10.0)  # 4 x 6, 4 x 10 m/s
+    # the turner's window starting at k turns iff 90° lies between t = k + 4 and t + 12: all 4 windows
+    assert st["turn_share"] == 0.5
+    assert st["curvature_mean"] == pytest.approx(0.5 * 90.0 / 36.0)  # 90° over 6 s at 6 m/s, and 0
+    assert st["stop_and_go"] == 0.0
+    assert st["lane_distance_p50"] == pytest.approx(0.25)  # 0.5 m (cruise) and 0 (turner)
+    assert st["cv_fde6"] == pytest.approx(4 * 12 * 0.01 / 16)  # exact except the jitter windows: 12 x 0.01 m
+
+
+def test_stop_and_go_and_cv_error():
+    v = np.r_[np.full(8, 8.0), np.zeros(T - 8)]  # 8 m/s, then a sudden stop
+    x = np.r_[0.0, np.cumsum(v[:-1] * 0.5)]
+    st = realism.statistics([_scene({"stopper": _track(np.stack([x, np.zeros(T)], axis=1))})])
+    # windows start at 0..3: speed at t = start + 4 is 8 m/s, and every window's future holds the stop
+    assert st["stop_and_go"] == 1.0
+    cv = [abs((x[s + 4] + 12 * (x[s + 4] - x[s + 3])) - x[s + 16]) for s in range(4)]
+    assert st["cv_fde6"] == pytest.approx(np.mean(cv))
+
+
+def _world_stats(tmp_path: Path, name: str, **params) -> dict[str, float]:
+    root = tmp_path / name
+    generate_world(root, scenes=3, grid=(4, 3), maps=("boston-seaport",), keyframes=30, **params)
+    return realism.statistics(NuScenesSource(root).scenes())
+
+
+def test_world_knobs_move_the_statistics(tmp_path):
+    base = _world_stats(tmp_path, "base")
+    centred = _world_stats(tmp_path, "centred", lateral_offset=0.0, lateral_drift=0.0, corner_cut=0.0, noise_bias=0.0)
+    assert centred["lane_distance_p50"] < 0.5 * base["lane_distance_p50"]
+    noisy = _world_stats(tmp_path, "noisy", fixed_when_stopped=0.0, stationary_noise=0.1, noise=0.3)
+    assert base["noise_p50"] < 1e-9 < 0.1 < noisy["noise_p50"]  # fixed standing boxes vs jitter
+    assert noisy["cv_fde6"] > base["cv_fde6"] + 1.0
+    parked = _world_stats(tmp_path, "parked", parked=0.0)
+    assert parked["stationary_share"] < base["stationary_share"] - 0.15
+    assert base["moving_share"] > 0.05 and math.isfinite(base["turn_share"])
+
+
+def test_world_parked_boxes_are_fixed(tmp_path):
+    root = tmp_path / "w"
+    generate_world(root, scenes=1, grid=(4, 3), maps=("boston-seaport",), keyframes=20, fixed_when_stopped=1.0)
+    scene = next(iter(NuScenesSource(root).scenes()))
+    standing = [t for t in scene.tracks.values() if t.is_vehicle and t.valid.all()
+                and np.ptp(t.xy, axis=0).max() < 0.5]
+    assert len(standing) >= 5 and all(np.ptp(t.xy, axis=0).max() == 0.0 for t in standing)
+
+
+def _cli(*args: str, cwd: Path) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "mtpp.sources.realism", *args], cwd=cwd, capture_output=True,
+                          text=True, timeout=300)
+
+
+@pytest.mark.skipif(not REAL.is_dir(), reason="the shared real scenes are not here")
+def test_command_prints_and_checks(tmp_path):
+    generate_world(tmp_path / "w", scenes=2, grid=(4, 3), maps=("boston-seaport",), keyframes=30)
+    out = _cli(f"small={tmp_path / 'w'}", f"real={REAL}", "--json", str(tmp_path / "r.json"), cwd=tmp_path)
+    assert out.returncode == 0, out.stderr
+    assert "| moving share (> 3 m in 6 s) |" in out.stdout and "small / real" in out.stdout
+    saved = json.loads((tmp_path / "r.json").read_text())
+    stats = saved["sources"]
+    assert saved["reference"] == "real" and "code/commit" in saved
+    assert set(stats) == {"small", "real"} and stats["real"]["windows"] == 1651
+    assert 0.2 < stats["real"]["moving_share"] < 0.3
+    bad = _cli(f"noisy={tmp_path / 'w'}", f"real={REAL}", "--reference", "nope", cwd=tmp_path)
+    assert bad.returncode == 2 and "--reference 'nope'" in bad.stderr
+    missing = _cli(str(tmp_path / "absent"), cwd=tmp_path)
+    assert missing.returncode == 2 and "absent: not a folder" in missing.stderr
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not REAL.is_dir(), reason="the shared real scenes are not here")
+def test_default_world_is_within_bounds_of_the_real_scenes(tmp_path):
+    out = _cli("default", f"real={REAL}", "--check", "--data-dir", str(tmp_path), cwd=tmp_path)
+    assert out.returncode == 0, out.stdout + out.stderr
