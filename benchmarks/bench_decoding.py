@@ -84,7 +84,7 @@ def bench_training(map_kind: str, b: int, rounds: int, device: torch.device) -> 
     fns = {}
     for name, decoding, incremental in (("ar-cached", "ar", True), ("ar-naive", "ar", False), ("nar", "nar", True)):
         torch.manual_seed(0)
-        module = MTPPModule(map_kind, decoding, incremental=incremental).to(device).train()
+        module = MTPPModule(map_encoder=map_kind, decoding=decoding, incremental=incremental).to(device).train()
         opt = torch.optim.Adam(module.parameters(), lr=5e-4)
 
         def step(module=module, opt=opt):
@@ -137,7 +137,7 @@ def main() -> None:
     device = torch.device(args.device)
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
-    net = MTPPNet(args.map).to(device).eval()  # paper sizes
+    net = MTPPNet(map_encoder=args.map).to(device).eval()  # paper sizes
     print(f"device {device}, threads {torch.get_num_threads()}, {load_note()}; map {args.map}, "
           f"{sum(p.numel() for p in net.parameters())} parameters, "
           f"{net.future_steps} steps x {net.num_paths} paths; times: median [p10-p90] over interleaved calls")

@@ -111,7 +111,7 @@ def main() -> None:
             raise SystemExit(f"only {len(inputs['histories'])} agents pass lane processing")
         (tmp / "inputs.pkl").write_bytes(pickle.dumps(inputs))
         torch.manual_seed(0)
-        module = MTPPModule(args.map, "ar")  # paper sizes, untrained (latency does not depend on weights)
+        module = MTPPModule(map_encoder=args.map, decoding="ar")  # paper sizes, untrained (latency does not depend on weights)
         trainer = L.Trainer(accelerator="cpu", logger=False, enable_progress_bar=False, enable_model_summary=False,
                             default_root_dir=tmp)
         trainer.strategy.connect(module)

@@ -55,7 +55,7 @@ def train_speed(root: str, scenes: int, batch: int, map_kind: str, decoding: str
     warm = Batch(**{f.name: getattr(batches[0], f.name)[:16] for f in fields(Batch)})
     batches.insert(0, warm)  # step 0 (16 samples) warms up kernels and Adam state, untimed
     torch.manual_seed(0)
-    module = MTPPModule(map_kind, decoding).train()  # paper sizes, cached rollout
+    module = MTPPModule(map_encoder=map_kind, decoding=decoding).train()  # paper sizes, cached rollout
     opt = torch.optim.Adam(module.parameters(), lr=5e-4)
     rss_before = _maxrss_mib()
     for i, x in enumerate(batches):

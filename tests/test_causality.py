@@ -52,7 +52,7 @@ def _by_key(cache: SampleCache) -> dict[tuple[str, int], int]:
 
 def _tiny_model() -> MTPPModule:
     torch.manual_seed(0)
-    return MTPPModule("lane", "ar", d_model=16, encoder_layers=1, decoder_layers=1, heads=2, ff_dim=32,
+    return MTPPModule(map_encoder="lane", decoding="ar", d_model=16, encoder_layers=1, decoder_layers=1, heads=2, ff_dim=32,
                       fusion_dim=32, map_dim=8, classifier_dim=16, generator_dim=16, raster_size=16).eval()
 
 

@@ -11,11 +11,12 @@ import lightning as L
 import pytest
 import torch
 from hydra import compose, initialize_config_dir
+from omegaconf import DictConfig, OmegaConf
 from torch import nn
 from torch.utils.data import DataLoader
 
 from mtpp.data.batch import Batch
-from mtpp.errors import TrainingError
+from mtpp.errors import ConfigError, TrainingError
 from mtpp.models import LaneEncoder, MTPPModule, RasterEncoder
 from mtpp.models import MTPPNet
 from mtpp.models.layers import LayerRollout, cached_layer_step, causal_mask, project_memory
@@ -45,12 +46,12 @@ def batch(b: int = 4, seed: int = 0) -> Batch:
 
 def compose_model(map_kind: str, decoding: str, overrides: tuple[str, ...] = ()):
     with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
-        return compose(overrides=[f"+model={map_kind}", f"+decoding={decoding}", *overrides])
+        return compose("train", overrides=[f"model={map_kind}", f"decoding={decoding}", *overrides])
 
 
 def tiny(map_kind: str = "lane", decoding: str = "ar", **kw) -> MTPPModule:
     torch.manual_seed(0)
-    return MTPPModule(map_kind, decoding, **{**TINY, **kw})
+    return MTPPModule(map_encoder=map_kind, decoding=decoding, **{**TINY, **kw})
 
 
 @pytest.mark.parametrize("map_kind,decoding", COMBOS)
@@ -78,12 +79,15 @@ def test_composed_config_has_paper_sizes(map_kind, decoding):
         assert net.map_encoder.fc.out_features == 32
     if map_kind == "none":
         assert net.map_encoder.out_dim == 0 and isinstance(net.map_encoder, nn.Module)
-    assert all(not hasattr(v, "keys") for v in module.hparams.values())  # plain values only
+    assert not any(isinstance(v, DictConfig) for v in module.hparams.values())  # plain values only
+    assert module.hparams.process == OmegaConf.to_container(cfg.data.process)  # carried into the checkpoint
 
 
 @pytest.mark.parametrize("map_kind,decoding", COMBOS)
 def test_forward_shapes(map_kind, decoding):
-    cfg = compose_model(map_kind, decoding, tuple(f"model.{k}={v}" for k, v in TINY.items()))
+    sizes = [f"model.{k}={v}" for k, v in TINY.items() if k != "raster_size"]
+    cfg = compose_model(map_kind, decoding, (*sizes, f"data.process.raster_size={TINY['raster_size']}"))
+    assert cfg.model.raster_size == TINY["raster_size"]  # interpolated from the data
     module = hydra.utils.instantiate(cfg.model)
     x = batch(3)
     for out in (module(x, future=x.future), module.eval()(x)):
@@ -179,7 +183,7 @@ def test_fast_rollout_equals_naive_at_paper_sizes():
     """Inference (eval, no grad) takes the fast loop; at the paper's sizes its paths equal the naive rollout's
     to 1e-5 m, and it leaves the parameters untouched."""
     torch.manual_seed(0)
-    net = MTPPNet("lane").eval()  # paper sizes, dropout 0.1 (off in eval)
+    net = MTPPNet(map_encoder="lane").eval()  # paper sizes, dropout 0.1 (off in eval)
     before = {k: v.clone() for k, v in net.state_dict().items()}
     x = Batch.collate([sample(r=64, seed=i) for i in range(4)])  # the paper's 64x64 raster
     args = (x.features, x.lanes, x.lane_mask, x.raster)
@@ -308,5 +312,5 @@ def test_bad_options_are_rejected():
         tiny(decoding="foo")
     with pytest.raises(ValueError, match="map_encoder"):
         tiny(map_kind="foo")
-    with pytest.raises(ValueError, match="alpha"):
+    with pytest.raises(ConfigError, match="alpha"):
         tiny(alpha=1.5)

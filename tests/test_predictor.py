@@ -70,7 +70,7 @@ def random_batch(b: int, seed: int) -> Batch:
 def checkpoint(request, tmp_path_factory):
     """A tiny MTPPModule after one real optimizer step, saved by a lightning.Trainer."""
     torch.manual_seed(0)
-    module = MTPPModule(request.param, "ar", d_model=16, encoder_layers=1, decoder_layers=2, heads=2, ff_dim=32,
+    module = MTPPModule(map_encoder=request.param, decoding="ar", d_model=16, encoder_layers=1, decoder_layers=2, heads=2, ff_dim=32,
                         fusion_dim=32, map_dim=8, classifier_dim=16, generator_dim=16, raster_size=R)
     loader = DataLoader([random_batch(4, i) for i in range(2)], batch_size=None)
     folder = tmp_path_factory.mktemp(f"ckpt-{request.param}")

@@ -9,6 +9,7 @@ from pathlib import Path
 import pytest
 import torch
 from hydra import compose, initialize_config_dir
+from omegaconf import OmegaConf
 
 from mtpp.cli import CONF_DIR
 from mtpp.train import train
@@ -51,6 +52,7 @@ def test_train_writes_metrics_and_checkpoints(data_dir, tmp_path):
 
     model = MTPPModule.load_from_checkpoint(tmp_path / "checkpoints" / "last.ckpt", map_location="cpu")
     assert model.hparams.map_encoder == "lane" and model.hparams.decoding == "ar"
+    assert model.hparams.process == OmegaConf.to_container(cfg.data.process)  # the checkpoint carries its processing
 
     # eval.py scores the same checkpoint on the same test split: same numbers as the training run's test
     # when both used the best checkpoint; here compare against a fresh eval of that very checkpoint twice.

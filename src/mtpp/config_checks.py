@@ -7,6 +7,7 @@ inclusive bounds (None = open), and a "(" prefix on the kind makes the low bound
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from pathlib import Path
 
 from omegaconf import DictConfig, ListConfig, OmegaConf
@@ -75,6 +76,14 @@ CHOICES: dict[str, tuple] = {
 }
 
 
+def plain(cfg):
+    """A DictConfig or mapping as plain dicts, resolved (None stays None): a DictConfig left in the hparams
+    breaks weights_only checkpoint loading."""
+    if cfg is None or isinstance(cfg, (DictConfig, ListConfig)):
+        return None if cfg is None else OmegaConf.to_container(cfg, resolve=True)
+    return {k: plain(v) if isinstance(v, (Mapping, DictConfig)) else v for k, v in dict(cfg).items()}
+
+
 def _span(kind: str, lo, hi) -> str:
     word = "an integer" if kind == INT else "a number"
     if hi is None:
@@ -113,6 +122,11 @@ def check_config(cfg: DictConfig, task: str = "train") -> None:
     if model is not None and model.get("d_model") and model.get("heads") and model.d_model % model.heads:
         raise ConfigError(f"model.heads={model.heads} must divide model.d_model={model.d_model} "
                           f"(each attention head gets d_model / heads channels)")
+    process = OmegaConf.select(cfg, "data.process", default=None)
+    if model is not None and process is not None and "map_encoder" in model:
+        problems = shared_size_errors(model, process)
+        if problems:
+            raise ConfigError(problems[0])
     split = OmegaConf.select(cfg, "data.split.ratios", default=None)
     if split is not None:
         r = list(split)
@@ -134,6 +148,52 @@ def check_config(cfg: DictConfig, task: str = "train") -> None:
 
         world = OmegaConf.select(cfg, "world", default=None)
         check_world_params(OmegaConf.to_container(world, resolve=True) if world is not None else {})
+
+
+# data.process keys that change what a trained model is fed: the same sample gets other inputs with another
+# value. The other keys choose which samples exist (on_lane_distance), how turns are counted or what the
+# inputs are scored against (target). The raster keys count for map_encoder=map only.
+INPUT_KEYS = ("history_steps", "future_steps", "frame", "smoothing", "smoothing_kwargs", "max_angle_deg",
+              "points_ahead", "spacing", "lane_radius", "extension", "max_join_distance", "min_side_offset",
+              "min_direction_speed")
+RASTER_KEYS = ("raster_size", "raster_extent", "raster_resolution")
+
+
+def shared_size_errors(model, process) -> list[str]:
+    """The sizes the model shares with the data, as one message per mismatch: `model` holds the model keys
+    (lane_points, future_steps, raster_size, history_features, num_paths, map_encoder), `process` the
+    data.process keys. conf/model/_mtpp.yaml interpolates all but lane_points and history_features."""
+    from mtpp.data.batch import HISTORY_FEATURES, NUM_LANES  # torch, only when checking
+
+    out = []
+    points = process.get("points_ahead", 17) + 1
+    if model.get("lane_points", points) != points:
+        out.append(f"model.lane_points={model['lane_points']} but data.process.points_ahead="
+                   f"{process.get('points_ahead', 17)} gives {points} points per lane; make them agree")
+    steps = process.get("future_steps", 12)
+    if model.get("future_steps", steps) != steps:
+        out.append(f"model.future_steps={model['future_steps']} but data.process.future_steps={steps}; make them "
+                   f"agree (conf/model/_mtpp.yaml interpolates it)")
+    raster = process.get("raster_size", 64)
+    if model.get("map_encoder") == "map" and raster <= 0:
+        out.append("model=map needs a drivable-area raster: set data.process.raster_size > 0")
+    if model.get("map_encoder") == "map" and model.get("raster_size", raster) != raster:
+        out.append(f"model.raster_size={model['raster_size']} but data.process.raster_size={raster}; make them "
+                   f"agree (conf/model/_mtpp.yaml interpolates it)")
+    if model.get("history_features", HISTORY_FEATURES) != HISTORY_FEATURES:
+        out.append(f"model.history_features={model['history_features']} but the data gives {HISTORY_FEATURES} "
+                   f"features per step (rel x, y, vx, vy, ax, ay)")
+    if model.get("map_encoder") == "lane" and model.get("num_paths", NUM_LANES) != NUM_LANES:
+        out.append(f"model.num_paths={model['num_paths']} but model=lane predicts one path per candidate lane "
+                   f"({NUM_LANES})")
+    return out
+
+
+def input_differences(trained, given, map_encoder: str) -> list[str]:
+    """`key=trained value (given value)` for each data.process key in which `given` feeds a model trained on
+    `trained` other inputs (INPUT_KEYS, plus RASTER_KEYS for map_encoder=map). Both are ProcessConfig dicts."""
+    keys = INPUT_KEYS + (RASTER_KEYS if map_encoder == "map" else ())
+    return [f"{k}={trained.get(k)!r} (here {given.get(k)!r})" for k in keys if trained.get(k) != given.get(k)]
 
 
 def check_checkpoint(path: str | Path, key: str = "ckpt_path") -> dict:

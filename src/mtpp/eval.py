@@ -8,15 +8,17 @@ import hydra
 import lightning as L
 import numpy as np
 import torch
+from hydra.core.hydra_config import HydraConfig
 from hydra.utils import instantiate
-from omegaconf import DictConfig
+from omegaconf import DictConfig, open_dict
 
 from mtpp.cli import CONF_DIR, check_group_options, metric_table, provenance, run_guarded, write_json_atomic
-from mtpp.config_checks import check_checkpoint, check_config
-from mtpp.data.samples import frame_to_world
+from mtpp.config_checks import check_checkpoint, check_config, input_differences, plain, shared_size_errors
+from mtpp.data.samples import ProcessConfig, frame_to_world
 from mtpp.errors import ConfigError, DataError
 
 log = logging.getLogger("mtpp.eval")
+
 
 
 def save_predictions(path: Path, dm, index: np.ndarray, paths: np.ndarray, probs: np.ndarray) -> None:
@@ -28,10 +30,47 @@ def save_predictions(path: Path, dm, index: np.ndarray, paths: np.ndarray, probs
     tmp.replace(path)
 
 
+def command_line_keys(prefix: str) -> set[str] | None:
+    """The keys under `prefix` (e.g. "data.process.") overridden on the command line; None outside @hydra.main."""
+    if not HydraConfig.initialized():
+        return None
+    keys = (o.split("=", 1)[0].lstrip("+~") for o in HydraConfig.get().overrides.task)
+    return {k[len(prefix):].split(".", 1)[0] for k in keys if k.startswith(prefix)}
+
+
+def use_checkpoint_process(cfg: DictConfig, ckpt: dict, path: str) -> None:
+    """Set data.process to the processing saved in the checkpoint, except keys given on the command line (none
+    outside @hydra.main); refuse, naming them, command-line keys that change the model's inputs."""
+    hp = ckpt.get("hyper_parameters")
+    if not isinstance(hp, dict):
+        raise DataError(f"{path}: not an MTPP checkpoint (no hyper_parameters to rebuild the model from)")
+    trained = hp.get("process")
+    if trained is None:
+        log.warning("%s records no processing config (saved before checkpoints carried one): scoring it on "
+                    "data.process as configured", path)
+        return
+    try:
+        trained = ProcessConfig(**trained).to_dict()
+    except (TypeError, ValueError) as e:
+        raise DataError(f"{path}: its processing config does not fit this mtpp version ({e})") from None
+    given = ProcessConfig(**plain(cfg.data.process)).to_dict()
+    explicit = command_line_keys("data.process.") or set()
+    merged = {**trained, **{k: given[k] for k in explicit if k in given}}
+    diff = input_differences(trained, merged, hp.get("map_encoder", "lane"))
+    if diff:
+        raise ConfigError(f"{path}: the model was trained on data processed with {', '.join(diff)}: that changes "
+                          f"its inputs; drop those data.process settings (eval uses the checkpoint's processing)")
+    replaced = sorted(k for k in merged if merged[k] != given.get(k))
+    if replaced:
+        log.info("data.process from the checkpoint: %s", ", ".join(f"{k}={merged[k]!r}" for k in replaced))
+    with open_dict(cfg):
+        cfg.data.process = merged
+
+
 def load_module(path: str, dm):
     """The MTPPModule of checkpoint `path`, rebuilt from its own hyper-parameters; one-line errors for a missing,
-    folder, truncated or foreign file, tensors that do not fit those hyper-parameters, or a lane size that
-    differs from the data's."""
+    folder, truncated or foreign file, tensors that do not fit those hyper-parameters, or sizes (lanes, steps,
+    raster) that differ from the data's."""
     from mtpp.models.module import MTPPModule
 
     ckpt = check_checkpoint(path)
@@ -44,10 +83,9 @@ def load_module(path: str, dm):
         first = str(e).strip().splitlines()
         raise DataError(f"{path}: not a checkpoint of this MTPP version or its tensors do not fit its own "
                         f"hyper-parameters ({type(e).__name__}: {' '.join(first[:2])[:300]})") from None
-    lane_points = hp.get("lane_points")
-    if lane_points is not None and lane_points != dm.process.points_ahead + 1:
-        raise ConfigError(f"{path}: the model takes {lane_points} lane points but data.process.points_ahead="
-                          f"{dm.process.points_ahead} gives {dm.process.points_ahead + 1}; pass the training settings")
+    problems = shared_size_errors(hp, dm.process.to_dict())
+    if problems:
+        raise ConfigError(f"{path}: {problems[0]}; pass the training settings")
     return model
 
 
@@ -55,6 +93,10 @@ def evaluate(cfg: DictConfig) -> dict[str, float]:
     check_config(cfg, "eval")
     out_dir = Path(cfg.paths.output_dir)
     L.seed_everything(cfg.seed, workers=True)
+    if not cfg.get("baseline"):
+        if not cfg.get("ckpt_path"):
+            raise ConfigError("eval needs ckpt_path=<checkpoint> or baseline=cv|ca|ctrv|kalman")
+        use_checkpoint_process(cfg, check_checkpoint(cfg.ckpt_path), cfg.ckpt_path)
     dm = instantiate(cfg.data)
     dm.prepare_data()
     dm.setup("test")
@@ -73,8 +115,6 @@ def evaluate(cfg: DictConfig) -> dict[str, float]:
         batches = [(b, baseline_paths(cfg.baseline, b)) for b in loader] if cfg.save_predictions else []
         pred = [(b.index, frame_to_world(p.numpy(), b.origin.numpy(), b.rotation.numpy()), torch.ones(p.shape[:2]).numpy()) for b, p in batches]
     else:
-        if not cfg.get("ckpt_path"):
-            raise ConfigError("eval needs ckpt_path=<checkpoint> or baseline=cv|ca|ctrv|kalman")
         model = load_module(cfg.ckpt_path, dm)
         trainer = instantiate(cfg.trainer, default_root_dir=str(out_dir))
         metrics = {k: float(v) for k, v in trainer.test(model, dataloaders=loader)[0].items()}

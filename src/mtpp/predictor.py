@@ -1,12 +1,13 @@
 """Online inference: world-coordinate histories + a lane map -> 3 world-coordinate paths per agent, with the
 same lane processing, frame and features as training (mtpp.data.samples / mtpp.data.dataset).
 
-    predictor = Predictor.from_checkpoint("last.ckpt")      # processing knobs: conf/data/_process.yaml
+    predictor = Predictor.from_checkpoint("last.ckpt")      # with the processing saved in the checkpoint
     predictor.set_map(centerlines, successors, drivable)     # LaneIndex (+ raster) built once per map
     out = predictor.predict({"car-1": history_xy})           # {agent id: Prediction}
 """
 from __future__ import annotations
 
+import logging
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -15,6 +16,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from mtpp.config_checks import input_differences, shared_size_errors
 from mtpp.data.dataset import motion_features
 from mtpp.data.lane_index import LaneIndex
 from mtpp.data.raster import SceneRaster
@@ -27,6 +29,7 @@ from mtpp.models.network import MTPPNet
 
 HISTORY_NOT_FINITE = "history_not_finite"  # a drop reason besides the lane-processing ones
 HISTORY_TOO_SHORT = "history_too_short"
+log = logging.getLogger("mtpp.predictor")
 _EXPORT_MIN_BATCH = 2  # torch.export specialises a dynamic dimension of size 1, so batches of 1 are padded
 
 
@@ -93,32 +96,38 @@ class Predictor:
     def __init__(self, module: MTPPModule, process: ProcessConfig | Mapping | None = None, *,
                  device: str | torch.device = "cpu", dt: float = NUSC_DT, incremental: bool = True,
                  **process_kwargs) -> None:
-        cfg = process if isinstance(process, ProcessConfig) else ProcessConfig(**dict(process or {}))
+        """The processing is the checkpoint's (`module.hparams.process`); `process` (a ProcessConfig, or a dict of
+        some of its fields) and keyword arguments override fields of it that do not change the model's inputs
+        (on_lane_distance, ...). Overriding one that does (config_checks.INPUT_KEYS) is a ConfigError."""
+        hp = module.hparams
+        trained = hp.get("process")
+        base = ProcessConfig(**trained) if trained is not None else ProcessConfig()
+        cfg = process if isinstance(process, ProcessConfig) else replace(base, **dict(process or {}))
         self.cfg = replace(cfg, **process_kwargs) if process_kwargs else cfg
+        if trained is None:
+            log.warning("the checkpoint records no processing config (saved before checkpoints carried one): "
+                        "feeding it data processed with %s", self.cfg.to_dict())
+        else:
+            diff = input_differences(base.to_dict(), self.cfg.to_dict(), hp["map_encoder"])
+            if diff:
+                raise ConfigError(f"the model was trained on data processed with {', '.join(diff)}: another value "
+                                  f"changes its inputs; keep the checkpoint's processing")
+        problems = shared_size_errors(hp, self.cfg.to_dict())
+        if problems:
+            raise ConfigError(f"the checkpoint's {problems[0]}")
         self.device, self.dt = torch.device(device), float(dt)
         self.module = module.to(self.device).eval()
         self.net: MTPPNet = self.module.net
         self.net.incremental = incremental
-        hp = self.module.hparams
-        if hp["lane_points"] != self.cfg.points_ahead + 1:
-            raise ConfigError(f"the model takes {hp['lane_points']} lane points but points_ahead="
-                              f"{self.cfg.points_ahead} gives {self.cfg.points_ahead + 1}: pass the training "
-                              f"points_ahead")
-        if hp["future_steps"] != self.cfg.future_steps:
-            self.cfg = replace(self.cfg, future_steps=int(hp["future_steps"]))
         self.need_raster = hp["map_encoder"] == "map"
-        if self.need_raster and hp["raster_size"] != self.cfg.raster_size:
-            raise ConfigError(f"the model takes {hp['raster_size']}px rasters but raster_size="
-                              f"{self.cfg.raster_size}: pass the training raster settings")
         self.map: PredictorMap | None = None
         self._program: nn.Module | None = None  # a loaded torch.export program, if any
 
     @classmethod
     def from_checkpoint(cls, path: str | Path, device: str | torch.device = "cpu",
                         process: ProcessConfig | Mapping | None = None, **kwargs) -> "Predictor":
-        """Load an MTPPModule checkpoint; processing settings default to conf/data/_process.yaml and are
-        overridden by `process` (a dict / ProcessConfig) and keyword arguments (ProcessConfig field names,
-        plus device/dt/incremental)."""
+        """Load an MTPPModule checkpoint with the processing it was trained on (saved in it); `process` and
+        keyword arguments (ProcessConfig field names, plus device/dt/incremental) as in `Predictor(...)`."""
         module = MTPPModule.load_from_checkpoint(str(path), map_location=torch.device(device))
         return cls(module, process, device=device, **kwargs)
 

@@ -31,16 +31,8 @@ def check_combination(cfg: DictConfig, dm) -> None:
     """Refuse configurations that cannot work, with a message that says what to change."""
     report = dm.cache.report
     encoder = cfg.model.get("map_encoder", "none")
-    if encoder == "map" and dm.process.raster_size <= 0:
-        raise ConfigError("model=map needs a drivable-area raster: set data.process.raster_size > 0")
     if encoder == "map" and report.get("samples_without_drivable_area", 0) >= report.get("kept", 0) > 0:
         raise ConfigError("model=map needs a drivable area, and this data source has none")
-    m, p = cfg.model, dm.process
-    if m.get("lane_points") is not None and m.lane_points != p.points_ahead + 1:
-        raise ConfigError(f"model.lane_points={m.lane_points} but data.process.points_ahead={p.points_ahead} gives "
-                          f"{p.points_ahead + 1} points per lane; make them agree")
-    if encoder == "map" and m.get("raster_size") is not None and m.raster_size != p.raster_size:
-        raise ConfigError(f"model.raster_size={m.raster_size} but data.process.raster_size={p.raster_size}; make them agree")
     if report.get("kept", 0) == 0:
         raise ConfigError("no samples survived lane processing (is there lane data?); see the cache's report.json")
 

@@ -9,9 +9,9 @@ import lightning as L
 import numpy as np
 import torch
 from hydra.utils import instantiate
-from omegaconf import DictConfig, OmegaConf
 from torch.utils.data import DataLoader
 
+from mtpp.config_checks import plain
 from mtpp.data.augment import upsample_indices
 from mtpp.data.batch import Batch
 from mtpp.data.cache import SampleCache, build_cache, cache_key, input_fingerprint, is_complete, stale_reason
@@ -22,10 +22,6 @@ from mtpp.data.split import make_split
 from mtpp.errors import DataError
 
 log = logging.getLogger(__name__)
-
-
-def _plain(cfg) -> dict:
-    return OmegaConf.to_container(cfg, resolve=True) if isinstance(cfg, DictConfig) else dict(cfg)
 
 
 class MTPPDataModule(L.LightningDataModule):
@@ -62,13 +58,13 @@ class MTPPDataModule(L.LightningDataModule):
     ):
         super().__init__()
         self.dataroot = dataroot
-        self.source_cfg = _plain(source)
-        self.process = ProcessConfig(**_plain(process or {}))
+        self.source_cfg = plain(source)
+        self.process = ProcessConfig(**plain(process or {}))
         if self.process.leaks_future:
             log.warning("data.process.smoothing=track smooths whole tracks: every sample's inputs depend on its "
                         "future (paper-literal, optimistic). Results are labelled choice/leaks_future=true.")
         self.cache_dir = Path(cache_dir)
-        self.split_cfg = {"kind": "random", "ratios": (0.8, 0.1, 0.1), "seed": 0, **_plain(split or {})}
+        self.split_cfg = {"kind": "random", "ratios": (0.8, 0.1, 0.1), "seed": 0, **plain(split or {})}
         self.batch_size, self.eval_batch_size = batch_size, eval_batch_size or batch_size
         self.num_workers, self.process_workers = num_workers, process_workers
         self.rotation, self.turn_upsampling = rotation, int(turn_upsampling)

@@ -2,40 +2,53 @@
 alpha * MSE(labelled path) + (1 - alpha) * CE(lane logits), and scores it with the displacement metrics."""
 from __future__ import annotations
 
+from collections.abc import Mapping
+from dataclasses import asdict
+
 import lightning as L
 import torch
 import torch.nn.functional as F
 from lightning.pytorch.loggers import TensorBoardLogger
 
 from mtpp.data.batch import Batch
-from mtpp.errors import TrainingError
+from mtpp.config_checks import plain, shared_size_errors
+from mtpp.errors import ConfigError, TrainingError
 from mtpp.metrics import LaneAccuracy, displacement_metrics
-from mtpp.models.network import ModelOutput, MTPPNet
+from mtpp.models.network import NET_KEYS, ModelOutput, MTPPNet, NetConfig
 
 STAGES = ("train", "val", "test")
 
 
 class MTPPModule(L.LightningModule):
-    """All constructor arguments are primitives (saved as hparams), so load_from_checkpoint rebuilds it."""
+    """Builds MTPPNet from NetConfig's keyword arguments (`MTPPModule(map_encoder="map", d_model=64)`), trains it.
 
-    def __init__(self, map_encoder: str = "lane", decoding: str = "ar", d_model: int = 128,
-                 encoder_layers: int = 6, decoder_layers: int = 6, heads: int = 8, ff_dim: int = 512,
-                 dropout: float = 0.1, fusion_dim: int = 512, map_dim: int = 32, history_features: int = 6,
-                 future_steps: int = 12, num_paths: int = 3, lane_points: int = 18, raster_size: int = 64,
-                 classifier_dim: int = 256, generator_dim: int = 256, position_scale: float = 10.0,
-                 alpha: float = 0.5,
-                 lr: float = 5e-4, lr_decay: float = 0.9999, incremental: bool = True,
-                 plot_every_n_epochs: int = 1) -> None:
+    Args:
+        alpha, lr, lr_decay, plot_every_n_epochs: the loss weight and optimiser (conf/model/_mtpp.yaml).
+        process: the data processing (`data.process`) the model is trained on, saved in the checkpoint so that
+            eval and the Predictor feed it the same inputs; its sizes must equal the network's.
+        **net: NetConfig fields. All hyper-parameters are plain values, so load_from_checkpoint rebuilds it.
+    """
+
+    def __init__(self, *, alpha: float = 0.5, lr: float = 5e-4, lr_decay: float = 0.9999,
+                 plot_every_n_epochs: int = 1, process: Mapping | None = None, **net) -> None:
         super().__init__()
         if not 0.0 <= alpha <= 1.0:
-            raise ValueError(f"alpha weights MSE against CE and must lie in [0, 1], got {alpha}")
-        self.save_hyperparameters()
-        self.net = MTPPNet(map_encoder, decoding, d_model, encoder_layers, decoder_layers, heads, ff_dim,
-                           dropout, fusion_dim, map_dim, history_features, future_steps, num_paths,
-                           lane_points, raster_size, classifier_dim, generator_dim, position_scale,
-                           incremental)
-        self.val_metrics = displacement_metrics("val/", num_paths)
-        self.test_metrics = displacement_metrics("test/", num_paths)
+            raise ConfigError(f"model.alpha={alpha}: weights MSE against CE and must lie in [0, 1]")
+        unknown = sorted(set(net) - set(NET_KEYS))
+        if unknown:
+            raise ConfigError(f"model.{unknown[0]}: not a setting of MTPPModule (known: alpha, lr, lr_decay, "
+                              f"plot_every_n_epochs, process, {', '.join(NET_KEYS)})")
+        self.net_cfg = NetConfig(**net)
+        process = plain(process)
+        if process is not None:
+            problems = shared_size_errors(asdict(self.net_cfg), process)
+            if problems:
+                raise ConfigError(problems[0])
+        self.save_hyperparameters({**asdict(self.net_cfg), "alpha": alpha, "lr": lr, "lr_decay": lr_decay,
+                                   "plot_every_n_epochs": plot_every_n_epochs, "process": process})
+        self.net = MTPPNet(self.net_cfg)
+        self.val_metrics = displacement_metrics("val/", self.net_cfg.num_paths)
+        self.test_metrics = displacement_metrics("test/", self.net_cfg.num_paths)
         self.val_lane_acc, self.test_lane_acc = LaneAccuracy(), LaneAccuracy()
 
     def forward(self, batch: Batch, future: torch.Tensor | None = None) -> ModelOutput:
@@ -44,7 +57,7 @@ class MTPPModule(L.LightningModule):
 
     def classification_target(self, out: ModelOutput, batch: Batch) -> torch.Tensor:
         """The lane label (lane mode), else the index of the path with least ADE (no gradient)."""
-        if self.hparams.map_encoder == "lane":
+        if self.net_cfg.map_encoder == "lane":
             return batch.lane_label
         with torch.no_grad():
             ade = (out.paths - batch.future.unsqueeze(1)).norm(dim=-1).mean(dim=-1)  # (B, K)
@@ -79,7 +92,7 @@ class MTPPModule(L.LightningModule):
             # Lane mode: one path per candidate lane, and a padded lane's path does not exist (the mask
             # the network applies to the logits, all K for a lane-less sample). Learned modes: all valid.
             valid = (batch.lane_mask | ~batch.lane_mask.any(dim=-1, keepdim=True)
-                     if self.hparams.map_encoder == "lane" else None)
+                     if self.net_cfg.map_encoder == "lane" else None)
             metrics.update(out.paths, out.probs, batch.future, valid=valid)
             lane_acc.update(out.probs, label)
             self.log_dict(metrics, batch_size=b)

@@ -2,7 +2,7 @@
 motion decoder (3 paths). The LightningModule wraps it; export and benchmarks use it directly."""
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, fields, replace
 
 import torch
 from torch import nn
@@ -13,6 +13,34 @@ from mtpp.models.layers import MLP
 from mtpp.models.map_encoders import build_map_encoder
 
 DECODINGS = ("ar", "nar")
+
+
+@dataclass(frozen=True)
+class NetConfig:
+    """Every size and switch of MTPPNet (conf/model/_mtpp.yaml sets the same keys, with units)."""
+
+    map_encoder: str = "lane"  # none | map | lane: which map input conditions the paths
+    decoding: str = "ar"  # ar | nar: own outputs fed back in training, or teacher forcing
+    d_model: int = 128  # Transformer width
+    encoder_layers: int = 6  # motion encoder layers (paper: 6)
+    decoder_layers: int = 6  # motion decoder layers (paper: 6)
+    heads: int = 8  # attention heads per layer (paper: 8)
+    ff_dim: int = 512  # feed-forward hidden size per layer (paper: 512)
+    dropout: float = 0.1  # dropout probability in the Transformer layers
+    fusion_dim: int = 512  # fusion linear layer output size (paper: 512)
+    map_dim: int = 32  # map/lane encoder FC output size (paper: 32), per lane in lane mode
+    history_features: int = 6  # per-step history features (mtpp.data.batch.HISTORY_FEATURES)
+    future_steps: int = 12  # predicted steps: 6 s at 2 Hz (= data.process.future_steps)
+    num_paths: int = 3  # predicted paths: one per candidate lane, or learned modes
+    lane_points: int = 18  # centreline points per lane (= data.process.points_ahead + 1)
+    raster_size: int = 64  # raster side in cells (= data.process.raster_size; map_encoder=map only)
+    classifier_dim: int = 256  # lane classifier hidden size (paper: MLP {256, 3})
+    generator_dim: int = 256  # trajectory generator hidden size (paper: MLP {256, 2})
+    position_scale: float = 10.0  # m; decoder positions are divided by it on input, outputs multiplied
+    incremental: bool = True  # key/value-cached rollout (False: the naive re-run, reference)
+
+
+NET_KEYS = tuple(f.name for f in fields(NetConfig))
 
 
 @dataclass
@@ -33,28 +61,27 @@ class MTPPNet(nn.Module):
     see MotionDecoder.rollout_cached) or the naive re-run (reference).
     """
 
-    def __init__(self, map_encoder: str = "lane", decoding: str = "ar", d_model: int = 128,
-                 encoder_layers: int = 6, decoder_layers: int = 6, heads: int = 8, ff_dim: int = 512,
-                 dropout: float = 0.1, fusion_dim: int = 512, map_dim: int = 32, history_features: int = 6,
-                 future_steps: int = 12, num_paths: int = 3, lane_points: int = 18, raster_size: int = 64,
-                 classifier_dim: int = 256, generator_dim: int = 256, position_scale: float = 10.0,
-                 incremental: bool = True) -> None:
+    def __init__(self, cfg: NetConfig | None = None, **kwargs) -> None:
+        """`MTPPNet(NetConfig(...))`, or keyword arguments naming NetConfig fields (`MTPPNet(map_encoder="map")`)."""
         super().__init__()
-        if decoding not in DECODINGS:
-            raise ValueError(f"decoding must be one of {DECODINGS}, got {decoding!r}")
-        self.map_kind, self.decoding, self.incremental = map_encoder, decoding, incremental
-        self.future_steps, self.num_paths = future_steps, num_paths
-        self.motion_encoder = MotionEncoder(history_features, d_model, encoder_layers, heads, ff_dim, dropout)
-        self.map_encoder = build_map_encoder(map_encoder, raster_size, lane_points, num_paths, map_dim)
-        self.fusion = nn.Linear(self.motion_encoder.out_dim + self.map_encoder.out_dim, fusion_dim)
-        self.classifier = MLP(fusion_dim, classifier_dim, num_paths)
-        self.memory_proj = nn.Linear(fusion_dim, d_model)
-        if map_encoder == "lane":
-            self.cond_proj: nn.Module = nn.Linear(map_dim, d_model)  # lane k's encoding -> token
+        c = replace(cfg or NetConfig(), **kwargs)
+        if c.decoding not in DECODINGS:
+            raise ValueError(f"decoding must be one of {DECODINGS}, got {c.decoding!r}")
+        self.cfg = c
+        self.map_kind, self.decoding, self.incremental = c.map_encoder, c.decoding, c.incremental
+        self.future_steps, self.num_paths = c.future_steps, c.num_paths
+        self.motion_encoder = MotionEncoder(c.history_features, c.d_model, c.encoder_layers, c.heads, c.ff_dim,
+                                            c.dropout)
+        self.map_encoder = build_map_encoder(c.map_encoder, c.raster_size, c.lane_points, c.num_paths, c.map_dim)
+        self.fusion = nn.Linear(self.motion_encoder.out_dim + self.map_encoder.out_dim, c.fusion_dim)
+        self.classifier = MLP(c.fusion_dim, c.classifier_dim, c.num_paths)
+        self.memory_proj = nn.Linear(c.fusion_dim, c.d_model)
+        if c.map_encoder == "lane":
+            self.cond_proj: nn.Module = nn.Linear(c.map_dim, c.d_model)  # lane k's encoding -> token
         else:
-            self.cond_proj = nn.Embedding(num_paths, d_model)  # learned mode tokens
-        self.decoder = MotionDecoder(d_model, decoder_layers, heads, ff_dim, dropout, generator_dim,
-                                     max(64, future_steps + 1), position_scale)
+            self.cond_proj = nn.Embedding(c.num_paths, c.d_model)  # learned mode tokens
+        self.decoder = MotionDecoder(c.d_model, c.decoder_layers, c.heads, c.ff_dim, c.dropout, c.generator_dim,
+                                     max(64, c.future_steps + 1), c.position_scale)
 
     def forward(self, features: torch.Tensor, lanes: torch.Tensor, lane_mask: torch.Tensor,
                 raster: torch.Tensor, future: torch.Tensor | None = None) -> ModelOutput:
