@@ -15,6 +15,8 @@ task_name: train
 world: {}                  # synthetic-world generator parameters (data=synthetic only; see mtpp-world --help)
 seed: 42                   # seeds torch, numpy, python and dataloader workers
 ckpt_path: null            # resume: a path, or "last" for <run dir>/checkpoints/last.ckpt
+init_from: null            # fine-tune: weights only (new optimiser) from this checkpoint; must fit the model config
+pretrain: null             # pre-train first, then init_from its best checkpoint (cached): {overrides: [...]}, see experiment=real
 test: true                 # test the best checkpoint after fitting
 baseline_rows: [cv]        # physics baselines printed beside MTPP on the same test samples
 debug_tracebacks: false    # true: show full tracebacks instead of the one-line error

@@ -268,7 +268,7 @@ def test_invalid_quaternions_counted_and_repaired(world, tiny_world, tmp_path, k
     clean_turns, clean = turns_and_report(tiny_world, tmp_path, "clean")
     turns, rep = turns_and_report(world, tmp_path, "broken")
     assert rep["headings_invalid"] == n == rep["headings_from_displacement"] + rep["headings_unknown"]
-    assert rep["headings_from_displacement"] > 0.5 * n
+    assert rep["headings_from_displacement"] > 0.15 * n  # ~1 in 5 vehicle boxes moves (calibrated world); standing ones stay unknown
     known = same = 0
     for c, b in zip(NuScenesSource(tiny_world).scenes(), NuScenesSource(world).scenes()):
         k, s = repaired_agree(c, b)

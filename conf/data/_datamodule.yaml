@@ -5,9 +5,11 @@ defaults:
   - _process@process                 # the paper's pre-processing knobs (conf/data/_process.yaml)
 cache_dir: ${paths.cache_dir}
 split:
-  kind: random                       # random (paper 8:1:1 by scene) | challenge (official nuScenes lists)
-  ratios: [0.8, 0.1, 0.1]            # train : val : test, by scene
-  seed: 0                            # scene shuffle seed
+  kind: random                       # random (paper 8:1:1 by scene) | challenge (official nuScenes lists) | scenes
+  ratios: [0.8, 0.1, 0.1]            # train : val : test, by scene (kind=random)
+  seed: 0                            # scene shuffle seed (kind=random)
+  test: []                           # kind=scenes: the test scenes by name; train = every scene not in test or val
+  val: null                          # kind=scenes: val scene names, or "train" to validate on the training scenes
 batch_size: 256                      # samples per training batch (paper)
 eval_batch_size: 512                 # samples per val/test batch
 num_workers: 0                       # DataLoader workers (0 = main process)

@@ -70,7 +70,7 @@ CHOICES: dict[str, tuple] = {
     "data.process.target": ("raw", "smoothed"),
     "data.process.frame": ("translation", "heading"),
     "data.process.extension": ("geometric", "graph"),
-    "data.split.kind": ("random", "challenge"),
+    "data.split.kind": ("random", "challenge", "scenes"),
     "model.map_encoder": ("none", "map", "lane"),
     "model.decoding": ("ar", "nar"),
 }

@@ -62,6 +62,9 @@ def wants_test(cfg: DictConfig, dm) -> bool:
     """cfg.test, unless the random split gives the test split no share (then testing is skipped, with a warning)."""
     if not cfg.get("test", True):
         return False
+    if dm.split_cfg["kind"] == "scenes" and not dm.split_cfg.get("test"):
+        log.warning("data.split.kind=scenes names no test scene: testing is skipped")
+        return False
     if dm.split_cfg["kind"] == "random" and float(list(dm.split_cfg["ratios"])[2]) == 0:
         log.warning("data.split.ratios=%s gives the test split no share: testing is skipped, metrics.json holds no "
                     "test metrics", list(dm.split_cfg["ratios"]))
@@ -69,10 +72,27 @@ def wants_test(cfg: DictConfig, dm) -> bool:
     return True
 
 
+def init_weights(model, path: str) -> None:
+    """Fine-tuning: the weights of checkpoint `path` only (the optimiser, scheduler and epoch start afresh);
+    a checkpoint that does not fit the model config is refused with one line naming the first tensor."""
+    ckpt = check_checkpoint(path, key="init_from")
+    check_state_fits(ckpt, path, model)
+    model.load_state_dict(ckpt["state_dict"])
+    log.info("init_from: weights of %s (trained %s epochs); new optimiser", path, ckpt.get("epoch", "?"))
+
+
 def train(cfg: DictConfig) -> dict[str, float]:
     started = time.perf_counter()
     check_config(cfg, "train")
     out_dir = Path(cfg.paths.output_dir)
+    init_from = cfg.get("init_from")
+    pre = {}
+    if cfg.get("pretrain"):
+        if init_from:
+            raise ConfigError("init_from and pretrain both give the starting weights; set one of them (pretrain=null)")
+        from mtpp.pretrain import pretrained_checkpoint
+
+        init_from, pre = pretrained_checkpoint(cfg)
     L.seed_everything(cfg.seed, workers=True)
     dm = instantiate(cfg.data)
     dm.prepare_data()
@@ -83,21 +103,23 @@ def train(cfg: DictConfig) -> dict[str, float]:
     log.info("data: %s", dm.report)
     model = instantiate(cfg.model)
     ckpt_path = resolve_ckpt(cfg.get("ckpt_path"), out_dir, model)
+    if init_from and ckpt_path is None:  # a resumed run restores its own weights
+        init_weights(model, str(init_from))
     trainer = build_trainer(cfg, out_dir)
     hparams = {"choices": choices(), "data_report": dm.report, "seed": cfg.seed}
     for lg in trainer.loggers:
         lg.log_hyperparams(hparams)
     trainer.fit(model, datamodule=dm, ckpt_path=ckpt_path)
     metrics: dict[str, float] = {}
-    metrics_ckpt: dict = {}
+    has_best = trainer.checkpoint_callback is not None and trainer.checkpoint_callback.best_model_path
+    metrics_ckpt: dict = {"ckpt/best": str(trainer.checkpoint_callback.best_model_path) if has_best else None,
+                          "ckpt/init_from": str(init_from) if init_from else None, **pre}
     if run_test:
-        has_best = trainer.checkpoint_callback is not None and trainer.checkpoint_callback.best_model_path
         if not has_best:
             log.warning("no best checkpoint was written (no validation ran after a checkpoint step?): testing the "
                         "final weights; metrics.json records ckpt/tested=final")
         results = trainer.test(model, datamodule=dm, ckpt_path="best" if has_best else None)
-        metrics_ckpt = {"ckpt/tested": str(trainer.checkpoint_callback.best_model_path) if has_best else "final",
-                        "ckpt/best": str(trainer.checkpoint_callback.best_model_path) if has_best else None}
+        metrics_ckpt["ckpt/tested"] = str(trainer.checkpoint_callback.best_model_path) if has_best else "final"
         if not results:
             raise ConfigError(f"testing returned no metrics (test split sizes: {dm.split_sizes()}); check "
                               f"trainer.limit_test_batches")

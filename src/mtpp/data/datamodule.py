@@ -101,7 +101,7 @@ class MTPPDataModule(L.LightningDataModule):
         if self.cache is not None:
             return
         self.cache = SampleCache(self.cache_folder)
-        split = make_split(self.split_cfg["kind"], self.cache.meta["scenes"], self.split_cfg["ratios"], self.split_cfg["seed"])
+        split = self.scene_split()
         names = np.asarray(self.cache.meta["scenes"])
         scene_of = names[np.asarray(self.cache.arrays["scene"])]  # (N,) scene name per sample
         for k, scenes in split.items():
@@ -129,7 +129,7 @@ class MTPPDataModule(L.LightningDataModule):
                 continue
             if len(self.rows.get(k, ())) > 0:
                 continue
-            scenes = make_split(self.split_cfg["kind"], self.cache.meta["scenes"], ratios, self.split_cfg["seed"])[k]
+            scenes = self.scene_split()[k]
             n = len(self.cache.meta["scenes"])
             if self.split_cfg["kind"] == "random" and ratios[i] == 0:
                 why = f"data.split.ratios={ratios} gives it no share"
@@ -141,6 +141,14 @@ class MTPPDataModule(L.LightningDataModule):
                    "every epoch is validated and the best checkpoint is chosen on it")
             raise DataError(f"the {k} split is empty: {why}; change data.split.ratios or data.split.seed ({fix}); "
                             f"samples per split: {self.split_sizes()}")
+
+    def scene_split(self) -> dict[str, list[str]]:
+        """Scene names per split, from data.split (kind random | challenge | scenes)."""
+        c = self.split_cfg
+        val = c.get("val")
+        val = val if val is None or isinstance(val, str) else list(val)
+        return make_split(c["kind"], self.cache.meta["scenes"], c["ratios"], c["seed"], test=list(c.get("test") or []),
+                          val=val)
 
     def split_sizes(self) -> dict[str, int]:
         return {k: int(len(v)) for k, v in self.rows.items()}

@@ -38,9 +38,30 @@ def challenge_split(scene_names: list[str]) -> dict[str, list[str]]:
     return out
 
 
-def make_split(kind: str, scene_names: list[str], ratios=(0.8, 0.1, 0.1), seed: int = 0) -> dict[str, list[str]]:
+def scene_split(scene_names: list[str], test: list[str], val: list[str] | str | None = None) -> dict[str, list[str]]:
+    """Named scenes: `test` (and `val`) as listed, train = every other scene. `val="train"` validates on the
+    training scenes themselves (no held-out validation: leave-one-scene-out on few scenes)."""
+    present = sorted(set(scene_names))
+    test = [str(x) for x in test or []]
+    reuse = val == "train"
+    val = [] if reuse or val is None else [str(x) for x in val]
+    for key, names in (("test", test), ("val", val)):
+        missing = [n for n in names if n not in present]
+        if missing:
+            raise ConfigError(f"data.split.{key}: no scene named {missing[0]!r} in the data "
+                              f"(scenes: {', '.join(present[:5])}{', ...' if len(present) > 5 else ''})")
+    if set(test) & set(val):
+        raise ConfigError(f"data.split.val and data.split.test share scenes: {sorted(set(test) & set(val))}")
+    train = [n for n in present if n not in test and n not in val]
+    return {"train": train, "val": list(train) if reuse else sorted(val), "test": sorted(test)}
+
+
+def make_split(kind: str, scene_names: list[str], ratios=(0.8, 0.1, 0.1), seed: int = 0,
+               test: list[str] | None = None, val: list[str] | str | None = None) -> dict[str, list[str]]:
     if kind == "random":
         return random_split(scene_names, tuple(ratios), seed)
     if kind == "challenge":
         return challenge_split(scene_names)
-    raise ConfigError(f"data.split.kind must be 'random' or 'challenge', got {kind!r}")
+    if kind == "scenes":
+        return scene_split(scene_names, list(test or []), val if isinstance(val, str) or val is None else list(val))
+    raise ConfigError(f"data.split.kind must be 'random', 'challenge' or 'scenes', got {kind!r}")

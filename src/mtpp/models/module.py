@@ -30,14 +30,19 @@ class MTPPModule(L.LightningModule):
     """
 
     def __init__(self, *, alpha: float = 0.5, lr: float = 5e-4, lr_decay: float = 0.9999,
-                 plot_every_n_epochs: int = 1, process: Mapping | None = None, **net) -> None:
+                 plot_every_n_epochs: int = 1, process: Mapping | None = None, mse_scale: float = 1.0,
+                 label_smoothing: float = 0.0, **net) -> None:
         super().__init__()
         if not 0.0 <= alpha <= 1.0:
             raise ConfigError(f"model.alpha={alpha}: weights MSE against CE and must lie in [0, 1]")
+        if not mse_scale > 0:
+            raise ConfigError(f"model.mse_scale={mse_scale}: the MSE (m^2) is divided by it and must be > 0")
+        if not 0.0 <= label_smoothing < 1.0:
+            raise ConfigError(f"model.label_smoothing={label_smoothing}: must lie in [0, 1)")
         unknown = sorted(set(net) - set(NET_KEYS))
         if unknown:
             raise ConfigError(f"model.{unknown[0]}: not a setting of MTPPModule (known: alpha, lr, lr_decay, "
-                              f"plot_every_n_epochs, process, {', '.join(NET_KEYS)})")
+                              f"plot_every_n_epochs, process, mse_scale, label_smoothing, {', '.join(NET_KEYS)})")
         self.net_cfg = NetConfig(**net)
         process = plain(process)
         if process is not None:
@@ -45,7 +50,8 @@ class MTPPModule(L.LightningModule):
             if problems:
                 raise ConfigError(problems[0])
         self.save_hyperparameters({**asdict(self.net_cfg), "alpha": alpha, "lr": lr, "lr_decay": lr_decay,
-                                   "plot_every_n_epochs": plot_every_n_epochs, "process": process})
+                                   "plot_every_n_epochs": plot_every_n_epochs, "process": process,
+                                   "mse_scale": mse_scale, "label_smoothing": label_smoothing})
         self.net = MTPPNet(self.net_cfg)
         self.val_metrics = displacement_metrics("val/", self.net_cfg.num_paths)
         self.test_metrics = displacement_metrics("test/", self.net_cfg.num_paths)
@@ -65,13 +71,22 @@ class MTPPModule(L.LightningModule):
 
     def loss(self, out: ModelOutput, batch: Batch) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor,
                                                              torch.Tensor]:
-        """(loss, mse, ce, label): MSE of the labelled path against the ground truth, CE of the logits."""
+        """(loss, mse, ce, label): MSE (m^2) of the labelled path against the ground truth, CE (nats) of the
+        logits; the loss is alpha * MSE / mse_scale + (1 - alpha) * CE (paper: mse_scale 1, no label smoothing).
+        Label smoothing spreads its mass over the lanes that exist only (a padded lane's logit is -inf)."""
         label = self.classification_target(out, batch)  # (B,)
         chosen = out.paths[torch.arange(len(batch), device=label.device), label]  # (B, T, 2)
         mse = F.mse_loss(chosen, batch.future)
         ce = F.cross_entropy(out.logits, label)
+        eps = self.hparams.get("label_smoothing", 0.0)
+        fit = ce
+        if eps > 0:
+            logp = out.logits.log_softmax(dim=-1)  # (B, K), -inf on padded lanes
+            exists = torch.isfinite(logp)
+            uniform = -(logp.masked_fill(~exists, 0.0).sum(-1) / exists.sum(-1).clamp(min=1))  # (B,)
+            fit = (1 - eps) * ce + eps * uniform.mean()
         alpha = self.hparams.alpha
-        return alpha * mse + (1.0 - alpha) * ce, mse, ce, label
+        return alpha * mse / self.hparams.get("mse_scale", 1.0) + (1.0 - alpha) * fit, mse, ce, label
 
     def model_step(self, batch: Batch, stage: str) -> tuple[torch.Tensor, ModelOutput]:
         out = self(batch, future=batch.future if stage == "train" else None)

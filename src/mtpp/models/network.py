@@ -13,6 +13,7 @@ from mtpp.models.layers import MLP
 from mtpp.models.map_encoders import build_map_encoder
 
 DECODINGS = ("ar", "nar")
+PRIORS = ("none", "cv")
 
 
 @dataclass(frozen=True)
@@ -38,6 +39,7 @@ class NetConfig:
     generator_dim: int = 256  # trajectory generator hidden size (paper: MLP {256, 2})
     position_scale: float = 10.0  # m; decoder positions are divided by it on input, outputs multiplied
     incremental: bool = True  # key/value-cached rollout (False: the naive re-run, reference)
+    prior: str = "none"  # none (paper: the decoder outputs positions) | cv: it outputs offsets from constant velocity
 
 
 NET_KEYS = tuple(f.name for f in fields(NetConfig))
@@ -67,6 +69,8 @@ class MTPPNet(nn.Module):
         c = replace(cfg or NetConfig(), **kwargs)
         if c.decoding not in DECODINGS:
             raise ValueError(f"decoding must be one of {DECODINGS}, got {c.decoding!r}")
+        if c.prior not in PRIORS:
+            raise ValueError(f"prior must be one of {PRIORS}, got {c.prior!r}")
         self.cfg = c
         self.map_kind, self.decoding, self.incremental = c.map_encoder, c.decoding, c.incremental
         self.future_steps, self.num_paths = c.future_steps, c.num_paths
@@ -107,11 +111,25 @@ class MTPPNet(nn.Module):
         mem = self.memory_proj(fused).unsqueeze(1).expand(-1, k, -1)  # (B, K, D)
         memory = torch.stack([mem, cond], dim=2).flatten(0, 1)  # (B*K, 2, D)
 
+        prior = self.prior_path(features)  # (B, T, 2) or None
         if self.decoding == "nar" and future is not None:
-            fut = future.unsqueeze(1).expand(-1, k, -1, -1).flatten(0, 1)  # (B*K, T, 2)
+            target = future if prior is None else future - prior  # the decoder works in its own output space
+            fut = target.unsqueeze(1).expand(-1, k, -1, -1).flatten(0, 1)  # (B*K, T, 2)
             paths = self.decoder.teacher_forced(memory, fut)  # (B*K, T, 2)
         elif self.incremental:
             paths = self.decoder.rollout_cached(memory, self.future_steps)  # (B*K, T, 2)
         else:
             paths = self.decoder.rollout_naive(memory, self.future_steps)  # (B*K, T, 2)
-        return ModelOutput(paths.view(b, k, -1, 2), logits, probs)
+        paths = paths.view(b, k, -1, 2)
+        if prior is not None:
+            paths = paths + prior.unsqueeze(1)  # (B, K, T, 2): offsets from constant velocity -> positions
+        return ModelOutput(paths, logits, probs)
+
+    def prior_path(self, features: torch.Tensor) -> torch.Tensor | None:
+        """prior=cv: (B, T, 2) the constant-velocity path in the frame (the last displacement of the input
+        history, features[..., :2], repeated: exactly the CV baseline on the same inputs); prior=none: None."""
+        if self.cfg.prior == "none":
+            return None
+        step = features[:, -1, :2] - features[:, -2, :2]  # (B, 2) m per future step
+        n = torch.arange(1, self.future_steps + 1, device=features.device, dtype=features.dtype)  # (T,)
+        return step.unsqueeze(1) * n[None, :, None]  # (B, T, 2)

@@ -1,0 +1,34 @@
+# @package _global_
+# Real traffic: pre-train on the (calibrated) synthetic world, then fine-tune on every ScenarioNet scene of
+# data.dataroot, split by scene into train and val (4:1 for the 5 shared nuScenes-mini scenes).
+#   python train.py experiment=real data.dataroot=DIR
+# The pre-training is cached by config and commit (mtpp.pretrain), so folds and reruns share it.
+# Model options beyond the paper (each one an ablation in the README): decoding relative to the constant-
+# velocity path, the MSE on the scale of position_scale^2, lane-label smoothing.
+defaults:
+  - override /data: scenarionet
+model:
+  d_model: 64
+  encoder_layers: 2
+  decoder_layers: 2
+  heads: 4
+  ff_dim: 256
+  prior: cv
+  mse_scale: 100.0
+  label_smoothing: 0.1
+  lr: 2.0e-4                   # fine-tuning (the pre-training uses the paper's 5e-4, below)
+data:
+  batch_size: 64
+  split: {kind: random, ratios: [0.8, 0.2, 0.0], seed: 0}
+pretrain:
+  overrides:
+    - data=synthetic
+    - trainer.max_epochs=8
+    - data.batch_size=128
+    - data.max_eval_samples=2000
+    - test=false
+    - model.lr=5.0e-4            # the paper's rate for pre-training (optimiser keys may differ)
+trainer:
+  max_epochs: 40
+test: false                    # no test split here; `python -m mtpp.crossval` tests on held-out scenes
+baseline_rows: [cv, ca, ctrv, kalman]

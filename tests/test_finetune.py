@@ -1,0 +1,104 @@
+"""Pre-training and fine-tuning (issue "Real traffic"): named-scene splits, init_from (weights only, a clear
+error on a shape mismatch), the cached pre-training of experiment=real, and the leave-one-scene-out command
+whose pooled table is the sample-weighted mean of its folds."""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+from hydra import compose, initialize_config_dir
+
+from mtpp.cli import CONF_DIR
+from mtpp.data.split import make_split
+from mtpp.errors import ConfigError
+from mtpp.train import init_weights, train
+
+ROOT = Path(__file__).resolve().parents[1]
+REAL = ROOT.parent / "shared" / "data" / "nuscenes-mini-scenarionet"
+TINY_PRETRAIN = 'pretrain.overrides=["data=synthetic","debug=tiny","test=false","model.lr=1e-3"]'
+
+
+def test_named_scene_split():
+    names = ["a", "b", "c", "d"]
+    assert make_split("scenes", names, test=["c"]) == {"train": ["a", "b", "d"], "val": [], "test": ["c"]}
+    assert make_split("scenes", names, test=["c"], val=["a"]) == {"train": ["b", "d"], "val": ["a"], "test": ["c"]}
+    assert make_split("scenes", names, test=["c"], val="train") == {"train": ["a", "b", "d"], "val": ["a", "b", "d"],
+                                                                    "test": ["c"]}
+    with pytest.raises(ConfigError, match="data.split.test: no scene named 'x'"):
+        make_split("scenes", names, test=["x"])
+    with pytest.raises(ConfigError, match="share scenes"):
+        make_split("scenes", names, test=["a"], val=["a"])
+
+
+def _cfg(data_dir: Path, out: Path, *overrides: str):
+    with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
+        return compose("train", overrides=[f"paths.data_dir={data_dir}", f"paths.output_dir={out}", "debug=tiny",
+                                           "logger=csv", *overrides])
+
+
+@pytest.fixture(scope="module")
+def data_dir(tmp_path_factory) -> Path:
+    return tmp_path_factory.mktemp("finetune-data")
+
+
+def test_init_from_loads_weights_and_refuses_other_shapes(data_dir, tmp_path):
+    train(_cfg(data_dir, tmp_path / "a", "test=false"))
+    ckpt = next((tmp_path / "a" / "checkpoints").glob("epoch*.ckpt"))
+    from hydra.utils import instantiate
+
+    model = instantiate(_cfg(data_dir, tmp_path / "b").model)
+    init_weights(model, str(ckpt))
+    saved = torch.load(ckpt, map_location="cpu", weights_only=False)["state_dict"]
+    assert all(torch.equal(v, saved[k]) for k, v in model.state_dict().items())
+    wider = instantiate(_cfg(data_dir, tmp_path / "c", "model.d_model=64").model)
+    with pytest.raises(ConfigError, match=r"does not fit the model config: .* differ in shape"):
+        init_weights(wider, str(ckpt))
+    with pytest.raises(ConfigError, match="init_from=.*no such checkpoint"):
+        init_weights(model, str(tmp_path / "missing.ckpt"))
+    # through train.py: one line, exit code 2
+    r = subprocess.run([sys.executable, str(ROOT / "train.py"), f"paths.data_dir={data_dir}", "debug=tiny",
+                        f"init_from={ckpt}", "model.d_model=64", f"hydra.run.dir={tmp_path / 'd'}"],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 2 and "does not fit the model config" in r.stderr
+    assert len([line for line in r.stderr.splitlines() if line.startswith("mtpp: error")]) == 1
+
+
+@pytest.mark.skipif(not REAL.is_dir(), reason="the shared real scenes are not here")
+def test_experiment_real_pretrains_once_then_fine_tunes(data_dir, tmp_path):
+    over = ("experiment=real", f"data.dataroot={REAL}", TINY_PRETRAIN)
+    first = train(_cfg(data_dir, tmp_path / "one", *over)) or json.loads((tmp_path / "one" / "metrics.json").read_text())
+    m1 = json.loads((tmp_path / "one" / "metrics.json").read_text())
+    assert m1["pretrain/cached"] is False and Path(m1["pretrain/ckpt"]).is_file() and first is not None
+    assert m1["ckpt/init_from"] == m1["pretrain/ckpt"] and Path(m1["ckpt/best"]).is_file()
+    assert Path(m1["pretrain/ckpt"]).is_relative_to(data_dir / "pretrain")
+    assert m1["data/scenes"] == 5 and m1["data/samples_test"] == 0  # 4 train + 1 val scenes, no test
+    train(_cfg(data_dir, tmp_path / "two", *over))
+    m2 = json.loads((tmp_path / "two" / "metrics.json").read_text())
+    assert m2["pretrain/cached"] is True and m2["pretrain/ckpt"] == m1["pretrain/ckpt"]
+    with pytest.raises(ConfigError, match="pretrain.overrides: the pre-training uses this run's model config"):
+        train(_cfg(data_dir, tmp_path / "bad", *over[:2], 'pretrain.overrides=["model.d_model=16"]'))
+
+
+@pytest.mark.skipif(not REAL.is_dir(), reason="the shared real scenes are not here")
+def test_crossval_pools_the_folds(data_dir, tmp_path):
+    out = tmp_path / "cv"
+    r = subprocess.run([sys.executable, "-m", "mtpp.crossval", "--dataroot", str(REAL), "--out", str(out),
+                        "--methods", "recipe", "paper", "--extra", "debug=tiny", f"paths.data_dir={data_dir}",
+                        "logger=csv", TINY_PRETRAIN], capture_output=True, text=True, timeout=900, cwd=ROOT)
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
+    summary = json.loads((out / "crossval.json").read_text())
+    folds = summary["folds"]["recipe"]
+    assert folds == summary["folds"]["paper"] and len(folds) >= 3 and not set(folds) & set(summary["scenes_without_samples"])
+    metrics = {s: json.loads((out / "recipe" / s / "metrics.json").read_text()) for s in folds}
+    n = {s: m["data/samples_test"] for s, m in metrics.items()}
+    for key in ("ADE_1s", "FDE_6s"):
+        for row, prefix in (("MTPP", "test/"), ("CV", "baseline/cv/test/")):
+            pooled = sum(n[s] * metrics[s][prefix + key] for s in folds) / sum(n.values())
+            assert summary["methods"]["recipe"][row][key] == pytest.approx(pooled)
+    assert summary["methods"]["recipe"]["CV"] == summary["methods"]["paper"]["CV"]  # the same test samples
+    assert summary["methods"]["recipe"]["MTPP"]["samples"] == sum(n.values())
+    assert "| MTPP (experiment=real) |" in r.stdout and "| CV |" in r.stdout

@@ -1,0 +1,80 @@
+"""Model options beyond the paper (issue "Real traffic"), with known answers: decoding relative to the
+constant-velocity prior, the MSE scale and lane-classifier label smoothing in the loss."""
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+import torch.nn.functional as F
+
+from mtpp.baselines.physics import constant_velocity
+from mtpp.errors import ConfigError
+from mtpp.models import MTPPModule, MTPPNet
+from mtpp.models.network import ModelOutput
+from test_models import TINY, batch
+
+
+def _silence_generator(net: MTPPNet) -> None:
+    """The decoder's output layer set to zero: every decoded offset (or position) is exactly 0."""
+    torch.nn.init.zeros_(net.decoder.generator.fc2.weight)
+    torch.nn.init.zeros_(net.decoder.generator.fc2.bias)
+
+
+@pytest.mark.parametrize("decoding", ["ar", "nar"])
+def test_cv_prior_with_zero_offsets_is_the_cv_baseline(decoding):
+    torch.manual_seed(0)
+    b = batch(5)
+    net = MTPPNet(map_encoder="lane", decoding=decoding, prior="cv", **{k: v for k, v in TINY.items()}).eval()
+    _silence_generator(net)
+    # the prior reads the history as features[..., :2] (rel x, y), as the data pipeline builds them
+    b.features[..., :2] = b.history
+    cv = torch.as_tensor(constant_velocity(b.history.double().numpy(), steps=12, dt=0.5), dtype=torch.float32)
+    for future in (None, b.future):
+        out = net(b.features, b.lanes, b.lane_mask, b.raster, future)
+        assert out.paths.shape == (5, 3, 12, 2)
+        for k in range(3):
+            torch.testing.assert_close(out.paths[:, k], cv - b.history[:, -1:], atol=1e-5, rtol=0)
+
+
+def test_no_prior_with_zero_outputs_stands_still():
+    net = MTPPNet(map_encoder="lane", prior="none", **TINY).eval()
+    _silence_generator(net)
+    b = batch(3)
+    out = net(b.features, b.lanes, b.lane_mask, b.raster)
+    assert out.paths.abs().max() == 0.0
+
+
+def test_unknown_prior_is_refused():
+    with pytest.raises(ValueError, match="prior must be one of"):
+        MTPPNet(prior="lane")
+
+
+def _out(paths: torch.Tensor, logits: torch.Tensor) -> ModelOutput:
+    return ModelOutput(paths, logits, logits.softmax(-1))
+
+
+def test_loss_scale_and_label_smoothing_have_known_values():
+    b = batch(2)
+    b.lane_label = torch.tensor([0, 1])
+    paths = b.future[:, None].repeat(1, 3, 1, 1) + 2.0  # every path 2 m off in x and y: MSE = 4 m^2
+    logits = torch.tensor([[2.0, 0.0, float("-inf")], [0.0, 1.0, 0.5]])
+    ce = F.cross_entropy(logits, b.lane_label)
+    plain = MTPPModule(alpha=0.5, **TINY)
+    loss, mse, ce_out, _ = plain.loss(_out(paths, logits), b)
+    assert mse.item() == pytest.approx(4.0) and ce_out.item() == pytest.approx(ce.item())
+    assert loss.item() == pytest.approx(0.5 * 4.0 + 0.5 * ce.item())
+    scaled = MTPPModule(alpha=0.5, mse_scale=100.0, **TINY)
+    assert scaled.loss(_out(paths, logits), b)[0].item() == pytest.approx(0.5 * 0.04 + 0.5 * ce.item())
+    smooth = MTPPModule(alpha=0.0, label_smoothing=0.2, **TINY)
+    logp = logits.log_softmax(-1)
+    uniform = [-(logp[0, 0] + logp[0, 1]) / 2, -(logp[1].sum()) / 3]  # the padded lane gets no mass
+    expected = 0.8 * ce.item() + 0.2 * float(sum(uniform) / 2)
+    assert smooth.loss(_out(paths, logits), b)[0].item() == pytest.approx(expected)
+    assert math.isfinite(expected)
+
+
+@pytest.mark.parametrize("bad", [dict(mse_scale=0.0), dict(label_smoothing=1.0), dict(label_smoothing=-0.1)])
+def test_bad_loss_options_are_refused(bad):
+    with pytest.raises(ConfigError, match=f"model.{next(iter(bad))}"):
+        MTPPModule(**bad)
