@@ -11,6 +11,14 @@ max_angle_deg: 30.0       # deg, direction filter: lanes deviating more are remo
 points_ahead: 17          # lane points after the nearest one (18 points, 85 m)
 spacing: 5.0              # m between lane centre points
 on_lane_distance: 2.0     # m, agents farther from every lane are dropped (parked cars)
+on_lane: region           # "in the lane region": region (inside a lane / lane-connector polygon, or within
+                          # on_lane_distance of a full-resolution centreline) | centreline (the earlier literal
+                          # proxy: within on_lane_distance of the 5 m-resampled centrelines; see README)
+moving_lane_distance: 3.5 # m, on_lane=region: tolerance to a centreline for an agent moving now (|X_t| >=
+                          # min_direction_speed, judged from the past only); parked cars keep on_lane_distance
+extension_backtrack: true # true: a next-lane candidate whose own continuation ends short of 85 m is discarded
+                          # and the next candidate (then the lane graph's successors) is tried | false (paper)
+unextendable_side: mask   # a side lane that cannot be extended is masked (mask) | drops the agent (drop, paper)
 lane_radius: 20.0         # m, surrounding lanes have a centre point this close (paper: unstated)
 extension: geometric      # geometric (paper, nearest point to the virtual point) | graph (lane successors)
 max_join_distance: 10.0   # m, an extension candidate needs a centre point this close to the virtual point

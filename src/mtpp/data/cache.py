@@ -37,7 +37,7 @@ from mtpp.fsutil import remove_stale_temporaries
 
 log = logging.getLogger(__name__)
 
-PROCESSING_VERSION = 5  # bump when processing output changes for the same config (5: gap and heading repairs)
+PROCESSING_VERSION = 6  # bump when processing output changes for the same config (6: moving counts, lane region)
 MARKER = "_COMPLETE"
 
 

@@ -3,7 +3,8 @@
 `LaneIndex.select` gives the same result as `mtpp.data.lanes.select_lanes_with_reason` on
 `LaneIndex.resampled` (same lanes, bit-identical points, same reasons). Per agent it is vectorised over
 the lanes whose bounding box reaches the agent; a lane's extension from a given start point depends
-only on the map, so it is computed once (per parameter set) and memoised.
+only on the map, so it is computed once (per parameter set) and memoised. The on-lane test of
+`on_lane="region"` is the same `LaneRegion` object for both.
 """
 from __future__ import annotations
 
@@ -16,12 +17,16 @@ from mtpp.data.lanes import (
     EXTENSION_FAILED,
     JOIN_TOL_M,
     LANE_SPACING_M,
+    MAX_EXTENSION_STEPS,
     NO_LANE_IN_DIRECTION,
     OFF_LANE,
     REAR_TOL_M,
     STATIONARY_EPS_M,
     Extension,
+    LaneRegion,
     LaneSelection,
+    OnLane,
+    UnextendableSide,
     ahead_of,
     arc_length,
     build_selection,
@@ -49,9 +54,12 @@ class LaneIndex:
         centerlines: Mapping[str, np.ndarray],
         successors: Mapping[str, Sequence[str]] | None = None,
         spacing: float = LANE_SPACING_M,
+        polygons: Mapping[str, object] | None = None,
     ) -> None:
         self.spacing = float(spacing)
         self.resampled, self.skipped = resample_lanes(centerlines, self.spacing)  # sorted by id
+        self._raw, self._polygons = centerlines, polygons
+        self._region: LaneRegion | None = None
         self.successors = successors
         self.ids: tuple[str, ...] = tuple(self.resampled)
         self._index = {lane_id: i for i, lane_id in enumerate(self.ids)}
@@ -79,6 +87,13 @@ class LaneIndex:
     def __len__(self) -> int:
         return len(self.ids)
 
+    @property
+    def region(self) -> LaneRegion:
+        """The map's lane region (full-resolution centrelines and polygons), built on first use."""
+        if self._region is None:
+            self._region = LaneRegion(self._raw, self._polygons)
+        return self._region
+
     # ---- vectorised building blocks ----
     def _near(self, px: float, py: float, reach: float) -> np.ndarray:
         """Indices of lanes whose bounding box comes within reach of (px, py), ascending (= by id)."""
@@ -102,9 +117,19 @@ class LaneIndex:
         return lane_min, first
 
     # ---- extension, memoised per map ----
-    def _next_candidates(self, lane: int, extension: str, max_join: float) -> list[int]:
+    def _graph_candidates(self, lane: int) -> list[int]:
+        """Usable successors of `lane`, the least deviating from its last direction first (ties by id)."""
+        end = self._start[lane] + self._count[lane] - 1
+        succ = sorted({self._index[s] for s in (self.successors or {}).get(self.ids[lane], ()) if s in self._index})
+        keys = []
+        for s in succ:
+            first = self._start[s] + 1
+            keys.append((-cos_between(self._dx[end], self._dy[end], self._dx[first], self._dy[first]), s))
+        return [s for _, s in sorted(keys)]
+
+    def _next_candidates(self, lane: int, extension: str, max_join: float, backtrack: bool = False) -> list[int]:
         """Lanes that may follow `lane`, best first, before excluding the ones already stitched."""
-        key = (lane, extension, max_join)
+        key = (lane, extension, max_join, backtrack)
         if key in self._next_cache:
             return self._next_cache[key]
         end = self._start[lane] + self._count[lane] - 1
@@ -120,43 +145,45 @@ class LaneIndex:
             order = np.lexsort((near, lane_min))
             ok = (lane_min <= max_join * max_join) & (n_rear < 2)
             result = [int(near[o]) for o in order if ok[o]]
+            if backtrack:
+                result += [c for c in self._graph_candidates(lane) if c not in result]
         else:
-            succ = sorted({self._index[s] for s in self.successors.get(self.ids[lane], ()) if s in self._index})
-            keys = []
-            for s in succ:
-                first = self._start[s] + 1
-                keys.append((-cos_between(lx, ly, self._dx[first], self._dy[first]), s))
-            result = [s for _, s in sorted(keys)]
+            result = self._graph_candidates(lane)
         self._next_cache[key] = result
         return result
 
-    def _extend(self, lane: int, a: int, n_points: int, extension: str,
-                max_join: float) -> tuple[np.ndarray, tuple[str, ...]] | None:
+    def _extend(self, lane: int, a: int, n_points: int, extension: str, max_join: float,
+                backtrack: bool = False) -> tuple[np.ndarray, tuple[str, ...]] | None:
         """Lane `lane` from its point a on, stitched until long enough and resampled to n_points exactly
-        `spacing` apart along the polyline: ((n, 2), lane ids) or None; memoised."""
-        key = (lane, a, n_points, extension, max_join)
+        `spacing` apart along the polyline: ((n, 2), lane ids) or None; memoised. Without `backtrack` the
+        first candidate not yet stitched is final; with it, depth first (as `lanes._extend`)."""
+        key = (lane, a, n_points, extension, max_join, backtrack)
         if key in self._ext_cache:
             return self._ext_cache[key]
-        s, stop = self._start[lane], self._start[lane] + self._count[lane]
-        pieces = [self._xy[s + a:stop]]
-        stitched = [lane]
         reach = stitch_reach(n_points, self.spacing)
-        result = None
-        while True:
+        budget = [MAX_EXTENSION_STEPS]
+
+        def grow(pieces: list[np.ndarray], stitched: list[int]) -> tuple[np.ndarray, tuple[str, ...]] | None:
             line = np.concatenate(pieces)
             if arc_length(line)[-1] >= reach:
-                result = (resample_polyline(line, self.spacing, n_points), tuple(self.ids[i] for i in stitched))
-                break
-            nxt = next((c for c in self._next_candidates(stitched[-1], extension, max_join)
-                        if c not in stitched), None)
-            if nxt is None:
-                break
+                return resample_polyline(line, self.spacing, n_points), tuple(self.ids[i] for i in stitched)
+            cands = [c for c in self._next_candidates(stitched[-1], extension, max_join, backtrack)
+                     if c not in stitched]
             end = self._start[stitched[-1]] + self._count[stitched[-1]] - 1
-            c0 = self._start[nxt]
-            skip = int(point_dist2(self._x[c0], self._y[c0], self._x[end], self._y[end]) <= JOIN_TOL_M**2)
-            stop = c0 + self._count[nxt]
-            pieces.append(self._xy[c0 + skip:stop])
-            stitched.append(nxt)
+            for nxt in cands if backtrack else cands[:1]:
+                if backtrack:
+                    if budget[0] <= 0:
+                        return None
+                    budget[0] -= 1
+                c0 = self._start[nxt]
+                skip = int(point_dist2(self._x[c0], self._y[c0], self._x[end], self._y[end]) <= JOIN_TOL_M**2)
+                found = grow(pieces + [self._xy[c0 + skip:c0 + self._count[nxt]]], stitched + [nxt])
+                if found is not None:
+                    return found
+            return None
+
+        s = self._start[lane]
+        result = grow([self._xy[s + a:s + self._count[lane]]], [lane])
         self._ext_cache[key] = result
         return result
 
@@ -173,18 +200,27 @@ class LaneIndex:
         radius: float = 50.0,
         max_join_distance: float = 10.0,
         min_side_offset: float = 0.0,
+        on_lane: OnLane = "centreline",
+        moving: bool = False,
+        moving_lane_distance: float = 0.0,
+        backtrack: bool = False,
+        unextendable_side: UnextendableSide = "drop",
     ) -> tuple[LaneSelection | None, str | None]:
-        """Same as `select_lanes_with_reason(position, direction, self.resampled, ...)`."""
+        """Same as `select_lanes_with_reason(position, direction, self.resampled, ..., region=self.region)`."""
         check_args(max_angle_deg, points_ahead, self.spacing, on_lane_distance, extension,
-                   self.successors, radius, max_join_distance)
+                   self.successors, radius, max_join_distance, on_lane, moving_lane_distance, unextendable_side)
         px, py = float(position[0]), float(position[1])
         dx, dy = float(direction[0]), float(direction[1])
-        # on a lane: within on_lane_distance of some segment
-        near_on = self._near(px, py, on_lane_distance)
-        seg, _ = self._gather(near_on, drop_last=True)
-        d2seg = segment_dist2(px, py, self._x[seg], self._y[seg], self._ex[seg], self._ey[seg], self._len2[seg])
-        if not len(seg) or d2seg.min() > on_lane_distance * on_lane_distance:
-            return None, OFF_LANE
+        if on_lane == "region":  # in a lane polygon, or near a full-resolution centreline
+            reach = max(on_lane_distance, moving_lane_distance) if moving else on_lane_distance
+            if not self.region.contains(px, py, reach):
+                return None, OFF_LANE
+        else:  # within on_lane_distance of some resampled segment
+            near_on = self._near(px, py, on_lane_distance)
+            seg, _ = self._gather(near_on, drop_last=True)
+            d2seg = segment_dist2(px, py, self._x[seg], self._y[seg], self._ex[seg], self._ey[seg], self._len2[seg])
+            if not len(seg) or d2seg.min() > on_lane_distance * on_lane_distance:
+                return None, OFF_LANE
         # surrounding lanes, nearest point l_a of each, direction filter
         near = self._near(px, py, radius)
         if not len(near):
@@ -214,13 +250,16 @@ class LaneIndex:
             else:
                 chosen.append(None)
         slots = []
-        for k in chosen:
+        for slot, k in enumerate(chosen):
             if k is None:
                 slots.append(None)
                 continue
             lane = int(near[k])
             ext = self._extend(lane, int(pa[k] - self._start[lane]), points_ahead + 1, extension,
-                               float(max_join_distance))
+                               float(max_join_distance), backtrack)
+            if ext is None and slot != 1 and unextendable_side == "mask":
+                slots.append(None)
+                continue
             if ext is None:
                 return None, EXTENSION_FAILED
             slots.append((ext[0], ext[1], (self._x[pa[k]], self._y[pa[k]])))

@@ -8,8 +8,12 @@ Choices where the paper is ambiguous (each one has a test in tests/test_lanes.py
 - Centre points are resampled at 0, 5, 10, ... m along the line; no partial step is added at the end, a
   line shorter than 5 m keeps its start and end. Lanes with < 2 distinct finite points are skipped.
 - Consecutive duplicate points are removed first, so every lane direction is non-zero.
-- "In the lane region" means within `on_lane_distance` (2 m) of some centreline polyline, measured to
-  the segments, not the points; otherwise the agent is dropped ("off_lane").
+- "In the lane region", `on_lane="centreline"` (the earlier, literal proxy): within `on_lane_distance` (2 m)
+  of some resampled centreline polyline, measured to the segments, not the points; otherwise the agent is
+  dropped ("off_lane"). `on_lane="region"` (`LaneRegion`): inside some lane or lane-connector polygon
+  where the map has them, or within `on_lane_distance` of some full-resolution centreline, or, for an agent
+  the caller marks as `moving` (from its past only), within `moving_lane_distance` of one. The 5 m chords of
+  a curved connector cut its corner by up to 2 m, so the resampled test drops cars driving on it.
 - Surrounding lanes: any centre point within `radius` (50 m) of the agent.
 - Direction filter: the angle between X_t and L_j (L_1 := L_2) may be at most `max_angle_deg`,
   inclusive (cosine compared with 1e-12 slack). A stationary agent (|X_t| < 1e-6 m) filters nothing.
@@ -35,7 +39,14 @@ Choices where the paper is ambiguous (each one has a test in tests/test_lanes.py
 - Extension ("graph", for comparison): follow `successors` of the last stitched lane, taking the one
   whose first direction deviates least from L_k (ties by id); no distance or rear test, so it jumps
   no gap but also never leaves the lane graph. No usable successor: "extension_failed".
-- If any selected lane, middle or side, cannot be extended, the agent is dropped ("extension_failed").
+- `backtrack=True`: a candidate whose own continuation cannot reach the length is discarded too, and the
+  next one is tried (depth first, in the order above; with "geometric" the last lane's graph successors
+  follow its geometric candidates), at most `MAX_EXTENSION_STEPS` candidate tries per lane input. Without
+  it (the paper) the first candidate is final, so a straight-on lane that ends at the map's edge drops a car
+  that turns onto a lane which does continue.
+- If the middle lane cannot be extended, the agent is dropped ("extension_failed"); a side lane that
+  cannot be extended drops it too with `unextendable_side="drop"` (the paper), or is padded and masked
+  with "mask" (the lane mask exists for missing side lanes).
 """
 from __future__ import annotations
 
@@ -59,7 +70,11 @@ REAR_TOL_M: Final[float] = 1e-6  # a point is "rear" only if more than this behi
 JOIN_TOL_M: Final[float] = 1e-6  # a candidate's first point this close to l_k is a shared endpoint
 _STEP_SLACK: Final[float] = 1e-9  # relative slack when counting full resampling steps
 
+MAX_EXTENSION_STEPS: Final[int] = 64  # candidate lanes tried per lane input when backtracking
+
 Extension = Literal["geometric", "graph"]
+OnLane = Literal["centreline", "region"]
+UnextendableSide = Literal["drop", "mask"]
 Num = float | np.ndarray  # a scalar or an array of any shape; helpers work element-wise
 LaneIds = tuple[tuple[str, ...] | None, tuple[str, ...] | None, tuple[str, ...] | None]
 
@@ -196,9 +211,40 @@ def resample_lanes(
     return out, tuple(skipped)
 
 
+class LaneRegion:
+    """The lane region of a map for the on-lane test (`on_lane="region"`): lane and lane-connector polygons
+    where the map has them, and the centrelines at their full resolution (not resampled)."""
+
+    def __init__(self, centerlines: Mapping[str, np.ndarray], polygons: Mapping[str, object] | None = None) -> None:
+        lines = []
+        for lane_id in sorted(centerlines):
+            pts = dedupe_consecutive(_as_line(centerlines[lane_id], lane_id))
+            if len(pts) >= 2 and np.isfinite(pts).all():
+                lines.append(shapely.LineString(pts))
+        polys = [p for _, p in sorted((polygons or {}).items()) if p is not None and not shapely.is_empty(p)]
+        self.num_polygons = len(polys)
+        self._lines = shapely.STRtree(lines)
+        self._polys = shapely.STRtree(polys)
+
+    def contains(self, px: float, py: float, distance: float) -> bool:
+        """Whether (px, py) lies in (or on the edge of) a lane polygon, or within `distance` m of a centreline."""
+        pt = shapely.Point(px, py)
+        if len(self._polys.query(pt, predicate="intersects")):
+            return True
+        return bool(len(self._lines.query(pt, predicate="dwithin", distance=distance)))
+
+
 def check_args(max_angle_deg: float, points_ahead: int, spacing: float, on_lane_distance: float,
-               extension: str, successors: Mapping | None, radius: float, max_join_distance: float) -> None:
+               extension: str, successors: Mapping | None, radius: float, max_join_distance: float,
+               on_lane: str = "centreline", moving_lane_distance: float = 0.0,
+               unextendable_side: str = "drop") -> None:
     """Raise ConfigError for a parameter combination that cannot work."""
+    if on_lane not in ("centreline", "region"):
+        raise ConfigError(f"on_lane must be 'centreline' or 'region', got {on_lane!r}")
+    if unextendable_side not in ("drop", "mask"):
+        raise ConfigError(f"unextendable_side must be 'drop' or 'mask', got {unextendable_side!r}")
+    if not moving_lane_distance >= 0:
+        raise ConfigError(f"moving_lane_distance must be >= 0 m, got {moving_lane_distance}")
     if not 0.0 <= max_angle_deg <= 180.0:
         raise ConfigError(f"max_angle_deg must lie in [0, 180], got {max_angle_deg}")
     if int(points_ahead) != points_ahead or points_ahead < 0:
@@ -218,56 +264,77 @@ def _lane_direction(line: np.ndarray, j: int) -> tuple[float, float]:
     return line[j, 0] - line[j - 1, 0], line[j, 1] - line[j - 1, 1]
 
 
-def _next_geometric(lanes: dict[str, np.ndarray], last: np.ndarray, exclude: set[str], spacing: float,
-                    max_join: float) -> str | None:
+def _geometric_candidates(lanes: dict[str, np.ndarray], last: np.ndarray, spacing: float,
+                          max_join: float) -> list[str]:
+    """Lanes that may follow the polyline `last` by the paper's geometric rule, best first."""
     lx, ly = _lane_direction(last, len(last) - 1)
     vx, vy, norm = virtual_point(last[-1, 0], last[-1, 1], lx, ly, spacing)
     found = []
     for lane_id, line in lanes.items():
-        if lane_id not in exclude:
-            d2 = point_dist2(line[:, 0], line[:, 1], vx, vy).min()
-            if d2 <= max_join * max_join:
-                found.append((d2, lane_id))
+        d2 = point_dist2(line[:, 0], line[:, 1], vx, vy).min()
+        if d2 <= max_join * max_join:
+            found.append((d2, lane_id))
+    out = []
     for _, lane_id in sorted(found):
         line = lanes[lane_id]
         rear = ahead_of(line[:, 0], line[:, 1], vx, vy, lx, ly, norm) < -REAR_TOL_M
         if np.count_nonzero(rear) < 2:
-            return lane_id
-    return None
+            out.append(lane_id)
+    return out
 
 
-def _next_graph(lanes: dict[str, np.ndarray], lane_id: str, exclude: set[str],
-                successors: Mapping[str, Sequence[str]]) -> str | None:
+def _graph_candidates(lanes: dict[str, np.ndarray], lane_id: str,
+                      successors: Mapping[str, Sequence[str]] | None) -> list[str]:
+    """Usable successors of lane_id, the least deviating from its last direction first (ties by id)."""
     lx, ly = _lane_direction(lanes[lane_id], len(lanes[lane_id]) - 1)
-    best = None
-    for nxt in successors.get(lane_id, ()):
-        if nxt in lanes and nxt not in exclude:
+    keys = []
+    for nxt in sorted(set((successors or {}).get(lane_id, ()))):
+        if nxt in lanes:
             fx, fy = _lane_direction(lanes[nxt], 0)
-            key = (-cos_between(lx, ly, fx, fy), nxt)
-            best = key if best is None or key < best else best
-    return None if best is None else best[1]
+            keys.append((-cos_between(lx, ly, fx, fy), nxt))
+    return [nxt for _, nxt in sorted(keys)]
+
+
+def next_candidates(lanes: dict[str, np.ndarray], lane_id: str, extension: str,
+                    successors: Mapping[str, Sequence[str]] | None, spacing: float, max_join: float,
+                    backtrack: bool) -> list[str]:
+    """Every lane that may follow lane_id, best first (stitched ones are skipped by the caller)."""
+    if extension == "graph":
+        return _graph_candidates(lanes, lane_id, successors)
+    out = _geometric_candidates(lanes, lanes[lane_id], spacing, max_join)
+    if backtrack:
+        out += [c for c in _graph_candidates(lanes, lane_id, successors) if c not in out]
+    return out
 
 
 def _extend(lanes: dict[str, np.ndarray], lane_id: str, start: int, n_points: int, spacing: float,
             extension: str, successors: Mapping[str, Sequence[str]] | None,
-            max_join: float) -> tuple[np.ndarray, tuple[str, ...]] | None:
+            max_join: float, backtrack: bool = False) -> tuple[np.ndarray, tuple[str, ...]] | None:
     """Lane lane_id from its point start on, stitched with following lanes until the polyline is long
-    enough, resampled to n_points exactly spacing apart along it; (points (n, 2), ids) or None."""
-    pieces, ids = [lanes[lane_id][start:]], [lane_id]
+    enough, resampled to n_points exactly spacing apart along it; (points (n, 2), ids) or None.
+    Without `backtrack` the first candidate not yet stitched is final; with it, depth first."""
     reach = stitch_reach(n_points, spacing)
-    while arc_length(np.concatenate(pieces))[-1] < reach:
+    budget = [MAX_EXTENSION_STEPS]
+
+    def grow(pieces: list[np.ndarray], ids: list[str]) -> tuple[np.ndarray, tuple[str, ...]] | None:
+        if arc_length(np.concatenate(pieces))[-1] >= reach:
+            return resample_polyline(np.concatenate(pieces), spacing, n_points), tuple(ids)
+        cands = [c for c in next_candidates(lanes, ids[-1], extension, successors, spacing, max_join, backtrack)
+                 if c not in ids]
         last = lanes[ids[-1]]
-        if extension == "geometric":
-            nxt = _next_geometric(lanes, last, set(ids), spacing, max_join)
-        else:
-            nxt = _next_graph(lanes, ids[-1], set(ids), successors)
-        if nxt is None:
-            return None
-        cand = lanes[nxt]
-        skip = int(point_dist2(cand[0, 0], cand[0, 1], last[-1, 0], last[-1, 1]) <= JOIN_TOL_M**2)
-        pieces.append(cand[skip:])
-        ids.append(nxt)
-    return resample_polyline(np.concatenate(pieces), spacing, n_points), tuple(ids)
+        for nxt in cands if backtrack else cands[:1]:
+            if backtrack:
+                if budget[0] <= 0:
+                    return None
+                budget[0] -= 1
+            cand = lanes[nxt]
+            skip = int(point_dist2(cand[0, 0], cand[0, 1], last[-1, 0], last[-1, 1]) <= JOIN_TOL_M**2)
+            found = grow(pieces + [cand[skip:]], ids + [nxt])
+            if found is not None:
+                return found
+        return None
+
+    return grow([lanes[lane_id][start:]], [lane_id])
 
 
 def build_selection(slots: Sequence, n_points: int) -> LaneSelection:
@@ -298,14 +365,24 @@ def select_lanes_with_reason(
     radius: float = 50.0,
     max_join_distance: float = 10.0,
     min_side_offset: float = 0.0,
+    on_lane: OnLane = "centreline",
+    region: LaneRegion | None = None,
+    moving: bool = False,
+    moving_lane_distance: float = 0.0,
+    backtrack: bool = False,
+    unextendable_side: UnextendableSide = "drop",
 ) -> tuple[LaneSelection | None, str | None]:
     """Select the agent's three lanes; returns (selection, None) or (None, reason it was dropped).
 
     position, direction: (2,) agent position p_t and direction X_t = p_t - p_{t-1}, metres.
     centerlines: id -> (N, 2) centre points, `spacing` apart, in travel order (see resample_lanes).
+    region: the map's `LaneRegion` (needed for on_lane="region"); moving: whether the agent moves, judged
+    by the caller from its past (widens the region test to moving_lane_distance).
     """
     check_args(max_angle_deg, points_ahead, spacing, on_lane_distance, extension, successors, radius,
-               max_join_distance)
+               max_join_distance, on_lane, moving_lane_distance, unextendable_side)
+    if on_lane == "region" and region is None:
+        raise ConfigError("on_lane='region' needs the map's LaneRegion (full-resolution centrelines, polygons)")
     px, py = float(position[0]), float(position[1])
     dx, dy = float(direction[0]), float(direction[1])
     lanes = {}
@@ -314,12 +391,16 @@ def select_lanes_with_reason(
         if len(line) >= 2 and np.isfinite(line).all():  # = is_usable(line) once deduplicated
             lanes[lane_id] = line
 
-    def on_lane(line: np.ndarray) -> bool:
+    def near_line(line: np.ndarray) -> bool:
         ex, ey = line[1:, 0] - line[:-1, 0], line[1:, 1] - line[:-1, 1]
         d2 = segment_dist2(px, py, line[:-1, 0], line[:-1, 1], ex, ey, ex * ex + ey * ey)
         return bool(d2.min() <= on_lane_distance * on_lane_distance)
 
-    if not any(on_lane(line) for line in lanes.values()):
+    if on_lane == "region":
+        inside = region.contains(px, py, max(on_lane_distance, moving_lane_distance) if moving else on_lane_distance)
+    else:
+        inside = any(near_line(line) for line in lanes.values())
+    if not inside:
         return None, OFF_LANE
     moving = math.sqrt(dx * dx + dy * dy) >= STATIONARY_EPS_M
     cos_min = cos_limit(max_angle_deg)
@@ -348,12 +429,15 @@ def select_lanes_with_reason(
                 best[left] = key
     chosen = [best.get(True), (0.0, mid_id, mid_a), best.get(False)]
     slots = []
-    for item in chosen:
+    for k, item in enumerate(chosen):
         if item is None:
             slots.append(None)
             continue
         ext = _extend(lanes, item[1], item[2], points_ahead + 1, spacing, extension, successors,
-                      max_join_distance)
+                      max_join_distance, backtrack)
+        if ext is None and k != 1 and unextendable_side == "mask":
+            slots.append(None)
+            continue
         if ext is None:
             return None, EXTENSION_FAILED
         slots.append((ext[0], ext[1], lanes[item[1]][item[2]]))
@@ -374,10 +458,11 @@ def select_lanes(
     radius: float = 50.0,
     max_join_distance: float = 10.0,
     min_side_offset: float = 0.0,
+    **rules,
 ) -> LaneSelection | None:
     """`select_lanes_with_reason` without the reason: None when the agent is dropped."""
     return select_lanes_with_reason(
         position, direction, centerlines, max_angle_deg, points_ahead, spacing, on_lane_distance,
         extension=extension, successors=successors, radius=radius,
-        max_join_distance=max_join_distance, min_side_offset=min_side_offset,
+        max_join_distance=max_join_distance, min_side_offset=min_side_offset, **rules,
     )[0]

@@ -19,6 +19,7 @@ from mtpp.data.scene import Scene
 from mtpp.data.smoothing import INPUT_MODES, input_positions, smooth_track
 
 TARGET_MODES = ("raw", "smoothed")
+MOVING_REPORT_M = 3.0  # m over the 6 s future: a "moving" candidate in the report's *_moving_* counts
 
 # Array names and per-sample shapes written to the cache (N = number of samples).
 ARRAY_FIELDS = (
@@ -51,6 +52,10 @@ class ProcessConfig:
     points_ahead: int = 17  # lane points after the nearest one (18 in all, 85 m)
     spacing: float = 5.0  # m between lane centre points
     on_lane_distance: float = 2.0  # m, agents farther from every lane are dropped
+    on_lane: str = "region"  # "region" (in a lane polygon or near a full-resolution centreline) | "centreline"
+    moving_lane_distance: float = 3.5  # m, with on_lane=region: tolerance for an agent moving now (from its past)
+    extension_backtrack: bool = True  # try the next candidate when a continuation ends short (False = paper)
+    unextendable_side: str = "mask"  # a side lane that cannot be extended: "mask" it | "drop" the agent (paper)
     lane_radius: float = 20.0  # m, surrounding lanes have a centre point this close
     extension: str = "geometric"  # "geometric" (paper) | "graph" (follow successors)
     max_join_distance: float = 10.0  # m, extension candidates need a point this close to the virtual point
@@ -74,6 +79,10 @@ class ProcessConfig:
             raise ValueError(f"data.frame must be 'translation' or 'heading', got {self.frame!r}")
         if self.extension not in ("geometric", "graph"):
             raise ValueError(f"data.extension must be 'geometric' or 'graph', got {self.extension!r}")
+        if self.on_lane not in ("region", "centreline"):
+            raise ValueError(f"data.process.on_lane must be 'region' or 'centreline', got {self.on_lane!r}")
+        if self.unextendable_side not in ("mask", "drop"):
+            raise ValueError(f"data.process.unextendable_side must be 'mask' or 'drop', got {self.unextendable_side!r}")
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -87,7 +96,9 @@ class ProcessConfig:
         """The lane-selection knobs, as `LaneIndex.select` / `select_lanes` take them."""
         return dict(max_angle_deg=self.max_angle_deg, points_ahead=self.points_ahead,
                     on_lane_distance=self.on_lane_distance, extension=self.extension, radius=self.lane_radius,
-                    max_join_distance=self.max_join_distance, min_side_offset=self.min_side_offset)
+                    max_join_distance=self.max_join_distance, min_side_offset=self.min_side_offset,
+                    on_lane=self.on_lane, moving_lane_distance=self.moving_lane_distance,
+                    backtrack=bool(self.extension_backtrack), unextendable_side=self.unextendable_side)
 
 
 def rotate(points: np.ndarray, angle: float) -> np.ndarray:
@@ -200,7 +211,8 @@ def sample_inputs(xy_past: np.ndarray, heading_past: np.ndarray, index: LaneInde
         return None, "history_too_short"
     pos = xy_past[t]
     direction = agent_direction(xy_past, heading_past, t, cfg.min_direction_speed * dt)
-    sel, reason = index.select(pos, direction, **cfg.select_kwargs())
+    moving = bool(np.hypot(*(xy_past[t] - xy_past[t - 1])) >= cfg.min_direction_speed * dt)  # now, from the past
+    sel, reason = index.select(pos, direction, moving=moving, **cfg.select_kwargs())
     if sel is None:
         return None, reason
     return SampleInputs(pos, frame_rotation(xy_past, heading_past, t, cfg), direction, xy_past[t - H:], sel), None
@@ -236,11 +248,17 @@ def track_series(track, dt: float, cfg: ProcessConfig) -> tuple[np.ndarray, np.n
     return finite, xy_in, xy_target
 
 
+def moved(xy: np.ndarray, t: int, steps: int) -> bool:
+    """Whether the (raw) track moves more than MOVING_REPORT_M between keyframe t and t + steps (report only)."""
+    return bool(np.hypot(*(xy[t + steps] - xy[t])) > MOVING_REPORT_M)
+
+
 def process_scene(scene: Scene, cfg: ProcessConfig) -> tuple[dict[str, np.ndarray], list[str], Counter]:
     """Turn one scene into sample arrays. Returns (arrays, instance ids, drop counts)."""
     counts: Counter = Counter()
     H, T = cfg.history_steps, cfg.future_steps
-    index = LaneIndex(scene.lanes.centerlines, scene.lanes.successors, spacing=cfg.spacing)
+    index = LaneIndex(scene.lanes.centerlines, scene.lanes.successors, spacing=cfg.spacing,
+                      polygons=scene.lanes.polygons)
     counts["lanes_unusable"] += len(index.skipped)
     raster = None
     if cfg.raster_size > 0 and scene.drivable is not None:
@@ -262,7 +280,10 @@ def process_scene(scene: Scene, cfg: ProcessConfig) -> tuple[dict[str, np.ndarra
             s, reason = sample_inputs(xy_in[: t + 1], track.heading[: t + 1], index, cfg, scene.dt)
             if s is None:
                 counts[f"dropped_{reason}"] += 1
+                if moved(track.xy, t, T):  # report only: it reads the future, the selection never does
+                    counts[f"dropped_moving_{reason}"] += 1
                 continue
+            counts["kept_moving"] += int(moved(track.xy, t, T))
             row = sample_row(s, xy_target[t + 1 : t + 1 + T], (float(track.heading[t]), float(track.heading[t + T])),
                              cfg, scene.dt)
             for k, v in row.items():

@@ -119,7 +119,8 @@ def lane_steps(scene, cache: SampleCache, row: int) -> LaneSteps:
     _, inst, t = cache.sample_id(row)
     track = scene.tracks[inst]
     _, xy, _ = track_series(track, scene.dt, p)
-    index = LaneIndex(scene.lanes.centerlines, scene.lanes.successors, spacing=p.spacing)
+    index = LaneIndex(scene.lanes.centerlines, scene.lanes.successors, spacing=p.spacing,
+                      polygons=scene.lanes.polygons)
     s, reason = sample_inputs(xy[: t + 1], track.heading[: t + 1], index, p, scene.dt)  # the sample's own inputs
     if s is None:
         raise DataError(f"row {row}: the lane selection now drops the sample ({reason})")

@@ -16,6 +16,9 @@ Rules, stated once:
   the past displacement direction (`mtpp.data.scene.fill_headings`), warned about.
 - Lanes whose centreline has fewer than 2 distinct points, or whose `arcline_path_3` list is empty, stay in
   the lane graph without links (placed by their polygon), so the lane stage counts them as `lanes_unusable`.
+- Lane and lane-connector polygons (`lane_polygons`, on by default) go into `LaneGraph.polygons`: the lane
+  stage's on-lane test (`data.process.on_lane=region`) is "inside a lane polygon". A polygon the devkit
+  cannot build is left out (that lane is then tested by its centreline only).
 """
 from __future__ import annotations
 
@@ -83,7 +86,7 @@ class NuScenesSource:
     """Scenes of a nuScenes dataroot (real or the synthetic world), optionally restricted to scene names."""
 
     def __init__(self, dataroot: str | os.PathLike, version: str = "v1.0-trainval",
-                 scenes: list[str] | None = None, lane_resolution: float = 1.0, lane_polygons: bool = False):
+                 scenes: list[str] | None = None, lane_resolution: float = 1.0, lane_polygons: bool = True):
         self.dataroot = Path(dataroot)
         self.version = version
         self.lane_resolution = float(lane_resolution)
@@ -256,7 +259,14 @@ class NuScenesSource:
             for layer in (nmap.lane, nmap.lane_connector):
                 for r in layer:
                     if r["token"] in lines and r.get("polygon_token"):
-                        polys[r["token"]] = nmap.extract_polygon(r["polygon_token"])
+                        try:
+                            poly = nmap.extract_polygon(r["polygon_token"])
+                        except (KeyError, TypeError, ValueError) as e:  # a dangling node/polygon token
+                            log.warning("%s: polygon of lane %s cannot be built (%s: %s); tested by its "
+                                        "centreline only", path, r["token"], type(e).__name__, e)
+                            continue
+                        if poly.is_valid and not poly.is_empty:
+                            polys[r["token"]] = poly
         drivable = [nmap.extract_polygon(p) for r in nmap.drivable_area for p in r["polygon_tokens"]]
         return {"ids": list(everything), "lines": everything, "succ": succ, "pred": pred, "bounds": bounds,
                 "polys": polys, "drivable": unary_union(drivable) if drivable else None}
