@@ -114,9 +114,11 @@ def tiny_cfg(data_dir: Path, out_dir: Path, *overrides: str):
 def test_real_scenes_default_split_empty_test_before_training(tmp_path):
     three = tmp_path / "three"
     three.mkdir()
-    for n in ("0553", "0757", "0796"):  # the default split puts scene-0757, which has no samples, into test
+    for n in ("0553", "0757", "0796"):  # the default split puts scene-0757 into test, which has no samples under
         (three / f"sd_nuscenes_v1.0-mini_scene-{n}.pkl").symlink_to(SCENARIONET / f"sd_nuscenes_v1.0-mini_scene-{n}.pkl")
-    dm = MTPPDataModule(source=sn_source(three), cache_dir=str(tmp_path / "cache"), process_workers=1)
+    paper_lanes = {"on_lane": "centreline", "extension_backtrack": False, "unextendable_side": "drop"}  # these rules
+    dm = MTPPDataModule(source=sn_source(three), process=paper_lanes, cache_dir=str(tmp_path / "cache"),
+                        process_workers=1)
     dm.prepare_data()
     dm.setup("fit")
     assert dm.split_sizes()["test"] == 0 and dm.split_sizes()["train"] > 0

@@ -69,8 +69,9 @@ class PredictorMap:
 
     def __init__(self, centerlines: Mapping[str, np.ndarray], successors: Mapping[str, Sequence[str]] | None,
                  drivable: object | None, cfg: ProcessConfig, need_raster: bool,
-                 raster_bounds: tuple[float, float, float, float] | None = None) -> None:
-        self.index = LaneIndex(centerlines, successors, spacing=cfg.spacing)
+                 raster_bounds: tuple[float, float, float, float] | None = None,
+                 lane_polygons: Mapping[str, object] | None = None) -> None:
+        self.index = LaneIndex(centerlines, successors, spacing=cfg.spacing, polygons=lane_polygons)
         self.raster: SceneRaster | None = None
         if need_raster:
             if drivable is None and raster_bounds is None:
@@ -134,9 +135,12 @@ class Predictor:
     # ---- map ----
     def set_map(self, centerlines: Mapping[str, np.ndarray], successors: Mapping[str, Sequence[str]] | None = None,
                 drivable: object | None = None,
-                raster_bounds: tuple[float, float, float, float] | None = None) -> PredictorMap:
-        """Build (once) the lane index and raster that later `predict(histories)` calls use."""
-        self.map = PredictorMap(centerlines, successors, drivable, self.cfg, self.need_raster, raster_bounds)
+                raster_bounds: tuple[float, float, float, float] | None = None,
+                lane_polygons: Mapping[str, object] | None = None) -> PredictorMap:
+        """Build (once) the lane index and raster that later `predict(histories)` calls use; `lane_polygons`
+        (id -> shapely polygon, as `LaneGraph.polygons`) join the on-lane test of data.process.on_lane=region."""
+        self.map = PredictorMap(centerlines, successors, drivable, self.cfg, self.need_raster, raster_bounds,
+                                lane_polygons)
         self._map_key = id(centerlines)
         return self.map
 

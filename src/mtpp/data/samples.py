@@ -4,6 +4,8 @@ A sample is one vehicle at one current keyframe t with `history_steps` past keyf
 `future_steps` future keyframes, all valid. Its inputs (history, position, direction X_t, lanes, frame,
 raster) come from `sample_inputs`, which is handed only the track up to t, so they cannot see the future;
 training, the Predictor and the figures share it. The target (future) is the raw annotation by default.
+The drop counts also say how many dropped (and kept) candidates move more than `MOVING_REPORT_M` in their
+future (`dropped_moving_<reason>`, `kept_moving`): a report only, computed after the selection.
 Everything here is numpy; nothing imports a source.
 """
 from __future__ import annotations

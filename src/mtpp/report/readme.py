@@ -93,7 +93,7 @@ def processing_table(world: dict, real: dict) -> str:
     """Markdown: the processing report (`data/*` of metrics.json) of the default world beside the real scenes."""
     keys = ["tracks_vehicle", "tracks_not_vehicle", "candidates"]
     keys += sorted({k[5:] for m in (world, real) for k in m if k.startswith("data/dropped_")})
-    keys += ["kept", "samples_train", "samples_val", "samples_test"]
+    keys += ["kept", "kept_moving", "samples_train", "samples_val", "samples_test"]
     lines = ["| step | default world | 5 real scenes |", "|---|---:|---:|"]
     for k in keys:
         vals = [m.get(f"data/{k}") for m in (world, real)]
