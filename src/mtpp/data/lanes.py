@@ -3,6 +3,8 @@
 `select_lanes` loops over lanes in Python and is the definition of the result; the vectorised fast
 path `mtpp.data.lane_index.LaneIndex` must return identical selections on `LaneIndex.resampled`.
 Both use the same element-wise helpers below, so every comparison sees bit-identical floats.
+The keyword defaults of both are the paper-literal rules; the pipeline's defaults (`ProcessConfig`:
+on_lane="region", backtrack, unextendable_side="mask") keep moving vehicles near junctions (README).
 
 Choices where the paper is ambiguous (each one has a test in tests/test_lanes.py):
 - Centre points are resampled at 0, 5, 10, ... m along the line; no partial step is added at the end, a
