@@ -175,3 +175,13 @@ def test_real_scenes_keep_more_moving_vehicles():
     # parked cars stay dropped: the static off-lane drops barely change
     static_off = lambda c: c["dropped_off_lane"] - c["dropped_moving_off_lane"]  # noqa
     assert static_off(n) >= 0.95 * static_off(p)
+
+
+@pytest.mark.skipif(not REAL.is_dir(), reason="shared ScenarioNet scenes not found")
+def test_mtpp_data_prints_the_moving_drop_counts(capsys):
+    from mtpp.data.summary import main
+
+    main(["--source", "scenarionet", "--dataroot", str(REAL), "--process", "--paper-lanes"])
+    out = {line.split()[0]: line.split()[1] for line in capsys.readouterr().out.splitlines()[-12:] if line[:2] == "  "}
+    assert (out["kept"], out["dropped_off_lane"], out["dropped_extension_failed"]) == ("693", "821", "137")
+    assert (out["dropped_moving_off_lane"], out["dropped_moving_extension_failed"]) == ("24", "96")

@@ -1,4 +1,5 @@
-"""`mtpp-data`: a one-screen summary of a data source (scenes, keyframes, vehicles, lanes), through the same adapters."""
+"""`mtpp-data`: a one-screen summary of a data source (scenes, keyframes, vehicles, lanes), through the same adapters;
+with `--process`, also the lane processing's drop counts (default rules, or `--paper-lanes`), moving ones included."""
 from __future__ import annotations
 
 import argparse
@@ -39,9 +40,15 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--dataroot", default="data/worlds", help="data folder (synthetic: where worlds are generated)")
     p.add_argument("--version", default="v1.0-trainval")
     p.add_argument("--max-rows", type=int, default=20)
+    p.add_argument("--process", action="store_true", help="also run the lane processing and print its drop counts")
+    p.add_argument("--paper-lanes", action="store_true",
+                   help="with --process: the paper-literal lane rules (on_lane=centreline, no backtracking, "
+                        "drop on an unextendable side lane)")
     a = p.parse_args(argv)
     try:
-        summary = summarize(make_source(a.source, a.dataroot, a.version).scenes())
+        scenes = list(make_source(a.source, a.dataroot, a.version).scenes())
+        summary = summarize(scenes)
+        counts = process_counts(scenes, a.paper_lanes) if a.process else None
     except MTPPError as e:
         print(f"mtpp: error: {e}", file=sys.stderr)
         sys.exit(2)
@@ -52,6 +59,25 @@ def main(argv: list[str] | None = None) -> None:
         print(f"... {len(summary['rows']) - a.max_rows} more")
     print(f"total: {summary['scenes']} scenes, {summary['keyframes']} keyframes, {summary['vehicles']} vehicles, "
           f"{summary['lanes']} lanes (mean {np.mean([r[2] for r in summary['rows']] or [0]):.1f} keyframes/scene)")
+    if counts is not None:
+        print("lane processing (" + ("paper-literal lane rules" if a.paper_lanes else "default data.process") + "; "
+              "moving = more than 3 m in the 6 s future):")
+        for k, v in sorted(counts.items()):
+            print(f"  {k:<40}{v:>10,}")
+
+
+def process_counts(scenes, paper_lanes: bool = False) -> dict[str, int]:
+    """The processing report's drop counts over `scenes` (no raster), with the default or paper-literal lane rules."""
+    from collections import Counter
+
+    from mtpp.data.samples import ProcessConfig, process_scene
+
+    rules = dict(on_lane="centreline", extension_backtrack=False, unextendable_side="drop") if paper_lanes else {}
+    cfg = ProcessConfig(raster_size=0, **rules)
+    total: Counter = Counter()
+    for scene in scenes:
+        total.update(process_scene(scene, cfg)[2])
+    return dict(total)
 
 
 if __name__ == "__main__":
