@@ -179,14 +179,15 @@ plt.show()'''),
                       "(paths labelled with their probabilities)."),
     new_code_cell('''\
 from mtpp.data.samples import frame_to_world
-from mtpp.report.figures import baseline_predictions, load_scene, plot_predictions, sample_title
+from mtpp.predictions import baseline_predictions, by_row
+from mtpp.report.figures import load_scene, plot_predictions, sample_title
 
 a = dm.cache.arrays
 for i in (int(err[:, -1].argmin()), int(err[:, -1].argmax())):
     row = int(rows[i])
     world = frame_to_world(paths[i], np.asarray(a["origin"][row]), float(a["rotation"][row]))
     methods = {"MTPP" + (" (3-batch tiny run)" if TINY else ""): (world, probs[i]),
-               "CV": baseline_predictions("cv", dm.cache, [row])[row]}
+               "CV": by_row(baseline_predictions("cv", dm.cache, [row]), dm.cache, [row])[row]}
     scene = load_scene(dm.cache, dm.cache.sample_id(row)[0])
     png = plot_predictions(dm.cache, row, methods, FIG_DIR / f"pred_{row}.png", scene, sample_title(dm.cache, row))
     display(Image(filename=str(png)))'''),

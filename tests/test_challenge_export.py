@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-from mtpp.compare import frame_to_world, ground_truth_world, sample_keys
+from mtpp.predictions import ground_truth_world, predictions_of
 from mtpp.data.datamodule import MTPPDataModule
 from mtpp.errors import DataError
 from mtpp.export_challenge import load_lookup, main, sample_token_lookup, to_challenge_records
@@ -43,11 +43,7 @@ def cv_predictions(dm, rows: np.ndarray) -> dict[str, np.ndarray]:
     t = np.arange(1, 13, dtype=np.float64)[None, :, None]  # (1, 12, 1)
     cv = hist[:, -1, None] + v[:, None] * t  # (N, 12, 2)
     modes = np.stack([cv, hist[:, -1, None] + 0.8 * v[:, None] * t, cv + np.array([0.0, 0.3]) * t], 1)
-    keys = sample_keys(dm.cache, rows)
-    return {"scene": np.array([k[0] for k in keys]), "instance": np.array([k[1] for k in keys]),
-            "keyframe": np.array([k[2] for k in keys]),
-            "paths": frame_to_world(modes, a["origin"][rows], a["rotation"][rows]),  # (N, 3, 12, 2)
-            "probs": np.tile([0.5, 0.2, 0.3], (len(rows), 1))}
+    return predictions_of(dm.cache, rows, modes, np.tile([0.5, 0.2, 0.3], (len(rows), 1)), frame=True)  # (N, 3, 12, 2)
 
 
 def test_compute_metrics_matches_ours(dm, helper):

@@ -9,8 +9,9 @@ from hydra import compose, initialize_config_dir
 
 from mtpp.baselines.evaluate import evaluate_baseline
 from mtpp.cli import CONF_DIR
-from mtpp.compare import (baseline_predictions, compare, comparison_table, frame_to_world, ground_truth_world,
-                          sample_keys, score_predictions)
+from mtpp.compare import compare, comparison_table, score_predictions
+from mtpp.data.samples import frame_to_world
+from mtpp.predictions import baseline_predictions, ground_truth_world, predictions_of
 from mtpp.data.datamodule import MTPPDataModule
 from mtpp.errors import DataError
 
@@ -27,10 +28,7 @@ def dm(tiny_world, tmp_path_factory):
 
 
 def as_predictions(dm, rows, paths, probs=None) -> dict[str, np.ndarray]:
-    keys = sample_keys(dm.cache, rows)
-    return {"scene": np.array([k[0] for k in keys]), "instance": np.array([k[1] for k in keys]),
-            "keyframe": np.array([k[2] for k in keys]), "paths": paths,
-            "probs": np.ones(paths.shape[:2]) if probs is None else probs}
+    return predictions_of(dm.cache, rows, paths, probs)
 
 
 def test_frame_to_world_inverts_processing(dm):
@@ -43,7 +41,7 @@ def test_frame_to_world_inverts_processing(dm):
 
 
 def test_baseline_matches_evaluate_baseline(dm):
-    cv = baseline_predictions(dm, "test", "cv")
+    cv = baseline_predictions("cv", dm.cache, dm.rows["test"])
     assert cv["paths"].shape == (len(dm.rows["test"]), 1, 12, 2)
     res = score_predictions(dm, "test", {"CV": cv})["CV"]
     ref = evaluate_baseline("cv", dm.eval_dataloader("test"), prefix="test/")
@@ -64,7 +62,7 @@ def test_scores_only_the_common_samples(dm):
     extra = train[:7]
     perfect = as_predictions(dm, np.r_[half[perm], extra],
                              np.concatenate([gt[perm], ground_truth_world(dm.cache, extra)[:, None]]))
-    cv = baseline_predictions(dm, "test", "cv")
+    cv = baseline_predictions("cv", dm.cache, dm.rows["test"])
     res = score_predictions(dm, "test", {"CV": cv, "perfect": perfect})
     assert res["perfect"]["test/ADE_6s"] < 1e-5 and res["perfect"]["test/FDE_6s"] < 1e-5
     assert res["perfect"]["test/offroad_rate"] == 0.0  # raw annotations stay on the road here
@@ -141,7 +139,7 @@ def test_hydra_entry_point(tiny_world, tmp_path):
 
         dm = instantiate(cfg.data)
         dm.setup()
-        np.savez(pred_file, **baseline_predictions(dm, "test", "cv"))
+        np.savez(pred_file, **baseline_predictions("cv", dm.cache, dm.rows["test"]))
         cfg = compose("compare", overrides=[*base, f"paths.output_dir={out}", "baselines=[cv,kalman]",
                                             f"predictions={{MTPP: {pred_file}, Trajectron++: {pred_file}}}"])
         res = compare(cfg)

@@ -13,7 +13,8 @@ import pytest
 from filterpy.common import Q_discrete_white_noise
 from filterpy.kalman import KalmanFilter
 
-from mtpp.compare import baseline_predictions, score_predictions
+from mtpp.compare import score_predictions
+from mtpp.predictions import baseline_predictions
 from mtpp.data.datamodule import MTPPDataModule
 
 DATA = Path(__file__).parents[2] / "shared" / "data" / "nuscenes-mini-scenarionet"
@@ -80,7 +81,7 @@ def test_cv_row_equals_independent_computation(smoothing, tmp_path):
                         cache_dir=str(tmp_path), process_workers=1, eval_batch_size=256)
     dm.prepare_data()
     dm.setup("test")
-    pred = baseline_predictions(dm, "test", "cv")
+    pred = baseline_predictions("cv", dm.cache, dm.rows["test"])
     ours = score_predictions(dm, "test", {"CV": pred})["CV"]
     keys = list(zip(pred["scene"].tolist(), pred["instance"].tolist(), pred["keyframe"].tolist()))
     assert len(keys) == ours["test/samples"] > 500

@@ -95,7 +95,8 @@ def test_agrees_with_devkit_offroad_rate(tiny_world, tmp_path):
     from nuscenes.eval.prediction.metrics import RowMean
     from nuscenes.prediction import PredictHelper
 
-    from mtpp.compare import frame_to_world, ground_truth_world, sample_keys
+    from mtpp.data.samples import frame_to_world
+    from mtpp.predictions import ground_truth_world, sample_keys
     from mtpp.data.datamodule import MTPPDataModule
     from mtpp.export_challenge import sample_token_lookup
 

@@ -14,6 +14,7 @@ from typing import Callable, NoReturn
 from hydra.errors import InstantiationException
 
 from mtpp.errors import MTPPError
+from mtpp.fsutil import atomic_write
 
 CONF_DIR = str(Path(__file__).resolve().parents[2] / "conf")  # the checkout's conf/ (editable install)
 HORIZONS = (1, 2, 3, 4, 5, 6)  # s
@@ -108,13 +109,7 @@ def _check_creatable(key: str, folder: Path) -> None:
 
 
 def write_json_atomic(path: Path, obj: dict) -> None:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
-    with os.fdopen(fd, "w") as f:
-        json.dump(obj, f, indent=1, sort_keys=True)
-    os.chmod(tmp, 0o644)
-    os.replace(tmp, path)
+    atomic_write(path, lambda f: json.dump(obj, f, indent=1, sort_keys=True))
 
 
 def metric_table(rows: dict[str, dict[str, float]], prefix: str = "test/") -> str:

@@ -24,81 +24,11 @@ from mtpp.cli import CONF_DIR, HORIZONS, provenance, run_guarded, write_json_ato
 from mtpp.errors import ConfigError, DataError
 from mtpp.metrics import STEPS_PER_SECOND, displacement_metrics
 from mtpp.metrics.offroad import OffRoadRate, offroad_flags
-from mtpp.data.samples import frame_to_world
+from mtpp.predictions import baseline_predictions, check_predictions, ground_truth_world, load_predictions, match_rows
 
 log = logging.getLogger("mtpp.compare")
 
 TOP_K = 3  # minADE/minFDE over the 3 most probable paths (fewer if a method has fewer)
-PRED_KEYS = ("scene", "instance", "keyframe", "paths", "probs")
-Key = tuple[str, str, int]
-
-
-def ground_truth_world(cache, rows: np.ndarray) -> np.ndarray:
-    """(N, T, 2) float64 world-coordinate futures of cache rows `rows`."""
-    a = cache.arrays
-    return frame_to_world(a["future"][rows], a["origin"][rows], a["rotation"][rows])
-
-
-def sample_keys(cache, rows: np.ndarray) -> list[Key]:
-    """(scene name, instance id, keyframe) of each cache row."""
-    a, scenes, insts = cache.arrays, cache.meta["scenes"], cache.meta["instances"]
-    s, i, k = np.asarray(a["scene"])[rows], np.asarray(a["instance"])[rows], np.asarray(a["keyframe"])[rows]
-    return [(scenes[x], insts[y], int(z)) for x, y, z in zip(s, i, k)]
-
-
-def load_predictions(path: str | Path) -> dict[str, np.ndarray]:
-    """A predictions.npz (scene, instance, keyframe (N,), paths (N, K, T, 2) world, probs (N, K)), checked.
-
-    probs are the paths' probabilities; a path with probability 0 (e.g. MTPP's path for a padded lane) is
-    not a prediction and is left out of scoring, so each sample needs at least one path with probs > 0."""
-    path = Path(path)
-    if not path.is_file():
-        raise DataError(f"{path}: predictions file not found")
-    with np.load(path, allow_pickle=False) as z:
-        missing = [k for k in PRED_KEYS if k not in z.files]
-        if missing:
-            raise DataError(f"{path}: predictions file lacks arrays {missing} (has {z.files})")
-        pred = {k: z[k] for k in PRED_KEYS}
-    check_predictions(pred, str(path))
-    return pred
-
-
-def check_predictions(pred: dict[str, np.ndarray], name: str) -> None:
-    n = len(pred["paths"])
-    if pred["paths"].ndim != 4 or pred["paths"].shape[-1] != 2 or pred["probs"].shape != pred["paths"].shape[:2]:
-        raise DataError(f"{name}: expected paths (N, K, T, 2) and probs (N, K), got {pred['paths'].shape} and "
-                        f"{pred['probs'].shape}")
-    if any(len(pred[k]) != n for k in ("scene", "instance", "keyframe")):
-        raise DataError(f"{name}: scene/instance/keyframe must have one entry per path ({n})")
-
-
-def baseline_predictions(dm, split: str, name: str) -> dict[str, np.ndarray]:
-    """Physics baseline `name` (cv | ca | ctrv | kalman) on every sample of `split`, as a predictions dict."""
-    from mtpp.baselines.evaluate import baseline_paths
-
-    index, paths = [], []
-    for batch in dm.eval_dataloader(split):
-        p = baseline_paths(name, batch).double().numpy()  # (B, 1, T, 2) frame
-        paths.append(frame_to_world(p, batch.origin.numpy(), batch.rotation.numpy()))
-        index.append(batch.index.numpy())
-    rows = np.concatenate(index)
-    keys = sample_keys(dm.cache, rows)
-    world = np.concatenate(paths)
-    return {"scene": np.array([k[0] for k in keys]), "instance": np.array([k[1] for k in keys]),
-            "keyframe": np.array([k[2] for k in keys]), "paths": world, "probs": np.ones(world.shape[:2])}
-
-
-def _match(pred: dict[str, np.ndarray], row_of: dict[Key, int], name: str) -> dict[int, int]:
-    """cache row -> index into `pred`, for the prediction rows that are samples of the split."""
-    out: dict[int, int] = {}
-    for j, key in enumerate(zip(pred["scene"].tolist(), pred["instance"].tolist(), pred["keyframe"].tolist())):
-        row = row_of.get((str(key[0]), str(key[1]), int(key[2])))
-        if row is None:
-            continue
-        if row in out:
-            raise DataError(f"{name}: sample {key} appears more than once")
-        out[row] = j
-    return out
 
 
 @torch.no_grad()
@@ -156,11 +86,10 @@ def score_predictions(dm, split: str, named_predictions: dict[str, dict[str, np.
     if not named_predictions:
         raise ConfigError("nothing to compare: give baselines=[cv,...] and/or predictions={name: file.npz}")
     rows = np.asarray(dm.rows[split])
-    row_of = {key: int(r) for key, r in zip(sample_keys(dm.cache, rows), rows)}
     matches = {}
     for name, pred in named_predictions.items():
         check_predictions(pred, name)
-        matches[name] = _match(pred, row_of, name)
+        matches[name] = match_rows(pred, dm.cache, rows, name)
         log.info("%s: %d predictions, %d of the %d %s samples", name, len(pred["paths"]), len(matches[name]),
                  len(rows), split)
     common = set(rows.tolist())
@@ -234,7 +163,7 @@ def compare(cfg: DictConfig) -> dict[str, dict[str, float]]:
     dm.setup("test")
     if cfg.split not in dm.rows:
         raise ConfigError(f"split must be one of {sorted(dm.rows)}, got {cfg.split!r}")
-    named = {b.upper(): baseline_predictions(dm, cfg.split, b) for b in baselines}
+    named = {b.upper(): baseline_predictions(b, dm.cache, dm.rows[cfg.split], dm.eval_batch_size) for b in baselines}
     named.update(loaded)
     results = score_predictions(dm, cfg.split, named)
     prefix = f"{cfg.split}/"

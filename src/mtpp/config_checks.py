@@ -196,6 +196,23 @@ def input_differences(trained, given, map_encoder: str) -> list[str]:
     return [f"{k}={trained.get(k)!r} (here {given.get(k)!r})" for k in keys if trained.get(k) != given.get(k)]
 
 
+def check_trained_processing(hp, process, where: str) -> None:
+    """ConfigError naming `where` when data processed as `process` (data.process keys) would feed the model of
+    hyper-parameters `hp` other inputs than it was trained on (`hp["process"]`, when the checkpoint has it) or
+    inputs of other sizes."""
+    from mtpp.data.samples import ProcessConfig
+
+    given = ProcessConfig(**process).to_dict()
+    if hp.get("process") is not None:
+        diff = input_differences(ProcessConfig(**hp["process"]).to_dict(), given, hp.get("map_encoder", "lane"))
+        if diff:
+            raise ConfigError(f"{where}: the model was trained on data processed with {', '.join(diff)}: another "
+                              f"value changes its inputs; keep the checkpoint's processing")
+    problems = shared_size_errors(hp, given)
+    if problems:
+        raise ConfigError(f"{where}: {problems[0]}")
+
+
 def check_checkpoint(path: str | Path, key: str = "ckpt_path") -> dict:
     """Load the checkpoint file `path` (the value of config key `key`) on the CPU; one-line errors for a missing
     file, a folder, a truncated file or a file that is not a Lightning checkpoint. Returns the loaded dict."""

@@ -6,28 +6,18 @@ from pathlib import Path
 
 import hydra
 import lightning as L
-import numpy as np
-import torch
 from hydra.core.hydra_config import HydraConfig
 from hydra.utils import instantiate
 from omegaconf import DictConfig, open_dict
 
 from mtpp.cli import CONF_DIR, check_group_options, metric_table, provenance, run_guarded, write_json_atomic
-from mtpp.config_checks import check_checkpoint, check_config, input_differences, plain, shared_size_errors
-from mtpp.data.samples import ProcessConfig, frame_to_world
+from mtpp.config_checks import check_checkpoint, check_config, check_trained_processing, input_differences, plain
+from mtpp.data.samples import ProcessConfig
 from mtpp.errors import ConfigError, DataError
+from mtpp.predictions import baseline_predictions, concat, predictions_of, save_predictions
 
 log = logging.getLogger("mtpp.eval")
 
-
-
-def save_predictions(path: Path, dm, index: np.ndarray, paths: np.ndarray, probs: np.ndarray) -> None:
-    ids = [dm.cache.sample_id(int(i)) for i in index]
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".tmp.npz")
-    np.savez(tmp, scene=np.array([i[0] for i in ids]), instance=np.array([i[1] for i in ids]),
-             keyframe=np.array([i[2] for i in ids]), paths=paths, probs=probs)
-    tmp.replace(path)
 
 
 def command_line_keys(prefix: str) -> set[str] | None:
@@ -83,9 +73,7 @@ def load_module(path: str, dm):
         first = str(e).strip().splitlines()
         raise DataError(f"{path}: not a checkpoint of this MTPP version or its tensors do not fit its own "
                         f"hyper-parameters ({type(e).__name__}: {' '.join(first[:2])[:300]})") from None
-    problems = shared_size_errors(hp, dm.process.to_dict())
-    if problems:
-        raise ConfigError(f"{path}: {problems[0]}; pass the training settings")
+    check_trained_processing(hp, dm.process.to_dict(), path)
     return model
 
 
@@ -107,30 +95,27 @@ def evaluate(cfg: DictConfig) -> dict[str, float]:
                         f"data.split.ratios or split=")
     loader = dm.eval_dataloader(cfg.split)
     prefix = f"{cfg.split}/"
+    rows = dm.rows[cfg.split]
     if cfg.get("baseline"):
-        from mtpp.baselines.evaluate import baseline_paths, evaluate_baseline
+        from mtpp.baselines.evaluate import evaluate_baseline
 
         metrics = evaluate_baseline(cfg.baseline, loader, prefix="test/")
         name = cfg.baseline.upper()
-        batches = [(b, baseline_paths(cfg.baseline, b)) for b in loader] if cfg.save_predictions else []
-        pred = [(b.index, frame_to_world(p.numpy(), b.origin.numpy(), b.rotation.numpy()), torch.ones(p.shape[:2]).numpy()) for b, p in batches]
+        pred = baseline_predictions(cfg.baseline, dm.cache, rows, dm.eval_batch_size) if cfg.save_predictions else None
     else:
         model = load_module(cfg.ckpt_path, dm)
         trainer = instantiate(cfg.trainer, default_root_dir=str(out_dir))
         metrics = {k: float(v) for k, v in trainer.test(model, dataloaders=loader)[0].items()}
         name = "MTPP"
-        pred = []
+        pred = None
         if cfg.save_predictions:
-            for out in trainer.predict(model, dataloaders=loader):
-                b_index = out["index"].cpu()
-                rows = dm.cache.arrays
-                origin, rotation = rows["origin"][b_index.numpy()], rows["rotation"][b_index.numpy()]
-                pred.append((b_index, frame_to_world(out["paths"].cpu().numpy(), origin, rotation), out["probs"].cpu().numpy()))
+            pred = concat([predictions_of(dm.cache, out["index"].cpu().numpy(), out["paths"].cpu().numpy(),
+                                          out["probs"].cpu().numpy(), frame=True)
+                           for out in trainer.predict(model, dataloaders=loader)])
     if prefix != "test/":
         metrics = {prefix + k.split("/", 1)[1]: v for k, v in metrics.items()}
-    if pred:
-        save_predictions(out_dir / "predictions.npz", dm, torch.cat([p[0] for p in pred]).numpy(),
-                         np.concatenate([p[1] for p in pred]), np.concatenate([p[2] for p in pred]))
+    if pred is not None:
+        save_predictions(out_dir / "predictions.npz", pred)
     write_json_atomic(out_dir / "metrics.json", {**metrics, "choice/method": name, "choice/split": cfg.split,
                                                    **dm.evaluation_choices, **provenance(),
                                                    **{f"data/{k}": v for k, v in dm.report.items()}})

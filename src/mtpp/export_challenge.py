@@ -10,13 +10,14 @@ import json
 import logging
 import os
 import sys
-import tempfile
 from pathlib import Path
 from typing import Mapping
 
 import numpy as np
 
 from mtpp.errors import DataError
+from mtpp.fsutil import atomic_write
+from mtpp.predictions import check_predictions, load_predictions
 
 log = logging.getLogger("mtpp.export_challenge")
 
@@ -60,10 +61,9 @@ def to_challenge_records(predictions: Mapping[str, np.ndarray], lookup, steps: i
 
     if not isinstance(lookup, Mapping):
         lookup = sample_token_lookup(lookup)
+    check_predictions(predictions, "predictions")
     paths = np.asarray(predictions["paths"], np.float64)
     probs = np.asarray(predictions["probs"], np.float64)
-    if paths.ndim != 4 or paths.shape[-1] != 2 or probs.shape != paths.shape[:2]:
-        raise DataError(f"expected paths (N, K, T, 2) and probs (N, K), got {paths.shape} and {probs.shape}")
     if paths.shape[2] < steps:
         raise DataError(f"paths have {paths.shape[2]} steps, the challenge needs {steps} (6 s at 2 Hz)")
     if paths.shape[1] > MAX_MODES:
@@ -82,14 +82,7 @@ def to_challenge_records(predictions: Mapping[str, np.ndarray], lookup, steps: i
 
 def write_records(records: list[dict], path: str | os.PathLike) -> Path:
     """Write the submission JSON atomically."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
-    with os.fdopen(fd, "w") as f:
-        json.dump(records, f)
-    os.chmod(tmp, 0o644)  # mkstemp creates 0600
-    os.replace(tmp, path)
-    return path
+    return atomic_write(path, lambda f: json.dump(records, f))
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -99,8 +92,6 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--version", default="v1.0-trainval", help="nuScenes version (default v1.0-trainval)")
     p.add_argument("--out", default=None, help="output JSON (default: next to the predictions, challenge.json)")
     args = p.parse_args(argv)
-    from mtpp.compare import load_predictions
-
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     try:
         pred = load_predictions(args.predictions)

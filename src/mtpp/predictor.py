@@ -16,7 +16,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from mtpp.config_checks import input_differences, shared_size_errors
+from mtpp.config_checks import check_trained_processing
 from mtpp.data.dataset import motion_features
 from mtpp.data.lane_index import LaneIndex
 from mtpp.data.raster import SceneRaster
@@ -107,14 +107,7 @@ class Predictor:
         if trained is None:
             log.warning("the checkpoint records no processing config (saved before checkpoints carried one): "
                         "feeding it data processed with %s", self.cfg.to_dict())
-        else:
-            diff = input_differences(base.to_dict(), self.cfg.to_dict(), hp["map_encoder"])
-            if diff:
-                raise ConfigError(f"the model was trained on data processed with {', '.join(diff)}: another value "
-                                  f"changes its inputs; keep the checkpoint's processing")
-        problems = shared_size_errors(hp, self.cfg.to_dict())
-        if problems:
-            raise ConfigError(f"the checkpoint's {problems[0]}")
+        check_trained_processing(hp, self.cfg.to_dict(), "the checkpoint")
         self.device, self.dt = torch.device(device), float(dt)
         self.module = module.to(self.device).eval()
         self.net: MTPPNet = self.module.net

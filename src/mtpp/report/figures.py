@@ -20,11 +20,13 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from mtpp.config_checks import check_trained_processing  # noqa: E402
 from mtpp.data.cache import SampleCache  # noqa: E402
 from mtpp.data.lane_index import LaneIndex  # noqa: E402
 from mtpp.data.lanes import cos_limit, direction_ok, point_dist2, virtual_point  # noqa: E402
 from mtpp.data.samples import ProcessConfig, frame_to_world, sample_inputs, track_series  # noqa: E402
 from mtpp.errors import DataError  # noqa: E402
+from mtpp.predictions import Pred, baseline_predictions, by_row, load_predictions, predictions_of  # noqa: E402
 
 log = logging.getLogger("mtpp.figures")
 
@@ -227,10 +229,7 @@ def _save(fig, path: str | Path, dpi: int) -> Path:
     return path
 
 
-# ---- predictions ----
-Pred = tuple[np.ndarray, np.ndarray]  # world paths (K, T, 2), probabilities (K,)
-
-
+# ---- predictions: {cache row: (world paths (K, T, 2), probs (K,))}, through mtpp.predictions ----
 def _batch(cache: SampleCache, rows: list[int]):
     from mtpp.data.batch import Batch
     from mtpp.data.dataset import SampleDataset
@@ -239,42 +238,24 @@ def _batch(cache: SampleCache, rows: list[int]):
     return Batch.collate([ds[i] for i in range(len(ds))])
 
 
-def _world_rows(cache, rows, paths, probs) -> dict[int, Pred]:
-    a = cache.arrays
-    return {r: (frame_to_world(paths[i], np.asarray(a["origin"][r]), float(a["rotation"][r])), probs[i])
-            for i, r in enumerate(rows)}
-
-
 def checkpoint_predictions(ckpt: str | Path, cache: SampleCache, rows: list[int]) -> dict[int, Pred]:
-    """MTPP paths of `rows` from a checkpoint (CPU)."""
+    """MTPP paths of `rows` from a checkpoint (CPU); refused when the cache is processed in a way that changes
+    the model's inputs."""
     import torch
 
     from mtpp.models.module import MTPPModule
 
     model = MTPPModule.load_from_checkpoint(str(ckpt), map_location="cpu").eval()
+    check_trained_processing(model.hparams, cache.meta["process"], str(ckpt))
     with torch.no_grad():
         out = model(_batch(cache, rows))
-    return _world_rows(cache, rows, out.paths.double().numpy(), out.probs.double().numpy())
-
-
-def baseline_predictions(name: str, cache: SampleCache, rows: list[int]) -> dict[int, Pred]:
-    """A physics baseline's single path (probability 1) for `rows`."""
-    from mtpp.baselines.evaluate import baseline_paths
-
-    paths = baseline_paths(name, _batch(cache, rows)).double().numpy()  # (B, 1, T, 2)
-    return _world_rows(cache, rows, paths, np.ones(paths.shape[:2]))
+    pred = predictions_of(cache, rows, out.paths.double().numpy(), out.probs.double().numpy(), frame=True)
+    return by_row(pred, cache, rows, str(ckpt))
 
 
 def file_predictions(npz: str | Path, cache: SampleCache, rows: list[int]) -> dict[int, Pred]:
-    """The rows of an eval.py predictions.npz (world paths) that match `rows` by (scene, instance, keyframe)."""
-    with np.load(npz) as z:
-        keys = {(str(s), str(i), int(k)): j for j, (s, i, k) in enumerate(zip(z["scene"], z["instance"], z["keyframe"]))}
-        out = {}
-        for r in rows:
-            j = keys.get(cache.sample_id(r))
-            if j is not None:
-                out[r] = (z["paths"][j].astype(np.float64), z["probs"][j].astype(np.float64))
-    return out
+    """The rows of an eval.py predictions.npz (world paths, checked) that match `rows` by sample key."""
+    return by_row(load_predictions(npz), cache, rows, str(npz))
 
 
 def plot_predictions(cache: SampleCache, row: int, methods: dict[str, Pred], path: str | Path,
@@ -340,7 +321,7 @@ def main(argv: list[str] | None = None) -> None:
         preds = file_predictions(args.predictions, cache, rows)
     elif args.ckpt:
         preds = checkpoint_predictions(args.ckpt, cache, rows)
-    base = baseline_predictions(args.baseline, cache, rows) if "predictions" in args.kind else {}
+    base = by_row(baseline_predictions(args.baseline, cache, rows), cache, rows) if "predictions" in args.kind else {}
     for row in rows:
         scene = load_scene(cache, cache.sample_id(row)[0])
         if "lanes" in args.kind:
