@@ -36,7 +36,7 @@ DOC_FILES = ["README.md", *sorted(str(p.relative_to(ROOT)) for p in (ROOT / "doc
              "sweeps/README.md", "benchmarks/README.md"]
 SCENARIONET = Path(os.environ.get("MTPP_SCENARIONET_DIR",
                                  ROOT.parent / "shared" / "data" / "nuscenes-mini-scenarionet"))
-BIN = Path(sys.executable).parent  # the venv's console scripts (mtpp-world, mtpp-data, ...)
+BIN = Path(sys.executable).parent  # the venv's bin/, for make
 
 
 # --------------------------------------------------------------------------------------------------------------
@@ -260,9 +260,7 @@ def to_argv(command: str, action: Run, ctx: dict[str, str]) -> tuple[list[str], 
         if len(argv) > 1 and not argv[1].startswith("-") and (ROOT / argv[1]).is_file():
             argv[1] = str(ROOT / argv[1])  # train.py, eval.py: the checkout's scripts, run from the temporary folder
     elif head.startswith("mtpp-"):
-        script = BIN / head
-        assert script.is_file(), f"console script {head} is not installed next to {sys.executable} (pip install -e .)"
-        argv[0] = str(script)
+        argv[0:1] = console_script(head)
     elif head == "make":
         # the checkout's Makefile with this interpreter's venv; -o: do not (re)install
         argv[1:1] = ["-C", str(ROOT), "-o", ".venv/.installed", f"BIN={BIN}"]
@@ -270,6 +268,18 @@ def to_argv(command: str, action: Run, ctx: dict[str, str]) -> tuple[list[str], 
     else:
         raise AssertionError(f"{command!r}: no way to run {head!r}; add a Skip with the reason to COMMANDS")
     return argv, cwd
+
+
+def console_script(name: str) -> list[str]:
+    """argv that runs the checkout's entry point `name` (pyproject.toml [project.scripts]) with this interpreter,
+    as the installed console script would: an entry point that moved is tested before the venv is reinstalled
+    (tests/test_packaging.py checks the installed scripts of a built wheel)."""
+    import tomllib
+
+    scripts = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["scripts"]
+    assert name in scripts, f"{name} is not a console script of pyproject.toml ({', '.join(sorted(scripts))})"
+    module, fn = scripts[name].split(":")
+    return [sys.executable, "-c", f"import sys; sys.argv[0] = {name!r}; from {module} import {fn}; sys.exit({fn}())"]
 
 
 # One intra-op thread per command: on a small shared CI machine, torch's second thread spin-waits for a busy

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import json
 import logging
+from collections.abc import Sized
 from pathlib import Path
 
 import lightning as L
@@ -20,6 +21,7 @@ from mtpp.data.samples import ProcessConfig
 from mtpp.data.sampler import ResumableDataLoader, ResumableShuffleSampler
 from mtpp.data.split import make_split
 from mtpp.errors import DataError
+from mtpp.sources.base import Source
 
 log = logging.getLogger(__name__)
 
@@ -92,7 +94,10 @@ class MTPPDataModule(L.LightningDataModule):
                     stale = str(e)
             log.warning("rebuilding the cache %s: %s", folder, stale)
         source = instantiate(self.source_cfg)
-        total = len(source) if hasattr(source, "__len__") else None
+        if not isinstance(source, Source):
+            raise DataError(f"data.source._target_={self.source_cfg.get('_target_')}: not a data source (it has no "
+                            f"scenes() method; see mtpp.sources.base.Source)")
+        total = len(source) if isinstance(source, Sized) else None
         inputs = input_fingerprint(self.source_cfg)  # after instantiating: the synthetic world exists now
         build_cache(source.scenes(), self.process, folder, source=self.source_cfg,
                     num_workers=self.process_workers, total=total, inputs=inputs, force=stale is not None)

@@ -1,10 +1,7 @@
 """Data sources: adapters from raw datasets (nuScenes devkit, ScenarioNet, the synthetic world) to the
-internal `mtpp.data.scene.Scene` model."""
+internal `mtpp.data.scene.Scene` model, each satisfying `Source` (mtpp.sources.base)."""
+from mtpp.sources.base import Source
 from mtpp.sources.nusc import NuScenesSource
+from mtpp.sources.scenarionet import ScenarioNetSource
 
-__all__ = ["NuScenesSource", "ScenarioNetSource"]
-
-try:  # written in parallel; keep the package importable until it lands
-    from mtpp.sources.scenarionet import ScenarioNetSource
-except ImportError:  # pragma: no cover
-    ScenarioNetSource = None  # type: ignore[assignment,misc]
+__all__ = ["Source", "NuScenesSource", "ScenarioNetSource"]

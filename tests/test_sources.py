@@ -1,0 +1,59 @@
+"""The Source protocol, `mtpp-data` built from the Hydra data configs, and the one-way imports between
+mtpp.data and mtpp.sources."""
+from __future__ import annotations
+
+import ast
+from collections.abc import Sized
+from pathlib import Path
+
+import pytest
+
+from mtpp.data.datamodule import MTPPDataModule
+from mtpp.errors import DataError
+from mtpp.sources import NuScenesSource, Source
+from mtpp.sources.summary import build_source, main
+
+SRC = Path(__file__).resolve().parents[1] / "src" / "mtpp"
+
+
+def test_sources_satisfy_the_protocol(tiny_world):
+    source = build_source("nuscenes", str(tiny_world))  # conf/data/nuscenes.yaml, instantiated
+    assert isinstance(source, NuScenesSource) and isinstance(source, Source) and isinstance(source, Sized)
+    assert source.version == "v1.0-trainval"  # the config's
+    names = [s.name for s in source.scenes()]
+    assert len(names) == len(source) == 3 and len(set(names)) == 3
+    assert not isinstance(object(), Source)
+
+
+def test_mtpp_data_cli(tiny_world, capsys):
+    main(["--source", "nuscenes", "--dataroot", str(tiny_world), "--max-rows", "1"])
+    plain = capsys.readouterr().out
+    main(["summary", "--source", "nuscenes", "--dataroot", str(tiny_world), "--max-rows", "1"])
+    assert capsys.readouterr().out == plain  # `summary` is the default subcommand
+    assert "... 2 more" in plain and plain.splitlines()[-1].startswith("total: 3 scenes, 120 keyframes")
+    for argv, message in [(["--source", "scenarionet"], "data=scenarionet needs a data folder: pass --dataroot"),
+                          (["--source", "nuscenes", "--dataroot", "/nope"], "/nope: nuScenes dataroot does not exist"),
+                          (["--source", "synthetic", "world.scenes=2"], "Could not override 'world.scenes'")]:
+        with pytest.raises(SystemExit) as e:
+            main(argv)
+        err = capsys.readouterr().err
+        assert e.value.code == 2 and err.startswith("mtpp: error: ") and message in err and err.count("\n") == 1
+
+
+def test_datamodule_refuses_what_is_not_a_source(tmp_path):
+    dm = MTPPDataModule(source={"_target_": "builtins.dict"}, cache_dir=str(tmp_path))
+    with pytest.raises(DataError, match="data.source._target_=builtins.dict: not a data source"):
+        dm.prepare_data()
+
+
+def imports(path: Path) -> set[str]:
+    tree = ast.parse(path.read_text())
+    return {n.module for n in ast.walk(tree) if isinstance(n, ast.ImportFrom) and n.module} | \
+        {a.name for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names}
+
+
+def test_data_imports_no_source_but_the_protocol():
+    """Sources produce Scenes (mtpp.data.scene); mtpp.data reads only the Source protocol, never an adapter."""
+    for path in sorted((SRC / "data").glob("*.py")):
+        wrong = {m for m in imports(path) if m.startswith("mtpp.sources") and m != "mtpp.sources.base"}
+        assert not wrong, f"{path.name} imports {wrong}"
