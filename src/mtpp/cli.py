@@ -16,7 +16,9 @@ from hydra.errors import InstantiationException
 from mtpp.errors import MTPPError
 from mtpp.fsutil import atomic_write
 
-CONF_DIR = str(Path(__file__).resolve().parents[2] / "conf")  # the checkout's conf/ (editable install)
+# The configs: mtpp/conf/ inside an installed wheel (setup.py copies conf/ there), else the checkout's conf/.
+_PACKAGE_CONF, _CHECKOUT_CONF = Path(__file__).resolve().parent / "conf", Path(__file__).resolve().parents[2] / "conf"
+CONF_DIR = str(_PACKAGE_CONF if (_PACKAGE_CONF / "train.yaml").is_file() else _CHECKOUT_CONF)
 HORIZONS = (1, 2, 3, 4, 5, 6)  # s
 
 log = logging.getLogger("mtpp")
