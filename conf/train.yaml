@@ -10,6 +10,7 @@ defaults:
   - callbacks: default
   - experiment: null       # small @package _global_ diffs, e.g. experiment=quick
   - debug: null            # fdr | overfit | tiny
+  - sweep: null            # with -m: ablation | decoding | alpha | augmentation | upsampling (conf/sweep/, sweeps/)
 
 task_name: train
 world: {}                  # synthetic-world generator parameters (data=synthetic only; see mtpp-world --help)

@@ -1,6 +1,6 @@
 # @package _global_
 # Table 5: MTPP without map, with the drivable-area raster and with the lanes (all auto-regressive).
-#   python train.py -m +sweep=ablation [experiment=quick] [data=nuscenes data.dataroot=...]
+#   python train.py -m sweep=ablation [experiment=quick] [data=nuscenes data.dataroot=...]
 defaults:
   - _common
 hydra:

@@ -1,6 +1,6 @@
 # @package _global_
 # Loss weight: alpha * MSE (m^2) + (1 - alpha) * CE (nats); the paper does not state its alpha.
-#   python train.py -m +sweep=alpha [experiment=quick]
+#   python train.py -m sweep=alpha [experiment=quick]
 defaults:
   - _common
 hydra:

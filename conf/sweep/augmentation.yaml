@@ -1,6 +1,6 @@
 # @package _global_
 # Training-set augmentation: random k*15 deg rotation on/off x turn upsampling off/on (paper: both on, 6x).
-#   python train.py -m +sweep=augmentation [experiment=quick]
+#   python train.py -m sweep=augmentation [experiment=quick]
 defaults:
   - _common
 hydra:

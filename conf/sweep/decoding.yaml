@@ -1,6 +1,6 @@
 # @package _global_
 # Tables 1-2: MTPP (lanes) trained auto-regressively vs with teacher forcing (non-auto-regression).
-#   python train.py -m +sweep=decoding [experiment=quick]
+#   python train.py -m sweep=decoding [experiment=quick]
 defaults:
   - _common
 hydra:

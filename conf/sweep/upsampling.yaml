@@ -1,6 +1,6 @@
 # @package _global_
 # Turn-upsampling factor sweep (rotation on): how much oversampling of turning samples helps.
-#   python train.py -m +sweep=upsampling [experiment=quick]
+#   python train.py -m sweep=upsampling [experiment=quick]
 defaults:
   - _common
 hydra:

@@ -190,7 +190,7 @@ def table_alpha(idx: RunIndex) -> Table:
     cols = ["ADE_6s", "FDE_6s", "minADE_3_6s", "minFDE_3_6s", "lane_acc"]
     t = Table("alpha", "Loss weight alpha (alpha MSE + (1 - alpha) CE), MTPP (lanes, AR)", cols,
               ["ADE 6s", "FDE 6s", "minADE_3 6s", "minFDE_3 6s", "lane acc"], higher_better=frozenset({"lane_acc"}),
-              note="The paper does not state its alpha. `python train.py -m +sweep=alpha`.")
+              note="The paper does not state its alpha. `python train.py -m sweep=alpha`.")
     for s in idx.settings:
         found = sorted(idx.varying(s, ("alpha",), model="lane", decoding="ar"), key=lambda g: g.variant["alpha"])
         if len(found) > 1:
@@ -203,7 +203,7 @@ def table_augmentation(idx: RunIndex) -> Table:
     t = Table("augmentation", "Rotation augmentation and turn upsampling, MTPP (lanes, AR)", cols,
               ["ADE 6s", "FDE 6s", "minADE_3 6s", "minFDE_3 6s"],
               note="The paper uses both (24 rotations, turns upsampled) without an ablation. "
-                   "`python train.py -m +sweep=augmentation` and `+sweep=upsampling`.")
+                   "`python train.py -m sweep=augmentation` and `sweep=upsampling`.")
     for s in idx.settings:
         found = sorted(idx.varying(s, ("rotation", "turn_upsampling"), model="lane", decoding="ar"),
                        key=lambda g: (not g.variant["rotation"], g.variant["turn_upsampling"]))
