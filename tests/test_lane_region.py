@@ -179,7 +179,7 @@ def test_real_scenes_keep_more_moving_vehicles():
 
 @pytest.mark.skipif(not REAL.is_dir(), reason="shared ScenarioNet scenes not found")
 def test_mtpp_data_prints_the_moving_drop_counts(capsys):
-    from mtpp.data.summary import main
+    from mtpp.sources.summary import main
 
     main(["--source", "scenarionet", "--dataroot", str(REAL), "--process", "--paper-lanes"])
     out = {line.split()[0]: line.split()[1] for line in capsys.readouterr().out.splitlines()[-12:] if line[:2] == "  "}

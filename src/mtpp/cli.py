@@ -14,8 +14,11 @@ from typing import Callable, NoReturn
 from hydra.errors import InstantiationException
 
 from mtpp.errors import MTPPError
+from mtpp.fsutil import atomic_write
 
-CONF_DIR = str(Path(__file__).resolve().parents[2] / "conf")  # the checkout's conf/ (editable install)
+# The configs: mtpp/conf/ inside an installed wheel (setup.py copies conf/ there), else the checkout's conf/.
+_PACKAGE_CONF, _CHECKOUT_CONF = Path(__file__).resolve().parent / "conf", Path(__file__).resolve().parents[2] / "conf"
+CONF_DIR = str(_PACKAGE_CONF if (_PACKAGE_CONF / "train.yaml").is_file() else _CHECKOUT_CONF)
 HORIZONS = (1, 2, 3, 4, 5, 6)  # s
 
 log = logging.getLogger("mtpp")
@@ -108,13 +111,7 @@ def _check_creatable(key: str, folder: Path) -> None:
 
 
 def write_json_atomic(path: Path, obj: dict) -> None:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
-    with os.fdopen(fd, "w") as f:
-        json.dump(obj, f, indent=1, sort_keys=True)
-    os.chmod(tmp, 0o644)
-    os.replace(tmp, path)
+    atomic_write(path, lambda f: json.dump(obj, f, indent=1, sort_keys=True))
 
 
 def metric_table(rows: dict[str, dict[str, float]], prefix: str = "test/") -> str:

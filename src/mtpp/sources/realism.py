@@ -201,15 +201,23 @@ def open_source(spec: str, data_dir: str = "data", world: dict | None = None):
     return ScenarioNetSource(root)
 
 
-def main(argv: list[str] | None = None) -> None:
-    p = argparse.ArgumentParser(description="Realism report: window statistics of data sources side by side.")
+def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("sources", nargs="+", metavar="[LABEL=]SOURCE",
                    help="`default` (the default synthetic world), a ScenarioNet folder, or a nuScenes dataroot")
     p.add_argument("--reference", help="label of the source the others are compared with (default: the last)")
     p.add_argument("--data-dir", default="data", help="where the default world is generated (paths.data_dir)")
     p.add_argument("--json", help="also write the statistics to this JSON file")
     p.add_argument("--check", action="store_true", help="exit 1 if a source is outside BOUNDS of the reference")
-    a = p.parse_args(argv)
+
+
+def main(argv: list[str] | None = None) -> None:
+    p = argparse.ArgumentParser(prog="mtpp-realism",
+                                description="Realism report: window statistics of data sources side by side.")
+    add_arguments(p)
+    run(p.parse_args(argv))
+
+
+def run(a: argparse.Namespace) -> None:
     named = {}
     try:
         for spec in a.sources:
