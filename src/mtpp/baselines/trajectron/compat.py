@@ -14,7 +14,7 @@ was written for Python 3.6 / numpy < 1.20 / torch 1.4. `load()` makes it importa
 Install (no pins; the package's own pins are torch 1.4, tensorflow etc. and are not needed):
     pip install --no-deps trajectron==0.1.3
     pip install -c <(echo torch==$(python -c 'import torch;print(torch.__version__.split("+")[0])')) \
-        ncls dill orjson pandas tensorboardX "numpy<2"
+        ncls dill orjson pandas "numpy<2"   # or: pip install -e ".[trajectron]"
 """
 from __future__ import annotations
 
@@ -27,7 +27,7 @@ import types
 from pathlib import Path
 
 INSTALL_HINT = ("install it with `pip install --no-deps trajectron==0.1.3 && "
-                "pip install ncls dill orjson pandas tensorboardX` (keep numpy<2 and your torch)")
+                "pip install ncls dill orjson pandas` (keep numpy<2 and your torch; `make install` does both)")
 
 # Top-level names the package's modules import each other by.
 _TOP_LEVEL = ("model", "environment", "utils", "evaluation", "visualization")
@@ -122,5 +122,6 @@ def load() -> types.SimpleNamespace:
         derivative_of=environment.derivative_of,
         EnvironmentDataset=dataset_mod.EnvironmentDataset,
         collate=dataset_mod.collate,
+        get_node_timestep_data=dataset_mod.get_node_timestep_data,
     )
     return _LOADED

@@ -11,9 +11,11 @@ Two layers. The first is plain numpy (no `trajectron` import, tested on its own)
 - `vehicle_state(xy, heading, dt)`: the 12 columns of `config.VEHICLE_COLUMNS` exactly as process_data.py
   builds them: velocity/acceleration = first differences / dt (first row repeats the first difference,
   as `derivative_of`), heading x/y = unit velocity where |v| > 1 m/s else 0, heading '°' = the yaw in
-  radians (annotation yaw; NaN filled from the velocity direction, then nearest known), 'd°' = derivative
-  of the unwrapped yaw. A track whose path is shorter than 1 m is held at its first position/yaw
-  (process_data.py's "not moving" rule, without its stretching of the node to the whole scene).
+  radians (annotation yaw; NaN filled from the velocity direction, then the last earlier known yaw), 'd°' =
+  derivative of the unwrapped yaw. Every row depends on positions up to its own keyframe only (differences look
+  back; the first row repeats the first difference, which lies inside any 2 s history). process_data.py's "not
+  moving" rule (a track whose whole path is shorter than 1 m is held at its first position) decides from the
+  future, so `scene_arrays` leaves it off (`hold_stationary=True` restores it).
 - Positions are scene-local: world minus `offset` = round(min - 50 m) per axis (process_data.py's
   x_min / y_min); predictions are shifted back by `offset`.
 - `curvature_multiplier`: process_data.py's node frequency multiplier (3 * floor(total / count) for
@@ -72,19 +74,15 @@ def wrap_angle(a: np.ndarray) -> np.ndarray:
 
 
 def fill_heading(heading: np.ndarray, vx: np.ndarray, vy: np.ndarray) -> np.ndarray:
-    """Yaw with NaNs replaced by the velocity direction (where moving), then by the nearest known value."""
+    """Yaw with NaNs replaced by the velocity direction (where moving), then by the last known earlier value
+    (0 before the first one): causal, a row never takes a later row's yaw."""
     h = np.asarray(heading, dtype=np.float64).copy()
     bad = ~np.isfinite(h)
     moving = np.hypot(vx, vy) > 0.1
     h[bad & moving] = np.arctan2(vy, vx)[bad & moving]
     ok = np.isfinite(h)
-    if not ok.any():
-        return np.zeros_like(h)
-    idx = np.flatnonzero(ok)
-    nearest = idx[np.clip(np.searchsorted(idx, np.arange(len(h))), 0, len(idx) - 1)]
-    prev = idx[np.clip(np.searchsorted(idx, np.arange(len(h))) - 1, 0, len(idx) - 1)]
-    pick = np.where(np.abs(prev - np.arange(len(h))) < np.abs(nearest - np.arange(len(h))), prev, nearest)
-    h[~ok] = h[pick[~ok]]
+    last = np.maximum.accumulate(np.where(ok, np.arange(len(h)), -1))  # index of the last known yaw <= row
+    h = np.where(last >= 0, h[np.maximum(last, 0)], 0.0)
     return wrap_angle(h)
 
 
@@ -155,7 +153,7 @@ def vehicle_segments(scene: Scene, *, smoothing: str = "filter", smoothing_kwarg
 
 
 def scene_arrays(scene: Scene, *, smoothing: str = "filter", smoothing_kwargs: dict | None = None,
-                 counter: CurvatureCounter | None = None, hold_stationary: bool = True) -> SceneArrays:
+                 counter: CurvatureCounter | None = None, hold_stationary: bool = False) -> SceneArrays:
     """Plain-array version of the Trajectron++ scene (see the module docstring)."""
     if abs(scene.dt - DT) > 1e-6:
         raise ValueError(f"scene {scene.name}: Trajectron++ conversion expects dt={DT} s, got {scene.dt}")
