@@ -1,5 +1,7 @@
 """Trajectron++ baseline: conversion of our scenes to its node state, the predictions file format and the
-import path (fast, no `trajectron` needed), and a slow train-and-predict run (needs the package)."""
+import path (no `trajectron` needed); with the package (installed by `make install`, so CI runs these): MTPP's
+own samples as its items, a few training iterations on a tiny world through the CLI, its predictions file, their
+scoring by mtpp.compare, resume, causality and leave-one-scene-out (tests/test_trajectron_run.py)."""
 from __future__ import annotations
 
 import json
@@ -21,7 +23,7 @@ COL = {c: i for i, c in enumerate(VEHICLE_COLUMNS)}
 def _needs_trajectron():
     if not compat.available():
         pytest.skip("the optional `trajectron` package (Trajectron++ 0.1.3) is not installed or not importable: "
-                    "pip install --no-deps trajectron==0.1.3 && pip install ncls dill orjson pandas tensorboardX")
+                    "make install (pip install --no-deps trajectron==0.1.3 && pip install -e '.[trajectron]')")
     return compat.load()
 
 
@@ -69,9 +71,9 @@ def test_scene_arrays_nodes_and_columns_match_our_tracks():
     assert ids == ["car", "curve", "gap#0", "gap#13"]  # no pedestrian, no ego, one node per valid run
     assert [n.first_timestep for n in sa.nodes] == [0, 0, 0, 13]
     assert {n.instance for n in sa.nodes} == {"car", "curve", "gap"}
-    # offset as process_data.py: round(min - 50) per axis over the scene's vehicle nodes
-    allxy = np.concatenate([scene.tracks[k].xy[scene.tracks[k].valid] for k in ("car", "curve", "gap")])
-    np.testing.assert_array_equal(sa.offset, np.round(allxy.min(0) - 50))
+    # offset: round(min - 50) per axis over the vehicles at the first keyframe (causal, unlike process_data.py's)
+    first = np.stack([scene.tracks[k].xy[0] for k in ("car", "curve", "gap")])
+    np.testing.assert_array_equal(sa.offset, np.round(first.min(0) - 50))
     for node in sa.nodes:
         tr = scene.tracks[node.instance]
         sl = slice(node.first_timestep, node.first_timestep + len(node.data))
@@ -114,6 +116,23 @@ def test_stationary_track_is_held_and_nan_heading_filled():
     np.testing.assert_allclose(d[:, COL["heading", "°"]], 0.3)
     moving = vehicle_state(_straight(5, p0=(0, 0), v=(0, 5)), np.full(5, np.nan))
     np.testing.assert_allclose(moving[:, COL["heading", "°"]], np.pi / 2)
+
+
+def test_node_rows_depend_on_the_past_only():
+    """Row t of a node's state never changes when positions or yaws after t change (the honest protocol): the
+    heading fill looks back, and scene_arrays does not hold a track still because its whole path is short."""
+    T, K = 20, 9
+    rng = np.random.default_rng(3)
+    xy = _straight(T, v=(0.05, 0.0)) + rng.normal(0, 0.01, (T, 2))  # nearly still: < 1 m over the track
+    yaw = np.full(T, 0.4)
+    yaw[[2, 3, 12]] = np.nan
+    scene = _scene({"car": _track(xy, heading=yaw)}, T)
+    edited = _scene({"car": _track(np.r_[xy[:K + 1], xy[K + 1:] + 30.0], heading=np.r_[yaw[:K + 1], np.full(T - K - 1, np.nan)])}, T)
+    a, b = scene_arrays(scene, smoothing="filter"), scene_arrays(edited, smoothing="filter")
+    ra = a.nodes[0].data[:K + 1].copy()
+    rb = b.nodes[0].data[:K + 1].copy()
+    np.testing.assert_array_equal(a.offset, b.offset)  # decided at the first keyframe
+    np.testing.assert_allclose(ra, rb, atol=1e-9)
 
 
 def test_sample_keys_are_full_windows_of_vehicles():
@@ -222,10 +241,10 @@ def test_cli_import_path(tmp_path):
     recs = [{"scene": str(a["scene"][i]), "instance": str(a["instance"][i]), "keyframe": int(a["keyframe"][i]),
              "path": a["paths"][i, 0].tolist()} for i in range(2)]
     (tmp_path / "ext.json").write_text(json.dumps(recs))
-    assert main(["--import", str(tmp_path / "ext.json"), "--out", str(tmp_path / "out.npz")]) == 0
+    assert main(["import", str(tmp_path / "ext.json"), "--out", str(tmp_path / "out.npz")]) == 0
     assert load_external_predictions(tmp_path / "out.npz")["paths"].shape == (2, 1, 12, 2)
     (tmp_path / "bad.json").write_text("[1]")
-    assert main(["--import", str(tmp_path / "bad.json"), "--out", str(tmp_path / "x.npz")]) == 2
+    assert main(["import", str(tmp_path / "bad.json"), "--out", str(tmp_path / "x.npz")]) == 2
 
 
 # ----------------------------------------------------------------------------- with the package
@@ -250,45 +269,3 @@ def test_trajectron_nodes_from_our_arrays():
     aug = scene.augmented[6]  # 90°
     np.testing.assert_allclose(aug.nodes[0].data.data[:, COL["velocity", "norm"]],
                                sa.nodes[0].data[:, COL["velocity", "norm"]], atol=1e-9)
-
-
-@pytest.mark.slow
-def test_train_few_steps_and_predict(tiny_world):
-    _needs_trajectron()
-    from mtpp.baselines.trajectron.run import predict, train
-    from mtpp.sources import NuScenesSource
-
-    scenes = list(NuScenesSource(tiny_world).scenes())
-    trained = train(scenes[:2], epochs=1, max_train_batches=2, batch_size=16, augment=False)
-    assert trained.iterations == 2 and np.isfinite(trained.losses).all()
-    pred = predict(trained, scenes[2:])
-    n = len(pred["paths"])
-    assert n > 0 and pred["paths"].shape == (n, 1, 12, 2) and np.isfinite(pred["paths"]).all()
-    assert pred["probs"].shape == (n, 1) and not pred["missing"]
-    # straight, constant-speed cars: a briefly trained Unicycle model stays near the future
-    T = 30
-    straight = {f"c{i}": _track(_straight(T, p0=(1000.0 + 40 * i, 2000.0 + 25 * i), v=(6.0 + i, 2.0 * (-1) ** i)))
-                for i in range(4)}
-    train_scene = _scene(straight, T, "scene-0002")
-    trained = train([train_scene], epochs=3, max_train_batches=4, batch_size=32, augment=False, seed=1)
-    test_scene = _scene({"s": _track(_straight(T, p0=(500.0, 700.0), v=(7.0, 1.0)))}, T, "scene-0003")
-    pred = predict(trained, [test_scene], {"scene-0003": [("s", 10)]})
-    assert pred["paths"].shape == (1, 1, 12, 2)
-    fut = test_scene.tracks["s"].xy[11:23]
-    err = np.linalg.norm(pred["paths"][0, 0] - fut, axis=1)
-    travelled = np.linalg.norm(fut[-1] - test_scene.tracks["s"].xy[10])
-    assert err[-1] < 0.5 * travelled and err[0] < 3.0, (err, travelled)
-
-
-@pytest.mark.slow
-def test_cli_trains_and_writes_our_format(tiny_world, tmp_path, capsys):
-    _needs_trajectron()
-    from mtpp.baselines.trajectron.run import main
-
-    out = tmp_path / "tpp.npz"
-    assert main(["--source", "synthetic", "--dataroot", str(tiny_world), "--out", str(out), "--epochs", "1",
-                 "--max-train-batches", "1", "--batch-size", "8", "--no-augment"]) == 0
-    printed = capsys.readouterr().out
-    assert "trained Trajectron++" in printed and "predicted" in printed
-    got = load_external_predictions(out, expected_steps=12)
-    assert len(got["paths"]) > 0 and np.all(got["probs"] == 1)

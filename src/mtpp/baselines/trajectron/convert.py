@@ -16,8 +16,11 @@ Two layers. The first is plain numpy (no `trajectron` import, tested on its own)
   back; the first row repeats the first difference, which lies inside any 2 s history). process_data.py's "not
   moving" rule (a track whose whole path is shorter than 1 m is held at its first position) decides from the
   future, so `scene_arrays` leaves it off (`hold_stationary=True` restores it).
-- Positions are scene-local: world minus `offset` = round(min - 50 m) per axis (process_data.py's
-  x_min / y_min); predictions are shifted back by `offset`.
+- Positions are scene-local: world minus `offset`, predictions are shifted back by it. process_data.py's offset
+  is round(min - 50 m) over the whole scene, which depends on the future, and the package pads a neighbour's
+  missing history rows with 0 in these local coordinates, so that offset would let later positions change
+  earlier inputs. Ours is round(min - 50 m) over the positions of the scene's *first* keyframe with a vehicle,
+  which lies in the past of every sample (a sample's vehicle is present 2 s before its current keyframe).
 - `curvature_multiplier`: process_data.py's node frequency multiplier (3 * floor(total / count) for
   paths with curvature > 0.2 or > 0.1, running counts over the nodes seen so far), used in training only.
 
@@ -159,8 +162,9 @@ def scene_arrays(scene: Scene, *, smoothing: str = "filter", smoothing_kwargs: d
         raise ValueError(f"scene {scene.name}: Trajectron++ conversion expects dt={DT} s, got {scene.dt}")
     segs = list(vehicle_segments(scene, smoothing=smoothing, smoothing_kwargs=smoothing_kwargs))
     if segs:
-        allxy = np.concatenate([s[3] for s in segs])
-        offset = np.round(allxy.min(axis=0) - 50.0)
+        first = min(a for _i, a, _n, _xy, _yaw in segs)
+        start = np.stack([xy[0] for _i, a, _n, xy, _yaw in segs if a == first])  # (n, 2) at that keyframe
+        offset = np.round(start.min(axis=0) - 50.0)
     else:
         offset = np.zeros(2)
     out = SceneArrays(scene.name, scene.num_steps, scene.dt, offset)

@@ -103,10 +103,17 @@ def load_samples(overrides: list[str], splits: tuple[str, ...] = ("train", "val"
 
 
 def leave_one_scene_out(samples: SplitSamples) -> list[tuple[str, str, list[str]]]:
-    """Folds over the scenes of `samples`: (test scene, val scene, train scenes) with the val scene the next one
-    in name order (so every fold has a validation scene for its plateau and never sees its test scene)."""
+    """Folds over the scenes of `samples`: (test scene, val scene, train scenes). Each scene is the test scene of
+    one fold; its validation scene (for the plateau) is the other scene with the fewest samples, so training keeps
+    the most; a fold never sees its test scene."""
     names = samples.scene_names()
     if len(names) < 3:
         raise DataError(f"leave-one-scene-out needs >= 3 scenes with samples (test, val, train), got {len(names)}")
-    return [(names[i], names[(i + 1) % len(names)], [n for j, n in enumerate(names) if j not in (i, (i + 1) % len(names))])
-            for i in range(len(names))]
+    count = {n: 0 for n in names}
+    for k in samples.keys:
+        count[k[0]] += 1
+    folds = []
+    for test in names:
+        val = min((n for n in names if n != test), key=lambda n: (count[n], n))
+        folds.append((test, val, [n for n in names if n not in (test, val)]))
+    return folds
