@@ -7,23 +7,26 @@ BIN := $(VENV)/bin
 TORCH_SPEC ?= torch==2.13.0
 TORCH_INDEX ?=
 TORCH_INDEX_ARG := $(if $(strip $(TORCH_INDEX)),--index-url "$(strip $(TORCH_INDEX))")
+# later installs may meet the torch requirement again: let them see torch's index too, besides PyPI
+TORCH_INDEX_EXTRA := $(if $(strip $(TORCH_INDEX)),--extra-index-url "$(strip $(TORCH_INDEX))")
 STAMP := $(VENV)/.installed
 
 .PHONY: install install-trajectron run results test test-all clean
 
-$(STAMP): pyproject.toml
+# The Trajectron++ baseline is part of the default install: the PyPI `trajectron` package without its ancient
+# pins (torch 1.4, tensorflow, ...), then its real dependencies (the `trajectron` extra), keeping our torch.
+$(STAMP): pyproject.toml Makefile
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
 	$(BIN)/python -m pip install -q --upgrade pip
 	$(BIN)/python -m pip install -q "$(TORCH_SPEC)" $(TORCH_INDEX_ARG)
-	$(BIN)/python -m pip install -q -e ".[dev,sweep]"
+	$(BIN)/python -m pip install -q --no-deps trajectron==0.1.3
+	$(BIN)/python -m pip install -q -e ".[dev,sweep,trajectron]" "$(TORCH_SPEC)" "numpy<2" $(TORCH_INDEX_EXTRA)
 	touch $(STAMP)
 
 install: $(STAMP)
 
-# Optional Trajectron++ baseline (PyPI `trajectron`, installed without its ancient pins).
+# Kept for old instructions: Trajectron++ is installed by `make install` now.
 install-trajectron: $(STAMP)
-	$(BIN)/python -m pip install -q --no-deps trajectron==0.1.3
-	$(BIN)/python -m pip install -q -e ".[dev,trajectron]" "$(TORCH_SPEC)" "numpy<2"
 
 # The main job on the embedded default data (the synthetic nuScenes-format world).
 run: $(STAMP)
