@@ -32,7 +32,7 @@ install-trajectron: $(STAMP)
 run: $(STAMP)
 	$(BIN)/python train.py experiment=quick $(ARGS)
 
-# Every results table of the README, regenerated from runs of this commit (~25 min on an idle 2-core machine).
+# Every results table of the README, regenerated from runs of this commit (about 2 h on an idle 2-core machine: MTPP, Trajectron++, Tables 1-5).
 results: $(STAMP)
 	$(BIN)/python -m mtpp.report.readme --run --tables $(ARGS)
 

@@ -18,6 +18,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from mtpp.cli import summary_table
+from mtpp.report.trajectron import budget_lines
 from mtpp.sources.realism import table as realism_table
 
 ROOT = Path("outputs/results")
@@ -38,19 +39,39 @@ class Step:
         return cmd + (f" hydra.run.dir={ROOT / self.name}" if self.hydra else "")
 
 
+# Trajectron++ (mtpp.baselines.trajectron): trained on the main job's training samples (experiment=quick) to a
+# validation plateau, one thread, batch 128 (measured: samples/s hardly depends on the batch, so smaller batches give
+# more updates per minute), at most 45 min; on the real scenes, with that model and leave-one-scene-out.
+TPP = "python", "-m", "mtpp.baselines.trajectron"
+TPP_RUN = f"{ROOT}/trajectron-synthetic"
+TPP_TRAIN = ("--threads", "1", "--batch-size", "128", "--max-minutes", "45")
+TPP_LOSO = ("--threads", "1", "--batch-size", "32", "--val-every", "25", "--min-iters", "600", "--patience", "4",
+            "--max-minutes", "5")
 STEPS = (
     Step("realism", ("python", "-m", "mtpp.sources.realism", "default", f"real={REAL}",
                      "--json", f"{ROOT}/realism/realism.json"), hydra=False),
     Step("main", ("python", "train.py", "experiment=quick")),
     Step("eval-synthetic", ("python", "eval.py", "ckpt_path={best}", "data.max_eval_samples=3000")),
+    Step("trajectron-synthetic", (*TPP, "train", "--run-dir", TPP_RUN, *TPP_TRAIN, "experiment=quick"), hydra=False),
     Step("compare-synthetic", ("python", "-m", "mtpp.compare", "data.max_eval_samples=3000",
-                               f"predictions={{MTPP: {ROOT}/eval-synthetic/predictions.npz}}", BASELINES)),
+                               f"predictions={{MTPP: {ROOT}/eval-synthetic/predictions.npz, "
+                               f"Trajectron++: {TPP_RUN}/predictions.npz}}", BASELINES)),
     Step("eval-real", ("python", "eval.py", "ckpt_path={best}", *REAL_DATA)),
+    Step("trajectron-real", (*TPP, "predict", "--run-dir", TPP_RUN, "--out", f"{ROOT}/trajectron-real/predictions.npz",
+                             *REAL_DATA), hydra=False),
+    Step("trajectron-real-loso", (*TPP, "crossval", "--run-dir", f"{ROOT}/trajectron-real-loso", *TPP_LOSO, *REAL_DATA),
+         hydra=False),
     Step("compare-real", ("python", "-m", "mtpp.compare", *REAL_DATA,
-                          f"predictions={{MTPP-synthetic: {ROOT}/eval-real/predictions.npz}}", BASELINES)),
+                          f"predictions={{MTPP-synthetic: {ROOT}/eval-real/predictions.npz, "
+                          f"Trajectron++-synthetic: {ROOT}/trajectron-real/predictions.npz, "
+                          f"Trajectron++-real-LOSO: {ROOT}/trajectron-real-loso/predictions.npz}}", BASELINES)),
 )
-TABLES = Step("tables", ("python", "-m", "mtpp.report", f"{ROOT}/tables", "--run-missing", "--experiment", "tables",
-                         "--sweeps", "decoding", "ablation", "--out", f"{ROOT}/tables"), hydra=False)  # Tables 1, 2, 5
+# Tables 1, 2, 5 from the reduced runs; Tables 3-4 from the synthetic comparison (MTPP main job vs Trajectron++)
+TABLES = Step("tables", ("python", "-m", "mtpp.report", f"{ROOT}/tables", f"{ROOT}/compare-synthetic", "--run-missing",
+                         "--experiment", "tables", "--sweeps", "decoding", "ablation", "--out", f"{ROOT}/tables"),
+              hydra=False)
+TPP_STEPS = {"synthetic": ("trajectron-synthetic",), "real": ("trajectron-synthetic", "trajectron-real",
+                                                               "trajectron-real-loso")}
 
 
 def best_checkpoint(run: Path) -> Path:
@@ -128,9 +149,14 @@ def blocks() -> dict[str, str]:
         eval_step, cmp_step = step[f"eval-{kind}"], step[f"compare-{kind}"]
         res = _read(ROOT / cmp_step.name / "compare.json")
         n = int(next(iter(res["methods"].values()))[f"{res['split']}/samples"])
-        out[f"compare-{kind}"] = (_stamp(res, [step["main"].command(), eval_step.command(), cmp_step.command()])
-                                  + f"\n{n} samples of the {res['split']} split, every method on the same ones.\n\n"
-                                  + res["table"])
+        cmds = [step["main"].command(), eval_step.command(), *(step[t].command() for t in TPP_STEPS[kind]),
+                cmp_step.command()]
+        budget = budget_lines(res.get("sources", {}))
+        budget = ("\nHow Trajectron++ was trained (from its runs' `trajectron.json`):\n" + "\n".join(budget) + "\n"
+                  if budget else "")
+        out[f"compare-{kind}"] = (_stamp(res, cmds)
+                                  + f"\n{n} samples of the {res['split']} split, every method on the same ones.\n"
+                                  + budget + "\n" + res["table"])
     real = _read(ROOT / "eval-real" / "metrics.json")
     out["processing"] = (_stamp(main, [step["main"].command(), step["eval-real"].command()]) + "\n"
                          + processing_table(main, real))
@@ -150,7 +176,7 @@ def fill(readme: str, new: dict[str, str]) -> str:
 
 def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(prog="mtpp-results", description=__doc__.split("\n")[0])
-    p.add_argument("--run", action="store_true", help=f"delete {ROOT}, then run every step (about 15 min on 2 cores)")
+    p.add_argument("--run", action="store_true", help=f"delete {ROOT}, then run every step (on 2 cores: MTPP ~40 min, Trajectron++ <= 45 min + ~25 min of real-scene folds)")
     p.add_argument("--tables", action="store_true", help="with --run: also the paper's Tables 1, 2 and 5 (4 runs, ~10 min more)")
     p.add_argument("--readme", type=Path, default=Path("README.md"))
     args = p.parse_args(argv)

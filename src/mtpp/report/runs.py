@@ -185,6 +185,7 @@ class Comparison:
     debug: str | None
     split: str
     methods: dict[str, dict[str, float]]
+    sources: dict[str, str] = field(default_factory=dict)  # method -> predictions file (or baseline:<name>)
 
     @property
     def samples(self) -> int:
@@ -202,5 +203,5 @@ def scan_comparisons(roots: list[Path]) -> list[Comparison]:
                 continue
             choices = _get(_yaml(f.parent / ".hydra" / "hydra.yaml"), ("hydra", "runtime", "choices")) or {}
             out.append(Comparison(f, str(choices.get("data") or "synthetic"), choices.get("debug") or None,
-                                  str(raw.get("split", "test")), raw.get("methods", {})))
+                                  str(raw.get("split", "test")), raw.get("methods", {}), raw.get("sources", {})))
     return out

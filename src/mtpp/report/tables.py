@@ -122,9 +122,11 @@ def _is_trajectron(name: str) -> bool:
 
 def table_trajectron(idx: RunIndex, comparisons: list[Comparison], metric: str, tid: str) -> Table:
     cols, heads = horizon_cols(metric)
+    from mtpp.report.trajectron import budget_lines
+
     t = Table(tid, f"{metric} (m) of Trajectron++ vs MTPP (lanes, AR)", cols, heads, [paper_group(tid, cols)],
               note="Matched groups are scored by mtpp.compare on the samples both methods cover; elsewhere "
-                   f"Trajectron++ is '{NOT_RUN}' (run `python -m mtpp.baselines.trajectron`, then "
+                   f"Trajectron++ is '{NOT_RUN}' (run `python -m mtpp.baselines.trajectron train`, then "
                    "`python -m mtpp.report --score-trajectron TPP.npz MTPP.npz`).")
     compared = set()
     for c in comparisons:
@@ -136,8 +138,13 @@ def table_trajectron(idx: RunIndex, comparisons: list[Comparison], metric: str, 
         rows = [Row("Trajectron++", {k: c.methods[tpp[0]].get(p + k) for k in cols}, runs=1)]
         rows.append(Row("MTPP", {k: c.methods[mtpp[0]].get(p + k) for k in cols}, runs=1) if mtpp
                     else Row("MTPP", {k: None for k in cols}, note="not in this comparison", runs=0))
+        if "CV" in c.methods:
+            rows.append(Row("CV", {k: c.methods["CV"].get(p + k) for k in cols}, runs=1))
         parts = [c.data] + ([c.debug] if c.debug else []) + [f"{c.samples} matched samples"]
         t.groups.append(Group(f"ours ({', '.join(parts)})", rows))
+        lines = budget_lines({tpp[0]: c.sources[tpp[0]]} if tpp[0] in c.sources else {})
+        if lines:
+            t.note += f"\n\nTraining budget of ours ({', '.join(parts)}):\n" + "\n".join(lines)
         compared.add(c.data)
     for s in idx.settings:
         g = idx.find(s, model="lane", decoding="ar")

@@ -128,7 +128,15 @@ def cmd_predict(args) -> int:
     hp = torch.load(ckpt, map_location="cpu", weights_only=False)["hyperparams"]
     index = _index(tt, samples, samples.splits[args.split], hp)
     model, _ = load_model(tt, index.env, ckpt, args.device)
+    t0 = time.perf_counter()
     n = _write(Path(args.out), index, most_likely(model, index))
+    from mtpp.cli import provenance, write_json_atomic
+
+    trained = run_dir / SUMMARY
+    write_json_atomic(Path(args.out).with_suffix(".json"), {  # how these predictions were made (read by mtpp.report)
+        "ckpt": str(ckpt), "overrides": samples.overrides, "split": args.split, "predicted": n, **samples.choices,
+        "predict_seconds": round(time.perf_counter() - t0, 1), **provenance(),
+        "trained": json.loads(trained.read_text()) if trained.is_file() else {}})
     print(f"predicted {n} {args.split} samples with {ckpt} -> {args.out}")
     return 0
 
