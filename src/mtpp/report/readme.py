@@ -45,7 +45,7 @@ class Step:
 TPP = "python", "-m", "mtpp.baselines.trajectron"
 TPP_RUN = f"{ROOT}/trajectron-synthetic"
 TPP_TRAIN = ("--threads", "1", "--batch-size", "128", "--max-minutes", "45")
-TPP_LOSO = ("--threads", "1", "--batch-size", "32", "--val-every", "25", "--min-iters", "600", "--patience", "4",
+TPP_LOSO = ("--threads", "1", "--batch-size", "32", "--val-every", "25", "--min-iters", "400", "--patience", "4",
             "--max-minutes", "5")
 STEPS = (
     Step("realism", ("python", "-m", "mtpp.sources.realism", "default", f"real={REAL}",
