@@ -193,6 +193,9 @@ COMMANDS: list[tuple[str, Run | Skip]] = [
      Run(append=(*TRAIN_TINY, "model.alpha=0.3,0.7", "hydra.sweep.dir={multirun}"),
          note="2 of the 5 alpha values (sweeps/README's replace-the-grid form): 2 parallel job processes")),
     (r"^python train\.py -m ", Run(append=(*TRAIN_TINY, "hydra.sweep.dir={multirun}"))),
+    (r"^python train\.py experiment=real ",
+     Run(append=(*TRAIN_TINY, 'pretrain.overrides=["data=synthetic","debug=tiny","test=false"]',
+                 "hydra.run.dir={out}"), note="its pre-training tiny too (pretrain.overrides)")),
     (r"^python train\.py ", Run(append=(*TRAIN_TINY, "hydra.run.dir={out}"))),
     (r"^python eval\.py ", Run(append=(*EVAL_TINY, "hydra.run.dir={out}"))),
     (r"^python -m mtpp\.compare ", Run(append=(*EVAL_TINY, "hydra.run.dir={out}"))),
@@ -207,6 +210,8 @@ COMMANDS: list[tuple[str, Run | Skip]] = [
     (r"^python -m mtpp\.report( |$)", Run()),
     (r"^mtpp-world ", Run(append=("--scenes", "2"))),
     (r"^mtpp-data ", Run()),
+    (r"^python -m mtpp\.crossval ",
+     Skip("trains 2 methods x 4 folds for minutes each; tests/test_finetune.py runs the command with tiny folds")),
     (r"^python -m mtpp\.sources\.realism default ",
      Skip("reads the full default world (~30 s); tests/test_realism.py runs the same command on a small world")),
 ]

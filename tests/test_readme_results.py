@@ -32,8 +32,21 @@ def test_blocks_and_fill(tmp_path: Path, monkeypatch):
     (tmp_path / "eval-real" / "metrics.json").write_text(json.dumps({"data/kept": 698, "data/dropped_off_lane": 822}))
     main |= {"data/kept": 27040, "data/candidates": 33976}
     (tmp_path / "main" / "metrics.json").write_text(json.dumps(main))
+    stats = {k: 1.0 for k in readme.realism_table.__globals__["STATS"]}
+    (tmp_path / "realism").mkdir()
+    (tmp_path / "realism" / "realism.json").write_text(json.dumps({
+        "sources": {"default": stats, "real": {**stats, "moving_share": 0.5}}, "reference": "real",
+        "code/commit": "abc123"}))
+    (tmp_path / "crossval").mkdir()
+    (tmp_path / "crossval" / "crossval.json").write_text(json.dumps({
+        "folds": {"recipe": ["scene-1", "scene-2"]}, "scenes_without_samples": ["scene-3"], "table": "| cv table |",
+        "seconds": {"recipe": {"scene-1": 600.0, "scene-2": 60.0}}, "pretrain_seconds": 540.0,
+        "code/commit": "abc123", "choice/smoothing": "filter", "choice/target": "raw", "choice/leaks_future": False}))
     out = readme.blocks()
-    assert set(out) == {"main", "compare-synthetic", "compare-real", "processing"}
+    assert set(out) == {"main", "realism", "compare-synthetic", "compare-real", "processing", "crossval"}
+    assert "| moving share (> 3 m in 6 s) | 100.0% | 50.0% | 2.00 ✗ | 0.7-1.4x |" in out["realism"]
+    assert "scene-1, scene-2; no samples, so no fold: scene-3" in out["crossval"] and "| cv table |" in out["crossval"]
+    assert "recipe 11 min" in out["crossval"] and "pre-training 9 min" in out["crossval"]
     assert "| kept | 27,040 | 698 |" in out["processing"] and "| dropped_off_lane | – | 822 |" in out["processing"]  # no tables runs: no tables block
     assert summary_table(main, ["cv"]) in out["main"] and "| CV | 0.25 |" in out["main"]
     assert "`abc123`" in out["main"] and "python train.py experiment=quick" in out["main"]
@@ -48,5 +61,5 @@ def test_blocks_and_fill(tmp_path: Path, monkeypatch):
 
 def test_readme_has_every_block():
     text = (Path(__file__).parents[1] / "README.md").read_text()
-    for name in ("main", "compare-synthetic", "compare-real", "processing", "tables"):
+    for name in ("main", "realism", "compare-synthetic", "compare-real", "processing", "tables", "crossval"):
         assert f"<!-- results:{name} -->" in text and f"<!-- /results:{name} -->" in text

@@ -52,6 +52,7 @@ def test_statistics_have_known_values():
     assert st["curvature_mean"] == pytest.approx(0.5 * 90.0 / 36.0)  # 90° over 6 s at 6 m/s, and 0
     assert st["stop_and_go"] == 0.0
     assert st["lane_distance_p50"] == pytest.approx(0.25)  # 0.5 m (cruise) and 0 (turner)
+    assert st["onlane_moving_share"] == 1.0  # the standing boxes are 8-9 m from the lane
     assert st["cv_fde6"] == pytest.approx(4 * 12 * 0.01 / 16)  # exact except the jitter windows: 12 x 0.01 m
 
 
@@ -80,6 +81,7 @@ def test_world_knobs_move_the_statistics(tmp_path):
     assert noisy["cv_fde6"] > base["cv_fde6"] + 1.0
     parked = _world_stats(tmp_path, "parked", parked=0.0)
     assert parked["stationary_share"] < base["stationary_share"] - 0.15
+    assert parked["onlane_moving_share"] > base["onlane_moving_share"] + 0.1  # some parked cars stand at the lane edge
     assert base["moving_share"] > 0.05 and math.isfinite(base["turn_share"])
 
 

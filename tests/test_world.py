@@ -150,7 +150,7 @@ def test_agents_relative_to_lanes(nusc, lanes):
         assert 0 < a["translation"][0] < cx and 0 < a["translation"][1] < cy
     moving = np.array(moving)
     assert np.mean(moving < 2.0) > 0.97  # some drive connectors left out of the map
-    assert parked and min(parked) > 2.5
+    assert parked and min(parked) > 1.3  # the strip (>= 3 m), or the lane edge (1.5-2 m: world.parked_on_lane)
     assert ped > 0
 
 

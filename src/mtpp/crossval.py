@@ -26,8 +26,14 @@ METHODS = {
     "recipe": ["experiment=real"],
     "paper": ["experiment=real", "pretrain=null", "model.prior=none", "model.mse_scale=1.0",
               "model.label_smoothing=0.0", "model.lr=5.0e-4"],
+    # ablations: the recipe with one thing changed back
+    "no-pretrain": ["experiment=real", "pretrain=null", "model.lr=5.0e-4"],
+    "no-prior": ["experiment=real", "model.prior=none"],
+    "paper-loss": ["experiment=real", "model.mse_scale=1.0", "model.label_smoothing=0.0"],
 }
-LABELS = {"recipe": "MTPP (experiment=real)", "paper": "MTPP (paper defaults, real only)"}
+LABELS = {"recipe": "MTPP (experiment=real)", "paper": "MTPP (paper defaults, real only)",
+          "no-pretrain": "recipe without pre-training", "no-prior": "recipe without the CV prior",
+          "paper-loss": "recipe with the paper's loss (MSE in m², no smoothing)"}
 
 
 def samples_per_scene(dataroot: str, extra: list[str]) -> dict[str, int]:
@@ -54,6 +60,7 @@ def fold_command(method: str, dataroot: str, scene: str, run_dir: Path, extra: l
         extra = [o for o in extra if not o.lstrip("+~").startswith("pretrain.")]
     return ["python", "train.py", *METHODS[method], f"data.dataroot={dataroot}", "data.split.kind=scenes",
             f"data.split.test=[{scene}]", "data.split.val=train", "test=true", "data.max_eval_samples=null",
+            "trainer.check_val_every_n_epoch=5",  # validation is on the training scenes: a checkpoint choice only
             f"baseline_rows=[{','.join(BASELINES)}]", *extra, f"hydra.run.dir={run_dir}"]
 
 
@@ -97,8 +104,9 @@ def pooled(folds: dict[str, dict]) -> dict[str, dict[str, float]]:
                 for t in HORIZONS:
                     key = f"{kind}_{t}s"
                     sums[key] = sums.get(key, 0.0) + n * float(m[prefix + key])
-            if label == "MTPP" and "test/lane_acc" in m:
-                sums["lane_acc"] = sums.get("lane_acc", 0.0) + n * float(m["test/lane_acc"])
+            for key in ("lane_acc", "lane_acc_middle"):
+                if label == "MTPP" and f"test/{key}" in m:
+                    sums[key] = sums.get(key, 0.0) + n * float(m[f"test/{key}"])
         rows[label] = {k: v / total for k, v in sums.items()} | {"samples": total}
     return rows
 
@@ -115,13 +123,15 @@ def table(results: dict[str, dict[str, dict[str, float]]]) -> str:
     rows += list(baselines.items())
     cols = [f"ADE@{t}s" for t in HORIZONS] + [f"FDE@{t}s" for t in HORIZONS]
     best = {c: min(r[c.replace("@", "_")] for _n, r in rows) for c in cols}
-    lines = ["| method | " + " | ".join(cols) + " | samples |", "|---|" + "---:|" * (len(cols) + 1)]
+    lines = ["| method | " + " | ".join(cols) + " | lane acc (always middle) | samples |",
+             "|---|" + "---:|" * (len(cols) + 2)]
     for name, r in rows:
         cells = []
         for c in cols:
             v = r[c.replace("@", "_")]
             cells.append(f"**{v:.2f}**" if abs(v - best[c]) < 5e-3 else f"{v:.2f}")
-        lines.append(f"| {name} | " + " | ".join(cells) + f" | {r['samples']} |")
+        acc = f"{r['lane_acc']:.3f} ({r['lane_acc_middle']:.3f})" if "lane_acc_middle" in r else "–"
+        lines.append(f"| {name} | " + " | ".join(cells) + f" | {acc} | {r['samples']} |")
     return "\n".join(lines)
 
 
@@ -129,7 +139,8 @@ def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(prog="mtpp-crossval", description=__doc__.split("\n")[0])
     p.add_argument("--dataroot", default="../shared/data/nuscenes-mini-scenarionet", help="ScenarioNet scenes")
     p.add_argument("--out", type=Path, default=Path("outputs/crossval"), help="one folder per method and fold")
-    p.add_argument("--methods", nargs="+", default=list(METHODS), choices=list(METHODS))
+    p.add_argument("--methods", nargs="+", default=["recipe", "paper"], choices=list(METHODS),
+                   help="the recipe, the paper's defaults, and ablations of the recipe")
     p.add_argument("--extra", nargs="*", default=[], help="train.py overrides appended to every fold")
     p.add_argument("--rerun", action="store_true", help="train every fold again")
     args = p.parse_args(argv)
@@ -145,6 +156,7 @@ def main(argv: list[str] | None = None) -> None:
                "dataroot": args.dataroot, "extra": list(args.extra), "code/commit": ", ".join(commits),
                "code/dirty": any(m.get("code/dirty") for m in metas), "crossval/code": provenance()["code/commit"],
                "seconds": {m: {s: r.get("run/seconds") for s, r in f.items()} for m, f in folds.items()},
+               "pretrain_seconds": max((r.get("pretrain/seconds") or 0 for r in metas), default=0) or None,
                **{k: metas[0][k] for k in ("choice/smoothing", "choice/target", "choice/leaks_future") if k in metas[0]}}
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "crossval.json").write_text(json.dumps(summary, indent=1))

@@ -56,6 +56,7 @@ class MTPPModule(L.LightningModule):
         self.val_metrics = displacement_metrics("val/", self.net_cfg.num_paths)
         self.test_metrics = displacement_metrics("test/", self.net_cfg.num_paths)
         self.val_lane_acc, self.test_lane_acc = LaneAccuracy(), LaneAccuracy()
+        self.val_middle_acc, self.test_middle_acc = LaneAccuracy(), LaneAccuracy()  # "always the middle lane"
 
     def forward(self, batch: Batch, future: torch.Tensor | None = None) -> ModelOutput:
         """future (B, T, 2) turns on teacher forcing for NAR training; None rolls out."""
@@ -112,6 +113,10 @@ class MTPPModule(L.LightningModule):
             lane_acc.update(out.probs, label)
             self.log_dict(metrics, batch_size=b)
             self.log(f"{stage}/lane_acc", lane_acc, batch_size=b)
+            if self.net_cfg.map_encoder == "lane":  # the reference a lane classifier has to beat
+                middle = self.val_middle_acc if stage == "val" else self.test_middle_acc
+                middle.update(F.one_hot(torch.ones_like(label), out.probs.shape[-1]).float(), label)
+                self.log(f"{stage}/lane_acc_middle", middle, batch_size=b)
         return loss, out
 
     def training_step(self, batch: Batch, batch_idx: int) -> torch.Tensor:

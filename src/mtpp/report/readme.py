@@ -66,6 +66,10 @@ STEPS = (
                           f"Trajectron++-synthetic: {ROOT}/trajectron-real/predictions.npz, "
                           f"Trajectron++-real-LOSO: {ROOT}/trajectron-real-loso/predictions.npz}}", BASELINES)),
 )
+# Real traffic: leave-one-scene-out over the real scenes, the recipe, the paper's defaults and the recipe's ablations
+CROSSVAL = Step("crossval", ("python", "-m", "mtpp.crossval", "--dataroot", REAL, "--out", f"{ROOT}/crossval",
+                             "--methods", "recipe", "paper", "no-pretrain", "no-prior", "paper-loss"), hydra=False)
+STEPS = STEPS + (CROSSVAL,)
 # Tables 1, 2, 5 from the reduced runs; Tables 3-4 from the synthetic comparison (MTPP main job vs Trajectron++)
 TABLES = Step("tables", ("python", "-m", "mtpp.report", f"{ROOT}/tables", f"{ROOT}/compare-synthetic", "--run-missing",
                          "--experiment", "tables", "--sweeps", "decoding", "ablation", "--out", f"{ROOT}/tables"),
@@ -162,6 +166,15 @@ def blocks() -> dict[str, str]:
                          + processing_table(main, real))
     if tables_block is not None:
         out["tables"] = tables_block
+    cv = _read(ROOT / "crossval" / "crossval.json")
+    secs = cv.get("seconds", {})
+    took = ", ".join(f"{m} {sum(v for v in f.values() if v) / 60:.0f} min" for m, f in secs.items())
+    pre = cv.get("pretrain_seconds")
+    out["crossval"] = (_stamp(cv, [CROSSVAL.command()]) + f"\nFolds (test scene each): {', '.join(cv['folds']['recipe'])}"
+                       + (f"; no samples, so no fold: {', '.join(cv['scenes_without_samples'])}"
+                          if cv.get("scenes_without_samples") else "")
+                       + f". Metres, most probable path, raw annotations. Training time per method, all folds (the first recipe fold includes the pre-training): {took}"
+                       + (f"; the shared pre-training {pre / 60:.0f} min" if pre else "") + ".\n\n" + cv["table"])
     return out
 
 

@@ -14,6 +14,7 @@ raw annotations, without smoothing:
     curvature         that heading change / the 6 s path length (deg/m), of moving windows
     stop-and-go       speed at t > 2 m/s and, within the 6 s, a speed < 0.5 m/s; among windows with speed > 2 m/s
     lane distance     distance of x[t] to the nearest lane or connector centreline (m), of moving windows
+    on-lane moving    the moving share among windows within 2 m of a centreline (those MTPP's samples come from)
     CV FDE@6s         |x[t] + 12 (x[t] - x[t-1]) - x[t+12]| (m), over all windows
 
 `BOUNDS` are the ratios to the real scenes that the default world must meet (checked by `within_bounds`).
@@ -35,6 +36,7 @@ from mtpp.errors import MTPPError
 HISTORY, FUTURE = 4, 12  # keyframes: 2 s and 6 s at 2 Hz
 MOVING_M = 3.0  # m in 6 s
 STATIONARY_M = 1.0  # m in the 8 s window
+ON_LANE_M = 2.0  # m from a centreline: the windows lane processing can keep (data.process.on_lane_distance)
 TURN_DEG = 30.0
 GO_MPS, STOP_MPS = 2.0, 0.5
 EGO_CATEGORY = "vehicle.ego"
@@ -53,12 +55,13 @@ STATS = {
     "curvature_mean": ("curvature of moving, mean (deg/m)", "{:.3f}"),
     "curvature_p90": ("curvature of moving, p90 (deg/m)", "{:.3f}"),
     "stop_and_go": ("stop-and-go among v > 2 m/s", "{:.1%}"),
+    "onlane_moving_share": ("moving share within 2 m of a centreline", "{:.1%}"),
     "lane_distance_p50": ("moving: distance to centreline p50 (m)", "{:.2f}"),
     "lane_distance_p90": ("moving: distance to centreline p90 (m)", "{:.2f}"),
     "cv_fde6": ("CV FDE@6s over all windows (m)", "{:.2f}"),
 }
 # statistic -> (lowest, highest) ratio of a source to the real scenes (issue "Real traffic")
-BOUNDS = {"moving_share": (0.7, 1.4), "speed_p50": (0.7, 1.4), "turn_share": (0.7, 1.4), "stop_and_go": (0.7, 1.4),
+BOUNDS = {"moving_share": (0.7, 1.4), "onlane_moving_share": (0.7, 1.4), "speed_p50": (0.7, 1.4), "turn_share": (0.7, 1.4), "stop_and_go": (0.7, 1.4),
           "noise_p90": (0.5, 2.0), "lane_distance_p50": (0.5, 2.0), "cv_fde6": (0.7, 1.4)}
 
 
@@ -109,10 +112,7 @@ def scene_windows(scene: Scene) -> dict[str, np.ndarray]:
         out["cv_fde6"].append(np.linalg.norm(cv - xy[:, t + FUTURE], axis=-1))
         out["xy"].append(xy[:, t])
     arrays = {k: (np.concatenate(v) if v else np.zeros((0, 2) if k == "xy" else 0)) for k, v in out.items()}
-    moving = arrays["moved6"] > MOVING_M
-    dist = np.full(len(moving), np.nan)
-    dist[moving] = _lane_distance(scene, arrays["xy"][moving])
-    arrays["lane_distance"] = dist
+    arrays["lane_distance"] = _lane_distance(scene, arrays["xy"])  # every window: also the on-lane share
     arrays["turn"] = np.where(np.isfinite(arrays["turn"]), arrays["turn"], np.nan)
     return arrays
 
@@ -147,6 +147,7 @@ def statistics(scenes: Iterable[Scene]) -> dict[str, float]:
         "curvature_mean": float(np.nanmean(w["curv"][moving])) if moving.any() else math.nan,
         "curvature_p90": q(w["curv"][moving], 90),
         "stop_and_go": share(w["vmin"] < STOP_MPS, going),
+        "onlane_moving_share": share(moving, w["lane_distance"] < ON_LANE_M),
         "lane_distance_p50": q(w["lane_distance"][moving], 50), "lane_distance_p90": q(w["lane_distance"][moving], 90),
         "cv_fde6": float(w["cv_fde6"].mean()) if len(moving) else math.nan,
     }

@@ -34,7 +34,7 @@ WORLD_RANGES = {"scenes": (1, MAX_SCENES, True), "seed": (0, None, True), "keyfr
                 "turn_ratio": (0.0, None, False), "noise": (0.0, None, False), "lane_change_prob": (0.0, 1.0, False),
                 "signalised": (0.0, 1.0, False), "lateral_offset": (0.0, 2.0, False), "lateral_drift": (0.0, 2.0, False),
                 "corner_cut": (0.0, 3.0, False), "noise_bias": (0.0, 2.0, False), "fixed_when_stopped": (0.0, 1.0, False),
-                "stationary_noise": (0.0, None, False), "parked": (0.0, 200.0, False), "pedestrians": (0.0, 200.0, False)}
+                "stationary_noise": (0.0, None, False), "parked": (0.0, 200.0, False), "parked_on_lane": (0.0, 1.0, False), "pedestrians": (0.0, 200.0, False)}
 
 
 def check_world_params(params: dict, prefix: str = "world.") -> None:
@@ -91,14 +91,16 @@ def generate_world(out_dir: str | os.PathLike, *, scenes: int = 60, seed: int = 
                    accel: tuple[float, float] = (0.8, 1.6),
                    signalised: float = 0.4, lateral_offset: float = 0.5, lateral_drift: float = 0.25,
                    corner_cut: float = 1.0, noise_bias: float = 0.1, fixed_when_stopped: float = 0.6,
-                   stationary_noise: float = 0.012, parked: float = 28.0, pedestrians: float = 8.0,
+                   stationary_noise: float = 0.012, parked: float = 24.0, parked_on_lane: float = 0.25,
+                   pedestrians: float = 8.0,
                    maps: tuple[str, ...] = ("boston-seaport", "singapore-onenorth"), grid: tuple[int, int] = (5, 4),
                    version: str = "v1.0-trainval") -> dict:
     """Write a world of `scenes` scenes of `keyframes` samples (0.5 s apart) into out_dir (the dataroot).
 
     missing_connectors: fraction of lane connectors left out of the map. The traffic and annotation
     parameters (density, turn_ratio, noise, lane_change_prob, speed, signalised, lateral_offset,
-    lateral_drift, corner_cut, noise_bias, fixed_when_stopped, stationary_noise, parked, pedestrians) are
+    lateral_drift, corner_cut, noise_bias, fixed_when_stopped, stationary_noise, parked, parked_on_lane,
+    pedestrians) are
     those of `traffic.Behaviour`, which documents each. Scenes are spread over `maps` (round robin); the other
     map names get empty but valid expansion files. Returns a summary dict.
     """
@@ -123,7 +125,8 @@ def generate_world(out_dir: str | os.PathLike, *, scenes: int = 60, seed: int = 
                           signalised=signalised,
                           lateral_offset=lateral_offset, lateral_drift=lateral_drift, corner_cut=corner_cut, noise=noise,
                           noise_bias=noise_bias, fixed_when_stopped=fixed_when_stopped,
-                          stationary_noise=stationary_noise, parked=parked, pedestrians=pedestrians)
+                          stationary_noise=stationary_noise, parked=parked, parked_on_lane=parked_on_lane,
+                          pedestrians=pedestrians)
     sims = []
     for si, name in enumerate(names):
         m = maps[si % len(maps)]

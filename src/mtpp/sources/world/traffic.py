@@ -116,7 +116,8 @@ class Behaviour:
     noise_bias: float = 0.1  # m, std of a track's constant box offset
     fixed_when_stopped: float = 0.6  # probability that a track's box stays fixed while it stands still
     stationary_noise: float = 0.012  # m, per-keyframe noise std of a standing box that is not fixed
-    parked: float = 28.0  # mean number of parked cars per scene (fewer where the strips near the ego are full)
+    parked: float = 24.0  # mean number of parked cars per scene (fewer where the strips near the ego are full)
+    parked_on_lane: float = 0.25  # share of them parked at the lane edge (1.5-2 m from the outer lane's centreline)
     pedestrians: float = 8.0  # mean number of pedestrians per scene
 
 
@@ -361,10 +362,13 @@ def _observe(town: Town, G: dict, rng: np.random.Generator, fleet: _Fleet, count
     pick = rng.integers(len(long_lanes), size=n_cand)
     lane_len = np.array([p.length for p in long_lanes])[pick]
     s_c = rng.uniform(25.0, lane_len - 25.0)
-    d_c = np.array([-(p.n_lanes * town.lane_width + PARKING_WIDTH - 1.2) for p in long_lanes])[pick]
+    strip = np.array([-(p.n_lanes * town.lane_width + PARKING_WIDTH - 1.2) for p in long_lanes])[pick]
+    outer = np.array([-(p.n_lanes - 0.5) * town.lane_width for p in long_lanes])[pick]  # outer lane centreline
+    edge = rng.random(n_cand) < bh.parked_on_lane  # parked at the lane edge: 1.5-2 m from its centreline
+    d_c = np.where(edge, outer - rng.uniform(1.5, 2.0, n_cand), strip)
     cand = _lerp_geom(G, np.array([p.geom for p in long_lanes])[pick], s_c, d_c)  # (n_cand, 4)
     ok = (np.hypot(cand[:, 0] - focal[0], cand[:, 1] - focal[1]) <= obs_radius * 0.9) \
-        & (lane_tree.query(cand[:, :2])[0] >= 3.0)
+        & (lane_tree.query(cand[:, :2])[0] >= np.where(edge, 1.4, 3.0))
     n_parked = int(rng.poisson(bh.parked))
     placed: list[np.ndarray] = []
     for x, y, yaw, _k in cand[ok]:
