@@ -37,6 +37,21 @@ def test_cv_prior_with_zero_offsets_is_the_cv_baseline(decoding):
             torch.testing.assert_close(out.paths[:, k], cv - b.history[:, -1:], atol=1e-5, rtol=0)
 
 
+def test_cv_prior_starts_as_cv_and_offsets_grow_with_the_horizon():
+    torch.manual_seed(0)
+    b = batch(4)
+    b.features[..., :2] = b.history
+    net = MTPPNet(map_encoder="lane", prior="cv", **TINY).eval()  # a new network is exactly CV
+    cv = torch.as_tensor(constant_velocity(b.history.double().numpy(), steps=12, dt=0.5), dtype=torch.float32)
+    out = net(b.features, b.lanes, b.lane_mask, b.raster)
+    torch.testing.assert_close(out.paths, (cv - b.history[:, -1:])[:, None].expand(-1, 3, -1, -1), atol=1e-5, rtol=0)
+    with torch.no_grad():  # a constant decoder output c: offset c * (t + 1) / 12 at step t, in metres
+        net.decoder.generator.fc2.bias.copy_(torch.tensor([0.3, -0.2]))
+    ramp = torch.arange(1, 13) / 12
+    offset = out.paths + (10.0 * torch.tensor([0.3, -0.2]) * ramp[:, None])  # position_scale 10 m
+    torch.testing.assert_close(net(b.features, b.lanes, b.lane_mask, b.raster).paths, offset, atol=1e-4, rtol=0)
+
+
 def test_no_prior_with_zero_outputs_stands_still():
     net = MTPPNet(map_encoder="lane", prior="none", **TINY).eval()
     _silence_generator(net)

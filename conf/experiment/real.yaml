@@ -29,6 +29,6 @@ pretrain:
     - test=false
     - model.lr=5.0e-4            # the paper's rate for pre-training (optimiser keys may differ)
 trainer:
-  max_epochs: 40
+  max_epochs: 20
 test: false                    # no test split here; `python -m mtpp.crossval` tests on held-out scenes
 baseline_rows: [cv, ca, ctrv, kalman]

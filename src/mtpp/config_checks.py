@@ -138,7 +138,8 @@ def check_config(cfg: DictConfig, task: str = "train") -> None:
             raise ConfigError(f"data.split.ratios={r}: the train share is 0, so there is nothing to train on")
     if task == "train":
         trainer = cfg.get("trainer") or {}
-        if trainer.get("max_epochs") == 0 or trainer.get("max_steps") == 0:
+        starts_trained = bool(cfg.get("init_from") or cfg.get("pretrain"))  # 0 epochs: score those weights as they are
+        if (trainer.get("max_epochs") == 0 or trainer.get("max_steps") == 0) and not starts_trained:
             key = "trainer.max_epochs" if trainer.get("max_epochs") == 0 else "trainer.max_steps"
             raise ConfigError(f"{key}=0 trains nothing, and the untrained model would be reported as MTPP; "
                               f"train at least one epoch, or score a checkpoint with eval.py ckpt_path=...")

@@ -39,7 +39,7 @@ class NetConfig:
     generator_dim: int = 256  # trajectory generator hidden size (paper: MLP {256, 2})
     position_scale: float = 10.0  # m; decoder positions are divided by it on input, outputs multiplied
     incremental: bool = True  # key/value-cached rollout (False: the naive re-run, reference)
-    prior: str = "none"  # none (paper: the decoder outputs positions) | cv: it outputs offsets from constant velocity
+    prior: str = "none"  # none (paper: the decoder outputs positions) | cv: offsets from constant velocity, x (t+1)/T
 
 
 NET_KEYS = tuple(f.name for f in fields(NetConfig))
@@ -86,6 +86,12 @@ class MTPPNet(nn.Module):
             self.cond_proj = nn.Embedding(c.num_paths, c.d_model)  # learned mode tokens
         self.decoder = MotionDecoder(c.d_model, c.decoder_layers, c.heads, c.ff_dim, c.dropout, c.generator_dim,
                                      max(64, c.future_steps + 1), c.position_scale)
+        # prior=cv: step t's offset from the CV path is the decoder's output times (t + 1) / T, so that short
+        # horizons, where CV is hard to beat, stay close to it; the output layer starts at zero (= exactly CV)
+        self.register_buffer("offset_ramp", torch.arange(1, c.future_steps + 1) / c.future_steps, persistent=False)
+        if c.prior == "cv":
+            nn.init.zeros_(self.decoder.generator.fc2.weight)
+            nn.init.zeros_(self.decoder.generator.fc2.bias)
 
     def forward(self, features: torch.Tensor, lanes: torch.Tensor, lane_mask: torch.Tensor,
                 raster: torch.Tensor, future: torch.Tensor | None = None) -> ModelOutput:
@@ -113,7 +119,8 @@ class MTPPNet(nn.Module):
 
         prior = self.prior_path(features)  # (B, T, 2) or None
         if self.decoding == "nar" and future is not None:
-            target = future if prior is None else future - prior  # the decoder works in its own output space
+            # the decoder works in its own output space: positions, or the ramp-scaled offsets from CV
+            target = future if prior is None else (future - prior) / self.offset_ramp.to(future.dtype)[:, None]
             fut = target.unsqueeze(1).expand(-1, k, -1, -1).flatten(0, 1)  # (B*K, T, 2)
             paths = self.decoder.teacher_forced(memory, fut)  # (B*K, T, 2)
         elif self.incremental:
@@ -121,8 +128,8 @@ class MTPPNet(nn.Module):
         else:
             paths = self.decoder.rollout_naive(memory, self.future_steps)  # (B*K, T, 2)
         paths = paths.view(b, k, -1, 2)
-        if prior is not None:
-            paths = paths + prior.unsqueeze(1)  # (B, K, T, 2): offsets from constant velocity -> positions
+        if prior is not None:  # (B, K, T, 2): offsets from constant velocity, grown with the horizon -> positions
+            paths = prior.unsqueeze(1) + paths * self.offset_ramp.to(paths.dtype)[:, None]
         return ModelOutput(paths, logits, probs)
 
     def prior_path(self, features: torch.Tensor) -> torch.Tensor | None:
