@@ -41,12 +41,13 @@ class Step:
 
 # Trajectron++ (mtpp.baselines.trajectron): trained on the main job's training samples (experiment=quick) to a
 # validation plateau, one thread, batch 128 (measured: samples/s hardly depends on the batch, so smaller batches give
-# more updates per minute), at most 45 min; on the real scenes, with that model and leave-one-scene-out.
+# more updates per minute), at most 25 min (the plateau or the cap, whichever comes first: the budget is printed beside
+# the rows); on the real scenes, with that model and leave-one-scene-out (at most 3 min per fold).
 TPP = "python", "-m", "mtpp.baselines.trajectron"
 TPP_RUN = f"{ROOT}/trajectron-synthetic"
-TPP_TRAIN = ("--threads", "1", "--batch-size", "128", "--max-minutes", "45")
+TPP_TRAIN = ("--threads", "1", "--batch-size", "128", "--max-minutes", "25")
 TPP_LOSO = ("--threads", "1", "--batch-size", "32", "--val-every", "25", "--min-iters", "400", "--patience", "4",
-            "--max-minutes", "5")
+            "--max-minutes", "3")
 STEPS = (
     Step("realism", ("python", "-m", "mtpp.sources.realism", "default", f"real={REAL}",
                      "--json", f"{ROOT}/realism/realism.json"), hydra=False),
