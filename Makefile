@@ -11,7 +11,7 @@ TORCH_INDEX_ARG := $(if $(strip $(TORCH_INDEX)),--index-url "$(strip $(TORCH_IND
 TORCH_INDEX_EXTRA := $(if $(strip $(TORCH_INDEX)),--extra-index-url "$(strip $(TORCH_INDEX))")
 STAMP := $(VENV)/.installed
 
-.PHONY: install install-trajectron run results test test-all clean
+.PHONY: install install-trajectron run results lint test test-all clean
 
 # The Trajectron++ baseline is part of the default install: the PyPI `trajectron` package without its ancient
 # pins (torch 1.4, tensorflow, ...), then its real dependencies (the `trajectron` extra), keeping our torch.
@@ -35,6 +35,10 @@ run: $(STAMP)
 # Every results table of the README, regenerated from runs of this commit (about 2 h on an idle 2-core machine: MTPP, Trajectron++, Tables 1-5).
 results: $(STAMP)
 	$(BIN)/python -m mtpp.report.readme --run --tables $(ARGS)
+
+# Lint (ruff, configured in pyproject.toml), as CI runs it.
+lint: $(STAMP)
+	$(BIN)/ruff check .
 
 # The test suite CI runs (slow tests excluded; `make test-all` runs them too).
 test: $(STAMP)

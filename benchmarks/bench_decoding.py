@@ -12,8 +12,8 @@ from __future__ import annotations
 import argparse
 
 import torch
-
 from _timing import interleave, load, load_note, ms, paired_ratios, ratio_line, spread
+
 from mtpp.data.batch import Batch
 from mtpp.models import MTPPModule, MTPPNet
 from mtpp.predictor import ExportableNet
@@ -52,15 +52,15 @@ def bench_inference(net: MTPPNet, sizes: list[int], rounds: int | None, device: 
         d = net.decoder.embed.out_features
         memory = torch.randn(b * net.num_paths, 2, d, device=device)  # (B*K, 2, D) the decoder's memory tokens
 
-        def network(incremental: bool):
+        def network(incremental: bool, args=args):
             def call():
                 net.incremental = incremental
                 return net(*args).paths
             return synced(call, device)
 
         cases = {"network": {"naive": network(False), "cached": network(True)},
-                 "rollout": {"naive": synced(lambda: net.decoder.rollout_naive(memory, steps), device),
-                             "cached": synced(lambda: net.decoder.rollout_cached(memory, steps), device)}}
+                 "rollout": {"naive": synced(lambda m=memory: net.decoder.rollout_naive(m, steps), device),
+                             "cached": synced(lambda m=memory: net.decoder.rollout_cached(m, steps), device)}}
         n = rounds or (100 if b <= 16 else 9)
         for what, fns in cases.items():
             diff = (fns["naive"]() - fns["cached"]()).abs().max().item()

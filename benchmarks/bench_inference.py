@@ -17,7 +17,6 @@ from multiprocessing import get_context
 from pathlib import Path
 
 import numpy as np
-
 from _timing import load, load_note, ratio_line, spread
 
 H = 4  # history steps besides the current one (conf/data/_process.yaml)
@@ -111,7 +110,8 @@ def main() -> None:
             raise SystemExit(f"only {len(inputs['histories'])} agents pass lane processing")
         (tmp / "inputs.pkl").write_bytes(pickle.dumps(inputs))
         torch.manual_seed(0)
-        module = MTPPModule(map_encoder=args.map, decoding="ar")  # paper sizes, untrained (latency does not depend on weights)
+        # paper sizes, untrained (latency does not depend on weights)
+        module = MTPPModule(map_encoder=args.map, decoding="ar")
         trainer = L.Trainer(accelerator="cpu", logger=False, enable_progress_bar=False, enable_model_summary=False,
                             default_root_dir=tmp)
         trainer.strategy.connect(module)

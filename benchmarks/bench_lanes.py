@@ -156,9 +156,9 @@ def main() -> None:
         cold, warm = LaneIndex(raw, successors=succ), LaneIndex(raw, successors=succ)
         for p, v in zip(pos, vel):  # warm: every agent's lanes already met once
             warm.select(p, v, extension=ext)
-        methods = {"select_lanes": lambda p, v: select_lanes_with_reason(p, v, index.resampled, **kw),
-                   "LaneIndex (cold)": lambda p, v: cold.select(p, v, extension=ext),
-                   "LaneIndex (warm)": lambda p, v: warm.select(p, v, extension=ext)}
+        methods = {"select_lanes": lambda p, v, kw=kw: select_lanes_with_reason(p, v, index.resampled, **kw),
+                   "LaneIndex (cold)": lambda p, v, i=cold, e=ext: i.select(p, v, extension=e),
+                   "LaneIndex (warm)": lambda p, v, i=warm, e=ext: i.select(p, v, extension=e)}
         times = {m: [] for m in methods}
         results: dict[str, list] = {m: [None] * args.agents for m in methods}
         before = load()

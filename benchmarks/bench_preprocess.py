@@ -22,14 +22,22 @@ from multiprocessing import get_context
 from pathlib import Path
 
 import numpy as np
-
 from _timing import load, load_note, ratio_line
 
 from mtpp.data.lanes import resample_lanes, select_lanes_with_reason
 from mtpp.data.raster import SceneRaster
-from mtpp.data.samples import (ARRAY_FIELDS, ProcessConfig, SampleInputs, _stack, agent_direction, frame_rotation,
-                               process_scene,
-                               sample_row, scene_bounds, track_series)
+from mtpp.data.samples import (
+    ARRAY_FIELDS,
+    ProcessConfig,
+    SampleInputs,
+    agent_direction,
+    frame_rotation,
+    process_scene,
+    sample_row,
+    scene_bounds,
+    stack_rows,
+    track_series,
+)
 from mtpp.data.scene import Scene
 
 TRAINVAL_SCENES, KEYFRAMES, VEHICLES = 850, 40, 30  # assumption for the extrapolation (see README)
@@ -75,7 +83,7 @@ def reference_scene(scene: Scene, cfg: ProcessConfig) -> tuple[dict[str, np.ndar
                 else np.zeros((R, R), np.uint8)
             rows["raster"].append(np.packbits(patch.reshape(-1).astype(bool)))
     counts["kept"] += len(rows["history"])
-    arrays = _stack({k: v for k, v in rows.items() if k != "raster"}, cfg)
+    arrays = stack_rows({k: v for k, v in rows.items() if k != "raster"}, cfg)
     R = cfg.raster_size
     arrays["raster"] = np.stack(rows["raster"]) if rows["raster"] else np.zeros((0, (R * R + 7) // 8), np.uint8)
     return arrays, counts
@@ -180,7 +188,7 @@ def main() -> None:
         rate = n / r["seconds"]
         n_sc = n_ref if "(a)" in name or f"{n_ref} scenes" in name else len(scenes)
         print(f"{name:<44} {rate:>9.0f} {rate / workers:>11.0f} {r['seconds'] / n_sc * 1e3:>9.0f} "
-              f"{r['peak_mib']:>13.0f} {rate / base:>7.1f} {'%.1f-%.1f' % r['load']:>9}")
+              f"{r['peak_mib']:>13.0f} {rate / base:>7.1f} {'{:.1f}-{:.1f}'.format(*r['load']):>9}")
     total = TRAINVAL_SCENES * VEHICLES * (KEYFRAMES - cfg["history_steps"] - cfg["future_steps"])
     per_core = n_all / prod["seconds"]
     for name, rate in (("reference", 2 * base), ("process_scene", 2 * per_core),
@@ -189,8 +197,9 @@ def main() -> None:
     busy = max(prod["load"]) > cores - 0.5  # other jobs shared the cores (the run itself adds 1)
     verdict = "met" if per_core >= 2000 else "not met here (under load: rerun on a quiet machine)" if busy else "missed"
     print(f"goal >= 2000 candidate agent-samples/s per core: {verdict} ({per_core:.0f}/core, measured at load "
-          f"{'%.1f-%.1f' % prod['load']} on {cores} cores); trainval < 10 min on 2 cores: "
-          f"{'met' if total / (n_all / cache2['seconds']) < 600 else 'missed'} (load {'%.1f-%.1f' % cache2['load']})")
+          f"{prod['load'][0]:.1f}-{prod['load'][1]:.1f} on {cores} cores); trainval < 10 min on 2 cores: "
+          f"{'met' if total / (n_all / cache2['seconds']) < 600 else 'missed'} "
+          f"(load {cache2['load'][0]:.1f}-{cache2['load'][1]:.1f})")
     t_ref, t_prod = [ref["seconds"] / ref["candidates"]], [prod_ref["seconds"] / prod_ref["candidates"]]
     print(ratio_line("preprocess per candidate", "process_scene", "reference", t_ref, t_prod,
                      min(ref["load"][0], prod_ref["load"][0]), max(ref["load"][1], prod_ref["load"][1])))

@@ -18,7 +18,6 @@ import time
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import fields
 from multiprocessing import get_context
-from pathlib import Path
 
 from _timing import load, load_note, ratio_line, spread
 

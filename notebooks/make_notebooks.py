@@ -122,9 +122,12 @@ Loads an MTPP checkpoint (set `MTPP_NB_CKPT=/path/to/last.ckpt`), or trains a sm
 given, so the notebook runs on its own. It then predicts the test split, compares per-horizon errors with the
 constant-velocity baseline, and draws a few predictions. With `MTPP_NB_TINY=1` the model is trained for 3
 batches only: the pictures show the mechanics, not a trained model."""),
-    new_code_cell(SETUP + '''
-CKPT = os.environ.get("MTPP_NB_CKPT")'''),
-    new_code_cell('''\
+    new_code_cell(
+        SETUP
+        + """
+CKPT = os.environ.get("MTPP_NB_CKPT")"""
+    ),
+    new_code_cell("""\
 from mtpp.train import train
 
 if not CKPT:
@@ -132,8 +135,8 @@ if not CKPT:
     extra = [f"paths.output_dir={run_dir}"] + ([] if TINY else ["experiment=quick"])
     train(config(*extra))
     CKPT = str(run_dir / "checkpoints" / "last.ckpt")
-print("checkpoint:", CKPT)'''),
-    new_code_cell('''\
+print("checkpoint:", CKPT)"""),
+    new_code_cell("""\
 import torch
 from mtpp.baselines.evaluate import baseline_paths
 from mtpp.models.module import MTPPModule
@@ -150,10 +153,13 @@ with torch.no_grad():
         cv.append(baseline_paths("cv", batch).numpy()); future.append(batch.future.numpy())
 rows, paths, probs = np.concatenate(rows), np.concatenate(paths), np.concatenate(probs)
 cv, future = np.concatenate(cv), np.concatenate(future)
-print(f"{len(rows)} test samples; model: map_encoder={model.hparams.map_encoder}, decoding={model.hparams.decoding}")'''),
-    new_markdown_cell("## Per-horizon errors\nADE/FDE of the most probable path at 1–6 s (2 keyframes per second), "
-                      "the per-step best of the real paths (padded lanes excluded), and the constant-velocity baseline."),
-    new_code_cell('''\
+hp = model.hparams
+print(f"{len(rows)} test samples; model: map_encoder={hp.map_encoder}, decoding={hp.decoding}")"""),
+    new_markdown_cell(
+        "## Per-horizon errors\nADE/FDE of the most probable path at 1–6 s (2 keyframes per second), "
+        "the per-step best of the real paths (padded lanes excluded), and the constant-velocity baseline."
+    ),
+    new_code_cell("""\
 top = paths[np.arange(len(paths)), probs.argmax(1)]  # (N, T, 2)
 err = np.linalg.norm(top - future, axis=-1)  # (N, T)
 err_cv = np.linalg.norm(cv[:, 0] - future, axis=-1)
@@ -174,10 +180,12 @@ for name, vals in table.items():
 a1.plot(range(1, 7), err_min[:, steps].mean(0), "o--", label="best-of-real-paths distance")
 a1.set_xlabel("horizon (s)"); a1.set_ylabel("m"); a1.legend()
 a2.hist([err[:, -1], err_cv[:, -1]], bins=30, label=["MTPP", "CV"]); a2.set_xlabel("FDE 6 s (m)"); a2.legend()
-plt.show()'''),
-    new_markdown_cell("## A few predictions\nThe best and the worst sample by 6 s error, MTPP beside CV "
-                      "(paths labelled with their probabilities)."),
-    new_code_cell('''\
+plt.show()"""),
+    new_markdown_cell(
+        "## A few predictions\nThe best and the worst sample by 6 s error, MTPP beside CV "
+        "(paths labelled with their probabilities)."
+    ),
+    new_code_cell("""\
 from mtpp.data.samples import frame_to_world
 from mtpp.predictions import baseline_predictions, by_row
 from mtpp.report.figures import load_scene, plot_predictions, sample_title
@@ -190,7 +198,7 @@ for i in (int(err[:, -1].argmin()), int(err[:, -1].argmax())):
                "CV": by_row(baseline_predictions("cv", dm.cache, [row]), dm.cache, [row])[row]}
     scene = load_scene(dm.cache, dm.cache.sample_id(row)[0])
     png = plot_predictions(dm.cache, row, methods, FIG_DIR / f"pred_{row}.png", scene, sample_title(dm.cache, row))
-    display(Image(filename=str(png)))'''),
+    display(Image(filename=str(png)))"""),
 ]
 
 

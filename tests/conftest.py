@@ -12,3 +12,37 @@ def tiny_world(tmp_path_factory: pytest.TempPathFactory) -> Path:
     from mtpp.sources.world import ensure_world
 
     return ensure_world(tmp_path_factory.mktemp("worlds"), **TINY_WORLD)
+
+
+@pytest.fixture(scope="session")
+def compose_config():
+    """`compose_config(config="train", *overrides, hydra=False)`: the real conf/ composed by the real Hydra, as
+    the entry points compose it (`hydra=True` keeps the `hydra:` node, e.g. its sweeper params)."""
+    from hydra import compose, initialize_config_dir
+
+    from mtpp.cli import CONF_DIR
+
+    def compose_config(config: str = "train", *overrides: str, hydra: bool = False):
+        with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
+            return compose(config, overrides=list(overrides), return_hydra_config=hydra)
+
+    return compose_config
+
+
+@pytest.fixture(scope="session")
+def tiny_config(compose_config):
+    """`tiny_config(data_dir, out_dir, *overrides, config="train")`: `debug=tiny logger=csv` with the data and
+    output folders set, for real training and evaluation runs in seconds."""
+
+    def tiny_config(data_dir: Path, out_dir: Path, *overrides: str, config: str = "train"):
+        return compose_config(config, f"paths.data_dir={data_dir}", f"paths.output_dir={out_dir}", "debug=tiny",
+                              "logger=csv", *overrides)
+
+    return tiny_config
+
+
+# MTPPModule sizes of a few thousand parameters, for tests that need a real model in milliseconds
+# (`from conftest import TINY_MODEL`)
+TINY_MODEL = dict(d_model=16, encoder_layers=1, decoder_layers=1, heads=2, ff_dim=32, fusion_dim=32, map_dim=8,
+                  classifier_dim=16, generator_dim=16)
+

@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from conftest import TINY_MODEL
 
 from mtpp.baselines.evaluate import baseline_paths
 from mtpp.data.batch import Batch
@@ -50,10 +51,11 @@ def _by_key(cache: SampleCache) -> dict[tuple[str, int], int]:
     return {(cache.meta["instances"][i], int(t)): r for r, (i, t) in enumerate(zip(a["instance"], a["keyframe"]))}
 
 
+
+
 def _tiny_model() -> MTPPModule:
     torch.manual_seed(0)
-    return MTPPModule(map_encoder="lane", decoding="ar", d_model=16, encoder_layers=1, decoder_layers=1, heads=2, ff_dim=32,
-                      fusion_dim=32, map_dim=8, classifier_dim=16, generator_dim=16, raster_size=16).eval()
+    return MTPPModule(map_encoder="lane", decoding="ar", **TINY_MODEL, raster_size=16).eval()
 
 
 def _predictions(cache: SampleCache, rows: list[int], model: MTPPModule) -> dict[str, np.ndarray]:

@@ -7,11 +7,11 @@ import numpy as np
 import pytest
 import torch
 
-from mtpp.predictions import ground_truth_world, predictions_of
 from mtpp.data.datamodule import MTPPDataModule
 from mtpp.errors import DataError
 from mtpp.export_challenge import load_lookup, main, sample_token_lookup, to_challenge_records
 from mtpp.metrics import ADE, MinADE, MinFDE
+from mtpp.predictions import ground_truth_world, predictions_of
 
 K = 3
 

@@ -9,9 +9,8 @@ from pathlib import Path
 import lightning as L
 import pytest
 import torch
-from hydra import compose, initialize_config_dir
+from conftest import TINY_MODEL
 
-from mtpp.cli import CONF_DIR
 from mtpp.data.samples import ProcessConfig
 from mtpp.errors import ConfigError
 from mtpp.eval import use_checkpoint_process
@@ -19,8 +18,7 @@ from mtpp.models import MTPPModule
 from mtpp.predictor import Predictor
 
 ROOT = Path(__file__).resolve().parents[1]
-TINY = dict(d_model=16, encoder_layers=1, decoder_layers=1, heads=2, ff_dim=32, fusion_dim=32, map_dim=8,
-            classifier_dim=16, generator_dim=16, plot_every_n_epochs=0)
+TINY = {**TINY_MODEL, "plot_every_n_epochs": 0}
 TRAINED = ProcessConfig(frame="heading", on_lane_distance=2.5, raster_size=16, smoothing_kwargs={"process_noise": 3.0})
 
 
@@ -36,9 +34,9 @@ def ckpt(tmp_path) -> Path:
 
 
 def test_module_sizes_must_equal_its_processing():
-    for key, process, match in [("future_steps", {"future_steps": 8}, "future_steps=12 but data.process.future_steps=8"),
-                                ("lane_points", {"points_ahead": 9}, "lane_points=18 but data.process.points_ahead=9"),
-                                ("raster_size", {"raster_size": 32}, "raster_size=64 but data.process.raster_size=32")]:
+    for process, match in [({"future_steps": 8}, "future_steps=12 but data.process.future_steps=8"),
+                           ({"points_ahead": 9}, "lane_points=18 but data.process.points_ahead=9"),
+                           ({"raster_size": 32}, "raster_size=64 but data.process.raster_size=32")]:
         with pytest.raises(ConfigError, match=match):
             MTPPModule(**TINY, map_encoder="map", process=ProcessConfig(**process).to_dict())
     MTPPModule(**TINY, map_encoder="lane", process=ProcessConfig(raster_size=32).to_dict())  # raster unused
@@ -62,13 +60,8 @@ def test_predictor_never_replaces_future_steps(tmp_path):
         Predictor.from_checkpoint(path, future_steps=8)
 
 
-def compose_eval(ckpt: Path, *overrides: str):
-    with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
-        return compose("eval", overrides=[f"ckpt_path={ckpt}", *overrides])
-
-
-def test_eval_takes_the_checkpoints_processing(ckpt):
-    cfg = compose_eval(ckpt, "data.process.frame=translation", "data.process.target=smoothed")
+def test_eval_takes_the_checkpoints_processing(ckpt, compose_config):
+    cfg = compose_config("eval", f"ckpt_path={ckpt}", "data.process.frame=translation", "data.process.target=smoothed")
     use_checkpoint_process(cfg, torch.load(ckpt, weights_only=False), str(ckpt))  # outside Hydra: all of it
     assert ProcessConfig(**cfg.data.process) == TRAINED
 

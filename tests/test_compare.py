@@ -5,15 +5,13 @@ import json
 
 import numpy as np
 import pytest
-from hydra import compose, initialize_config_dir
 
 from mtpp.baselines.evaluate import evaluate_baseline
-from mtpp.cli import CONF_DIR
 from mtpp.compare import compare, comparison_table, score_predictions
-from mtpp.data.samples import frame_to_world
-from mtpp.predictions import baseline_predictions, ground_truth_world, predictions_of
 from mtpp.data.datamodule import MTPPDataModule
+from mtpp.data.samples import frame_to_world
 from mtpp.errors import DataError
+from mtpp.predictions import baseline_predictions, ground_truth_world, predictions_of, save_predictions
 
 
 @pytest.fixture(scope="module")
@@ -125,24 +123,23 @@ def test_errors(dm):
         score_predictions(dm, "test", {"a": {**train_only, "probs": np.ones((4, 2))}})
 
 
-def test_hydra_entry_point(tiny_world, tmp_path):
+def test_hydra_entry_point(tiny_world, tmp_path, compose_config):
+    from hydra.utils import instantiate
+
     out = tmp_path / "run"
     pred_file = tmp_path / "mtpp.npz"
-    with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
-        base = [f"paths.data_dir={tmp_path / 'data'}", "data=nuscenes", f"data.dataroot={tiny_world}",
-                "data.process_workers=1", "data.process.smoothing=false"]
-        cfg = compose("compare", overrides=[*base, f"paths.output_dir={tmp_path / 'first'}", "baselines=[cv]"])
-        compare(cfg)  # builds the cache; now write a predictions file with the CV paths
-        first = json.loads((tmp_path / "first" / "compare.json").read_text())
-        ref_dm_rows = first["samples_in_split"]
-        from hydra.utils import instantiate
-
-        dm = instantiate(cfg.data)
-        dm.setup()
-        np.savez(pred_file, **baseline_predictions("cv", dm.cache, dm.rows["test"]))
-        cfg = compose("compare", overrides=[*base, f"paths.output_dir={out}", "baselines=[cv,kalman]",
-                                            f"predictions={{MTPP: {pred_file}, Trajectron++: {pred_file}}}"])
-        res = compare(cfg)
+    base = [f"paths.data_dir={tmp_path / 'data'}", "data=nuscenes", f"data.dataroot={tiny_world}",
+            "data.process_workers=1", "data.process.smoothing=false"]
+    cfg = compose_config("compare", *base, f"paths.output_dir={tmp_path / 'first'}", "baselines=[cv]")
+    compare(cfg)  # builds the cache; now write a predictions file with the CV paths
+    first = json.loads((tmp_path / "first" / "compare.json").read_text())
+    ref_dm_rows = first["samples_in_split"]
+    dm = instantiate(cfg.data)
+    dm.setup()
+    save_predictions(pred_file, baseline_predictions("cv", dm.cache, dm.rows["test"]))
+    cfg = compose_config("compare", *base, f"paths.output_dir={out}", "baselines=[cv,kalman]",
+                         f"predictions={{MTPP: {pred_file}, Trajectron++: {pred_file}}}")
+    res = compare(cfg)
     assert list(res) == ["CV", "KALMAN", "MTPP", "Trajectron++"]
     assert res["MTPP"]["test/ADE_6s"] == pytest.approx(res["CV"]["test/ADE_6s"], abs=1e-6)
     saved = json.loads((out / "compare.json").read_text())

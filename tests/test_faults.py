@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import pickle
+import re
 import shutil
 import subprocess
 import sys
@@ -22,14 +23,16 @@ import pytest
 from mtpp.data.datamodule import MTPPDataModule
 from mtpp.data.samples import ProcessConfig, process_scene
 from mtpp.data.split import random_split
-from mtpp.errors import ConfigError, DataError, MTPPError
+from mtpp.errors import ConfigError, DataError
 from mtpp.sources import NuScenesSource
 from mtpp.sources.scenarionet import ScenarioNetSource
 
 ROOT = Path(__file__).resolve().parents[1]
 VERSION = "v1.0-trainval"
 SCENARIONET = ROOT.parent / "shared" / "data" / "nuscenes-mini-scenarionet"
-needs_scenarionet = pytest.mark.skipif(not SCENARIONET.is_dir(), reason=f"shared ScenarioNet scenes not at {SCENARIONET}")
+needs_scenarionet = pytest.mark.skipif(
+    not SCENARIONET.is_dir(), reason=f"shared ScenarioNet scenes not at {SCENARIONET}"
+)
 
 OUTCOMES: dict[str, str] = {}  # case -> "error: <message>" | "dropped: <report counts>"
 
@@ -273,8 +276,9 @@ def test_scenarionet_one_point_lane_counted(tmp_path):
     (sc,) = ScenarioNetSource(tmp_path).scenes()
     _, _, counts = process_scene(sc, ProcessConfig())
     assert counts["lanes_unusable"] == len(lanes) and counts["kept"] > 0
-    OUTCOMES["ScenarioNet lane polyline with 1 point"] = f"dropped: lanes_unusable={counts['lanes_unusable']}, " \
-                                                          f"kept={counts['kept']}"
+    OUTCOMES["ScenarioNet lane polyline with 1 point"] = (
+        f"dropped: lanes_unusable={counts['lanes_unusable']}, kept={counts['kept']}"
+    )
 
 
 def test_scenarionet_without_lanes_has_no_samples(tmp_path):
@@ -348,8 +352,9 @@ def test_cli_lane_model_on_scenarionet_without_lanes(tmp_path):
     cli_error("model=lane on ScenarioNet pickles without lanes", r, "no training samples")
 
 
-def test_summary(capsys):
-    """Last in the file: print the case -> outcome table; every recorded outcome is one of the two kinds."""
+def test_summary(capsys, request):
+    """Last in the file: print the case -> outcome table. When the whole file ran, its counts are the README's
+    ("24 cases: 19 end in such an error, 5 are dropped and counted"), and every error is one line."""
     rows = ["| case | outcome | detail |", "|---|---|---|"]
     for case, text in OUTCOMES.items():
         kind, _, detail = text.partition(": ")
@@ -358,5 +363,16 @@ def test_summary(capsys):
     rows.append(f"{len(OUTCOMES)} cases: {n_err} error, {len(OUTCOMES) - n_err} dropped-and-counted")
     with capsys.disabled():
         print("\nfault-injection summary\n" + "\n".join(rows))
-    assert all(t.split(":", 1)[0] in ("error", "dropped", "tolerated") for t in OUTCOMES.values())
-    assert issubclass(DataError, MTPPError) and issubclass(ConfigError, MTPPError)
+    assert all(t.split(":", 1)[0] in ("error", "dropped") and t.split(": ", 1)[1].strip() for t in OUTCOMES.values())
+    assert all("\n" not in t for t in OUTCOMES.values())
+    module = request.module
+    selected = {i.originalname for i in request.session.items if i.module is module}
+    defined = {n for n in vars(module) if n.startswith("test_")}
+    if selected != defined or not SCENARIONET.is_dir():
+        pytest.skip("only part of test_faults.py ran: the README's counts are checked on the whole file")
+    documented = re.search(
+        r"tests/test_faults\.py`, (\d+) cases: (\d+) end in such an error, (\d+) are dropped",
+        (ROOT / "README.md").read_text(),
+    )
+    assert documented, "README.md no longer states the fault-injection counts"
+    assert (len(OUTCOMES), n_err, len(OUTCOMES) - n_err) == tuple(map(int, documented.groups()))

@@ -17,12 +17,23 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from hydra import compose, initialize_config_dir
+from conftest import TINY_MODEL
+from test_faults import (
+    OUTCOMES,
+    SCENARIONET,
+    cli,
+    cli_error,
+    datamodule,
+    dump,
+    error,
+    fake_scenario,
+    needs_scenarionet,
+    nusc,
+    table,
+    vehicle_annotations,
+    write,
+)
 
-from test_faults import (OUTCOMES, SCENARIONET, VERSION, cli, cli_error, datamodule, dump, error, fake_scenario,
-                         needs_scenarionet, nusc, table, vehicle_annotations, write)
-
-from mtpp.cli import CONF_DIR
 from mtpp.config_checks import check_checkpoint, check_config, check_state_fits
 from mtpp.data.cache import SampleCache
 from mtpp.data.datamodule import MTPPDataModule
@@ -34,8 +45,7 @@ from mtpp.sources import NuScenesSource
 from mtpp.sources.scenarionet import ScenarioNetSource
 
 ROOT = Path(__file__).resolve().parents[1]
-TINY_MODEL = dict(d_model=16, encoder_layers=1, decoder_layers=1, heads=2, ff_dim=32, fusion_dim=32, map_dim=8,
-                  classifier_dim=16, generator_dim=16, plot_every_n_epochs=0)
+TINY_MODEL = {**TINY_MODEL, "plot_every_n_epochs": 0}
 
 
 def tolerated(case: str, detail: str) -> None:
@@ -55,8 +65,10 @@ def long_scenario() -> dict:
     pos[:, 0] = np.arange(T) * 1.0  # 10 m/s
     data["tracks"]["car"]["state"] = {"position": pos, "valid": np.ones(T, bool), "heading": np.zeros(T)}
     data["metadata"]["ts"] = np.arange(T) * 0.1
-    data["map_features"] = {f"L{i}": {"type": "LANE_SURFACE_STREET", "polyline": [(x0, y, 0), (x0 + 100.0, y, 0)]}
-                            for i, (x0, y) in enumerate((x, y) for x in (-20.0, 80.0, 180.0, 280.0) for y in (0.0, 3.5))}
+    data["map_features"] = {
+        f"L{i}": {"type": "LANE_SURFACE_STREET", "polyline": [(x0, y, 0), (x0 + 100.0, y, 0)]}
+        for i, (x0, y) in enumerate((x, y) for x in (-20.0, 80.0, 180.0, 280.0) for y in (0.0, 3.5))
+    }
     return data
 
 
@@ -104,12 +116,6 @@ def test_pickle_with_a_foreign_class_is_refused(tmp_path):
 
 
 # ---- 2. empty splits, before training ---------------------------------------------------------------------
-def tiny_cfg(data_dir: Path, out_dir: Path, *overrides: str):
-    with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
-        return compose("train", overrides=[f"paths.data_dir={data_dir}", f"paths.output_dir={out_dir}", "debug=tiny",
-                                           "logger=csv", *overrides])
-
-
 @needs_scenarionet
 def test_real_scenes_default_split_empty_test_before_training(tmp_path):
     three = tmp_path / "three"
@@ -142,8 +148,10 @@ def test_cli_test_ratio_zero_skips_testing(tmp_path):
     assert "testing is skipped" in r.stdout + r.stderr
     m = json.loads((tmp_path / "run" / "metrics.json").read_text())
     assert not any(k.startswith("test/") for k in m) and m["data/samples_test"] == 0 and m["data/samples_train"] > 0
-    tolerated("data.split.ratios=[0.9,0.1,0] (no test share)", "trained, testing skipped with a warning, "
-              "metrics.json without test/ keys")
+    tolerated(
+        "data.split.ratios=[0.9,0.1,0] (no test share)",
+        "trained, testing skipped with a warning, metrics.json without test/ keys",
+    )
 
 
 # ---- 3. the cache follows the input files -----------------------------------------------------------------
@@ -160,8 +168,10 @@ def test_cache_rebuilt_when_inputs_change(tmp_path, caplog):
     with pytest.raises(DataError) as e:
         datamodule(sn_source(folder), tmp_path)
     error("cache built from pickles that were then emptied", e, "sd_2.pkl", "cannot unpickle")
-    tolerated("cache built from pickles that were then deleted", "rebuilt with a warning naming the deleted file; "
-              f"scenes 4 -> 3, kept {before} -> {before * 3 // 4}")
+    tolerated(
+        "cache built from pickles that were then deleted",
+        f"rebuilt with a warning naming the deleted file; scenes 4 -> 3, kept {before} -> {before * 3 // 4}",
+    )
 
 
 def test_unchanged_inputs_reuse_the_cache(world, tmp_path):
@@ -354,8 +364,9 @@ def test_missing_keyframes_detected(world, tiny_world, tmp_path):
     assert c_gap["candidates"] < c_clean["candidates"]  # no window spans the 2 s jump
     dm = datamodule(nusc(world), tmp_path)
     assert dm.report["timeline_gaps"] == 1 and dm.report["keyframes_missing"] == 3
-    OUTCOMES["3 keyframes missing mid-scene"] = (f"dropped: timeline_gaps=1, keyframes_missing=3, candidates "
-                                                 f"{c_clean['candidates']} -> {c_gap['candidates']}")
+    OUTCOMES["3 keyframes missing mid-scene"] = (
+        f"dropped: timeline_gaps=1, keyframes_missing=3, candidates {c_clean['candidates']} -> {c_gap['candidates']}"
+    )
 
 
 def test_sample_moved_to_another_scene(world, tiny_world, tmp_path):
@@ -439,28 +450,31 @@ def test_cli_eval_truncated_checkpoint(ckpt, tmp_path, tiny_world):
 
 
 # ---- config values at composition time ---------------------------------------------------------------------
-@pytest.mark.parametrize("override,names", [
-    ("data.batch_size=-1", ["data.batch_size", ">= 1"]),
-    ("data.turn_upsampling=0", ["data.turn_upsampling", ">= 1"]),
-    ("data.process.spacing=0", ["data.process.spacing", "> 0"]),
-    ("model.heads=3", ["model.heads=3", "model.d_model=32"]),
-    ("model.alpha=1.5", ["model.alpha", "[0, 1]"]),
-    ("world.scenes=0", ["world.scenes", "[1, 624]"]),
-    ("+world.foo=1", ["world.foo", "unknown"]),
-    ("trainer.max_epochs=0", ["trainer.max_epochs=0", "untrained"]),
-    ("data.split.ratios=[0.5,0.5]", ["data.split.ratios", "three"]),
-    ("data.process.smoothing=yes", ["data.process.smoothing", "filter"]),
-])
-def test_config_values_checked(tmp_path, override, names):
-    cfg = tiny_cfg(tmp_path / "data", tmp_path, override)
+@pytest.mark.parametrize(
+    "override,names",
+    [
+        ("data.batch_size=-1", ["data.batch_size", ">= 1"]),
+        ("data.turn_upsampling=0", ["data.turn_upsampling", ">= 1"]),
+        ("data.process.spacing=0", ["data.process.spacing", "> 0"]),
+        ("model.heads=3", ["model.heads=3", "model.d_model=32"]),
+        ("model.alpha=1.5", ["model.alpha", "[0, 1]"]),
+        ("world.scenes=0", ["world.scenes", "[1, 624]"]),
+        ("+world.foo=1", ["world.foo", "unknown"]),
+        ("trainer.max_epochs=0", ["trainer.max_epochs=0", "untrained"]),
+        ("data.split.ratios=[0.5,0.5]", ["data.split.ratios", "three"]),
+        ("data.process.smoothing=yes", ["data.process.smoothing", "filter"]),
+    ],
+)
+def test_config_values_checked(tmp_path, override, names, tiny_config):
+    cfg = tiny_config(tmp_path / "data", tmp_path, override)
     with pytest.raises(ConfigError) as e:
         check_config(cfg, "train")
     error(f"config value {override}", e, *names)
 
 
-def test_default_configs_pass(tmp_path):
+def test_default_configs_pass(tmp_path, tiny_config):
     for extra in ([], ["experiment=quick"], ["model=map"], ["model=none", "decoding=nar"]):
-        check_config(tiny_cfg(tmp_path / "data", tmp_path, *extra), "train")
+        check_config(tiny_config(tmp_path / "data", tmp_path, *extra), "train")
 
 
 def test_cli_config_value_and_unknown_group(tmp_path):

@@ -14,8 +14,8 @@ from filterpy.common import Q_discrete_white_noise
 from filterpy.kalman import KalmanFilter
 
 from mtpp.compare import score_predictions
-from mtpp.predictions import baseline_predictions
 from mtpp.data.datamodule import MTPPDataModule
+from mtpp.predictions import baseline_predictions
 
 DATA = Path(__file__).parents[2] / "shared" / "data" / "nuscenes-mini-scenarionet"
 pytestmark = pytest.mark.skipif(not DATA.is_dir(), reason="shared ScenarioNet scenes not found")

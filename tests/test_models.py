@@ -10,18 +10,15 @@ import hydra
 import lightning as L
 import pytest
 import torch
-from hydra import compose, initialize_config_dir
 from omegaconf import DictConfig, OmegaConf
 from torch import nn
 from torch.utils.data import DataLoader
 
 from mtpp.data.batch import Batch
 from mtpp.errors import ConfigError, TrainingError
-from mtpp.models import LaneEncoder, MTPPModule, RasterEncoder
-from mtpp.models import MTPPNet
+from mtpp.models import LaneEncoder, MTPPModule, MTPPNet, NoMapEncoder, RasterEncoder
 from mtpp.models.layers import LayerRollout, cached_layer_step, causal_mask, project_memory
 
-CONF_DIR = str(Path(__file__).resolve().parents[1] / "conf")
 COMBOS = list(itertools.product(["none", "map", "lane"], ["ar", "nar"]))
 TINY = dict(d_model=16, encoder_layers=2, decoder_layers=2, heads=2, ff_dim=32, dropout=0.0, fusion_dim=32,
             map_dim=8, raster_size=16, classifier_dim=16, generator_dim=16)
@@ -44,19 +41,14 @@ def batch(b: int = 4, seed: int = 0) -> Batch:
     return Batch.collate([sample(seed=seed * 1000 + i) for i in range(b)])
 
 
-def compose_model(map_kind: str, decoding: str, overrides: tuple[str, ...] = ()):
-    with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
-        return compose("train", overrides=[f"model={map_kind}", f"decoding={decoding}", *overrides])
-
-
 def tiny(map_kind: str = "lane", decoding: str = "ar", **kw) -> MTPPModule:
     torch.manual_seed(0)
     return MTPPModule(map_encoder=map_kind, decoding=decoding, **{**TINY, **kw})
 
 
 @pytest.mark.parametrize("map_kind,decoding", COMBOS)
-def test_composed_config_has_paper_sizes(map_kind, decoding):
-    cfg = compose_model(map_kind, decoding)
+def test_composed_config_has_paper_sizes(map_kind, decoding, compose_config):
+    cfg = compose_config("train", f"model={map_kind}", f"decoding={decoding}")
     module = hydra.utils.instantiate(cfg.model)
     net = module.net
     assert isinstance(module, MTPPModule) and net.decoding == decoding and net.map_kind == map_kind
@@ -78,15 +70,19 @@ def test_composed_config_has_paper_sizes(map_kind, decoding):
         assert (conv.in_channels, conv.kernel_size[0], conv.stride[0]) == (2, 3, 2)
         assert net.map_encoder.fc.out_features == 32
     if map_kind == "none":
-        assert net.map_encoder.out_dim == 0 and isinstance(net.map_encoder, nn.Module)
+        assert isinstance(net.map_encoder, NoMapEncoder) and net.map_encoder.out_dim == 0
+        x = batch(2)
+        flat, per_lane = net.map_encoder(x.raster, x.lanes, x.lane_mask)
+        assert flat.shape == (2, 0) and per_lane is None
     assert not any(isinstance(v, DictConfig) for v in module.hparams.values())  # plain values only
     assert module.hparams.process == OmegaConf.to_container(cfg.data.process)  # carried into the checkpoint
 
 
 @pytest.mark.parametrize("map_kind,decoding", COMBOS)
-def test_forward_shapes(map_kind, decoding):
+def test_forward_shapes(map_kind, decoding, compose_config):
     sizes = [f"model.{k}={v}" for k, v in TINY.items() if k != "raster_size"]
-    cfg = compose_model(map_kind, decoding, (*sizes, f"data.process.raster_size={TINY['raster_size']}"))
+    cfg = compose_config("train", f"model={map_kind}", f"decoding={decoding}", *sizes,
+                         f"data.process.raster_size={TINY['raster_size']}")
     assert cfg.model.raster_size == TINY["raster_size"]  # interpolated from the data
     module = hydra.utils.instantiate(cfg.model)
     x = batch(3)
@@ -135,8 +131,11 @@ def test_nar_teacher_forcing_uses_ground_truth_ar_does_not():
     nar, ar = tiny("lane", "nar").train(), tiny("lane", "ar").train()  # dropout 0: deterministic
     assert not torch.allclose(nar(x, future=x.future).paths, nar(x, future=other).paths)
     assert torch.equal(ar(x, future=x.future).paths, ar(x, future=other).paths)
-    nar.eval()  # inference rolls out: the future is never needed
-    assert torch.equal(nar(x).paths, nar(x).paths)
+    nar.eval()  # inference (no future given) rolls out, as AR does with the same weights
+    rolled = nar(x).paths
+    assert not torch.allclose(rolled, nar(x, future=x.future).paths)  # not the teacher-forced pass
+    nar.net.decoding = "ar"
+    assert torch.equal(rolled, nar(x, future=other).paths)
 
 
 @pytest.mark.parametrize("map_kind", ["none", "map", "lane"])

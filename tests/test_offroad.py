@@ -95,10 +95,10 @@ def test_agrees_with_devkit_offroad_rate(tiny_world, tmp_path):
     from nuscenes.eval.prediction.metrics import RowMean
     from nuscenes.prediction import PredictHelper
 
-    from mtpp.data.samples import frame_to_world
-    from mtpp.predictions import ground_truth_world, sample_keys
     from mtpp.data.datamodule import MTPPDataModule
+    from mtpp.data.samples import frame_to_world
     from mtpp.export_challenge import sample_token_lookup
+    from mtpp.predictions import ground_truth_world, sample_keys
 
     dm = MTPPDataModule(source={"_target_": "mtpp.sources.NuScenesSource", "dataroot": str(tiny_world),
                                 "version": "v1.0-trainval"},

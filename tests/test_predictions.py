@@ -7,15 +7,26 @@ import pytest
 
 from mtpp.data.datamodule import MTPPDataModule
 from mtpp.errors import DataError
-from mtpp.predictions import (baseline_predictions, by_row, ground_truth_world, load_predictions, match_rows,
-                              predictions_of, save_predictions, to_world)
+from mtpp.predictions import (
+    baseline_predictions,
+    by_row,
+    ground_truth_world,
+    load_predictions,
+    match_rows,
+    predictions_of,
+    save_predictions,
+    to_world,
+)
 
 
 @pytest.fixture(scope="module")
 def cache(tiny_world, tmp_path_factory):
-    dm = MTPPDataModule(source={"_target_": "mtpp.sources.NuScenesSource", "dataroot": str(tiny_world),
-                                "version": "v1.0-trainval"},
-                        process={"smoothing": "none"}, cache_dir=str(tmp_path_factory.mktemp("cache")), process_workers=1)
+    dm = MTPPDataModule(
+        source={"_target_": "mtpp.sources.NuScenesSource", "dataroot": str(tiny_world), "version": "v1.0-trainval"},
+        process={"smoothing": "none"},
+        cache_dir=str(tmp_path_factory.mktemp("cache")),
+        process_workers=1,
+    )
     dm.prepare_data()
     dm.setup()
     return dm.cache

@@ -6,6 +6,7 @@ import lightning as L
 import numpy as np
 import pytest
 import torch
+from conftest import TINY_MODEL
 from shapely.geometry import box
 from torch.utils.data import DataLoader
 
@@ -44,7 +45,9 @@ def road_scene(T: int = 40) -> Scene:
     rng = np.random.default_rng(1)
 
     def car(x, y):  # with annotation noise, so that the causal filter changes every input
-        return Track(xy=np.stack([x, y], 1) + rng.normal(0, 0.05, (T, 2)), valid=ones, heading=nan, category="vehicle.car")
+        return Track(
+            xy=np.stack([x, y], 1) + rng.normal(0, 0.05, (T, 2)), valid=ones, heading=nan, category="vehicle.car"
+        )
 
     tracks = {
         "east": car(20 + 10 * ts, 0.02 * ts**2),
@@ -70,8 +73,7 @@ def random_batch(b: int, seed: int) -> Batch:
 def checkpoint(request, tmp_path_factory):
     """A tiny MTPPModule after one real optimizer step, saved by a lightning.Trainer."""
     torch.manual_seed(0)
-    module = MTPPModule(map_encoder=request.param, decoding="ar", d_model=16, encoder_layers=1, decoder_layers=2, heads=2, ff_dim=32,
-                        fusion_dim=32, map_dim=8, classifier_dim=16, generator_dim=16, raster_size=R)
+    module = MTPPModule(map_encoder=request.param, decoding="ar", **{**TINY_MODEL, "decoder_layers": 2}, raster_size=R)
     loader = DataLoader([random_batch(4, i) for i in range(2)], batch_size=None)
     folder = tmp_path_factory.mktemp(f"ckpt-{request.param}")
     trainer = L.Trainer(max_steps=1, accelerator="cpu", logger=False, enable_checkpointing=False,

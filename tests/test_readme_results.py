@@ -47,13 +47,18 @@ def test_blocks_and_fill(tmp_path: Path, monkeypatch):
     assert "| moving share (> 3 m in 6 s) | 100.0% | 50.0% | 2.00 ✗ | 0.7-1.4x |" in out["realism"]
     assert "scene-1, scene-2; no samples, so no fold: scene-3" in out["crossval"] and "| cv table |" in out["crossval"]
     assert "recipe 11 min" in out["crossval"] and "pre-training 9 min" in out["crossval"]
-    assert "| kept | 27,040 | 698 |" in out["processing"] and "| dropped_off_lane | – | 822 |" in out["processing"]  # no tables runs: no tables block
+    # no tables runs: no tables block
+    assert "| kept | 27,040 | 698 |" in out["processing"] and "| dropped_off_lane | – | 822 |" in out["processing"]
     assert summary_table(main, ["cv"]) in out["main"] and "| CV | 0.25 |" in out["main"]
     assert "`abc123`" in out["main"] and "python train.py experiment=quick" in out["main"]
     assert "LEAKS THE FUTURE" in out["compare-real"] and "42 samples" in out["compare-real"]
     text = "a\n<!-- results:main -->\nold 9.99\n<!-- /results:main -->\nb\n"
     new = readme.fill(text, {"main": out["main"]})
-    assert "old 9.99" not in new and new.startswith("a\n<!-- results:main -->\n") and new.endswith("<!-- /results:main -->\nb\n")
+    assert (
+        "old 9.99" not in new
+        and new.startswith("a\n<!-- results:main -->\n")
+        and new.endswith("<!-- /results:main -->\nb\n")
+    )
     assert readme.fill(new, {"main": out["main"]}) == new  # idempotent
     with pytest.raises(SystemExit, match="no block"):
         readme.fill("nothing here", {"main": "x"})

@@ -21,7 +21,9 @@ def fake_run(folder: Path, model: str, decoding: str, ade: list[float], fde: lis
     """A run folder as train.py leaves it: metrics.json, .hydra/config.yaml and .hydra/hydra.yaml."""
     (folder / ".hydra").mkdir(parents=True)
     metrics = {f"test/ADE_{t}s": a for t, a in zip(H, ade)} | {f"test/FDE_{t}s": f for t, f in zip(H, fde)}
-    metrics |= {f"test/minADE_3_{t}s": a / 2 for t, a in zip(H, ade)} | {f"test/minFDE_3_{t}s": f / 2 for t, f in zip(H, fde)}
+    metrics |= {f"test/minADE_3_{t}s": a / 2 for t, a in zip(H, ade)} | {
+        f"test/minFDE_3_{t}s": f / 2 for t, f in zip(H, fde)
+    }
     metrics |= {"test/lane_acc": 0.9, "choice/model": model, "choice/decoding": decoding, "data/kept": 100}
     if baseline is not None:
         metrics |= {f"baseline/cv/test/{m}_{t}s": baseline * t for m in ("ADE", "FDE") for t in H}
@@ -40,9 +42,17 @@ def fake_run(folder: Path, model: str, decoding: str, ade: list[float], fde: lis
 def runs(tmp_path) -> Path:
     root = tmp_path / "outputs"
     # AR wins everywhere but at 1 s, where NAR is better
-    fake_run(root / "ar", "lane", "ar", [0.30, 0.50, 0.70, 1.00, 1.40, 1.80], [0.40, 0.80, 1.40, 2.30, 3.30, 4.50],
-             baseline=0.25)
-    fake_run(root / "ar_seed2", "lane", "ar", [0.30, 0.50, 0.70, 1.00, 1.40, 2.00], [0.40, 0.80, 1.40, 2.30, 3.30, 4.70])
+    fake_run(
+        root / "ar",
+        "lane",
+        "ar",
+        [0.30, 0.50, 0.70, 1.00, 1.40, 1.80],
+        [0.40, 0.80, 1.40, 2.30, 3.30, 4.50],
+        baseline=0.25,
+    )
+    fake_run(
+        root / "ar_seed2", "lane", "ar", [0.30, 0.50, 0.70, 1.00, 1.40, 2.00], [0.40, 0.80, 1.40, 2.30, 3.30, 4.70]
+    )
     fake_run(root / "nar", "lane", "nar", [0.20, 0.60, 0.90, 1.50, 2.20, 3.10], [0.30, 0.90, 2.00, 3.60, 5.90, 8.60])
     fake_run(root / "none", "none", "ar", [0.3] * 6, [0.35, 0.7, 1.6, 2.4, 3.6, 4.6])
     fake_run(root / "map", "map", "ar", [0.3] * 6, [0.36, 0.9, 1.3, 2.35, 3.5, 4.55])
@@ -103,10 +113,15 @@ def test_tables_csv(runs, tmp_path):
     rows = list(csv.DictReader(io.StringIO((tmp_path / "rep" / "tables.csv").read_text())))
     assert tuple(rows[0]) == CSV_COLUMNS
     nar = [r for r in rows if r["table"] == "table1" and r["group"] == "ours (synthetic, 3 ep)" and r["row"] == "NAR"]
-    assert [(r["column"], r["value"], r["bold"]) for r in nar[:2]] == [("ADE_1s", "0.2000", "1"), ("ADE_2s", "0.6000", "0")]
+    assert [(r["column"], r["value"], r["bold"]) for r in nar[:2]] == [
+        ("ADE_1s", "0.2000", "1"),
+        ("ADE_2s", "0.6000", "0"),
+    ]
     paper = [r for r in rows if r["table"] == "table2" and r["group"] == "paper (nuScenes)" and r["row"] == "AR"]
     assert [r["value"] for r in paper] == ["0.3400", "0.7600", "1.3900", "2.2000", "3.2200", "4.3900"]
-    tpp = [r for r in rows if r["table"] == "table4" and r["row"] == "Trajectron++" and r["group"] != "paper (nuScenes)"]
+    tpp = [
+        r for r in rows if r["table"] == "table4" and r["row"] == "Trajectron++" and r["group"] != "paper (nuScenes)"
+    ]
     assert tpp and all(r["value"] == "" and r["note"] == "not run" for r in tpp)
 
 
@@ -125,18 +140,15 @@ def test_matched_trajectron_comparison(runs, tmp_path):
     assert not any("not run" in l and "synthetic, 3 ep" in l for l in t3)
 
 
-def test_run_missing_plans_only_what_is_absent(tmp_path):
+def test_run_missing_plans_only_what_is_absent(tmp_path, compose_config):
     """A run made from the real composed config counts as present; the rest of Tables 1, 2, 5 is planned."""
-    from hydra import compose, initialize_config_dir
-
-    from mtpp.cli import CONF_DIR
-
     folder = tmp_path / "outputs" / "lane_ar"
     (folder / ".hydra").mkdir(parents=True)
-    with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
-        cfg = compose("train", overrides=["experiment=quick", "model=lane", "decoding=ar"], return_hydra_config=True)
-    OmegaConf.save({"hydra": {"runtime": {"choices": OmegaConf.to_container(cfg.hydra.runtime.choices)}}},
-                   folder / ".hydra" / "hydra.yaml")
+    cfg = compose_config("train", "experiment=quick", "model=lane", "decoding=ar", hydra=True)
+    OmegaConf.save(
+        {"hydra": {"runtime": {"choices": OmegaConf.to_container(cfg.hydra.runtime.choices)}}},
+        folder / ".hydra" / "hydra.yaml",
+    )
     plain = OmegaConf.to_container(cfg, resolve=False)
     plain.pop("hydra")
     OmegaConf.save(plain, folder / ".hydra" / "config.yaml")

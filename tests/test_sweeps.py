@@ -9,10 +9,8 @@ import sys
 from pathlib import Path
 
 import pytest
-from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 
-from mtpp.cli import CONF_DIR
 from mtpp.report.build import sweep_jobs
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -26,9 +24,8 @@ EXPECTED = {
 
 
 @pytest.mark.parametrize("name", sorted(EXPECTED))
-def test_sweep_config_composes(name):
-    with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
-        cfg = compose("train", overrides=[f"sweep={name}"], return_hydra_config=True)
+def test_sweep_config_composes(name, compose_config):
+    cfg = compose_config("train", f"sweep={name}", hydra=True)
     params = {k: str(v).replace(" ", "") for k, v in OmegaConf.to_container(cfg.hydra.sweeper.params).items()}
     assert params == EXPECTED[name]
     assert cfg.hydra.sweep.dir.startswith(f"multirun/{name}/")
@@ -68,11 +65,24 @@ def test_table_script_runs_its_sweep_and_rebuilds_the_table(tmp_path):
         assert any(label in line and line.rstrip().endswith("| 1 |") for line in table5.splitlines()), table5
 
 
-@pytest.mark.parametrize("wrapper,args,want", [
-    ("joblib.sh", ["3"], ["hydra/launcher=joblib", "hydra.launcher.n_jobs=3"]),
-    ("slurm.sh", [], ["hydra/launcher=submitit_slurm", "hydra.launcher.partition=a100", "hydra.launcher.gpus_per_node=1",
-                      "hydra.launcher.cpus_per_task=8", "hydra.launcher.mem_gb=64", "hydra.launcher.timeout_min=720"]),
-])
+@pytest.mark.parametrize(
+    "wrapper,args,want",
+    [
+        ("joblib.sh", ["3"], ["hydra/launcher=joblib", "hydra.launcher.n_jobs=3"]),
+        (
+            "slurm.sh",
+            [],
+            [
+                "hydra/launcher=submitit_slurm",
+                "hydra.launcher.partition=a100",
+                "hydra.launcher.gpus_per_node=1",
+                "hydra.launcher.cpus_per_task=8",
+                "hydra.launcher.mem_gb=64",
+                "hydra.launcher.timeout_min=720",
+            ],
+        ),
+    ],
+)
 def test_launcher_recipes_pass_their_overrides(wrapper, args, want, tmp_path):
     """A wrapper adds its launcher overrides before the caller's (here to a script that prints its arguments)."""
     echo = tmp_path / "echo.sh"

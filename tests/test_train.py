@@ -8,10 +8,8 @@ from pathlib import Path
 
 import pytest
 import torch
-from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 
-from mtpp.cli import CONF_DIR
 from mtpp.train import train
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -22,25 +20,21 @@ def data_dir(tmp_path_factory) -> Path:
     return tmp_path_factory.mktemp("mtpp-data")
 
 
-def make_cfg(data_dir: Path, out_dir: Path, *overrides: str, config: str = "train"):
-    with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
-        return compose(config, overrides=[f"paths.data_dir={data_dir}", f"paths.output_dir={out_dir}", "debug=tiny",
-                                          "logger=csv", *overrides])
-
-
 @pytest.mark.parametrize("model", ["none", "map", "lane"])
-def test_fast_dev_run_every_model(data_dir, tmp_path, model):
-    cfg = make_cfg(data_dir, tmp_path, f"model={model}", "decoding=nar", "+trainer.fast_dev_run=true", "test=false",
+def test_fast_dev_run_every_model(data_dir, tmp_path, model, tiny_config):
+    cfg = tiny_config(data_dir, tmp_path, f"model={model}", "decoding=nar", "+trainer.fast_dev_run=true", "test=false",
                    "callbacks.model_checkpoint=null")
     assert train(cfg) == {}
     assert json.loads((tmp_path / "metrics.json").read_text())["data/kept"] > 0
 
 
-def test_train_writes_metrics_and_checkpoints(data_dir, tmp_path):
-    cfg = make_cfg(data_dir, tmp_path, "model=lane", "decoding=ar", "trainer.max_epochs=2")
+def test_train_writes_metrics_and_checkpoints(data_dir, tmp_path, tiny_config):
+    cfg = tiny_config(data_dir, tmp_path, "model=lane", "decoding=ar", "trainer.max_epochs=2")
     metrics = train(cfg)
     for t in range(1, 7):
-        assert metrics[f"test/ADE_{t}s"] > 0 and metrics[f"test/FDE_{t}s"] >= 0
+        # the sum of the 2t step errors up to t s holds the final one: 2t ADE_t - 2(t-1) ADE_(t-1) >= FDE_t > 0
+        ade, before = metrics[f"test/ADE_{t}s"], metrics.get(f"test/ADE_{t - 1}s", 0.0)
+        assert 2 * t * ade - 2 * (t - 1) * before >= metrics[f"test/FDE_{t}s"] - 1e-3 > 0
         assert metrics[f"baseline/cv/test/FDE_{t}s"] > 0
     assert metrics["test/ADE_6s"] >= metrics["test/ADE_1s"]
     saved = json.loads((tmp_path / "metrics.json").read_text())
@@ -59,7 +53,7 @@ def test_train_writes_metrics_and_checkpoints(data_dir, tmp_path):
     best = next((tmp_path / "checkpoints").glob("epoch*.ckpt"))
     from mtpp.eval import evaluate
 
-    ecfg = make_cfg(data_dir, tmp_path / "eval", f"ckpt_path={best}", config="eval")
+    ecfg = tiny_config(data_dir, tmp_path / "eval", f"ckpt_path={best}", config="eval")
     m1 = evaluate(ecfg)
     assert m1["test/FDE_6s"] == pytest.approx(metrics["test/FDE_6s"], rel=1e-5)
     import numpy as np
@@ -68,10 +62,10 @@ def test_train_writes_metrics_and_checkpoints(data_dir, tmp_path):
     assert pred["paths"].shape[1:] == (3, 12, 2) and np.allclose(pred["probs"].sum(1), 1.0, atol=1e-5)
 
 
-def test_eval_baseline_cli(data_dir, tmp_path):
+def test_eval_baseline_cli(data_dir, tmp_path, tiny_config):
     from mtpp.eval import evaluate
 
-    m = evaluate(make_cfg(data_dir, tmp_path, "baseline=cv", config="eval"))
+    m = evaluate(tiny_config(data_dir, tmp_path, "baseline=cv", config="eval"))
     assert m["test/ADE_1s"] < m["test/ADE_6s"]
     assert (tmp_path / "predictions.npz").exists()
 
@@ -89,13 +83,12 @@ TINY_WITHOUT_DEBUG = ["+world.scenes=6", "+world.grid=[4,3]", "+world.density=12
 
 
 @pytest.mark.parametrize("mode", ["fdr", "overfit"])
-def test_debug_modes_run(data_dir, tmp_path, mode):
+def test_debug_modes_run(data_dir, tmp_path, mode, compose_config):
     """debug=fdr (recommended to build the cache before a parallel sweep) and debug=overfit, as documented."""
     extra = ["trainer.max_epochs=3", "trainer.limit_val_batches=1", "trainer.limit_test_batches=1",
              "trainer.overfit_batches=1"] if mode == "overfit" else []
-    with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
-        cfg = compose("train", overrides=[f"paths.data_dir={data_dir}", f"paths.output_dir={tmp_path}",
-                                          f"debug={mode}", "logger=csv", *TINY_WITHOUT_DEBUG, *extra])
+    cfg = compose_config("train", f"paths.data_dir={data_dir}", f"paths.output_dir={tmp_path}", f"debug={mode}",
+                         "logger=csv", *TINY_WITHOUT_DEBUG, *extra)
     metrics = train(cfg)
     if mode == "fdr":
         assert metrics == {} and json.loads((tmp_path / "metrics.json").read_text())["data/kept"] > 0
@@ -124,9 +117,17 @@ def test_readme_resume_command_uses_the_runs_own_config(data_dir, tmp_path):
     saved = {f: (run / ".hydra" / f).read_text() for f in ("config.yaml", "overrides.yaml")}
     conflict = subprocess.run(common + [f"hydra.run.dir={run}", "ckpt_path=last", "model=none"],
                               capture_output=True, text=True, timeout=300)
-    assert conflict.returncode == 2 and conflict.stderr.count("\n") == 1 and "conflicts with the run's own" in conflict.stderr
-    resumed = subprocess.run(common + [f"hydra.run.dir={run}", "ckpt_path=last", "trainer.max_epochs=2"],
-                             capture_output=True, text=True, timeout=600)
+    assert (
+        conflict.returncode == 2
+        and conflict.stderr.count("\n") == 1
+        and "conflicts with the run's own" in conflict.stderr
+    )
+    resumed = subprocess.run(
+        common + [f"hydra.run.dir={run}", "ckpt_path=last", "trainer.max_epochs=2"],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert resumed.returncode == 0, resumed.stderr[-2000:]
     assert {f: (run / ".hydra" / f).read_text() for f in saved} == saved  # the run's own files are untouched
     again = (run / ".hydra" / "resume-1" / "overrides.yaml").read_text()

@@ -1,7 +1,7 @@
 """Lightning callbacks of mtpp. `FiniteLossGuard` stops training on a NaN/inf loss with a message naming the
 batch's sample rows and, where the DataModule has a cache, their (scene, instance, keyframe) ids.
 
-`MTPPModule.model_step` already raises `TrainingError` on a non-finite loss; the guard then only adds the
+`MTPPModule.model_step` already raises `NonFiniteLossError` on a non-finite loss; the guard then only adds the
 sample ids to that error. For any other module it does the check itself, before backward (so no NaN
 gradient reaches the weights) and again at batch end, before this step's checkpoint is written (Lightning runs
 ModelCheckpoint last): the last good checkpoint stays.
@@ -14,7 +14,7 @@ from typing import Any
 import lightning as L
 import torch
 
-from mtpp.errors import TrainingError
+from mtpp.errors import NonFiniteLossError
 
 log = logging.getLogger(__name__)
 
@@ -30,7 +30,7 @@ def _loss_of(outputs: Any) -> torch.Tensor | None:
 
 
 class FiniteLossGuard(L.Callback):
-    """Raise `TrainingError` when the training loss is not finite, naming the first `max_ids` samples."""
+    """Raise `NonFiniteLossError` when the training loss is not finite, naming the first `max_ids` samples."""
 
     def __init__(self, max_ids: int = 5) -> None:
         if max_ids < 1:
@@ -39,7 +39,9 @@ class FiniteLossGuard(L.Callback):
         self._rows: list[int] = []  # first cache rows of the current training batch
         self._size: int | None = None  # its number of samples
 
-    def on_train_batch_start(self, trainer: L.Trainer, pl_module: L.LightningModule, batch: Any, batch_idx: int) -> None:
+    def on_train_batch_start(
+        self, trainer: L.Trainer, pl_module: L.LightningModule, batch: Any, batch_idx: int
+    ) -> None:
         index = getattr(batch, "index", None)
         self._rows = index[: self.max_ids].tolist() if isinstance(index, torch.Tensor) else []
         self._size = len(index) if isinstance(index, torch.Tensor) else None
@@ -57,14 +59,20 @@ class FiniteLossGuard(L.Callback):
         if loss is None or bool(torch.isfinite(loss.detach()).all()):
             return
         value = loss.detach().float().cpu().reshape(-1)[0].item()
-        raise TrainingError(f"non-finite training loss {value} at step {trainer.global_step}; "
-                            f"{self.describe(trainer)}; the last good checkpoint is kept")
+        raise NonFiniteLossError(
+            f"non-finite training loss {value} at step {trainer.global_step}; "
+            f"{self.describe(trainer)}; the last good checkpoint is kept",
+            stage="train",
+        )
 
     def on_exception(self, trainer: L.Trainer, pl_module: L.LightningModule, exception: BaseException) -> None:
-        """Add the sample ids to the module's own non-finite-loss TrainingError (Lightning re-raises it)."""
-        if not isinstance(exception, TrainingError) or SAMPLE_IDS_MARK in str(exception) or not self._rows:
-            return
-        if "non-finite train loss" not in str(exception):  # MTPPModule.model_step's message, train stage only
+        """Add the sample ids to the module's own NonFiniteLossError (Lightning re-raises it)."""
+        if (
+            not isinstance(exception, NonFiniteLossError)
+            or exception.stage != "train"
+            or not self._rows
+            or SAMPLE_IDS_MARK in str(exception)
+        ):
             return
         ids = self.sample_ids(trainer)
         if ids:  # the same exception object is re-raised, so its message is what the CLI prints

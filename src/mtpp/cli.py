@@ -8,8 +8,9 @@ import shutil
 import subprocess
 import sys
 import tempfile
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable, NoReturn
+from typing import NoReturn
 
 from hydra.errors import InstantiationException
 
@@ -19,7 +20,6 @@ from mtpp.fsutil import atomic_write
 # The configs: mtpp/conf/ inside an installed wheel (setup.py copies conf/ there), else the checkout's conf/.
 _PACKAGE_CONF, _CHECKOUT_CONF = Path(__file__).resolve().parent / "conf", Path(__file__).resolve().parents[2] / "conf"
 CONF_DIR = str(_PACKAGE_CONF if (_PACKAGE_CONF / "train.yaml").is_file() else _CHECKOUT_CONF)
-HORIZONS = (1, 2, 3, 4, 5, 6)  # s
 
 log = logging.getLogger("mtpp")
 
@@ -116,7 +116,9 @@ def write_json_atomic(path: Path, obj: dict) -> None:
 
 def metric_table(rows: dict[str, dict[str, float]], prefix: str = "test/") -> str:
     """Markdown table: one row per method, ADE and FDE at 1-6 s as columns."""
-    cols = [f"ADE_{t}s" for t in HORIZONS] + [f"FDE_{t}s" for t in HORIZONS]
+    from mtpp.metrics import HORIZONS_S  # torch, only when printing
+
+    cols = [f"ADE_{t}s" for t in HORIZONS_S] + [f"FDE_{t}s" for t in HORIZONS_S]
     lines = ["| method | " + " | ".join(cols) + " |", "|---|" + "---|" * len(cols)]
     for name, m in rows.items():
         vals = [m.get(prefix + c, float("nan")) for c in cols]

@@ -20,8 +20,9 @@ import numpy as np
 import torch
 from omegaconf import DictConfig, OmegaConf
 
-from mtpp.cli import CONF_DIR, HORIZONS, provenance, run_guarded, write_json_atomic
+from mtpp.cli import CONF_DIR, provenance, run_guarded, write_json_atomic
 from mtpp.errors import ConfigError, DataError
+from mtpp.metrics import HORIZONS_S as HORIZONS
 from mtpp.metrics import STEPS_PER_SECOND, displacement_metrics
 from mtpp.metrics.offroad import OffRoadRate, offroad_flags
 from mtpp.predictions import baseline_predictions, check_predictions, ground_truth_world, load_predictions, match_rows

@@ -15,3 +15,11 @@ class ConfigError(MTPPError):
 
 class TrainingError(MTPPError):
     """Training cannot go on (for example a non-finite loss)."""
+
+
+class NonFiniteLossError(TrainingError):
+    """A loss of `stage` (train | val | test) is NaN or infinite (MTPPModule.model_step)."""
+
+    def __init__(self, message: str, stage: str) -> None:
+        super().__init__(message)
+        self.stage = stage

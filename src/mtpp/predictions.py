@@ -130,7 +130,9 @@ def baseline_predictions(name: str, cache, rows, batch_size: int = 512) -> dict[
 
     rows = np.asarray(rows)
     ds = SampleDataset(cache, rows)
-    paths = [baseline_paths(name, Batch.collate([ds[i] for i in range(s, min(s + batch_size, len(ds)))])).double().numpy()
-             for s in range(0, len(ds), batch_size)]  # (B, 1, T, 2) frame each
+    paths = [
+        baseline_paths(name, Batch.collate([ds[i] for i in range(s, min(s + batch_size, len(ds)))])).double().numpy()
+        for s in range(0, len(ds), batch_size)
+    ]  # (B, 1, T, 2) frame each
     frame = np.concatenate(paths) if paths else np.zeros((0, 1, cache.arrays["future"].shape[1], 2))
     return predictions_of(cache, rows, frame, frame=True)

@@ -119,7 +119,7 @@ class Predictor:
 
     @classmethod
     def from_checkpoint(cls, path: str | Path, device: str | torch.device = "cpu",
-                        process: ProcessConfig | Mapping | None = None, **kwargs) -> "Predictor":
+                        process: ProcessConfig | Mapping | None = None, **kwargs) -> Predictor:
         """Load an MTPPModule checkpoint with the processing it was trained on (saved in it); `process` and
         keyword arguments (ProcessConfig field names, plus device/dt/incremental) as in `Predictor(...)`."""
         module = MTPPModule.load_from_checkpoint(str(path), map_location=torch.device(device))

@@ -9,7 +9,7 @@ import hydra
 import lightning as L
 from hydra.core.hydra_config import HydraConfig
 from hydra.utils import instantiate
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig
 
 from mtpp.cli import CONF_DIR, check_group_options, provenance, run_guarded, summary_table, write_json_atomic
 from mtpp.config_checks import check_checkpoint, check_config, check_state_fits
@@ -49,7 +49,9 @@ def resolve_ckpt(ckpt_path: str | None, out_dir: Path, model=None) -> str | None
     if ckpt_path == "last":
         last = out_dir / "checkpoints" / "last.ckpt"
         if not last.exists():
-            raise ConfigError(f"ckpt_path=last but {last} does not exist; rerun in that run's folder with hydra.run.dir=<run dir>")
+            raise ConfigError(
+                f"ckpt_path=last but {last} does not exist; rerun in that run's folder with hydra.run.dir=<run dir>"
+            )
         ckpt_path = str(last)
     if ckpt_path is not None:
         ckpt = check_checkpoint(ckpt_path)
@@ -121,8 +123,9 @@ def train(cfg: DictConfig) -> dict[str, float]:
         results = trainer.test(model, datamodule=dm, ckpt_path="best" if has_best else None)
         metrics_ckpt["ckpt/tested"] = str(trainer.checkpoint_callback.best_model_path) if has_best else "final"
         if not results:
-            raise ConfigError(f"testing returned no metrics (test split sizes: {dm.split_sizes()}); check "
-                              f"trainer.limit_test_batches")
+            raise ConfigError(
+                f"testing returned no metrics (test split sizes: {dm.split_sizes()}); check trainer.limit_test_batches"
+            )
         metrics.update({k: float(v) for k, v in results[0].items()})
         metrics.update(baseline_metrics(cfg, dm, trainer))
     log_hparams_with_metrics(trainer, hparams, metrics)

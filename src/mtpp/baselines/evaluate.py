@@ -1,7 +1,7 @@
 """Score a physics baseline with the same metrics, on the same samples, as MTPP."""
 from __future__ import annotations
 
-from typing import Callable, Iterable
+from collections.abc import Callable, Iterable
 
 import torch
 

@@ -27,13 +27,13 @@ class Batch:
     rotation: torch.Tensor  # (B,) float64 radians, frame -> world rotation
     index: torch.Tensor  # (B,) int64, row in the split's sample table (scene, instance, keyframe)
 
-    def to(self, device: torch.device | str) -> "Batch":
+    def to(self, device: torch.device | str) -> Batch:
         return Batch(**{f.name: getattr(self, f.name).to(device) for f in fields(self)})
 
     def __len__(self) -> int:
         return self.history.shape[0]
 
     @staticmethod
-    def collate(items: list["Batch"]) -> "Batch":
+    def collate(items: list[Batch]) -> Batch:
         """Stack per-sample Batches whose tensors have no batch dimension."""
         return Batch(**{f.name: torch.stack([getattr(b, f.name) for b in items]) for f in fields(Batch)})

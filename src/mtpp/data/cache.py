@@ -21,9 +21,9 @@ import logging
 import os
 import shutil
 from collections import Counter
+from collections.abc import Iterable
 from multiprocessing import get_context
 from pathlib import Path
-from typing import Iterable
 
 import numpy as np
 import shapely
@@ -82,13 +82,17 @@ def stale_reason(folder: Path, inputs: dict[str, list[int]] | None) -> str | Non
     changed = sorted(f for f in set(built) & set(inputs) if built[f] != inputs[f])
     if not (gone or new or changed):
         return None
-    parts = [f"{len(v)} {what} (e.g. {v[0]})" for what, v in (("deleted", gone), ("added", new), ("changed", changed)) if v]
+    parts = [
+        f"{len(v)} {what} (e.g. {v[0]})" for what, v in (("deleted", gone), ("added", new), ("changed", changed)) if v
+    ]
     return "input files changed since it was built: " + ", ".join(parts)
 
 
 def cache_key(source: dict, cfg: ProcessConfig) -> str:
     """Short stable hash of everything that determines the cache contents."""
-    blob = json.dumps({"source": source, "process": cfg.to_dict(), "v": PROCESSING_VERSION}, sort_keys=True, default=str)
+    blob = json.dumps(
+        {"source": source, "process": cfg.to_dict(), "v": PROCESSING_VERSION}, sort_keys=True, default=str
+    )
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
 
@@ -209,8 +213,9 @@ class SampleCache:
         try:
             return np.load(self.folder / name, mmap_mode=None if kw else "r", **kw)
         except (OSError, ValueError, EOFError) as e:
-            raise DataError(f"{self.folder / name}: truncated or corrupt cache array ({e}); delete {self.folder} "
-                            f"to rebuild") from e
+            raise DataError(
+                f"{self.folder / name}: truncated or corrupt cache array ({e}); delete {self.folder} to rebuild"
+            ) from e
 
     def __len__(self) -> int:
         return len(self.arrays["history"])

@@ -17,8 +17,8 @@ from mtpp.data.augment import upsample_indices
 from mtpp.data.batch import Batch
 from mtpp.data.cache import SampleCache, build_cache, cache_key, input_fingerprint, is_complete, stale_reason
 from mtpp.data.dataset import SampleDataset
-from mtpp.data.samples import ProcessConfig
 from mtpp.data.sampler import ResumableDataLoader, ResumableShuffleSampler
+from mtpp.data.samples import ProcessConfig
 from mtpp.data.split import make_split
 from mtpp.errors import DataError
 from mtpp.sources.base import Source
@@ -117,11 +117,18 @@ class MTPPDataModule(L.LightningDataModule):
             self.rows[k] = rows
         if len(self.rows["train"]) == 0 and stage in (None, "fit"):
             r = self.cache.report
-            why = ("the source has no vehicle tracks" if r.get("tracks_vehicle", 0) == 0 else
-                   "no vehicle has 2 s of history and 6 s of future" if r.get("candidates", 0) == 0 else
-                   "every candidate was dropped by lane processing (no usable lanes near the vehicles?)"
-                   if r.get("kept", 0) == 0 else "the training split holds no scene with samples")
-            raise DataError(f"no training samples after processing: {why} (report: {self.cache_folder / 'report.json'})")
+            why = (
+                "the source has no vehicle tracks"
+                if r.get("tracks_vehicle", 0) == 0
+                else "no vehicle has 2 s of history and 6 s of future"
+                if r.get("candidates", 0) == 0
+                else "every candidate was dropped by lane processing (no usable lanes near the vehicles?)"
+                if r.get("kept", 0) == 0
+                else "the training split holds no scene with samples"
+            )
+            raise DataError(
+                f"no training samples after processing: {why} (report: {self.cache_folder / 'report.json'})"
+            )
         log.info("samples per split: %s; processing report: %s", self.split_sizes(), json.dumps(self.cache.report))
 
     def check_splits(self, test: bool = True) -> None:
@@ -141,7 +148,8 @@ class MTPPDataModule(L.LightningDataModule):
             elif not scenes:
                 why = f"{n} scenes are too few for data.split.ratios={ratios}"
             else:
-                why = f"its {len(scenes)} scenes ({', '.join(scenes[:3])}{', ...' if len(scenes) > 3 else ''}) have no samples"
+                shown = ", ".join(scenes[:3]) + (", ..." if len(scenes) > 3 else "")
+                why = f"its {len(scenes)} scenes ({shown}) have no samples"
             fix = ("or set test=false to train without testing" if k == "test" else
                    "every epoch is validated and the best checkpoint is chosen on it")
             raise DataError(f"the {k} split is empty: {why}; change data.split.ratios or data.split.seed ({fix}); "
@@ -178,9 +186,16 @@ class MTPPDataModule(L.LightningDataModule):
     def eval_dataloader(self, split: str) -> DataLoader:
         """The samples of `split` in cache order, unaugmented (val, test, predict, eval.py, compare)."""
         # an own generator: iterating draws the workers' base seed from it, not from torch's global RNG
-        return DataLoader(self.dataset(split), batch_size=self.eval_batch_size, shuffle=False, num_workers=self.num_workers,
-                          generator=torch.Generator().manual_seed(self.seed),
-                          collate_fn=Batch.collate, persistent_workers=False, drop_last=False)
+        return DataLoader(
+            self.dataset(split),
+            batch_size=self.eval_batch_size,
+            shuffle=False,
+            num_workers=self.num_workers,
+            generator=torch.Generator().manual_seed(self.seed),
+            collate_fn=Batch.collate,
+            persistent_workers=False,
+            drop_last=False,
+        )
 
     def _batches_trained(self) -> int | None:
         """Batches of the current epoch handed to training_step while fitting (None outside fitting). Lightning's
@@ -208,9 +223,17 @@ class MTPPDataModule(L.LightningDataModule):
         # its own generator: the per-iteration base seed of the workers is then not drawn from the global RNG,
         # whose stream must not depend on when (or how often, after a resume) the loader is iterated
         gen = torch.Generator().manual_seed(self.seed)
-        return ResumableDataLoader(ds, sampler=ResumableShuffleSampler(len(ds), self.seed), consumed=self._batches_trained,
-                                   generator=gen, batch_size=self.batch_size, num_workers=self.num_workers, collate_fn=Batch.collate,
-                                   persistent_workers=False, drop_last=False)
+        return ResumableDataLoader(
+            ds,
+            sampler=ResumableShuffleSampler(len(ds), self.seed),
+            consumed=self._batches_trained,
+            generator=gen,
+            batch_size=self.batch_size,
+            num_workers=self.num_workers,
+            collate_fn=Batch.collate,
+            persistent_workers=False,
+            drop_last=False,
+        )
 
     def val_dataloader(self) -> DataLoader:
         return self.eval_dataloader("val")

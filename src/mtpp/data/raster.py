@@ -37,12 +37,6 @@ def frame_to_pixel(points: np.ndarray, size: int = 64, extent_m: float = 128.0) 
     return np.stack([row, col], axis=-1)
 
 
-def rotation_matrix(angle: float) -> np.ndarray:
-    """(2, 2) CCW rotation by angle (rad)."""
-    c, s = np.cos(angle), np.sin(angle)
-    return np.array([[c, -s], [s, c]])
-
-
 def rotate_patch(patch: np.ndarray, angle: float) -> np.ndarray:
     """Patch (size, size) or (C, size, size) as seen after rotating the frame coordinates by angle (rad).
 

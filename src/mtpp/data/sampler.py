@@ -11,7 +11,7 @@ resumes mid-epoch, and the next iteration then skips the batches of that epoch a
 """
 from __future__ import annotations
 
-from typing import Callable, Iterator
+from collections.abc import Callable, Iterator
 
 import numpy as np
 from torch.utils.data import DataLoader, Sampler

@@ -294,7 +294,7 @@ def process_scene(scene: Scene, cfg: ProcessConfig) -> tuple[dict[str, np.ndarra
             rows["keyframe"].append(t)
     n = len(rows["history"])
     counts["kept"] += n
-    arrays = _stack(rows, cfg)
+    arrays = stack_rows(rows, cfg)
     R = cfg.raster_size
     if raster is not None and n:
         patches = raster.patches(arrays["origin"], arrays["rotation"], size=R, extent_m=cfg.raster_extent)  # (N, R, R)
@@ -306,7 +306,8 @@ def process_scene(scene: Scene, cfg: ProcessConfig) -> tuple[dict[str, np.ndarra
     return arrays, instances, counts
 
 
-def _stack(rows: dict[str, list], cfg: ProcessConfig) -> dict[str, np.ndarray]:
+def stack_rows(rows: dict[str, list], cfg: ProcessConfig) -> dict[str, np.ndarray]:
+    """The per-sample rows (`sample_row` values, by array name) as the cache's ARRAY_FIELDS arrays."""
     H, T, P = cfg.history_steps + 1, cfg.future_steps, cfg.points_ahead + 1
     shapes = {"history": (H, 2), "future": (T, 2), "lanes": (3, P, 2), "lane_mask": (3,), "origin": (2,)}
     dtypes = {

@@ -8,7 +8,9 @@ from mtpp.errors import ConfigError
 SPLITS = ("train", "val", "test")
 
 
-def random_split(scene_names: list[str], ratios: tuple[float, float, float] = (0.8, 0.1, 0.1), seed: int = 0) -> dict[str, list[str]]:
+def random_split(
+    scene_names: list[str], ratios: tuple[float, float, float] = (0.8, 0.1, 0.1), seed: int = 0
+) -> dict[str, list[str]]:
     """Shuffle scenes with `seed` and cut by `ratios`; each split gets >= 1 scene when there are >= 3."""
     if len(ratios) != 3 or min(ratios) < 0 or sum(ratios) <= 0:
         raise ConfigError(f"data.split.ratios must be three non-negative numbers, got {ratios}")
@@ -33,8 +35,10 @@ def challenge_split(scene_names: list[str]) -> dict[str, list[str]]:
     present = set(scene_names)
     out = {k: sorted(present & v) for k, v in lists.items()}
     if not out["train"] or not out["test"]:
-        raise ConfigError("data.split.kind=challenge needs scenes with official nuScenes names in both the train and val lists; "
-                          f"found train={len(out['train'])}, test={len(out['test'])}")
+        raise ConfigError(
+            "data.split.kind=challenge needs scenes with official nuScenes names in both the train and val lists; "
+            f"found train={len(out['train'])}, test={len(out['test'])}"
+        )
     return out
 
 

@@ -1,7 +1,8 @@
 """Map encoders, one per map input: none (zero-width), drivable-area raster (2D CNN), lanes (1D CNN).
 
-Each takes the whole Batch and returns (B, out_dim) features for the fusion layer; the lane encoder
-also keeps its per-lane features (B, 3, map_dim) so each path's decoder can be conditioned on its lane.
+Each takes (raster, lanes, lane_mask) and returns (B, out_dim) features for the fusion layer, plus the per-lane
+features (B, 3, map_dim) of the lane encoder (None for the others), so each path's decoder can be conditioned on
+its lane.
 """
 from __future__ import annotations
 

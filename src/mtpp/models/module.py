@@ -10,9 +10,9 @@ import torch
 import torch.nn.functional as F
 from lightning.pytorch.loggers import TensorBoardLogger
 
-from mtpp.data.batch import Batch
 from mtpp.config_checks import plain, shared_size_errors
-from mtpp.errors import ConfigError, TrainingError
+from mtpp.data.batch import Batch
+from mtpp.errors import ConfigError, NonFiniteLossError
 from mtpp.metrics import LaneAccuracy, displacement_metrics
 from mtpp.models.network import NET_KEYS, ModelOutput, MTPPNet, NetConfig
 
@@ -94,10 +94,10 @@ class MTPPModule(L.LightningModule):
         loss, mse, ce, label = self.loss(out, batch)
         if not torch.isfinite(loss):
             bad = batch.index[:5].tolist()
-            raise TrainingError(f"non-finite {stage} loss {loss.item()} (mse {mse.item()}, ce {ce.item()}) "
-                                f"at step {self.global_step}, batch with sample index {bad}"
-                                f"{' ...' if len(batch) > 5 else ''}: check these samples (a lane label "
-                                f"on a padded lane gives an infinite CE) or lower the learning rate")
+            raise NonFiniteLossError(f"non-finite {stage} loss {loss.item()} (mse {mse.item()}, ce {ce.item()}) "
+                                     f"at step {self.global_step}, batch with sample index {bad}"
+                                     f"{' ...' if len(batch) > 5 else ''}: check these samples (a lane label "
+                                     f"on a padded lane gives an infinite CE) or lower the learning rate", stage=stage)
         b = len(batch)
         self.log(f"{stage}/loss", loss, batch_size=b, prog_bar=True)
         self.log(f"{stage}/mse", mse, batch_size=b)

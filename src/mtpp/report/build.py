@@ -18,7 +18,7 @@ from pathlib import Path
 from omegaconf import OmegaConf
 
 from mtpp.cli import CONF_DIR
-from mtpp.report.runs import _freeze, default_variant, key_of, scan_comparisons, scan_runs
+from mtpp.report.runs import default_variant, freeze, key_of, scan_comparisons, scan_runs
 from mtpp.report.tables import build_tables, render_csv, render_markdown
 
 log = logging.getLogger("mtpp.report")
@@ -65,12 +65,12 @@ def planned_key(overrides: list[str]) -> tuple:
     plain = OmegaConf.to_container(cfg, resolve=False)
     plain.pop("hydra", None)
     setting, variant = key_of(plain, choices)
-    return setting, _freeze(variant)
+    return setting, freeze(variant)
 
 
 def run_missing(roots: list[Path], sweeps: list[str], base: list[str], dry_run: bool = False) -> list[list[str]]:
     """Train, one after the other, every job of `sweeps` (with `base` overrides) that has no run yet."""
-    have = {(g.setting, _freeze(g.variant)) for g in scan_runs(roots)}
+    have = {(g.setting, freeze(g.variant)) for g in scan_runs(roots)}
     todo = []
     for name, ov in sweep_jobs(sweeps).items():
         key = planned_key(base + ov)

@@ -204,8 +204,9 @@ def plot_lane_processing(steps: LaneSteps, path: str | Path, title: str = "", dp
     for k in range(3):
         if sel.mask[k]:
             p = sel.points[k]
+            chunks = f" ({len(sel.lane_ids[k])} chunks)" if len(sel.lane_ids[k]) > 1 else ""
             a2.plot(p[:, 0], p[:, 1], ".-", color=SIDE_COLOURS[k], lw=2, ms=4, zorder=3,
-                    label=f"{SIDE_NAMES[k]} lane" + (f" ({len(sel.lane_ids[k])} chunks)" if len(sel.lane_ids[k]) > 1 else ""))
+                    label=f"{SIDE_NAMES[k]} lane{chunks}")
             a2.plot(*sel.nearest[k], "s", color=SIDE_COLOURS[k], ms=6, mec="k", zorder=4)
         else:
             a2.plot([], [], color=SIDE_COLOURS[k], label=f"{SIDE_NAMES[k]} lane: padded (mask F)")

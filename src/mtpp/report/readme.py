@@ -182,8 +182,9 @@ def fill(readme: str, new: dict[str, str]) -> str:
     for name, body in new.items():
         pat = re.compile(rf"(<!-- results:{re.escape(name)} -->\n).*?(<!-- /results:{re.escape(name)} -->)", re.S)
         if not pat.search(readme):
-            raise SystemExit(f"mtpp: error: README.md has no block <!-- results:{name} --> ... <!-- /results:{name} -->")
-        readme = pat.sub(lambda m: m.group(1) + body.rstrip() + "\n" + m.group(2), readme)
+            raise SystemExit(f"mtpp: error: README.md has no block <!-- results:{name} --> ... "
+                             f"<!-- /results:{name} -->")
+        readme = pat.sub(lambda m, body=body: m.group(1) + body.rstrip() + "\n" + m.group(2), readme)
     return readme
 
 

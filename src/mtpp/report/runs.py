@@ -152,7 +152,7 @@ def read_run(folder: Path) -> tuple[Setting, dict, dict[str, float]] | None:
     return setting, variant, metrics
 
 
-def _freeze(variant: dict) -> tuple:
+def freeze(variant: dict) -> tuple:
     return tuple(sorted(variant.items()))
 
 
@@ -166,7 +166,7 @@ def scan_runs(roots: list[Path]) -> list[RunGroup]:
             if res is None:
                 continue
             setting, variant, metrics = res
-            key = (setting, _freeze(variant))
+            key = (setting, freeze(variant))
             group = found.setdefault(key, RunGroup(setting, variant))
             group.paths.append(mfile.parent)
             for k, v in metrics.items():

@@ -9,7 +9,7 @@ import csv
 import io
 from dataclasses import dataclass, field
 
-from mtpp.cli import HORIZONS
+from mtpp.metrics import HORIZONS_S as HORIZONS
 from mtpp.report.paper import PAPER, PAPER_LABEL, paper_cells
 from mtpp.report.runs import Comparison, RunGroup, Setting
 
@@ -215,8 +215,14 @@ def table_augmentation(idx: RunIndex) -> Table:
         found = sorted(idx.varying(s, ("rotation", "turn_upsampling"), model="lane", decoding="ar"),
                        key=lambda g: (not g.variant["rotation"], g.variant["turn_upsampling"]))
         if len(found) > 1:
-            rows = [run_row(f"rotation {'on' if g.variant['rotation'] else 'off'}, turns x{g.variant['turn_upsampling']}",
-                            g, cols) for g in found]
+            rows = [
+                run_row(
+                    f"rotation {'on' if g.variant['rotation'] else 'off'}, turns x{g.variant['turn_upsampling']}",
+                    g,
+                    cols,
+                )
+                for g in found
+            ]
             t.groups.append(Group(s.label, rows))
     return _finish(t)
 

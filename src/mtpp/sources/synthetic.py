@@ -1,4 +1,6 @@
-"""`data=synthetic`: generate the nuScenes-format world on first use (keyed by its parameters), read it with the devkit."""
+"""`data=synthetic`: generate the nuScenes-format world on first use (keyed by its parameters), read it with the
+devkit."""
+
 from __future__ import annotations
 
 from pathlib import Path

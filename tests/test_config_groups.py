@@ -1,0 +1,70 @@
+"""Every option of every config group composes with the real Hydra (train, eval and compare), passes the config
+checks, and what can be built on a CPU is built: the model, the DataModule, loggers, callbacks and the Trainer
+(train.build_trainer, as a run builds it); trainer=gpu|ddp are checked as composed (no GPU here)."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+from hydra.utils import instantiate
+
+from mtpp.cli import CONF_DIR
+from mtpp.config_checks import check_config
+
+CONF = Path(CONF_DIR)
+PRIMARY = ("train", "eval", "compare")  # conf/<name>.yaml
+NEEDS = {"nuscenes": ["data.dataroot=/data/nuscenes"], "scenarionet": ["data.dataroot=/data/scenarionet"]}
+
+
+def options(group: str) -> list[str]:
+    return sorted(p.stem for p in (CONF / group).glob("*.yaml") if not p.stem.startswith("_"))
+
+
+def groups_of(config: str) -> list[str]:
+    """The groups in a primary config's defaults list (paths, data, model, ...)."""
+    from omegaconf import OmegaConf
+
+    defaults = OmegaConf.load(CONF / f"{config}.yaml").defaults
+    return [next(iter(d)) for d in defaults if not isinstance(d, str)]
+
+
+CASES = [(config, group, option) for config in PRIMARY for group in groups_of(config) for option in options(group)]
+
+
+def test_every_group_is_listed_and_has_options():
+    assert set(groups_of("train")) == {p.name for p in CONF.iterdir() if p.is_dir()}  # the table of contents
+    assert {"fdr", "overfit", "tiny"} <= set(options("debug")) and {"cpu", "gpu", "ddp"} <= set(options("trainer"))
+    assert {"quick", "tables"} <= set(options("experiment")) and {"csv", "tensorboard"} <= set(options("logger"))
+    assert len(CASES) > 40
+
+
+@pytest.mark.parametrize("config,group,option", CASES, ids=[f"{c}:{g}={o}" for c, g, o in CASES])
+def test_option_composes_and_builds(config, group, option, compose_config, tmp_path):
+    extra = NEEDS.get(option, []) if group == "data" else []
+    cfg = compose_config(config, f"{group}={option}", f"paths.output_dir={tmp_path}",
+                         f"paths.data_dir={tmp_path / 'data'}", *extra)
+    check_config(cfg, config)
+    assert cfg.paths.output_dir == str(tmp_path)
+    dm = instantiate(cfg.data)  # builds no source: that happens in prepare_data
+    assert dm.process.future_steps == 12 and dm.batch_size >= 1
+    if config != "train":
+        return
+    module = instantiate(cfg.model)
+    assert module.net_cfg.map_encoder == cfg.model.map_encoder and module.hparams.process is not None
+    if group == "trainer" and option in ("gpu", "ddp"):  # composition only: this machine has no GPU
+        want = {"gpu": ("auto", 1, None), "ddp": ("gpu", -1, "ddp")}[option]
+        assert (cfg.trainer.accelerator, cfg.trainer.devices, cfg.trainer.get("strategy")) == want
+        return
+    from mtpp.train import build_trainer
+
+    trainer = build_trainer(cfg, tmp_path)
+    assert trainer.max_epochs == (1 if cfg.trainer.get("fast_dev_run") else cfg.trainer.max_epochs)
+    if group == "debug" and option == "fdr":
+        assert trainer.fast_dev_run and not trainer.loggers and trainer.checkpoint_callback is None
+    if group == "debug" and option == "overfit":
+        assert trainer.overfit_batches == 4 and not dm.rotation and dm.turn_upsampling == 1
+    if group == "logger":
+        kind = {"csv": "CSVLogger", "tensorboard": "TensorBoardLogger"}[option]
+        assert [type(lg).__name__ for lg in trainer.loggers] == [kind]
+    if group == "experiment":
+        assert module.net_cfg.d_model == 64 and cfg.data.max_train_samples in (10000, 20000)
