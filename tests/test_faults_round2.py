@@ -121,7 +121,8 @@ def test_real_scenes_default_split_empty_test_before_training(tmp_path):
     three = tmp_path / "three"
     three.mkdir()
     for n in ("0553", "0757", "0796"):  # the default split puts scene-0757 into test, which has no samples under
-        (three / f"sd_nuscenes_v1.0-mini_scene-{n}.pkl").symlink_to(SCENARIONET / f"sd_nuscenes_v1.0-mini_scene-{n}.pkl")
+        name = f"sd_nuscenes_v1.0-mini_scene-{n}.pkl"
+        (three / name).symlink_to(SCENARIONET / name)
     paper_lanes = {"on_lane": "centreline", "extension_backtrack": False, "unextendable_side": "drop"}  # these rules
     dm = MTPPDataModule(source=sn_source(three), process=paper_lanes, cache_dir=str(tmp_path / "cache"),
                         process_workers=1)
@@ -280,7 +281,8 @@ def test_invalid_quaternions_counted_and_repaired(world, tiny_world, tmp_path, k
     clean_turns, clean = turns_and_report(tiny_world, tmp_path, "clean")
     turns, rep = turns_and_report(world, tmp_path, "broken")
     assert rep["headings_invalid"] == n == rep["headings_from_displacement"] + rep["headings_unknown"]
-    assert rep["headings_from_displacement"] > 0.15 * n  # ~1 in 5 vehicle boxes moves (calibrated world); standing ones stay unknown
+    # ~1 in 5 vehicle boxes moves (calibrated world); standing ones stay unknown
+    assert rep["headings_from_displacement"] > 0.15 * n
     known = same = 0
     for c, b in zip(NuScenesSource(tiny_world).scenes(), NuScenesSource(world).scenes()):
         k, s = repaired_agree(c, b)

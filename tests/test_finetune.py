@@ -10,9 +10,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from hydra import compose, initialize_config_dir
 
-from mtpp.cli import CONF_DIR
 from mtpp.data.split import make_split
 from mtpp.errors import ConfigError
 from mtpp.train import init_weights, train
@@ -34,27 +32,21 @@ def test_named_scene_split():
         make_split("scenes", names, test=["a"], val=["a"])
 
 
-def _cfg(data_dir: Path, out: Path, *overrides: str):
-    with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
-        return compose("train", overrides=[f"paths.data_dir={data_dir}", f"paths.output_dir={out}", "debug=tiny",
-                                           "logger=csv", *overrides])
-
-
 @pytest.fixture(scope="module")
 def data_dir(tmp_path_factory) -> Path:
     return tmp_path_factory.mktemp("finetune-data")
 
 
-def test_init_from_loads_weights_and_refuses_other_shapes(data_dir, tmp_path):
-    train(_cfg(data_dir, tmp_path / "a", "test=false"))
+def test_init_from_loads_weights_and_refuses_other_shapes(data_dir, tmp_path, tiny_config):
+    train(tiny_config(data_dir, tmp_path / "a", "test=false"))
     ckpt = next((tmp_path / "a" / "checkpoints").glob("epoch*.ckpt"))
     from hydra.utils import instantiate
 
-    model = instantiate(_cfg(data_dir, tmp_path / "b").model)
+    model = instantiate(tiny_config(data_dir, tmp_path / "b").model)
     init_weights(model, str(ckpt))
     saved = torch.load(ckpt, map_location="cpu", weights_only=False)["state_dict"]
     assert all(torch.equal(v, saved[k]) for k, v in model.state_dict().items())
-    wider = instantiate(_cfg(data_dir, tmp_path / "c", "model.d_model=64").model)
+    wider = instantiate(tiny_config(data_dir, tmp_path / "c", "model.d_model=64").model)
     with pytest.raises(ConfigError, match=r"does not fit the model config: .* differ in shape"):
         init_weights(wider, str(ckpt))
     with pytest.raises(ConfigError, match="init_from=.*no such checkpoint"):
@@ -68,19 +60,20 @@ def test_init_from_loads_weights_and_refuses_other_shapes(data_dir, tmp_path):
 
 
 @pytest.mark.skipif(not REAL.is_dir(), reason="the shared real scenes are not here")
-def test_experiment_real_pretrains_once_then_fine_tunes(data_dir, tmp_path):
+def test_experiment_real_pretrains_once_then_fine_tunes(data_dir, tmp_path, tiny_config):
     over = ("experiment=real", f"data.dataroot={REAL}", TINY_PRETRAIN)
-    first = train(_cfg(data_dir, tmp_path / "one", *over)) or json.loads((tmp_path / "one" / "metrics.json").read_text())
+    first = train(tiny_config(data_dir, tmp_path / "one", *over))
+    first = first or json.loads((tmp_path / "one" / "metrics.json").read_text())
     m1 = json.loads((tmp_path / "one" / "metrics.json").read_text())
     assert m1["pretrain/cached"] is False and Path(m1["pretrain/ckpt"]).is_file() and first is not None
     assert m1["ckpt/init_from"] == m1["pretrain/ckpt"] and Path(m1["ckpt/best"]).is_file()
     assert Path(m1["pretrain/ckpt"]).is_relative_to(data_dir / "pretrain")
     assert m1["data/scenes"] == 5 and m1["data/samples_test"] == 0  # 4 train + 1 val scenes, no test
-    train(_cfg(data_dir, tmp_path / "two", *over))
+    train(tiny_config(data_dir, tmp_path / "two", *over))
     m2 = json.loads((tmp_path / "two" / "metrics.json").read_text())
     assert m2["pretrain/cached"] is True and m2["pretrain/ckpt"] == m1["pretrain/ckpt"]
     with pytest.raises(ConfigError, match="pretrain.overrides: the pre-training uses this run's model config"):
-        train(_cfg(data_dir, tmp_path / "bad", *over[:2], 'pretrain.overrides=["model.d_model=16"]'))
+        train(tiny_config(data_dir, tmp_path / "bad", *over[:2], 'pretrain.overrides=["model.d_model=16"]'))
 
 
 @pytest.mark.skipif(not REAL.is_dir(), reason="the shared real scenes are not here")
@@ -92,7 +85,8 @@ def test_crossval_pools_the_folds(data_dir, tmp_path):
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
     summary = json.loads((out / "crossval.json").read_text())
     folds = summary["folds"]["recipe"]
-    assert folds == summary["folds"]["paper"] and len(folds) >= 3 and not set(folds) & set(summary["scenes_without_samples"])
+    assert folds == summary["folds"]["paper"] and len(folds) >= 3
+    assert not set(folds) & set(summary["scenes_without_samples"])
     metrics = {s: json.loads((out / "recipe" / s / "metrics.json").read_text()) for s in folds}
     n = {s: m["data/samples_test"] for s, m in metrics.items()}
     for key in ("ADE_1s", "FDE_6s"):

@@ -7,12 +7,12 @@ import math
 import pytest
 import torch
 import torch.nn.functional as F
+from test_models import TINY, batch
 
 from mtpp.baselines.physics import constant_velocity
 from mtpp.errors import ConfigError
 from mtpp.models import MTPPModule, MTPPNet
 from mtpp.models.network import ModelOutput
-from test_models import TINY, batch
 
 
 def _silence_generator(net: MTPPNet) -> None:

@@ -190,8 +190,10 @@ def fill(readme: str, new: dict[str, str]) -> str:
 
 def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(prog="mtpp-results", description=__doc__.split("\n")[0])
-    p.add_argument("--run", action="store_true", help=f"delete {ROOT}, then run every step (on 2 cores: MTPP ~40 min, Trajectron++ <= 45 min + ~25 min of real-scene folds)")
-    p.add_argument("--tables", action="store_true", help="with --run: also the paper's Tables 1, 2 and 5 (4 runs, ~10 min more)")
+    p.add_argument("--run", action="store_true", help=f"delete {ROOT}, then run every step (on 2 cores: MTPP "
+                                                      f"~40 min, Trajectron++ <= 45 min + ~25 min of real-scene folds)")
+    p.add_argument("--tables", action="store_true",
+                   help="with --run: also the paper's Tables 1, 2 and 5 (4 runs, ~10 min more)")
     p.add_argument("--readme", type=Path, default=Path("README.md"))
     args = p.parse_args(argv)
     if args.run:
