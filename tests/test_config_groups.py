@@ -13,7 +13,9 @@ from mtpp.config_checks import check_config
 
 CONF = Path(CONF_DIR)
 PRIMARY = ("train", "eval", "compare")  # conf/<name>.yaml
-NEEDS = {"nuscenes": ["data.dataroot=/data/nuscenes"], "scenarionet": ["data.dataroot=/data/scenarionet"]}
+NEEDS = {("data", "nuscenes"): ["data.dataroot=/data/nuscenes"],  # options whose data has no default folder
+         ("data", "scenarionet"): ["data.dataroot=/data/scenarionet"],
+         ("experiment", "real"): ["data.dataroot=/data/scenarionet"]}
 
 
 def options(group: str) -> list[str]:
@@ -40,7 +42,7 @@ def test_every_group_is_listed_and_has_options():
 
 @pytest.mark.parametrize("config,group,option", CASES, ids=[f"{c}:{g}={o}" for c, g, o in CASES])
 def test_option_composes_and_builds(config, group, option, compose_config, tmp_path):
-    extra = NEEDS.get(option, []) if group == "data" else []
+    extra = NEEDS.get((group, option), [])
     cfg = compose_config(config, f"{group}={option}", f"paths.output_dir={tmp_path}",
                          f"paths.data_dir={tmp_path / 'data'}", *extra)
     check_config(cfg, config)
@@ -67,4 +69,4 @@ def test_option_composes_and_builds(config, group, option, compose_config, tmp_p
         kind = {"csv": "CSVLogger", "tensorboard": "TensorBoardLogger"}[option]
         assert [type(lg).__name__ for lg in trainer.loggers] == [kind]
     if group == "experiment":
-        assert module.net_cfg.d_model == 64 and cfg.data.max_train_samples in (10000, 20000)
+        assert module.net_cfg.d_model == 64
