@@ -49,7 +49,7 @@ def test_items_are_mtpp_samples_with_its_inputs_and_targets(data):
     """One item per MTPP sample; the node's history is MTPP's input history and the label MTPP's raw target."""
     from mtpp.baselines.trajectron.config import hyperparams
     from mtpp.baselines.trajectron.dataset import SampleIndex
-    from mtpp.compare import ground_truth_world, sample_keys
+    from mtpp.predictions import ground_truth_world, sample_keys
     from mtpp.data.samples import frame_to_world
 
     _, samples, dm = data
@@ -73,7 +73,7 @@ def test_items_are_mtpp_samples_with_its_inputs_and_targets(data):
 
 def test_cli_trains_logs_and_predicts_mtpp_test_samples(run, data):
     from mtpp.baselines.trajectron.fit import read_curve
-    from mtpp.compare import sample_keys
+    from mtpp.predictions import sample_keys
 
     _, samples, dm = data
     curve = read_curve(run / "curve.csv")
@@ -149,7 +149,7 @@ def test_predictions_do_not_see_the_future(run, data):
 
 def test_leave_one_scene_out_predicts_every_sample_once(data, tmp_path):
     from mtpp.baselines.trajectron.run import main
-    from mtpp.compare import sample_keys
+    from mtpp.predictions import sample_keys
 
     base, _, dm = data
     ov = [*base, "data.split.ratios=[0,0,1]"]

@@ -76,7 +76,7 @@ def load_samples(overrides: list[str], splits: tuple[str, ...] = ("train", "val"
     """Process (or reuse) the cache of the composed data config and return its samples per split."""
     from hydra.utils import instantiate
 
-    from mtpp.compare import ground_truth_world, sample_keys
+    from mtpp.predictions import ground_truth_world, sample_keys
 
     cfg = compose_data(overrides)
     dm = instantiate(cfg.data)
