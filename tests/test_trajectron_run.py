@@ -49,8 +49,8 @@ def test_items_are_mtpp_samples_with_its_inputs_and_targets(data):
     """One item per MTPP sample; the node's history is MTPP's input history and the label MTPP's raw target."""
     from mtpp.baselines.trajectron.config import hyperparams
     from mtpp.baselines.trajectron.dataset import SampleIndex
-    from mtpp.predictions import ground_truth_world, sample_keys
     from mtpp.data.samples import frame_to_world
+    from mtpp.predictions import ground_truth_world, sample_keys
 
     _, samples, dm = data
     tt = compat.load()

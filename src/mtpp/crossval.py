@@ -159,7 +159,8 @@ def main(argv: list[str] | None = None) -> None:
                "code/dirty": any(m.get("code/dirty") for m in metas), "crossval/code": provenance()["code/commit"],
                "seconds": {m: {s: r.get("run/seconds") for s, r in f.items()} for m, f in folds.items()},
                "pretrain_seconds": max((r.get("pretrain/seconds") or 0 for r in metas), default=0) or None,
-               **{k: metas[0][k] for k in ("choice/smoothing", "choice/target", "choice/leaks_future") if k in metas[0]}}
+               **{k: metas[0][k] for k in ("choice/smoothing", "choice/target", "choice/leaks_future")
+                  if k in metas[0]}}
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "crossval.json").write_text(json.dumps(summary, indent=1))
     (args.out / "crossval.md").write_text(md + "\n")

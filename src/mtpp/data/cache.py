@@ -128,6 +128,9 @@ def build_cache(
                         f"set paths.cache_dir to a writable folder") from e
     try:
         _build_into(tmp, scenes, cfg, source=source, num_workers=num_workers, total=total, inputs=inputs)
+        if is_complete(folder) and not force:  # a parallel job (sweep launcher) finished the same cache first:
+            shutil.rmtree(tmp, ignore_errors=True)  # never delete a complete cache another job may be reading
+            return folder
         if folder.exists():  # an incomplete leftover from an interrupted run, or a stale cache
             shutil.rmtree(folder)
         os.replace(tmp, folder)

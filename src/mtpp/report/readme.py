@@ -170,10 +170,12 @@ def blocks() -> dict[str, str]:
     secs = cv.get("seconds", {})
     took = ", ".join(f"{m} {sum(v for v in f.values() if v) / 60:.0f} min" for m, f in secs.items())
     pre = cv.get("pretrain_seconds")
-    out["crossval"] = (_stamp(cv, [CROSSVAL.command()]) + f"\nFolds (test scene each): {', '.join(cv['folds']['recipe'])}"
+    out["crossval"] = (_stamp(cv, [CROSSVAL.command()])
+                       + f"\nFolds (test scene each): {', '.join(cv['folds']['recipe'])}"
                        + (f"; no samples, so no fold: {', '.join(cv['scenes_without_samples'])}"
                           if cv.get("scenes_without_samples") else "")
-                       + f". Metres, most probable path, raw annotations. Training time per method, all folds (the first recipe fold includes the pre-training): {took}"
+                       + ". Metres, most probable path, raw annotations. Training time per method, all folds (the "
+                         f"first recipe fold includes the pre-training): {took}"
                        + (f"; the shared pre-training {pre / 60:.0f} min" if pre else "") + ".\n\n" + cv["table"])
     return out
 

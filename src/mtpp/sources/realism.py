@@ -61,8 +61,9 @@ STATS = {
     "cv_fde6": ("CV FDE@6s over all windows (m)", "{:.2f}"),
 }
 # statistic -> (lowest, highest) ratio of a source to the real scenes (issue "Real traffic")
-BOUNDS = {"moving_share": (0.7, 1.4), "onlane_moving_share": (0.7, 1.4), "speed_p50": (0.7, 1.4), "turn_share": (0.7, 1.4), "stop_and_go": (0.7, 1.4),
-          "noise_p90": (0.5, 2.0), "lane_distance_p50": (0.5, 2.0), "cv_fde6": (0.7, 1.4)}
+BOUNDS = {"moving_share": (0.7, 1.4), "onlane_moving_share": (0.7, 1.4), "speed_p50": (0.7, 1.4),
+          "turn_share": (0.7, 1.4), "stop_and_go": (0.7, 1.4), "noise_p90": (0.5, 2.0), "lane_distance_p50": (0.5, 2.0),
+          "cv_fde6": (0.7, 1.4)}
 
 
 def _wrap_deg(a: np.ndarray) -> np.ndarray:
