@@ -171,10 +171,12 @@ def blocks() -> dict[str, str]:
     secs = cv.get("seconds", {})
     took = ", ".join(f"{m} {sum(v for v in f.values() if v) / 60:.0f} min" for m, f in secs.items())
     pre = cv.get("pretrain_seconds")
-    out["crossval"] = (_stamp(cv, [CROSSVAL.command()]) + f"\nFolds (test scene each): {', '.join(cv['folds']['recipe'])}"
+    out["crossval"] = (_stamp(cv, [CROSSVAL.command()])
+                       + f"\nFolds (test scene each): {', '.join(cv['folds']['recipe'])}"
                        + (f"; no samples, so no fold: {', '.join(cv['scenes_without_samples'])}"
                           if cv.get("scenes_without_samples") else "")
-                       + f". Metres, most probable path, raw annotations. Training time per method, all folds (the first recipe fold includes the pre-training): {took}"
+                       + ". Metres, most probable path, raw annotations. Training time per method, all folds (the "
+                         f"first recipe fold includes the pre-training): {took}"
                        + (f"; the shared pre-training {pre / 60:.0f} min" if pre else "") + ".\n\n" + cv["table"])
     return out
 
@@ -183,15 +185,18 @@ def fill(readme: str, new: dict[str, str]) -> str:
     for name, body in new.items():
         pat = re.compile(rf"(<!-- results:{re.escape(name)} -->\n).*?(<!-- /results:{re.escape(name)} -->)", re.S)
         if not pat.search(readme):
-            raise SystemExit(f"mtpp: error: README.md has no block <!-- results:{name} --> ... <!-- /results:{name} -->")
-        readme = pat.sub(lambda m: m.group(1) + body.rstrip() + "\n" + m.group(2), readme)
+            raise SystemExit(f"mtpp: error: README.md has no block <!-- results:{name} --> ... "
+                             f"<!-- /results:{name} -->")
+        readme = pat.sub(lambda m, body=body: m.group(1) + body.rstrip() + "\n" + m.group(2), readme)
     return readme
 
 
 def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(prog="mtpp-results", description=__doc__.split("\n")[0])
-    p.add_argument("--run", action="store_true", help=f"delete {ROOT}, then run every step (on 2 cores: MTPP ~40 min, Trajectron++ <= 45 min + ~25 min of real-scene folds)")
-    p.add_argument("--tables", action="store_true", help="with --run: also the paper's Tables 1, 2 and 5 (4 runs, ~10 min more)")
+    p.add_argument("--run", action="store_true", help=f"delete {ROOT}, then run every step (on 2 cores: MTPP "
+                                                      f"~40 min, Trajectron++ <= 45 min + ~25 min of real-scene folds)")
+    p.add_argument("--tables", action="store_true",
+                   help="with --run: also the paper's Tables 1, 2 and 5 (4 runs, ~10 min more)")
     p.add_argument("--readme", type=Path, default=Path("README.md"))
     args = p.parse_args(argv)
     if args.run:
