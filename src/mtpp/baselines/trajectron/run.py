@@ -87,7 +87,18 @@ def cmd_train(args) -> int:
 
     tt = compat.load()
     run_dir = Path(args.run_dir)
-    overrides = _overrides(args, run_dir) if args.resume else list(args.overrides)
+    overrides = list(args.overrides)
+    if args.resume:
+        if not (run_dir / "checkpoints" / "last.pt").is_file():
+            raise ConfigError(f"--resume but {run_dir / 'checkpoints' / 'last.pt'} does not exist: train into this "
+                              f"run folder first")
+        saved = _overrides(argparse.Namespace(overrides=[]), run_dir)
+        if overrides and overrides != saved:
+            raise ConfigError(f"--resume in {run_dir}: that run was trained with the data overrides {saved}, "
+                              f"not {overrides} (leave them out to reuse the run's own)")
+        overrides = saved
+    else:  # written first, so that a killed run can be resumed with its own data
+        _summary(run_dir, {"overrides": overrides, "running": True})
     samples = load_samples(overrides)
     hp = _hp(args)
     train_index = _index(tt, samples, samples.splits["train"], hp, augment=hp["augment"], node_freq_mult=args.node_freq_mult)
