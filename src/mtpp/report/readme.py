@@ -128,12 +128,20 @@ def blocks() -> dict[str, str]:
     runs = sorted((ROOT / "tables").glob("report/*/metrics.json"))
     if runs:
         metas = [json.loads(p.read_text()) for p in runs]
+        tpp = ROOT / "compare-synthetic" / "compare.json"  # Tables 3-4 (Trajectron++) come from that comparison
+        metas += [json.loads(tpp.read_text())] if tpp.is_file() else []
         commits = sorted({m.get("code/commit", "unknown") for m in metas})
         meta = {**metas[0], "code/commit": ", ".join(commits), "code/dirty": any(m.get("code/dirty") for m in metas)}
         lines = (ROOT / "tables" / "tables.md").read_text().splitlines()
         first = next((i for i, line in enumerate(lines) if line.startswith("## ")), len(lines))
         table = "\n".join("####" + line[2:] if line.startswith("## ") else line for line in lines[first:])
-        tables_block = _stamp(meta, [TABLES.command()]) + f"\n{len(runs)} training runs.\n\n" + table
+        steps = {s.name: s for s in STEPS}
+        before = [steps[n].command() for n in ("main", "eval-synthetic", "trajectron-synthetic", "compare-synthetic")]
+        via = (f"{len(runs)} training runs (Tables 1, 2, 5 and the extra tables); Tables 3-4 compare the main job's "
+               f"MTPP with Trajectron++ on the samples of the synthetic comparison above.") if tpp.is_file() else \
+            f"{len(runs)} training runs."
+        tables_block = (_stamp(meta, (before if tpp.is_file() else []) + [TABLES.command()]) + f"\n{via}\n\n"
+                        + table)
     else:
         tables_block = None
     secs = main.get("run/seconds")
