@@ -52,6 +52,27 @@ def test_cv_prior_starts_as_cv_and_offsets_grow_with_the_horizon():
     torch.testing.assert_close(net(b.features, b.lanes, b.lane_mask, b.raster).paths, offset, atol=1e-4, rtol=0)
 
 
+def test_speed_gate_keeps_standing_cars_standing():
+    torch.manual_seed(0)
+    b = batch(3)
+    b.features[..., :2] = b.history
+    b.features[0, -1, :2] = b.features[0, -2, :2]  # sample 0 stands still; sample 1 moves 0.25 m per step
+    b.features[1, -1, :2] = b.features[1, -2, :2] + torch.tensor([0.15, 0.2])
+    net = MTPPNet(map_encoder="lane", prior="cv", prior_gate=0.5, **TINY).eval()
+    with torch.no_grad():
+        net.decoder.generator.fc2.bias.copy_(torch.tensor([0.3, -0.2]))
+    ungated = MTPPNet(map_encoder="lane", prior="cv", **TINY).eval()
+    ungated.load_state_dict(net.state_dict())
+    gated, free = (n(b.features, b.lanes, b.lane_mask, b.raster).paths for n in (net, ungated))
+    assert gated[0].abs().max() == 0.0  # standing, no displacement: CV (zero) exactly
+    step = b.features[:, -1, :2] - b.features[:, -2, :2]  # (B, 2) the CV path of the inputs: step x 1..12
+    cv = (step[:, None] * torch.arange(1, 13)[None, :, None])[:, None]  # (B, 1, T, 2)
+    torch.testing.assert_close(gated[1] - cv[1], 0.5 * (free[1] - cv[1]), atol=1e-5, rtol=0)  # 0.25 / 0.5
+    step2 = (b.features[2, -1, :2] - b.features[2, -2, :2]).norm()
+    share = min(1.0, float(step2) / 0.5)
+    torch.testing.assert_close(gated[2] - cv[2], share * (free[2] - cv[2]), atol=1e-5, rtol=0)
+
+
 def test_no_prior_with_zero_outputs_stands_still():
     net = MTPPNet(map_encoder="lane", prior="none", **TINY).eval()
     _silence_generator(net)

@@ -14,6 +14,7 @@ model:
   heads: 4
   ff_dim: 256
   prior: cv
+  prior_gate: 0.5              # m per step (1 m/s): slower agents keep a share of the offsets, a standing one none
   mse_scale: 100.0
   label_smoothing: 0.1
   lr: 2.0e-4                   # fine-tuning (the pre-training uses the paper's 5e-4, below)

@@ -28,12 +28,14 @@ METHODS = {
               "model.label_smoothing=0.0", "model.lr=5.0e-4"],
     # ablations: the recipe with one thing changed back
     "pretrained-only": ["experiment=real", "trainer.max_epochs=0"],  # the pre-trained weights, no fine-tuning
+    "no-gate": ["experiment=real", "model.prior_gate=0.0"],  # standing cars get the decoded offsets too
     "no-pretrain": ["experiment=real", "pretrain=null", "model.lr=5.0e-4"],
     "no-prior": ["experiment=real", "model.prior=none"],
     "paper-loss": ["experiment=real", "model.mse_scale=1.0", "model.label_smoothing=0.0"],
 }
 LABELS = {"recipe": "MTPP (experiment=real)", "paper": "MTPP (paper defaults, real only)",
           "pretrained-only": "recipe without fine-tuning (synthetic only)",
+          "no-gate": "recipe without the speed gate",
           "no-pretrain": "recipe without pre-training", "no-prior": "recipe without the CV prior",
           "paper-loss": "recipe with the paper's loss (MSE in m², no smoothing)"}
 

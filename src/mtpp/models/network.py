@@ -40,6 +40,7 @@ class NetConfig:
     position_scale: float = 10.0  # m; decoder positions are divided by it on input, outputs multiplied
     incremental: bool = True  # key/value-cached rollout (False: the naive re-run, reference)
     prior: str = "none"  # none (paper: the decoder outputs positions) | cv: offsets from constant velocity, x (t+1)/T
+    prior_gate: float = 0.0  # m per step; prior=cv: offsets x min(1, last step / prior_gate), a standing car stays (0: off)
 
 
 NET_KEYS = tuple(f.name for f in fields(NetConfig))
@@ -120,7 +121,9 @@ class MTPPNet(nn.Module):
         prior = self.prior_path(features)  # (B, T, 2) or None
         if self.decoding == "nar" and future is not None:
             # the decoder works in its own output space: positions, or the ramp-scaled offsets from CV
-            target = future if prior is None else (future - prior) / self.offset_ramp.to(future.dtype)[:, None]
+            scale = None if prior is None else (self.offset_ramp.to(future.dtype)[:, None]
+                                                 * self.offset_gate(features).clamp(min=1e-3)[:, None, None])
+            target = future if prior is None else (future - prior) / scale
             fut = target.unsqueeze(1).expand(-1, k, -1, -1).flatten(0, 1)  # (B*K, T, 2)
             paths = self.decoder.teacher_forced(memory, fut)  # (B*K, T, 2)
         elif self.incremental:
@@ -129,8 +132,18 @@ class MTPPNet(nn.Module):
             paths = self.decoder.rollout_naive(memory, self.future_steps)  # (B*K, T, 2)
         paths = paths.view(b, k, -1, 2)
         if prior is not None:  # (B, K, T, 2): offsets from constant velocity, grown with the horizon -> positions
-            paths = prior.unsqueeze(1) + paths * self.offset_ramp.to(paths.dtype)[:, None]
+            paths = prior.unsqueeze(1) + paths * (self.offset_ramp.to(paths.dtype)[:, None]
+                                                  * self.offset_gate(features)[:, None, None, None])
         return ModelOutput(paths, logits, probs)
+
+    def offset_gate(self, features: torch.Tensor) -> torch.Tensor:
+        """(B,) in [0, 1]: the share of the decoded offsets a sample keeps: its last input step's length over
+        `prior_gate` (m per step), capped at 1; all ones when the gate is off. A standing car is predicted to
+        stand (as CV does); from prior_gate / 0.5 s on (1 m/s at 0.5 m), the offsets count fully."""
+        if self.cfg.prior_gate <= 0:
+            return features.new_ones(features.shape[0])
+        step = (features[:, -1, :2] - features[:, -2, :2]).norm(dim=-1)  # (B,) m
+        return (step / self.cfg.prior_gate).clamp(max=1.0)
 
     def prior_path(self, features: torch.Tensor) -> torch.Tensor | None:
         """prior=cv: (B, T, 2) the constant-velocity path in the frame (the last displacement of the input

@@ -69,7 +69,7 @@ STEPS = (
 )
 # Real traffic: leave-one-scene-out over the real scenes, the recipe, the paper's defaults and the recipe's ablations
 CROSSVAL = Step("crossval", ("python", "-m", "mtpp.crossval", "--dataroot", REAL, "--out", f"{ROOT}/crossval",
-                             "--methods", "recipe", "paper", "pretrained-only", "no-pretrain", "no-prior"), hydra=False)
+                             "--methods", "recipe", "pretrained-only", "no-gate", "paper"), hydra=False)
 STEPS = STEPS + (CROSSVAL,)
 # Tables 1, 2, 5 from the reduced runs; Tables 3-4 from the synthetic comparison (MTPP main job vs Trajectron++)
 TABLES = Step("tables", ("python", "-m", "mtpp.report", f"{ROOT}/tables", f"{ROOT}/compare-synthetic", "--run-missing",
