@@ -1,5 +1,6 @@
 """Ships the top-level conf/ inside the package (as mtpp/conf/) so that an installed mtpp-train finds its
 configs outside the checkout; everything else is in pyproject.toml."""
+
 import shutil
 from pathlib import Path
 

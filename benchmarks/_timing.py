@@ -9,6 +9,7 @@ p10-p90 spread; each comparison prints one line a script can parse:
 where x is the median over rounds of base time / fast time (the speed-up; > 1 means fast is faster), and
 p10-p90 is the spread of those per-round ratios.
 """
+
 from __future__ import annotations
 
 import os
@@ -57,12 +58,21 @@ def paired_ratios(base: Sequence[float], fast: Sequence[float]) -> np.ndarray:
     return np.asarray(base, dtype=float) / np.asarray(fast, dtype=float)
 
 
-def ratio_line(what: str, fast_name: str, base_name: str, base: Sequence[float], fast: Sequence[float],
-               load_before: float, load_after: float) -> str:
+def ratio_line(
+    what: str,
+    fast_name: str,
+    base_name: str,
+    base: Sequence[float],
+    fast: Sequence[float],
+    load_before: float,
+    load_after: float,
+) -> str:
     """The parseable `RATIO ...` line of one comparison (see the module docstring)."""
     med, lo, hi = spread(paired_ratios(base, fast))
-    return (f"RATIO {what} {fast_name}/{base_name} {med:.2f}x p10-p90 {lo:.2f}-{hi:.2f} rounds={len(base)} "
-            f"load={load_before:.1f}-{load_after:.1f}")
+    return (
+        f"RATIO {what} {fast_name}/{base_name} {med:.2f}x p10-p90 {lo:.2f}-{hi:.2f} rounds={len(base)} "
+        f"load={load_before:.1f}-{load_after:.1f}"
+    )
 
 
 def ms(values: Sequence[float]) -> str:

@@ -7,6 +7,7 @@ checks that both give the same paths (to 1e-5 m). Two comparisons per batch: the
     python benchmarks/bench_decoding.py [--map lane] [--batches 1 256] [--rounds N] [--threads 2] [--train]
                                         [--export out.pt2]
 """
+
 from __future__ import annotations
 
 import argparse
@@ -24,11 +25,18 @@ TOLERANCE = 1e-5  # m: cached and naive paths must agree to this
 def random_batch(b: int, device: torch.device, history: int = 5, raster: int = 64) -> Batch:
     mask = torch.ones(b, 3, dtype=torch.bool)
     mask[::2, 2] = False
-    return Batch(history=torch.randn(b, history, 2), features=torch.randn(b, history, 6),
-                 future=torch.randn(b, 12, 2).cumsum(1), lanes=torch.randn(b, 3, 18, 2).cumsum(2),
-                 lane_mask=mask, lane_label=torch.zeros(b, dtype=torch.long), raster=torch.rand(b, 1, raster, raster),
-                 origin=torch.zeros(b, 2, dtype=torch.float64), rotation=torch.zeros(b, dtype=torch.float64),
-                 index=torch.arange(b)).to(device)
+    return Batch(
+        history=torch.randn(b, history, 2),
+        features=torch.randn(b, history, 6),
+        future=torch.randn(b, 12, 2).cumsum(1),
+        lanes=torch.randn(b, 3, 18, 2).cumsum(2),
+        lane_mask=mask,
+        lane_label=torch.zeros(b, dtype=torch.long),
+        raster=torch.rand(b, 1, raster, raster),
+        origin=torch.zeros(b, 2, dtype=torch.float64),
+        rotation=torch.zeros(b, dtype=torch.float64),
+        index=torch.arange(b),
+    ).to(device)
 
 
 def synced(fn, device: torch.device):
@@ -37,14 +45,17 @@ def synced(fn, device: torch.device):
         if device.type == "cuda":
             torch.cuda.synchronize()
         return out
+
     return call
 
 
 @torch.no_grad()
 def bench_inference(net: MTPPNet, sizes: list[int], rounds: int | None, device: torch.device) -> list[str]:
     """Network forward and rollout alone, naive vs cached, per batch size; returns the RATIO lines."""
-    print(f"{'what':<8} {'batch':>5} {'naive ms [p10-p90]':>22} {'cached ms [p10-p90]':>22} "
-          f"{'cached smp/s':>12} {'ratio [p10-p90]':>18} {'max|diff| m':>11}")
+    print(
+        f"{'what':<8} {'batch':>5} {'naive ms [p10-p90]':>22} {'cached ms [p10-p90]':>22} "
+        f"{'cached smp/s':>12} {'ratio [p10-p90]':>18} {'max|diff| m':>11}"
+    )
     lines, steps = [], net.future_steps
     for b in sizes:
         x = random_batch(b, device)
@@ -56,11 +67,16 @@ def bench_inference(net: MTPPNet, sizes: list[int], rounds: int | None, device: 
             def call():
                 net.incremental = incremental
                 return net(*args).paths
+
             return synced(call, device)
 
-        cases = {"network": {"naive": network(False), "cached": network(True)},
-                 "rollout": {"naive": synced(lambda m=memory: net.decoder.rollout_naive(m, steps), device),
-                             "cached": synced(lambda m=memory: net.decoder.rollout_cached(m, steps), device)}}
+        cases = {
+            "network": {"naive": network(False), "cached": network(True)},
+            "rollout": {
+                "naive": synced(lambda m=memory: net.decoder.rollout_naive(m, steps), device),
+                "cached": synced(lambda m=memory: net.decoder.rollout_cached(m, steps), device),
+            },
+        }
         n = rounds or (100 if b <= 16 else 9)
         for what, fns in cases.items():
             diff = (fns["naive"]() - fns["cached"]()).abs().max().item()
@@ -70,10 +86,13 @@ def bench_inference(net: MTPPNet, sizes: list[int], rounds: int | None, device: 
             t = interleave(fns, n)
             after = load()
             med, lo, hi = spread(paired_ratios(t["naive"], t["cached"]))
-            print(f"{what:<8} {b:>5} {ms(t['naive']):>22} {ms(t['cached']):>22} "
-                  f"{b / spread(t['cached'])[0]:>12.0f} {f'{med:.2f} [{lo:.2f}-{hi:.2f}]':>18} {diff:>11.1e}")
-            lines.append(ratio_line(f"decoding {what} batch={b}", "cached", "naive", t["naive"], t["cached"],
-                                    before, after))
+            print(
+                f"{what:<8} {b:>5} {ms(t['naive']):>22} {ms(t['cached']):>22} "
+                f"{b / spread(t['cached'])[0]:>12.0f} {f'{med:.2f} [{lo:.2f}-{hi:.2f}]':>18} {diff:>11.1e}"
+            )
+            lines.append(
+                ratio_line(f"decoding {what} batch={b}", "cached", "naive", t["naive"], t["cached"], before, after)
+            )
     net.incremental = True
     return lines
 
@@ -92,15 +111,18 @@ def bench_training(map_kind: str, b: int, rounds: int, device: torch.device) -> 
             opt.zero_grad()
             loss.backward()
             opt.step()
+
         fns[name] = synced(step, device)
     before = load()
     t = interleave(fns, rounds)  # the warm-up step also builds Adam's state
     after = load()
     for name in fns:
-        print(f"train {map_kind}/{name}: batch {b}, {ms(t[name])} ms/step, "
-              f"{b / spread(t[name])[0]:.0f} samples/s")
-    return [ratio_line(f"training {map_kind} batch={b}", "ar-cached", "ar-naive", t["ar-naive"], t["ar-cached"],
-                       before, after)]
+        print(f"train {map_kind}/{name}: batch {b}, {ms(t[name])} ms/step, {b / spread(t[name])[0]:.0f} samples/s")
+    return [
+        ratio_line(
+            f"training {map_kind} batch={b}", "ar-cached", "ar-naive", t["ar-naive"], t["ar-cached"], before, after
+        )
+    ]
 
 
 def export(net: MTPPNet, path: str, device: torch.device) -> None:
@@ -138,9 +160,11 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
     net = MTPPNet(map_encoder=args.map).to(device).eval()  # paper sizes
-    print(f"device {device}, threads {torch.get_num_threads()}, {load_note()}; map {args.map}, "
-          f"{sum(p.numel() for p in net.parameters())} parameters, "
-          f"{net.future_steps} steps x {net.num_paths} paths; times: median [p10-p90] over interleaved calls")
+    print(
+        f"device {device}, threads {torch.get_num_threads()}, {load_note()}; map {args.map}, "
+        f"{sum(p.numel() for p in net.parameters())} parameters, "
+        f"{net.future_steps} steps x {net.num_paths} paths; times: median [p10-p90] over interleaved calls"
+    )
     lines = bench_inference(net, args.batches, args.rounds, device)
     if args.train:
         lines += bench_training(args.map, args.train_batch, args.train_rounds, device)

@@ -5,6 +5,7 @@ torch.export program (`Predictor.export`). Paper sizes; the three interleaved ca
 
     python benchmarks/bench_inference.py [--map lane] [--agents 1 32] [--repeats 20] [--threads N]
 """
+
 from __future__ import annotations
 
 import argparse
@@ -42,8 +43,12 @@ def scene_inputs(tmp: Path, want: int) -> dict:
                 s, _ = sample_inputs(past, np.full(len(xy), np.nan), index, cfg, scene.dt)
                 if s is not None and len(hist) < want:
                     hist[f"{inst}@{t}"] = xy
-    return {"centerlines": scene.lanes.centerlines, "successors": scene.lanes.successors,
-            "drivable": scene.drivable, "histories": hist}
+    return {
+        "centerlines": scene.lanes.centerlines,
+        "successors": scene.lanes.successors,
+        "drivable": scene.drivable,
+        "histories": hist,
+    }
 
 
 METHODS = ("naive", "cached", "exported")
@@ -70,8 +75,10 @@ def _time(ckpt: str, inputs_file: str, agents: list[int], repeats: int, threads:
         times = {m: [] for m in METHODS}
         for m, p in predictors.items():
             first = p.predict(hist)  # warm-up (and the lane extension memo, as in a running system)
-            out[m][n] = {"paths": np.stack([first[k].paths for k in hist if not first[k].dropped]),
-                         "kept": sum(not q.dropped for q in first.values())}
+            out[m][n] = {
+                "paths": np.stack([first[k].paths for k in hist if not first[k].dropped]),
+                "kept": sum(not q.dropped for q in first.values()),
+            }
         before = load()
         for r in range(repeats if n <= 8 else max(3, repeats // 4)):
             for m in METHODS if r % 2 == 0 else reversed(METHODS):
@@ -112,8 +119,9 @@ def main() -> None:
         torch.manual_seed(0)
         # paper sizes, untrained (latency does not depend on weights)
         module = MTPPModule(map_encoder=args.map, decoding="ar")
-        trainer = L.Trainer(accelerator="cpu", logger=False, enable_progress_bar=False, enable_model_summary=False,
-                            default_root_dir=tmp)
+        trainer = L.Trainer(
+            accelerator="cpu", logger=False, enable_progress_bar=False, enable_model_summary=False, default_root_dir=tmp
+        )
         trainer.strategy.connect(module)
         ckpt = tmp / "model.ckpt"
         trainer.save_checkpoint(ckpt)
@@ -121,10 +129,14 @@ def main() -> None:
         Predictor.from_checkpoint(ckpt).export(ckpt.with_suffix(".pt2"))
         export_s = time.perf_counter() - t0
         res = in_subprocess(_time, str(ckpt), str(tmp / "inputs.pkl"), args.agents, args.repeats, args.threads)
-    print(f"model {args.map}/ar, paper sizes, torch threads {res['threads']}; {load_note()}; "
-          f"Predictor.export took {export_s:.0f} s; peak RSS of the process with all three {res['peak']:.0f} MiB")
-    print(f"{'method':<10} {'agents':>6} {'ms/call [p10-p90]':>20} {'agents/s':>9} {'ratio vs naive':>15} "
-          f"{'max|diff| m':>12}")
+    print(
+        f"model {args.map}/ar, paper sizes, torch threads {res['threads']}; {load_note()}; "
+        f"Predictor.export took {export_s:.0f} s; peak RSS of the process with all three {res['peak']:.0f} MiB"
+    )
+    print(
+        f"{'method':<10} {'agents':>6} {'ms/call [p10-p90]':>20} {'agents/s':>9} {'ratio vs naive':>15} "
+        f"{'max|diff| m':>12}"
+    )
     lines = []
     for n in args.agents:
         base = res["naive"][n]["s"]
@@ -133,8 +145,10 @@ def main() -> None:
             med, lo, hi = spread(r["s"])
             diff = np.abs(r["paths"] - res["cached"][n]["paths"]).max()
             ratio = spread([b / t for b, t in zip(base, r["s"])])[0]
-            print(f"{m:<10} {r['kept']:>6} {f'{med * 1e3:.1f} [{lo * 1e3:.1f}-{hi * 1e3:.1f}]':>20} "
-                  f"{n / med:>9.0f} {ratio:>15.2f} {diff:>12.1e}")
+            print(
+                f"{m:<10} {r['kept']:>6} {f'{med * 1e3:.1f} [{lo * 1e3:.1f}-{hi * 1e3:.1f}]':>20} "
+                f"{n / med:>9.0f} {ratio:>15.2f} {diff:>12.1e}"
+            )
             if m != "naive":
                 lines.append(ratio_line(f"inference agents={n}", m, "naive", base, r["s"], *r["load"]))
     print("\n".join(lines))

@@ -9,6 +9,7 @@ chunks; each method prints one RATIO line (per-chunk speed-ups: median and p10-p
 
 `make_grid_map` and `random_agents` are also used by tests/test_lanes.py.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -73,7 +74,7 @@ def make_grid_map(
                     ids = [f"r{i}{j}{di}k{k}c{c}" for c in range(len(cuts) - 1)]
                     for c, lane_id in enumerate(ids):
                         lines[lane_id] = _polyline(np.stack([a + cuts[c] * d, a + cuts[c + 1] * d]), density)
-                        succ[lane_id] = ids[c + 1:c + 2]
+                        succ[lane_id] = ids[c + 1 : c + 2]
                     outgoing[((i, j), di, k)] = ids[0]
                     incoming[((ni, nj), di, k)] = ids[-1]
     for (node, di, k), last in incoming.items():
@@ -116,17 +117,21 @@ def random_agents(centerlines: dict[str, np.ndarray], n: int, seed: int = 0) -> 
     return pos, vel
 
 
-def same_result(a: tuple[LaneSelection | None, str | None], b: tuple[LaneSelection | None, str | None],
-                atol: float = 1e-9) -> bool:
+def same_result(
+    a: tuple[LaneSelection | None, str | None], b: tuple[LaneSelection | None, str | None], atol: float = 1e-9
+) -> bool:
     """Whether two (selection, reason) results agree: reason, mask, lane ids, points and nearest points."""
     (sa, ra), (sb, rb) = a, b
     if ra != rb or (sa is None) != (sb is None):
         return False
     if sa is None:
         return True
-    return (sa.lane_ids == sb.lane_ids and np.array_equal(sa.mask, sb.mask)
-            and np.allclose(sa.points, sb.points, rtol=0, atol=atol)
-            and np.allclose(sa.nearest, sb.nearest, rtol=0, atol=atol))
+    return (
+        sa.lane_ids == sb.lane_ids
+        and np.array_equal(sa.mask, sb.mask)
+        and np.allclose(sa.points, sb.points, rtol=0, atol=atol)
+        and np.allclose(sa.nearest, sb.nearest, rtol=0, atol=atol)
+    )
 
 
 def main() -> None:
@@ -146,9 +151,11 @@ def main() -> None:
     build_s = time.perf_counter() - t0
     pos, vel = random_agents(raw, args.agents, seed=args.seed)
     chunks = np.array_split(np.arange(args.agents), args.chunks)
-    print(f"map: {len(index)} lanes ({sum(len(v) for v in index.resampled.values())} centre points), "
-          f"index built in {build_s * 1e3:.1f} ms; {args.agents} agents in {args.chunks} interleaved chunks; "
-          f"{load_note()}")
+    print(
+        f"map: {len(index)} lanes ({sum(len(v) for v in index.resampled.values())} centre points), "
+        f"index built in {build_s * 1e3:.1f} ms; {args.agents} agents in {args.chunks} interleaved chunks; "
+        f"{load_note()}"
+    )
     print(f"{'extension':<10} {'method':<18} {'agents/s':>10} {'ms/agent':>9} {'x naive':>8}")
     lines = []
     for ext in args.extension:
@@ -156,9 +163,11 @@ def main() -> None:
         cold, warm = LaneIndex(raw, successors=succ), LaneIndex(raw, successors=succ)
         for p, v in zip(pos, vel):  # warm: every agent's lanes already met once
             warm.select(p, v, extension=ext)
-        methods = {"select_lanes": lambda p, v, kw=kw: select_lanes_with_reason(p, v, index.resampled, **kw),
-                   "LaneIndex (cold)": lambda p, v, i=cold, e=ext: i.select(p, v, extension=e),
-                   "LaneIndex (warm)": lambda p, v, i=warm, e=ext: i.select(p, v, extension=e)}
+        methods = {
+            "select_lanes": lambda p, v, kw=kw: select_lanes_with_reason(p, v, index.resampled, **kw),
+            "LaneIndex (cold)": lambda p, v, i=cold, e=ext: i.select(p, v, extension=e),
+            "LaneIndex (warm)": lambda p, v, i=warm, e=ext: i.select(p, v, extension=e),
+        }
         times = {m: [] for m in methods}
         results: dict[str, list] = {m: [None] * args.agents for m in methods}
         before = load()
@@ -177,23 +186,29 @@ def main() -> None:
                 raise SystemExit(f"{m} differs from select_lanes on {bad} agents ({ext})")
         total = {m: sum(t) for m, t in times.items()}
         for m, t in total.items():
-            print(f"{ext:<10} {m:<18} {args.agents / t:>10.0f} {t / args.agents * 1e3:>9.3f} "
-                  f"{total['select_lanes'] / t:>8.1f}")
+            print(
+                f"{ext:<10} {m:<18} {args.agents / t:>10.0f} {t / args.agents * 1e3:>9.3f} "
+                f"{total['select_lanes'] / t:>8.1f}"
+            )
             if m != "select_lanes":
                 short = "index-" + m.split("(")[1].rstrip(")")
-                lines.append(ratio_line(f"lanes {ext}", short, "select_lanes", times["select_lanes"], times[m],
-                                        before, after))
+                lines.append(
+                    ratio_line(f"lanes {ext}", short, "select_lanes", times["select_lanes"], times[m], before, after)
+                )
         reasons = Counter(r or "selected" for _, r in naive)
         print(f"{'':<10} outcomes: {dict(sorted(reasons.items()))}; all {args.agents} identical")
     for offset in (0.0, 1.5):
         share = chained_side_share(index, succ, pos, vel, offset)
-        print(f"min_side_offset={offset}: {share:.0%} of selected agents have a side lane that is the "
-              f"middle lane's own successor/predecessor chunk")
+        print(
+            f"min_side_offset={offset}: {share:.0%} of selected agents have a side lane that is the "
+            f"middle lane's own successor/predecessor chunk"
+        )
     print("\n".join(lines))
 
 
-def chained_side_share(index: LaneIndex, succ: dict[str, list[str]], pos: np.ndarray, vel: np.ndarray,
-                       min_side_offset: float) -> float:
+def chained_side_share(
+    index: LaneIndex, succ: dict[str, list[str]], pos: np.ndarray, vel: np.ndarray, min_side_offset: float
+) -> float:
     """Share of selections whose left or right lane is graph-adjacent to the middle lane (a diagnostic of
     the paper's side rule on chunked maps)."""
     pred: dict[str, set[str]] = {}

@@ -8,6 +8,7 @@ verdict, and the RATIO lines (benchmarks/_timing.py) carry the load too.
 
     python benchmarks/bench_preprocess.py [--scenes 16] [--reference-scenes 4] [--dataroot DIR]
 """
+
 from __future__ import annotations
 
 import argparse
@@ -65,22 +66,36 @@ def reference_scene(scene: Scene, cfg: ProcessConfig) -> tuple[dict[str, np.ndar
             pos = xy[t]
             direction = agent_direction(xy, track.heading, t, cfg.min_direction_speed * scene.dt)
             sel, reason = select_lanes_with_reason(
-                pos, direction, lanes, cfg.max_angle_deg, cfg.points_ahead, cfg.spacing,
-                cfg.on_lane_distance, extension=cfg.extension, successors=scene.lanes.successors,
-                radius=cfg.lane_radius, max_join_distance=cfg.max_join_distance, min_side_offset=cfg.min_side_offset)
+                pos,
+                direction,
+                lanes,
+                cfg.max_angle_deg,
+                cfg.points_ahead,
+                cfg.spacing,
+                cfg.on_lane_distance,
+                extension=cfg.extension,
+                successors=scene.lanes.successors,
+                radius=cfg.lane_radius,
+                max_join_distance=cfg.max_join_distance,
+                min_side_offset=cfg.min_side_offset,
+            )
             if sel is None:
                 counts[f"dropped_{reason}"] += 1
                 continue
             inputs = SampleInputs(pos, frame_rotation(xy, track.heading, t, cfg), direction, xy[t - H : t + 1], sel)
-            row = sample_row(inputs, xy_target[t + 1 : t + 1 + T], (track.heading[t], track.heading[t + T]), cfg,
-                             scene.dt)
+            row = sample_row(
+                inputs, xy_target[t + 1 : t + 1 + T], (track.heading[t], track.heading[t + T]), cfg, scene.dt
+            )
             for k, v in row.items():
                 rows[k].append(v)
             rows["instance"].append(inst_idx)
             rows["keyframe"].append(t)
             R = cfg.raster_size
-            patch = raster.patch(pos, row["rotation"], size=R, extent_m=cfg.raster_extent) if raster is not None \
+            patch = (
+                raster.patch(pos, row["rotation"], size=R, extent_m=cfg.raster_extent)
+                if raster is not None
                 else np.zeros((R, R), np.uint8)
+            )
             rows["raster"].append(np.packbits(patch.reshape(-1).astype(bool)))
     counts["kept"] += len(rows["history"])
     arrays = stack_rows({k: v for k, v in rows.items() if k != "raster"}, cfg)
@@ -105,8 +120,14 @@ def _run(method: str, scenes_file: str, n_scenes: int, cfg: dict) -> dict:
         out.append(arrays)
         counts.update(c)
     seconds = time.perf_counter() - start
-    return {"seconds": seconds, "arrays": out, "candidates": counts["candidates"], "kept": counts["kept"],
-            "rss_mib": rss0 / 1024, "peak_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
+    return {
+        "seconds": seconds,
+        "arrays": out,
+        "candidates": counts["candidates"],
+        "kept": counts["kept"],
+        "rss_mib": rss0 / 1024,
+        "peak_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+    }
 
 
 def _build_cache(scenes_file: str, cfg: dict, folder: str, workers: int) -> dict:
@@ -114,10 +135,13 @@ def _build_cache(scenes_file: str, cfg: dict, folder: str, workers: int) -> dict
 
     scenes = pickle.loads(Path(scenes_file).read_bytes())
     start = time.perf_counter()
-    build_cache(iter(scenes), ProcessConfig(**cfg), Path(folder), source={"bench": True}, num_workers=workers,
-                total=len(scenes))
-    return {"seconds": time.perf_counter() - start,
-            "peak_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
+    build_cache(
+        iter(scenes), ProcessConfig(**cfg), Path(folder), source={"bench": True}, num_workers=workers, total=len(scenes)
+    )
+    return {
+        "seconds": time.perf_counter() - start,
+        "peak_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+    }
 
 
 def in_subprocess(fn, *args):
@@ -159,8 +183,10 @@ def main() -> None:
 
             t0 = time.perf_counter()
             summary = generate_world(tmp / "world", scenes=args.scenes, seed=args.seed, version=args.version)
-            print(f"generated {args.scenes} scenes ({summary['lanes']} lane chunks, {summary['vehicles']} moving "
-                  f"vehicles) in {time.perf_counter() - t0:.0f} s")
+            print(
+                f"generated {args.scenes} scenes ({summary['lanes']} lane chunks, {summary['vehicles']} moving "
+                f"vehicles) in {time.perf_counter() - t0:.0f} s"
+            )
         root = args.dataroot or tmp / "world"
         scenes = list(NuScenesSource(root, version=args.version).scenes())
         print(load_note())
@@ -178,31 +204,51 @@ def main() -> None:
         (f"(b) process_scene, 1 core, {len(scenes)} scenes", prod, n_all, 1),
         (f"(c) build_cache 2 workers, {len(scenes)} scenes", cache2, n_all, 2),
     ]
-    print(f"\n{len(scenes)} scenes; {n_all} candidate agent-samples ({prod['kept']} kept); outputs of (a) and (b) "
-          f"on {n_ref} scenes: max |diff| {diff:.1e}, counts {ref['kept']} vs {prod_ref['kept']} kept")
+    print(
+        f"\n{len(scenes)} scenes; {n_all} candidate agent-samples ({prod['kept']} kept); outputs of (a) and (b) "
+        f"on {n_ref} scenes: max |diff| {diff:.1e}, counts {ref['kept']} vs {prod_ref['kept']} kept"
+    )
     cores = len(os.sched_getaffinity(0))
-    print(f"{'method':<44} {'cand/s':>9} {'cand/s/core':>11} {'ms/scene':>9} {'peak RSS MiB':>13} {'ratio':>7} "
-          f"{'load':>9}")
+    print(
+        f"{'method':<44} {'cand/s':>9} {'cand/s/core':>11} {'ms/scene':>9} {'peak RSS MiB':>13} {'ratio':>7} "
+        f"{'load':>9}"
+    )
     base = ref["candidates"] / ref["seconds"]
     for name, r, n, workers in rows:
         rate = n / r["seconds"]
         n_sc = n_ref if "(a)" in name or f"{n_ref} scenes" in name else len(scenes)
-        print(f"{name:<44} {rate:>9.0f} {rate / workers:>11.0f} {r['seconds'] / n_sc * 1e3:>9.0f} "
-              f"{r['peak_mib']:>13.0f} {rate / base:>7.1f} {'{:.1f}-{:.1f}'.format(*r['load']):>9}")
+        print(
+            f"{name:<44} {rate:>9.0f} {rate / workers:>11.0f} {r['seconds'] / n_sc * 1e3:>9.0f} "
+            f"{r['peak_mib']:>13.0f} {rate / base:>7.1f} {'{:.1f}-{:.1f}'.format(*r['load']):>9}"
+        )
     total = TRAINVAL_SCENES * VEHICLES * (KEYFRAMES - cfg["history_steps"] - cfg["future_steps"])
     per_core = n_all / prod["seconds"]
-    for name, rate in (("reference", 2 * base), ("process_scene", 2 * per_core),
-                       ("build_cache 2 workers (measured)", n_all / cache2["seconds"])):
+    for name, rate in (
+        ("reference", 2 * base),
+        ("process_scene", 2 * per_core),
+        ("build_cache 2 workers (measured)", n_all / cache2["seconds"]),
+    ):
         print(f"trainval extrapolation, {name} on 2 cores: {total} candidates -> {total / rate / 60:.1f} min")
     busy = max(prod["load"]) > cores - 0.5  # other jobs shared the cores (the run itself adds 1)
     verdict = "met" if per_core >= 2000 else "not met here (under load: rerun on a quiet machine)" if busy else "missed"
-    print(f"goal >= 2000 candidate agent-samples/s per core: {verdict} ({per_core:.0f}/core, measured at load "
-          f"{prod['load'][0]:.1f}-{prod['load'][1]:.1f} on {cores} cores); trainval < 10 min on 2 cores: "
-          f"{'met' if total / (n_all / cache2['seconds']) < 600 else 'missed'} "
-          f"(load {cache2['load'][0]:.1f}-{cache2['load'][1]:.1f})")
+    print(
+        f"goal >= 2000 candidate agent-samples/s per core: {verdict} ({per_core:.0f}/core, measured at load "
+        f"{prod['load'][0]:.1f}-{prod['load'][1]:.1f} on {cores} cores); trainval < 10 min on 2 cores: "
+        f"{'met' if total / (n_all / cache2['seconds']) < 600 else 'missed'} "
+        f"(load {cache2['load'][0]:.1f}-{cache2['load'][1]:.1f})"
+    )
     t_ref, t_prod = [ref["seconds"] / ref["candidates"]], [prod_ref["seconds"] / prod_ref["candidates"]]
-    print(ratio_line("preprocess per candidate", "process_scene", "reference", t_ref, t_prod,
-                     min(ref["load"][0], prod_ref["load"][0]), max(ref["load"][1], prod_ref["load"][1])))
+    print(
+        ratio_line(
+            "preprocess per candidate",
+            "process_scene",
+            "reference",
+            t_ref,
+            t_prod,
+            min(ref["load"][0], prod_ref["load"][0]),
+            max(ref["load"][1], prod_ref["load"][1]),
+        )
+    )
     if diff > 0 or ref["kept"] != prod_ref["kept"]:
         raise SystemExit("reference and production outputs differ")
 

@@ -9,6 +9,7 @@ against the first model run (`--models` / `--decodings` order).
     python benchmarks/bench_training.py [--scenes 8] [--rounds 3] [--steps 1] [--batch 256] [--models none map lane]
                                         [--threads N]
 """
+
 from __future__ import annotations
 
 import argparse
@@ -25,18 +26,28 @@ from _timing import load, load_note, ratio_line, spread
 def datamodule(root: str, scenes: int, batch: int, augment: bool):
     from mtpp.data.datamodule import MTPPDataModule
 
-    source = {"_target_": "mtpp.sources.synthetic.SyntheticSource", "root": f"{root}/worlds",
-              "world": {"scenes": scenes, "seed": 0}}
-    return MTPPDataModule(source, cache_dir=f"{root}/cache", batch_size=batch, process_workers=1,
-                          rotation=augment, turn_upsampling=6 if augment else 1)
+    source = {
+        "_target_": "mtpp.sources.synthetic.SyntheticSource",
+        "root": f"{root}/worlds",
+        "world": {"scenes": scenes, "seed": 0},
+    }
+    return MTPPDataModule(
+        source,
+        cache_dir=f"{root}/cache",
+        batch_size=batch,
+        process_workers=1,
+        rotation=augment,
+        turn_upsampling=6 if augment else 1,
+    )
 
 
 def _maxrss_mib() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
-def train_speed(root: str, scenes: int, batch: int, map_kind: str, decoding: str, steps: int,
-                threads: int | None = None) -> dict:
+def train_speed(
+    root: str, scenes: int, batch: int, map_kind: str, decoding: str, steps: int, threads: int | None = None
+) -> dict:
     import torch
 
     from mtpp.data.batch import Batch
@@ -65,8 +76,13 @@ def train_speed(root: str, scenes: int, batch: int, map_kind: str, decoding: str
         loss.backward()
         opt.step()
     seconds = (time.perf_counter() - start) / steps
-    return {"b": len(batches[1]), "s": seconds, "peak": _maxrss_mib(), "before": rss_before,
-            "threads": torch.get_num_threads()}
+    return {
+        "b": len(batches[1]),
+        "s": seconds,
+        "peak": _maxrss_mib(),
+        "before": rss_before,
+        "threads": torch.get_num_threads(),
+    }
 
 
 def epoch_memory(root: str, scenes: int, batch: int, augment: bool) -> dict:
@@ -76,8 +92,13 @@ def epoch_memory(root: str, scenes: int, batch: int, augment: bool) -> dict:
     start, n = time.perf_counter(), 0
     for x in dm.train_dataloader():
         n += len(x)
-    return {"samples": n, "rows": len(dm.rows["train"]), "s": time.perf_counter() - start,
-            "setup": rss_setup, "peak": _maxrss_mib()}
+    return {
+        "samples": n,
+        "rows": len(dm.rows["train"]),
+        "s": time.perf_counter() - start,
+        "setup": rss_setup,
+        "peak": _maxrss_mib(),
+    }
 
 
 def in_subprocess(fn, *args):
@@ -100,9 +121,11 @@ def main() -> None:
         dm = datamodule(root, args.scenes, args.batch, augment=True)
         dm.prepare_data()
         dm.setup()
-        print(f"world of {args.scenes} scenes generated and processed in {time.perf_counter() - t0:.0f} s; "
-              f"samples per split {dm.split_sizes()}; batches from MTPPDataModule.train_dataloader (augmented); "
-              f"{load_note()}")
+        print(
+            f"world of {args.scenes} scenes generated and processed in {time.perf_counter() - t0:.0f} s; "
+            f"samples per split {dm.split_sizes()}; batches from MTPPDataModule.train_dataloader (augmented); "
+            f"{load_note()}"
+        )
         del dm
         runs = [(m, d) for m in args.models for d in args.decodings]
         times: dict[tuple, list[float]] = {r: [] for r in runs}
@@ -116,31 +139,52 @@ def main() -> None:
         after = load()
         base = runs[0]
         label = {run: "/".join(run) for run in runs}
-        print(f"\n{'model':<10} {'samples/s':>10} {'ms/batch [p10-p90]':>22} {'peak RSS MiB':>13} "
-              f"{'ratio vs ' + label[base]:>17}")
+        print(
+            f"\n{'model':<10} {'samples/s':>10} {'ms/batch [p10-p90]':>22} {'peak RSS MiB':>13} "
+            f"{'ratio vs ' + label[base]:>17}"
+        )
         lines = []
         for run in runs:
             med, lo, hi = spread(times[run])
             ratio = spread([b / t for b, t in zip(times[base], times[run])])[0]
-            print(f"{label[run]:<10} {r['b'] / med:>10.0f} {f'{med * 1e3:.0f} [{lo * 1e3:.0f}-{hi * 1e3:.0f}]':>22} "
-                  f"{peak[run]:>13.0f} {ratio:>17.2f}")
+            print(
+                f"{label[run]:<10} {r['b'] / med:>10.0f} {f'{med * 1e3:.0f} [{lo * 1e3:.0f}-{hi * 1e3:.0f}]':>22} "
+                f"{peak[run]:>13.0f} {ratio:>17.2f}"
+            )
             if run != base:
-                lines.append(ratio_line(f"training batch={r['b']} samples/s", "-".join(run), "-".join(base),
-                                        times[base], times[run], before, after))
-        print(f"(batch {r['b']}, {args.steps} timed step(s) after a 16-sample warm-up step per process, "
-              f"{args.rounds} interleaved rounds, torch threads {r['threads']})")
-        print(f"\n{'train epoch':<22} {'dataset rows':>12} {'samples':>8} {'samples/s':>10} {'RSS setup MiB':>14} "
-              f"{'peak RSS MiB':>13}")
+                lines.append(
+                    ratio_line(
+                        f"training batch={r['b']} samples/s",
+                        "-".join(run),
+                        "-".join(base),
+                        times[base],
+                        times[run],
+                        before,
+                        after,
+                    )
+                )
+        print(
+            f"(batch {r['b']}, {args.steps} timed step(s) after a 16-sample warm-up step per process, "
+            f"{args.rounds} interleaved rounds, torch threads {r['threads']})"
+        )
+        print(
+            f"\n{'train epoch':<22} {'dataset rows':>12} {'samples':>8} {'samples/s':>10} {'RSS setup MiB':>14} "
+            f"{'peak RSS MiB':>13}"
+        )
         res = {}
         for augment in (False, True):
             r = res[augment] = in_subprocess(epoch_memory, root, args.scenes, args.batch, augment)
             name = "augmentation on" if augment else "augmentation off"
-            print(f"{name:<22} {r['rows']:>12} {r['samples']:>8} {r['samples'] / r['s']:>10.0f} {r['setup']:>14.0f} "
-                  f"{r['peak']:>13.0f}")
+            print(
+                f"{name:<22} {r['rows']:>12} {r['samples']:>8} {r['samples'] / r['s']:>10.0f} {r['setup']:>14.0f} "
+                f"{r['peak']:>13.0f}"
+            )
         grow = res[True]["samples"] / res[False]["samples"]
         mem = res[True]["peak"] / res[False]["peak"]
-        print(f"augmentation: {grow:.2f}x samples per epoch, {mem:.2f}x peak RSS "
-              f"({'does not multiply' if mem < 1.2 else 'GROWS'})")
+        print(
+            f"augmentation: {grow:.2f}x samples per epoch, {mem:.2f}x peak RSS "
+            f"({'does not multiply' if mem < 1.2 else 'GROWS'})"
+        )
         print("\n".join(lines))
 
 

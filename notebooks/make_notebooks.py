@@ -2,6 +2,7 @@
 
 The notebooks are generated from this file so that they stay reviewable as plain Python; edit here, rerun.
 """
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -56,15 +57,17 @@ This notebook walks through the data side of `mtpp`:
 
 Swap the data source with the same overrides as `train.py`, e.g. `data=nuscenes data.dataroot=/path`."""),
     new_code_cell(SETUP),
-    new_markdown_cell("## 1. Source → Scene\nThe source config is `cfg.data.source`; instantiating it generates the "
-                      "synthetic world on first use."),
-    new_code_cell('''\
+    new_markdown_cell(
+        "## 1. Source → Scene\nThe source config is `cfg.data.source`; instantiating it generates the "
+        "synthetic world on first use."
+    ),
+    new_code_cell("""\
 source = instantiate(cfg.data.source)
 scene = next(iter(source.scenes()))
 vehicles = [t for t in scene.tracks.values() if t.is_vehicle]
 print(f"{len(source)} scenes; first: {scene.name} on {scene.map_name}, {scene.num_steps} keyframes "
-      f"({scene.dt} s apart), {len(vehicles)} vehicles, {len(scene.lanes)} lane centrelines")'''),
-    new_code_cell('''\
+      f"({scene.dt} s apart), {len(vehicles)} vehicles, {len(scene.lanes)} lane centrelines")"""),
+    new_code_cell("""\
 fig, ax = plt.subplots(figsize=(6, 6))
 for line in scene.lanes.centerlines.values():
     ax.plot(line[:, 0], line[:, 1], color="0.8", lw=0.8)
@@ -72,16 +75,18 @@ for t in vehicles:
     xy = t.xy[t.valid]
     ax.plot(xy[:, 0], xy[:, 1], lw=1)
 ax.set_aspect("equal"); ax.set_title(f"{scene.name}: lanes (grey) and vehicle tracks")
-plt.show()'''),
-    new_markdown_cell("## 2. Processing into samples\nThe DataModule processes every scene once into a cache "
-                      "keyed by the source and processing config; the report counts why candidates were dropped."),
-    new_code_cell('''\
+plt.show()"""),
+    new_markdown_cell(
+        "## 2. Processing into samples\nThe DataModule processes every scene once into a cache "
+        "keyed by the source and processing config; the report counts why candidates were dropped."
+    ),
+    new_code_cell("""\
 dm = instantiate(cfg.data)
 dm.prepare_data()
 dm.setup()
 cache = dm.cache
 print("cache:", cache.folder)
-print({k: v for k, v in dm.report.items()})'''),
+print({k: v for k, v in dm.report.items()})"""),
     new_markdown_cell("""\
 ## 3. Lane processing, step by step
 `mtpp.report.figures.lane_steps` re-runs the selection of one cached sample on its scene and keeps the
@@ -89,29 +94,30 @@ intermediate steps. Left panel: every lane in grey, lanes within 50 m in the age
 the wrong direction (yellow, removed). Right panel: the middle lane's dividing line with the left/right
 regions shaded, the selected left/middle/right lanes from their nearest point `l_a` on, and the virtual
 points where a lane was too short and was extended with the next chunk."""),
-    new_code_cell('''\
+    new_code_cell("""\
 from mtpp.report.figures import lane_steps, load_scene, pick_samples, plot_lane_processing, sample_title
 
 row = pick_samples(cache, 1)[0]
 sample_scene = load_scene(cache, cache.sample_id(row)[0])
 steps = lane_steps(sample_scene, cache, row)
 png = plot_lane_processing(steps, FIG_DIR / f"lanes_{row}.png", sample_title(cache, row))
-display(Image(filename=str(png)))'''),
-    new_code_cell('''\
+display(Image(filename=str(png)))"""),
+    new_code_cell("""\
 sel = steps.selection
 for k, name in enumerate(["left", "middle", "right"]):
     print(f"{name:6s} mask={bool(sel.mask[k])!s:5s} lanes stitched={sel.lane_ids[k]}")
 print(f"{len(steps.kept)} lanes kept by the direction filter, {len(steps.removed)} removed; "
-      f"{len(steps.virtual)} extension step(s)")'''),
-    new_markdown_cell("## 4. What the model sees\nA `Batch` holds typed tensors in the sample frame "
-                      "(origin at the current position)."),
-    new_code_cell('''\
+      f"{len(steps.virtual)} extension step(s)")"""),
+    new_markdown_cell(
+        "## 4. What the model sees\nA `Batch` holds typed tensors in the sample frame (origin at the current position)."
+    ),
+    new_code_cell("""\
 from mtpp.data.batch import Batch
 
 batch = Batch.collate([dm.dataset("train")[i] for i in range(4)])
 for name in ("history", "features", "future", "lanes", "lane_mask", "lane_label", "raster"):
     print(f"{name:10s} {tuple(getattr(batch, name).shape)}")
-print("samples per split:", dm.split_sizes())'''),
+print("samples per split:", dm.split_sizes())"""),
 ]
 
 NB2 = [
@@ -203,9 +209,13 @@ for i in (int(err[:, -1].argmin()), int(err[:, -1].argmax())):
 
 
 def write(cells, name: str) -> Path:
-    nb = new_notebook(cells=cells, metadata={"kernelspec": {"name": "python3", "display_name": "Python 3",
-                                                            "language": "python"},
-                                             "language_info": {"name": "python"}})
+    nb = new_notebook(
+        cells=cells,
+        metadata={
+            "kernelspec": {"name": "python3", "display_name": "Python 3", "language": "python"},
+            "language_info": {"name": "python"},
+        },
+    )
     path = HERE / name
     nbformat.write(nb, path)
     return path

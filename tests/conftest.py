@@ -1,4 +1,5 @@
 """Shared fixtures: one tiny synthetic nuScenes-format world per test session."""
+
 from pathlib import Path
 
 import pytest
@@ -35,14 +36,23 @@ def tiny_config(compose_config):
     output folders set, for real training and evaluation runs in seconds."""
 
     def tiny_config(data_dir: Path, out_dir: Path, *overrides: str, config: str = "train"):
-        return compose_config(config, f"paths.data_dir={data_dir}", f"paths.output_dir={out_dir}", "debug=tiny",
-                              "logger=csv", *overrides)
+        return compose_config(
+            config, f"paths.data_dir={data_dir}", f"paths.output_dir={out_dir}", "debug=tiny", "logger=csv", *overrides
+        )
 
     return tiny_config
 
 
 # MTPPModule sizes of a few thousand parameters, for tests that need a real model in milliseconds
 # (`from conftest import TINY_MODEL`)
-TINY_MODEL = dict(d_model=16, encoder_layers=1, decoder_layers=1, heads=2, ff_dim=32, fusion_dim=32, map_dim=8,
-                  classifier_dim=16, generator_dim=16)
-
+TINY_MODEL = dict(
+    d_model=16,
+    encoder_layers=1,
+    decoder_layers=1,
+    heads=2,
+    ff_dim=32,
+    fusion_dim=32,
+    map_dim=8,
+    classifier_dim=16,
+    generator_dim=16,
+)

@@ -1,4 +1,5 @@
 """train.py's baseline rows are scored on exactly the test batches MTPP saw (limit_test_batches included)."""
+
 from __future__ import annotations
 
 import itertools
@@ -14,9 +15,12 @@ from mtpp.train import baseline_metrics
 
 @pytest.fixture(scope="module")
 def dm(tiny_world, tmp_path_factory):
-    dm = MTPPDataModule(source={"_target_": "mtpp.sources.NuScenesSource", "dataroot": str(tiny_world),
-                                "version": "v1.0-trainval"}, cache_dir=str(tmp_path_factory.mktemp("cache")),
-                        process_workers=1, eval_batch_size=16)
+    dm = MTPPDataModule(
+        source={"_target_": "mtpp.sources.NuScenesSource", "dataroot": str(tiny_world), "version": "v1.0-trainval"},
+        cache_dir=str(tmp_path_factory.mktemp("cache")),
+        process_workers=1,
+        eval_batch_size=16,
+    )
     dm.prepare_data()
     dm.setup()
     return dm

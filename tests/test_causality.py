@@ -2,6 +2,7 @@
 current keyframe. Positions after keyframe K are edited in a copy of a scene (a synthetic world read by the
 devkit, and a real ScenarioNet pickle); every sample whose current keyframe is < K must then be unchanged,
 while the paper-literal whole-track smoothing (`smoothing=track`) must fail the same check."""
+
 from __future__ import annotations
 
 import copy
@@ -51,8 +52,6 @@ def _by_key(cache: SampleCache) -> dict[tuple[str, int], int]:
     return {(cache.meta["instances"][i], int(t)): r for r, (i, t) in enumerate(zip(a["instance"], a["keyframe"]))}
 
 
-
-
 def _tiny_model() -> MTPPModule:
     torch.manual_seed(0)
     return MTPPModule(map_encoder="lane", decoding="ar", **TINY_MODEL, raster_size=16).eval()
@@ -63,8 +62,12 @@ def _predictions(cache: SampleCache, rows: list[int], model: MTPPModule) -> dict
     batch = Batch.collate([ds[r] for r in rows])
     with torch.no_grad():
         out = model(batch)
-    return {"cv": baseline_paths("cv", batch).numpy(), "kalman": baseline_paths("kalman", batch).numpy(),
-            "mtpp": out.paths.numpy(), "probs": out.probs.numpy()}
+    return {
+        "cv": baseline_paths("cv", batch).numpy(),
+        "kalman": baseline_paths("kalman", batch).numpy(),
+        "mtpp": out.paths.numpy(),
+        "probs": out.probs.numpy(),
+    }
 
 
 def _changed_inputs(scene, edited, cfg: ProcessConfig, tmp_path: Path) -> tuple[int, list[str]]:
@@ -81,8 +84,9 @@ def _changed_inputs(scene, edited, cfg: ProcessConfig, tmp_path: Path) -> tuple[
     pa, pb = _predictions(a, ra, model), _predictions(b, rb, model)
     changed += [f"prediction:{m}" for m in pa if not np.array_equal(pa[m], pb[m])]
     late = [k for k in early if k[1] + cfg.future_steps >= K]  # their futures were edited
-    assert late and not np.array_equal(a.arrays["future"][[ka[k] for k in late]],
-                                       b.arrays["future"][[kb[k] for k in late]])
+    assert late and not np.array_equal(
+        a.arrays["future"][[ka[k] for k in late]], b.arrays["future"][[kb[k] for k in late]]
+    )
     return len(early), changed
 
 
@@ -121,7 +125,7 @@ def test_scenarionet_pickle_edited_after_k(tmp_path):
     rng = np.random.default_rng(1)
     for track in raw["tracks"].values():
         pos = track["state"]["position"]
-        pos[5 * K:, :2] += rng.uniform(-5, 5, pos[5 * K:, :2].shape)  # 10 Hz rows of keyframes >= K
+        pos[5 * K :, :2] += rng.uniform(-5, 5, pos[5 * K :, :2].shape)  # 10 Hz rows of keyframes >= K
     (tmp_path / "orig").mkdir()
     (tmp_path / "edit").mkdir()
     (tmp_path / "orig" / src_file.name).write_bytes(src_file.read_bytes())

@@ -1,4 +1,5 @@
 """Challenge export: the devkit's own compute_metrics on our exported records gives our minADE/minFDE."""
+
 from __future__ import annotations
 
 import json
@@ -18,10 +19,12 @@ K = 3
 
 @pytest.fixture(scope="module")
 def dm(tiny_world, tmp_path_factory):
-    dm = MTPPDataModule(source={"_target_": "mtpp.sources.NuScenesSource", "dataroot": str(tiny_world),
-                                "version": "v1.0-trainval"},
-                        process={"smoothing": False}, cache_dir=str(tmp_path_factory.mktemp("cache")),
-                        process_workers=1)
+    dm = MTPPDataModule(
+        source={"_target_": "mtpp.sources.NuScenesSource", "dataroot": str(tiny_world), "version": "v1.0-trainval"},
+        process={"smoothing": False},
+        cache_dir=str(tmp_path_factory.mktemp("cache")),
+        process_workers=1,
+    )
     dm.prepare_data()
     dm.setup()
     return dm
@@ -71,8 +74,10 @@ def test_compute_metrics_matches_ours(dm, helper):
         ours[name] = float(m.compute())
     ade1, ade_k = theirs["MinADEK"]["RowMean"]
     fde1, fde_k = theirs["MinFDEK"]["RowMean"]
-    print(f"minADE_{K}: ours {ours['minADE']:.6f} devkit {ade_k:.6f}; minFDE_{K}: ours {ours['minFDE']:.6f} "
-          f"devkit {fde_k:.6f}; ADE (top path): ours {ours['ADE']:.6f} devkit minADE_1 {ade1:.6f}")
+    print(
+        f"minADE_{K}: ours {ours['minADE']:.6f} devkit {ade_k:.6f}; minFDE_{K}: ours {ours['minFDE']:.6f} "
+        f"devkit {fde_k:.6f}; ADE (top path): ours {ours['ADE']:.6f} devkit minADE_1 {ade1:.6f}"
+    )
     assert ade_k == pytest.approx(ours["minADE"], abs=1e-4)
     assert fde_k == pytest.approx(ours["minFDE"], abs=1e-4)
     assert ade1 == pytest.approx(ours["ADE"], abs=1e-4)

@@ -1,5 +1,6 @@
 """The checkpoint carries its processing config: the module checks its sizes against it, and eval.py and the
 Predictor feed the model data processed that way, refusing (one line) settings that change its inputs."""
+
 from __future__ import annotations
 
 import subprocess
@@ -23,8 +24,14 @@ TRAINED = ProcessConfig(frame="heading", on_lane_distance=2.5, raster_size=16, s
 
 
 def save(module: MTPPModule, path: Path) -> Path:
-    torch.save({"state_dict": module.state_dict(), "hyper_parameters": dict(module.hparams),
-                "pytorch-lightning_version": L.__version__}, path)
+    torch.save(
+        {
+            "state_dict": module.state_dict(),
+            "hyper_parameters": dict(module.hparams),
+            "pytorch-lightning_version": L.__version__,
+        },
+        path,
+    )
     return path
 
 
@@ -34,9 +41,11 @@ def ckpt(tmp_path) -> Path:
 
 
 def test_module_sizes_must_equal_its_processing():
-    for process, match in [({"future_steps": 8}, "future_steps=12 but data.process.future_steps=8"),
-                           ({"points_ahead": 9}, "lane_points=18 but data.process.points_ahead=9"),
-                           ({"raster_size": 32}, "raster_size=64 but data.process.raster_size=32")]:
+    for process, match in [
+        ({"future_steps": 8}, "future_steps=12 but data.process.future_steps=8"),
+        ({"points_ahead": 9}, "lane_points=18 but data.process.points_ahead=9"),
+        ({"raster_size": 32}, "raster_size=64 but data.process.raster_size=32"),
+    ]:
         with pytest.raises(ConfigError, match=match):
             MTPPModule(**TINY, map_encoder="map", process=ProcessConfig(**process).to_dict())
     MTPPModule(**TINY, map_encoder="lane", process=ProcessConfig(raster_size=32).to_dict())  # raster unused
@@ -67,8 +76,13 @@ def test_eval_takes_the_checkpoints_processing(ckpt, compose_config):
 
 
 def test_eval_cli_refuses_data_processed_differently(ckpt, tmp_path):
-    run = [sys.executable, "eval.py", f"ckpt_path={ckpt}", f"hydra.run.dir={tmp_path / 'run'}",
-           f"paths.data_dir={tmp_path / 'data'}"]
+    run = [
+        sys.executable,
+        "eval.py",
+        f"ckpt_path={ckpt}",
+        f"hydra.run.dir={tmp_path / 'run'}",
+        f"paths.data_dir={tmp_path / 'data'}",
+    ]
     r = subprocess.run([*run, "data.process.frame=translation"], cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr[-3000:]
     line = [ln for ln in r.stderr.splitlines() if ln.startswith("mtpp: error:")]

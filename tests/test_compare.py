@@ -1,4 +1,5 @@
 """compare.py: matching by (scene, instance, keyframe), scoring on the common samples, the Hydra entry point."""
+
 from __future__ import annotations
 
 import json
@@ -16,10 +17,13 @@ from mtpp.predictions import baseline_predictions, ground_truth_world, predictio
 
 @pytest.fixture(scope="module")
 def dm(tiny_world, tmp_path_factory):
-    dm = MTPPDataModule(source={"_target_": "mtpp.sources.NuScenesSource", "dataroot": str(tiny_world),
-                                "version": "v1.0-trainval"},
-                        process={"smoothing": False}, cache_dir=str(tmp_path_factory.mktemp("cache")),
-                        process_workers=1, eval_batch_size=64)
+    dm = MTPPDataModule(
+        source={"_target_": "mtpp.sources.NuScenesSource", "dataroot": str(tiny_world), "version": "v1.0-trainval"},
+        process={"smoothing": False},
+        cache_dir=str(tmp_path_factory.mktemp("cache")),
+        process_workers=1,
+        eval_batch_size=64,
+    )
     dm.prepare_data()
     dm.setup()
     return dm
@@ -58,8 +62,9 @@ def test_scores_only_the_common_samples(dm):
     perm = np.random.default_rng(0).permutation(len(half))
     # the perfect file covers half the test split (shuffled) plus some training rows, which are ignored
     extra = train[:7]
-    perfect = as_predictions(dm, np.r_[half[perm], extra],
-                             np.concatenate([gt[perm], ground_truth_world(dm.cache, extra)[:, None]]))
+    perfect = as_predictions(
+        dm, np.r_[half[perm], extra], np.concatenate([gt[perm], ground_truth_world(dm.cache, extra)[:, None]])
+    )
     cv = baseline_predictions("cv", dm.cache, dm.rows["test"])
     res = score_predictions(dm, "test", {"CV": cv, "perfect": perfect})
     assert res["perfect"]["test/ADE_6s"] < 1e-5 and res["perfect"]["test/FDE_6s"] < 1e-5
@@ -128,8 +133,13 @@ def test_hydra_entry_point(tiny_world, tmp_path, compose_config):
 
     out = tmp_path / "run"
     pred_file = tmp_path / "mtpp.npz"
-    base = [f"paths.data_dir={tmp_path / 'data'}", "data=nuscenes", f"data.dataroot={tiny_world}",
-            "data.process_workers=1", "data.process.smoothing=false"]
+    base = [
+        f"paths.data_dir={tmp_path / 'data'}",
+        "data=nuscenes",
+        f"data.dataroot={tiny_world}",
+        "data.process_workers=1",
+        "data.process.smoothing=false",
+    ]
     cfg = compose_config("compare", *base, f"paths.output_dir={tmp_path / 'first'}", "baselines=[cv]")
     compare(cfg)  # builds the cache; now write a predictions file with the CV paths
     first = json.loads((tmp_path / "first" / "compare.json").read_text())
@@ -137,8 +147,13 @@ def test_hydra_entry_point(tiny_world, tmp_path, compose_config):
     dm = instantiate(cfg.data)
     dm.setup()
     save_predictions(pred_file, baseline_predictions("cv", dm.cache, dm.rows["test"]))
-    cfg = compose_config("compare", *base, f"paths.output_dir={out}", "baselines=[cv,kalman]",
-                         f"predictions={{MTPP: {pred_file}, Trajectron++: {pred_file}}}")
+    cfg = compose_config(
+        "compare",
+        *base,
+        f"paths.output_dir={out}",
+        "baselines=[cv,kalman]",
+        f"predictions={{MTPP: {pred_file}, Trajectron++: {pred_file}}}",
+    )
     res = compare(cfg)
     assert list(res) == ["CV", "KALMAN", "MTPP", "Trajectron++"]
     assert res["MTPP"]["test/ADE_6s"] == pytest.approx(res["CV"]["test/ADE_6s"], abs=1e-6)

@@ -1,6 +1,7 @@
 """Every option of every config group composes with the real Hydra (train, eval and compare), passes the config
 checks, and what can be built on a CPU is built: the model, the DataModule, loggers, callbacks and the Trainer
 (train.build_trainer, as a run builds it); trainer=gpu|ddp are checked as composed (no GPU here)."""
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -13,9 +14,11 @@ from mtpp.config_checks import check_config
 
 CONF = Path(CONF_DIR)
 PRIMARY = ("train", "eval", "compare")  # conf/<name>.yaml
-NEEDS = {("data", "nuscenes"): ["data.dataroot=/data/nuscenes"],  # options whose data has no default folder
-         ("data", "scenarionet"): ["data.dataroot=/data/scenarionet"],
-         ("experiment", "real"): ["data.dataroot=/data/scenarionet"]}
+NEEDS = {
+    ("data", "nuscenes"): ["data.dataroot=/data/nuscenes"],  # options whose data has no default folder
+    ("data", "scenarionet"): ["data.dataroot=/data/scenarionet"],
+    ("experiment", "real"): ["data.dataroot=/data/scenarionet"],
+}
 
 
 def options(group: str) -> list[str]:
@@ -43,8 +46,9 @@ def test_every_group_is_listed_and_has_options():
 @pytest.mark.parametrize("config,group,option", CASES, ids=[f"{c}:{g}={o}" for c, g, o in CASES])
 def test_option_composes_and_builds(config, group, option, compose_config, tmp_path):
     extra = NEEDS.get((group, option), [])
-    cfg = compose_config(config, f"{group}={option}", f"paths.output_dir={tmp_path}",
-                         f"paths.data_dir={tmp_path / 'data'}", *extra)
+    cfg = compose_config(
+        config, f"{group}={option}", f"paths.output_dir={tmp_path}", f"paths.data_dir={tmp_path / 'data'}", *extra
+    )
     check_config(cfg, config)
     assert cfg.paths.output_dir == str(tmp_path)
     dm = instantiate(cfg.data)  # builds no source: that happens in prepare_data

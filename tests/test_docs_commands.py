@@ -16,6 +16,7 @@ the artefacts of ONE tiny run made at module set-up (PLACEHOLDERS). The count of
 the reasons, is printed at the end of the pytest session and written to `docs_commands_summary.md` in pytest's
 temporary folder (or to $MTPP_DOCS_SUMMARY).
 """
+
 from __future__ import annotations
 
 import json
@@ -32,10 +33,15 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-DOC_FILES = ["README.md", *sorted(str(p.relative_to(ROOT)) for p in (ROOT / "docs").glob("*.md")),
-             "sweeps/README.md", "benchmarks/README.md"]
-SCENARIONET = Path(os.environ.get("MTPP_SCENARIONET_DIR",
-                                 ROOT.parent / "shared" / "data" / "nuscenes-mini-scenarionet"))
+DOC_FILES = [
+    "README.md",
+    *sorted(str(p.relative_to(ROOT)) for p in (ROOT / "docs").glob("*.md")),
+    "sweeps/README.md",
+    "benchmarks/README.md",
+]
+SCENARIONET = Path(
+    os.environ.get("MTPP_SCENARIONET_DIR", ROOT.parent / "shared" / "data" / "nuscenes-mini-scenarionet")
+)
 BIN = Path(sys.executable).parent  # the venv's bin/, for make
 
 
@@ -69,7 +75,7 @@ def _split_comment(line: str) -> tuple[str, str]:
         elif ch in "'\"":
             quote = ch
         elif ch == "#" and (i == 0 or line[i - 1].isspace()):
-            return line[:i].rstrip(), line[i + 1:].strip()
+            return line[:i].rstrip(), line[i + 1 :].strip()
     return line.rstrip(), ""
 
 
@@ -139,8 +145,15 @@ def parse_commands(files=DOC_FILES, root: Path = ROOT) -> list[DocCommand]:
 # The table: pattern -> what CI does with the command
 # --------------------------------------------------------------------------------------------------------------
 
-TRAIN_TINY = ["debug=tiny", "trainer.max_epochs=1", "trainer.limit_train_batches=1", "trainer.limit_val_batches=1",
-              "trainer.limit_test_batches=1", "logger=csv", "paths.data_dir={data}"]
+TRAIN_TINY = [
+    "debug=tiny",
+    "trainer.max_epochs=1",
+    "trainer.limit_train_batches=1",
+    "trainer.limit_val_batches=1",
+    "trainer.limit_test_batches=1",
+    "logger=csv",
+    "paths.data_dir={data}",
+]
 EVAL_TINY = ["debug=tiny", "paths.data_dir={data}"]
 # Documented stand-ins -> this module's artefacts (longest first). The synthetic world is written in the exact
 # nuScenes on-disk format and read by the devkit, so it stands in for a nuScenes dataroot.
@@ -176,8 +189,10 @@ class Skip:
 REASON_GPU = "needs a GPU (trainer=gpu)"
 REASON_SLURM = "submits jobs to a Slurm cluster (hydra/launcher=submitit_slurm)"
 REASON_PIP = "installs from PyPI (network); the Makefile installs the `sweep` extra that holds it"
-REASON_BENCH = ("a benchmark (minutes at paper sizes, timings are never asserted); the fast paths' correctness "
-                "is tested in tests/ (lanes, models, predictor, preprocessing)")
+REASON_BENCH = (
+    "a benchmark (minutes at paper sizes, timings are never asserted); the fast paths' correctness "
+    "is tested in tests/ (lanes, models, predictor, preprocessing)"
+)
 
 # First match wins; patterns are searched in the command (continuations joined, comment removed).
 COMMANDS: list[tuple[str, Run | Skip]] = [
@@ -189,31 +204,57 @@ COMMANDS: list[tuple[str, Run | Skip]] = [
     (r"(^|/)python3? benchmarks/bench_\w+\.py\b", Skip(REASON_BENCH)),
     (r"^lscpu\b", Skip("prints the benchmark machine's CPU model (not an mtpp command)")),
     (r"^make run$", Run(append=("ARGS=" + " ".join(TRAIN_TINY + ["hydra.run.dir={out}"]),))),
-    (r"^python train\.py -m .*hydra/launcher=joblib",
-     Run(append=(*TRAIN_TINY, "model.alpha=0.3,0.7", "hydra.sweep.dir={multirun}"),
-         note="2 of the 5 alpha values (sweeps/README's replace-the-grid form): 2 parallel job processes")),
+    (
+        r"^python train\.py -m .*hydra/launcher=joblib",
+        Run(
+            append=(*TRAIN_TINY, "model.alpha=0.3,0.7", "hydra.sweep.dir={multirun}"),
+            note="2 of the 5 alpha values (sweeps/README's replace-the-grid form): 2 parallel job processes",
+        ),
+    ),
     (r"^python train\.py -m ", Run(append=(*TRAIN_TINY, "hydra.sweep.dir={multirun}"))),
-    (r"^python train\.py experiment=real ",
-     Run(append=(*TRAIN_TINY, 'pretrain.overrides=["data=synthetic","debug=tiny","test=false"]',
-                 "hydra.run.dir={out}"), note="its pre-training tiny too (pretrain.overrides)")),
+    (
+        r"^python train\.py experiment=real ",
+        Run(
+            append=(
+                *TRAIN_TINY,
+                'pretrain.overrides=["data=synthetic","debug=tiny","test=false"]',
+                "hydra.run.dir={out}",
+            ),
+            note="its pre-training tiny too (pretrain.overrides)",
+        ),
+    ),
     (r"^python train\.py ", Run(append=(*TRAIN_TINY, "hydra.run.dir={out}"))),
     (r"^python eval\.py ", Run(append=(*EVAL_TINY, "hydra.run.dir={out}"))),
     (r"^python -m mtpp\.compare ", Run(append=(*EVAL_TINY, "hydra.run.dir={out}"))),
     (r"^python -m mtpp\.export_challenge ", Run()),
     (r"^python -m mtpp\.report .*--dry-run", Run()),
-    (r"^python -m mtpp\.report --run-missing --experiment tables$",
-     Run(append=("--extra", *TRAIN_TINY), note="its 4 jobs trained for real, tiny (--extra debug=tiny ...)",
-         timeout=420)),
-    (r"^python -m mtpp\.report --run-missing ",
-     Run(append=("--dry-run",), note="with --dry-run appended, the plan only (its jobs train for minutes each; "
-                                     "README's `--experiment tables` command trains its jobs for real, tiny)")),
+    (
+        r"^python -m mtpp\.report --run-missing --experiment tables$",
+        Run(
+            append=("--extra", *TRAIN_TINY),
+            note="its 4 jobs trained for real, tiny (--extra debug=tiny ...)",
+            timeout=420,
+        ),
+    ),
+    (
+        r"^python -m mtpp\.report --run-missing ",
+        Run(
+            append=("--dry-run",),
+            note="with --dry-run appended, the plan only (its jobs train for minutes each; "
+            "README's `--experiment tables` command trains its jobs for real, tiny)",
+        ),
+    ),
     (r"^python -m mtpp\.report( |$)", Run()),
     (r"^mtpp-world ", Run(append=("--scenes", "2"))),
     (r"^mtpp-data ", Run()),
-    (r"^python -m mtpp\.crossval ",
-     Skip("trains 2 methods x 4 folds for minutes each; tests/test_finetune.py runs the command with tiny folds")),
-    (r"^python -m mtpp\.sources\.realism default ",
-     Skip("reads the full default world (~30 s); tests/test_realism.py runs the same command on a small world")),
+    (
+        r"^python -m mtpp\.crossval ",
+        Skip("trains 2 methods x 4 folds for minutes each; tests/test_finetune.py runs the command with tiny folds"),
+    ),
+    (
+        r"^python -m mtpp\.sources\.realism default ",
+        Skip("reads the full default world (~30 s); tests/test_realism.py runs the same command on a small world"),
+    ),
 ]
 
 
@@ -240,9 +281,11 @@ def documented_count(comment: str) -> int | None:
 # Turning a documented command into argv
 # --------------------------------------------------------------------------------------------------------------
 
+
 def _fill(text: str, ctx: dict[str, str]) -> str:
-    return re.sub(r"\{(data|world|run|ckpt|predictions|scenarionet|tmp|out|multirun)\}", lambda m: ctx[m.group(1)],
-                  text)
+    return re.sub(
+        r"\{(data|world|run|ckpt|predictions|scenarionet|tmp|out|multirun)\}", lambda m: ctx[m.group(1)], text
+    )
 
 
 def _placeholders_of(command: str) -> str:
@@ -257,8 +300,9 @@ def to_argv(command: str, action: Run, ctx: dict[str, str]) -> tuple[list[str], 
     command = _placeholders_of(command)
     left = re.findall(r"<[\w .|-]+>", command)
     assert not left, f"unknown placeholder(s) {left} in {command!r}: add them to PLACEHOLDERS"
-    assert not re.search(r"(\s|^)(\||&&|\|\||;|>|<)(\s|$)", command), \
+    assert not re.search(r"(\s|^)(\||&&|\|\||;|>|<)(\s|$)", command), (
         f"{command!r} is a shell pipeline: give it its own entry in COMMANDS"
+    )
     argv = [_fill(t, ctx) for t in shlex.split(command)] + [_fill(t, ctx) for t in action.append]
     cwd = Path(ctx["work"])
     head = argv[0]
@@ -294,10 +338,12 @@ def console_script(name: str) -> list[str]:
 THREADS = {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 
 
-def run_argv(argv: list[str], cwd: Path, timeout: int, env: dict[str, str] | None = None
-             ) -> subprocess.CompletedProcess:
-    return subprocess.run(argv, cwd=cwd, capture_output=True, text=True, timeout=timeout,
-                          env={**os.environ, **THREADS, **(env or {})})
+def run_argv(
+    argv: list[str], cwd: Path, timeout: int, env: dict[str, str] | None = None
+) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        argv, cwd=cwd, capture_output=True, text=True, timeout=timeout, env={**os.environ, **THREADS, **(env or {})}
+    )
 
 
 def _tail(r: subprocess.CompletedProcess, n: int = 3000) -> str:
@@ -311,6 +357,7 @@ def slug(doc: DocCommand) -> str:
 # --------------------------------------------------------------------------------------------------------------
 # Dry composition of a multirun (Hydra's own basic-sweeper expansion, no job is run)
 # --------------------------------------------------------------------------------------------------------------
+
 
 def multirun_jobs(args: list[str], config: str = "train") -> list[list[str]]:
     """The job overrides `python train.py -m <args>` launches, each job composed once (it must compose)."""
@@ -338,6 +385,7 @@ def multirun_jobs(args: list[str], config: str = "train") -> list[list[str]]:
 # Module set-up: one tiny world, one cache, one tiny checkpoint and its predictions, shared by every command
 # --------------------------------------------------------------------------------------------------------------
 
+
 @pytest.fixture(scope="module")
 def ctx(tmp_path_factory) -> dict[str, str]:
     base = tmp_path_factory.mktemp("docs-commands")
@@ -345,19 +393,46 @@ def ctx(tmp_path_factory) -> dict[str, str]:
     work.mkdir()
     run = work / "outputs" / "train" / "setup"
     t0 = time.monotonic()
-    r = run_argv([sys.executable, str(ROOT / "train.py"), "experiment=quick", *[_fill(a, {"data": str(data)})
-                  for a in TRAIN_TINY], f"hydra.run.dir={run}"], work, 300)
+    r = run_argv(
+        [
+            sys.executable,
+            str(ROOT / "train.py"),
+            "experiment=quick",
+            *[_fill(a, {"data": str(data)}) for a in TRAIN_TINY],
+            f"hydra.run.dir={run}",
+        ],
+        work,
+        300,
+    )
     assert r.returncode == 0, "module set-up: the tiny main run failed\n" + _tail(r)
     ckpt = run / "checkpoints" / "last.ckpt"
     ev = work / "outputs" / "eval" / "setup"
-    r = run_argv([sys.executable, str(ROOT / "eval.py"), f"ckpt_path={ckpt}", "debug=tiny", f"paths.data_dir={data}",
-                  f"hydra.run.dir={ev}"], work, 300)
+    r = run_argv(
+        [
+            sys.executable,
+            str(ROOT / "eval.py"),
+            f"ckpt_path={ckpt}",
+            "debug=tiny",
+            f"paths.data_dir={data}",
+            f"hydra.run.dir={ev}",
+        ],
+        work,
+        300,
+    )
     assert r.returncode == 0, "module set-up: eval.py of the tiny checkpoint failed\n" + _tail(r)
     worlds = sorted((data / "worlds").glob("world-*"))
     assert len(worlds) == 1, worlds
     RESULTS["(module set-up: tiny train + eval)"] = ("ok", time.monotonic() - t0)
-    return {"data": str(data), "work": str(work), "tmp": str(base), "run": str(run), "ckpt": str(ckpt),
-            "predictions": str(ev / "predictions.npz"), "world": str(worlds[0]), "scenarionet": str(SCENARIONET)}
+    return {
+        "data": str(data),
+        "work": str(work),
+        "tmp": str(base),
+        "run": str(run),
+        "ckpt": str(ckpt),
+        "predictions": str(ev / "predictions.npz"),
+        "world": str(worlds[0]),
+        "scenarionet": str(SCENARIONET),
+    }
 
 
 class _Summary:
@@ -386,10 +461,12 @@ def summary_lines() -> list[str]:
     not_yet = [d for d in RUN if d.command not in RESULTS]
     runtime_skip = [d for d in RUN if RESULTS.get(d.command, ("",))[0].startswith("skipped")]
     occurrences = sum(len(d.where) for d in DOCS)
-    lines = [f"{len(DOCS)} documented commands ({occurrences} occurrences in {', '.join(DOC_FILES)}): "
-             f"{len(RUN)} run in CI, {len(SKIPPED)} not run in CI",
-             f"  this session: {len(ran)} ran and passed, {len(failed)} failed, {len(runtime_skip)} skipped at run "
-             f"time, {len(not_yet)} not run (deselected)"]
+    lines = [
+        f"{len(DOCS)} documented commands ({occurrences} occurrences in {', '.join(DOC_FILES)}): "
+        f"{len(RUN)} run in CI, {len(SKIPPED)} not run in CI",
+        f"  this session: {len(ran)} ran and passed, {len(failed)} failed, {len(runtime_skip)} skipped at run "
+        f"time, {len(not_yet)} not run (deselected)",
+    ]
     total = sum(s for _, s in RESULTS.values())
     if RESULTS:
         lines.append(f"  subprocess wall time: {total:.0f} s")
@@ -409,6 +486,7 @@ def summary_lines() -> list[str]:
 # --------------------------------------------------------------------------------------------------------------
 # The tests
 # --------------------------------------------------------------------------------------------------------------
+
 
 def test_the_docs_have_commands():
     assert len(DOCS) >= 20, [d.command for d in DOCS]  # the parser found the blocks
@@ -433,16 +511,23 @@ def test_parsing_handles_comments_continuations_and_placeholders(tmp_path):
         "text\n```bash\n# a comment line\npython train.py a=1 \\\n    b='x # y'   # a comment (2 runs)\n\n"
         "python eval.py baseline=cv   # or ca | ctrv\n```\n```\nsrc/\n  layout\n```\n"
         "```python\np = Predictor()\n```\n```\n.venv/bin/python benchmarks/bench_lanes.py  # lanes\n```\n"
-        "```\n$ lscpu | head\noutput line\n```\n```sh\npython eval.py baseline=cv\n```\n")
+        "```\n$ lscpu | head\noutput line\n```\n```sh\npython eval.py baseline=cv\n```\n"
+    )
     docs = parse_commands(["a.md"], root=tmp_path)
     assert [(d.command, d.comment) for d in docs] == [
-        ("python train.py a=1 b='x # y'", "a comment (2 runs)"), ("python eval.py baseline=cv", "or ca | ctrv"),
-        (".venv/bin/python benchmarks/bench_lanes.py", "lanes"), ("lscpu | head", "")]
+        ("python train.py a=1 b='x # y'", "a comment (2 runs)"),
+        ("python eval.py baseline=cv", "or ca | ctrv"),
+        (".venv/bin/python benchmarks/bench_lanes.py", "lanes"),
+        ("lscpu | head", ""),
+    ]
     assert docs[0].where == ["a.md:4"] and docs[1].where == ["a.md:7", "a.md:24"]  # the same command, merged
     assert documented_count(docs[0].comment) == 2 and documented_count("one after the other") is None
     assert handler("rm -rf outputs") is None  # an unknown command is not handled (and fails the test above)
-    argv, _ = to_argv("python eval.py x=outputs/train/<time>/checkpoints/last.ckpt", Run(append=("d={data}",)),
-                      {"work": "/w", "data": "/d", "ckpt": "/c.ckpt"})
+    argv, _ = to_argv(
+        "python eval.py x=outputs/train/<time>/checkpoints/last.ckpt",
+        Run(append=("d={data}",)),
+        {"work": "/w", "data": "/d", "ckpt": "/c.ckpt"},
+    )
     assert argv == [sys.executable, str(ROOT / "eval.py"), "x=/c.ckpt", "d=/d"]
     with pytest.raises(AssertionError, match="unknown placeholder"):
         to_argv("python eval.py x=outputs/<nope>/y", Run(), {"work": "/w"})
@@ -466,7 +551,7 @@ def test_documented_command_runs(doc: DocCommand, ctx):
 
     expected = documented_count(doc.comment)
     if "-m" in argv and "train.py" in " ".join(argv):  # a multirun: one metrics.json per job of the grid
-        args = argv[argv.index("-m") + 1:]
+        args = argv[argv.index("-m") + 1 :]
         jobs = multirun_jobs(args)
         done = sorted(Path(local["multirun"]).glob("*/metrics.json"))
         assert len(done) == len(jobs), f"{doc.id}: {len(jobs)} jobs planned, {len(done)} metrics.json written"
@@ -497,8 +582,10 @@ def test_documented_multirun_composes(doc: DocCommand):
     import importlib.util
 
     args = shlex.split(_fill(_placeholders_of(doc.command), defaultdict(lambda: "/placeholder")))[3:]
-    for launcher, module in (("joblib", "hydra_plugins.hydra_joblib_launcher"),
-                             ("submitit_slurm", "hydra_plugins.hydra_submitit_launcher")):
+    for launcher, module in (
+        ("joblib", "hydra_plugins.hydra_joblib_launcher"),
+        ("submitit_slurm", "hydra_plugins.hydra_submitit_launcher"),
+    ):
         if f"hydra/launcher={launcher}" in args and importlib.util.find_spec(module) is None:
             pytest.skip(f"{module} is not installed (pip install -e '.[sweep]'; make install does)")
     jobs = multirun_jobs(args)
@@ -527,15 +614,18 @@ def test_cuda_install_command_splits_the_torch_spec_from_its_index(tmp_path):
     assert r.returncode == 0, _tail(r)
     line = next(ln for ln in r.stdout.splitlines() if "pip install" in ln and "torch" in ln and "-e" not in ln)
     tokens = shlex.split(line)
-    reqs = tokens[tokens.index("install") + 1:]
+    reqs = tokens[tokens.index("install") + 1 :]
     assert "--index-url" in reqs and reqs[reqs.index("--index-url") + 1].startswith("https://download.pytorch.org/")
     assert all(" " not in t for t in reqs), reqs  # every requirement is one token
 
 
 def test_a_failed_run_leaves_no_empty_run_folder(tmp_path):
     """A run that fails before it wrote anything (here: a wrong dataroot) removes its outputs/train/<time>/."""
-    r = run_argv([sys.executable, str(ROOT / "train.py"), "data=nuscenes", f"data.dataroot={tmp_path / 'missing'}"],
-                 tmp_path, 300)
+    r = run_argv(
+        [sys.executable, str(ROOT / "train.py"), "data=nuscenes", f"data.dataroot={tmp_path / 'missing'}"],
+        tmp_path,
+        300,
+    )
     assert r.returncode == 2 and "mtpp: error:" in r.stderr, _tail(r)
     assert list((tmp_path / "outputs" / "train").iterdir()) == []
 
@@ -547,8 +637,12 @@ def test_summary(tmp_path_factory):
     print(text)
     out = Path(os.environ.get("MTPP_DOCS_SUMMARY") or tmp_path_factory.getbasetemp() / "docs_commands_summary.md")
     out.write_text(text)
-    counts = {"commands": len(DOCS), "run": len(RUN), "skipped": len(SKIPPED),
-              "skip_reasons": {d.command: handler(d.command).reason for d in SKIPPED},
-              "run_notes": {d.command: handler(d.command).note for d in RUN if handler(d.command) is not None}}
+    counts = {
+        "commands": len(DOCS),
+        "run": len(RUN),
+        "skipped": len(SKIPPED),
+        "skip_reasons": {d.command: handler(d.command).reason for d in SKIPPED},
+        "run_notes": {d.command: handler(d.command).note for d in RUN if handler(d.command) is not None},
+    }
     out.with_suffix(".json").write_text(json.dumps(counts, indent=1))
     assert len(RUN) + len(SKIPPED) == len(DOCS)

@@ -7,6 +7,7 @@ Every case ends either in
              the run goes on without NaN in the cached arrays.
 `test_summary` (last in the file) prints the case -> outcome table of the cases that ran.
 """
+
 from __future__ import annotations
 
 import json
@@ -105,11 +106,16 @@ def fake_scenario(lanes: bool = True) -> dict:
     pos = np.zeros((T, 3))
     pos[:, 0] = np.arange(T) * 1.0
     state = {"position": pos, "valid": np.ones(T, bool), "heading": np.zeros(T)}
-    features = {f"L{i}": {"type": "LANE_SURFACE_STREET", "polyline": [(x0, y, 0), (x0 + 100.0, y, 0)]}
-                for i, (x0, y) in enumerate([(-20.0, 0.0), (80.0, 0.0), (-20.0, 3.5), (80.0, 3.5)])}
-    return {"id": "fake", "metadata": {"sample_rate": 0.1, "ts": np.arange(T) * 0.1, "sdc_id": "ego"},
-            "tracks": {"car": {"type": "VEHICLE", "state": state}},
-            "map_features": features if lanes else {}}
+    features = {
+        f"L{i}": {"type": "LANE_SURFACE_STREET", "polyline": [(x0, y, 0), (x0 + 100.0, y, 0)]}
+        for i, (x0, y) in enumerate([(-20.0, 0.0), (80.0, 0.0), (-20.0, 3.5), (80.0, 3.5)])
+    }
+    return {
+        "id": "fake",
+        "metadata": {"sample_rate": 0.1, "ts": np.arange(T) * 0.1, "sdc_id": "ego"},
+        "tracks": {"car": {"type": "VEHICLE", "state": state}},
+        "map_features": features if lanes else {},
+    }
 
 
 # ---- nuScenes tables: errors -----------------------------------------------------------------------------
@@ -134,8 +140,14 @@ def test_dangling_instance_token(world):
     write(world, "sample_annotation", anns)
     with pytest.raises(DataError) as e:
         NuScenesSource(world)
-    error("dangling token (sample_annotation.instance_token)", e, "sample_annotation.json", anns[5]["token"],
-          "instance_token", "deadbeef")
+    error(
+        "dangling token (sample_annotation.instance_token)",
+        e,
+        "sample_annotation.json",
+        anns[5]["token"],
+        "instance_token",
+        "deadbeef",
+    )
 
 
 def test_dangling_log_token(world):
@@ -286,8 +298,7 @@ def test_scenarionet_without_lanes_has_no_samples(tmp_path):
     for n in "abcd":
         dump(fake_scenario(lanes=False), tmp_path / "data" / f"sd_{n}.pkl")
     with pytest.raises(DataError) as e:
-        datamodule({"_target_": "mtpp.sources.scenarionet.ScenarioNetSource", "root": str(tmp_path / "data")},
-                   tmp_path)
+        datamodule({"_target_": "mtpp.sources.scenarionet.ScenarioNetSource", "root": str(tmp_path / "data")}, tmp_path)
     error("ScenarioNet data without lanes", e, "no training samples", "report.json")
 
 
@@ -306,8 +317,15 @@ def test_empty_and_missing_dataroot(tmp_path, kind):
 # ---- through the real CLI: exit code 2, one line on stderr, no traceback --------------------------------
 def cli(tmp_path: Path, *overrides: str) -> subprocess.CompletedProcess:
     """train.py without debug=tiny: (kept minimal: each CLI case costs seconds)."""
-    args = [sys.executable, "train.py", f"paths.data_dir={tmp_path / 'data'}", f"hydra.run.dir={tmp_path / 'run'}",
-            "logger=csv", "data.process_workers=1", *overrides]
+    args = [
+        sys.executable,
+        "train.py",
+        f"paths.data_dir={tmp_path / 'data'}",
+        f"hydra.run.dir={tmp_path / 'run'}",
+        "logger=csv",
+        "data.process_workers=1",
+        *overrides,
+    ]
     return subprocess.run(args, cwd=ROOT, capture_output=True, text=True, timeout=300)
 
 
@@ -345,8 +363,9 @@ def test_cli_lane_model_on_scenarionet_without_lanes(tmp_path):
     folder.mkdir()
     for p in sorted(SCENARIONET.glob("*.pkl"))[:3]:
         data = pickle.loads(p.read_bytes())
-        data["map_features"] = {k: v for k, v in data["map_features"].items()
-                                if not str(v.get("type", "")).startswith("LANE")}
+        data["map_features"] = {
+            k: v for k, v in data["map_features"].items() if not str(v.get("type", "")).startswith("LANE")
+        }
         dump(data, folder / p.name)
     r = cli(tmp_path, "data=scenarionet", f"data.dataroot={folder}", "model=lane")
     cli_error("model=lane on ScenarioNet pickles without lanes", r, "no training samples")

@@ -4,6 +4,7 @@ gaps, checkpoints, the file system, config values, group options and Predictor i
 Outcomes are recorded in test_faults.OUTCOMES (the same table): "error", "dropped" (counted in the report),
 or "tolerated" (repaired or rebuilt, with a warning and counts). `test_summary_round2` (last) prints the totals.
 """
+
 from __future__ import annotations
 
 import json
@@ -124,15 +125,21 @@ def test_real_scenes_default_split_empty_test_before_training(tmp_path):
         name = f"sd_nuscenes_v1.0-mini_scene-{n}.pkl"
         (three / name).symlink_to(SCENARIONET / name)
     paper_lanes = {"on_lane": "centreline", "extension_backtrack": False, "unextendable_side": "drop"}  # these rules
-    dm = MTPPDataModule(source=sn_source(three), process=paper_lanes, cache_dir=str(tmp_path / "cache"),
-                        process_workers=1)
+    dm = MTPPDataModule(
+        source=sn_source(three), process=paper_lanes, cache_dir=str(tmp_path / "cache"), process_workers=1
+    )
     dm.prepare_data()
     dm.setup("fit")
     assert dm.split_sizes()["test"] == 0 and dm.split_sizes()["train"] > 0
     with pytest.raises(DataError) as e:
         dm.check_splits(test=True)
-    error("empty test split (real scenes 0553, 0757, 0796, default split)", e, "test split is empty", "have no samples",
-          "data.split.ratios")
+    error(
+        "empty test split (real scenes 0553, 0757, 0796, default split)",
+        e,
+        "test split is empty",
+        "have no samples",
+        "data.split.ratios",
+    )
     dm.check_splits(test=False)  # test=false: training may go on
 
 
@@ -289,10 +296,12 @@ def test_invalid_quaternions_counted_and_repaired(world, tiny_world, tmp_path, k
         known, same = known + k, same + s
     assert known > 0 and same >= 0.9 * known, (same, known)  # the repaired headings give the clean turn labels
     assert turns <= 1.3 * clean_turns, (turns, clean_turns)  # stopped cars without a heading are no "turns"
-    OUTCOMES[f"{kind} rotation quaternions"] = (f"dropped: headings_invalid={n}, headings_from_displacement="
-                                                f"{rep['headings_from_displacement']}, turns {clean_turns} -> {turns}, "
-                                                f"kept {clean['kept']} -> {rep['kept']}, turn label as clean on "
-                                                f"{same}/{known} repaired samples")
+    OUTCOMES[f"{kind} rotation quaternions"] = (
+        f"dropped: headings_invalid={n}, headings_from_displacement="
+        f"{rep['headings_from_displacement']}, turns {clean_turns} -> {turns}, "
+        f"kept {clean['kept']} -> {rep['kept']}, turn label as clean on "
+        f"{same}/{known} repaired samples"
+    )
 
 
 @needs_scenarionet
@@ -310,11 +319,13 @@ def test_scenarionet_all_nan_headings(tmp_path):
     known, same = repaired_agree(clean, broken)
     assert known > 0 and same >= 0.9 * known, (same, known)
     assert b["turn"].sum() <= 1.3 * a["turn"].sum(), (int(b["turn"].sum()), int(a["turn"].sum()))
-    OUTCOMES["ScenarioNet all-NaN headings"] = (f"dropped: headings_invalid={broken.counts['headings_invalid']}, "
-                                                f"from displacement {broken.counts['headings_from_displacement']}, "
-                                                f"turns {int(a['turn'].sum())} -> {int(b['turn'].sum())}, kept "
-                                                f"{ca['kept']} -> {cb['kept']}, turn label as clean on {same}/{known} "
-                                                f"repaired samples")
+    OUTCOMES["ScenarioNet all-NaN headings"] = (
+        f"dropped: headings_invalid={broken.counts['headings_invalid']}, "
+        f"from displacement {broken.counts['headings_from_displacement']}, "
+        f"turns {int(a['turn'].sum())} -> {int(b['turn'].sum())}, kept "
+        f"{ca['kept']} -> {cb['kept']}, turn label as clean on {same}/{known} "
+        f"repaired samples"
+    )
 
 
 def test_heading_fallback_is_causal():
@@ -338,8 +349,13 @@ def test_timeline_slots_rules():
     assert kept.all() and (slot == np.arange(10)).all() and not c
     ts = np.r_[np.arange(5), np.arange(8, 12), 200, 200.5] * 0.5  # 3 missing, then a 94 s jump of 2 keyframes
     kept, slot, c = timeline_slots(np.r_[ts[:3], ts[2] + 0.1, ts[3:]], 0.5)
-    assert c == {"timeline_gaps": 1, "keyframes_missing": 3, "keyframes_off_rate": 1, "timeline_cuts": 1,
-                 "keyframes_dropped_at_cut": 2}
+    assert c == {
+        "timeline_gaps": 1,
+        "keyframes_missing": 3,
+        "keyframes_off_rate": 1,
+        "timeline_cuts": 1,
+        "keyframes_dropped_at_cut": 2,
+    }
     assert slot[kept].tolist() == [0, 1, 2, 3, 4, 8, 9, 10, 11]
 
 
@@ -415,8 +431,14 @@ def ckpt(tmp_path) -> Path:
 
     model = MTPPModule(**TINY_MODEL)
     path = tmp_path / "model.ckpt"
-    torch.save({"state_dict": model.state_dict(), "hyper_parameters": dict(model.hparams),
-                "pytorch-lightning_version": L.__version__}, path)
+    torch.save(
+        {
+            "state_dict": model.state_dict(),
+            "hyper_parameters": dict(model.hparams),
+            "pytorch-lightning_version": L.__version__,
+        },
+        path,
+    )
     return path
 
 
@@ -429,9 +451,12 @@ def test_checkpoint_faults(ckpt, tmp_path):
     cut.write_bytes(ckpt.read_bytes()[:1000])
     junk = tmp_path / "junk.ckpt"
     junk.write_text("not a checkpoint")
-    cases = {"truncated checkpoint": (cut, "cut.ckpt"), "not a checkpoint": (junk, "junk.ckpt"),
-             "checkpoint path is a folder": (tmp_path, "is a folder"),
-             "checkpoint does not exist": (tmp_path / "nope.ckpt", "no such checkpoint")}
+    cases = {
+        "truncated checkpoint": (cut, "cut.ckpt"),
+        "not a checkpoint": (junk, "junk.ckpt"),
+        "checkpoint path is a folder": (tmp_path, "is a folder"),
+        "checkpoint does not exist": (tmp_path / "nope.ckpt", "no such checkpoint"),
+    }
     for case, (path, name) in cases.items():
         with pytest.raises((DataError, ConfigError)) as e:
             load_module(str(path), dm)
@@ -444,10 +469,22 @@ def test_checkpoint_faults(ckpt, tmp_path):
 def test_cli_eval_truncated_checkpoint(ckpt, tmp_path, tiny_world):
     cut = tmp_path / "cut.ckpt"
     cut.write_bytes(ckpt.read_bytes()[:1000])
-    r = subprocess.run([sys.executable, "eval.py", "data=nuscenes", f"data.dataroot={tiny_world}",
-                        f"paths.data_dir={tmp_path / 'data'}", f"hydra.run.dir={tmp_path / 'run'}",
-                        "data.process_workers=1", f"ckpt_path={cut}"], cwd=ROOT, capture_output=True, text=True,
-                       timeout=300)
+    r = subprocess.run(
+        [
+            sys.executable,
+            "eval.py",
+            "data=nuscenes",
+            f"data.dataroot={tiny_world}",
+            f"paths.data_dir={tmp_path / 'data'}",
+            f"hydra.run.dir={tmp_path / 'run'}",
+            "data.process_workers=1",
+            f"ckpt_path={cut}",
+        ],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     cli_error("eval.py with a truncated checkpoint", r, "cut.ckpt", "not a readable checkpoint")
 
 
@@ -488,8 +525,13 @@ def test_cli_config_value_and_unknown_group(tmp_path):
 
 def test_mtpp_world_arguments(tmp_path):
     for args, name in ((["--scenes", "0"], "--scenes"), (["--missing-connectors", "2"], "--missing-connectors")):
-        r = subprocess.run([sys.executable, "-m", "mtpp.sources.world.cli", "--out", str(tmp_path / "w"), *args],
-                           cwd=ROOT, capture_output=True, text=True, timeout=120)
+        r = subprocess.run(
+            [sys.executable, "-m", "mtpp.sources.world.cli", "--out", str(tmp_path / "w"), *args],
+            cwd=ROOT,
+            capture_output=True,
+            text=True,
+            timeout=120,
+        )
         cli_error(f"mtpp-world {' '.join(args)}", r, name)
     assert not (tmp_path / "w").exists()
 
@@ -502,8 +544,11 @@ def test_predictor_wrong_shapes():
     lane = {"L": np.stack([np.arange(0, 200.0, 1.0), np.zeros(200)], 1)}
     good = np.stack([np.arange(10.0), np.zeros(10)], 1)
     assert pred.predict({"a": good}, lane)["a"].paths is not None
-    for case, xy, name in (("xyz instead of xy", np.c_[good, np.zeros(10)], "xy[:, :2]"),
-                           ("transposed", good.T, "xy.T"), ("flat", good.ravel(), "(20,)")):
+    for case, xy, name in (
+        ("xyz instead of xy", np.c_[good, np.zeros(10)], "xy[:, :2]"),
+        ("transposed", good.T, "xy.T"),
+        ("flat", good.ravel(), "(20,)"),
+    ):
         with pytest.raises(DataError) as e:
             pred.predict({"a": xy}, lane)
         error(f"Predictor history {case}", e, "histories['a']", "(N, 2)", name)
@@ -516,7 +561,10 @@ def test_summary_round2(capsys):
     rows = [f"| {c} | {t.split(': ', 1)[0]} | {t.split(': ', 1)[1][:160]} |" for c, t in OUTCOMES.items()]
     totals = {k: kinds.count(k) for k in ("error", "dropped", "tolerated")}
     with capsys.disabled():
-        print("\nfault-injection summary (test_faults + round 2)\n| case | outcome | detail |\n|---|---|---|\n"
-              + "\n".join(rows) + f"\n{len(kinds)} cases: {totals['error']} error, {totals['dropped']} "
-              f"dropped-and-counted, {totals['tolerated']} tolerated")
+        print(
+            "\nfault-injection summary (test_faults + round 2)\n| case | outcome | detail |\n|---|---|---|\n"
+            + "\n".join(rows)
+            + f"\n{len(kinds)} cases: {totals['error']} error, {totals['dropped']} "
+            f"dropped-and-counted, {totals['tolerated']} tolerated"
+        )
     assert issubclass(DataError, MTPPError)

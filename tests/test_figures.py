@@ -1,4 +1,5 @@
 """The figure functions write commit-sized PNGs on a tiny synthetic world."""
+
 from __future__ import annotations
 
 import matplotlib.pyplot as plt
@@ -8,15 +9,20 @@ from matplotlib.colors import to_rgb
 
 from mtpp.report import figures as F
 
-WORLD = ["+world.scenes=3", "+world.seed=1", "+world.grid=[4,3]",
-         "+world.missing_connectors=0.1"]  # = conftest.TINY_WORLD
+WORLD = [
+    "+world.scenes=3",
+    "+world.seed=1",
+    "+world.grid=[4,3]",
+    "+world.missing_connectors=0.1",
+]  # = conftest.TINY_WORLD
 
 
 @pytest.fixture(scope="module")
 def cache(tiny_world, tmp_path_factory):
     data = tmp_path_factory.mktemp("fig-data")
-    return F.open_cache(overrides=[f"paths.data_dir={data}", f"data.dataroot={tiny_world.parent}",
-                                   "data.process_workers=1", *WORLD])
+    return F.open_cache(
+        overrides=[f"paths.data_dir={data}", f"data.dataroot={tiny_world.parent}", "data.process_workers=1", *WORLD]
+    )
 
 
 def test_lane_processing_figure(cache, tmp_path):
@@ -85,7 +91,13 @@ SCENARIONET = __import__("pathlib").Path(__file__).parents[2] / "shared" / "data
 @pytest.mark.skipif(not SCENARIONET.is_dir(), reason="shared ScenarioNet scenes not found")
 def test_plot_cli_on_a_scenarionet_cache(tmp_path):
     """mtpp-plot works on any source, including one without a scene filter (ScenarioNet)."""
-    cache = F.open_cache(overrides=[f"paths.data_dir={tmp_path / 'data'}", "data=scenarionet",
-                                    f"data.dataroot={SCENARIONET}", "data.process_workers=1"])
+    cache = F.open_cache(
+        overrides=[
+            f"paths.data_dir={tmp_path / 'data'}",
+            "data=scenarionet",
+            f"data.dataroot={SCENARIONET}",
+            "data.process_workers=1",
+        ]
+    )
     F.main(["--cache", str(cache.folder), "--auto", "1", "--kind", "lanes", "--out", str(tmp_path)])
     assert len(list(tmp_path.glob("lanes_*.png"))) == 1

@@ -1,6 +1,7 @@
 """Pre-training and fine-tuning (issue "Real traffic"): named-scene splits, init_from (weights only, a clear
 error on a shape mismatch), the cached pre-training of experiment=real, and the leave-one-scene-out command
 whose pooled table is the sample-weighted mean of its folds."""
+
 from __future__ import annotations
 
 import json
@@ -24,8 +25,11 @@ def test_named_scene_split():
     names = ["a", "b", "c", "d"]
     assert make_split("scenes", names, test=["c"]) == {"train": ["a", "b", "d"], "val": [], "test": ["c"]}
     assert make_split("scenes", names, test=["c"], val=["a"]) == {"train": ["b", "d"], "val": ["a"], "test": ["c"]}
-    assert make_split("scenes", names, test=["c"], val="train") == {"train": ["a", "b", "d"], "val": ["a", "b", "d"],
-                                                                    "test": ["c"]}
+    assert make_split("scenes", names, test=["c"], val="train") == {
+        "train": ["a", "b", "d"],
+        "val": ["a", "b", "d"],
+        "test": ["c"],
+    }
     with pytest.raises(ConfigError, match="data.split.test: no scene named 'x'"):
         make_split("scenes", names, test=["x"])
     with pytest.raises(ConfigError, match="share scenes"):
@@ -52,9 +56,20 @@ def test_init_from_loads_weights_and_refuses_other_shapes(data_dir, tmp_path, ti
     with pytest.raises(ConfigError, match="init_from=.*no such checkpoint"):
         init_weights(model, str(tmp_path / "missing.ckpt"))
     # through train.py: one line, exit code 2
-    r = subprocess.run([sys.executable, str(ROOT / "train.py"), f"paths.data_dir={data_dir}", "debug=tiny",
-                        f"init_from={ckpt}", "model.d_model=64", f"hydra.run.dir={tmp_path / 'd'}"],
-                       capture_output=True, text=True, timeout=300)
+    r = subprocess.run(
+        [
+            sys.executable,
+            str(ROOT / "train.py"),
+            f"paths.data_dir={data_dir}",
+            "debug=tiny",
+            f"init_from={ckpt}",
+            "model.d_model=64",
+            f"hydra.run.dir={tmp_path / 'd'}",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert r.returncode == 2 and "does not fit the model config" in r.stderr
     assert len([line for line in r.stderr.splitlines() if line.startswith("mtpp: error")]) == 1
 
@@ -79,9 +94,29 @@ def test_experiment_real_pretrains_once_then_fine_tunes(data_dir, tmp_path, tiny
 @pytest.mark.skipif(not REAL.is_dir(), reason="the shared real scenes are not here")
 def test_crossval_pools_the_folds(data_dir, tmp_path):
     out = tmp_path / "cv"
-    r = subprocess.run([sys.executable, "-m", "mtpp.crossval", "--dataroot", str(REAL), "--out", str(out),
-                        "--methods", "recipe", "paper", "--extra", "debug=tiny", f"paths.data_dir={data_dir}",
-                        "logger=csv", TINY_PRETRAIN], capture_output=True, text=True, timeout=900, cwd=ROOT)
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "mtpp.crossval",
+            "--dataroot",
+            str(REAL),
+            "--out",
+            str(out),
+            "--methods",
+            "recipe",
+            "paper",
+            "--extra",
+            "debug=tiny",
+            f"paths.data_dir={data_dir}",
+            "logger=csv",
+            TINY_PRETRAIN,
+        ],
+        capture_output=True,
+        text=True,
+        timeout=900,
+        cwd=ROOT,
+    )
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
     summary = json.loads((out / "crossval.json").read_text())
     folds = summary["folds"]["recipe"]

@@ -3,6 +3,7 @@ the raw ScenarioNet pickles, with filterpy's own KalmanFilter object and plain l
 
 Nothing of mtpp's processing is reused on the independent side: not the source, the smoother matrices, the
 frame, the baselines or the metrics; only the sample keys (scene, instance, keyframe) that were scored."""
+
 from __future__ import annotations
 
 import pickle
@@ -31,8 +32,10 @@ def raw_keyframes() -> dict[tuple[str, str], tuple[np.ndarray, np.ndarray]]:
             d = pickle.load(f)
         for tid, tr in d["tracks"].items():
             st = tr["state"]
-            out[(d["metadata"]["scenario_id"], tid)] = (np.asarray(st["position"])[::5, :2].astype(float),
-                                                        np.asarray(st["valid"])[::5].astype(bool))
+            out[(d["metadata"]["scenario_id"], tid)] = (
+                np.asarray(st["position"])[::5, :2].astype(float),
+                np.asarray(st["valid"])[::5].astype(bool),
+            )
     return out
 
 
@@ -70,15 +73,22 @@ def independent_cv(keys, raw, smoothing: str) -> dict[str, float]:
             errs = [np.hypot(*(past[-1] + k * v - xy[t + k])) for k in range(1, 2 * h + 1)]  # raw targets
             ade[h].append(sum(errs) / len(errs))
             fde[h].append(errs[-1])
-    return {**{f"ADE_{h}s": float(np.mean(v)) for h, v in ade.items()},
-            **{f"FDE_{h}s": float(np.mean(v)) for h, v in fde.items()}}
+    return {
+        **{f"ADE_{h}s": float(np.mean(v)) for h, v in ade.items()},
+        **{f"FDE_{h}s": float(np.mean(v)) for h, v in fde.items()},
+    }
 
 
 @pytest.mark.parametrize("smoothing", ["filter", "none"])
 def test_cv_row_equals_independent_computation(smoothing, tmp_path):
-    dm = MTPPDataModule(source={"_target_": "mtpp.sources.scenarionet.ScenarioNetSource", "root": str(DATA)},
-                        process={"smoothing": smoothing, "raster_size": 0}, split={"ratios": [0, 0, 1]},
-                        cache_dir=str(tmp_path), process_workers=1, eval_batch_size=256)
+    dm = MTPPDataModule(
+        source={"_target_": "mtpp.sources.scenarionet.ScenarioNetSource", "root": str(DATA)},
+        process={"smoothing": smoothing, "raster_size": 0},
+        split={"ratios": [0, 0, 1]},
+        cache_dir=str(tmp_path),
+        process_workers=1,
+        eval_batch_size=256,
+    )
     dm.prepare_data()
     dm.setup("test")
     pred = baseline_predictions("cv", dm.cache, dm.rows["test"])

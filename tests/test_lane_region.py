@@ -1,5 +1,6 @@
 """Keeping moving vehicles: the lane-region on-lane test, backtracking extension and masked side lanes, on
 hand-built geometry with known answers; LaneIndex against the reference with these rules; the real scenes."""
+
 from __future__ import annotations
 
 import importlib.util
@@ -138,14 +139,21 @@ def test_side_lane_that_cannot_be_extended_is_masked():
 
 def test_lane_index_equals_reference_with_the_new_rules():
     raw, succ = bench.make_grid_map(n_blocks=1, lanes_per_dir=2, seed=3)
-    polys = {k: shapely.buffer(shapely.LineString(v), 1.75, cap_style="flat")
-             for i, (k, v) in enumerate(sorted(raw.items())) if i % 3}
+    polys = {
+        k: shapely.buffer(shapely.LineString(v), 1.75, cap_style="flat")
+        for i, (k, v) in enumerate(sorted(raw.items()))
+        if i % 3
+    }
     index = LaneIndex(raw, successors=succ, polygons=polys)
     pos, vel = bench.random_agents(raw, 1500, seed=5)
     reasons = Counter()
     for k, (p, v) in enumerate(zip(pos, vel)):
-        kw = dict(NEW, moving=bool(k % 2), extension="graph" if k % 5 == 0 else "geometric",
-                  min_side_offset=1.5 if k % 4 == 0 else 0.0)
+        kw = dict(
+            NEW,
+            moving=bool(k % 2),
+            extension="graph" if k % 5 == 0 else "geometric",
+            min_side_offset=1.5 if k % 4 == 0 else 0.0,
+        )
         fast = index.select(p, v, **kw)
         ref = select_lanes_with_reason(p, v, index.resampled, successors=succ, region=index.region, **kw)
         assert bench.same_result(fast, ref), (k, fast, ref)

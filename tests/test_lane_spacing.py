@@ -3,6 +3,7 @@
 Each chunk is resampled on its own at 0, 5, 10, ... m (its last partial step dropped), so the chain of
 stitched chunks is resampled again along its polyline, from the nearest point l_a on.
 """
+
 from __future__ import annotations
 
 import importlib.util
@@ -42,8 +43,14 @@ def both(raw, position, direction, successors=None, spacing=5.0, min_side_offset
     kw["min_side_offset"] = min_side_offset
     index = LaneIndex(raw, successors=successors, spacing=spacing)
     fast = index.select(np.asarray(position, float), np.asarray(direction, float), **kw)
-    ref = select_lanes_with_reason(np.asarray(position, float), np.asarray(direction, float), index.resampled,
-                                   spacing=spacing, successors=successors, **kw)
+    ref = select_lanes_with_reason(
+        np.asarray(position, float),
+        np.asarray(direction, float),
+        index.resampled,
+        spacing=spacing,
+        successors=successors,
+        **kw,
+    )
     assert bench.same_result(fast, ref), (fast, ref)
     return ref
 
@@ -150,8 +157,9 @@ def test_random_agents_points_are_on_the_stitched_polyline(extension):
             continue
         for k in np.flatnonzero(sel.mask):
             poly = stitched_polyline(index, sel.lane_ids[k], sel.nearest[k])
-            want = shapely.get_coordinates(shapely.line_interpolate_point(shapely.LineString(poly),
-                                                                          5.0 * np.arange(18)))
+            want = shapely.get_coordinates(
+                shapely.line_interpolate_point(shapely.LineString(poly), 5.0 * np.arange(18))
+            )
             np.testing.assert_allclose(sel.points[k], want, atol=1e-6)
             np.testing.assert_array_equal(sel.points[k, 0], sel.nearest[k])
             checked += 1

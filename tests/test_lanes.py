@@ -1,4 +1,5 @@
 """Lane processing on hand-built geometry with known answers, and LaneIndex against the reference."""
+
 from __future__ import annotations
 
 import dataclasses
@@ -43,8 +44,9 @@ def both(raw, position, direction, successors=None, **kw):
     """Run LaneIndex and the reference on the same resampled lanes; they must agree. Returns the result."""
     index = LaneIndex(raw, successors=successors)
     fast = index.select(np.asarray(position, float), np.asarray(direction, float), **kw)
-    ref = select_lanes_with_reason(np.asarray(position, float), np.asarray(direction, float), index.resampled,
-                                   successors=successors, **kw)
+    ref = select_lanes_with_reason(
+        np.asarray(position, float), np.asarray(direction, float), index.resampled, successors=successors, **kw
+    )
     assert bench.same_result(fast, ref), (fast, ref)
     return ref
 
@@ -65,8 +67,14 @@ def test_resample_spacing_and_endpoints():
 def test_unusable_lanes_are_skipped_and_reported():
     with pytest.raises(DataError):
         resample_centerline(np.array([[1.0, 1.0], [1.0, 1.0]]))
-    lanes, skipped = resample_lanes({"ok": line(0, 0, 10, 0), "dot": np.ones((3, 2)), "one": np.zeros((1, 2)),
-                                     "nan": np.array([[0.0, 0.0], [np.nan, 1.0]])})
+    lanes, skipped = resample_lanes(
+        {
+            "ok": line(0, 0, 10, 0),
+            "dot": np.ones((3, 2)),
+            "one": np.zeros((1, 2)),
+            "nan": np.array([[0.0, 0.0], [np.nan, 1.0]]),
+        }
+    )
     assert list(lanes) == ["ok"] and skipped == ("dot", "nan", "one")
     assert LaneIndex({"ok": line(0, 0, 10, 0), "dot": np.ones((3, 2))}).skipped == ("dot",)
 
@@ -140,8 +148,16 @@ def test_off_lane_agent_is_dropped():
 @pytest.mark.parametrize("deg", [0.0, 37.0])
 @pytest.mark.parametrize("extension", ["geometric", "graph"])
 def test_extension_across_chunk_joins(deg, extension):
-    raw = rotate({"A": line(0, 0, 30, 0), "B": line(30, 0, 55, 0), "C": line(55, 0, 80, 0),
-                  "D": line(80, 0, 105, 0), "E": line(105, 0, 130, 0)}, deg)
+    raw = rotate(
+        {
+            "A": line(0, 0, 30, 0),
+            "B": line(30, 0, 55, 0),
+            "C": line(55, 0, 80, 0),
+            "D": line(80, 0, 105, 0),
+            "E": line(105, 0, 130, 0),
+        },
+        deg,
+    )
     succ = {"A": ["B"], "B": ["C"], "C": ["D"], "D": ["E"]}
     u = np.array([np.cos(np.radians(deg)), np.sin(np.radians(deg))])
     sel, _ = both(raw, 1.0 * u, u, successors=succ, extension=extension)

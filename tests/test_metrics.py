@@ -1,4 +1,5 @@
 """Displacement metrics and lane accuracy against a naive Python loop, accumulated over batches."""
+
 from __future__ import annotations
 
 import math
@@ -69,8 +70,7 @@ def test_metrics_match_naive_loop(k, horizon_steps):
 def test_top_path_follows_probs():
     target = torch.zeros(1, 12, 2)
     paths = torch.stack([torch.full((12, 2), 3.0), torch.zeros(12, 2), torch.full((12, 2), 1.0)])[None]
-    for probs, want in [([0.2, 0.7, 0.1], 0.0), ([0.6, 0.3, 0.1], 3.0 * math.sqrt(2)),
-                        ([0.1, 0.2, 0.7], math.sqrt(2))]:
+    for probs, want in [([0.2, 0.7, 0.1], 0.0), ([0.6, 0.3, 0.1], 3.0 * math.sqrt(2)), ([0.1, 0.2, 0.7], math.sqrt(2))]:
         m = FDE(12)
         m.update(paths, torch.tensor([probs]), target)
         assert m.compute().item() == pytest.approx(want)

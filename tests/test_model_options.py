@@ -1,5 +1,6 @@
 """Model options beyond the paper (issue "Real traffic"), with known answers: decoding relative to the
 constant-velocity prior, the MSE scale and lane-classifier label smoothing in the loss."""
+
 from __future__ import annotations
 
 import math

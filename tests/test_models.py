@@ -1,6 +1,7 @@
 """MTPP model: the composed configs carry the paper's sizes, forward shapes, lane masking, AR vs NAR,
 incremental == naive decoding (the training loop and the fast inference loop), the loss formula, overfitting a
 tiny batch, checkpoint round-trip."""
+
 from __future__ import annotations
 
 import itertools
@@ -20,8 +21,19 @@ from mtpp.models import LaneEncoder, MTPPModule, MTPPNet, NoMapEncoder, RasterEn
 from mtpp.models.layers import LayerRollout, cached_layer_step, causal_mask, project_memory
 
 COMBOS = list(itertools.product(["none", "map", "lane"], ["ar", "nar"]))
-TINY = dict(d_model=16, encoder_layers=2, decoder_layers=2, heads=2, ff_dim=32, dropout=0.0, fusion_dim=32,
-            map_dim=8, raster_size=16, classifier_dim=16, generator_dim=16)
+TINY = dict(
+    d_model=16,
+    encoder_layers=2,
+    decoder_layers=2,
+    heads=2,
+    ff_dim=32,
+    dropout=0.0,
+    fusion_dim=32,
+    map_dim=8,
+    raster_size=16,
+    classifier_dim=16,
+    generator_dim=16,
+)
 
 
 def sample(h: int = 5, r: int = 16, seed: int | None = None) -> Batch:
@@ -31,10 +43,18 @@ def sample(h: int = 5, r: int = 16, seed: int | None = None) -> Batch:
     lanes = torch.randn(3, 18, 2, generator=g) + torch.arange(18.0)[:, None] * torch.tensor([5.0, 0.0])
     mask = torch.tensor([True, True, bool(torch.rand(1, generator=g) > 0.5)])
     lanes[~mask] = 0.0
-    return Batch(history=torch.randn(h, 2, generator=g), features=torch.randn(h, 6, generator=g), future=future,
-                 lanes=lanes, lane_mask=mask, lane_label=torch.randint(0, 2, (), generator=g),
-                 raster=torch.rand(1, r, r, generator=g), origin=torch.zeros(2, dtype=torch.float64),
-                 rotation=torch.zeros((), dtype=torch.float64), index=torch.randint(0, 1000, (), generator=g))
+    return Batch(
+        history=torch.randn(h, 2, generator=g),
+        features=torch.randn(h, 6, generator=g),
+        future=future,
+        lanes=lanes,
+        lane_mask=mask,
+        lane_label=torch.randint(0, 2, (), generator=g),
+        raster=torch.rand(1, r, r, generator=g),
+        origin=torch.zeros(2, dtype=torch.float64),
+        rotation=torch.zeros((), dtype=torch.float64),
+        index=torch.randint(0, 1000, (), generator=g),
+    )
 
 
 def batch(b: int = 4, seed: int = 0) -> Batch:
@@ -57,8 +77,11 @@ def test_composed_config_has_paper_sizes(map_kind, decoding, compose_config):
     for layer in [*enc, *dec]:
         assert layer.self_attn.num_heads == 8 and layer.linear1.out_features == 512
     assert net.fusion.out_features == 512
-    assert (net.classifier.fc1.in_features, net.classifier.fc1.out_features, net.classifier.fc2.out_features) \
-        == (512, 256, 3)
+    assert (net.classifier.fc1.in_features, net.classifier.fc1.out_features, net.classifier.fc2.out_features) == (
+        512,
+        256,
+        3,
+    )
     assert (net.decoder.generator.fc1.out_features, net.decoder.generator.fc2.out_features) == (256, 2)
     if map_kind == "map":
         convs = [m for m in net.map_encoder.cnn if isinstance(m, nn.Conv2d)]
@@ -81,8 +104,9 @@ def test_composed_config_has_paper_sizes(map_kind, decoding, compose_config):
 @pytest.mark.parametrize("map_kind,decoding", COMBOS)
 def test_forward_shapes(map_kind, decoding, compose_config):
     sizes = [f"model.{k}={v}" for k, v in TINY.items() if k != "raster_size"]
-    cfg = compose_config("train", f"model={map_kind}", f"decoding={decoding}", *sizes,
-                         f"data.process.raster_size={TINY['raster_size']}")
+    cfg = compose_config(
+        "train", f"model={map_kind}", f"decoding={decoding}", *sizes, f"data.process.raster_size={TINY['raster_size']}"
+    )
     assert cfg.model.raster_size == TINY["raster_size"]  # interpolated from the data
     module = hydra.utils.instantiate(cfg.model)
     x = batch(3)
@@ -168,8 +192,9 @@ def test_layer_rollout_matches_layer(norm_first, activation, memory_len):
     """The inference step over its preallocated cache gives the layer's causal output position by position
     (MTPP's two memory tokens take the sigmoid form of the cross-attention, other lengths the softmax)."""
     torch.manual_seed(0)
-    layer = nn.TransformerDecoderLayer(16, 4, 32, 0.1, activation=activation, batch_first=True,
-                                       norm_first=norm_first).eval()
+    layer = nn.TransformerDecoderLayer(
+        16, 4, 32, 0.1, activation=activation, batch_first=True, norm_first=norm_first
+    ).eval()
     tgt, mem = torch.randn(3, 7, 16), torch.randn(3, memory_len, 16)
     with torch.no_grad():
         full = layer(tgt, mem, tgt_mask=causal_mask(7, tgt.device))  # (3, 7, 16)
@@ -238,8 +263,9 @@ def test_loss_is_alpha_mse_plus_one_minus_alpha_ce(map_kind):
     if map_kind == "lane":
         want_label = x.lane_label
     else:
-        ade = torch.stack([torch.stack([(out.paths[b, k] - x.future[b]).norm(dim=-1).mean() for k in range(3)])
-                           for b in range(4)])
+        ade = torch.stack(
+            [torch.stack([(out.paths[b, k] - x.future[b]).norm(dim=-1).mean() for k in range(3)]) for b in range(4)]
+        )
         want_label = ade.argmin(-1)
     assert torch.equal(label, want_label)
     chosen = torch.stack([out.paths[b, want_label[b]] for b in range(4)])
@@ -277,8 +303,15 @@ def test_non_finite_loss_names_the_samples():
 def test_checkpoint_round_trip_and_predict(tmp_path):
     module = tiny("lane", "nar", dropout=0.1)
     loader = DataLoader([sample(seed=i) for i in range(8)], batch_size=4, collate_fn=Batch.collate)
-    trainer = L.Trainer(max_steps=2, accelerator="cpu", logger=False, enable_checkpointing=True,
-                        default_root_dir=tmp_path, enable_progress_bar=False, enable_model_summary=False)
+    trainer = L.Trainer(
+        max_steps=2,
+        accelerator="cpu",
+        logger=False,
+        enable_checkpointing=True,
+        default_root_dir=tmp_path,
+        enable_progress_bar=False,
+        enable_model_summary=False,
+    )
     trainer.fit(module, loader, loader)
     ckpt = trainer.checkpoint_callback.best_model_path
     assert ckpt
@@ -299,8 +332,15 @@ def test_validation_logs_prediction_figures(tmp_path):
 
     module = tiny("lane", "ar")
     loader = DataLoader([sample(seed=i) for i in range(4)], batch_size=4, collate_fn=Batch.collate)
-    trainer = L.Trainer(max_epochs=1, accelerator="cpu", logger=TensorBoardLogger(tmp_path), num_sanity_val_steps=0,
-                        enable_checkpointing=False, enable_progress_bar=False, enable_model_summary=False)
+    trainer = L.Trainer(
+        max_epochs=1,
+        accelerator="cpu",
+        logger=TensorBoardLogger(tmp_path),
+        num_sanity_val_steps=0,
+        enable_checkpointing=False,
+        enable_progress_bar=False,
+        enable_model_summary=False,
+    )
     trainer.fit(module, loader, loader)
     events = list(Path(trainer.logger.log_dir).glob("events.out.tfevents.*"))
     assert events and any(b"val/predictions" in e.read_bytes() for e in events)

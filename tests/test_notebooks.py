@@ -1,4 +1,5 @@
 """Both tutorial notebooks run top to bottom on a tiny world (nbclient, the venv's own kernel)."""
+
 from __future__ import annotations
 
 import os

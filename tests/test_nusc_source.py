@@ -1,4 +1,5 @@
 """NuScenesSource over the synthetic world: the tracks and lanes the generator wrote, and DataError cases."""
+
 import json
 import math
 import shutil
@@ -68,8 +69,12 @@ def test_lanes_and_drivable(scenes):
             for o in lg.successors[t]:
                 assert t in lg.predecessors[o]
                 assert np.linalg.norm(lg.centerlines[o][0] - line[-1]) < 1e-3
-        inside = [sc.drivable.contains(Point(*tr.xy[k])) for tr in sc.tracks.values() if tr.is_vehicle
-                  for k in np.flatnonzero(tr.valid)]
+        inside = [
+            sc.drivable.contains(Point(*tr.xy[k]))
+            for tr in sc.tracks.values()
+            if tr.is_vehicle
+            for k in np.flatnonzero(tr.valid)
+        ]
         assert np.mean(inside) > 0.99
 
 

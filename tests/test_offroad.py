@@ -1,5 +1,6 @@
 """Off-road rate: offroad_flags on hand-built geometry, the metric's states, and (slow) the devkit's
 raster OffRoadRate on a synthetic world."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -32,16 +33,18 @@ def naive_flags(paths, scene_idx, cache):
 
 def test_flags_on_hand_built_geometry():
     t = np.arange(1, 7, dtype=np.float64)[:, None]  # (6, 1)
-    paths = np.stack([
-        np.c_[5 + 10 * t[:, 0], np.full(6, 5.0)],  # along the horizontal leg: on road
-        np.c_[np.full(6, 5.0), 5 + 10 * t[:, 0]],  # up the vertical leg: on road
-        np.c_[5 + 10 * t[:, 0], 5 + 10 * t[:, 0]],  # diagonal: cuts the corner into the inside of the L
-        np.c_[np.full(6, 5.0), 5 + 20 * t[:, 0]],  # leaves the vertical leg at y > 100
-        np.c_[np.zeros(6), np.zeros(6)],  # scene 1: standing in the square
-        np.c_[t[:, 0], np.zeros(6)],  # scene 1: reaches x = 6 > 5
-        np.c_[np.zeros(6), np.zeros(6)],  # scene 2: unknown
-        np.c_[np.full(6, 5.0), np.r_[5.0, np.nan, 5.0, 5.0, 5.0, 5.0]],  # NaN point: outside
-    ])
+    paths = np.stack(
+        [
+            np.c_[5 + 10 * t[:, 0], np.full(6, 5.0)],  # along the horizontal leg: on road
+            np.c_[np.full(6, 5.0), 5 + 10 * t[:, 0]],  # up the vertical leg: on road
+            np.c_[5 + 10 * t[:, 0], 5 + 10 * t[:, 0]],  # diagonal: cuts the corner into the inside of the L
+            np.c_[np.full(6, 5.0), 5 + 20 * t[:, 0]],  # leaves the vertical leg at y > 100
+            np.c_[np.zeros(6), np.zeros(6)],  # scene 1: standing in the square
+            np.c_[t[:, 0], np.zeros(6)],  # scene 1: reaches x = 6 > 5
+            np.c_[np.zeros(6), np.zeros(6)],  # scene 2: unknown
+            np.c_[np.full(6, 5.0), np.r_[5.0, np.nan, 5.0, 5.0, 5.0, 5.0]],  # NaN point: outside
+        ]
+    )
     scene = np.array([0, 0, 0, 0, 1, 1, 2, 0])
     cache = FakeCache()
     offroad, known = offroad_flags(paths, scene, cache)
@@ -100,9 +103,12 @@ def test_agrees_with_devkit_offroad_rate(tiny_world, tmp_path):
     from mtpp.export_challenge import sample_token_lookup
     from mtpp.predictions import ground_truth_world, sample_keys
 
-    dm = MTPPDataModule(source={"_target_": "mtpp.sources.NuScenesSource", "dataroot": str(tiny_world),
-                                "version": "v1.0-trainval"},
-                        process={"smoothing": False}, cache_dir=str(tmp_path / "cache"), process_workers=1)
+    dm = MTPPDataModule(
+        source={"_target_": "mtpp.sources.NuScenesSource", "dataroot": str(tiny_world), "version": "v1.0-trainval"},
+        process={"smoothing": False},
+        cache_dir=str(tmp_path / "cache"),
+        process_workers=1,
+    )
     dm.prepare_data()
     dm.setup()
     rows = np.arange(len(dm.cache))
@@ -114,9 +120,11 @@ def test_agrees_with_devkit_offroad_rate(tiny_world, tmp_path):
     side = np.where(np.linalg.norm(v, axis=1, keepdims=True) > 0.05, v[:, ::-1] * [-1, 1], [0.0, 1.0])
     side /= np.linalg.norm(side, axis=1, keepdims=True)  # (N, 2) unit, left of the heading
     drift = cv + 1.5 * side[:, None] * t  # 1.5 m/step sideways: 18 m off at 6 s
-    methods = {"ground truth": ground_truth_world(dm.cache, rows),
-               "cv": frame_to_world(cv, a["origin"][rows], a["rotation"][rows]),
-               "cv + drift": frame_to_world(drift, a["origin"][rows], a["rotation"][rows])}
+    methods = {
+        "ground truth": ground_truth_world(dm.cache, rows),
+        "cv": frame_to_world(cv, a["origin"][rows], a["rotation"][rows]),
+        "cv + drift": frame_to_world(drift, a["origin"][rows], a["rotation"][rows]),
+    }
 
     helper = PredictHelper(NuScenes(version="v1.0-trainval", dataroot=str(tiny_world), verbose=False))
     devkit = DevkitOffRoadRate(helper, [RowMean()])
@@ -127,11 +135,14 @@ def test_agrees_with_devkit_offroad_rate(tiny_world, tmp_path):
     for name, paths in methods.items():
         ours, known = offroad_flags(paths, np.asarray(a["scene"])[rows], dm.cache)
         assert known.all()
-        theirs = np.array([devkit(None, Prediction(inst, tok, p[None], np.ones(1)))[0] > 0
-                           for (inst, tok), p in zip(tokens, paths)])
+        theirs = np.array(
+            [devkit(None, Prediction(inst, tok, p[None], np.ones(1)))[0] > 0 for (inst, tok), p in zip(tokens, paths)]
+        )
         report[name] = (ours.mean(), theirs.mean(), (ours == theirs).mean())
-        print(f"{name}: {len(rows)} samples, off-road ours {ours.mean():.4f} devkit {theirs.mean():.4f}, "
-              f"per-sample agreement {(ours == theirs).mean():.4f}")
+        print(
+            f"{name}: {len(rows)} samples, off-road ours {ours.mean():.4f} devkit {theirs.mean():.4f}, "
+            f"per-sample agreement {(ours == theirs).mean():.4f}"
+        )
     for name, (ours, theirs, agree) in report.items():
         assert abs(ours - theirs) < 0.02, name
         assert agree > 0.97, name

@@ -1,6 +1,7 @@
 """The package is installable: a wheel built from the checkout ships every config (conf/ as mtpp/conf/) and its
 console scripts, and run from outside the checkout, with nothing but the wheel's files, `mtpp-train --cfg job`
 composes and `mtpp-world --help` answers."""
+
 from __future__ import annotations
 
 import os
@@ -29,8 +30,23 @@ def wheel(tmp_path_factory) -> Path:
             tree.mkdir(exist_ok=True)
             shutil.copy2(src, tree / name)
     shutil.rmtree(tree / "src" / "mtpp" / "conf", ignore_errors=True)  # a copy left by an in-tree build
-    r = subprocess.run([sys.executable, "-m", "pip", "wheel", str(tree), "--no-deps", "--no-build-isolation", "-q",
-                        "-w", str(tmp / "dist")], capture_output=True, text=True, timeout=300)
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "pip",
+            "wheel",
+            str(tree),
+            "--no-deps",
+            "--no-build-isolation",
+            "-q",
+            "-w",
+            str(tmp / "dist"),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert r.returncode == 0, r.stderr[-3000:]
     (found,) = (tmp / "dist").glob("mtpp-*.whl")
     return found
@@ -60,11 +76,18 @@ def test_installed_package_runs_outside_the_checkout(wheel, tmp_path):
 
     def script(name: str, module: str, *args: str) -> subprocess.CompletedProcess:
         code = f"import sys; sys.argv[0] = {name!r}; from {module} import main; sys.exit(main())"
-        return subprocess.run([sys.executable, "-c", code, *args], cwd=elsewhere, env=env, capture_output=True,
-                              text=True, timeout=300)
+        return subprocess.run(
+            [sys.executable, "-c", code, *args], cwd=elsewhere, env=env, capture_output=True, text=True, timeout=300
+        )
 
-    r = subprocess.run([sys.executable, "-c", "import mtpp.cli; print(mtpp.cli.CONF_DIR)"], cwd=elsewhere, env=env,
-                       capture_output=True, text=True, timeout=60)
+    r = subprocess.run(
+        [sys.executable, "-c", "import mtpp.cli; print(mtpp.cli.CONF_DIR)"],
+        cwd=elsewhere,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert r.returncode == 0 and Path(r.stdout.strip()) == site / "mtpp" / "conf", (r.stdout, r.stderr[-2000:])
     r = script("mtpp-train", "mtpp.train", "--cfg", "job", "model=map", "decoding=nar")
     assert r.returncode == 0, r.stderr[-3000:]

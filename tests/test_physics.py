@@ -1,4 +1,5 @@
 """Physics baselines are exact on the motions they model."""
+
 from __future__ import annotations
 
 import numpy as np

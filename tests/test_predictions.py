@@ -1,5 +1,6 @@
 """mtpp.predictions: the sample keys are SampleCache.sample_id, files round-trip and bad ones are one-line
 DataErrors naming the file, rows match by key, and the frame -> world conversion inverts the cache's frame."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -39,8 +40,9 @@ def test_keys_world_and_round_trip(cache, tmp_path):
     assert np.abs(world[:, -1] - a["origin"][rows]).max() < 1e-9  # the current point is the frame's origin
     gt = ground_truth_world(cache, rows)
     pred = predictions_of(cache, rows, np.asarray(a["future"][rows])[:, None], frame=True)
-    assert [(s, i, k) for s, i, k in zip(pred["scene"], pred["instance"], pred["keyframe"])] == \
-        [cache.sample_id(r) for r in rows]
+    assert [(s, i, k) for s, i, k in zip(pred["scene"], pred["instance"], pred["keyframe"])] == [
+        cache.sample_id(r) for r in rows
+    ]
     np.testing.assert_allclose(pred["paths"][:, 0], gt, atol=1e-9)
     path = save_predictions(tmp_path / "p.npz", pred)
     back = load_predictions(path)

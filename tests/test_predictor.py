@@ -1,5 +1,6 @@
 """Predictor: online inference equals the training pipeline (process_scene -> cache -> SampleDataset ->
 MTPPModule.forward) mapped to world coordinates, on a hand-built scene and a real Lightning checkpoint."""
+
 from __future__ import annotations
 
 import lightning as L
@@ -55,18 +56,31 @@ def road_scene(T: int = 40) -> Scene:
         "west": car(380 - 9 * ts, np.full(T, -3.5)),
         "parked": Track(xy=np.tile([100.0, 9.0], (T, 1)), valid=ones, heading=np.zeros(T), category="vehicle.car"),
     }
-    return Scene(name="scene-0001", map_name="boston-seaport", dt=0.5, timestamps=ts, tracks=tracks,
-                 lanes=LaneGraph(lanes, succ, {}), drivable=box(-5, -6, 405, 6))
+    return Scene(
+        name="scene-0001",
+        map_name="boston-seaport",
+        dt=0.5,
+        timestamps=ts,
+        tracks=tracks,
+        lanes=LaneGraph(lanes, succ, {}),
+        drivable=box(-5, -6, 405, 6),
+    )
 
 
 def random_batch(b: int, seed: int) -> Batch:
     g = torch.Generator().manual_seed(seed)
-    return Batch(history=torch.randn(b, 5, 2, generator=g), features=torch.randn(b, 5, 6, generator=g),
-                 future=torch.randn(b, 12, 2, generator=g).cumsum(1),
-                 lanes=torch.randn(b, 3, 18, 2, generator=g).cumsum(2), lane_mask=torch.ones(b, 3, dtype=torch.bool),
-                 lane_label=torch.ones(b, dtype=torch.long), raster=torch.rand(b, 1, R, R, generator=g),
-                 origin=torch.zeros(b, 2, dtype=torch.float64), rotation=torch.zeros(b, dtype=torch.float64),
-                 index=torch.arange(b))
+    return Batch(
+        history=torch.randn(b, 5, 2, generator=g),
+        features=torch.randn(b, 5, 6, generator=g),
+        future=torch.randn(b, 12, 2, generator=g).cumsum(1),
+        lanes=torch.randn(b, 3, 18, 2, generator=g).cumsum(2),
+        lane_mask=torch.ones(b, 3, dtype=torch.bool),
+        lane_label=torch.ones(b, dtype=torch.long),
+        raster=torch.rand(b, 1, R, R, generator=g),
+        origin=torch.zeros(b, 2, dtype=torch.float64),
+        rotation=torch.zeros(b, dtype=torch.float64),
+        index=torch.arange(b),
+    )
 
 
 @pytest.fixture(scope="module", params=["lane", "map"])
@@ -76,8 +90,15 @@ def checkpoint(request, tmp_path_factory):
     module = MTPPModule(map_encoder=request.param, decoding="ar", **{**TINY_MODEL, "decoder_layers": 2}, raster_size=R)
     loader = DataLoader([random_batch(4, i) for i in range(2)], batch_size=None)
     folder = tmp_path_factory.mktemp(f"ckpt-{request.param}")
-    trainer = L.Trainer(max_steps=1, accelerator="cpu", logger=False, enable_checkpointing=False,
-                        default_root_dir=folder, enable_progress_bar=False, enable_model_summary=False)
+    trainer = L.Trainer(
+        max_steps=1,
+        accelerator="cpu",
+        logger=False,
+        enable_checkpointing=False,
+        default_root_dir=folder,
+        enable_progress_bar=False,
+        enable_model_summary=False,
+    )
     trainer.fit(module, loader)
     path = folder / "model.ckpt"
     trainer.save_checkpoint(path)
@@ -111,8 +132,12 @@ def test_predict_equals_training_pipeline(checkpoint, frame, tmp_path):
     predictor = Predictor.from_checkpoint(checkpoint, process=cfg.to_dict())
     want = training_pipeline(scene, cfg, predictor.module, tmp_path)
     assert set(want) == {"east", "east2", "west"}
-    predictor.set_map(scene.lanes.centerlines, scene.lanes.successors, scene.drivable,
-                      raster_bounds=scene_bounds(scene, cfg.raster_extent))
+    predictor.set_map(
+        scene.lanes.centerlines,
+        scene.lanes.successors,
+        scene.drivable,
+        raster_bounds=scene_bounds(scene, cfg.raster_extent),
+    )
     hist = histories(scene)
     hist["short"] = scene.tracks["east"].xy[:3]
     hist["broken"] = np.where(np.arange(5)[:, None] == 2, np.nan, scene.tracks["east"].xy[:5])

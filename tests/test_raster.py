@@ -1,4 +1,5 @@
 """SceneRaster on a hand-built straight road: cells, orientation, rotation consistency, contains."""
+
 from __future__ import annotations
 
 import numpy as np

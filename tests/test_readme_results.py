@@ -1,4 +1,5 @@
 """mtpp.report.readme: README result blocks are rebuilt from run outputs, with commands and commit, never typed."""
+
 from __future__ import annotations
 
 import json
@@ -18,30 +19,64 @@ def _metrics(scale: float) -> dict:
 
 def test_blocks_and_fill(tmp_path: Path, monkeypatch):
     monkeypatch.setattr(readme, "ROOT", tmp_path)
-    main = {**_metrics(0.123), "code/commit": "abc123", "code/dirty": False, "choice/smoothing": "filter",
-            "choice/target": "raw", "choice/leaks_future": False, "run/baseline_rows": ["cv"]}
+    main = {
+        **_metrics(0.123),
+        "code/commit": "abc123",
+        "code/dirty": False,
+        "choice/smoothing": "filter",
+        "choice/target": "raw",
+        "choice/leaks_future": False,
+        "run/baseline_rows": ["cv"],
+    }
     (tmp_path / "main").mkdir()
     (tmp_path / "main" / "metrics.json").write_text(json.dumps(main))
     for kind in ("synthetic", "real"):
         d = tmp_path / f"compare-{kind}"
         d.mkdir()
-        d.joinpath("compare.json").write_text(json.dumps({
-            "split": "test", "methods": {"CV": {"test/samples": 42.0}}, "table": f"| {kind} table |",
-            "code/commit": "abc123", "choice/smoothing": "track", "choice/target": "raw", "choice/leaks_future": True}))
+        d.joinpath("compare.json").write_text(
+            json.dumps(
+                {
+                    "split": "test",
+                    "methods": {"CV": {"test/samples": 42.0}},
+                    "table": f"| {kind} table |",
+                    "code/commit": "abc123",
+                    "choice/smoothing": "track",
+                    "choice/target": "raw",
+                    "choice/leaks_future": True,
+                }
+            )
+        )
     (tmp_path / "eval-real").mkdir()
     (tmp_path / "eval-real" / "metrics.json").write_text(json.dumps({"data/kept": 698, "data/dropped_off_lane": 822}))
     main |= {"data/kept": 27040, "data/candidates": 33976}
     (tmp_path / "main" / "metrics.json").write_text(json.dumps(main))
     stats = {k: 1.0 for k in readme.realism_table.__globals__["STATS"]}
     (tmp_path / "realism").mkdir()
-    (tmp_path / "realism" / "realism.json").write_text(json.dumps({
-        "sources": {"default": stats, "real": {**stats, "moving_share": 0.5}}, "reference": "real",
-        "code/commit": "abc123"}))
+    (tmp_path / "realism" / "realism.json").write_text(
+        json.dumps(
+            {
+                "sources": {"default": stats, "real": {**stats, "moving_share": 0.5}},
+                "reference": "real",
+                "code/commit": "abc123",
+            }
+        )
+    )
     (tmp_path / "crossval").mkdir()
-    (tmp_path / "crossval" / "crossval.json").write_text(json.dumps({
-        "folds": {"recipe": ["scene-1", "scene-2"]}, "scenes_without_samples": ["scene-3"], "table": "| cv table |",
-        "seconds": {"recipe": {"scene-1": 600.0, "scene-2": 60.0}}, "pretrain_seconds": 540.0,
-        "code/commit": "abc123", "choice/smoothing": "filter", "choice/target": "raw", "choice/leaks_future": False}))
+    (tmp_path / "crossval" / "crossval.json").write_text(
+        json.dumps(
+            {
+                "folds": {"recipe": ["scene-1", "scene-2"]},
+                "scenes_without_samples": ["scene-3"],
+                "table": "| cv table |",
+                "seconds": {"recipe": {"scene-1": 600.0, "scene-2": 60.0}},
+                "pretrain_seconds": 540.0,
+                "code/commit": "abc123",
+                "choice/smoothing": "filter",
+                "choice/target": "raw",
+                "choice/leaks_future": False,
+            }
+        )
+    )
     out = readme.blocks()
     assert set(out) == {"main", "realism", "compare-synthetic", "compare-real", "processing", "crossval"}
     assert "| moving share (> 3 m in 6 s) | 100.0% | 50.0% | 2.00 ✗ | 0.7-1.4x |" in out["realism"]

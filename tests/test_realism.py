@@ -1,5 +1,6 @@
 """The realism report: statistics with known answers on hand-built scenes, the world's knobs move them the
 right way, and the command prints and checks the table (the calibrated default world is a slow test)."""
+
 from __future__ import annotations
 
 import json
@@ -89,14 +90,14 @@ def test_world_parked_boxes_are_fixed(tmp_path):
     root = tmp_path / "w"
     generate_world(root, scenes=1, grid=(4, 3), maps=("boston-seaport",), keyframes=20, fixed_when_stopped=1.0)
     scene = next(iter(NuScenesSource(root).scenes()))
-    standing = [t for t in scene.tracks.values() if t.is_vehicle and t.valid.all()
-                and np.ptp(t.xy, axis=0).max() < 0.5]
+    standing = [t for t in scene.tracks.values() if t.is_vehicle and t.valid.all() and np.ptp(t.xy, axis=0).max() < 0.5]
     assert len(standing) >= 5 and all(np.ptp(t.xy, axis=0).max() == 0.0 for t in standing)
 
 
 def _cli(*args: str, cwd: Path) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "mtpp.sources.realism", *args], cwd=cwd, capture_output=True,
-                          text=True, timeout=300)
+    return subprocess.run(
+        [sys.executable, "-m", "mtpp.sources.realism", *args], cwd=cwd, capture_output=True, text=True, timeout=300
+    )
 
 
 @pytest.mark.skipif(not REAL.is_dir(), reason="the shared real scenes are not here")

@@ -1,6 +1,7 @@
 """Interruption and integrity: a SIGKILLed cache build is never taken as complete, builds are byte-identical,
 a non-finite loss stops training naming the samples and keeps the last good checkpoint, and a killed training
 run resumes from last.ckpt."""
+
 from __future__ import annotations
 
 import json
@@ -26,8 +27,18 @@ from mtpp.errors import TrainingError
 from mtpp.models.module import MTPPModule
 
 ROOT = Path(__file__).resolve().parents[1]
-TINY_MODEL = dict(d_model=16, encoder_layers=1, decoder_layers=1, heads=2, ff_dim=32, fusion_dim=32, map_dim=8,
-                  classifier_dim=16, generator_dim=16, plot_every_n_epochs=0)
+TINY_MODEL = dict(
+    d_model=16,
+    encoder_layers=1,
+    decoder_layers=1,
+    heads=2,
+    ff_dim=32,
+    fusion_dim=32,
+    map_dim=8,
+    classifier_dim=16,
+    generator_dim=16,
+    plot_every_n_epochs=0,
+)
 
 
 def source(root: Path) -> dict:
@@ -121,8 +132,15 @@ def test_nonfinite_loss_stops_naming_samples_and_keeps_checkpoint(tiny_world, tm
     L.seed_everything(0)
     dm = datamodule(tiny_world, reference_cache.parent, batch_size=8, rotation=False)
     ckpt = L.pytorch.callbacks.ModelCheckpoint(dirpath=tmp_path / "ckpt", save_last=True, every_n_train_steps=1)
-    trainer = L.Trainer(accelerator="cpu", max_steps=10, limit_val_batches=0, logger=False, enable_progress_bar=False,
-                        enable_model_summary=False, callbacks=[FiniteLossGuard(), ckpt])
+    trainer = L.Trainer(
+        accelerator="cpu",
+        max_steps=10,
+        limit_val_batches=0,
+        logger=False,
+        enable_progress_bar=False,
+        enable_model_summary=False,
+        callbacks=[FiniteLossGuard(), ckpt],
+    )
     with pytest.raises(TrainingError) as e:
         trainer.fit(module_cls(**TINY_MODEL), datamodule=dm)
     msg = str(e.value)
@@ -141,9 +159,21 @@ def test_nonfinite_loss_stops_naming_samples_and_keeps_checkpoint(tiny_world, tm
 
 # ---- resume a killed training run ----------------------------------------------------------------------
 def train_cmd(run_dir: Path, data_dir: Path, *extra: str) -> list[str]:
-    return [sys.executable, "train.py", "debug=tiny", "logger=csv", f"paths.data_dir={data_dir}",
-            f"hydra.run.dir={run_dir}", "seed=7", "trainer.deterministic=true", "trainer.limit_train_batches=8",
-            "trainer.max_epochs=2", "callbacks.last_checkpoint.every_n_train_steps=2", "baseline_rows=[]", *extra]
+    return [
+        sys.executable,
+        "train.py",
+        "debug=tiny",
+        "logger=csv",
+        f"paths.data_dir={data_dir}",
+        f"hydra.run.dir={run_dir}",
+        "seed=7",
+        "trainer.deterministic=true",
+        "trainer.limit_train_batches=8",
+        "trainer.max_epochs=2",
+        "callbacks.last_checkpoint.every_n_train_steps=2",
+        "baseline_rows=[]",
+        *extra,
+    ]
 
 
 @pytest.mark.slow
@@ -175,14 +205,17 @@ def test_killed_training_resumes_from_last_ckpt(tmp_path):
     assert 8 < step < 16 and step % 8, step  # killed inside epoch 1 (8 steps per epoch)
     assert not (run_b / "metrics.json").exists()
 
-    b = subprocess.run(train_cmd(run_b, data_dir, "ckpt_path=last"), cwd=ROOT, capture_output=True, text=True,
-                       timeout=600)
+    b = subprocess.run(
+        train_cmd(run_b, data_dir, "ckpt_path=last"), cwd=ROOT, capture_output=True, text=True, timeout=600
+    )
     assert b.returncode == 0, b.stderr[-3000:]
     # Compare the final weights and the test metrics of those final weights, not only metrics.json: train.py tests
     # the "best" checkpoint, and a deferred step checkpoint scored with the stale val/FDE_6s of epoch 0 (the step-10
     # one, written before the kill) can be that best on both sides, which makes equal metrics.json meaningless.
-    final = [torch.load(r / "checkpoints" / "last.ckpt", map_location="cpu", weights_only=False)
-             for r in (tmp_path / "A", run_b)]
+    final = [
+        torch.load(r / "checkpoints" / "last.ckpt", map_location="cpu", weights_only=False)
+        for r in (tmp_path / "A", run_b)
+    ]
     assert final[0]["global_step"] == final[1]["global_step"] == 16
     wa, wb = (f["state_dict"] for f in final)
     assert wa.keys() == wb.keys()
@@ -196,8 +229,9 @@ def test_killed_training_resumes_from_last_ckpt(tmp_path):
     assert not diff, f"resumed run differs from the uninterrupted one in {len(diff)}/{len(keys)} metrics: {diff}"
     ja = json.loads((tmp_path / "A" / "metrics.json").read_text())
     jb = json.loads((run_b / "metrics.json").read_text())
-    assert ja.keys() == jb.keys() and all(math.isclose(ja[k], jb[k], rel_tol=1e-6, abs_tol=1e-9)
-                                          for k in ja if isinstance(ja[k], float))
+    assert ja.keys() == jb.keys() and all(
+        math.isclose(ja[k], jb[k], rel_tol=1e-6, abs_tol=1e-9) for k in ja if isinstance(ja[k], float)
+    )
 
 
 def fresh_test_metrics(run_dir: Path) -> dict[str, float]:
@@ -209,6 +243,7 @@ def fresh_test_metrics(run_dir: Path) -> dict[str, float]:
     OmegaConf.update(cfg, "paths.output_dir", str(run_dir))
     dm = instantiate(cfg.data)
     model = MTPPModule.load_from_checkpoint(run_dir / "checkpoints" / "last.ckpt", map_location="cpu")
-    trainer = L.Trainer(accelerator="cpu", logger=False, enable_progress_bar=False, enable_model_summary=False,
-                        deterministic=True)
+    trainer = L.Trainer(
+        accelerator="cpu", logger=False, enable_progress_bar=False, enable_model_summary=False, deterministic=True
+    )
     return {k: float(v) for k, v in trainer.test(model, datamodule=dm, verbose=False)[0].items()}

@@ -1,4 +1,5 @@
 """Tables from hand-made run folders: paper numbers beside ours, bold on the best cells, Trajectron++ 'not run'."""
+
 from __future__ import annotations
 
 import csv
@@ -16,8 +17,19 @@ from mtpp.report.tables import CSV_COLUMNS
 H = range(1, 7)
 
 
-def fake_run(folder: Path, model: str, decoding: str, ade: list[float], fde: list[float], *, alpha: float = 0.5,
-             rotation: bool = True, ups: int = 6, debug: str | None = None, baseline: float | None = None) -> Path:
+def fake_run(
+    folder: Path,
+    model: str,
+    decoding: str,
+    ade: list[float],
+    fde: list[float],
+    *,
+    alpha: float = 0.5,
+    rotation: bool = True,
+    ups: int = 6,
+    debug: str | None = None,
+    baseline: float | None = None,
+) -> Path:
     """A run folder as train.py leaves it: metrics.json, .hydra/config.yaml and .hydra/hydra.yaml."""
     (folder / ".hydra").mkdir(parents=True)
     metrics = {f"test/ADE_{t}s": a for t, a in zip(H, ade)} | {f"test/FDE_{t}s": f for t, f in zip(H, fde)}
@@ -28,10 +40,16 @@ def fake_run(folder: Path, model: str, decoding: str, ade: list[float], fde: lis
     if baseline is not None:
         metrics |= {f"baseline/cv/test/{m}_{t}s": baseline * t for m in ("ADE", "FDE") for t in H}
     (folder / "metrics.json").write_text(json.dumps(metrics))
-    cfg = {"model": {"map_encoder": model, "decoding": decoding, "alpha": alpha},
-           "data": {"rotation": rotation, "turn_upsampling": ups, "max_train_samples": None,
-                    "process": {"frame": "translation", "extension": "geometric"}},
-           "trainer": {"max_epochs": 3}}
+    cfg = {
+        "model": {"map_encoder": model, "decoding": decoding, "alpha": alpha},
+        "data": {
+            "rotation": rotation,
+            "turn_upsampling": ups,
+            "max_train_samples": None,
+            "process": {"frame": "translation", "extension": "geometric"},
+        },
+        "trainer": {"max_epochs": 3},
+    }
     OmegaConf.save(cfg, folder / ".hydra" / "config.yaml")
     choices = {"data": "synthetic", "model": model, "decoding": decoding, "experiment": None, "debug": debug}
     OmegaConf.save({"hydra": {"runtime": {"choices": choices}}}, folder / ".hydra" / "hydra.yaml")
@@ -128,8 +146,10 @@ def test_tables_csv(runs, tmp_path):
 def test_matched_trajectron_comparison(runs, tmp_path):
     cmp_dir = runs / "compare" / "x"
     (cmp_dir / ".hydra").mkdir(parents=True)
-    methods = {name: {f"test/{m}_{t}s": v * t for m in ("ADE", "FDE") for t in H} | {"test/samples": 42.0}
-               for name, v in (("Trajectron", 0.1), ("MTPP", 0.2))}
+    methods = {
+        name: {f"test/{m}_{t}s": v * t for m in ("ADE", "FDE") for t in H} | {"test/samples": 42.0}
+        for name, v in (("Trajectron", 0.1), ("MTPP", 0.2))
+    }
     (cmp_dir / "compare.json").write_text(json.dumps({"split": "test", "methods": methods}))
     OmegaConf.save({"hydra": {"runtime": {"choices": {"data": "synthetic"}}}}, cmp_dir / ".hydra" / "hydra.yaml")
     report_main([str(runs), "--out", str(tmp_path / "rep")])
@@ -155,8 +175,11 @@ def test_run_missing_plans_only_what_is_absent(tmp_path, compose_config):
     (folder / "metrics.json").write_text(json.dumps({"test/ADE_1s": 1.0}))
     assert planned_key(["experiment=quick", "decoding=ar", "model=lane"])[0].experiment == "quick"
     planned = run_missing([tmp_path / "outputs"], ["decoding", "ablation"], ["experiment=quick"], dry_run=True)
-    assert sorted(" ".join(sorted(p[1:])) for p in planned) == ["decoding=ar model=map", "decoding=ar model=none",
-                                                        "decoding=nar model=lane"]
+    assert sorted(" ".join(sorted(p[1:])) for p in planned) == [
+        "decoding=ar model=map",
+        "decoding=ar model=none",
+        "decoding=nar model=lane",
+    ]
     assert all(p[0] == "experiment=quick" for p in planned)
 
 

@@ -1,5 +1,6 @@
 """The resumable training shuffle: orders and rotation draws depend only on (seed, epoch, position), and a loader
 restored from its state_dict continues with exactly the batches an uninterrupted one would have given."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -27,8 +28,9 @@ class Toy(Dataset):
 
 def loader(n=37, seed=3, num_workers=0, batch_size=4) -> ResumableDataLoader:
     ds = Toy(n)
-    return ResumableDataLoader(ds, sampler=ResumableShuffleSampler(len(ds), seed), batch_size=batch_size,
-                               num_workers=num_workers)
+    return ResumableDataLoader(
+        ds, sampler=ResumableShuffleSampler(len(ds), seed), batch_size=batch_size, num_workers=num_workers
+    )
 
 
 def test_order_depends_on_seed_and_epoch_only():

@@ -1,4 +1,5 @@
 """Scene -> samples, cache, split and augmentation on hand-built scenes with known answers."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -31,13 +32,33 @@ def straight_scene(name: str = "scene-0001", T: int = 40) -> Scene:
         succ[order[-1]] = []
     pred = {k: [a for a, v in succ.items() if k in v] for k in lanes}
     ts = np.arange(T) * 0.5
-    car = Track(xy=np.stack([20 + 10 * ts, np.zeros(T)], 1), valid=np.ones(T, bool), heading=np.zeros(T), category="vehicle.car")
-    parked = Track(xy=np.tile([100.0, 9.0], (T, 1)), valid=np.ones(T, bool), heading=np.zeros(T), category="vehicle.car")
-    ped = Track(xy=np.stack([ts, np.full(T, 12.0)], 1), valid=np.ones(T, bool), heading=np.zeros(T), category="human.pedestrian.adult")
-    short = Track(xy=np.stack([50 + 8 * ts, np.full(T, 3.5)], 1), valid=np.arange(T) < 10, heading=np.zeros(T), category="vehicle.truck")
-    return Scene(name=name, map_name="boston-seaport", dt=0.5, timestamps=ts,
-                 tracks={"car": car, "parked": parked, "ped": ped, "short": short},
-                 lanes=LaneGraph(lanes, succ, pred), drivable=box(-5, -6, 405, 6))
+    car = Track(
+        xy=np.stack([20 + 10 * ts, np.zeros(T)], 1), valid=np.ones(T, bool), heading=np.zeros(T), category="vehicle.car"
+    )
+    parked = Track(
+        xy=np.tile([100.0, 9.0], (T, 1)), valid=np.ones(T, bool), heading=np.zeros(T), category="vehicle.car"
+    )
+    ped = Track(
+        xy=np.stack([ts, np.full(T, 12.0)], 1),
+        valid=np.ones(T, bool),
+        heading=np.zeros(T),
+        category="human.pedestrian.adult",
+    )
+    short = Track(
+        xy=np.stack([50 + 8 * ts, np.full(T, 3.5)], 1),
+        valid=np.arange(T) < 10,
+        heading=np.zeros(T),
+        category="vehicle.truck",
+    )
+    return Scene(
+        name=name,
+        map_name="boston-seaport",
+        dt=0.5,
+        timestamps=ts,
+        tracks={"car": car, "parked": parked, "ped": ped, "short": short},
+        lanes=LaneGraph(lanes, succ, pred),
+        drivable=box(-5, -6, 405, 6),
+    )
 
 
 CFG = ProcessConfig(smoothing=False, raster_size=16, raster_extent=32.0, raster_resolution=0.5)
@@ -176,7 +197,9 @@ def test_rotation_keeps_constant_prediction_ade(tmp_path):
             b = items[5]
             c, s = np.cos(float(b.rotation)), np.sin(float(b.rotation))
             world = b.future.double().numpy() @ np.array([[c, s], [-s, c]]) + b.origin.numpy()
-            np.testing.assert_allclose(world, np.asarray(cache.arrays["future"][5]) + cache.arrays["origin"][5], atol=1e-4)
+            np.testing.assert_allclose(
+                world, np.asarray(cache.arrays["future"][5]) + cache.arrays["origin"][5], atol=1e-4
+            )
     for k in results[0]:
         assert results[0][k] == pytest.approx(results[1][k], rel=1e-5)
 

@@ -1,4 +1,5 @@
 """ScenarioNetSource on the 5 shared nuScenes-mini scenes, plus hand-made fake/broken pickles."""
+
 from __future__ import annotations
 
 import os

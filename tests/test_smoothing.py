@@ -1,4 +1,5 @@
 """Kalman RTS smoothing: exact on CV lines, reduces noise, respects gaps, matches filterpy."""
+
 from __future__ import annotations
 
 import numpy as np

@@ -1,5 +1,6 @@
 """The Source protocol, `mtpp-data` built from the Hydra data configs, and the one-way imports between
 mtpp.data and mtpp.sources."""
+
 from __future__ import annotations
 
 import ast
@@ -31,9 +32,11 @@ def test_mtpp_data_cli(tiny_world, capsys):
     main(["summary", "--source", "nuscenes", "--dataroot", str(tiny_world), "--max-rows", "1"])
     assert capsys.readouterr().out == plain  # `summary` is the default subcommand
     assert "... 2 more" in plain and plain.splitlines()[-1].startswith("total: 3 scenes, 120 keyframes")
-    for argv, message in [(["--source", "scenarionet"], "data=scenarionet needs a data folder: pass --dataroot"),
-                          (["--source", "nuscenes", "--dataroot", "/nope"], "/nope: nuScenes dataroot does not exist"),
-                          (["--source", "synthetic", "world.scenes=2"], "Could not override 'world.scenes'")]:
+    for argv, message in [
+        (["--source", "scenarionet"], "data=scenarionet needs a data folder: pass --dataroot"),
+        (["--source", "nuscenes", "--dataroot", "/nope"], "/nope: nuScenes dataroot does not exist"),
+        (["--source", "synthetic", "world.scenes=2"], "Could not override 'world.scenes'"),
+    ]:
         with pytest.raises(SystemExit) as e:
             main(argv)
         err = capsys.readouterr().err
@@ -48,8 +51,9 @@ def test_datamodule_refuses_what_is_not_a_source(tmp_path):
 
 def imports(path: Path) -> set[str]:
     tree = ast.parse(path.read_text())
-    return {n.module for n in ast.walk(tree) if isinstance(n, ast.ImportFrom) and n.module} | \
-        {a.name for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names}
+    return {n.module for n in ast.walk(tree) if isinstance(n, ast.ImportFrom) and n.module} | {
+        a.name for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names
+    }
 
 
 def test_data_imports_no_source_but_the_protocol():

@@ -1,5 +1,6 @@
 """The sweep configs compose with the real Hydra; tiny real multiruns (basic and joblib launchers) write one
 metrics.json per job, and the Slurm launcher composes as documented."""
+
 from __future__ import annotations
 
 import json
@@ -41,26 +42,41 @@ def test_sweep_jobs_expand_the_grid():
     assert sorted(len(v) for v in sweep_jobs(["alpha"]).values()) == [3] * 5
 
 
-TINY_JOB = ("debug=tiny", "logger=csv", "trainer.limit_train_batches=1", "trainer.limit_val_batches=1",
-            "trainer.limit_test_batches=1", "baseline_rows=[]")
+TINY_JOB = (
+    "debug=tiny",
+    "logger=csv",
+    "trainer.limit_train_batches=1",
+    "trainer.limit_val_batches=1",
+    "trainer.limit_test_batches=1",
+    "baseline_rows=[]",
+)
 
 
 def test_table_script_runs_its_sweep_and_rebuilds_the_table(tmp_path):
     """sweeps/table_5.sh, tiny, from another folder: the ablation's 3 jobs write metrics.json under
     multirun/ablation/ there, and reports/tables.md's Table 5 lists the three models."""
     env = {**os.environ, "PY": sys.executable, "OMP_NUM_THREADS": "1"}
-    r = subprocess.run([str(ROOT / "sweeps" / "table_5.sh"), *TINY_JOB, f"paths.data_dir={tmp_path / 'data'}"],
-                       capture_output=True, text=True, cwd=tmp_path, timeout=600, env=env)
+    r = subprocess.run(
+        [str(ROOT / "sweeps" / "table_5.sh"), *TINY_JOB, f"paths.data_dir={tmp_path / 'data'}"],
+        capture_output=True,
+        text=True,
+        cwd=tmp_path,
+        timeout=600,
+        env=env,
+    )
     assert r.returncode == 0, r.stderr[-3000:]
     runs = sorted((tmp_path / "multirun" / "ablation").glob("*/*/metrics.json"))
-    assert [p.parent.name for p in runs] == ["0_decoding=ar,model=none", "1_decoding=ar,model=map",
-                                              "2_decoding=ar,model=lane"]
+    assert [p.parent.name for p in runs] == [
+        "0_decoding=ar,model=none",
+        "1_decoding=ar,model=map",
+        "2_decoding=ar,model=lane",
+    ]
     for path, model in zip(runs, ("none", "map", "lane")):
         m = json.loads(path.read_text())
         assert m["choice/model"] == model and m["choice/decoding"] == "ar" and m["choice/sweep"] == "ablation"
         assert m["test/FDE_6s"] > 0
     text = (tmp_path / "reports" / "tables.md").read_text()
-    table5 = text[text.index("Table 5"):].split("####")[0]
+    table5 = text[text.index("Table 5") :].split("####")[0]
     for label in ("MTPP (w/o map)", "MTPP (w/ map)", "MTPP (w/ lane)"):  # our row of each model, from 1 run
         assert any(label in line and line.rstrip().endswith("| 1 |") for line in table5.splitlines()), table5
 
@@ -88,8 +104,13 @@ def test_launcher_recipes_pass_their_overrides(wrapper, args, want, tmp_path):
     echo = tmp_path / "echo.sh"
     echo.write_text('#!/usr/bin/env bash\nprintf "%s\\n" "$@"\n')
     echo.chmod(0o755)
-    r = subprocess.run([str(ROOT / "sweeps" / wrapper), *args, str(echo), "seed=1"], capture_output=True, text=True,
-                       env={**os.environ, "PARTITION": "a100"}, timeout=60)
+    r = subprocess.run(
+        [str(ROOT / "sweeps" / wrapper), *args, str(echo), "seed=1"],
+        capture_output=True,
+        text=True,
+        env={**os.environ, "PARTITION": "a100"},
+        timeout=60,
+    )
     assert r.returncode == 0, r.stderr
     assert r.stdout.split() == [*want, "seed=1"]
 
@@ -103,43 +124,80 @@ def _has_plugin(module: str) -> bool:
 def test_joblib_launcher_runs_two_jobs_in_parallel_and_the_report_picks_both_up(tmp_path):
     """`sweep=alpha hydra/launcher=joblib` with two alpha values: two job processes, two metrics.json, and
     the report's alpha table lists both. The plugin comes with the `sweep` extra (`make test` installs it)."""
-    assert _has_plugin("hydra_plugins.hydra_joblib_launcher"), \
+    assert _has_plugin("hydra_plugins.hydra_joblib_launcher"), (
         "hydra-joblib-launcher is missing: pip install -e '.[dev,sweep]' (make install does)"
+    )
     from mtpp.report.build import write_report
 
-    cmd = [sys.executable, str(ROOT / "train.py"), "-m", "sweep=alpha", "debug=tiny", "logger=csv",
-           "hydra/launcher=joblib", "hydra.launcher.n_jobs=2", "model.alpha=0.3,0.7",
-           f"paths.data_dir={tmp_path / 'data'}", f"hydra.sweep.dir={tmp_path / 'mr'}", "trainer.limit_train_batches=1",
-           "trainer.limit_val_batches=1", "trainer.limit_test_batches=1", "baseline_rows=[]"]
+    cmd = [
+        sys.executable,
+        str(ROOT / "train.py"),
+        "-m",
+        "sweep=alpha",
+        "debug=tiny",
+        "logger=csv",
+        "hydra/launcher=joblib",
+        "hydra.launcher.n_jobs=2",
+        "model.alpha=0.3,0.7",
+        f"paths.data_dir={tmp_path / 'data'}",
+        f"hydra.sweep.dir={tmp_path / 'mr'}",
+        "trainer.limit_train_batches=1",
+        "trainer.limit_val_batches=1",
+        "trainer.limit_test_batches=1",
+        "baseline_rows=[]",
+    ]
     env = {**os.environ, "OMP_NUM_THREADS": "1"}  # two jobs on a small CI machine: one thread each
     r = subprocess.run(cmd, capture_output=True, text=True, cwd=tmp_path, timeout=600, env=env)
     assert r.returncode == 0, r.stderr[-3000:]
     assert "Joblib.Parallel(n_jobs=2" in r.stdout  # the joblib launcher ran the jobs, not the basic one
     runs = sorted((tmp_path / "mr").glob("*/metrics.json"))
-    assert [p.parent.name for p in runs] == ["0_decoding=ar,model.alpha=0.3,model=lane",
-                                              "1_decoding=ar,model.alpha=0.7,model=lane"]
+    assert [p.parent.name for p in runs] == [
+        "0_decoding=ar,model.alpha=0.3,model=lane",
+        "1_decoding=ar,model.alpha=0.7,model=lane",
+    ]
     for path, alpha in zip(runs, (0.3, 0.7)):
         m = json.loads(path.read_text())
         assert m["choice/sweep"] == "alpha" and m["test/FDE_6s"] > 0
         assert OmegaConf.load(path.parent / ".hydra" / "config.yaml").model.alpha == alpha
     md, _ = write_report([tmp_path / "mr"], tmp_path / "report")
     text = md.read_text()
-    alpha_table = text[text.index("Loss weight alpha"):]
+    alpha_table = text[text.index("Loss weight alpha") :]
     assert "alpha = 0.3" in alpha_table and "alpha = 0.7" in alpha_table
 
 
-@pytest.mark.skipif(not _has_plugin("hydra_plugins.hydra_submitit_launcher"),
-                    reason="hydra-submitit-launcher is not installed (pip install -e '.[sweep]')")
+@pytest.mark.skipif(
+    not _has_plugin("hydra_plugins.hydra_submitit_launcher"),
+    reason="hydra-submitit-launcher is not installed (pip install -e '.[sweep]')",
+)
 def test_submitit_slurm_launcher_composes_as_documented():
     """sweeps/README's Slurm command, composition only (`--cfg hydra`): no cluster in CI."""
-    overrides = ["sweep=ablation", "data=nuscenes", "data.dataroot=/data/nuscenes", "trainer=gpu",
-                 "hydra/launcher=submitit_slurm", "hydra.launcher.partition=gpu", "hydra.launcher.gpus_per_node=1",
-                 "hydra.launcher.cpus_per_task=8", "hydra.launcher.mem_gb=64", "hydra.launcher.timeout_min=720"]
-    r = subprocess.run([sys.executable, str(ROOT / "train.py"), *overrides, "--cfg", "hydra"],
-                       capture_output=True, text=True, cwd=ROOT, timeout=120)
+    overrides = [
+        "sweep=ablation",
+        "data=nuscenes",
+        "data.dataroot=/data/nuscenes",
+        "trainer=gpu",
+        "hydra/launcher=submitit_slurm",
+        "hydra.launcher.partition=gpu",
+        "hydra.launcher.gpus_per_node=1",
+        "hydra.launcher.cpus_per_task=8",
+        "hydra.launcher.mem_gb=64",
+        "hydra.launcher.timeout_min=720",
+    ]
+    r = subprocess.run(
+        [sys.executable, str(ROOT / "train.py"), *overrides, "--cfg", "hydra"],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+        timeout=120,
+    )
     assert r.returncode == 0, r.stderr[-3000:]
     launcher = OmegaConf.to_container(OmegaConf.create(r.stdout).hydra.launcher, resolve=False)
     assert launcher["_target_"].endswith("submitit_launcher.SlurmLauncher")
-    assert [launcher[k] for k in ("partition", "gpus_per_node", "cpus_per_task", "mem_gb", "timeout_min")] \
-        == ["gpu", 1, 8, 64, 720]
+    assert [launcher[k] for k in ("partition", "gpus_per_node", "cpus_per_task", "mem_gb", "timeout_min")] == [
+        "gpu",
+        1,
+        8,
+        64,
+        720,
+    ]
     assert launcher["submitit_folder"] == "${hydra.sweep.dir}/.submitit/%j"  # Slurm logs beside the sweep's jobs

@@ -1,4 +1,5 @@
 """End to end through the real Hydra compose, the real devkit on a tiny synthetic world, and the real Trainer."""
+
 from __future__ import annotations
 
 import json
@@ -22,8 +23,15 @@ def data_dir(tmp_path_factory) -> Path:
 
 @pytest.mark.parametrize("model", ["none", "map", "lane"])
 def test_fast_dev_run_every_model(data_dir, tmp_path, model, tiny_config):
-    cfg = tiny_config(data_dir, tmp_path, f"model={model}", "decoding=nar", "+trainer.fast_dev_run=true", "test=false",
-                   "callbacks.model_checkpoint=null")
+    cfg = tiny_config(
+        data_dir,
+        tmp_path,
+        f"model={model}",
+        "decoding=nar",
+        "+trainer.fast_dev_run=true",
+        "test=false",
+        "callbacks.model_checkpoint=null",
+    )
     assert train(cfg) == {}
     assert json.loads((tmp_path / "metrics.json").read_text())["data/kept"] > 0
 
@@ -71,24 +79,61 @@ def test_eval_baseline_cli(data_dir, tmp_path, tiny_config):
 
 
 def test_cli_config_error_exits_2(data_dir, tmp_path):
-    r = subprocess.run([sys.executable, str(ROOT / "eval.py"), f"paths.data_dir={data_dir}", "debug=tiny",
-                        f"hydra.run.dir={tmp_path}"], capture_output=True, text=True, cwd=tmp_path, timeout=300)
+    r = subprocess.run(
+        [
+            sys.executable,
+            str(ROOT / "eval.py"),
+            f"paths.data_dir={data_dir}",
+            "debug=tiny",
+            f"hydra.run.dir={tmp_path}",
+        ],
+        capture_output=True,
+        text=True,
+        cwd=tmp_path,
+        timeout=300,
+    )
     assert r.returncode == 2, r.stderr[-2000:]
     assert "ckpt_path" in r.stderr and "Traceback" not in r.stderr
 
 
-TINY_WITHOUT_DEBUG = ["+world.scenes=6", "+world.grid=[4,3]", "+world.density=12.0", "data.batch_size=32",
-                      "data.eval_batch_size=64", "data.process_workers=1", "model.d_model=32", "model.encoder_layers=1",
-                      "model.decoder_layers=1", "model.heads=2", "model.ff_dim=64", "model.fusion_dim=64"]
+TINY_WITHOUT_DEBUG = [
+    "+world.scenes=6",
+    "+world.grid=[4,3]",
+    "+world.density=12.0",
+    "data.batch_size=32",
+    "data.eval_batch_size=64",
+    "data.process_workers=1",
+    "model.d_model=32",
+    "model.encoder_layers=1",
+    "model.decoder_layers=1",
+    "model.heads=2",
+    "model.ff_dim=64",
+    "model.fusion_dim=64",
+]
 
 
 @pytest.mark.parametrize("mode", ["fdr", "overfit"])
 def test_debug_modes_run(data_dir, tmp_path, mode, compose_config):
     """debug=fdr (recommended to build the cache before a parallel sweep) and debug=overfit, as documented."""
-    extra = ["trainer.max_epochs=3", "trainer.limit_val_batches=1", "trainer.limit_test_batches=1",
-             "trainer.overfit_batches=1"] if mode == "overfit" else []
-    cfg = compose_config("train", f"paths.data_dir={data_dir}", f"paths.output_dir={tmp_path}", f"debug={mode}",
-                         "logger=csv", *TINY_WITHOUT_DEBUG, *extra)
+    extra = (
+        [
+            "trainer.max_epochs=3",
+            "trainer.limit_val_batches=1",
+            "trainer.limit_test_batches=1",
+            "trainer.overfit_batches=1",
+        ]
+        if mode == "overfit"
+        else []
+    )
+    cfg = compose_config(
+        "train",
+        f"paths.data_dir={data_dir}",
+        f"paths.output_dir={tmp_path}",
+        f"debug={mode}",
+        "logger=csv",
+        *TINY_WITHOUT_DEBUG,
+        *extra,
+    )
     metrics = train(cfg)
     if mode == "fdr":
         assert metrics == {} and json.loads((tmp_path / "metrics.json").read_text())["data/kept"] > 0
@@ -97,8 +142,13 @@ def test_debug_modes_run(data_dir, tmp_path, mode, compose_config):
 
 
 def test_debug_tracebacks_shows_the_full_traceback(tmp_path):
-    base = [sys.executable, str(ROOT / "train.py"), "data=nuscenes", f"data.dataroot={tmp_path / 'missing'}",
-            f"hydra.run.dir={tmp_path / 'run'}"]
+    base = [
+        sys.executable,
+        str(ROOT / "train.py"),
+        "data=nuscenes",
+        f"data.dataroot={tmp_path / 'missing'}",
+        f"hydra.run.dir={tmp_path / 'run'}",
+    ]
     short = subprocess.run(base, capture_output=True, text=True, timeout=300)
     assert short.returncode == 2 and "Traceback" not in short.stderr and "mtpp: error:" in short.stderr
     full = subprocess.run(base + ["debug_tracebacks=true"], capture_output=True, text=True, timeout=300)
@@ -110,13 +160,25 @@ def test_readme_resume_command_uses_the_runs_own_config(data_dir, tmp_path):
     """The README's `python train.py hydra.run.dir=<run> ckpt_path=last` on a run made with experiment=quick."""
     run = tmp_path / "run"
     common = [sys.executable, str(ROOT / "train.py")]
-    first = subprocess.run(common + ["experiment=quick", "debug=tiny", f"paths.data_dir={data_dir}", "logger=csv",
-                                     "trainer.max_epochs=1", f"hydra.run.dir={run}"],
-                           capture_output=True, text=True, timeout=600)
+    first = subprocess.run(
+        common
+        + [
+            "experiment=quick",
+            "debug=tiny",
+            f"paths.data_dir={data_dir}",
+            "logger=csv",
+            "trainer.max_epochs=1",
+            f"hydra.run.dir={run}",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert first.returncode == 0, first.stderr[-2000:]
     saved = {f: (run / ".hydra" / f).read_text() for f in ("config.yaml", "overrides.yaml")}
-    conflict = subprocess.run(common + [f"hydra.run.dir={run}", "ckpt_path=last", "model=none"],
-                              capture_output=True, text=True, timeout=300)
+    conflict = subprocess.run(
+        common + [f"hydra.run.dir={run}", "ckpt_path=last", "model=none"], capture_output=True, text=True, timeout=300
+    )
     assert (
         conflict.returncode == 2
         and conflict.stderr.count("\n") == 1

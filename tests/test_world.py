@@ -1,4 +1,5 @@
 """The synthetic world, read back through the real nuScenes devkit."""
+
 import hashlib
 import json
 import math
@@ -41,7 +42,8 @@ def lanes(maps):
 
 def _ann_map(nusc, ann):
     return nusc.get("log", nusc.get("scene", nusc.get("sample", ann["sample_token"])["scene_token"])["log_token"])[
-        "location"]
+        "location"
+    ]
 
 
 def _attr(nusc, ann):
@@ -105,8 +107,17 @@ def test_map_api(nusc, maps, lanes):
             n_out += 1
     assert n_out > len(by_tok) * 0.9
     path = nm.get_arcline_path(closest)
-    assert abs(arcline_path_utils.length_of_lane(path) - sum(np.linalg.norm(np.diff(
-        np.asarray(arcline_path_utils.discretize_lane(path, 0.1))[:, :2], axis=0), axis=1))) < 0.05
+    assert (
+        abs(
+            arcline_path_utils.length_of_lane(path)
+            - sum(
+                np.linalg.norm(
+                    np.diff(np.asarray(arcline_path_utils.discretize_lane(path, 0.1))[:, :2], axis=0), axis=1
+                )
+            )
+        )
+        < 0.05
+    )
     m = nm.get_map_mask((x + 0.0013, y, 60, 60), 0, ["drivable_area", "lane"], canvas_size=(120, 120))
     assert m.shape == (2, 120, 120) and m[0].mean() > 0.2
 
@@ -159,15 +170,19 @@ def test_turn_ratio_follows_config():
     for ratio in (1 / 6, 0.5):
         turns = straights = 0
         for seed in range(2):
-            sim = simulate_scene(town, np.random.default_rng(seed), num_keyframes=20,
-                                 behaviour=Behaviour(density=20.0, turn_ratio=ratio))
+            sim = simulate_scene(
+                town, np.random.default_rng(seed), num_keyframes=20, behaviour=Behaviour(density=20.0, turn_ratio=ratio)
+            )
             turns, straights = turns + sim.turns, straights + sim.straights
         assert abs(turns / straights - ratio) < 0.25 * ratio
 
 
 def _hashes(root: Path) -> dict:
-    return {str(p.relative_to(root)): hashlib.md5(p.read_bytes()).hexdigest()
-            for p in sorted(root.rglob("*")) if p.is_file()}
+    return {
+        str(p.relative_to(root)): hashlib.md5(p.read_bytes()).hexdigest()
+        for p in sorted(root.rglob("*"))
+        if p.is_file()
+    }
 
 
 def test_deterministic_and_ensure_world(tmp_path):

@@ -6,6 +6,7 @@ sample ids to that error. For any other module it does the check itself, before 
 gradient reaches the weights) and again at batch end, before this step's checkpoint is written (Lightning runs
 ModelCheckpoint last): the last good checkpoint stays.
 """
+
 from __future__ import annotations
 
 import logging
@@ -50,8 +51,9 @@ class FiniteLossGuard(L.Callback):
         """Stop before a NaN gradient reaches the weights."""
         self._check(trainer, loss)
 
-    def on_train_batch_end(self, trainer: L.Trainer, pl_module: L.LightningModule, outputs: Any, batch: Any,
-                           batch_idx: int) -> None:
+    def on_train_batch_end(
+        self, trainer: L.Trainer, pl_module: L.LightningModule, outputs: Any, batch: Any, batch_idx: int
+    ) -> None:
         """Fallback for losses that never went through backward (runs before this step's checkpoint)."""
         self._check(trainer, _loss_of(outputs))
 
@@ -93,4 +95,3 @@ class FiniteLossGuard(L.Callback):
             return [cache.sample_id(r) for r in self._rows]
         except (IndexError, KeyError):  # rows that are not cache rows: ids unknown
             return []
-

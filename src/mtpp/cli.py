@@ -1,4 +1,5 @@
 """Shared CLI plumbing: the conf/ location, one-line errors with exit code 2, metric tables."""
+
 from __future__ import annotations
 
 import json
@@ -130,8 +131,9 @@ def summary_table(metrics: dict[str, float], baseline_rows=()) -> str:
     """The table train.py prints after testing: MTPP, then each baseline scored on the same batches."""
     rows = {"MTPP": metrics}
     for name in baseline_rows or []:
-        rows[str(name).upper()] = {k.split(f"baseline/{name}/", 1)[1]: v for k, v in metrics.items()
-                                   if k.startswith(f"baseline/{name}/")}
+        rows[str(name).upper()] = {
+            k.split(f"baseline/{name}/", 1)[1]: v for k, v in metrics.items() if k.startswith(f"baseline/{name}/")
+        }
     return metric_table(rows)
 
 
@@ -141,8 +143,9 @@ def provenance() -> dict:
     root = Path(__file__).resolve().parents[2]
 
     def git(*args: str) -> str:
-        return subprocess.run(["git", "-C", str(root), *args], capture_output=True, text=True, timeout=10,
-                              check=True).stdout.strip()
+        return subprocess.run(
+            ["git", "-C", str(root), *args], capture_output=True, text=True, timeout=10, check=True
+        ).stdout.strip()
 
     try:
         commit = git("rev-parse", "--short=12", "HEAD")

@@ -10,6 +10,7 @@ minADE/minFDE, which take the top min(TOP_K, K) paths among those with probabili
 sample with fewer real paths); a sample without any real path is a DataError. A single-path method
 (K = 1) has no min keys.
 """
+
 from __future__ import annotations
 
 import logging
@@ -33,8 +34,9 @@ TOP_K = 3  # minADE/minFDE over the 3 most probable paths (fewer if a method has
 
 
 @torch.no_grad()
-def score_method(cache, rows: np.ndarray, paths: np.ndarray, probs: np.ndarray, prefix: str = "test/",
-                 top_k: int = TOP_K) -> dict[str, float]:
+def score_method(
+    cache, rows: np.ndarray, paths: np.ndarray, probs: np.ndarray, prefix: str = "test/", top_k: int = TOP_K
+) -> dict[str, float]:
     """Metrics of (N, K, T, 2) world paths on cache rows `rows` (N,): ADE/FDE at 1-6 s of the most
     probable path, minADE/minFDE over the top min(top_k, K) paths where K > 1, and the off-road rate.
 
@@ -49,16 +51,19 @@ def score_method(cache, rows: np.ndarray, paths: np.ndarray, probs: np.ndarray, 
     real = probs_t > 0  # (N, K): a path of probability 0 (a padded lane's) does not exist
     empty = np.flatnonzero(~real.any(dim=1).numpy())
     if len(empty):
-        raise DataError(f"{len(empty)} sample(s) have no path with probability > 0 (cache rows "
-                        f"{np.asarray(rows)[empty[:5]].tolist()}{' ...' if len(empty) > 5 else ''})")
+        raise DataError(
+            f"{len(empty)} sample(s) have no path with probability > 0 (cache rows "
+            f"{np.asarray(rows)[empty[:5]].tolist()}{' ...' if len(empty) > 5 else ''})"
+        )
     K = paths.shape[1]
     k = min(top_k, K)
     rank = probs_t.masked_fill(~real, float("-inf"))  # real paths first, most probable first
     order = torch.argsort(rank, dim=1, descending=True, stable=True)[:, :k]  # (N, k)
     top = torch.take_along_dim(paths_t, order[:, :, None, None], dim=1)  # (N, k, T, 2)
     metrics = displacement_metrics(prefix, num_paths=k, horizons_s=horizons)
-    metrics.update(top, torch.take_along_dim(probs_t, order, dim=1), target,
-                   valid=torch.take_along_dim(real, order, dim=1))
+    metrics.update(
+        top, torch.take_along_dim(probs_t, order, dim=1), target, valid=torch.take_along_dim(real, order, dim=1)
+    )
     out = {name: float(v) for name, v in metrics.compute().items() if K > 1 or "min" not in name}
     best = top[:, 0].numpy()  # (N, T, 2), the most probable path
     offroad, known = offroad_flags(best, np.asarray(cache.arrays["scene"])[rows], cache)
@@ -69,8 +74,9 @@ def score_method(cache, rows: np.ndarray, paths: np.ndarray, probs: np.ndarray, 
     return out
 
 
-def score_predictions(dm, split: str, named_predictions: dict[str, dict[str, np.ndarray]],
-                      top_k: int = TOP_K) -> dict[str, dict[str, float]]:
+def score_predictions(
+    dm, split: str, named_predictions: dict[str, dict[str, np.ndarray]], top_k: int = TOP_K
+) -> dict[str, dict[str, float]]:
     """Score every method on the samples of `split` that all of them cover.
 
     Args:
@@ -91,34 +97,52 @@ def score_predictions(dm, split: str, named_predictions: dict[str, dict[str, np.
     for name, pred in named_predictions.items():
         check_predictions(pred, name)
         matches[name] = match_rows(pred, dm.cache, rows, name)
-        log.info("%s: %d predictions, %d of the %d %s samples", name, len(pred["paths"]), len(matches[name]),
-                 len(rows), split)
+        log.info(
+            "%s: %d predictions, %d of the %d %s samples",
+            name,
+            len(pred["paths"]),
+            len(matches[name]),
+            len(rows),
+            split,
+        )
     common = set(rows.tolist())
     for m in matches.values():
         common &= m.keys()
     if not common:
-        raise DataError(f"no {split} sample is covered by every method "
-                        f"({ {n: len(m) for n, m in matches.items()} } matched)")
+        raise DataError(
+            f"no {split} sample is covered by every method ({ {n: len(m) for n, m in matches.items()} } matched)"
+        )
     scored = np.array(sorted(common), np.int64)
     prefix = f"{split}/"
     results = {}
     for name, pred in named_predictions.items():
         idx = np.array([matches[name][r] for r in scored])
-        res = score_method(dm.cache, scored, np.asarray(pred["paths"])[idx], np.asarray(pred["probs"])[idx],
-                           prefix, top_k)
-        res.update({f"{prefix}samples": float(len(scored)), f"{prefix}predictions": float(len(pred["paths"])),
-                    f"{prefix}matched": float(len(matches[name])),
-                    f"{prefix}coverage": len(matches[name]) / len(rows)})
+        res = score_method(
+            dm.cache, scored, np.asarray(pred["paths"])[idx], np.asarray(pred["probs"])[idx], prefix, top_k
+        )
+        res.update(
+            {
+                f"{prefix}samples": float(len(scored)),
+                f"{prefix}predictions": float(len(pred["paths"])),
+                f"{prefix}matched": float(len(matches[name])),
+                f"{prefix}coverage": len(matches[name]) / len(rows),
+            }
+        )
         results[name] = res
     return results
 
 
 def comparison_table(results: dict[str, dict[str, float]], prefix: str = "test/", top_k: int = TOP_K) -> str:
     """Markdown: methods as rows; ADE/FDE at 1-6 s, minADE/minFDE at 6 s, off-road rate, coverage."""
-    cols = ([(f"ADE_{t}s", f"ADE {t}s") for t in HORIZONS] + [(f"FDE_{t}s", f"FDE {t}s") for t in HORIZONS]
-            + [(f"minADE_{top_k}_6s", f"minADE_{top_k} 6s"), (f"minFDE_{top_k}_6s", f"minFDE_{top_k} 6s")])
-    lines = ["| method | " + " | ".join(c[1] for c in cols) + " | off-road % | samples | coverage % |",
-             "|---|" + "---:|" * (len(cols) + 3)]
+    cols = (
+        [(f"ADE_{t}s", f"ADE {t}s") for t in HORIZONS]
+        + [(f"FDE_{t}s", f"FDE {t}s") for t in HORIZONS]
+        + [(f"minADE_{top_k}_6s", f"minADE_{top_k} 6s"), (f"minFDE_{top_k}_6s", f"minFDE_{top_k} 6s")]
+    )
+    lines = [
+        "| method | " + " | ".join(c[1] for c in cols) + " | off-road % | samples | coverage % |",
+        "|---|" + "---:|" * (len(cols) + 3),
+    ]
     for name, m in results.items():
         vals = [f"{m[prefix + c]:.2f}" if prefix + c in m else "–" for c, _ in cols]
         vals.append(f"{100 * m.get(prefix + 'offroad_rate', float('nan')):.1f}")
@@ -130,11 +154,15 @@ def comparison_table(results: dict[str, dict[str, float]], prefix: str = "test/"
 
 def coverage_table(results: dict[str, dict[str, float]], prefix: str = "test/") -> str:
     """Markdown: per method, its predictions, the split samples they cover, and the common samples scored."""
-    lines = ["| method | predictions | split samples covered | coverage % | scored (common) |",
-             "|---|---:|---:|---:|---:|"]
+    lines = [
+        "| method | predictions | split samples covered | coverage % | scored (common) |",
+        "|---|---:|---:|---:|---:|",
+    ]
     for name, m in results.items():
-        lines.append(f"| {name} | {int(m[prefix + 'predictions'])} | {int(m[prefix + 'matched'])} | "
-                     f"{100 * m[prefix + 'coverage']:.1f} | {int(m[prefix + 'samples'])} |")
+        lines.append(
+            f"| {name} | {int(m[prefix + 'predictions'])} | {int(m[prefix + 'matched'])} | "
+            f"{100 * m[prefix + 'coverage']:.1f} | {int(m[prefix + 'samples'])} |"
+        )
     return "\n".join(lines)
 
 
@@ -173,11 +201,21 @@ def compare(cfg: DictConfig) -> dict[str, dict[str, float]]:
     tmp = out_dir / ".compare.md.tmp"
     tmp.write_text(table + "\n")
     tmp.replace(out_dir / "compare.md")
-    write_json_atomic(out_dir / "compare.json", {
-        "split": cfg.split, "samples_in_split": int(len(dm.rows[cfg.split])), "methods": results,
-        **dm.evaluation_choices, **provenance(),
-        "sources": {**{b.upper(): f"baseline:{b}" for b in baselines}, **{str(k): str(v) for k, v in files.items()}},
-        "table": table})
+    write_json_atomic(
+        out_dir / "compare.json",
+        {
+            "split": cfg.split,
+            "samples_in_split": int(len(dm.rows[cfg.split])),
+            "methods": results,
+            **dm.evaluation_choices,
+            **provenance(),
+            "sources": {
+                **{b.upper(): f"baseline:{b}" for b in baselines},
+                **{str(k): str(v) for k, v in files.items()},
+            },
+            "table": table,
+        },
+    )
     print(table)
     return results
 

@@ -4,6 +4,7 @@
 A rule is one row of `RANGES`: key -> (kind, low, high), where kind is "int" or "float", low/high are
 inclusive bounds (None = open), and a "(" prefix on the kind makes the low bound exclusive (> low).
 """
+
 from __future__ import annotations
 
 import math
@@ -120,8 +121,10 @@ def check_config(cfg: DictConfig, task: str = "train") -> None:
             raise ConfigError(f"{key}={value!r}: must be one of {', '.join(str(a) for a in allowed if a is not False)}")
     model = cfg.get("model")
     if model is not None and model.get("d_model") and model.get("heads") and model.d_model % model.heads:
-        raise ConfigError(f"model.heads={model.heads} must divide model.d_model={model.d_model} "
-                          f"(each attention head gets d_model / heads channels)")
+        raise ConfigError(
+            f"model.heads={model.heads} must divide model.d_model={model.d_model} "
+            f"(each attention head gets d_model / heads channels)"
+        )
     process = OmegaConf.select(cfg, "data.process", default=None)
     if model is not None and process is not None and "map_encoder" in model:
         problems = shared_size_errors(model, process)
@@ -130,10 +133,16 @@ def check_config(cfg: DictConfig, task: str = "train") -> None:
     split = OmegaConf.select(cfg, "data.split.ratios", default=None)
     if split is not None:
         r = list(split)
-        if len(r) != 3 or not all(isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
-                                  and x >= 0 for x in r) or sum(r) <= 0:
-            raise ConfigError(f"data.split.ratios={r}: must be three numbers >= 0 (train, val, test) with a "
-                              f"positive sum")
+        if (
+            len(r) != 3
+            or not all(
+                isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) and x >= 0 for x in r
+            )
+            or sum(r) <= 0
+        ):
+            raise ConfigError(
+                f"data.split.ratios={r}: must be three numbers >= 0 (train, val, test) with a positive sum"
+            )
         if r[0] == 0 and task == "train":
             raise ConfigError(f"data.split.ratios={r}: the train share is 0, so there is nothing to train on")
     if task == "train":
@@ -141,10 +150,13 @@ def check_config(cfg: DictConfig, task: str = "train") -> None:
         starts_trained = bool(cfg.get("init_from") or cfg.get("pretrain"))  # 0 epochs: score those weights as they are
         if (trainer.get("max_epochs") == 0 or trainer.get("max_steps") == 0) and not starts_trained:
             key = "trainer.max_epochs" if trainer.get("max_epochs") == 0 else "trainer.max_steps"
-            raise ConfigError(f"{key}=0 trains nothing, and the untrained model would be reported as MTPP; "
-                              f"train at least one epoch, or score a checkpoint with eval.py ckpt_path=...")
-    if OmegaConf.select(cfg, "data._target_", default="").endswith("MTPPDataModule") and \
-            str(OmegaConf.select(cfg, "data.source._target_", default="")).endswith("SyntheticSource"):
+            raise ConfigError(
+                f"{key}=0 trains nothing, and the untrained model would be reported as MTPP; "
+                f"train at least one epoch, or score a checkpoint with eval.py ckpt_path=..."
+            )
+    if OmegaConf.select(cfg, "data._target_", default="").endswith("MTPPDataModule") and str(
+        OmegaConf.select(cfg, "data.source._target_", default="")
+    ).endswith("SyntheticSource"):
         from mtpp.sources.world import check_world_params
 
         world = OmegaConf.select(cfg, "world", default=None)
@@ -154,9 +166,21 @@ def check_config(cfg: DictConfig, task: str = "train") -> None:
 # data.process keys that change what a trained model is fed: the same sample gets other inputs with another
 # value. The other keys choose which samples exist (on_lane_distance), how turns are counted or what the
 # inputs are scored against (target). The raster keys count for map_encoder=map only.
-INPUT_KEYS = ("history_steps", "future_steps", "frame", "smoothing", "smoothing_kwargs", "max_angle_deg",
-              "points_ahead", "spacing", "lane_radius", "extension", "max_join_distance", "min_side_offset",
-              "min_direction_speed")
+INPUT_KEYS = (
+    "history_steps",
+    "future_steps",
+    "frame",
+    "smoothing",
+    "smoothing_kwargs",
+    "max_angle_deg",
+    "points_ahead",
+    "spacing",
+    "lane_radius",
+    "extension",
+    "max_join_distance",
+    "min_side_offset",
+    "min_direction_speed",
+)
 RASTER_KEYS = ("raster_size", "raster_extent", "raster_resolution")
 
 
@@ -169,24 +193,33 @@ def shared_size_errors(model, process) -> list[str]:
     out = []
     points = process.get("points_ahead", 17) + 1
     if model.get("lane_points", points) != points:
-        out.append(f"model.lane_points={model['lane_points']} but data.process.points_ahead="
-                   f"{process.get('points_ahead', 17)} gives {points} points per lane; make them agree")
+        out.append(
+            f"model.lane_points={model['lane_points']} but data.process.points_ahead="
+            f"{process.get('points_ahead', 17)} gives {points} points per lane; make them agree"
+        )
     steps = process.get("future_steps", 12)
     if model.get("future_steps", steps) != steps:
-        out.append(f"model.future_steps={model['future_steps']} but data.process.future_steps={steps}; make them "
-                   f"agree (conf/model/_mtpp.yaml interpolates it)")
+        out.append(
+            f"model.future_steps={model['future_steps']} but data.process.future_steps={steps}; make them "
+            f"agree (conf/model/_mtpp.yaml interpolates it)"
+        )
     raster = process.get("raster_size", 64)
     if model.get("map_encoder") == "map" and raster <= 0:
         out.append("model=map needs a drivable-area raster: set data.process.raster_size > 0")
     if model.get("map_encoder") == "map" and model.get("raster_size", raster) != raster:
-        out.append(f"model.raster_size={model['raster_size']} but data.process.raster_size={raster}; make them "
-                   f"agree (conf/model/_mtpp.yaml interpolates it)")
+        out.append(
+            f"model.raster_size={model['raster_size']} but data.process.raster_size={raster}; make them "
+            f"agree (conf/model/_mtpp.yaml interpolates it)"
+        )
     if model.get("history_features", HISTORY_FEATURES) != HISTORY_FEATURES:
-        out.append(f"model.history_features={model['history_features']} but the data gives {HISTORY_FEATURES} "
-                   f"features per step (rel x, y, vx, vy, ax, ay)")
+        out.append(
+            f"model.history_features={model['history_features']} but the data gives {HISTORY_FEATURES} "
+            f"features per step (rel x, y, vx, vy, ax, ay)"
+        )
     if model.get("map_encoder") == "lane" and model.get("num_paths", NUM_LANES) != NUM_LANES:
-        out.append(f"model.num_paths={model['num_paths']} but model=lane predicts one path per candidate lane "
-                   f"({NUM_LANES})")
+        out.append(
+            f"model.num_paths={model['num_paths']} but model=lane predicts one path per candidate lane ({NUM_LANES})"
+        )
     return out
 
 
@@ -207,8 +240,10 @@ def check_trained_processing(hp, process, where: str) -> None:
     if hp.get("process") is not None:
         diff = input_differences(ProcessConfig(**hp["process"]).to_dict(), given, hp.get("map_encoder", "lane"))
         if diff:
-            raise ConfigError(f"{where}: the model was trained on data processed with {', '.join(diff)}: another "
-                              f"value changes its inputs; keep the checkpoint's processing")
+            raise ConfigError(
+                f"{where}: the model was trained on data processed with {', '.join(diff)}: another "
+                f"value changes its inputs; keep the checkpoint's processing"
+            )
     problems = shared_size_errors(hp, given)
     if problems:
         raise ConfigError(f"{where}: {problems[0]}")
@@ -230,8 +265,9 @@ def check_checkpoint(path: str | Path, key: str = "ckpt_path") -> dict:
         ckpt = torch.load(p, map_location="cpu", weights_only=False)
     except Exception as e:  # truncated zip, not a torch file at all, unpickling errors
         msg = str(e).splitlines()[0] if str(e) else ""
-        raise DataError(f"{p}: not a readable checkpoint, truncated or of another format "
-                        f"({type(e).__name__}: {msg[:200]})") from None
+        raise DataError(
+            f"{p}: not a readable checkpoint, truncated or of another format ({type(e).__name__}: {msg[:200]})"
+        ) from None
     if not isinstance(ckpt, dict) or "state_dict" not in ckpt:
         raise DataError(f"{p}: not a Lightning checkpoint (no 'state_dict')")
     return ckpt
@@ -248,11 +284,15 @@ def check_state_fits(ckpt: dict, path: str | Path, model) -> None:
         return
     if wrong:
         k = wrong[0]
-        detail = f"{len(wrong)} tensors differ in shape, e.g. {k}: checkpoint {tuple(theirs[k].shape)}, " \
-                 f"config {tuple(own[k].shape)}"
+        detail = (
+            f"{len(wrong)} tensors differ in shape, e.g. {k}: checkpoint {tuple(theirs[k].shape)}, "
+            f"config {tuple(own[k].shape)}"
+        )
     else:
         detail = f"{len(missing)} tensors missing, {len(unexpected)} unexpected (e.g. {(missing or unexpected)[0]})"
     hp = ckpt.get("hyper_parameters") or {}
     shown = {k: hp[k] for k in ("map_encoder", "d_model", "encoder_layers", "decoder_layers", "heads") if k in hp}
-    raise ConfigError(f"{path}: the checkpoint does not fit the model config: {detail}; use the model settings it "
-                      f"was trained with ({shown})")
+    raise ConfigError(
+        f"{path}: the checkpoint does not fit the model config: {detail}; use the model settings it "
+        f"was trained with ({shown})"
+    )

@@ -11,6 +11,7 @@ synthetic world, cached, then fine-tuning with the model options); `paper` is th
 (no prior, MSE in m^2, no label smoothing, lr 5e-4), trained on the real scenes only with the same budget.
 A fold whose metrics.json exists is not rerun (delete the folder, or pass --rerun).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -24,8 +25,14 @@ HORIZONS = (1, 2, 3, 4, 5, 6)
 BASELINES = ("cv", "ca", "ctrv", "kalman")
 METHODS = {
     "recipe": ["experiment=real"],
-    "paper": ["experiment=real", "pretrain=null", "model.prior=none", "model.mse_scale=1.0",
-              "model.label_smoothing=0.0", "model.lr=5.0e-4"],
+    "paper": [
+        "experiment=real",
+        "pretrain=null",
+        "model.prior=none",
+        "model.mse_scale=1.0",
+        "model.label_smoothing=0.0",
+        "model.lr=5.0e-4",
+    ],
     # ablations: the recipe with one thing changed back
     "pretrained-only": ["experiment=real", "trainer.max_epochs=0"],  # the pre-trained weights, no fine-tuning
     "no-gate": ["experiment=real", "model.prior_gate=0.0"],  # standing cars get the decoded offsets too
@@ -33,11 +40,15 @@ METHODS = {
     "no-prior": ["experiment=real", "model.prior=none"],
     "paper-loss": ["experiment=real", "model.mse_scale=1.0", "model.label_smoothing=0.0"],
 }
-LABELS = {"recipe": "MTPP (experiment=real)", "paper": "MTPP (paper defaults, real only)",
-          "pretrained-only": "recipe without fine-tuning (synthetic only)",
-          "no-gate": "recipe without the speed gate",
-          "no-pretrain": "recipe without pre-training", "no-prior": "recipe without the CV prior",
-          "paper-loss": "recipe with the paper's loss (MSE in m², no smoothing)"}
+LABELS = {
+    "recipe": "MTPP (experiment=real)",
+    "paper": "MTPP (paper defaults, real only)",
+    "pretrained-only": "recipe without fine-tuning (synthetic only)",
+    "no-gate": "recipe without the speed gate",
+    "no-pretrain": "recipe without pre-training",
+    "no-prior": "recipe without the CV prior",
+    "paper-loss": "recipe with the paper's loss (MSE in m², no smoothing)",
+}
 
 
 def samples_per_scene(dataroot: str, extra: list[str]) -> dict[str, int]:
@@ -62,10 +73,21 @@ def samples_per_scene(dataroot: str, extra: list[str]) -> dict[str, int]:
 def fold_command(method: str, dataroot: str, scene: str, run_dir: Path, extra: list[str]) -> list[str]:
     if "pretrain=null" in METHODS[method]:  # overrides of the pre-training do not apply to a method without one
         extra = [o for o in extra if not o.lstrip("+~").startswith("pretrain.")]
-    return ["python", "train.py", *METHODS[method], f"data.dataroot={dataroot}", "data.split.kind=scenes",
-            f"data.split.test=[{scene}]", "data.split.val=train", "test=true", "data.max_eval_samples=null",
-            "trainer.check_val_every_n_epoch=5",  # validation is on the training scenes: a checkpoint choice only
-            f"baseline_rows=[{','.join(BASELINES)}]", *extra, f"hydra.run.dir={run_dir}"]
+    return [
+        "python",
+        "train.py",
+        *METHODS[method],
+        f"data.dataroot={dataroot}",
+        "data.split.kind=scenes",
+        f"data.split.test=[{scene}]",
+        "data.split.val=train",
+        "test=true",
+        "data.max_eval_samples=null",
+        "trainer.check_val_every_n_epoch=5",  # validation is on the training scenes: a checkpoint choice only
+        f"baseline_rows=[{','.join(BASELINES)}]",
+        *extra,
+        f"hydra.run.dir={run_dir}",
+    ]
 
 
 def run_folds(args: argparse.Namespace) -> dict[str, dict[str, dict]]:
@@ -74,8 +96,9 @@ def run_folds(args: argparse.Namespace) -> dict[str, dict[str, dict]]:
     counts = samples_per_scene(args.dataroot, list(args.extra))
     scenes = [s for s, n in counts.items() if n > 0]
     if len(scenes) < 2:
-        raise SystemExit(f"mtpp: error: {args.dataroot}: leave-one-scene-out needs >= 2 scenes with samples, "
-                         f"found {counts}")
+        raise SystemExit(
+            f"mtpp: error: {args.dataroot}: leave-one-scene-out needs >= 2 scenes with samples, found {counts}"
+        )
     args.without_samples = [s for s, n in counts.items() if n == 0]
     for s in args.without_samples:
         print(f"{s}: no samples after processing: no fold (its scene still trains the other folds)", flush=True)
@@ -97,8 +120,9 @@ def pooled(folds: dict[str, dict]) -> dict[str, dict[str, float]]:
     """{row label: {ADE_1s..FDE_6s, samples}}: each fold's means weighted by its test samples."""
     rows: dict[str, dict[str, float]] = {}
     first = next(iter(folds.values()))
-    prefixes = {"MTPP": "test/"} | {b.upper(): f"baseline/{b}/test/" for b in BASELINES
-                                    if f"baseline/{b}/test/ADE_1s" in first}
+    prefixes = {"MTPP": "test/"} | {
+        b.upper(): f"baseline/{b}/test/" for b in BASELINES if f"baseline/{b}/test/ADE_1s" in first
+    }
     for label, prefix in prefixes.items():
         total, sums = 0, {}
         for m in folds.values():
@@ -127,8 +151,10 @@ def table(results: dict[str, dict[str, dict[str, float]]]) -> str:
     rows += list(baselines.items())
     cols = [f"ADE@{t}s" for t in HORIZONS] + [f"FDE@{t}s" for t in HORIZONS]
     best = {c: min(r[c.replace("@", "_")] for _n, r in rows) for c in cols}
-    lines = ["| method | " + " | ".join(cols) + " | lane acc (always middle) | samples |",
-             "|---|" + "---:|" * (len(cols) + 2)]
+    lines = [
+        "| method | " + " | ".join(cols) + " | lane acc (always middle) | samples |",
+        "|---|" + "---:|" * (len(cols) + 2),
+    ]
     for name, r in rows:
         cells = []
         for c in cols:
@@ -143,8 +169,13 @@ def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(prog="mtpp-crossval", description=__doc__.split("\n")[0])
     p.add_argument("--dataroot", default="../shared/data/nuscenes-mini-scenarionet", help="ScenarioNet scenes")
     p.add_argument("--out", type=Path, default=Path("outputs/crossval"), help="one folder per method and fold")
-    p.add_argument("--methods", nargs="+", default=["recipe", "paper"], choices=list(METHODS),
-                   help="the recipe, the paper's defaults, and ablations of the recipe")
+    p.add_argument(
+        "--methods",
+        nargs="+",
+        default=["recipe", "paper"],
+        choices=list(METHODS),
+        help="the recipe, the paper's defaults, and ablations of the recipe",
+    )
     p.add_argument("--extra", nargs="*", default=[], help="train.py overrides appended to every fold")
     p.add_argument("--rerun", action="store_true", help="train every fold again")
     args = p.parse_args(argv)
@@ -155,14 +186,20 @@ def main(argv: list[str] | None = None) -> None:
     metas = [m for f in folds.values() for m in f.values()]
     commits = sorted({m.get("code/commit", "unknown") for m in metas})
     md = table(results)
-    summary = {"methods": results, "folds": {m: sorted(f) for m, f in folds.items()}, "table": md,
-               "scenes_without_samples": args.without_samples,
-               "dataroot": args.dataroot, "extra": list(args.extra), "code/commit": ", ".join(commits),
-               "code/dirty": any(m.get("code/dirty") for m in metas), "crossval/code": provenance()["code/commit"],
-               "seconds": {m: {s: r.get("run/seconds") for s, r in f.items()} for m, f in folds.items()},
-               "pretrain_seconds": max((r.get("pretrain/seconds") or 0 for r in metas), default=0) or None,
-               **{k: metas[0][k] for k in ("choice/smoothing", "choice/target", "choice/leaks_future")
-                  if k in metas[0]}}
+    summary = {
+        "methods": results,
+        "folds": {m: sorted(f) for m, f in folds.items()},
+        "table": md,
+        "scenes_without_samples": args.without_samples,
+        "dataroot": args.dataroot,
+        "extra": list(args.extra),
+        "code/commit": ", ".join(commits),
+        "code/dirty": any(m.get("code/dirty") for m in metas),
+        "crossval/code": provenance()["code/commit"],
+        "seconds": {m: {s: r.get("run/seconds") for s, r in f.items()} for m, f in folds.items()},
+        "pretrain_seconds": max((r.get("pretrain/seconds") or 0 for r in metas), default=0) or None,
+        **{k: metas[0][k] for k in ("choice/smoothing", "choice/target", "choice/leaks_future") if k in metas[0]},
+    }
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "crossval.json").write_text(json.dumps(summary, indent=1))
     (args.out / "crossval.md").write_text(md + "\n")

@@ -1,4 +1,5 @@
 """`python eval.py ckpt_path=... data=...`: score a checkpoint or a physics baseline, write metrics.json."""
+
 from __future__ import annotations
 
 import logging
@@ -19,13 +20,12 @@ from mtpp.predictions import baseline_predictions, concat, predictions_of, save_
 log = logging.getLogger("mtpp.eval")
 
 
-
 def command_line_keys(prefix: str) -> set[str] | None:
     """The keys under `prefix` (e.g. "data.process.") overridden on the command line; None outside @hydra.main."""
     if not HydraConfig.initialized():
         return None
     keys = (o.split("=", 1)[0].lstrip("+~") for o in HydraConfig.get().overrides.task)
-    return {k[len(prefix):].split(".", 1)[0] for k in keys if k.startswith(prefix)}
+    return {k[len(prefix) :].split(".", 1)[0] for k in keys if k.startswith(prefix)}
 
 
 def use_checkpoint_process(cfg: DictConfig, ckpt: dict, path: str) -> None:
@@ -36,8 +36,11 @@ def use_checkpoint_process(cfg: DictConfig, ckpt: dict, path: str) -> None:
         raise DataError(f"{path}: not an MTPP checkpoint (no hyper_parameters to rebuild the model from)")
     trained = hp.get("process")
     if trained is None:
-        log.warning("%s records no processing config (saved before checkpoints carried one): scoring it on "
-                    "data.process as configured", path)
+        log.warning(
+            "%s records no processing config (saved before checkpoints carried one): scoring it on "
+            "data.process as configured",
+            path,
+        )
         return
     try:
         trained = ProcessConfig(**trained).to_dict()
@@ -48,8 +51,10 @@ def use_checkpoint_process(cfg: DictConfig, ckpt: dict, path: str) -> None:
     merged = {**trained, **{k: given[k] for k in explicit if k in given}}
     diff = input_differences(trained, merged, hp.get("map_encoder", "lane"))
     if diff:
-        raise ConfigError(f"{path}: the model was trained on data processed with {', '.join(diff)}: that changes "
-                          f"its inputs; drop those data.process settings (eval uses the checkpoint's processing)")
+        raise ConfigError(
+            f"{path}: the model was trained on data processed with {', '.join(diff)}: that changes "
+            f"its inputs; drop those data.process settings (eval uses the checkpoint's processing)"
+        )
     replaced = sorted(k for k in merged if merged[k] != given.get(k))
     if replaced:
         log.info("data.process from the checkpoint: %s", ", ".join(f"{k}={merged[k]!r}" for k in replaced))
@@ -71,8 +76,10 @@ def load_module(path: str, dm):
         model = MTPPModule.load_from_checkpoint(path, map_location="cpu")
     except (RuntimeError, TypeError, KeyError, ValueError) as e:
         first = str(e).strip().splitlines()
-        raise DataError(f"{path}: not a checkpoint of this MTPP version or its tensors do not fit its own "
-                        f"hyper-parameters ({type(e).__name__}: {' '.join(first[:2])[:300]})") from None
+        raise DataError(
+            f"{path}: not a checkpoint of this MTPP version or its tensors do not fit its own "
+            f"hyper-parameters ({type(e).__name__}: {' '.join(first[:2])[:300]})"
+        ) from None
     check_trained_processing(hp, dm.process.to_dict(), path)
     return model
 
@@ -91,8 +98,10 @@ def evaluate(cfg: DictConfig) -> dict[str, float]:
     if cfg.split not in ("train", "val", "test"):
         raise ConfigError(f"split={cfg.split!r}: must be train, val or test")
     if len(dm.rows[cfg.split]) == 0:
-        raise DataError(f"the {cfg.split} split is empty (samples per split: {dm.split_sizes()}); change "
-                        f"data.split.ratios or split=")
+        raise DataError(
+            f"the {cfg.split} split is empty (samples per split: {dm.split_sizes()}); change "
+            f"data.split.ratios or split="
+        )
     loader = dm.eval_dataloader(cfg.split)
     prefix = f"{cfg.split}/"
     rows = dm.rows[cfg.split]
@@ -109,16 +118,33 @@ def evaluate(cfg: DictConfig) -> dict[str, float]:
         name = "MTPP"
         pred = None
         if cfg.save_predictions:
-            pred = concat([predictions_of(dm.cache, out["index"].cpu().numpy(), out["paths"].cpu().numpy(),
-                                          out["probs"].cpu().numpy(), frame=True)
-                           for out in trainer.predict(model, dataloaders=loader)])
+            pred = concat(
+                [
+                    predictions_of(
+                        dm.cache,
+                        out["index"].cpu().numpy(),
+                        out["paths"].cpu().numpy(),
+                        out["probs"].cpu().numpy(),
+                        frame=True,
+                    )
+                    for out in trainer.predict(model, dataloaders=loader)
+                ]
+            )
     if prefix != "test/":
         metrics = {prefix + k.split("/", 1)[1]: v for k, v in metrics.items()}
     if pred is not None:
         save_predictions(out_dir / "predictions.npz", pred)
-    write_json_atomic(out_dir / "metrics.json", {**metrics, "choice/method": name, "choice/split": cfg.split,
-                                                   **dm.evaluation_choices, **provenance(),
-                                                   **{f"data/{k}": v for k, v in dm.report.items()}})
+    write_json_atomic(
+        out_dir / "metrics.json",
+        {
+            **metrics,
+            "choice/method": name,
+            "choice/split": cfg.split,
+            **dm.evaluation_choices,
+            **provenance(),
+            **{f"data/{k}": v for k, v in dm.report.items()},
+        },
+    )
     print(metric_table({name: metrics}, prefix=prefix))
     return metrics
 

@@ -3,6 +3,7 @@ submission: a JSON list of serialized devkit `Prediction(instance, sample, predi
 
     mtpp-export-challenge predictions.npz --dataroot /data/nuscenes --version v1.0-trainval --out submission.json
 """
+
 from __future__ import annotations
 
 import argparse
@@ -73,8 +74,10 @@ def to_challenge_records(predictions: Mapping[str, np.ndarray], lookup, steps: i
     for i, (scene, inst, kf) in enumerate(zip(predictions["scene"], predictions["instance"], predictions["keyframe"])):
         token = lookup.get((str(scene), int(kf)))
         if token is None:
-            raise DataError(f"no sample for scene {scene!r} keyframe {int(kf)} in the nuScenes tables "
-                            "(predictions from another dataset or version?)")
+            raise DataError(
+                f"no sample for scene {scene!r} keyframe {int(kf)} in the nuScenes tables "
+                "(predictions from another dataset or version?)"
+            )
         o = order[i]
         records.append(Prediction(str(inst), token, paths[i, o, :steps], probs[i, o]).serialize())
     return records

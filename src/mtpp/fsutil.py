@@ -1,5 +1,6 @@
 """File-system helpers shared by the cache, the world generator (which must not import mtpp.data) and every file
 mtpp writes whole (metrics, predictions, submissions)."""
+
 from __future__ import annotations
 
 import logging

@@ -7,6 +7,7 @@ A predictions dict (and eval.py's `predictions.npz`) holds, for N samples with K
     scene (N,) str, instance (N,) str, keyframe (N,) int   the sample key, as SampleCache.sample_id
     paths (N, K, T, 2) float world m                         probs (N, K) float, 0 = the path does not exist
 """
+
 from __future__ import annotations
 
 import os
@@ -41,15 +42,20 @@ def ground_truth_world(cache, rows) -> np.ndarray:
     return to_world(cache, rows, np.asarray(cache.arrays["future"][np.asarray(rows)]))
 
 
-def predictions_of(cache, rows, paths: np.ndarray, probs: np.ndarray | None = None, *,
-                   frame: bool = False) -> dict[str, np.ndarray]:
+def predictions_of(
+    cache, rows, paths: np.ndarray, probs: np.ndarray | None = None, *, frame: bool = False
+) -> dict[str, np.ndarray]:
     """The predictions dict of cache rows `rows` (N,): `paths` (N, K, T, 2) world m (frame m with frame=True,
     converted here), `probs` (N, K) (default: 1 for every path)."""
     keys = sample_keys(cache, rows)
     world = to_world(cache, rows, paths) if frame else np.asarray(paths, np.float64)
-    pred = {"scene": np.array([k[0] for k in keys], dtype=str), "instance": np.array([k[1] for k in keys], dtype=str),
-            "keyframe": np.array([k[2] for k in keys], dtype=np.int64), "paths": world,
-            "probs": np.ones(world.shape[:2]) if probs is None else np.asarray(probs, np.float64)}
+    pred = {
+        "scene": np.array([k[0] for k in keys], dtype=str),
+        "instance": np.array([k[1] for k in keys], dtype=str),
+        "keyframe": np.array([k[2] for k in keys], dtype=np.int64),
+        "paths": world,
+        "probs": np.ones(world.shape[:2]) if probs is None else np.asarray(probs, np.float64),
+    }
     check_predictions(pred, "predictions")
     return pred
 
@@ -93,8 +99,9 @@ def load_predictions(path: str | os.PathLike) -> dict[str, np.ndarray]:
     except (OSError, ValueError, zipfile.BadZipFile, EOFError) as e:  # truncated or not an npz
         raise DataError(f"{path}: not a readable predictions file ({type(e).__name__}: {e})") from None
     if len(pred) < len(PRED_KEYS):
-        raise DataError(f"{path}: predictions file lacks arrays {[k for k in PRED_KEYS if k not in pred]} "
-                        f"(has {files})")
+        raise DataError(
+            f"{path}: predictions file lacks arrays {[k for k in PRED_KEYS if k not in pred]} (has {files})"
+        )
     check_predictions(pred, str(path))
     return pred
 
@@ -105,8 +112,13 @@ def match_rows(pred: Mapping[str, np.ndarray], cache, rows, name: str) -> dict[i
     rows = np.asarray(rows)
     row_of = {key: int(r) for key, r in zip(sample_keys(cache, rows), rows)}
     out: dict[int, int] = {}
-    for j, key in enumerate(zip(np.asarray(pred["scene"]).tolist(), np.asarray(pred["instance"]).tolist(),
-                                np.asarray(pred["keyframe"]).tolist())):
+    for j, key in enumerate(
+        zip(
+            np.asarray(pred["scene"]).tolist(),
+            np.asarray(pred["instance"]).tolist(),
+            np.asarray(pred["keyframe"]).tolist(),
+        )
+    ):
         row = row_of.get((str(key[0]), str(key[1]), int(key[2])))
         if row is None:
             continue

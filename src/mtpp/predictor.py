@@ -5,6 +5,7 @@ same lane processing, frame and features as training (mtpp.data.samples / mtpp.d
     predictor.set_map(centerlines, successors, drivable)     # LaneIndex (+ raster) built once per map
     out = predictor.predict({"car-1": history_xy})           # {agent id: Prediction}
 """
+
 from __future__ import annotations
 
 import logging
@@ -57,8 +58,13 @@ def check_history(xy, agent: str | None = None) -> np.ndarray:
     except (TypeError, ValueError) as e:
         raise DataError(f"{name}: not an array of numbers ({e})") from None
     if a.ndim != 2 or a.shape[1] != 2:
-        hint = " (transposed? pass xy.T)" if a.ndim == 2 and a.shape[0] == 2 else \
-            " (xyz? pass xy[:, :2])" if a.ndim == 2 and a.shape[1] == 3 else ""
+        hint = (
+            " (transposed? pass xy.T)"
+            if a.ndim == 2 and a.shape[0] == 2
+            else " (xyz? pass xy[:, :2])"
+            if a.ndim == 2 and a.shape[1] == 3
+            else ""
+        )
         raise DataError(f"{name}: must have shape (N, 2), x and y in metres, oldest first; got {a.shape}{hint}")
     return a
 
@@ -67,10 +73,16 @@ class PredictorMap:
     """The map side of the processing, built once: LaneIndex of the centrelines and, for model=map, the
     drivable raster (grid over `raster_bounds`, default the drivable area's bounds)."""
 
-    def __init__(self, centerlines: Mapping[str, np.ndarray], successors: Mapping[str, Sequence[str]] | None,
-                 drivable: object | None, cfg: ProcessConfig, need_raster: bool,
-                 raster_bounds: tuple[float, float, float, float] | None = None,
-                 lane_polygons: Mapping[str, object] | None = None) -> None:
+    def __init__(
+        self,
+        centerlines: Mapping[str, np.ndarray],
+        successors: Mapping[str, Sequence[str]] | None,
+        drivable: object | None,
+        cfg: ProcessConfig,
+        need_raster: bool,
+        raster_bounds: tuple[float, float, float, float] | None = None,
+        lane_polygons: Mapping[str, object] | None = None,
+    ) -> None:
         self.index = LaneIndex(centerlines, successors, spacing=cfg.spacing, polygons=lane_polygons)
         self.raster: SceneRaster | None = None
         if need_raster:
@@ -94,9 +106,16 @@ class ExportableNet(nn.Module):
 class Predictor:
     """Batched, no-grad, eval-mode inference with the key/value-cached rollout (`incremental=False`: naive)."""
 
-    def __init__(self, module: MTPPModule, process: ProcessConfig | Mapping | None = None, *,
-                 device: str | torch.device = "cpu", dt: float = NUSC_DT, incremental: bool = True,
-                 **process_kwargs) -> None:
+    def __init__(
+        self,
+        module: MTPPModule,
+        process: ProcessConfig | Mapping | None = None,
+        *,
+        device: str | torch.device = "cpu",
+        dt: float = NUSC_DT,
+        incremental: bool = True,
+        **process_kwargs,
+    ) -> None:
         """The processing is the checkpoint's (`module.hparams.process`); `process` (a ProcessConfig, or a dict of
         some of its fields) and keyword arguments override fields of it that do not change the model's inputs
         (on_lane_distance, ...). Overriding one that does (config_checks.INPUT_KEYS) is a ConfigError."""
@@ -106,8 +125,11 @@ class Predictor:
         cfg = process if isinstance(process, ProcessConfig) else replace(base, **dict(process or {}))
         self.cfg = replace(cfg, **process_kwargs) if process_kwargs else cfg
         if trained is None:
-            log.warning("the checkpoint records no processing config (saved before checkpoints carried one): "
-                        "feeding it data processed with %s", self.cfg.to_dict())
+            log.warning(
+                "the checkpoint records no processing config (saved before checkpoints carried one): "
+                "feeding it data processed with %s",
+                self.cfg.to_dict(),
+            )
         check_trained_processing(hp, self.cfg.to_dict(), "the checkpoint")
         self.device, self.dt = torch.device(device), float(dt)
         self.module = module.to(self.device).eval()
@@ -118,22 +140,32 @@ class Predictor:
         self._program: nn.Module | None = None  # a loaded torch.export program, if any
 
     @classmethod
-    def from_checkpoint(cls, path: str | Path, device: str | torch.device = "cpu",
-                        process: ProcessConfig | Mapping | None = None, **kwargs) -> Predictor:
+    def from_checkpoint(
+        cls,
+        path: str | Path,
+        device: str | torch.device = "cpu",
+        process: ProcessConfig | Mapping | None = None,
+        **kwargs,
+    ) -> Predictor:
         """Load an MTPPModule checkpoint with the processing it was trained on (saved in it); `process` and
         keyword arguments (ProcessConfig field names, plus device/dt/incremental) as in `Predictor(...)`."""
         module = MTPPModule.load_from_checkpoint(str(path), map_location=torch.device(device))
         return cls(module, process, device=device, **kwargs)
 
     # ---- map ----
-    def set_map(self, centerlines: Mapping[str, np.ndarray], successors: Mapping[str, Sequence[str]] | None = None,
-                drivable: object | None = None,
-                raster_bounds: tuple[float, float, float, float] | None = None,
-                lane_polygons: Mapping[str, object] | None = None) -> PredictorMap:
+    def set_map(
+        self,
+        centerlines: Mapping[str, np.ndarray],
+        successors: Mapping[str, Sequence[str]] | None = None,
+        drivable: object | None = None,
+        raster_bounds: tuple[float, float, float, float] | None = None,
+        lane_polygons: Mapping[str, object] | None = None,
+    ) -> PredictorMap:
         """Build (once) the lane index and raster that later `predict(histories)` calls use; `lane_polygons`
         (id -> shapely polygon, as `LaneGraph.polygons`) join the on-lane test of data.process.on_lane=region."""
-        self.map = PredictorMap(centerlines, successors, drivable, self.cfg, self.need_raster, raster_bounds,
-                                lane_polygons)
+        self.map = PredictorMap(
+            centerlines, successors, drivable, self.cfg, self.need_raster, raster_bounds, lane_polygons
+        )
         self._map_key = id(centerlines)
         return self.map
 
@@ -144,18 +176,25 @@ class Predictor:
         if len(xy) < H + 1:
             return None, HISTORY_TOO_SHORT
         finite = np.isfinite(xy).all(1)
-        if not finite[-(H + 1):].all():
+        if not finite[-(H + 1) :].all():
             return None, HISTORY_NOT_FINITE
         xy = input_positions(xy, finite, self.dt, cfg.smoothing, **cfg.smoothing_kwargs)
         s, reason = sample_inputs(xy, np.full(len(xy), heading), self.map.index, cfg, self.dt)
         if s is None:
             return None, reason
         hist, lanes = frame_inputs(s)  # (H+1, 2), (3, P, 2), as the cache stores them
-        return {"hist": hist.astype(np.float32), "lanes": lanes.astype(np.float32), "mask": s.selection.mask,
-                "pos": s.position, "rot": s.rotation, "world_lanes": s.selection.points}, None
+        return {
+            "hist": hist.astype(np.float32),
+            "lanes": lanes.astype(np.float32),
+            "mask": s.selection.mask,
+            "pos": s.position,
+            "rot": s.rotation,
+            "world_lanes": s.selection.points,
+        }, None
 
-    def prepare(self, histories: Mapping[str, np.ndarray],
-                headings: Mapping[str, float] | None = None) -> tuple[list[str], dict, dict[str, str]]:
+    def prepare(
+        self, histories: Mapping[str, np.ndarray], headings: Mapping[str, float] | None = None
+    ) -> tuple[list[str], dict, dict[str, str]]:
         """(kept ids, model inputs as tensors + origins/rotations, {dropped id: reason})."""
         if self.map is None:
             raise ConfigError("call Predictor.set_map(centerlines, successors, drivable) before predict")
@@ -183,14 +222,17 @@ class Predictor:
             "lanes": torch.from_numpy(np.stack([r["lanes"] for r in rows])),  # (B, 3, P, 2)
             "lane_mask": torch.from_numpy(np.stack([r["mask"] for r in rows])),  # (B, 3)
             "raster": torch.from_numpy(patches.astype(np.float32))[:, None],  # (B, 1, R, R)
-            "origin": origin, "rotation": rot, "world_lanes": [r["world_lanes"] for r in rows],
+            "origin": origin,
+            "rotation": rot,
+            "world_lanes": [r["world_lanes"] for r in rows],
         }
         return kept, inputs, dropped
 
     # ---- model ----
     @torch.no_grad()
-    def run(self, features: torch.Tensor, lanes: torch.Tensor, lane_mask: torch.Tensor,
-            raster: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def run(
+        self, features: torch.Tensor, lanes: torch.Tensor, lane_mask: torch.Tensor, raster: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """Frame-coordinate (paths (B, K, T, 2), probs (B, K)) from the network or the exported program."""
         args = [t.to(self.device) for t in (features, lanes, lane_mask, raster)]
         if self._program is None:
@@ -202,9 +244,14 @@ class Predictor:
         paths, probs = self._program(*args)
         return paths[:b], probs[:b]
 
-    def predict(self, histories: Mapping[str, np.ndarray], centerlines: Mapping[str, np.ndarray] | None = None,
-                successors: Mapping[str, Sequence[str]] | None = None,
-                drivable: object | None = None, headings: Mapping[str, float] | None = None) -> dict[str, Prediction]:
+    def predict(
+        self,
+        histories: Mapping[str, np.ndarray],
+        centerlines: Mapping[str, np.ndarray] | None = None,
+        successors: Mapping[str, Sequence[str]] | None = None,
+        drivable: object | None = None,
+        headings: Mapping[str, float] | None = None,
+    ) -> dict[str, Prediction]:
         """histories: {agent id: (>= H+1, 2) world xy, oldest first, last = now}; pass the agent's whole observed
         past: with the default causal filter (`smoothing: filter`) the estimate at now depends on all of it, as
         in training, where the filter starts at the track's first annotation. headings: optional
@@ -242,9 +289,12 @@ class Predictor:
         P, R = self.cfg.points_ahead + 1, self.cfg.raster_size
         g = torch.Generator().manual_seed(0)
         b = max(example_batch, _EXPORT_MIN_BATCH + 1)
-        args = (torch.randn(b, self.cfg.history_steps + 1, 6, generator=g),
-                torch.randn(b, 3, P, 2, generator=g).cumsum(2), torch.ones(b, 3, dtype=torch.bool),
-                torch.zeros(b, 1, R, R))
+        args = (
+            torch.randn(b, self.cfg.history_steps + 1, 6, generator=g),
+            torch.randn(b, 3, P, 2, generator=g).cumsum(2),
+            torch.ones(b, 3, dtype=torch.bool),
+            torch.zeros(b, 1, R, R),
+        )
         args = tuple(a.to(self.device) for a in args)
         batch = torch.export.Dim("batch", min=_EXPORT_MIN_BATCH, max=4096)
         with torch.no_grad():

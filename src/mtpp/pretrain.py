@@ -9,6 +9,7 @@ The pre-training run is composed with the real Hydra from conf/train.yaml and th
 cross-validation and reruns share one pre-training. It is complete once `_COMPLETE` names its best checkpoint
 (written atomically, last); an interrupted pre-training resumes from its `last.ckpt`.
 """
+
 from __future__ import annotations
 
 import hashlib
@@ -54,8 +55,10 @@ def pretrain_config(cfg: DictConfig) -> DictConfig:
     optimiser = [o for o in overrides if o.split("=")[0] in OPTIMISER_KEYS]  # applied to the copied model
     overrides = [o for o in overrides if o not in optimiser]
     if any(o.split("=")[0].lstrip("+~").startswith(("model", "pretrain", "init_from")) for o in overrides):
-        raise ConfigError("pretrain.overrides: the pre-training uses this run's model config; do not set model "
-                          f"(except {', '.join(OPTIMISER_KEYS)}), pretrain or init_from there")
+        raise ConfigError(
+            "pretrain.overrides: the pre-training uses this run's model config; do not set model "
+            f"(except {', '.join(OPTIMISER_KEYS)}), pretrain or init_from there"
+        )
     try:
         pre = _compose(overrides)
     except Exception as e:  # an unknown group option or key in the overrides
@@ -91,8 +94,12 @@ def pretrained_checkpoint(cfg: DictConfig) -> tuple[str, dict]:
         info = json.loads(done.read_text())
         if Path(info["ckpt"]).is_file():
             log.info("pretrain: cached %s (%s s when made)", info["ckpt"], info["seconds"])
-            return info["ckpt"], {"pretrain/ckpt": info["ckpt"], "pretrain/seconds": info["seconds"],
-                                  "pretrain/cached": True, "pretrain/overrides": info["overrides"]}
+            return info["ckpt"], {
+                "pretrain/ckpt": info["ckpt"],
+                "pretrain/seconds": info["seconds"],
+                "pretrain/cached": True,
+                "pretrain/overrides": info["overrides"],
+            }
     folder.mkdir(parents=True, exist_ok=True)
     last = folder / "checkpoints" / "last.ckpt"
     with open_dict(pre):
@@ -108,5 +115,9 @@ def pretrained_checkpoint(cfg: DictConfig) -> tuple[str, dict]:
     seconds = round(time.perf_counter() - started, 1)
     overrides = [str(o) for o in cfg.pretrain.overrides]
     write_json_atomic(done, {"ckpt": best, "seconds": seconds, "overrides": overrides})
-    return best, {"pretrain/ckpt": best, "pretrain/seconds": seconds, "pretrain/cached": False,
-                  "pretrain/overrides": overrides}
+    return best, {
+        "pretrain/ckpt": best,
+        "pretrain/seconds": seconds,
+        "pretrain/cached": False,
+        "pretrain/overrides": overrides,
+    }

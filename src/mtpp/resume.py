@@ -6,6 +6,7 @@ logging); any other change (a different model, decoding, data or size) is a real
 line. The resumed job writes its own Hydra files to `.hydra/resume-<n>/`, so the run's `.hydra/config.yaml` and
 `overrides.yaml` are never overwritten, even by a failed attempt.
 """
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -16,9 +17,23 @@ from omegaconf import OmegaConf
 from mtpp.cli import fail
 
 # Keys (or key prefixes ending in ".") that a resume may change.
-MAY_CHANGE = ("trainer.max_epochs", "trainer.max_steps", "trainer.max_time", "trainer.limit_", "trainer.val_check_",
-              "trainer.log_every_n_steps", "trainer.enable_progress_bar", "trainer.accelerator", "trainer.devices",
-              "ckpt_path", "test", "logger", "debug_tracebacks", "baseline_rows", "hydra.")
+MAY_CHANGE = (
+    "trainer.max_epochs",
+    "trainer.max_steps",
+    "trainer.max_time",
+    "trainer.limit_",
+    "trainer.val_check_",
+    "trainer.log_every_n_steps",
+    "trainer.enable_progress_bar",
+    "trainer.accelerator",
+    "trainer.devices",
+    "ckpt_path",
+    "test",
+    "logger",
+    "debug_tracebacks",
+    "baseline_rows",
+    "hydra.",
+)
 
 
 def _split(arg: str) -> tuple[str, str]:
@@ -73,8 +88,10 @@ def resume_argv(argv: list[str]) -> list[str]:
         key, value = _split(a)
         theirs = None if _may_change(key) else _saved_value(Path(run_dir), saved, key)
         if theirs is not None and _parsed(theirs) != _parsed(value):
-            fail(f"{a} conflicts with the run's own {key}={theirs} ({saved_file.parent}); a resume continues that "
-                 f"run: drop the override, or start a new run without ckpt_path=last")
+            fail(
+                f"{a} conflicts with the run's own {key}={theirs} ({saved_file.parent}); a resume continues that "
+                f"run: drop the override, or start a new run without ckpt_path=last"
+            )
     given = {_split(a)[0] for a in argv}
     merged = [a for a in saved if _split(a)[0] not in given] + list(argv)
     n = len(list((Path(run_dir) / ".hydra").glob("resume-*")))

@@ -1,4 +1,5 @@
 """`python train.py model=lane decoding=ar`: fit, test the best checkpoint, write metrics.json, print the table."""
+
 from __future__ import annotations
 
 import logging
@@ -68,8 +69,11 @@ def wants_test(cfg: DictConfig, dm) -> bool:
         log.warning("data.split.kind=scenes names no test scene: testing is skipped")
         return False
     if dm.split_cfg["kind"] == "random" and float(list(dm.split_cfg["ratios"])[2]) == 0:
-        log.warning("data.split.ratios=%s gives the test split no share: testing is skipped, metrics.json holds no "
-                    "test metrics", list(dm.split_cfg["ratios"]))
+        log.warning(
+            "data.split.ratios=%s gives the test split no share: testing is skipped, metrics.json holds no "
+            "test metrics",
+            list(dm.split_cfg["ratios"]),
+        )
         return False
     return True
 
@@ -114,12 +118,17 @@ def train(cfg: DictConfig) -> dict[str, float]:
     trainer.fit(model, datamodule=dm, ckpt_path=ckpt_path)
     metrics: dict[str, float] = {}
     has_best = trainer.checkpoint_callback is not None and trainer.checkpoint_callback.best_model_path
-    metrics_ckpt: dict = {"ckpt/best": str(trainer.checkpoint_callback.best_model_path) if has_best else None,
-                          "ckpt/init_from": str(init_from) if init_from else None, **pre}
+    metrics_ckpt: dict = {
+        "ckpt/best": str(trainer.checkpoint_callback.best_model_path) if has_best else None,
+        "ckpt/init_from": str(init_from) if init_from else None,
+        **pre,
+    }
     if run_test:
         if not has_best:
-            log.warning("no best checkpoint was written (no validation ran after a checkpoint step?): testing the "
-                        "final weights; metrics.json records ckpt/tested=final")
+            log.warning(
+                "no best checkpoint was written (no validation ran after a checkpoint step?): testing the "
+                "final weights; metrics.json records ckpt/tested=final"
+            )
         results = trainer.test(model, datamodule=dm, ckpt_path="best" if has_best else None)
         metrics_ckpt["ckpt/tested"] = str(trainer.checkpoint_callback.best_model_path) if has_best else "final"
         if not results:
@@ -129,10 +138,16 @@ def train(cfg: DictConfig) -> dict[str, float]:
         metrics.update({k: float(v) for k, v in results[0].items()})
         metrics.update(baseline_metrics(cfg, dm, trainer))
     log_hparams_with_metrics(trainer, hparams, metrics)
-    summary = {**metrics, **{f"choice/{k}": v for k, v in choices().items()}, **dm.evaluation_choices,
-               **{f"data/{k}": v for k, v in dm.report.items()}, **provenance(),
-               "run/baseline_rows": [str(b) for b in cfg.get("baseline_rows") or []], **metrics_ckpt,
-               "run/seconds": round(time.perf_counter() - started, 1)}
+    summary = {
+        **metrics,
+        **{f"choice/{k}": v for k, v in choices().items()},
+        **dm.evaluation_choices,
+        **{f"data/{k}": v for k, v in dm.report.items()},
+        **provenance(),
+        "run/baseline_rows": [str(b) for b in cfg.get("baseline_rows") or []],
+        **metrics_ckpt,
+        "run/seconds": round(time.perf_counter() - started, 1),
+    }
     write_json_atomic(out_dir / "metrics.json", summary)
     if metrics:
         print(summary_table(metrics, cfg.get("baseline_rows")))

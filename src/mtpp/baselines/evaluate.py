@@ -1,4 +1,5 @@
 """Score a physics baseline with the same metrics, on the same samples, as MTPP."""
+
 from __future__ import annotations
 
 from collections.abc import Callable, Iterable

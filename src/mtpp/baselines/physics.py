@@ -5,6 +5,7 @@ position, sampled every dt s, and return the next `steps` positions (B, steps, 2
 Histories must be finite (trim or pad invalid steps beforehand); too-short histories fall back to
 the simpler model (H = 1: stand still; H = 2: constant velocity).
 """
+
 from __future__ import annotations
 
 import numpy as np

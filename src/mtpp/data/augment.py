@@ -1,4 +1,5 @@
 """The paper's augmentation, on the fly: rotation by k*15 degrees and turn upsampling by index repetition."""
+
 from __future__ import annotations
 
 import numpy as np

@@ -1,4 +1,5 @@
 """The typed batch the DataModule yields and every model consumes."""
+
 from __future__ import annotations
 
 from dataclasses import dataclass, fields

@@ -13,6 +13,7 @@ The key covers the configs; the input files are covered by a fingerprint (`input
 file's relative path, size and modification time) stored in meta.json and compared before a cache is reused:
 a deleted, added, emptied or rewritten file makes the cache stale, and it is rebuilt.
 """
+
 from __future__ import annotations
 
 import hashlib
@@ -109,8 +110,15 @@ def _work(args: tuple[Scene, ProcessConfig]):
 
 
 def build_cache(
-    scenes: Iterable[Scene], cfg: ProcessConfig, folder: Path, *, source: dict, num_workers: int = 2,
-    total: int | None = None, inputs: dict[str, list[int]] | None = None, force: bool = False,
+    scenes: Iterable[Scene],
+    cfg: ProcessConfig,
+    folder: Path,
+    *,
+    source: dict,
+    num_workers: int = 2,
+    total: int | None = None,
+    inputs: dict[str, list[int]] | None = None,
+    force: bool = False,
 ) -> Path:
     """Process every scene (in `num_workers` processes) and write the cache folder atomically. `inputs` (the
     input fingerprint) goes into meta.json; `force` rebuilds a complete folder (stale inputs)."""
@@ -124,8 +132,10 @@ def build_cache(
         shutil.rmtree(tmp, ignore_errors=True)
         tmp.mkdir()
     except OSError as e:
-        raise DataError(f"{e.filename or folder.parent}: cannot write the cache ({e.strerror or e}); "
-                        f"set paths.cache_dir to a writable folder") from e
+        raise DataError(
+            f"{e.filename or folder.parent}: cannot write the cache ({e.strerror or e}); "
+            f"set paths.cache_dir to a writable folder"
+        ) from e
     try:
         _build_into(tmp, scenes, cfg, source=source, num_workers=num_workers, total=total, inputs=inputs)
         if is_complete(folder) and not force:  # a parallel job (sweep launcher) finished the same cache first:
@@ -136,16 +146,26 @@ def build_cache(
         os.replace(tmp, folder)
     except OSError as e:
         shutil.rmtree(tmp, ignore_errors=True)
-        raise DataError(f"{e.filename or tmp}: cannot write the cache ({e.strerror or e}); free disk space or "
-                        f"set paths.cache_dir to a writable folder") from e
+        raise DataError(
+            f"{e.filename or tmp}: cannot write the cache ({e.strerror or e}); free disk space or "
+            f"set paths.cache_dir to a writable folder"
+        ) from e
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     return folder
 
 
-def _build_into(tmp: Path, scenes: Iterable[Scene], cfg: ProcessConfig, *, source: dict, num_workers: int,
-                total: int | None, inputs: dict | None) -> None:
+def _build_into(
+    tmp: Path,
+    scenes: Iterable[Scene],
+    cfg: ProcessConfig,
+    *,
+    source: dict,
+    num_workers: int,
+    total: int | None,
+    inputs: dict | None,
+) -> None:
     parts: dict[str, list[np.ndarray]] = {k: [] for k in ARRAY_FIELDS}
     scene_names, map_names, instances, drivable = [], [], [], []
     counts: Counter = Counter()
@@ -177,8 +197,15 @@ def _build_into(tmp: Path, scenes: Iterable[Scene], cfg: ProcessConfig, *, sourc
     for k in ARRAY_FIELDS:
         np.save(tmp / f"{k}.npy", np.concatenate(parts[k]))
     np.save(tmp / "drivable.npy", np.array(drivable + [None], dtype=object)[:-1], allow_pickle=True)
-    meta = {"scenes": scene_names, "maps": map_names, "instances": instances, "source": source,
-            "process": cfg.to_dict(), "mtpp_version": __version__, "processing_version": PROCESSING_VERSION}
+    meta = {
+        "scenes": scene_names,
+        "maps": map_names,
+        "instances": instances,
+        "source": source,
+        "process": cfg.to_dict(),
+        "mtpp_version": __version__,
+        "processing_version": PROCESSING_VERSION,
+    }
     if inputs is not None:
         meta["inputs"] = inputs
     (tmp / "meta.json").write_text(json.dumps(meta, default=str))
@@ -199,18 +226,23 @@ class SampleCache:
         n = len(self.arrays["history"])
         for k, a in self.arrays.items():
             if len(a) != n:
-                raise DataError(f"{self.folder / (k + '.npy')}: {len(a)} rows, history.npy {n}; the cache is "
-                                f"corrupt, delete {self.folder} to rebuild")
+                raise DataError(
+                    f"{self.folder / (k + '.npy')}: {len(a)} rows, history.npy {n}; the cache is "
+                    f"corrupt, delete {self.folder} to rebuild"
+                )
         if n and int(np.max(self.arrays["scene"])) >= len(self.meta.get("scenes", [])):
-            raise DataError(f"{self.folder / 'meta.json'}: fewer scenes than scene.npy refers to; the cache is "
-                            f"corrupt, delete {self.folder} to rebuild")
+            raise DataError(
+                f"{self.folder / 'meta.json'}: fewer scenes than scene.npy refers to; the cache is "
+                f"corrupt, delete {self.folder} to rebuild"
+            )
 
     def _json(self, name: str) -> dict:
         try:
             return json.loads((self.folder / name).read_text())
         except (OSError, ValueError) as e:
-            raise DataError(f"{self.folder / name}: cannot read the cache ({e}); delete {self.folder} to rebuild") \
-                from e
+            raise DataError(
+                f"{self.folder / name}: cannot read the cache ({e}); delete {self.folder} to rebuild"
+            ) from e
 
     def _array(self, name: str, **kw) -> np.ndarray:
         try:

@@ -1,4 +1,5 @@
 """MTPPDataModule: source -> processed cache (once, in prepare_data) -> split datasets -> typed batches."""
+
 from __future__ import annotations
 
 import json
@@ -63,8 +64,10 @@ class MTPPDataModule(L.LightningDataModule):
         self.source_cfg = plain(source)
         self.process = ProcessConfig(**plain(process or {}))
         if self.process.leaks_future:
-            log.warning("data.process.smoothing=track smooths whole tracks: every sample's inputs depend on its "
-                        "future (paper-literal, optimistic). Results are labelled choice/leaks_future=true.")
+            log.warning(
+                "data.process.smoothing=track smooths whole tracks: every sample's inputs depend on its "
+                "future (paper-literal, optimistic). Results are labelled choice/leaks_future=true."
+            )
         self.cache_dir = Path(cache_dir)
         self.split_cfg = {"kind": "random", "ratios": (0.8, 0.1, 0.1), "seed": 0, **plain(split or {})}
         self.batch_size, self.eval_batch_size = batch_size, eval_batch_size or batch_size
@@ -95,12 +98,22 @@ class MTPPDataModule(L.LightningDataModule):
             log.warning("rebuilding the cache %s: %s", folder, stale)
         source = instantiate(self.source_cfg)
         if not isinstance(source, Source):
-            raise DataError(f"data.source._target_={self.source_cfg.get('_target_')}: not a data source (it has no "
-                            f"scenes() method; see mtpp.sources.base.Source)")
+            raise DataError(
+                f"data.source._target_={self.source_cfg.get('_target_')}: not a data source (it has no "
+                f"scenes() method; see mtpp.sources.base.Source)"
+            )
         total = len(source) if isinstance(source, Sized) else None
         inputs = input_fingerprint(self.source_cfg)  # after instantiating: the synthetic world exists now
-        build_cache(source.scenes(), self.process, folder, source=self.source_cfg,
-                    num_workers=self.process_workers, total=total, inputs=inputs, force=stale is not None)
+        build_cache(
+            source.scenes(),
+            self.process,
+            folder,
+            source=self.source_cfg,
+            num_workers=self.process_workers,
+            total=total,
+            inputs=inputs,
+            force=stale is not None,
+        )
 
     def setup(self, stage: str | None = None) -> None:
         if self.cache is not None:
@@ -150,18 +163,24 @@ class MTPPDataModule(L.LightningDataModule):
             else:
                 shown = ", ".join(scenes[:3]) + (", ..." if len(scenes) > 3 else "")
                 why = f"its {len(scenes)} scenes ({shown}) have no samples"
-            fix = ("or set test=false to train without testing" if k == "test" else
-                   "every epoch is validated and the best checkpoint is chosen on it")
-            raise DataError(f"the {k} split is empty: {why}; change data.split.ratios or data.split.seed ({fix}); "
-                            f"samples per split: {self.split_sizes()}")
+            fix = (
+                "or set test=false to train without testing"
+                if k == "test"
+                else "every epoch is validated and the best checkpoint is chosen on it"
+            )
+            raise DataError(
+                f"the {k} split is empty: {why}; change data.split.ratios or data.split.seed ({fix}); "
+                f"samples per split: {self.split_sizes()}"
+            )
 
     def scene_split(self) -> dict[str, list[str]]:
         """Scene names per split, from data.split (kind random | challenge | scenes)."""
         c = self.split_cfg
         val = c.get("val")
         val = val if val is None or isinstance(val, str) else list(val)
-        return make_split(c["kind"], self.cache.meta["scenes"], c["ratios"], c["seed"], test=list(c.get("test") or []),
-                          val=val)
+        return make_split(
+            c["kind"], self.cache.meta["scenes"], c["ratios"], c["seed"], test=list(c.get("test") or []), val=val
+        )
 
     def split_sizes(self) -> dict[str, int]:
         return {k: int(len(v)) for k, v in self.rows.items()}
@@ -218,8 +237,13 @@ class MTPPDataModule(L.LightningDataModule):
     def train_dataloader(self) -> DataLoader:
         ds = self.dataset("train", augment=True)
         if self.trainer is not None and self.trainer.overfit_batches:  # debug=overfit: Lightning swaps in its own
-            return DataLoader(ds, batch_size=self.batch_size, shuffle=False,  # sequential sampler, so no resumable one
-                              num_workers=self.num_workers, collate_fn=Batch.collate)
+            return DataLoader(
+                ds,
+                batch_size=self.batch_size,
+                shuffle=False,  # sequential sampler, so no resumable one
+                num_workers=self.num_workers,
+                collate_fn=Batch.collate,
+            )
         # its own generator: the per-iteration base seed of the workers is then not drawn from the global RNG,
         # whose stream must not depend on when (or how often, after a resume) the loader is iterated
         gen = torch.Generator().manual_seed(self.seed)

@@ -1,4 +1,5 @@
 """Torch Dataset over a split of the sample cache; features and augmentation are computed per item."""
+
 from __future__ import annotations
 
 import numpy as np

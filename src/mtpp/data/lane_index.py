@@ -6,6 +6,7 @@ the lanes whose bounding box reaches the agent; a lane's extension from a given 
 only on the map, so it is computed once (per parameter set) and memoised. The on-lane test of
 `on_lane="region"` is the same `LaneRegion` object for both.
 """
+
 from __future__ import annotations
 
 import math
@@ -152,8 +153,9 @@ class LaneIndex:
         self._next_cache[key] = result
         return result
 
-    def _extend(self, lane: int, a: int, n_points: int, extension: str, max_join: float,
-                backtrack: bool = False) -> tuple[np.ndarray, tuple[str, ...]] | None:
+    def _extend(
+        self, lane: int, a: int, n_points: int, extension: str, max_join: float, backtrack: bool = False
+    ) -> tuple[np.ndarray, tuple[str, ...]] | None:
         """Lane `lane` from its point a on, stitched until long enough and resampled to n_points exactly
         `spacing` apart along the polyline: ((n, 2), lane ids) or None; memoised. Without `backtrack` the
         first candidate not yet stitched is final; with it, depth first (as `lanes._extend`)."""
@@ -167,8 +169,9 @@ class LaneIndex:
             line = np.concatenate(pieces)
             if arc_length(line)[-1] >= reach:
                 return resample_polyline(line, self.spacing, n_points), tuple(self.ids[i] for i in stitched)
-            cands = [c for c in self._next_candidates(stitched[-1], extension, max_join, backtrack)
-                     if c not in stitched]
+            cands = [
+                c for c in self._next_candidates(stitched[-1], extension, max_join, backtrack) if c not in stitched
+            ]
             end = self._start[stitched[-1]] + self._count[stitched[-1]] - 1
             for nxt in cands if backtrack else cands[:1]:
                 if backtrack:
@@ -177,13 +180,13 @@ class LaneIndex:
                     budget[0] -= 1
                 c0 = self._start[nxt]
                 skip = int(point_dist2(self._x[c0], self._y[c0], self._x[end], self._y[end]) <= JOIN_TOL_M**2)
-                found = grow(pieces + [self._xy[c0 + skip:c0 + self._count[nxt]]], stitched + [nxt])
+                found = grow(pieces + [self._xy[c0 + skip : c0 + self._count[nxt]]], stitched + [nxt])
                 if found is not None:
                     return found
             return None
 
         s = self._start[lane]
-        result = grow([self._xy[s + a:s + self._count[lane]]], [lane])
+        result = grow([self._xy[s + a : s + self._count[lane]]], [lane])
         self._ext_cache[key] = result
         return result
 
@@ -207,8 +210,19 @@ class LaneIndex:
         unextendable_side: UnextendableSide = "drop",
     ) -> tuple[LaneSelection | None, str | None]:
         """Same as `select_lanes_with_reason(position, direction, self.resampled, ..., region=self.region)`."""
-        check_args(max_angle_deg, points_ahead, self.spacing, on_lane_distance, extension,
-                   self.successors, radius, max_join_distance, on_lane, moving_lane_distance, unextendable_side)
+        check_args(
+            max_angle_deg,
+            points_ahead,
+            self.spacing,
+            on_lane_distance,
+            extension,
+            self.successors,
+            radius,
+            max_join_distance,
+            on_lane,
+            moving_lane_distance,
+            unextendable_side,
+        )
         px, py = float(position[0]), float(position[1])
         dx, dy = float(direction[0]), float(direction[1])
         if on_lane == "region":  # in a lane polygon, or near a full-resolution centreline
@@ -255,8 +269,9 @@ class LaneIndex:
                 slots.append(None)
                 continue
             lane = int(near[k])
-            ext = self._extend(lane, int(pa[k] - self._start[lane]), points_ahead + 1, extension,
-                               float(max_join_distance), backtrack)
+            ext = self._extend(
+                lane, int(pa[k] - self._start[lane]), points_ahead + 1, extension, float(max_join_distance), backtrack
+            )
             if ext is None and slot != 1 and unextendable_side == "mask":
                 slots.append(None)
                 continue

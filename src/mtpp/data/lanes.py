@@ -50,6 +50,7 @@ Choices where the paper is ambiguous (each one has a test in tests/test_lanes.py
   cannot be extended drops it too with `unextendable_side="drop"` (the paper), or is padded and masked
   with "mask" (the lane mask exists for missing side lanes).
 """
+
 from __future__ import annotations
 
 import math
@@ -236,10 +237,19 @@ class LaneRegion:
         return bool(len(self._lines.query(pt, predicate="dwithin", distance=distance)))
 
 
-def check_args(max_angle_deg: float, points_ahead: int, spacing: float, on_lane_distance: float,
-               extension: str, successors: Mapping | None, radius: float, max_join_distance: float,
-               on_lane: str = "centreline", moving_lane_distance: float = 0.0,
-               unextendable_side: str = "drop") -> None:
+def check_args(
+    max_angle_deg: float,
+    points_ahead: int,
+    spacing: float,
+    on_lane_distance: float,
+    extension: str,
+    successors: Mapping | None,
+    radius: float,
+    max_join_distance: float,
+    on_lane: str = "centreline",
+    moving_lane_distance: float = 0.0,
+    unextendable_side: str = "drop",
+) -> None:
     """Raise ConfigError for a parameter combination that cannot work."""
     if on_lane not in ("centreline", "region"):
         raise ConfigError(f"on_lane must be 'centreline' or 'region', got {on_lane!r}")
@@ -266,8 +276,7 @@ def _lane_direction(line: np.ndarray, j: int) -> tuple[float, float]:
     return line[j, 0] - line[j - 1, 0], line[j, 1] - line[j - 1, 1]
 
 
-def _geometric_candidates(lanes: dict[str, np.ndarray], last: np.ndarray, spacing: float,
-                          max_join: float) -> list[str]:
+def _geometric_candidates(lanes: dict[str, np.ndarray], last: np.ndarray, spacing: float, max_join: float) -> list[str]:
     """Lanes that may follow the polyline `last` by the paper's geometric rule, best first."""
     lx, ly = _lane_direction(last, len(last) - 1)
     vx, vy, norm = virtual_point(last[-1, 0], last[-1, 1], lx, ly, spacing)
@@ -285,8 +294,9 @@ def _geometric_candidates(lanes: dict[str, np.ndarray], last: np.ndarray, spacin
     return out
 
 
-def _graph_candidates(lanes: dict[str, np.ndarray], lane_id: str,
-                      successors: Mapping[str, Sequence[str]] | None) -> list[str]:
+def _graph_candidates(
+    lanes: dict[str, np.ndarray], lane_id: str, successors: Mapping[str, Sequence[str]] | None
+) -> list[str]:
     """Usable successors of lane_id, the least deviating from its last direction first (ties by id)."""
     lx, ly = _lane_direction(lanes[lane_id], len(lanes[lane_id]) - 1)
     keys = []
@@ -297,9 +307,15 @@ def _graph_candidates(lanes: dict[str, np.ndarray], lane_id: str,
     return [nxt for _, nxt in sorted(keys)]
 
 
-def next_candidates(lanes: dict[str, np.ndarray], lane_id: str, extension: str,
-                    successors: Mapping[str, Sequence[str]] | None, spacing: float, max_join: float,
-                    backtrack: bool) -> list[str]:
+def next_candidates(
+    lanes: dict[str, np.ndarray],
+    lane_id: str,
+    extension: str,
+    successors: Mapping[str, Sequence[str]] | None,
+    spacing: float,
+    max_join: float,
+    backtrack: bool,
+) -> list[str]:
     """Every lane that may follow lane_id, best first (stitched ones are skipped by the caller)."""
     if extension == "graph":
         return _graph_candidates(lanes, lane_id, successors)
@@ -309,9 +325,17 @@ def next_candidates(lanes: dict[str, np.ndarray], lane_id: str, extension: str,
     return out
 
 
-def _extend(lanes: dict[str, np.ndarray], lane_id: str, start: int, n_points: int, spacing: float,
-            extension: str, successors: Mapping[str, Sequence[str]] | None,
-            max_join: float, backtrack: bool = False) -> tuple[np.ndarray, tuple[str, ...]] | None:
+def _extend(
+    lanes: dict[str, np.ndarray],
+    lane_id: str,
+    start: int,
+    n_points: int,
+    spacing: float,
+    extension: str,
+    successors: Mapping[str, Sequence[str]] | None,
+    max_join: float,
+    backtrack: bool = False,
+) -> tuple[np.ndarray, tuple[str, ...]] | None:
     """Lane lane_id from its point start on, stitched with following lanes until the polyline is long
     enough, resampled to n_points exactly spacing apart along it; (points (n, 2), ids) or None.
     Without `backtrack` the first candidate not yet stitched is final; with it, depth first."""
@@ -321,8 +345,11 @@ def _extend(lanes: dict[str, np.ndarray], lane_id: str, start: int, n_points: in
     def grow(pieces: list[np.ndarray], ids: list[str]) -> tuple[np.ndarray, tuple[str, ...]] | None:
         if arc_length(np.concatenate(pieces))[-1] >= reach:
             return resample_polyline(np.concatenate(pieces), spacing, n_points), tuple(ids)
-        cands = [c for c in next_candidates(lanes, ids[-1], extension, successors, spacing, max_join, backtrack)
-                 if c not in ids]
+        cands = [
+            c
+            for c in next_candidates(lanes, ids[-1], extension, successors, spacing, max_join, backtrack)
+            if c not in ids
+        ]
         last = lanes[ids[-1]]
         for nxt in cands if backtrack else cands[:1]:
             if backtrack:
@@ -381,8 +408,19 @@ def select_lanes_with_reason(
     region: the map's `LaneRegion` (needed for on_lane="region"); moving: whether the agent moves, judged
     by the caller from its past (widens the region test to moving_lane_distance).
     """
-    check_args(max_angle_deg, points_ahead, spacing, on_lane_distance, extension, successors, radius,
-               max_join_distance, on_lane, moving_lane_distance, unextendable_side)
+    check_args(
+        max_angle_deg,
+        points_ahead,
+        spacing,
+        on_lane_distance,
+        extension,
+        successors,
+        radius,
+        max_join_distance,
+        on_lane,
+        moving_lane_distance,
+        unextendable_side,
+    )
     if on_lane == "region" and region is None:
         raise ConfigError("on_lane='region' needs the map's LaneRegion (full-resolution centrelines, polygons)")
     px, py = float(position[0]), float(position[1])
@@ -423,8 +461,7 @@ def select_lanes_with_reason(
     best: dict[bool, tuple] = {}  # is_left -> (perpendicular distance, lane id, a)
     for _, lane_id, a in kept:
         if lane_id != mid_id:
-            cross = side_cross(mlx, mly, mline[mid_a, 0], mline[mid_a, 1], lanes[lane_id][a, 0],
-                               lanes[lane_id][a, 1])
+            cross = side_cross(mlx, mly, mline[mid_a, 0], mline[mid_a, 1], lanes[lane_id][a, 0], lanes[lane_id][a, 1])
             dist = abs(cross) / mnorm
             key, left = (dist, lane_id, a), bool(cross > 0)
             if not dist < min_side_offset and (left not in best or key < best[left]):
@@ -435,8 +472,9 @@ def select_lanes_with_reason(
         if item is None:
             slots.append(None)
             continue
-        ext = _extend(lanes, item[1], item[2], points_ahead + 1, spacing, extension, successors,
-                      max_join_distance, backtrack)
+        ext = _extend(
+            lanes, item[1], item[2], points_ahead + 1, spacing, extension, successors, max_join_distance, backtrack
+        )
         if ext is None and k != 1 and unextendable_side == "mask":
             slots.append(None)
             continue
@@ -464,7 +502,17 @@ def select_lanes(
 ) -> LaneSelection | None:
     """`select_lanes_with_reason` without the reason: None when the agent is dropped."""
     return select_lanes_with_reason(
-        position, direction, centerlines, max_angle_deg, points_ahead, spacing, on_lane_distance,
-        extension=extension, successors=successors, radius=radius,
-        max_join_distance=max_join_distance, min_side_offset=min_side_offset, **rules,
+        position,
+        direction,
+        centerlines,
+        max_angle_deg,
+        points_ahead,
+        spacing,
+        on_lane_distance,
+        extension=extension,
+        successors=successors,
+        radius=radius,
+        max_join_distance=max_join_distance,
+        min_side_offset=min_side_offset,
+        **rules,
     )[0]

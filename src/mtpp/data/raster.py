@@ -10,6 +10,7 @@ Conventions, stated once:
 - `rotate_patch(patch, a)` is what the patch of the frame rotated by `a` looks like, i.e. frame
   points p become R(a) p: rotate_patch(patch(o, phi), a) ~= patch(o, phi - a).
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -45,9 +46,7 @@ def rotate_patch(patch: np.ndarray, angle: float) -> np.ndarray:
     patch = np.asarray(patch)
     # Rows run along -y, so a CCW rotation in the (x, y) frame is a CCW rotation of the displayed
     # image; ndimage.rotate with axes=(-1, -2) (col, row) turns CCW as displayed for positive angles.
-    return ndimage.rotate(
-        patch, np.rad2deg(angle), axes=(-1, -2), reshape=False, order=0, mode="constant", cval=0
-    )
+    return ndimage.rotate(patch, np.rad2deg(angle), axes=(-1, -2), reshape=False, order=0, mode="constant", cval=0)
 
 
 class SceneRaster:

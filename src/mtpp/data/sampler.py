@@ -9,6 +9,7 @@ The sampler yields `(position, draw)` tuples, which `SampleDataset.__getitem__` 
 state in the checkpoint (`loops.fit_loop.state_dict.combined_loader`) and loads it before iterating again when it
 resumes mid-epoch, and the next iteration then skips the batches of that epoch already trained on.
 """
+
 from __future__ import annotations
 
 from collections.abc import Callable, Iterator
@@ -61,8 +62,9 @@ class ResumableDataLoader(DataLoader):
     the training step, so the DataModule passes the trainer's count of batches handed to `training_step`.
     """
 
-    def __init__(self, dataset, *, sampler: ResumableShuffleSampler, consumed: Callable[[], int | None] | None = None,
-                 **kwargs):
+    def __init__(
+        self, dataset, *, sampler: ResumableShuffleSampler, consumed: Callable[[], int | None] | None = None, **kwargs
+    ):
         if not isinstance(sampler, ResumableShuffleSampler):
             raise TypeError("ResumableDataLoader needs a ResumableShuffleSampler")
         super().__init__(dataset, sampler=sampler, **kwargs)

@@ -8,6 +8,7 @@ The drop counts also say how many dropped (and kept) candidates move more than `
 future (`dropped_moving_<reason>`, `kept_moving`): a report only, computed after the selection.
 Everything here is numpy; nothing imports a source.
 """
+
 from __future__ import annotations
 
 from collections import Counter
@@ -72,9 +73,11 @@ class ProcessConfig:
         if self.smoothing is False:  # YAML `false`, the old switch: raw inputs
             object.__setattr__(self, "smoothing", "none")
         if self.smoothing not in INPUT_MODES:
-            raise ValueError(f"data.process.smoothing must be one of {list(INPUT_MODES)}, got {self.smoothing!r} "
-                             f"('true' used to mean whole-track smoothing, which leaks the future: say 'track' "
-                             f"to get it, or 'filter' for the causal default)")
+            raise ValueError(
+                f"data.process.smoothing must be one of {list(INPUT_MODES)}, got {self.smoothing!r} "
+                f"('true' used to mean whole-track smoothing, which leaks the future: say 'track' "
+                f"to get it, or 'filter' for the causal default)"
+            )
         if self.target not in TARGET_MODES:
             raise ValueError(f"data.process.target must be one of {list(TARGET_MODES)}, got {self.target!r}")
         if self.frame not in ("translation", "heading"):
@@ -96,11 +99,19 @@ class ProcessConfig:
 
     def select_kwargs(self) -> dict:
         """The lane-selection knobs, as `LaneIndex.select` / `select_lanes` take them."""
-        return dict(max_angle_deg=self.max_angle_deg, points_ahead=self.points_ahead,
-                    on_lane_distance=self.on_lane_distance, extension=self.extension, radius=self.lane_radius,
-                    max_join_distance=self.max_join_distance, min_side_offset=self.min_side_offset,
-                    on_lane=self.on_lane, moving_lane_distance=self.moving_lane_distance,
-                    backtrack=bool(self.extension_backtrack), unextendable_side=self.unextendable_side)
+        return dict(
+            max_angle_deg=self.max_angle_deg,
+            points_ahead=self.points_ahead,
+            on_lane_distance=self.on_lane_distance,
+            extension=self.extension,
+            radius=self.lane_radius,
+            max_join_distance=self.max_join_distance,
+            min_side_offset=self.min_side_offset,
+            on_lane=self.on_lane,
+            moving_lane_distance=self.moving_lane_distance,
+            backtrack=bool(self.extension_backtrack),
+            unextendable_side=self.unextendable_side,
+        )
 
 
 def rotate(points: np.ndarray, angle: float) -> np.ndarray:
@@ -122,8 +133,9 @@ def frame_to_world(points: np.ndarray, origin: np.ndarray, rotation) -> np.ndarr
     return world + o.reshape(o.shape[:-1] + (1,) * (p.ndim - o.ndim) + (2,))
 
 
-def heading_change(history: np.ndarray, future: np.ndarray, headings: tuple[float, float] | None = None,
-                   min_step: float = 0.0) -> float:
+def heading_change(
+    history: np.ndarray, future: np.ndarray, headings: tuple[float, float] | None = None, min_step: float = 0.0
+) -> float:
     """Absolute heading change (radians) between now and the end of the future.
 
     Uses the annotated headings (now, end) when both are finite: displacement directions of a stopped
@@ -203,8 +215,9 @@ def frame_rotation(xy: np.ndarray, heading: np.ndarray, t: int, cfg: ProcessConf
     return float(np.arctan2(d[1], d[0])) if np.hypot(*d) > 1e-3 else float(np.nan_to_num(heading[t]))
 
 
-def sample_inputs(xy_past: np.ndarray, heading_past: np.ndarray, index: LaneIndex, cfg: ProcessConfig,
-                  dt: float) -> tuple[SampleInputs | None, str | None]:
+def sample_inputs(
+    xy_past: np.ndarray, heading_past: np.ndarray, index: LaneIndex, cfg: ProcessConfig, dt: float
+) -> tuple[SampleInputs | None, str | None]:
     """Inputs of the sample whose current keyframe is the LAST row of `xy_past` (input positions, see
     `input_positions`) and `heading_past` (annotated headings, rad). Rows after now are never passed in,
     so nothing here can depend on them. Returns (inputs, None) or (None, drop reason)."""
@@ -217,7 +230,7 @@ def sample_inputs(xy_past: np.ndarray, heading_past: np.ndarray, index: LaneInde
     sel, reason = index.select(pos, direction, moving=moving, **cfg.select_kwargs())
     if sel is None:
         return None, reason
-    return SampleInputs(pos, frame_rotation(xy_past, heading_past, t, cfg), direction, xy_past[t - H:], sel), None
+    return SampleInputs(pos, frame_rotation(xy_past, heading_past, t, cfg), direction, xy_past[t - H :], sel), None
 
 
 def frame_inputs(s: SampleInputs) -> tuple[np.ndarray, np.ndarray]:
@@ -226,16 +239,22 @@ def frame_inputs(s: SampleInputs) -> tuple[np.ndarray, np.ndarray]:
     return rotate(s.history - s.position, -s.rotation), lanes
 
 
-def sample_row(s: SampleInputs, future: np.ndarray, headings: tuple[float, float], cfg: ProcessConfig,
-               dt: float = 0.5) -> dict:
+def sample_row(
+    s: SampleInputs, future: np.ndarray, headings: tuple[float, float], cfg: ProcessConfig, dt: float = 0.5
+) -> dict:
     """The cached values of one kept sample: its inputs plus the target `future` (T, 2) world positions and
     the annotated headings (now, end of future), which only the turn label (upsampling) uses."""
     fut_f = rotate(future - s.position, -s.rotation)
     hist_f, lanes_f = frame_inputs(s)
     mask = s.selection.mask
     return {
-        "history": hist_f, "future": fut_f, "lanes": lanes_f, "lane_mask": mask,
-        "lane_label": lane_label(fut_f, lanes_f, mask), "origin": s.position, "rotation": s.rotation,
+        "history": hist_f,
+        "future": fut_f,
+        "lanes": lanes_f,
+        "lane_mask": mask,
+        "lane_label": lane_label(fut_f, lanes_f, mask),
+        "origin": s.position,
+        "rotation": s.rotation,
         "turn": heading_change(s.history, future, headings, cfg.min_direction_speed * dt)
         > np.deg2rad(cfg.turn_threshold_deg),
     }
@@ -259,8 +278,9 @@ def process_scene(scene: Scene, cfg: ProcessConfig) -> tuple[dict[str, np.ndarra
     """Turn one scene into sample arrays. Returns (arrays, instance ids, drop counts)."""
     counts: Counter = Counter()
     H, T = cfg.history_steps, cfg.future_steps
-    index = LaneIndex(scene.lanes.centerlines, scene.lanes.successors, spacing=cfg.spacing,
-                      polygons=scene.lanes.polygons)
+    index = LaneIndex(
+        scene.lanes.centerlines, scene.lanes.successors, spacing=cfg.spacing, polygons=scene.lanes.polygons
+    )
     counts["lanes_unusable"] += len(index.skipped)
     raster = None
     if cfg.raster_size > 0 and scene.drivable is not None:
@@ -286,8 +306,9 @@ def process_scene(scene: Scene, cfg: ProcessConfig) -> tuple[dict[str, np.ndarra
                     counts[f"dropped_moving_{reason}"] += 1
                 continue
             counts["kept_moving"] += int(moved(track.xy, t, T))
-            row = sample_row(s, xy_target[t + 1 : t + 1 + T], (float(track.heading[t]), float(track.heading[t + T])),
-                             cfg, scene.dt)
+            row = sample_row(
+                s, xy_target[t + 1 : t + 1 + T], (float(track.heading[t]), float(track.heading[t + T])), cfg, scene.dt
+            )
             for k, v in row.items():
                 rows[k].append(v)
             rows["instance"].append(inst_idx)
@@ -311,9 +332,16 @@ def stack_rows(rows: dict[str, list], cfg: ProcessConfig) -> dict[str, np.ndarra
     H, T, P = cfg.history_steps + 1, cfg.future_steps, cfg.points_ahead + 1
     shapes = {"history": (H, 2), "future": (T, 2), "lanes": (3, P, 2), "lane_mask": (3,), "origin": (2,)}
     dtypes = {
-        "history": np.float32, "future": np.float32, "lanes": np.float32, "lane_mask": bool,
-        "lane_label": np.int64, "origin": np.float64, "rotation": np.float64, "turn": bool,
-        "instance": np.int32, "keyframe": np.int32,
+        "history": np.float32,
+        "future": np.float32,
+        "lanes": np.float32,
+        "lane_mask": bool,
+        "lane_label": np.int64,
+        "origin": np.float64,
+        "rotation": np.float64,
+        "turn": bool,
+        "instance": np.int32,
+        "keyframe": np.int32,
     }
     out = {}
     for k, dt in dtypes.items():

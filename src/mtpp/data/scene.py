@@ -11,6 +11,7 @@ Also the two integrity rules the sources share, stated once:
   position at least `HEADING_MIN_DISPLACEMENT_M` away (causal: never a later position). Where there is none it
   stays NaN (unknown). Both are counted.
 """
+
 from __future__ import annotations
 
 from collections import Counter

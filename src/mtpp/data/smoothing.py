@@ -13,6 +13,7 @@ measurements 0..k, which is what makes `filter_track` safe for model inputs. `sm
 the whole segment, future included: only for targets, or the labelled paper-literal option.
 `kf_filter_filterpy` / `rts_smooth_filterpy` are the filterpy references the tests compare against to 1e-8.
 """
+
 from __future__ import annotations
 
 from functools import lru_cache

@@ -1,4 +1,5 @@
 """Scene-level splits: the paper's seeded 8:1:1, or the official nuScenes prediction-challenge split."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -52,16 +53,24 @@ def scene_split(scene_names: list[str], test: list[str], val: list[str] | str | 
     for key, names in (("test", test), ("val", val)):
         missing = [n for n in names if n not in present]
         if missing:
-            raise ConfigError(f"data.split.{key}: no scene named {missing[0]!r} in the data "
-                              f"(scenes: {', '.join(present[:5])}{', ...' if len(present) > 5 else ''})")
+            raise ConfigError(
+                f"data.split.{key}: no scene named {missing[0]!r} in the data "
+                f"(scenes: {', '.join(present[:5])}{', ...' if len(present) > 5 else ''})"
+            )
     if set(test) & set(val):
         raise ConfigError(f"data.split.val and data.split.test share scenes: {sorted(set(test) & set(val))}")
     train = [n for n in present if n not in test and n not in val]
     return {"train": train, "val": list(train) if reuse else sorted(val), "test": sorted(test)}
 
 
-def make_split(kind: str, scene_names: list[str], ratios=(0.8, 0.1, 0.1), seed: int = 0,
-               test: list[str] | None = None, val: list[str] | str | None = None) -> dict[str, list[str]]:
+def make_split(
+    kind: str,
+    scene_names: list[str],
+    ratios=(0.8, 0.1, 0.1),
+    seed: int = 0,
+    test: list[str] | None = None,
+    val: list[str] | str | None = None,
+) -> dict[str, list[str]]:
     if kind == "random":
         return random_split(scene_names, tuple(ratios), seed)
     if kind == "challenge":

@@ -1,4 +1,5 @@
 """Evaluation metrics: ADE/FDE per horizon, min-over-(valid)-paths variants, lane accuracy, off-road rate."""
+
 from mtpp.metrics.displacement import (
     ADE,
     FDE,
@@ -11,5 +12,15 @@ from mtpp.metrics.displacement import (
 )
 from mtpp.metrics.offroad import OffRoadRate, offroad_flags
 
-__all__ = ["ADE", "FDE", "MinADE", "MinFDE", "LaneAccuracy", "displacement_metrics", "HORIZONS_S",
-           "STEPS_PER_SECOND", "OffRoadRate", "offroad_flags"]
+__all__ = [
+    "ADE",
+    "FDE",
+    "MinADE",
+    "MinFDE",
+    "LaneAccuracy",
+    "displacement_metrics",
+    "HORIZONS_S",
+    "STEPS_PER_SECOND",
+    "OffRoadRate",
+    "offroad_flags",
+]

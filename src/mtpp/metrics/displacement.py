@@ -12,6 +12,7 @@ ADE/FDE take the most probable *valid* path. valid=None means every path counts 
 baselines). A sample with no valid path has no error to score and raises ValueError (rather than being
 skipped or counted as infinite), naming the offending batch rows.
 """
+
 from __future__ import annotations
 
 from typing import Final
@@ -26,11 +27,14 @@ HORIZONS_S: Final[tuple[int, ...]] = (1, 2, 3, 4, 5, 6)
 def _errors(paths: torch.Tensor, target: torch.Tensor, horizon_steps: int) -> torch.Tensor:
     """Per-step displacement (B, K, h) over the first `horizon_steps` steps."""
     if paths.dim() != 4 or target.dim() != 3 or paths.shape[-1] != 2:
-        raise ValueError(f"expected paths (B, K, T, 2) and target (B, T, 2), got {tuple(paths.shape)} "
-                         f"and {tuple(target.shape)}")
+        raise ValueError(
+            f"expected paths (B, K, T, 2) and target (B, T, 2), got {tuple(paths.shape)} and {tuple(target.shape)}"
+        )
     if min(paths.shape[2], target.shape[1]) < horizon_steps:
-        raise ValueError(f"horizon of {horizon_steps} steps exceeds the paths ({paths.shape[2]}) or "
-                         f"target ({target.shape[1]}) length")
+        raise ValueError(
+            f"horizon of {horizon_steps} steps exceeds the paths ({paths.shape[2]}) or "
+            f"target ({target.shape[1]}) length"
+        )
     diff = paths[:, :, :horizon_steps] - target[:, None, :horizon_steps]  # (B, K, h, 2)
     return diff.float().norm(dim=-1)  # (B, K, h)
 
@@ -40,14 +44,15 @@ def _check_valid(valid: torch.Tensor | None, shape: torch.Size, device: torch.de
     if valid is None:
         return None
     if valid.dtype != torch.bool or valid.shape != shape:
-        raise ValueError(f"valid must be a (B, K) = {tuple(shape)} bool tensor, got {tuple(valid.shape)} "
-                         f"{valid.dtype}")
+        raise ValueError(f"valid must be a (B, K) = {tuple(shape)} bool tensor, got {tuple(valid.shape)} {valid.dtype}")
     valid = valid.to(device)
     empty = (~valid.any(dim=-1)).nonzero().flatten()
     if empty.numel():
         rows = empty[:5].tolist()
-        raise ValueError(f"{empty.numel()} sample(s) have no valid path (batch rows {rows}"
-                         f"{' ...' if empty.numel() > 5 else ''}): there is no prediction to score")
+        raise ValueError(
+            f"{empty.numel()} sample(s) have no valid path (batch rows {rows}"
+            f"{' ...' if empty.numel() > 5 else ''}): there is no prediction to score"
+        )
     return valid
 
 
@@ -66,8 +71,9 @@ class _Displacement(Metric):
         self.add_state("sum", default=torch.tensor(0.0), dist_reduce_fx="sum")
         self.add_state("count", default=torch.tensor(0, dtype=torch.long), dist_reduce_fx="sum")
 
-    def update(self, paths: torch.Tensor, probs: torch.Tensor, target: torch.Tensor,
-               valid: torch.Tensor | None = None) -> None:
+    def update(
+        self, paths: torch.Tensor, probs: torch.Tensor, target: torch.Tensor, valid: torch.Tensor | None = None
+    ) -> None:
         """paths (B, K, T, 2), probs (B, K), target (B, T, 2); valid (B, K) bool marks the paths that
         exist (None: all). Raises ValueError if a sample has no valid path."""
         err = _errors(paths, target, self.horizon_steps)  # (B, K, h)
@@ -128,8 +134,7 @@ class LaneAccuracy(Metric):
 
     def update(self, probs: torch.Tensor, label: torch.Tensor) -> None:
         if probs.dim() != 2 or label.shape != probs.shape[:1]:
-            raise ValueError(f"expected probs (B, K) and label (B,), got {tuple(probs.shape)} and "
-                             f"{tuple(label.shape)}")
+            raise ValueError(f"expected probs (B, K) and label (B,), got {tuple(probs.shape)} and {tuple(label.shape)}")
         self.correct += (probs.argmax(dim=-1) == label).sum()
         self.count += label.numel()
 
@@ -137,8 +142,12 @@ class LaneAccuracy(Metric):
         return self.correct.float() / self.count
 
 
-def displacement_metrics(prefix: str = "", num_paths: int = 3, horizons_s: tuple[int, ...] = HORIZONS_S,
-                         steps_per_second: int = STEPS_PER_SECOND) -> MetricCollection:
+def displacement_metrics(
+    prefix: str = "",
+    num_paths: int = 3,
+    horizons_s: tuple[int, ...] = HORIZONS_S,
+    steps_per_second: int = STEPS_PER_SECOND,
+) -> MetricCollection:
     """ADE_{t}s, FDE_{t}s, minADE_{K}_{t}s, minFDE_{K}_{t}s for each horizon t (s), keys prefixed.
 
     With num_paths == 1 (a single-path method) there are no min keys: minADE_1 would equal ADE. Update the

@@ -5,6 +5,7 @@ vectorised per scene); `OffRoadRate` accumulates those flags with summed states.
 `nuscenes.eval.prediction.metrics.OffRoadRate` (all K modes, a 10 px/m raster, a spline through the
 points), this checks the T predicted points of one path exactly against the polygons.
 """
+
 from __future__ import annotations
 
 import numpy as np

@@ -1,9 +1,19 @@
 """The MTPP model: layers -> parts (encoders, map encoders, decoder) -> MTPPNet -> MTPPModule."""
+
 from mtpp.models.decoders import MotionDecoder
 from mtpp.models.encoders import MotionEncoder
 from mtpp.models.map_encoders import LaneEncoder, NoMapEncoder, RasterEncoder, build_map_encoder
 from mtpp.models.module import MTPPModule
 from mtpp.models.network import ModelOutput, MTPPNet
 
-__all__ = ["MotionEncoder", "NoMapEncoder", "RasterEncoder", "LaneEncoder", "build_map_encoder",
-           "MotionDecoder", "MTPPNet", "ModelOutput", "MTPPModule"]
+__all__ = [
+    "MotionEncoder",
+    "NoMapEncoder",
+    "RasterEncoder",
+    "LaneEncoder",
+    "build_map_encoder",
+    "MotionDecoder",
+    "MTPPNet",
+    "ModelOutput",
+    "MTPPModule",
+]

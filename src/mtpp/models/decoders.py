@@ -9,6 +9,7 @@ throughout, so a rollout re-running the growing target and the cached rollout co
 Positions enter the embedding divided by `position_scale` (m) and the generator's output is multiplied
 by it, so the network works with O(1) numbers while paths span tens of metres.
 """
+
 from __future__ import annotations
 
 import torch
@@ -21,9 +22,17 @@ from mtpp.models.layers import MLP, LayerRollout, PositionalEncoding, cached_lay
 class MotionDecoder(nn.Module):
     """Transformer decoder (post-norm, as nn.TransformerDecoderLayer) + MLP generator d_model -> 256 -> 2."""
 
-    def __init__(self, d_model: int = 128, layers: int = 6, heads: int = 8, ff_dim: int = 512,
-                 dropout: float = 0.1, generator_dim: int = 256, max_len: int = 64,
-                 position_scale: float = 10.0) -> None:
+    def __init__(
+        self,
+        d_model: int = 128,
+        layers: int = 6,
+        heads: int = 8,
+        ff_dim: int = 512,
+        dropout: float = 0.1,
+        generator_dim: int = 256,
+        max_len: int = 64,
+        position_scale: float = 10.0,
+    ) -> None:
         super().__init__()
         self.position_scale = position_scale
         self.embed = nn.Linear(2, d_model)

@@ -1,4 +1,5 @@
 """The motion encoder: a Transformer encoder over the agent's per-step history features."""
+
 from __future__ import annotations
 
 import torch
@@ -14,8 +15,16 @@ class MotionEncoder(nn.Module):
     encoder it has attended to every earlier step.
     """
 
-    def __init__(self, in_features: int = 6, d_model: int = 128, layers: int = 6, heads: int = 8,
-                 ff_dim: int = 512, dropout: float = 0.1, max_len: int = 64) -> None:
+    def __init__(
+        self,
+        in_features: int = 6,
+        d_model: int = 128,
+        layers: int = 6,
+        heads: int = 8,
+        ff_dim: int = 512,
+        dropout: float = 0.1,
+        max_len: int = 64,
+    ) -> None:
         super().__init__()
         self.out_dim = d_model
         self.embed = nn.Linear(in_features, d_model)

@@ -1,6 +1,7 @@
 """Generic blocks: sinusoidal positional encoding, a small MLP, and two key/value-cached steps of
 `nn.TransformerDecoderLayer` (its weights and math, one target token at a time): `cached_layer_step`
 (autograd and dropout, for AR training) and `LayerRollout` (no-grad inference over a preallocated cache)."""
+
 from __future__ import annotations
 
 import math
@@ -54,8 +55,9 @@ def _merge(x: torch.Tensor) -> torch.Tensor:
     return x.transpose(1, 2).reshape(b, t, h * hd)  # (B, T, D)
 
 
-def _attend(attn: nn.MultiheadAttention, q: torch.Tensor, k: torch.Tensor, v: torch.Tensor,
-            training: bool) -> torch.Tensor:
+def _attend(
+    attn: nn.MultiheadAttention, q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, training: bool
+) -> torch.Tensor:
     """q: (B, h, 1, hd) projected query; k, v: (B, h, S, hd) projected keys/values -> (B, 1, D)."""
     out = F.scaled_dot_product_attention(q, k, v, dropout_p=attn.dropout if training else 0.0)
     return attn.out_proj(_merge(out))
@@ -70,9 +72,12 @@ def project_memory(attn: nn.MultiheadAttention, memory: torch.Tensor) -> tuple[t
     return _heads(k, attn.num_heads), _heads(v, attn.num_heads)  # (B, h, S, hd) each
 
 
-def cached_layer_step(layer: nn.TransformerDecoderLayer, x: torch.Tensor,
-                      cache: list[torch.Tensor], memory_kv: tuple[torch.Tensor, torch.Tensor]
-                      ) -> tuple[torch.Tensor, list[torch.Tensor]]:
+def cached_layer_step(
+    layer: nn.TransformerDecoderLayer,
+    x: torch.Tensor,
+    cache: list[torch.Tensor],
+    memory_kv: tuple[torch.Tensor, torch.Tensor],
+) -> tuple[torch.Tensor, list[torch.Tensor]]:
     """One new target token through `layer`, reusing the keys/values of the earlier tokens.
 
     x: (B, 1, D) the newest token's input to this layer; cache: [] or [K, V] each (B, h, t, hd) of the
@@ -115,6 +120,7 @@ def cached_layer_step(layer: nn.TransformerDecoderLayer, x: torch.Tensor,
 
 # ---- the inference step: no autograd, no dropout, few and large ops ----
 
+
 class LayerRollout:
     """One `nn.TransformerDecoderLayer` set up for one no-grad rollout of `steps` tokens over `memory`:
     its parameters read once (views; the 1/sqrt(head dim) attention scale folded into the query
@@ -139,8 +145,11 @@ class LayerRollout:
         kv = kv.view(s, n, 2, h, hd)  # (S, N, 2, h, hd)
         self.memory_k, self.memory_v = kv[:, :, 0], kv[:, :, 1]  # (S, N, h, hd) each
         # MTPP's memory is 2 tokens (fused encoding, lane/mode token): keep what `_attend_two` needs
-        self.two = (self.memory_k[0] - self.memory_k[1], self.memory_v[1], self.memory_v[0] - self.memory_v[1]) \
-            if s == 2 else None  # (N, h, hd) each
+        self.two = (
+            (self.memory_k[0] - self.memory_k[1], self.memory_v[1], self.memory_v[0] - self.memory_v[1])
+            if s == 2
+            else None
+        )  # (N, h, hd) each
         self.cache = memory.new_empty(steps, n, 3 * d)  # (T, N, 3D) q, k, v of every step
         self.q = self.cache[:, :, :d].view(steps, n, h, hd)  # (T, N, h, hd) views into the cache
         self.k = self.cache[:, :, d : 2 * d].view(steps, n, h, hd)

@@ -1,5 +1,6 @@
 """MTPPModule: the LightningModule that builds MTPPNet from plain values, trains it with the paper's loss
 alpha * MSE(labelled path) + (1 - alpha) * CE(lane logits), and scores it with the displacement metrics."""
+
 from __future__ import annotations
 
 from collections.abc import Mapping
@@ -29,9 +30,18 @@ class MTPPModule(L.LightningModule):
         **net: NetConfig fields. All hyper-parameters are plain values, so load_from_checkpoint rebuilds it.
     """
 
-    def __init__(self, *, alpha: float = 0.5, lr: float = 5e-4, lr_decay: float = 0.9999,
-                 plot_every_n_epochs: int = 1, process: Mapping | None = None, mse_scale: float = 1.0,
-                 label_smoothing: float = 0.0, **net) -> None:
+    def __init__(
+        self,
+        *,
+        alpha: float = 0.5,
+        lr: float = 5e-4,
+        lr_decay: float = 0.9999,
+        plot_every_n_epochs: int = 1,
+        process: Mapping | None = None,
+        mse_scale: float = 1.0,
+        label_smoothing: float = 0.0,
+        **net,
+    ) -> None:
         super().__init__()
         if not 0.0 <= alpha <= 1.0:
             raise ConfigError(f"model.alpha={alpha}: weights MSE against CE and must lie in [0, 1]")
@@ -41,17 +51,28 @@ class MTPPModule(L.LightningModule):
             raise ConfigError(f"model.label_smoothing={label_smoothing}: must lie in [0, 1)")
         unknown = sorted(set(net) - set(NET_KEYS))
         if unknown:
-            raise ConfigError(f"model.{unknown[0]}: not a setting of MTPPModule (known: alpha, lr, lr_decay, "
-                              f"plot_every_n_epochs, process, mse_scale, label_smoothing, {', '.join(NET_KEYS)})")
+            raise ConfigError(
+                f"model.{unknown[0]}: not a setting of MTPPModule (known: alpha, lr, lr_decay, "
+                f"plot_every_n_epochs, process, mse_scale, label_smoothing, {', '.join(NET_KEYS)})"
+            )
         self.net_cfg = NetConfig(**net)
         process = plain(process)
         if process is not None:
             problems = shared_size_errors(asdict(self.net_cfg), process)
             if problems:
                 raise ConfigError(problems[0])
-        self.save_hyperparameters({**asdict(self.net_cfg), "alpha": alpha, "lr": lr, "lr_decay": lr_decay,
-                                   "plot_every_n_epochs": plot_every_n_epochs, "process": process,
-                                   "mse_scale": mse_scale, "label_smoothing": label_smoothing})
+        self.save_hyperparameters(
+            {
+                **asdict(self.net_cfg),
+                "alpha": alpha,
+                "lr": lr,
+                "lr_decay": lr_decay,
+                "plot_every_n_epochs": plot_every_n_epochs,
+                "process": process,
+                "mse_scale": mse_scale,
+                "label_smoothing": label_smoothing,
+            }
+        )
         self.net = MTPPNet(self.net_cfg)
         self.val_metrics = displacement_metrics("val/", self.net_cfg.num_paths)
         self.test_metrics = displacement_metrics("test/", self.net_cfg.num_paths)
@@ -70,8 +91,7 @@ class MTPPModule(L.LightningModule):
             ade = (out.paths - batch.future.unsqueeze(1)).norm(dim=-1).mean(dim=-1)  # (B, K)
             return ade.argmin(dim=-1)  # (B,)
 
-    def loss(self, out: ModelOutput, batch: Batch) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor,
-                                                             torch.Tensor]:
+    def loss(self, out: ModelOutput, batch: Batch) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
         """(loss, mse, ce, label): MSE (m^2) of the labelled path against the ground truth, CE (nats) of the
         logits; the loss is alpha * MSE / mse_scale + (1 - alpha) * CE (paper: mse_scale 1, no label smoothing).
         Label smoothing spreads its mass over the lanes that exist only (a padded lane's logit is -inf)."""
@@ -94,10 +114,13 @@ class MTPPModule(L.LightningModule):
         loss, mse, ce, label = self.loss(out, batch)
         if not torch.isfinite(loss):
             bad = batch.index[:5].tolist()
-            raise NonFiniteLossError(f"non-finite {stage} loss {loss.item()} (mse {mse.item()}, ce {ce.item()}) "
-                                     f"at step {self.global_step}, batch with sample index {bad}"
-                                     f"{' ...' if len(batch) > 5 else ''}: check these samples (a lane label "
-                                     f"on a padded lane gives an infinite CE) or lower the learning rate", stage=stage)
+            raise NonFiniteLossError(
+                f"non-finite {stage} loss {loss.item()} (mse {mse.item()}, ce {ce.item()}) "
+                f"at step {self.global_step}, batch with sample index {bad}"
+                f"{' ...' if len(batch) > 5 else ''}: check these samples (a lane label "
+                f"on a padded lane gives an infinite CE) or lower the learning rate",
+                stage=stage,
+            )
         b = len(batch)
         self.log(f"{stage}/loss", loss, batch_size=b, prog_bar=True)
         self.log(f"{stage}/mse", mse, batch_size=b)
@@ -107,8 +130,11 @@ class MTPPModule(L.LightningModule):
             lane_acc = self.val_lane_acc if stage == "val" else self.test_lane_acc
             # Lane mode: one path per candidate lane, and a padded lane's path does not exist (the mask
             # the network applies to the logits, all K for a lane-less sample). Learned modes: all valid.
-            valid = (batch.lane_mask | ~batch.lane_mask.any(dim=-1, keepdim=True)
-                     if self.net_cfg.map_encoder == "lane" else None)
+            valid = (
+                batch.lane_mask | ~batch.lane_mask.any(dim=-1, keepdim=True)
+                if self.net_cfg.map_encoder == "lane"
+                else None
+            )
             metrics.update(out.paths, out.probs, batch.future, valid=valid)
             lane_acc.update(out.probs, label)
             self.log_dict(metrics, batch_size=b)
@@ -138,8 +164,13 @@ class MTPPModule(L.LightningModule):
 
     def _maybe_plot(self, batch: Batch, out: ModelOutput) -> None:
         every = self.hparams.plot_every_n_epochs
-        if (not every or self.current_epoch % every or self.trainer.sanity_checking
-                or not self.trainer.is_global_zero or not isinstance(self.logger, TensorBoardLogger)):
+        if (
+            not every
+            or self.current_epoch % every
+            or self.trainer.sanity_checking
+            or not self.trainer.is_global_zero
+            or not isinstance(self.logger, TensorBoardLogger)
+        ):
             return
         from mtpp.models.plots import plot_predictions  # matplotlib only when plotting
 

@@ -1,5 +1,6 @@
 """The MTPP network as a plain nn.Module: motion encoder + map encoder -> fusion -> lane classifier and
 motion decoder (3 paths). The LightningModule wraps it; export and benchmarks use it directly."""
+
 from __future__ import annotations
 
 from dataclasses import dataclass, fields, replace
@@ -40,7 +41,9 @@ class NetConfig:
     position_scale: float = 10.0  # m; decoder positions are divided by it on input, outputs multiplied
     incremental: bool = True  # key/value-cached rollout (False: the naive re-run, reference)
     prior: str = "none"  # none (paper: the decoder outputs positions) | cv: offsets from constant velocity, x (t+1)/T
-    prior_gate: float = 0.0  # m per step; prior=cv: offsets x min(1, last step / prior_gate), a standing car stays (0: off)
+    prior_gate: float = (
+        0.0  # m per step; prior=cv: offsets x min(1, last step / prior_gate), a standing car stays (0: off)
+    )
 
 
 NET_KEYS = tuple(f.name for f in fields(NetConfig))
@@ -75,8 +78,9 @@ class MTPPNet(nn.Module):
         self.cfg = c
         self.map_kind, self.decoding, self.incremental = c.map_encoder, c.decoding, c.incremental
         self.future_steps, self.num_paths = c.future_steps, c.num_paths
-        self.motion_encoder = MotionEncoder(c.history_features, c.d_model, c.encoder_layers, c.heads, c.ff_dim,
-                                            c.dropout)
+        self.motion_encoder = MotionEncoder(
+            c.history_features, c.d_model, c.encoder_layers, c.heads, c.ff_dim, c.dropout
+        )
         self.map_encoder = build_map_encoder(c.map_encoder, c.raster_size, c.lane_points, c.num_paths, c.map_dim)
         self.fusion = nn.Linear(self.motion_encoder.out_dim + self.map_encoder.out_dim, c.fusion_dim)
         self.classifier = MLP(c.fusion_dim, c.classifier_dim, c.num_paths)
@@ -85,8 +89,16 @@ class MTPPNet(nn.Module):
             self.cond_proj: nn.Module = nn.Linear(c.map_dim, c.d_model)  # lane k's encoding -> token
         else:
             self.cond_proj = nn.Embedding(c.num_paths, c.d_model)  # learned mode tokens
-        self.decoder = MotionDecoder(c.d_model, c.decoder_layers, c.heads, c.ff_dim, c.dropout, c.generator_dim,
-                                     max(64, c.future_steps + 1), c.position_scale)
+        self.decoder = MotionDecoder(
+            c.d_model,
+            c.decoder_layers,
+            c.heads,
+            c.ff_dim,
+            c.dropout,
+            c.generator_dim,
+            max(64, c.future_steps + 1),
+            c.position_scale,
+        )
         # prior=cv: step t's offset from the CV path is the decoder's output times (t + 1) / T, so that short
         # horizons, where CV is hard to beat, stay close to it; the output layer starts at zero (= exactly CV)
         self.register_buffer("offset_ramp", torch.arange(1, c.future_steps + 1) / c.future_steps, persistent=False)
@@ -94,8 +106,14 @@ class MTPPNet(nn.Module):
             nn.init.zeros_(self.decoder.generator.fc2.weight)
             nn.init.zeros_(self.decoder.generator.fc2.bias)
 
-    def forward(self, features: torch.Tensor, lanes: torch.Tensor, lane_mask: torch.Tensor,
-                raster: torch.Tensor, future: torch.Tensor | None = None) -> ModelOutput:
+    def forward(
+        self,
+        features: torch.Tensor,
+        lanes: torch.Tensor,
+        lane_mask: torch.Tensor,
+        raster: torch.Tensor,
+        future: torch.Tensor | None = None,
+    ) -> ModelOutput:
         """features (B, H, F), lanes (B, K, P, 2), lane_mask (B, K) bool, raster (B, 1, R, R);
         future (B, T, 2) switches NAR decoding to teacher forcing (ignored by AR)."""
         b, k = features.shape[0], self.num_paths
@@ -121,8 +139,14 @@ class MTPPNet(nn.Module):
         prior = self.prior_path(features)  # (B, T, 2) or None
         if self.decoding == "nar" and future is not None:
             # the decoder works in its own output space: positions, or the ramp-scaled offsets from CV
-            scale = None if prior is None else (self.offset_ramp.to(future.dtype)[:, None]
-                                                 * self.offset_gate(features).clamp(min=1e-3)[:, None, None])
+            scale = (
+                None
+                if prior is None
+                else (
+                    self.offset_ramp.to(future.dtype)[:, None]
+                    * self.offset_gate(features).clamp(min=1e-3)[:, None, None]
+                )
+            )
             target = future if prior is None else (future - prior) / scale
             fut = target.unsqueeze(1).expand(-1, k, -1, -1).flatten(0, 1)  # (B*K, T, 2)
             paths = self.decoder.teacher_forced(memory, fut)  # (B*K, T, 2)
@@ -132,8 +156,9 @@ class MTPPNet(nn.Module):
             paths = self.decoder.rollout_naive(memory, self.future_steps)  # (B*K, T, 2)
         paths = paths.view(b, k, -1, 2)
         if prior is not None:  # (B, K, T, 2): offsets from constant velocity, grown with the horizon -> positions
-            paths = prior.unsqueeze(1) + paths * (self.offset_ramp.to(paths.dtype)[:, None]
-                                                  * self.offset_gate(features)[:, None, None, None])
+            paths = prior.unsqueeze(1) + paths * (
+                self.offset_ramp.to(paths.dtype)[:, None] * self.offset_gate(features)[:, None, None, None]
+            )
         return ModelOutput(paths, logits, probs)
 
     def offset_gate(self, features: torch.Tensor) -> torch.Tensor:

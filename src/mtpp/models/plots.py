@@ -1,4 +1,5 @@
 """Prediction figures for TensorBoard: candidate lanes, history, ground truth and the K paths."""
+
 from __future__ import annotations
 
 import matplotlib
@@ -25,8 +26,13 @@ def plot_predictions(batch: Batch, paths: torch.Tensor, probs: torch.Tensor, sam
         ax.plot(hist[:, 0], hist[:, 1], "b.-", label="history")
         ax.plot(fut[:, 0], fut[:, 1], "k.-", label="ground truth")
         for k, (path, p) in enumerate(zip(paths[i].detach().cpu(), probs[i].detach().cpu())):
-            ax.plot(path[:, 0], path[:, 1], ".--", color=PATH_COLORS[k % len(PATH_COLORS)],
-                    label=f"path {k}: p={float(p):.2f}")
+            ax.plot(
+                path[:, 0],
+                path[:, 1],
+                ".--",
+                color=PATH_COLORS[k % len(PATH_COLORS)],
+                label=f"path {k}: p={float(p):.2f}",
+            )
         ax.set_aspect("equal", adjustable="datalim")
         ax.set_title(f"index {int(batch.index[i])}")
         ax.legend(fontsize=7, loc="best")

@@ -1,4 +1,5 @@
 """`python -m mtpp.report`: the tables (see mtpp.report.build)."""
+
 from mtpp.report.build import main
 
 main()

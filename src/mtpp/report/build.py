@@ -1,10 +1,11 @@
 """`python -m mtpp.report [ROOTS...]` (`mtpp-tables`): scan run folders, write tables.md and tables.csv.
 
-    python -m mtpp.report                                  # outputs/ and multirun/ -> reports/tables.{md,csv}
-    python -m mtpp.report --run-missing --experiment quick # train what Tables 1, 2 and 5 lack, then rebuild
-    python -m mtpp.report --run-missing --sweeps all --extra data=nuscenes data.dataroot=/data/nuscenes
-    python -m mtpp.report --score-trajectron tpp.npz mtpp.npz --extra debug=tiny   # Tables 3-4 on matched samples
+python -m mtpp.report                                  # outputs/ and multirun/ -> reports/tables.{md,csv}
+python -m mtpp.report --run-missing --experiment quick # train what Tables 1, 2 and 5 lack, then rebuild
+python -m mtpp.report --run-missing --sweeps all --extra data=nuscenes data.dataroot=/data/nuscenes
+python -m mtpp.report --score-trajectron tpp.npz mtpp.npz --extra debug=tiny   # Tables 3-4 on matched samples
 """
+
 from __future__ import annotations
 
 import argparse
@@ -97,25 +98,45 @@ def run_missing(roots: list[Path], sweeps: list[str], base: list[str], dry_run: 
 def score_trajectron(tpp: Path, mtpp: Path, root: Path, extra: list[str]) -> int:
     """Score a Trajectron++ and an MTPP predictions.npz on their common samples with mtpp.compare."""
     out = root / "compare" / time.strftime("report_%Y-%m-%d_%H-%M-%S")
-    cmd = [sys.executable, "-m", "mtpp.compare", f"predictions={{Trajectron: '{tpp}', MTPP: '{mtpp}'}}",
-           "baselines=[]", f"hydra.run.dir={out}", *extra]
+    cmd = [
+        sys.executable,
+        "-m",
+        "mtpp.compare",
+        f"predictions={{Trajectron: '{tpp}', MTPP: '{mtpp}'}}",
+        "baselines=[]",
+        f"hydra.run.dir={out}",
+        *extra,
+    ]
     print(" ".join(cmd), flush=True)
     return subprocess.run(cmd).returncode
 
 
 def main(argv: list[str] | None = None) -> None:
-    p = argparse.ArgumentParser(prog="mtpp-tables", description=__doc__.split("\n")[0],
-                                formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__)
+    p = argparse.ArgumentParser(
+        prog="mtpp-tables",
+        description=__doc__.split("\n")[0],
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog=__doc__,
+    )
     p.add_argument("roots", nargs="*", type=Path, help="folders searched for runs (default: outputs multirun)")
     p.add_argument("--out", type=Path, default=Path("reports"), help="folder for tables.md / tables.csv")
     p.add_argument("--run-missing", action="store_true", help="train the jobs of --sweeps that have no run yet")
-    p.add_argument("--sweeps", nargs="+", default=list(MAIN_SWEEPS),
-                   help="conf/sweep files whose jobs --run-missing completes, or 'all' (default: decoding ablation)")
+    p.add_argument(
+        "--sweeps",
+        nargs="+",
+        default=list(MAIN_SWEEPS),
+        help="conf/sweep files whose jobs --run-missing completes, or 'all' (default: decoding ablation)",
+    )
     p.add_argument("--experiment", default=None, help="experiment=<name> for the --run-missing runs (e.g. quick)")
     p.add_argument("--extra", nargs="*", default=[], help="more Hydra overrides for the runs (data=..., debug=...)")
     p.add_argument("--dry-run", action="store_true", help="with --run-missing: print the commands only")
-    p.add_argument("--score-trajectron", nargs=2, type=Path, metavar=("TPP_NPZ", "MTPP_NPZ"),
-                   help="score two predictions.npz files on their common test samples (mtpp.compare) first")
+    p.add_argument(
+        "--score-trajectron",
+        nargs=2,
+        type=Path,
+        metavar=("TPP_NPZ", "MTPP_NPZ"),
+        help="score two predictions.npz files on their common test samples (mtpp.compare) first",
+    )
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     roots = args.roots or [Path("outputs"), Path("multirun")]

@@ -7,6 +7,7 @@ Works on any source: the sample comes from the processed cache, the surrounding 
 (re-read through the cache's source config), and the lane selection is recomputed with the cache's own
 processing config (the same `LaneIndex.select` the pre-processing ran).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -121,8 +122,7 @@ def lane_steps(scene, cache: SampleCache, row: int) -> LaneSteps:
     _, inst, t = cache.sample_id(row)
     track = scene.tracks[inst]
     _, xy, _ = track_series(track, scene.dt, p)
-    index = LaneIndex(scene.lanes.centerlines, scene.lanes.successors, spacing=p.spacing,
-                      polygons=scene.lanes.polygons)
+    index = LaneIndex(scene.lanes.centerlines, scene.lanes.successors, spacing=p.spacing, polygons=scene.lanes.polygons)
     s, reason = sample_inputs(xy[: t + 1], track.heading[: t + 1], index, p, scene.dt)  # the sample's own inputs
     if s is None:
         raise DataError(f"row {row}: the lane selection now drops the sample ({reason})")
@@ -134,7 +134,7 @@ def lane_steps(scene, cache: SampleCache, row: int) -> LaneSteps:
     for lane_id, line in index.resampled.items():
         d2 = point_dist2(line[:, 0], line[:, 1], pos[0], pos[1])
         a = int(np.argmin(d2))
-        if d2[a] > p.lane_radius ** 2:
+        if d2[a] > p.lane_radius**2:
             continue
         L = line[max(a, 1)] - line[max(a, 1) - 1]  # L_1 := L_2
         (kept if direction_ok(d[0], d[1], L[0], L[1], cmin) else removed).append(lane_id)
@@ -147,8 +147,7 @@ def lane_steps(scene, cache: SampleCache, row: int) -> LaneSteps:
             L = last[-1] - last[-2]
             vx, vy, _ = virtual_point(last[-1, 0], last[-1, 1], L[0], L[1], p.spacing)
             virtual.append((k, np.array([vx, vy])))
-    return LaneSteps(pos, s.history, d, index.resampled, kept, removed, sel, mid_dir, virtual,
-                     p.lane_radius)
+    return LaneSteps(pos, s.history, d, index.resampled, kept, removed, sel, mid_dir, virtual, p.lane_radius)
 
 
 def _lanes_grey(ax, lanes: dict[str, np.ndarray], **kw) -> None:
@@ -160,8 +159,9 @@ def _agent(ax, history: np.ndarray, direction: np.ndarray | None = None) -> None
     ax.plot(history[:, 0], history[:, 1], "o-", color="tab:blue", ms=3, lw=1.5, zorder=5, label="history")
     if direction is not None and np.hypot(*direction) > 1e-6:
         u = 8.0 * direction / np.hypot(*direction)
-        ax.annotate("", history[-1] + u, history[-1], arrowprops=dict(arrowstyle="->", color="tab:blue", lw=1.5),
-                    zorder=6)
+        ax.annotate(
+            "", history[-1] + u, history[-1], arrowprops=dict(arrowstyle="->", color="tab:blue", lw=1.5), zorder=6
+        )
 
 
 def _window(ax, pts: np.ndarray, pad: float = 10.0) -> None:
@@ -198,15 +198,28 @@ def plot_lane_processing(steps: LaneSteps, path: str | Path, title: str = "", dp
     n, far = np.array([-u[1], u[0]]), 4 * max(x1 - x0, y1 - y0)  # left normal
     line = np.array([m - far * u, m + far * u])
     for sign, colour, label in ((1, "tab:green", "left region"), (-1, "tab:orange", "right region")):
-        a2.fill(*np.array([line[0], line[1], line[1] + sign * far * n, line[0] + sign * far * n]).T, color=colour,
-                alpha=0.07, zorder=0, label=label)
+        a2.fill(
+            *np.array([line[0], line[1], line[1] + sign * far * n, line[0] + sign * far * n]).T,
+            color=colour,
+            alpha=0.07,
+            zorder=0,
+            label=label,
+        )
     a2.plot(*line.T, "k--", lw=0.8, zorder=2, label="dividing line")
     for k in range(3):
         if sel.mask[k]:
             p = sel.points[k]
             chunks = f" ({len(sel.lane_ids[k])} chunks)" if len(sel.lane_ids[k]) > 1 else ""
-            a2.plot(p[:, 0], p[:, 1], ".-", color=SIDE_COLOURS[k], lw=2, ms=4, zorder=3,
-                    label=f"{SIDE_NAMES[k]} lane{chunks}")
+            a2.plot(
+                p[:, 0],
+                p[:, 1],
+                ".-",
+                color=SIDE_COLOURS[k],
+                lw=2,
+                ms=4,
+                zorder=3,
+                label=f"{SIDE_NAMES[k]} lane{chunks}",
+            )
             a2.plot(*sel.nearest[k], "s", color=SIDE_COLOURS[k], ms=6, mec="k", zorder=4)
         else:
             a2.plot([], [], color=SIDE_COLOURS[k], label=f"{SIDE_NAMES[k]} lane: padded (mask F)")
@@ -260,8 +273,15 @@ def file_predictions(npz: str | Path, cache: SampleCache, rows: list[int]) -> di
     return by_row(load_predictions(npz), cache, rows, str(npz))
 
 
-def plot_predictions(cache: SampleCache, row: int, methods: dict[str, Pred], path: str | Path,
-                     scene=None, title: str = "", dpi: int = DPI) -> Path:
+def plot_predictions(
+    cache: SampleCache,
+    row: int,
+    methods: dict[str, Pred],
+    path: str | Path,
+    scene=None,
+    title: str = "",
+    dpi: int = DPI,
+) -> Path:
     """One panel per method: history, ground truth, its paths labelled with their probabilities."""
     a = cache.arrays
     origin, rot = np.asarray(a["origin"][row]), float(a["rotation"][row])
@@ -280,8 +300,16 @@ def plot_predictions(cache: SampleCache, row: int, methods: dict[str, Pred], pat
         ax.plot(fut[:, 0], fut[:, 1], "o-", color="k", ms=2.5, lw=1.2, zorder=4, label="ground truth")
         for rank, k in enumerate(np.argsort(-probs)[:3]):
             c = PATH_COLOURS[rank]
-            ax.plot(paths[k, :, 0], paths[k, :, 1], "o--", color=c, ms=2.5, lw=1.2, zorder=3,
-                    label=f"path {rank + 1}: p={probs[k]:.2f}")
+            ax.plot(
+                paths[k, :, 0],
+                paths[k, :, 1],
+                "o--",
+                color=c,
+                ms=2.5,
+                lw=1.2,
+                zorder=3,
+                label=f"path {rank + 1}: p={probs[k]:.2f}",
+            )
         err = np.hypot(*(paths[np.argmax(probs), -1] - fut[-1]))
         ax.set_title(f"{name}   (FDE 6s of top path: {err:.1f} m)", fontsize=9)
         ax.legend(fontsize=7, loc="lower left")
@@ -296,12 +324,21 @@ def sample_title(cache: SampleCache, row: int) -> str:
 
 
 def main(argv: list[str] | None = None) -> None:
-    p = argparse.ArgumentParser(prog="mtpp-plot", description=__doc__.split("\n")[0], epilog=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(
+        prog="mtpp-plot",
+        description=__doc__.split("\n")[0],
+        epilog=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     g = p.add_mutually_exclusive_group()
     g.add_argument("--cache", type=Path, help="a processed cache folder (data/cache/<key>)")
-    g.add_argument("--data", nargs="*", default=[], metavar="OVERRIDE",
-                   help="Hydra overrides of conf/train.yaml selecting the data (e.g. debug=tiny paths.data_dir=data)")
+    g.add_argument(
+        "--data",
+        nargs="*",
+        default=[],
+        metavar="OVERRIDE",
+        help="Hydra overrides of conf/train.yaml selecting the data (e.g. debug=tiny paths.data_dir=data)",
+    )
     p.add_argument("--samples", nargs="*", default=[], help="row numbers or scene/instance/keyframe")
     p.add_argument("--auto", type=int, default=0, help="also pick this many illustrative samples")
     p.add_argument("--ckpt", type=Path, help="an MTPP checkpoint for the prediction figure")
@@ -327,12 +364,18 @@ def main(argv: list[str] | None = None) -> None:
     for row in rows:
         scene = load_scene(cache, cache.sample_id(row)[0])
         if "lanes" in args.kind:
-            print(plot_lane_processing(lane_steps(scene, cache, row), args.out / f"lanes_{row}.png",
-                                       sample_title(cache, row), args.dpi))
+            print(
+                plot_lane_processing(
+                    lane_steps(scene, cache, row), args.out / f"lanes_{row}.png", sample_title(cache, row), args.dpi
+                )
+            )
         if "predictions" in args.kind:
             methods = ({args.label: preds[row]} if row in preds else {}) | {args.baseline.upper(): base[row]}
-            print(plot_predictions(cache, row, methods, args.out / f"predictions_{row}.png", scene,
-                                   sample_title(cache, row), args.dpi))
+            print(
+                plot_predictions(
+                    cache, row, methods, args.out / f"predictions_{row}.png", scene, sample_title(cache, row), args.dpi
+                )
+            )
 
 
 if __name__ == "__main__":

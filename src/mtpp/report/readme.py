@@ -5,6 +5,7 @@ A block is the text between `<!-- results:NAME -->` and `<!-- /results:NAME -->`
 the exact commands that made it and the commit (`code/commit` in the run's metrics.json / compare.json), so no
 number in the README is typed by hand. Without `--run`, the blocks are rebuilt from existing runs only.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -46,37 +47,109 @@ class Step:
 TPP = "python", "-m", "mtpp.baselines.trajectron"
 TPP_RUN = f"{ROOT}/trajectron-synthetic"
 TPP_TRAIN = ("--threads", "1", "--batch-size", "128", "--max-minutes", "25")
-TPP_LOSO = ("--threads", "1", "--batch-size", "32", "--val-every", "25", "--min-iters", "400", "--patience", "4",
-            "--max-minutes", "3")
+TPP_LOSO = (
+    "--threads",
+    "1",
+    "--batch-size",
+    "32",
+    "--val-every",
+    "25",
+    "--min-iters",
+    "400",
+    "--patience",
+    "4",
+    "--max-minutes",
+    "3",
+)
 STEPS = (
-    Step("realism", ("python", "-m", "mtpp.sources.realism", "default", f"real={REAL}",
-                     "--json", f"{ROOT}/realism/realism.json"), hydra=False),
+    Step(
+        "realism",
+        ("python", "-m", "mtpp.sources.realism", "default", f"real={REAL}", "--json", f"{ROOT}/realism/realism.json"),
+        hydra=False,
+    ),
     Step("main", ("python", "train.py", "experiment=quick")),
     Step("eval-synthetic", ("python", "eval.py", "ckpt_path={best}", "data.max_eval_samples=3000")),
     Step("trajectron-synthetic", (*TPP, "train", "--run-dir", TPP_RUN, *TPP_TRAIN, "experiment=quick"), hydra=False),
-    Step("compare-synthetic", ("python", "-m", "mtpp.compare", "data.max_eval_samples=3000",
-                               f"predictions={{MTPP: {ROOT}/eval-synthetic/predictions.npz, "
-                               f"Trajectron++: {TPP_RUN}/predictions.npz}}", BASELINES)),
+    Step(
+        "compare-synthetic",
+        (
+            "python",
+            "-m",
+            "mtpp.compare",
+            "data.max_eval_samples=3000",
+            f"predictions={{MTPP: {ROOT}/eval-synthetic/predictions.npz, Trajectron++: {TPP_RUN}/predictions.npz}}",
+            BASELINES,
+        ),
+    ),
     Step("eval-real", ("python", "eval.py", "ckpt_path={best}", *REAL_DATA)),
-    Step("trajectron-real", (*TPP, "predict", "--run-dir", TPP_RUN, "--out", f"{ROOT}/trajectron-real/predictions.npz",
-                             *REAL_DATA), hydra=False),
-    Step("trajectron-real-loso", (*TPP, "crossval", "--run-dir", f"{ROOT}/trajectron-real-loso", *TPP_LOSO, *REAL_DATA),
-         hydra=False),
-    Step("compare-real", ("python", "-m", "mtpp.compare", *REAL_DATA,
-                          f"predictions={{MTPP-synthetic: {ROOT}/eval-real/predictions.npz, "
-                          f"Trajectron++-synthetic: {ROOT}/trajectron-real/predictions.npz, "
-                          f"Trajectron++-real-LOSO: {ROOT}/trajectron-real-loso/predictions.npz}}", BASELINES)),
+    Step(
+        "trajectron-real",
+        (*TPP, "predict", "--run-dir", TPP_RUN, "--out", f"{ROOT}/trajectron-real/predictions.npz", *REAL_DATA),
+        hydra=False,
+    ),
+    Step(
+        "trajectron-real-loso",
+        (*TPP, "crossval", "--run-dir", f"{ROOT}/trajectron-real-loso", *TPP_LOSO, *REAL_DATA),
+        hydra=False,
+    ),
+    Step(
+        "compare-real",
+        (
+            "python",
+            "-m",
+            "mtpp.compare",
+            *REAL_DATA,
+            f"predictions={{MTPP-synthetic: {ROOT}/eval-real/predictions.npz, "
+            f"Trajectron++-synthetic: {ROOT}/trajectron-real/predictions.npz, "
+            f"Trajectron++-real-LOSO: {ROOT}/trajectron-real-loso/predictions.npz}}",
+            BASELINES,
+        ),
+    ),
 )
 # Real traffic: leave-one-scene-out over the real scenes, the recipe, the paper's defaults and the recipe's ablations
-CROSSVAL = Step("crossval", ("python", "-m", "mtpp.crossval", "--dataroot", REAL, "--out", f"{ROOT}/crossval",
-                             "--methods", "recipe", "pretrained-only", "no-gate", "paper"), hydra=False)
+CROSSVAL = Step(
+    "crossval",
+    (
+        "python",
+        "-m",
+        "mtpp.crossval",
+        "--dataroot",
+        REAL,
+        "--out",
+        f"{ROOT}/crossval",
+        "--methods",
+        "recipe",
+        "pretrained-only",
+        "no-gate",
+        "paper",
+    ),
+    hydra=False,
+)
 STEPS = STEPS + (CROSSVAL,)
 # Tables 1, 2, 5 from the reduced runs; Tables 3-4 from the synthetic comparison (MTPP main job vs Trajectron++)
-TABLES = Step("tables", ("python", "-m", "mtpp.report", f"{ROOT}/tables", f"{ROOT}/compare-synthetic", "--run-missing",
-                         "--experiment", "tables", "--sweeps", "decoding", "ablation", "--out", f"{ROOT}/tables"),
-              hydra=False)
-TPP_STEPS = {"synthetic": ("trajectron-synthetic",), "real": ("trajectron-synthetic", "trajectron-real",
-                                                               "trajectron-real-loso")}
+TABLES = Step(
+    "tables",
+    (
+        "python",
+        "-m",
+        "mtpp.report",
+        f"{ROOT}/tables",
+        f"{ROOT}/compare-synthetic",
+        "--run-missing",
+        "--experiment",
+        "tables",
+        "--sweeps",
+        "decoding",
+        "ablation",
+        "--out",
+        f"{ROOT}/tables",
+    ),
+    hydra=False,
+)
+TPP_STEPS = {
+    "synthetic": ("trajectron-synthetic",),
+    "real": ("trajectron-synthetic", "trajectron-real", "trajectron-real-loso"),
+}
 
 
 def best_checkpoint(run: Path) -> Path:
@@ -108,11 +181,14 @@ def _stamp(meta: dict, commands: list[str], choices: bool = True) -> str:
     commit = meta.get("code/commit", "unknown")
     dirty = " (with uncommitted changes)" if meta.get("code/dirty") else ""
     leak = " **LEAKS THE FUTURE (smoothing=track)**" if meta.get("choice/leaks_future") else ""
-    how = (f"; inputs `smoothing={meta.get('choice/smoothing', '?')}`, targets `{meta.get('choice/target', '?')}`"
-           f"{leak}") if choices else ""
+    how = (
+        (f"; inputs `smoothing={meta.get('choice/smoothing', '?')}`, targets `{meta.get('choice/target', '?')}`{leak}")
+        if choices
+        else ""
+    )
     cmds = "\n".join(commands)
     # a `text` fence: these are make results' own steps (tests/test_docs_commands.py runs the ```bash blocks)
-    return (f"Made by `make results` at commit `{commit}`{dirty}{how}. The steps:\n\n```text\n{cmds}\n```\n")
+    return f"Made by `make results` at commit `{commit}`{dirty}{how}. The steps:\n\n```text\n{cmds}\n```\n"
 
 
 def processing_table(world: dict, real: dict) -> str:
@@ -142,50 +218,79 @@ def blocks() -> dict[str, str]:
         table = "\n".join("####" + line[2:] if line.startswith("## ") else line for line in lines[first:])
         steps = {s.name: s for s in STEPS}
         before = [steps[n].command() for n in ("main", "eval-synthetic", "trajectron-synthetic", "compare-synthetic")]
-        via = (f"{len(runs)} training runs (Tables 1, 2, 5 and the extra tables); Tables 3-4 compare the main job's "
-               f"MTPP with Trajectron++ on the samples of the synthetic comparison above.") if tpp.is_file() else \
-            f"{len(runs)} training runs."
-        tables_block = (_stamp(meta, (before if tpp.is_file() else []) + [TABLES.command()]) + f"\n{via}\n\n"
-                        + table)
+        via = (
+            (
+                f"{len(runs)} training runs (Tables 1, 2, 5 and the extra tables); Tables 3-4 compare the main job's "
+                f"MTPP with Trajectron++ on the samples of the synthetic comparison above."
+            )
+            if tpp.is_file()
+            else f"{len(runs)} training runs."
+        )
+        tables_block = _stamp(meta, (before if tpp.is_file() else []) + [TABLES.command()]) + f"\n{via}\n\n" + table
     else:
         tables_block = None
     secs = main.get("run/seconds")
     took = f"It took {secs / 60:.1f} min on the machine that made it (data processing included).\n\n" if secs else ""
     step = {s.name: s for s in STEPS}
-    out = {"main": _stamp(main, [step["main"].command()]) + "\n" + took
-           + summary_table(main, main.get("run/baseline_rows", []))}
+    out = {
+        "main": _stamp(main, [step["main"].command()])
+        + "\n"
+        + took
+        + summary_table(main, main.get("run/baseline_rows", []))
+    }
     realism = _read(ROOT / "realism" / "realism.json")
-    out["realism"] = (_stamp(realism, [step["realism"].command()], choices=False)
-                      + "\nRaw annotations (no smoothing); the last column is the ratio the issue bounds.\n\n"
-                      + realism_table(realism["sources"], realism["reference"]))
+    out["realism"] = (
+        _stamp(realism, [step["realism"].command()], choices=False)
+        + "\nRaw annotations (no smoothing); the last column is the ratio the issue bounds.\n\n"
+        + realism_table(realism["sources"], realism["reference"])
+    )
     for kind in ("synthetic", "real"):
         eval_step, cmp_step = step[f"eval-{kind}"], step[f"compare-{kind}"]
         res = _read(ROOT / cmp_step.name / "compare.json")
         n = int(next(iter(res["methods"].values()))[f"{res['split']}/samples"])
-        cmds = [step["main"].command(), eval_step.command(), *(step[t].command() for t in TPP_STEPS[kind]),
-                cmp_step.command()]
+        cmds = [
+            step["main"].command(),
+            eval_step.command(),
+            *(step[t].command() for t in TPP_STEPS[kind]),
+            cmp_step.command(),
+        ]
         budget = budget_lines(res.get("sources", {}))
-        budget = ("\nHow Trajectron++ was trained (from its runs' `trajectron.json`):\n" + "\n".join(budget) + "\n"
-                  if budget else "")
-        out[f"compare-{kind}"] = (_stamp(res, cmds)
-                                  + f"\n{n} samples of the {res['split']} split, every method on the same ones.\n"
-                                  + budget + "\n" + res["table"])
+        budget = (
+            "\nHow Trajectron++ was trained (from its runs' `trajectron.json`):\n" + "\n".join(budget) + "\n"
+            if budget
+            else ""
+        )
+        out[f"compare-{kind}"] = (
+            _stamp(res, cmds)
+            + f"\n{n} samples of the {res['split']} split, every method on the same ones.\n"
+            + budget
+            + "\n"
+            + res["table"]
+        )
     real = _read(ROOT / "eval-real" / "metrics.json")
-    out["processing"] = (_stamp(main, [step["main"].command(), step["eval-real"].command()]) + "\n"
-                         + processing_table(main, real))
+    out["processing"] = (
+        _stamp(main, [step["main"].command(), step["eval-real"].command()]) + "\n" + processing_table(main, real)
+    )
     if tables_block is not None:
         out["tables"] = tables_block
     cv = _read(ROOT / "crossval" / "crossval.json")
     secs = cv.get("seconds", {})
     took = ", ".join(f"{m} {sum(v for v in f.values() if v) / 60:.0f} min" for m, f in secs.items())
     pre = cv.get("pretrain_seconds")
-    out["crossval"] = (_stamp(cv, [CROSSVAL.command()])
-                       + f"\nFolds (test scene each): {', '.join(cv['folds']['recipe'])}"
-                       + (f"; no samples, so no fold: {', '.join(cv['scenes_without_samples'])}"
-                          if cv.get("scenes_without_samples") else "")
-                       + ". Metres, most probable path, raw annotations. Training time per method, all folds (the "
-                         f"first recipe fold includes the pre-training): {took}"
-                       + (f"; the shared pre-training {pre / 60:.0f} min" if pre else "") + ".\n\n" + cv["table"])
+    out["crossval"] = (
+        _stamp(cv, [CROSSVAL.command()])
+        + f"\nFolds (test scene each): {', '.join(cv['folds']['recipe'])}"
+        + (
+            f"; no samples, so no fold: {', '.join(cv['scenes_without_samples'])}"
+            if cv.get("scenes_without_samples")
+            else ""
+        )
+        + ". Metres, most probable path, raw annotations. Training time per method, all folds (the "
+        f"first recipe fold includes the pre-training): {took}"
+        + (f"; the shared pre-training {pre / 60:.0f} min" if pre else "")
+        + ".\n\n"
+        + cv["table"]
+    )
     return out
 
 
@@ -193,18 +298,24 @@ def fill(readme: str, new: dict[str, str]) -> str:
     for name, body in new.items():
         pat = re.compile(rf"(<!-- results:{re.escape(name)} -->\n).*?(<!-- /results:{re.escape(name)} -->)", re.S)
         if not pat.search(readme):
-            raise SystemExit(f"mtpp: error: README.md has no block <!-- results:{name} --> ... "
-                             f"<!-- /results:{name} -->")
+            raise SystemExit(
+                f"mtpp: error: README.md has no block <!-- results:{name} --> ... <!-- /results:{name} -->"
+            )
         readme = pat.sub(lambda m, body=body: m.group(1) + body.rstrip() + "\n" + m.group(2), readme)
     return readme
 
 
 def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(prog="mtpp-results", description=__doc__.split("\n")[0])
-    p.add_argument("--run", action="store_true", help=f"delete {ROOT}, then run every step (on 2 cores: MTPP "
-                                                      f"~40 min, Trajectron++ <= 45 min + ~25 min of real-scene folds)")
-    p.add_argument("--tables", action="store_true",
-                   help="with --run: also the paper's Tables 1, 2 and 5 (4 runs, ~10 min more)")
+    p.add_argument(
+        "--run",
+        action="store_true",
+        help=f"delete {ROOT}, then run every step (on 2 cores: MTPP "
+        f"~40 min, Trajectron++ <= 45 min + ~25 min of real-scene folds)",
+    )
+    p.add_argument(
+        "--tables", action="store_true", help="with --run: also the paper's Tables 1, 2 and 5 (4 runs, ~10 min more)"
+    )
     p.add_argument("--readme", type=Path, default=Path("README.md"))
     args = p.parse_args(argv)
     if args.run:

@@ -5,6 +5,7 @@ comparable) plus the *variant* fields the tables vary (model, decoding, alpha, r
 Values come from `<run>/.hydra/config.yaml` and `hydra.yaml` (runtime choices); metrics.json's `choice/*`
 keys are the fallback for runs without a .hydra folder. Runs with the same key are averaged (seeds).
 """
+
 from __future__ import annotations
 
 import json
@@ -39,8 +40,13 @@ SETTING_PATHS: dict[str, tuple[str, ...]] = {
 # The values a label leaves out because they are the honest defaults.
 SETTING_DEFAULTS = {"split": "random", "smoothing": "filter", "target": "raw"}
 # Used when the real config cannot be composed (the values of conf/ at the time of writing).
-FALLBACK_DEFAULTS = {"alpha": 0.5, "rotation": True, "turn_upsampling": 6, "frame": "translation",
-                     "extension": "geometric"}
+FALLBACK_DEFAULTS = {
+    "alpha": 0.5,
+    "rotation": True,
+    "turn_upsampling": 6,
+    "frame": "translation",
+    "extension": "geometric",
+}
 
 
 @dataclass(frozen=True)
@@ -64,8 +70,9 @@ class Setting:
         for k, honest in SETTING_DEFAULTS.items():
             v = getattr(self, k)
             if v is not None and str(v) != honest:
-                parts.append(f"{k}={v}" + (" LEAKS THE FUTURE" if k == "smoothing" and str(v) in ("track", "True")
-                                           else ""))
+                parts.append(
+                    f"{k}={v}" + (" LEAKS THE FUTURE" if k == "smoothing" and str(v) in ("track", "True") else "")
+                )
         return f"ours ({', '.join(parts)})"
 
 
@@ -109,9 +116,16 @@ def key_of(config: dict, choices: dict) -> tuple[Setting, dict]:
         s["smoothing"] = "track"
     if s["smoothing"] is False:
         s["smoothing"] = "none"
-    setting = Setting(data=str(choices.get("data") or "synthetic"), experiment=choices.get("experiment") or None,
-                      debug=choices.get("debug") or None, epochs=s["epochs"], max_train_samples=s["max_train_samples"],
-                      split=str(s["split"]), smoothing=str(s["smoothing"]), target=str(s["target"]))
+    setting = Setting(
+        data=str(choices.get("data") or "synthetic"),
+        experiment=choices.get("experiment") or None,
+        debug=choices.get("debug") or None,
+        epochs=s["epochs"],
+        max_train_samples=s["max_train_samples"],
+        split=str(s["split"]),
+        smoothing=str(s["smoothing"]),
+        target=str(s["target"]),
+    )
     return setting, variant
 
 
@@ -202,6 +216,14 @@ def scan_comparisons(roots: list[Path]) -> list[Comparison]:
                 log.warning("skipping %s (%s)", f, e)
                 continue
             choices = _get(_yaml(f.parent / ".hydra" / "hydra.yaml"), ("hydra", "runtime", "choices")) or {}
-            out.append(Comparison(f, str(choices.get("data") or "synthetic"), choices.get("debug") or None,
-                                  str(raw.get("split", "test")), raw.get("methods", {}), raw.get("sources", {})))
+            out.append(
+                Comparison(
+                    f,
+                    str(choices.get("data") or "synthetic"),
+                    choices.get("debug") or None,
+                    str(raw.get("split", "test")),
+                    raw.get("methods", {}),
+                    raw.get("sources", {}),
+                )
+            )
     return out

@@ -3,6 +3,7 @@
 Builds `Table`s from `mtpp.report.runs` groups; `render_markdown` / `render_csv` write them. Best values are
 bold per column within each group: the paper's rows as the paper bolds them, each of our settings apart.
 """
+
 from __future__ import annotations
 
 import csv
@@ -64,8 +65,9 @@ def paper_group(table: str, columns: list[str]) -> Group:
     rows = []
     for name in PAPER[table]:
         cells = paper_cells(table, name)
-        rows.append(Row(name, dict(zip(columns, (v for v, _ in cells))),
-                        bold={c for c, (_, b) in zip(columns, cells) if b}))
+        rows.append(
+            Row(name, dict(zip(columns, (v for v, _ in cells))), bold={c for c, (_, b) in zip(columns, cells) if b})
+        )
     return Group(PAPER_LABEL, rows)
 
 
@@ -86,8 +88,9 @@ class RunIndex:
     def varying(self, setting: Setting, free: tuple[str, ...], **want) -> list[RunGroup]:
         """Runs of `setting` matching `want` and the defaults except in the `free` fields."""
         target = {k: v for k, v in {**self.defaults, **want}.items() if k not in free}
-        return [g for g in self.groups
-                if g.setting == setting and all(g.variant.get(k) == v for k, v in target.items())]
+        return [
+            g for g in self.groups if g.setting == setting and all(g.variant.get(k) == v for k, v in target.items())
+        ]
 
 
 def run_row(label: str, g: RunGroup | None, columns: list[str], prefix: str = "test/") -> Row:
@@ -105,11 +108,12 @@ def _finish(table: Table) -> Table:
 
 def table_decoding(idx: RunIndex, metric: str, tid: str) -> Table:
     cols, heads = horizon_cols(metric)
-    t = Table(tid, f"{metric} (m) of MTPP (lanes) trained with NAR vs AR", cols, heads,
-              [paper_group(tid, cols)])
+    t = Table(tid, f"{metric} (m) of MTPP (lanes) trained with NAR vs AR", cols, heads, [paper_group(tid, cols)])
     for s in idx.settings:
-        rows = [run_row("NAR", idx.find(s, model="lane", decoding="nar"), cols),
-                run_row("AR", idx.find(s, model="lane", decoding="ar"), cols)]
+        rows = [
+            run_row("NAR", idx.find(s, model="lane", decoding="nar"), cols),
+            run_row("AR", idx.find(s, model="lane", decoding="ar"), cols),
+        ]
         if any(r.runs for r in rows):
             t.groups.append(Group(s.label, rows))
     return _finish(t)
@@ -124,10 +128,16 @@ def table_trajectron(idx: RunIndex, comparisons: list[Comparison], metric: str, 
     cols, heads = horizon_cols(metric)
     from mtpp.report.trajectron import budget_lines
 
-    t = Table(tid, f"{metric} (m) of Trajectron++ vs MTPP (lanes, AR)", cols, heads, [paper_group(tid, cols)],
-              note="Matched groups are scored by mtpp.compare on the samples both methods cover; elsewhere "
-                   f"Trajectron++ is '{NOT_RUN}' (run `python -m mtpp.baselines.trajectron train`, then "
-                   "`python -m mtpp.report --score-trajectron TPP.npz MTPP.npz`).")
+    t = Table(
+        tid,
+        f"{metric} (m) of Trajectron++ vs MTPP (lanes, AR)",
+        cols,
+        heads,
+        [paper_group(tid, cols)],
+        note="Matched groups are scored by mtpp.compare on the samples both methods cover; elsewhere "
+        f"Trajectron++ is '{NOT_RUN}' (run `python -m mtpp.baselines.trajectron train`, then "
+        "`python -m mtpp.report --score-trajectron TPP.npz MTPP.npz`).",
+    )
     compared = set()
     for c in comparisons:
         tpp = [n for n in c.methods if _is_trajectron(n)]
@@ -136,8 +146,11 @@ def table_trajectron(idx: RunIndex, comparisons: list[Comparison], metric: str, 
         mtpp = [n for n in c.methods if "mtpp" in n.lower()]
         p = f"{c.split}/"
         rows = [Row("Trajectron++", {k: c.methods[tpp[0]].get(p + k) for k in cols}, runs=1)]
-        rows.append(Row("MTPP", {k: c.methods[mtpp[0]].get(p + k) for k in cols}, runs=1) if mtpp
-                    else Row("MTPP", {k: None for k in cols}, note="not in this comparison", runs=0))
+        rows.append(
+            Row("MTPP", {k: c.methods[mtpp[0]].get(p + k) for k in cols}, runs=1)
+            if mtpp
+            else Row("MTPP", {k: None for k in cols}, note="not in this comparison", runs=0)
+        )
         if "CV" in c.methods:
             rows.append(Row("CV", {k: c.methods["CV"].get(p + k) for k in cols}, runs=1))
         parts = [c.data] + ([c.debug] if c.debug else []) + [f"{c.samples} matched samples"]
@@ -149,18 +162,29 @@ def table_trajectron(idx: RunIndex, comparisons: list[Comparison], metric: str, 
     for s in idx.settings:
         g = idx.find(s, model="lane", decoding="ar")
         if g is not None and s.data not in compared:
-            t.groups.append(Group(s.label, [Row("Trajectron++", {k: None for k in cols}, note=NOT_RUN, runs=0),
-                                            run_row("MTPP", g, cols)]))
+            t.groups.append(
+                Group(
+                    s.label,
+                    [Row("Trajectron++", {k: None for k in cols}, note=NOT_RUN, runs=0), run_row("MTPP", g, cols)],
+                )
+            )
     return _finish(t)
 
 
 def table_ablation(idx: RunIndex) -> Table:
     cols, heads = horizon_cols("FDE")
-    t = Table("table5", "FDE (m) of MTPP without map, with map and with lanes (AR)", cols, heads,
-              [paper_group("table5", cols)])
+    t = Table(
+        "table5",
+        "FDE (m) of MTPP without map, with map and with lanes (AR)",
+        cols,
+        heads,
+        [paper_group("table5", cols)],
+    )
     for s in idx.settings:
-        rows = [run_row(label, idx.find(s, model=m, decoding="ar"), cols)
-                for label, m in (("MTPP (w/o map)", "none"), ("MTPP (w/ map)", "map"), ("MTPP (w/ lane)", "lane"))]
+        rows = [
+            run_row(label, idx.find(s, model=m, decoding="ar"), cols)
+            for label, m in (("MTPP (w/o map)", "none"), ("MTPP (w/ map)", "map"), ("MTPP (w/ lane)", "lane"))
+        ]
         if any(r.runs for r in rows):
             t.groups.append(Group(s.label, rows))
     return _finish(t)
@@ -177,27 +201,39 @@ def _short_cols(*metrics: str) -> tuple[list[str], list[str]]:
 
 def table_baselines(idx: RunIndex) -> Table:
     cols, heads = _short_cols("ADE", "FDE")
-    t = Table("baselines", "Physics baselines beside MTPP (lanes, AR), same test samples", cols, heads,
-              note="The paper reports no physics baselines.")
+    t = Table(
+        "baselines",
+        "Physics baselines beside MTPP (lanes, AR), same test samples",
+        cols,
+        heads,
+        note="The paper reports no physics baselines.",
+    )
     for s in idx.settings:
         g = idx.find(s, model="lane", decoding="ar")
-        src = g or next((x for x in idx.groups if x.setting == s and any(k.startswith("baseline/") for k in x.metrics)),
-                        None)
+        src = g or next(
+            (x for x in idx.groups if x.setting == s and any(k.startswith("baseline/") for k in x.metrics)), None
+        )
         if src is None:
             continue
         names = sorted({k.split("/")[1] for k in src.metrics if k.startswith("baseline/")})
         rows = [run_row("MTPP (lanes, AR)", g, cols)] + [
             Row(n.upper(), {c: src.metrics.get(f"baseline/{n}/test/{c}") for c in cols}, runs=len(src.paths))
-            for n in names]
+            for n in names
+        ]
         t.groups.append(Group(s.label, rows))
     return _finish(t)
 
 
 def table_alpha(idx: RunIndex) -> Table:
     cols = ["ADE_6s", "FDE_6s", "minADE_3_6s", "minFDE_3_6s", "lane_acc"]
-    t = Table("alpha", "Loss weight alpha (alpha MSE + (1 - alpha) CE), MTPP (lanes, AR)", cols,
-              ["ADE 6s", "FDE 6s", "minADE_3 6s", "minFDE_3 6s", "lane acc"], higher_better=frozenset({"lane_acc"}),
-              note="The paper does not state its alpha. `python train.py -m sweep=alpha`.")
+    t = Table(
+        "alpha",
+        "Loss weight alpha (alpha MSE + (1 - alpha) CE), MTPP (lanes, AR)",
+        cols,
+        ["ADE 6s", "FDE 6s", "minADE_3 6s", "minFDE_3 6s", "lane acc"],
+        higher_better=frozenset({"lane_acc"}),
+        note="The paper does not state its alpha. `python train.py -m sweep=alpha`.",
+    )
     for s in idx.settings:
         found = sorted(idx.varying(s, ("alpha",), model="lane", decoding="ar"), key=lambda g: g.variant["alpha"])
         if len(found) > 1:
@@ -207,13 +243,19 @@ def table_alpha(idx: RunIndex) -> Table:
 
 def table_augmentation(idx: RunIndex) -> Table:
     cols = ["ADE_6s", "FDE_6s", "minADE_3_6s", "minFDE_3_6s"]
-    t = Table("augmentation", "Rotation augmentation and turn upsampling, MTPP (lanes, AR)", cols,
-              ["ADE 6s", "FDE 6s", "minADE_3 6s", "minFDE_3 6s"],
-              note="The paper uses both (24 rotations, turns upsampled) without an ablation. "
-                   "`python train.py -m sweep=augmentation` and `sweep=upsampling`.")
+    t = Table(
+        "augmentation",
+        "Rotation augmentation and turn upsampling, MTPP (lanes, AR)",
+        cols,
+        ["ADE 6s", "FDE 6s", "minADE_3 6s", "minFDE_3 6s"],
+        note="The paper uses both (24 rotations, turns upsampled) without an ablation. "
+        "`python train.py -m sweep=augmentation` and `sweep=upsampling`.",
+    )
     for s in idx.settings:
-        found = sorted(idx.varying(s, ("rotation", "turn_upsampling"), model="lane", decoding="ar"),
-                       key=lambda g: (not g.variant["rotation"], g.variant["turn_upsampling"]))
+        found = sorted(
+            idx.varying(s, ("rotation", "turn_upsampling"), model="lane", decoding="ar"),
+            key=lambda g: (not g.variant["rotation"], g.variant["turn_upsampling"]),
+        )
         if len(found) > 1:
             rows = [
                 run_row(
@@ -229,8 +271,13 @@ def table_augmentation(idx: RunIndex) -> Table:
 
 def table_multimodal(idx: RunIndex) -> Table:
     cols, heads = _short_cols("minADE_3", "minFDE_3")
-    t = Table("multimodal", "Best of the 3 paths (minADE_3 / minFDE_3, m)", cols, heads,
-              note="The paper scores the most probable path only.")
+    t = Table(
+        "multimodal",
+        "Best of the 3 paths (minADE_3 / minFDE_3, m)",
+        cols,
+        heads,
+        note="The paper scores the most probable path only.",
+    )
     for s in idx.settings:
         rows = []
         for m in ("none", "map", "lane"):
@@ -245,10 +292,17 @@ def table_multimodal(idx: RunIndex) -> Table:
 
 def build_tables(groups: list[RunGroup], comparisons: list[Comparison], defaults: dict) -> list[Table]:
     idx = RunIndex(groups, defaults)
-    return [table_decoding(idx, "ADE", "table1"), table_decoding(idx, "FDE", "table2"),
-            table_trajectron(idx, comparisons, "ADE", "table3"), table_trajectron(idx, comparisons, "FDE", "table4"),
-            table_ablation(idx), table_baselines(idx), table_alpha(idx), table_augmentation(idx),
-            table_multimodal(idx)]
+    return [
+        table_decoding(idx, "ADE", "table1"),
+        table_decoding(idx, "FDE", "table2"),
+        table_trajectron(idx, comparisons, "ADE", "table3"),
+        table_trajectron(idx, comparisons, "FDE", "table4"),
+        table_ablation(idx),
+        table_baselines(idx),
+        table_alpha(idx),
+        table_augmentation(idx),
+        table_multimodal(idx),
+    ]
 
 
 TITLES = {"table1": "Table 1", "table2": "Table 2", "table3": "Table 3", "table4": "Table 4", "table5": "Table 5"}
@@ -263,9 +317,13 @@ def _cell(row: Row, c: str) -> str:
 
 
 def render_markdown(tables: list[Table]) -> str:
-    out = ["# MTPP results beside the paper", "",
-           "Generated by `python -m mtpp.report`. Metres; most probable path unless min_3. Bold: best per "
-           "column within a group (the paper's rows as it bolds them).", ""]
+    out = [
+        "# MTPP results beside the paper",
+        "",
+        "Generated by `python -m mtpp.report`. Metres; most probable path unless min_3. Bold: best per "
+        "column within a group (the paper's rows as it bolds them).",
+        "",
+    ]
     for t in tables:
         out += [f"## {TITLES.get(t.id, t.id.capitalize())}: {t.title}", ""]
         if t.note:
@@ -278,8 +336,11 @@ def render_markdown(tables: list[Table]) -> str:
         for g in t.groups:
             for i, r in enumerate(g.rows):
                 runs = "–" if r.runs is None else str(r.runs)
-                out.append(f"| {g.label if i == 0 else ''} | {r.label} | "
-                           + " | ".join(_cell(r, c) for c in t.columns) + f" | {runs} |")
+                out.append(
+                    f"| {g.label if i == 0 else ''} | {r.label} | "
+                    + " | ".join(_cell(r, c) for c in t.columns)
+                    + f" | {runs} |"
+                )
         out.append("")
     return "\n".join(out)
 
@@ -297,6 +358,16 @@ def render_csv(tables: list[Table]) -> str:
             for r in g.rows:
                 for c in t.columns:
                     v = r.values.get(c)
-                    w.writerow([t.id, g.label, r.label, c, "" if v is None else f"{v:.4f}", int(c in r.bold),
-                                r.note if v is None else "", "" if r.runs is None else r.runs])
+                    w.writerow(
+                        [
+                            t.id,
+                            g.label,
+                            r.label,
+                            c,
+                            "" if v is None else f"{v:.4f}",
+                            int(c in r.bold),
+                            r.note if v is None else "",
+                            "" if r.runs is None else r.runs,
+                        ]
+                    )
     return buf.getvalue()

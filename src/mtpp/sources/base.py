@@ -1,5 +1,6 @@
 """What a data source is: the one small interface every adapter (nuScenes devkit, ScenarioNet, the synthetic
 world) gives the rest of the pipeline, which sees nothing but `Scene` objects."""
+
 from __future__ import annotations
 
 from collections.abc import Iterator
@@ -23,7 +24,6 @@ class Source(Protocol):
     """
 
     def scenes(self) -> Iterator[Scene]: ...
-
 
 
 __all__ = ["Source"]

@@ -20,6 +20,7 @@ Rules, stated once:
   stage's on-lane test (`data.process.on_lane=region`) is "inside a lane polygon". A polygon the devkit
   cannot build is left out (that lane is then tested by its centreline only).
 """
+
 from __future__ import annotations
 
 import json
@@ -39,14 +40,32 @@ from mtpp.errors import DataError
 
 log = logging.getLogger(__name__)
 
-TABLES = ("category", "attribute", "visibility", "instance", "sensor", "calibrated_sensor", "ego_pose", "log",
-          "scene", "sample", "sample_data", "sample_annotation", "map")
+TABLES = (
+    "category",
+    "attribute",
+    "visibility",
+    "instance",
+    "sensor",
+    "calibrated_sensor",
+    "ego_pose",
+    "log",
+    "scene",
+    "sample",
+    "sample_data",
+    "sample_annotation",
+    "map",
+)
 # (table, field, referenced table): the references the devkit resolves at load or this source relies on.
-REFERENCES = (("sample_annotation", "instance_token", "instance"), ("instance", "category_token", "category"),
-              ("sample_data", "calibrated_sensor_token", "calibrated_sensor"),
-              ("calibrated_sensor", "sensor_token", "sensor"), ("sample_data", "sample_token", "sample"),
-              ("sample_annotation", "sample_token", "sample"), ("sample", "scene_token", "scene"),
-              ("scene", "log_token", "log"))
+REFERENCES = (
+    ("sample_annotation", "instance_token", "instance"),
+    ("instance", "category_token", "category"),
+    ("sample_data", "calibrated_sensor_token", "calibrated_sensor"),
+    ("calibrated_sensor", "sensor_token", "sensor"),
+    ("sample_data", "sample_token", "sample"),
+    ("sample_annotation", "sample_token", "sample"),
+    ("sample", "scene_token", "scene"),
+    ("scene", "log_token", "log"),
+)
 REQUIRED_FIELDS = {"sample_data": ("is_key_frame",), "sensor": ("modality", "channel"), "map": ("log_tokens",)}
 MAP_MARGIN = 100.0  # m around the scene's tracks for lanes and the drivable area
 
@@ -85,8 +104,14 @@ def first_duplicate(records: list[dict]) -> str | None:
 class NuScenesSource:
     """Scenes of a nuScenes dataroot (real or the synthetic world), optionally restricted to scene names."""
 
-    def __init__(self, dataroot: str | os.PathLike, version: str = "v1.0-trainval",
-                 scenes: list[str] | None = None, lane_resolution: float = 1.0, lane_polygons: bool = True):
+    def __init__(
+        self,
+        dataroot: str | os.PathLike,
+        version: str = "v1.0-trainval",
+        scenes: list[str] | None = None,
+        lane_resolution: float = 1.0,
+        lane_polygons: bool = True,
+    ):
         self.dataroot = Path(dataroot)
         self.version = version
         self.lane_resolution = float(lane_resolution)
@@ -98,8 +123,9 @@ class NuScenesSource:
             self.nusc = NuScenes(version=version, dataroot=str(self.dataroot), verbose=False)
         except Exception as e:  # the devkit raises JSONDecodeError / AssertionError / KeyError / IndexError / Exception
             self._diagnose(e)
-            raise DataError(f"{self.dataroot / version}: the nuScenes devkit cannot load it "
-                            f"({type(e).__name__}: {e})") from e
+            raise DataError(
+                f"{self.dataroot / version}: the nuScenes devkit cannot load it ({type(e).__name__}: {e})"
+            ) from e
         self._check_loaded()
         by_name = {s["name"]: s for s in self.nusc.scene}
         if scenes is not None:
@@ -159,15 +185,16 @@ class NuScenesSource:
                 if key not in r:
                     raise DataError(f"{self._file(table)}: record {r['token']!r} has no {key!r}") from err
                 if r[key] not in tokens[target]:
-                    raise DataError(f"{self._file(table)}: record {r['token']!r} has {key}={r[key]!r}, "
-                                    f"which is not a token of {target}.json") from err
+                    raise DataError(
+                        f"{self._file(table)}: record {r['token']!r} has {key}={r[key]!r}, "
+                        f"which is not a token of {target}.json"
+                    ) from err
         if not tables["map"]:
             raise DataError(f"{self._file('map')}: the map table is empty") from err
         mapped = {lt for m in tables["map"] for lt in m["log_tokens"]}
         for r in tables["log"]:
             if r["token"] not in mapped:
-                raise DataError(f"{self._file('log')}: log {r['token']!r} is not in any map.json log_tokens") \
-                    from err
+                raise DataError(f"{self._file('log')}: log {r['token']!r} is not in any map.json log_tokens") from err
 
     def _check_loaded(self) -> None:
         """What the devkit does not check at load: unique tokens, scenes pointing to a log."""
@@ -178,8 +205,10 @@ class NuScenesSource:
                 raise DataError(f"{self._file(t)}: duplicate token {first_duplicate(records)!r}")
         for s in nusc.scene:
             if s.get("log_token") not in nusc._token2ind["log"]:
-                raise DataError(f"{self._file('scene')}: scene {s.get('name')!r} has log_token="
-                                f"{s.get('log_token')!r}, which is not a token of log.json")
+                raise DataError(
+                    f"{self._file('scene')}: scene {s.get('name')!r} has log_token="
+                    f"{s.get('log_token')!r}, which is not a token of log.json"
+                )
 
     def __len__(self) -> int:
         return len(self._scenes)
@@ -203,8 +232,7 @@ class NuScenesSource:
             except json.JSONDecodeError as e:
                 raise DataError(f"{path}: invalid JSON ({e})") from e
             except Exception as e:  # the devkit raises bare Exception / KeyError / AssertionError
-                raise DataError(f"{path}: the nuScenes map expansion cannot be loaded ({type(e).__name__}: {e})") \
-                    from e
+                raise DataError(f"{path}: the nuScenes map expansion cannot be loaded ({type(e).__name__}: {e})") from e
             self._maps[name] = nmap
             self._lanes[name] = self._lane_data(nmap, path)
         return self._maps[name]
@@ -238,9 +266,14 @@ class NuScenesSource:
                 if where is not None:
                     placed[t] = where
         if degenerate:
-            log.warning("%s: %d lanes have a centreline of fewer than 2 distinct points (e.g. %s; %d with an empty "
-                        "arcline_path_3 list); they are counted as lanes_unusable", path, len(degenerate),
-                        next(iter(degenerate)), len(no_arcs))
+            log.warning(
+                "%s: %d lanes have a centreline of fewer than 2 distinct points (e.g. %s; %d with an empty "
+                "arcline_path_3 list); they are counted as lanes_unusable",
+                path,
+                len(degenerate),
+                next(iter(degenerate)),
+                len(no_arcs),
+            )
         succ, pred = {}, {}
         for t in lines:
             c = nmap.connectivity.get(t, {})
@@ -250,9 +283,12 @@ class NuScenesSource:
             succ[t], pred[t] = [], []
         everything = {**lines, **degenerate}
         far = np.full(4, np.inf) * np.array([1, 1, -1, -1])  # bounds that no window hits
-        bounds = np.array([np.r_[v.min(0), v.max(0)] if len(v) else
-                           np.r_[placed[t][0], placed[t][1]] if t in placed else far
-                           for t, v in everything.items()]).reshape(-1, 4)
+        bounds = np.array(
+            [
+                np.r_[v.min(0), v.max(0)] if len(v) else np.r_[placed[t][0], placed[t][1]] if t in placed else far
+                for t, v in everything.items()
+            ]
+        ).reshape(-1, 4)
         polys = None
         if self.lane_polygons:
             polys = {}
@@ -262,14 +298,26 @@ class NuScenesSource:
                         try:
                             poly = nmap.extract_polygon(r["polygon_token"])
                         except (KeyError, TypeError, ValueError) as e:  # a dangling node/polygon token
-                            log.warning("%s: polygon of lane %s cannot be built (%s: %s); tested by its "
-                                        "centreline only", path, r["token"], type(e).__name__, e)
+                            log.warning(
+                                "%s: polygon of lane %s cannot be built (%s: %s); tested by its centreline only",
+                                path,
+                                r["token"],
+                                type(e).__name__,
+                                e,
+                            )
                             continue
                         if poly.is_valid and not poly.is_empty:
                             polys[r["token"]] = poly
         drivable = [nmap.extract_polygon(p) for r in nmap.drivable_area for p in r["polygon_tokens"]]
-        return {"ids": list(everything), "lines": everything, "succ": succ, "pred": pred, "bounds": bounds,
-                "polys": polys, "drivable": unary_union(drivable) if drivable else None}
+        return {
+            "ids": list(everything),
+            "lines": everything,
+            "succ": succ,
+            "pred": pred,
+            "bounds": bounds,
+            "polys": polys,
+            "drivable": unary_union(drivable) if drivable else None,
+        }
 
     @staticmethod
     def _polygon_bounds(nmap, token: str) -> np.ndarray | None:
@@ -299,8 +347,7 @@ class NuScenesSource:
                 ann = self._get("sample_annotation", at, f"{self._file('sample')}: sample {s['token']!r}")
                 inst = ann["instance_token"]
                 if inst not in tracks:
-                    tracks[inst] = Track(np.zeros((T, 2)), np.zeros(T, bool), np.full(T, np.nan),
-                                         ann["category_name"])
+                    tracks[inst] = Track(np.zeros((T, 2)), np.zeros(T, bool), np.full(T, np.nan), ann["category_name"])
                     bad[inst] = np.zeros(T, bool)
                 try:
                     xy = np.asarray(ann["translation"][:2], dtype=np.float64)  # null -> NaN
@@ -309,8 +356,10 @@ class NuScenesSource:
                         raise ValueError(f"rotation has {len(rot)} components, not 4")
                     yaw = _yaw(rot)
                 except (KeyError, TypeError, ValueError) as e:
-                    raise DataError(f"{self._file('sample_annotation')}: record {at!r} has a malformed "
-                                    f"translation/rotation ({type(e).__name__}: {e})") from e
+                    raise DataError(
+                        f"{self._file('sample_annotation')}: record {at!r} has a malformed "
+                        f"translation/rotation ({type(e).__name__}: {e})"
+                    ) from e
                 tr = tracks[inst]
                 tr.xy[k] = xy if xy.shape == (2,) else np.nan
                 tr.valid[k] = True
@@ -320,8 +369,13 @@ class NuScenesSource:
                     if ann.get(key) and ann[key] not in anns:
                         broken[key] += 1
         if broken:
-            log.warning("scene %s: %d annotations have dangling prev/next pointers (%s); tracks are built "
-                        "from the sample order and ignore them", rec["name"], sum(broken.values()), dict(broken))
+            log.warning(
+                "scene %s: %d annotations have dangling prev/next pointers (%s); tracks are built "
+                "from the sample order and ignore them",
+                rec["name"],
+                sum(broken.values()),
+                dict(broken),
+            )
         counts: Counter = Counter()
         for inst, b in bad.items():
             if b.any():
@@ -330,11 +384,16 @@ class NuScenesSource:
                 counts["headings_from_displacement"] += filled
                 counts["headings_unknown"] += unknown
         if counts:
-            log.warning("scene %s: %d of %d annotations have an invalid rotation (NaN/inf or all-zero quaternion) "
-                        "in %s; %d headings taken from the past displacement, %d left unknown", rec["name"],
-                        counts["headings_invalid"], sum(len(s["anns"]) for s in samples),
-                        self._file("sample_annotation"), counts["headings_from_displacement"],
-                        counts["headings_unknown"])
+            log.warning(
+                "scene %s: %d of %d annotations have an invalid rotation (NaN/inf or all-zero quaternion) "
+                "in %s; %d headings taken from the past displacement, %d left unknown",
+                rec["name"],
+                counts["headings_invalid"],
+                sum(len(s["anns"]) for s in samples),
+                self._file("sample_annotation"),
+                counts["headings_from_displacement"],
+                counts["headings_unknown"],
+            )
         return tracks, counts
 
     def _scene(self, rec: dict) -> Scene:
@@ -343,13 +402,20 @@ class NuScenesSource:
             raise DataError(f"{self._file('scene')}: scene {rec['name']!r} has no records in sample.json")
         ts = np.array([s["timestamp"] for s in samples], dtype=np.float64)
         if np.any(np.diff(ts) <= 0):
-            raise DataError(f"{self._file('sample')}: scene {rec['name']!r} has two samples with the same "
-                            f"timestamp {int(ts[np.flatnonzero(np.diff(ts) <= 0)[0]])}")
+            raise DataError(
+                f"{self._file('sample')}: scene {rec['name']!r} has two samples with the same "
+                f"timestamp {int(ts[np.flatnonzero(np.diff(ts) <= 0)[0]])}"
+            )
         ts = (ts - ts[0]) / 1e6
         kept, slots, counts = timeline_slots(ts, NUSC_DT)
         if counts:
-            log.warning("scene %s: the timeline of %s does not follow the %.1f s keyframe rate (%s); windows "
-                        "never span a gap", rec["name"], self._file("sample"), NUSC_DT, dict(counts))
+            log.warning(
+                "scene %s: the timeline of %s does not follow the %.1f s keyframe rate (%s); windows never span a gap",
+                rec["name"],
+                self._file("sample"),
+                NUSC_DT,
+                dict(counts),
+            )
         samples = [s for s, k in zip(samples, kept) if k]
         ts, slots = regular_timestamps(ts, kept, slots, NUSC_DT), slots[kept]
         tracks, heading_counts = self._tracks(rec, samples, slots, len(ts))
@@ -376,9 +442,18 @@ class NuScenesSource:
             centerlines={t: data["lines"][t] for t in ids},
             successors={t: [o for o in data["succ"][t] if o in keep] for t in ids},
             predecessors={t: [i for i in data["pred"][t] if i in keep] for t in ids},
-            polygons={t: data["polys"][t] for t in ids if t in data["polys"]} if data["polys"] is not None else None)
-        return Scene(rec["name"], map_name, NUSC_DT, ts, tracks, lanes, drivable,
-                     counts={k: int(v) for k, v in counts.items() if v})
+            polygons={t: data["polys"][t] for t in ids if t in data["polys"]} if data["polys"] is not None else None,
+        )
+        return Scene(
+            rec["name"],
+            map_name,
+            NUSC_DT,
+            ts,
+            tracks,
+            lanes,
+            drivable,
+            counts={k: int(v) for k, v in counts.items() if v},
+        )
 
     def scenes(self) -> Iterator[Scene]:
         """Scenes in table (or requested) order."""

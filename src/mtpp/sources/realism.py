@@ -19,6 +19,7 @@ raw annotations, without smoothing:
 
 `BOUNDS` are the ratios to the real scenes that the default world must meet (checked by `within_bounds`).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -61,9 +62,16 @@ STATS = {
     "cv_fde6": ("CV FDE@6s over all windows (m)", "{:.2f}"),
 }
 # statistic -> (lowest, highest) ratio of a source to the real scenes (issue "Real traffic")
-BOUNDS = {"moving_share": (0.7, 1.4), "onlane_moving_share": (0.7, 1.4), "speed_p50": (0.7, 1.4),
-          "turn_share": (0.7, 1.4), "stop_and_go": (0.7, 1.4), "noise_p90": (0.5, 2.0), "lane_distance_p50": (0.5, 2.0),
-          "cv_fde6": (0.7, 1.4)}
+BOUNDS = {
+    "moving_share": (0.7, 1.4),
+    "onlane_moving_share": (0.7, 1.4),
+    "speed_p50": (0.7, 1.4),
+    "turn_share": (0.7, 1.4),
+    "stop_and_go": (0.7, 1.4),
+    "noise_p90": (0.5, 2.0),
+    "lane_distance_p50": (0.5, 2.0),
+    "cv_fde6": (0.7, 1.4),
+}
 
 
 def _wrap_deg(a: np.ndarray) -> np.ndarray:
@@ -84,8 +92,9 @@ def _lane_distance(scene: Scene, points: np.ndarray) -> np.ndarray:
 
 def scene_windows(scene: Scene) -> dict[str, np.ndarray]:
     """Per-window raw quantities of one scene's vehicles (arrays of equal length, one entry per window)."""
-    out: dict[str, list] = {k: [] for k in ("moved6", "moved8", "noise", "speed", "turn", "curv", "vmin",
-                                            "cv_fde6", "xy")}
+    out: dict[str, list] = {
+        k: [] for k in ("moved6", "moved8", "noise", "speed", "turn", "curv", "vmin", "cv_fde6", "xy")
+    }
     span = HISTORY + FUTURE + 1
     for track in scene.tracks.values():
         if not track.is_vehicle or track.category == EGO_CATEGORY:
@@ -140,16 +149,21 @@ def statistics(scenes: Iterable[Scene]) -> dict[str, float]:
 
     turn = w["turn"]
     return {
-        "windows": float(len(moving)), "vehicles_per_scene": vehicles / n_scenes,
-        "noise_p50": q(w["noise"][still], 50), "noise_p90": q(w["noise"][still], 90),
-        "stationary_share": share(still, np.ones_like(still)), "moving_share": share(moving, np.ones_like(moving)),
-        "speed_p50": q(w["speed"][moving], 50), "speed_p90": q(w["speed"][moving], 90),
+        "windows": float(len(moving)),
+        "vehicles_per_scene": vehicles / n_scenes,
+        "noise_p50": q(w["noise"][still], 50),
+        "noise_p90": q(w["noise"][still], 90),
+        "stationary_share": share(still, np.ones_like(still)),
+        "moving_share": share(moving, np.ones_like(moving)),
+        "speed_p50": q(w["speed"][moving], 50),
+        "speed_p90": q(w["speed"][moving], 90),
         "turn_share": share(turn > TURN_DEG, moving & np.isfinite(turn)),
         "curvature_mean": float(np.nanmean(w["curv"][moving])) if moving.any() else math.nan,
         "curvature_p90": q(w["curv"][moving], 90),
         "stop_and_go": share(w["vmin"] < STOP_MPS, going),
         "onlane_moving_share": share(moving, w["lane_distance"] < ON_LANE_M),
-        "lane_distance_p50": q(w["lane_distance"][moving], 50), "lane_distance_p90": q(w["lane_distance"][moving], 90),
+        "lane_distance_p50": q(w["lane_distance"][moving], 50),
+        "lane_distance_p90": q(w["lane_distance"][moving], 90),
         "cv_fde6": float(w["cv_fde6"].mean()) if len(moving) else math.nan,
     }
 
@@ -204,8 +218,12 @@ def open_source(spec: str, data_dir: str = "data", world: dict | None = None):
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("sources", nargs="+", metavar="[LABEL=]SOURCE",
-                   help="`default` (the default synthetic world), a ScenarioNet folder, or a nuScenes dataroot")
+    p.add_argument(
+        "sources",
+        nargs="+",
+        metavar="[LABEL=]SOURCE",
+        help="`default` (the default synthetic world), a ScenarioNet folder, or a nuScenes dataroot",
+    )
     p.add_argument("--reference", help="label of the source the others are compared with (default: the last)")
     p.add_argument("--data-dir", default="data", help="where the default world is generated (paths.data_dir)")
     p.add_argument("--json", help="also write the statistics to this JSON file")
@@ -213,8 +231,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def main(argv: list[str] | None = None) -> None:
-    p = argparse.ArgumentParser(prog="mtpp-realism",
-                                description="Realism report: window statistics of data sources side by side.")
+    p = argparse.ArgumentParser(
+        prog="mtpp-realism", description="Realism report: window statistics of data sources side by side."
+    )
     add_arguments(p)
     run(p.parse_args(argv))
 
@@ -240,8 +259,13 @@ def run(a: argparse.Namespace) -> None:
         Path(a.json).parent.mkdir(parents=True, exist_ok=True)
         Path(a.json).write_text(json.dumps({"sources": named, "reference": reference, **provenance()}, indent=1))
     if a.check and len(named) > 1:
-        bad = [f"{n}: {k} {r:.2f}x" for n in named if n != reference
-               for k, (r, ok) in within_bounds(named[n], named[reference]).items() if not ok]
+        bad = [
+            f"{n}: {k} {r:.2f}x"
+            for n in named
+            if n != reference
+            for k, (r, ok) in within_bounds(named[n], named[reference]).items()
+            if not ok
+        ]
         if bad:
             print("outside the bounds: " + "; ".join(bad), file=sys.stderr)
             sys.exit(1)

@@ -35,6 +35,7 @@ Rules, stated once:
   of those keys but misses one, has a malformed entry, or cannot be unpickled at all (truncated,
   corrupt) is a broken scenario: `DataError` naming the file and key.
 """
+
 from __future__ import annotations
 
 import logging
@@ -67,11 +68,31 @@ SCENARIONET_TYPE_TO_CATEGORY: Final[dict[str, str]] = {
 # (module, name) pairs a scenario pickle may reference: plain containers and numpy arrays/dtypes/scalars
 # (numpy 1 writes numpy.core.*, numpy 2 numpy._core.*).
 SAFE_GLOBALS: Final[frozenset[tuple[str, str]]] = frozenset(
-    [("builtins", n) for n in ("dict", "list", "tuple", "set", "frozenset", "str", "bytes", "bytearray", "int",
-                               "float", "complex", "bool", "slice", "range")]
+    [
+        ("builtins", n)
+        for n in (
+            "dict",
+            "list",
+            "tuple",
+            "set",
+            "frozenset",
+            "str",
+            "bytes",
+            "bytearray",
+            "int",
+            "float",
+            "complex",
+            "bool",
+            "slice",
+            "range",
+        )
+    ]
     + [("collections", "OrderedDict"), ("collections", "defaultdict"), ("numpy", "ndarray"), ("numpy", "dtype")]
-    + [(f"numpy.{core}.{mod}", n) for core in ("core", "_core")
-       for mod, n in (("multiarray", "_reconstruct"), ("multiarray", "scalar"), ("numeric", "_frombuffer"))]
+    + [
+        (f"numpy.{core}.{mod}", n)
+        for core in ("core", "_core")
+        for mod, n in (("multiarray", "_reconstruct"), ("multiarray", "scalar"), ("numeric", "_frombuffer"))
+    ]
 )
 
 
@@ -94,8 +115,10 @@ def safe_load(path: Path) -> Any:
         with path.open("rb") as f:
             return SafeUnpickler(f).load()
     except UnsafePickleError as exc:
-        raise DataError(f"{path}: refusing to unpickle type '{exc}' (a ScenarioNet scenario holds only builtins and "
-                        f"numpy arrays; a pickle can run code, so only plain data is loaded)") from None
+        raise DataError(
+            f"{path}: refusing to unpickle type '{exc}' (a ScenarioNet scenario holds only builtins and "
+            f"numpy arrays; a pickle can run code, so only plain data is loaded)"
+        ) from None
     except OSError as exc:
         raise DataError(f"{path}: cannot read ({exc.strerror or exc})") from exc
     except Exception as exc:  # truncated or corrupt: a scenario we cannot read
@@ -142,8 +165,7 @@ class ScenarioNetSource:
                 yield scene
         if yielded == 0:
             raise DataError(
-                f"no ScenarioNet scenario pickles under {self.root} "
-                f"({len(self.skipped)} other pickles skipped)"
+                f"no ScenarioNet scenario pickles under {self.root} ({len(self.skipped)} other pickles skipped)"
             )
 
     def load(self, path: str | Path) -> Scene | None:
@@ -203,8 +225,10 @@ def scene_from_scenario(
     lengths = {len(v[0]) for v in states.values()}
     if len(lengths) > 1:
         tid = next(t for t, v in states.items() if len(v[0]) != len(next(iter(states.values()))[0]))
-        raise DataError(f"{path}: 'tracks.{tid}.state.position' has {len(states[tid][0])} steps, other tracks "
-                        f"{len(next(iter(states.values()))[0])}")
+        raise DataError(
+            f"{path}: 'tracks.{tid}.state.position' has {len(states[tid][0])} steps, other tracks "
+            f"{len(next(iter(states.values()))[0])}"
+        )
     num_raw = lengths.pop() if lengths else None
 
     counts: Counter = Counter()
@@ -220,8 +244,12 @@ def scene_from_scenario(
             raise DataError(f"{path}: 'metadata.ts' must be finite and increasing")
         kept, slots, counts = timeline_slots(ts_raw, sample_rate)
         if counts:
-            log.warning("%s: 'metadata.ts' does not follow sample_rate %.3g s (%s); windows never span a gap",
-                        path, sample_rate, dict(counts))
+            log.warning(
+                "%s: 'metadata.ts' does not follow sample_rate %.3g s (%s); windows never span a gap",
+                path,
+                sample_rate,
+                dict(counts),
+            )
         ts = regular_timestamps(ts_raw, kept, slots, sample_rate)[::stride]  # (T,) s
         slots = slots[kept]
     else:
@@ -250,9 +278,14 @@ def scene_from_scenario(
             counts["headings_unknown"] += unknown
         tracks[str(tid)] = Track(xy=xy, valid=v, heading=hd, category=_category(str(tid), raw_tracks[tid], sdc_id))
     if counts["headings_invalid"]:
-        log.warning("%s: %d of %d keyframe headings are NaN/inf; %d taken from the past displacement, %d left "
-                    "unknown", path, counts["headings_invalid"], sum(int(t.valid.sum()) for t in tracks.values()),
-                    counts["headings_from_displacement"], counts["headings_unknown"])
+        log.warning(
+            "%s: %d of %d keyframe headings are NaN/inf; %d taken from the past displacement, %d left unknown",
+            path,
+            counts["headings_invalid"],
+            sum(int(t.valid.sum()) for t in tracks.values()),
+            counts["headings_from_displacement"],
+            counts["headings_unknown"],
+        )
 
     lanes = _lane_graph(_get(data, "map_features", path, ""), path, connect_tol_m, connect_max_angle_deg)
     return Scene(
@@ -279,8 +312,7 @@ def _state(rec: Any, tid: Any, path: Path) -> tuple[np.ndarray, np.ndarray, np.n
         raise DataError(f"{path}: malformed '{where}': {exc}") from exc
     if pos.ndim != 2 or pos.shape[1] < 2 or len(valid) != len(pos) or len(heading) != len(pos):
         raise DataError(
-            f"{path}: '{where}' shapes disagree: position {pos.shape}, valid {valid.shape}, "
-            f"heading {heading.shape}"
+            f"{path}: '{where}' shapes disagree: position {pos.shape}, valid {valid.shape}, heading {heading.shape}"
         )
     return pos, valid, heading
 

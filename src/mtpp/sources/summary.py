@@ -7,6 +7,7 @@
 
 Subcommands are entries of `COMMANDS` (name -> (add its arguments, run it)); `summary` is the default.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -27,12 +28,18 @@ def add_source_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--source", choices=SOURCES, default="synthetic", help="the data config (conf/data/<name>.yaml)")
     p.add_argument("--dataroot", default=None, help="data.dataroot (default: the config's; synthetic: data/worlds)")
     p.add_argument("--version", default=None, help="data.source.version of a nuScenes-format source")
-    p.add_argument("overrides", nargs="*", default=[], metavar="OVERRIDE",
-                   help="Hydra overrides of conf/train.yaml, e.g. +world.scenes=4 paths.data_dir=/tmp/data")
+    p.add_argument(
+        "overrides",
+        nargs="*",
+        default=[],
+        metavar="OVERRIDE",
+        help="Hydra overrides of conf/train.yaml, e.g. +world.scenes=4 paths.data_dir=/tmp/data",
+    )
 
 
-def build_source(source: str, dataroot: str | None = None, version: str | None = None,
-                 overrides: Iterable[str] = ()) -> Source:
+def build_source(
+    source: str, dataroot: str | None = None, version: str | None = None, overrides: Iterable[str] = ()
+) -> Source:
     """The source of `conf/data/<source>.yaml`, composed with conf/train.yaml and `overrides`, instantiated."""
     from hydra import compose, initialize_config_dir
     from hydra.errors import HydraException, InstantiationException
@@ -41,8 +48,12 @@ def build_source(source: str, dataroot: str | None = None, version: str | None =
 
     from mtpp.cli import CONF_DIR
 
-    args = [f"data={source}", *([f"data.dataroot={dataroot}"] if dataroot else []),
-            *([f"data.source.version={version}"] if version else []), *overrides]
+    args = [
+        f"data={source}",
+        *([f"data.dataroot={dataroot}"] if dataroot else []),
+        *([f"data.source.version={version}"] if version else []),
+        *overrides,
+    ]
     with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
         try:
             cfg = compose("train", overrides=args)
@@ -67,10 +78,16 @@ def summarize(scenes: Iterable[Scene]) -> dict:
     for s in scenes:
         vehicles = [t for t in s.tracks.values() if t.is_vehicle and t.category != "vehicle.ego"]
         with_succ = sum(1 for v in s.lanes.successors.values() if v)
-        rows.append((s.name, s.map_name, s.num_steps, len(vehicles), len(s.tracks) - len(vehicles), len(s.lanes),
-                     with_succ))
-    return {"rows": rows, "scenes": len(rows), "keyframes": int(sum(r[2] for r in rows)),
-            "vehicles": int(sum(r[3] for r in rows)), "lanes": int(sum(r[5] for r in rows))}
+        rows.append(
+            (s.name, s.map_name, s.num_steps, len(vehicles), len(s.tracks) - len(vehicles), len(s.lanes), with_succ)
+        )
+    return {
+        "rows": rows,
+        "scenes": len(rows),
+        "keyframes": int(sum(r[2] for r in rows)),
+        "vehicles": int(sum(r[3] for r in rows)),
+        "lanes": int(sum(r[5] for r in rows)),
+    }
 
 
 def process_counts(scenes: Iterable[Scene], paper_lanes: bool = False) -> dict[str, int]:
@@ -91,9 +108,12 @@ def _summary_arguments(p: argparse.ArgumentParser) -> None:
     add_source_arguments(p)
     p.add_argument("--max-rows", type=int, default=20, help="scenes listed (the totals count all)")
     p.add_argument("--process", action="store_true", help="also run the lane processing and print its drop counts")
-    p.add_argument("--paper-lanes", action="store_true",
-                   help="with --process: the paper-literal lane rules (on_lane=centreline, no backtracking, "
-                        "drop on an unextendable side lane)")
+    p.add_argument(
+        "--paper-lanes",
+        action="store_true",
+        help="with --process: the paper-literal lane rules (on_lane=centreline, no backtracking, "
+        "drop on an unextendable side lane)",
+    )
 
 
 def run_summary(a: argparse.Namespace) -> None:
@@ -105,11 +125,15 @@ def run_summary(a: argparse.Namespace) -> None:
         print(f"{r[0]:<14}{r[1]:<26}{r[2]:>10}{r[3]:>10}{r[4]:>8}{r[5]:>8}{r[6]:>9}")
     if len(summary["rows"]) > a.max_rows:
         print(f"... {len(summary['rows']) - a.max_rows} more")
-    print(f"total: {summary['scenes']} scenes, {summary['keyframes']} keyframes, {summary['vehicles']} vehicles, "
-          f"{summary['lanes']} lanes (mean {np.mean([r[2] for r in summary['rows']] or [0]):.1f} keyframes/scene)")
+    print(
+        f"total: {summary['scenes']} scenes, {summary['keyframes']} keyframes, {summary['vehicles']} vehicles, "
+        f"{summary['lanes']} lanes (mean {np.mean([r[2] for r in summary['rows']] or [0]):.1f} keyframes/scene)"
+    )
     if counts is not None:
-        print("lane processing (" + ("paper-literal lane rules" if a.paper_lanes else "default data.process") + "; "
-              "moving = more than 3 m in the 6 s future):")
+        print(
+            "lane processing (" + ("paper-literal lane rules" if a.paper_lanes else "default data.process") + "; "
+            "moving = more than 3 m in the 6 s future):"
+        )
         for k, v in sorted(counts.items()):
             print(f"  {k:<40}{v:>10,}")
 
@@ -137,9 +161,12 @@ def main(argv: list[str] | None = None) -> None:
     argv = list(sys.argv[1:] if argv is None else argv)
     if not argv or argv[0] not in COMMANDS and argv[0] not in ("-h", "--help"):
         argv.insert(0, next(iter(COMMANDS)))
-    p = argparse.ArgumentParser(prog="mtpp-data", description=__doc__.split("\n")[0],
-                                epilog=__doc__.split("\n", 1)[1],
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(
+        prog="mtpp-data",
+        description=__doc__.split("\n")[0],
+        epilog=__doc__.split("\n", 1)[1],
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     sub = p.add_subparsers(dest="command", required=True)
     for name, (add_arguments, _) in COMMANDS.items():
         add_arguments(sub.add_parser(name, help=f"mtpp-data {name} --help"))

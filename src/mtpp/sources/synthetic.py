@@ -17,8 +17,9 @@ class SyntheticSource(NuScenesSource):
         super().__init__(str(dataroot), version=version, **source_kwargs)
 
     @staticmethod
-    def input_files(root: str, version: str = "v1.0-trainval", world: dict | None = None,
-                    **_ignored) -> tuple[Path, list[Path]] | None:
+    def input_files(
+        root: str, version: str = "v1.0-trainval", world: dict | None = None, **_ignored
+    ) -> tuple[Path, list[Path]] | None:
         """The generated world's files, or None while it is not generated: the world is a pure function of its
         parameters (part of the cache key), so a missing one would be regenerated identically."""
         folder = world_folder(Path(root), version=version, **(world or {}))

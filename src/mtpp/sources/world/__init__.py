@@ -5,6 +5,7 @@ real devkit (`NuScenes`, `NuScenesMap`, `PredictHelper`) loads it. Knows nothing
     ensure_world(root, **params) -> dataroot (generated once per parameter set, atomically)
     check_world_params(params) -> None (ConfigError naming `world.<key>` and its allowed range)
 """
+
 from __future__ import annotations
 
 import hashlib
@@ -29,12 +30,26 @@ COMPLETE_MARKER = "_COMPLETE"
 GENERATOR_VERSION = 2  # part of a world's folder key: bump when the same parameters would give another world
 MAX_SCENES = 624  # most scenes `scene_names` can name: 80% of them come from the 500 official train[200:]
 # key -> (lowest, highest, integer): the allowed range of each numeric generator parameter
-WORLD_RANGES = {"scenes": (1, MAX_SCENES, True), "seed": (0, None, True), "keyframes": (2, None, True),
-                "density": (0.0, None, False), "missing_connectors": (0.0, 1.0, False),
-                "turn_ratio": (0.0, None, False), "noise": (0.0, None, False), "lane_change_prob": (0.0, 1.0, False),
-                "signalised": (0.0, 1.0, False), "lateral_offset": (0.0, 2.0, False), "lateral_drift": (0.0, 2.0, False),
-                "corner_cut": (0.0, 3.0, False), "noise_bias": (0.0, 2.0, False), "fixed_when_stopped": (0.0, 1.0, False),
-                "stationary_noise": (0.0, None, False), "parked": (0.0, 200.0, False), "parked_on_lane": (0.0, 1.0, False), "pedestrians": (0.0, 200.0, False)}
+WORLD_RANGES = {
+    "scenes": (1, MAX_SCENES, True),
+    "seed": (0, None, True),
+    "keyframes": (2, None, True),
+    "density": (0.0, None, False),
+    "missing_connectors": (0.0, 1.0, False),
+    "turn_ratio": (0.0, None, False),
+    "noise": (0.0, None, False),
+    "lane_change_prob": (0.0, 1.0, False),
+    "signalised": (0.0, 1.0, False),
+    "lateral_offset": (0.0, 2.0, False),
+    "lateral_drift": (0.0, 2.0, False),
+    "corner_cut": (0.0, 3.0, False),
+    "noise_bias": (0.0, 2.0, False),
+    "fixed_when_stopped": (0.0, 1.0, False),
+    "stationary_noise": (0.0, None, False),
+    "parked": (0.0, 200.0, False),
+    "parked_on_lane": (0.0, 1.0, False),
+    "pedestrians": (0.0, 200.0, False),
+}
 
 
 def check_world_params(params: dict, prefix: str = "world.") -> None:
@@ -48,7 +63,9 @@ def check_world_params(params: dict, prefix: str = "world.") -> None:
             raise ConfigError(f"{prefix}{name}: unknown world parameter; known: {', '.join(known)}")
         if key in WORLD_RANGES:
             lo, hi, integer = WORLD_RANGES[key]
-            ok = isinstance(value, (int, float)) and not isinstance(value, bool) and (not integer or int(value) == value)
+            ok = (
+                isinstance(value, (int, float)) and not isinstance(value, bool) and (not integer or int(value) == value)
+            )
             strict = key == "density"  # vehicles per km: 0 would make scenes without traffic
             if not ok or value < lo or (strict and value == lo) or (hi is not None and value > hi):
                 kind = "an integer" if integer else "a number"
@@ -60,9 +77,13 @@ def check_world_params(params: dict, prefix: str = "world.") -> None:
             raise ConfigError(f"{prefix}maps={maps!r}: must be a non-empty list of {list(MAP_NAMES)}")
     for key, what in (("speed", "desired speeds in m/s"), ("accel", "largest accelerations in m/s^2")):
         v = params.get(key)
-        if v is not None and (isinstance(v, str) or not hasattr(v, "__len__") or len(v) != 2
-                              or any(not isinstance(x, (int, float)) or isinstance(x, bool) for x in v)
-                              or not 0 < v[0] <= v[1] <= 30):
+        if v is not None and (
+            isinstance(v, str)
+            or not hasattr(v, "__len__")
+            or len(v) != 2
+            or any(not isinstance(x, (int, float)) or isinstance(x, bool) for x in v)
+            or not 0 < v[0] <= v[1] <= 30
+        ):
             raise ConfigError(f"{prefix}{key}={v!r}: must be [low, high] {what}, 0 < low <= high <= 30")
     if "grid" in params:
         g = params["grid"]
@@ -85,16 +106,33 @@ def scene_names(n: int, rng: np.random.Generator) -> list[str]:
     return [names[i] for i in rng.permutation(len(names))]
 
 
-def generate_world(out_dir: str | os.PathLike, *, scenes: int = 60, seed: int = 0, keyframes: int = 40,
-                   density: float = 9.0, missing_connectors: float = 0.05, turn_ratio: float = 0.35,
-                   noise: float = 0.04, lane_change_prob: float = 0.3, speed: tuple[float, float] = (7.0, 20.0),
-                   accel: tuple[float, float] = (0.8, 1.6),
-                   signalised: float = 0.4, lateral_offset: float = 0.5, lateral_drift: float = 0.25,
-                   corner_cut: float = 1.0, noise_bias: float = 0.1, fixed_when_stopped: float = 0.6,
-                   stationary_noise: float = 0.012, parked: float = 24.0, parked_on_lane: float = 0.25,
-                   pedestrians: float = 8.0,
-                   maps: tuple[str, ...] = ("boston-seaport", "singapore-onenorth"), grid: tuple[int, int] = (5, 4),
-                   version: str = "v1.0-trainval") -> dict:
+def generate_world(
+    out_dir: str | os.PathLike,
+    *,
+    scenes: int = 60,
+    seed: int = 0,
+    keyframes: int = 40,
+    density: float = 9.0,
+    missing_connectors: float = 0.05,
+    turn_ratio: float = 0.35,
+    noise: float = 0.04,
+    lane_change_prob: float = 0.3,
+    speed: tuple[float, float] = (7.0, 20.0),
+    accel: tuple[float, float] = (0.8, 1.6),
+    signalised: float = 0.4,
+    lateral_offset: float = 0.5,
+    lateral_drift: float = 0.25,
+    corner_cut: float = 1.0,
+    noise_bias: float = 0.1,
+    fixed_when_stopped: float = 0.6,
+    stationary_noise: float = 0.012,
+    parked: float = 24.0,
+    parked_on_lane: float = 0.25,
+    pedestrians: float = 8.0,
+    maps: tuple[str, ...] = ("boston-seaport", "singapore-onenorth"),
+    grid: tuple[int, int] = (5, 4),
+    version: str = "v1.0-trainval",
+) -> dict:
     """Write a world of `scenes` scenes of `keyframes` samples (0.5 s apart) into out_dir (the dataroot).
 
     missing_connectors: fraction of lane connectors left out of the map. The traffic and annotation
@@ -115,38 +153,63 @@ def generate_world(out_dir: str | os.PathLike, *, scenes: int = 60, seed: int = 
     salt = f"mtpp-world-{seed}"
     towns = {}
     for mi, m in enumerate(maps):
-        town = build_town(m, CANVAS[m], np.random.default_rng([seed, 1, mi]), nx=grid[0], ny=grid[1],
-                          missing_connectors=missing_connectors)
+        town = build_town(
+            m,
+            CANVAS[m],
+            np.random.default_rng([seed, 1, mi]),
+            nx=grid[0],
+            ny=grid[1],
+            missing_connectors=missing_connectors,
+        )
         towns[m] = (town, town_shapes(town))
     write_maps(out, towns, salt)
     names = scene_names(scenes, np.random.default_rng([seed, 2]))
-    behaviour = Behaviour(density=density, turn_ratio=turn_ratio, lane_change_prob=lane_change_prob,
-                          speed=(float(speed[0]), float(speed[1])), accel=(float(accel[0]), float(accel[1])),
-                          signalised=signalised,
-                          lateral_offset=lateral_offset, lateral_drift=lateral_drift, corner_cut=corner_cut, noise=noise,
-                          noise_bias=noise_bias, fixed_when_stopped=fixed_when_stopped,
-                          stationary_noise=stationary_noise, parked=parked, parked_on_lane=parked_on_lane,
-                          pedestrians=pedestrians)
+    behaviour = Behaviour(
+        density=density,
+        turn_ratio=turn_ratio,
+        lane_change_prob=lane_change_prob,
+        speed=(float(speed[0]), float(speed[1])),
+        accel=(float(accel[0]), float(accel[1])),
+        signalised=signalised,
+        lateral_offset=lateral_offset,
+        lateral_drift=lateral_drift,
+        corner_cut=corner_cut,
+        noise=noise,
+        noise_bias=noise_bias,
+        fixed_when_stopped=fixed_when_stopped,
+        stationary_noise=stationary_noise,
+        parked=parked,
+        parked_on_lane=parked_on_lane,
+        pedestrians=pedestrians,
+    )
     sims = []
     for si, name in enumerate(names):
         m = maps[si % len(maps)]
-        sim = simulate_scene(towns[m][0], np.random.default_rng([seed, 3, si]), num_keyframes=keyframes,
-                             behaviour=behaviour)
+        sim = simulate_scene(
+            towns[m][0], np.random.default_rng([seed, 3, si]), num_keyframes=keyframes, behaviour=behaviour
+        )
         sims.append((name, m, sim))
     stats = write_tables(out, version, sims, salt)
     agents = [a for _n, _m, s in sims for a in s.agents]
     conns = [p for t, _s in towns.values() for p in t.paths if p.kind == "connector"]
     turns, straights = sum(s.turns for *_x, s in sims), sum(s.straights for *_x, s in sims)
     return {
-        "dataroot": str(out), "version": version, "scenes": scenes, "keyframes": keyframes,
+        "dataroot": str(out),
+        "version": version,
+        "scenes": scenes,
+        "keyframes": keyframes,
         "maps": list(maps),
         "lanes": sum(len(s.chunk_prims) for _t, s in towns.values()),
-        "connectors": sum(p.in_map for p in conns), "connectors_missing": sum(not p.in_map for p in conns),
+        "connectors": sum(p.in_map for p in conns),
+        "connectors_missing": sum(not p.in_map for p in conns),
         "vehicles": sum(a.category.startswith("vehicle.") and not a.parked for a in agents),
         "parked": sum(a.parked for a in agents),
         "pedestrians": sum(a.category.startswith("human.") for a in agents),
-        "annotations": stats["annotations"], "agent_samples": stats["agent_samples"],
-        "prediction_tokens": stats["prediction_tokens"], "turns": turns, "straights": straights,
+        "annotations": stats["annotations"],
+        "agent_samples": stats["agent_samples"],
+        "prediction_tokens": stats["prediction_tokens"],
+        "turns": turns,
+        "straights": straights,
         "seconds": round(time.perf_counter() - t_start, 2),
     }
 
@@ -188,8 +251,10 @@ def ensure_world(root: str | os.PathLike, **params) -> Path:
         return _generate_into(tmp, final, params)
     except OSError as e:
         shutil.rmtree(tmp, ignore_errors=True)
-        raise DataError(f"{e.filename or root}: cannot write the synthetic world ({e.strerror or e}); set "
-                        f"paths.data_dir to a writable folder with free space") from e
+        raise DataError(
+            f"{e.filename or root}: cannot write the synthetic world ({e.strerror or e}); set "
+            f"paths.data_dir to a writable folder with free space"
+        ) from e
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise

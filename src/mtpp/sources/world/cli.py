@@ -1,5 +1,6 @@
 """`mtpp-world`: generate the synthetic nuScenes-format world, print a one-screen summary, optionally plot
 one map with its lanes (arrows give the direction) and the annotated tracks."""
+
 from __future__ import annotations
 
 import argparse
@@ -15,15 +16,20 @@ from mtpp.errors import MTPPError
 from mtpp.sources.world import MAP_NAMES, check_world_params, generate_world
 from mtpp.sources.world.traffic import Behaviour
 
-_HELP = {"scenes": "scenes to write", "seed": "random seed", "keyframes": "samples per scene (0.5 s apart)",
-         "missing_connectors": "fraction of lane connectors left out of the map"}
+_HELP = {
+    "scenes": "scenes to write",
+    "seed": "random seed",
+    "keyframes": "samples per scene (0.5 s apart)",
+    "missing_connectors": "fraction of lane connectors left out of the map",
+}
 # the help of each traffic parameter is its comment in `Behaviour` (one place documents it)
 _COMMENTS = re.findall(r"^    (\w+): [^=]+= [^#]+#\s*(.+)$", inspect.getsource(Behaviour), re.M)
 _HELP.update((k, h.replace("%", "%%")) for k, h in _COMMENTS)
 
 
-def plot_world(dataroot: str | Path, out_png: str | Path, *, map_name: str | None = None,
-               version: str = "v1.0-trainval") -> str:
+def plot_world(
+    dataroot: str | Path, out_png: str | Path, *, map_name: str | None = None, version: str = "v1.0-trainval"
+) -> str:
     """Save a figure of one generated map (default: the first with scenes); returns the map name."""
     import matplotlib
 
@@ -32,8 +38,10 @@ def plot_world(dataroot: str | Path, out_png: str | Path, *, map_name: str | Non
     from nuscenes.map_expansion.map_api import NuScenesMap
 
     root = Path(dataroot)
-    tables = {t: json.loads((root / version / f"{t}.json").read_text())
-              for t in ("log", "scene", "sample", "sample_annotation", "instance", "category")}
+    tables = {
+        t: json.loads((root / version / f"{t}.json").read_text())
+        for t in ("log", "scene", "sample", "sample_annotation", "instance", "category")
+    }
     loc = {lg["token"]: lg["location"] for lg in tables["log"]}
     scene_map = {s["token"]: loc[s["log_token"]] for s in tables["scene"]}
     map_name = map_name or scene_map[tables["scene"][0]["token"]]
@@ -55,8 +63,9 @@ def plot_world(dataroot: str | Path, out_png: str | Path, *, map_name: str | Non
             continue
         ax.plot(p[:, 0], p[:, 1], color="tab:orange" if tok in is_conn else "tab:blue", lw=0.6, zorder=1)
         m = len(p) // 2
-        ax.arrow(p[m, 0], p[m, 1], np.cos(p[m, 2]) * 2.0, np.sin(p[m, 2]) * 2.0, head_width=1.5,
-                 color="k", lw=0, zorder=2)
+        ax.arrow(
+            p[m, 0], p[m, 1], np.cos(p[m, 2]) * 2.0, np.sin(p[m, 2]) * 2.0, head_width=1.5, color="k", lw=0, zorder=2
+        )
     scene_of_sample = {s["token"]: s["scene_token"] for s in tables["sample"]}
     cat = {c["token"]: c["name"] for c in tables["category"]}
     inst_cat = {i["token"]: cat[i["category_token"]] for i in tables["instance"]}
@@ -71,8 +80,10 @@ def plot_world(dataroot: str | Path, out_png: str | Path, *, map_name: str | Non
         ax.plot(xy[:, 0], xy[:, 1], color=color, lw=0.8, zorder=3)
         ax.plot(xy[-1, 0], xy[-1, 1], "o", color=color, ms=2, zorder=3)
     ax.set_aspect("equal")
-    ax.set_title(f"{map_name}: {len(nmap.lane)} lanes, {len(nmap.lane_connector)} connectors "
-                 f"(blue lanes, orange connectors, red vehicles, green pedestrians)")
+    ax.set_title(
+        f"{map_name}: {len(nmap.lane)} lanes, {len(nmap.lane_connector)} connectors "
+        f"(blue lanes, orange connectors, red vehicles, green pedestrians)"
+    )
     ax.set_xlabel("x [m]")
     ax.set_ylabel("y [m]")
     fig.tight_layout()
@@ -89,11 +100,18 @@ def main(argv: list[str] | None = None) -> int:
             continue
         flag, default = "--" + name.replace("_", "-"), param.default
         if isinstance(default, tuple):
-            ap.add_argument(flag, type=float, nargs=2, default=list(default), metavar=("LOW", "HIGH"),
-                            help=f"{_HELP.get(name, name)} (default: {default[0]:g} {default[1]:g})")
+            ap.add_argument(
+                flag,
+                type=float,
+                nargs=2,
+                default=list(default),
+                metavar=("LOW", "HIGH"),
+                help=f"{_HELP.get(name, name)} (default: {default[0]:g} {default[1]:g})",
+            )
         else:
-            ap.add_argument(flag, type=type(default), default=default,
-                            help=f"{_HELP.get(name, name)} (default: {default:g})")
+            ap.add_argument(
+                flag, type=type(default), default=default, help=f"{_HELP.get(name, name)} (default: {default:g})"
+            )
     ap.add_argument("--grid", type=int, nargs=2, default=[5, 4], metavar=("NX", "NY"), help="junctions along x, y")
     ap.add_argument("--maps", nargs="+", default=["boston-seaport", "singapore-onenorth"], choices=MAP_NAMES)
     ap.add_argument("--version", default="v1.0-trainval")
@@ -119,10 +137,13 @@ def main(argv: list[str] | None = None) -> int:
     print(f"  scenes        {s['scenes']} x {s['keyframes']} keyframes on {', '.join(s['maps'])}")
     print(f"  map           {s['lanes']} lanes, {s['connectors']} connectors ({s['connectors_missing']} left out)")
     print(f"  agents        {s['vehicles']} vehicle tracks, {s['parked']} parked, {s['pedestrians']} pedestrians")
-    print(f"  samples       {s['agent_samples']} agent-samples (4 past + 12 future), "
-          f"{s['prediction_tokens']} prediction tokens, {s['annotations']} annotations")
-    print(f"  routes        {s['turns']} turns : {s['straights']} straight "
-          f"(1:{s['straights'] / max(1, s['turns']):.1f})")
+    print(
+        f"  samples       {s['agent_samples']} agent-samples (4 past + 12 future), "
+        f"{s['prediction_tokens']} prediction tokens, {s['annotations']} annotations"
+    )
+    print(
+        f"  routes        {s['turns']} turns : {s['straights']} straight (1:{s['straights'] / max(1, s['turns']):.1f})"
+    )
     if args.plot:
         name = plot_world(args.out, args.plot, version=args.version)
         print(f"  plot          {args.plot} ({name})")

@@ -3,6 +3,7 @@
 A path is a list of `Prim` (straight or constant-curvature arc) chained end to start, exactly the model
 of the nuScenes map expansion `arcline_path_3`, so a path can be written as arcline records without loss.
 """
+
 from __future__ import annotations
 
 import math
@@ -67,8 +68,9 @@ def chain(x: float, y: float, yaw: float, specs: list[tuple[int, float, float]])
     return out
 
 
-def connect(x0: float, y0: float, yaw0: float, x1: float, y1: float, yaw1: float,
-            max_tangent: float = math.inf) -> list[Prim]:
+def connect(
+    x0: float, y0: float, yaw0: float, x1: float, y1: float, yaw1: float, max_tangent: float = math.inf
+) -> list[Prim]:
     """Straight-arc-straight path from pose 0 to pose 1 (their heading rays must meet ahead of pose 0).
 
     The arc is tangent to both rays; its tangent length is min(distance to the meeting point on each side,
@@ -86,8 +88,9 @@ def connect(x0: float, y0: float, yaw0: float, x1: float, y1: float, yaw1: float
     t = min(a, b, max_tangent)
     radius = t / math.tan(abs(dtheta) / 2)
     sign = 1 if dtheta > 0 else -1
-    return chain(x0, y0, yaw0, [(0, STRAIGHT_RADIUS, a - t), (sign, radius, radius * abs(dtheta)),
-                                (0, STRAIGHT_RADIUS, b - t)])
+    return chain(
+        x0, y0, yaw0, [(0, STRAIGHT_RADIUS, a - t), (sign, radius, radius * abs(dtheta)), (0, STRAIGHT_RADIUS, b - t)]
+    )
 
 
 def reverse(prims: list[Prim]) -> list[Prim]:
@@ -152,6 +155,13 @@ def arcline_records(prims: list[Prim]) -> list[dict]:
             shape, radius, seg = "LSR", STRAIGHT_RADIUS, [0.0, p.length, 0.0]
         else:
             shape, radius, seg = ("LSL" if p.sign > 0 else "RSR"), p.radius, [p.length, 0.0, 0.0]
-        recs.append({"start_pose": [p.x, p.y, float(wrap(p.yaw))], "end_pose": [ex, ey, float(wrap(eyaw))],
-                     "shape": shape, "radius": float(radius), "segment_length": seg})
+        recs.append(
+            {
+                "start_pose": [p.x, p.y, float(wrap(p.yaw))],
+                "end_pose": [ex, ey, float(wrap(eyaw))],
+                "shape": shape,
+                "radius": float(radius),
+                "segment_length": seg,
+            }
+        )
     return recs

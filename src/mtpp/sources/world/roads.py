@@ -5,6 +5,7 @@ lane connectors (left, right, straight) inside the junctions.
 Everything is built as arcline primitives (geometry.py), so what the vehicles drive is exactly what the
 map expansion file describes.
 """
+
 from __future__ import annotations
 
 import math
@@ -12,8 +13,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from mtpp.sources.world.geometry import Prim, chain, connect, offset, path_length, reverse, sample, \
-    STRAIGHT_RADIUS
+from mtpp.sources.world.geometry import STRAIGHT_RADIUS, Prim, chain, connect, offset, path_length, reverse, sample
 
 ARM_ANGLES = {"E": 0.0, "N": math.pi / 2, "W": math.pi, "S": -math.pi / 2}  # rad, in the grid frame
 OPPOSITE = {"E": "W", "W": "E", "N": "S", "S": "N"}
@@ -56,7 +56,7 @@ class Path:
     dst: int = -1  # connector target lane path
     in_map: bool = True  # False: a connector left out of the map (missing label)
 
-    def prims(self, town: "Town") -> list[Prim]:
+    def prims(self, town: Town) -> list[Prim]:
         """The path's own centreline as primitives (lane: offset of the road-direction curve)."""
         g = town.geoms[self.geom].prims
         return offset(g, self.d) if self.kind == "lane" else g
@@ -115,8 +115,15 @@ def _chunk_bounds(length: float, rng: np.random.Generator) -> list[tuple[float, 
     return list(zip(edges[:-1], edges[1:]))
 
 
-def build_town(map_name: str, canvas: tuple[float, float], rng: np.random.Generator, *, nx: int = 5,
-               ny: int = 4, missing_connectors: float = 0.05) -> Town:
+def build_town(
+    map_name: str,
+    canvas: tuple[float, float],
+    rng: np.random.Generator,
+    *,
+    nx: int = 5,
+    ny: int = 4,
+    missing_connectors: float = 0.05,
+) -> Town:
     """A rotated nx x ny street grid placed inside the map canvas (W, H) in metres."""
     w = float(rng.uniform(3.3, 3.7))
     alpha = float(rng.uniform(-0.6, 0.6))
@@ -166,8 +173,9 @@ def build_town(map_name: str, canvas: tuple[float, float], rng: np.random.Genera
         p = jn.center + jn.setback * np.array([math.cos(ang), math.sin(ang)])
         return float(p[0]), float(p[1]), ang + (math.pi if inward else 0.0)
 
-    def add_road(prims: list[Prim], n: int, a: tuple[int, int], arm_a: str,
-                 b: tuple[int, int] | None, arm_b: str | None) -> None:
+    def add_road(
+        prims: list[Prim], n: int, a: tuple[int, int], arm_a: str, b: tuple[int, int] | None, arm_b: str | None
+    ) -> None:
         r = Road(prims, n, n * w + PARKING_WIDTH, (jid[a], arm_a), None if b is None else (jid[b], arm_b))
         town.junctions[jid[a]].roads[arm_a] = len(town.roads)
         if b is not None:
@@ -182,8 +190,7 @@ def build_town(map_name: str, canvas: tuple[float, float], rng: np.random.Genera
                 x1, y1, yaw1 = arm_pose(nb, OPPOSITE[arm], True)
                 add_road(connect(x0, y0, yaw0, x1, y1, yaw1), lanes_on(ij, arm), ij, arm, nb, OPPOSITE[arm])
     for c in sorted(corners):  # curved roads around the corners
-        nbs = [((c[0] + di, c[1] + dj), OPPOSITE[a]) for a, (di, dj) in step.items()
-               if inside((c[0] + di, c[1] + dj))]
+        nbs = [((c[0] + di, c[1] + dj), OPPOSITE[a]) for a, (di, dj) in step.items() if inside((c[0] + di, c[1] + dj))]
         (a, arm_a), (b, arm_b) = nbs
         x0, y0, yaw0 = arm_pose(a, arm_a, False)
         x1, y1, yaw1 = arm_pose(b, arm_b, True)
@@ -191,8 +198,14 @@ def build_town(map_name: str, canvas: tuple[float, float], rng: np.random.Genera
         add_road(prims, ring, a, arm_a, b, arm_b)
     for ij, arm in stubs:  # entry/exit stubs leaving the town
         x0, y0, yaw0 = arm_pose(ij, arm, False)
-        add_road(chain(x0, y0, yaw0, [(0, STRAIGHT_RADIUS, float(rng.uniform(100.0, 130.0)))]),
-                 lanes_on(ij, arm), ij, arm, None, None)
+        add_road(
+            chain(x0, y0, yaw0, [(0, STRAIGHT_RADIUS, float(rng.uniform(100.0, 130.0)))]),
+            lanes_on(ij, arm),
+            ij,
+            arm,
+            None,
+            None,
+        )
 
     # lane paths: lanes on the right of each direction, k = 0 next to the centre line
     arm_in: dict[tuple[int, str], list[int]] = {}
@@ -207,8 +220,20 @@ def build_town(map_name: str, canvas: tuple[float, float], rng: np.random.Genera
             start, end = (road.a, road.b) if direction == 1 else (road.b, road.a)
             for k in range(road.n_lanes):
                 d = -(k + 0.5) * w
-                p = Path("lane", g, d, length, _speed_limit(offset(prims, d)), road=ri, direction=direction,
-                         k=k, n_lanes=road.n_lanes, start=start, end=end, chunks=chunks)
+                p = Path(
+                    "lane",
+                    g,
+                    d,
+                    length,
+                    _speed_limit(offset(prims, d)),
+                    road=ri,
+                    direction=direction,
+                    k=k,
+                    n_lanes=road.n_lanes,
+                    start=start,
+                    end=end,
+                    chunks=chunks,
+                )
                 town.paths.append(p)
                 if end is not None:
                     arm_in.setdefault(end, []).append(len(town.paths) - 1)
@@ -237,8 +262,18 @@ def build_town(map_name: str, canvas: tuple[float, float], rng: np.random.Genera
                     first = town.paths[dst].prims(town)[0]
                     prims = connect(x0, y0, yaw0, first.x, first.y, first.yaw)
                     g = _add_geom(town, prims)
-                    town.paths.append(Path("connector", g, 0.0, path_length(prims), _speed_limit(prims),
-                                           turn=turn, junction=ji, dst=dst,
-                                           in_map=bool(rng.random() >= missing_connectors)))
+                    town.paths.append(
+                        Path(
+                            "connector",
+                            g,
+                            0.0,
+                            path_length(prims),
+                            _speed_limit(prims),
+                            turn=turn,
+                            junction=ji,
+                            dst=dst,
+                            in_map=bool(rng.random() >= missing_connectors),
+                        )
+                    )
                     town.paths[src].outgoing[turn] = len(town.paths) - 1
     return town

@@ -1,6 +1,7 @@
 """Polygons of a synthetic town: lane and connector areas, road and junction surfaces, the drivable area
 (roads, parking strips and junctions) and the sidewalks, all as shapely geometry in map metres.
 """
+
 from __future__ import annotations
 
 import math
@@ -54,7 +55,7 @@ def town_shapes(town: Town) -> TownShapes:
         _s, poses, _k = sample(road.prims, POLY_STEP)
         road_polys.append(LineString(poses[:, :2]).buffer(road.half_width, cap_style="flat", join_style="round"))
     junction_polys = []
-    for ji, jn in enumerate(town.junctions):
+    for jn in town.junctions:
         pts = []
         for arm, ang in jn.arms.items():
             hw = town.roads[jn.roads[arm]].half_width

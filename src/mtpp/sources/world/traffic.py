@@ -5,6 +5,7 @@ parked cars stand in the parking strips and pedestrians walk on the sidewalks.
 The simulation runs at 0.1 s; the scene keeps the keyframes (every 0.5 s) of the agents within the
 observation radius of a fixed ego point, each contiguous visible stretch as one agent.
 """
+
 from __future__ import annotations
 
 import math
@@ -62,22 +63,43 @@ def _lerp_geom(town_arrays: dict, g: np.ndarray, s: np.ndarray, lat: np.ndarray)
 def pack_geoms(town: Town) -> dict:
     """The town's sampled curves concatenated into flat arrays for vectorised lookups."""
     sizes = np.array([len(g.s) for g in town.geoms])
-    return {"off": np.concatenate([[0], np.cumsum(sizes)[:-1]]), "n": sizes,
-            "h": np.array([g.s[-1] / (len(g.s) - 1) for g in town.geoms]),
-            "poses": np.concatenate([g.poses for g in town.geoms]),
-            "kappa": np.concatenate([g.kappa for g in town.geoms])}
+    return {
+        "off": np.concatenate([[0], np.cumsum(sizes)[:-1]]),
+        "n": sizes,
+        "h": np.array([g.s[-1] / (len(g.s) - 1) for g in town.geoms]),
+        "poses": np.concatenate([g.poses for g in town.geoms]),
+        "kappa": np.concatenate([g.kappa for g in town.geoms]),
+    }
 
 
 def _smooth(tau: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Quintic 0 -> 1 blend and its derivative."""
-    return tau ** 3 * (10 - 15 * tau + 6 * tau ** 2), 30 * tau ** 2 * (1 - tau) ** 2
+    return tau**3 * (10 - 15 * tau + 6 * tau**2), 30 * tau**2 * (1 - tau) ** 2
 
 
 class _Fleet:
     """Vehicle state arrays with room to grow."""
 
-    FIELDS = ("path", "s", "v", "v0", "len", "T", "amax", "b", "lat", "lc_from", "lc_to", "lc_s0", "lc_len",
-              "lc_at", "lc_target", "nxt", "off", "drift")
+    FIELDS = (
+        "path",
+        "s",
+        "v",
+        "v0",
+        "len",
+        "T",
+        "amax",
+        "b",
+        "lat",
+        "lc_from",
+        "lc_to",
+        "lc_s0",
+        "lc_len",
+        "lc_at",
+        "lc_target",
+        "nxt",
+        "off",
+        "drift",
+    )
 
     def __init__(self, cap: int, K: int):
         self.n = 0
@@ -121,8 +143,15 @@ class Behaviour:
     pedestrians: float = 8.0  # mean number of pedestrians per scene
 
 
-def simulate_scene(town: Town, rng: np.random.Generator, *, num_keyframes: int, behaviour: Behaviour = Behaviour(),
-                   warmup: float = 20.0, obs_radius: float = 90.0) -> SceneSim:
+def simulate_scene(
+    town: Town,
+    rng: np.random.Generator,
+    *,
+    num_keyframes: int,
+    behaviour: Behaviour = Behaviour(),
+    warmup: float = 20.0,
+    obs_radius: float = 90.0,
+) -> SceneSim:
     """Simulate one scene on `town` with the driver and annotation parameters `behaviour`."""
     bh = behaviour
     density, turn_ratio, lane_change_prob = bh.density, bh.turn_ratio, bh.lane_change_prob
@@ -133,11 +162,14 @@ def simulate_scene(town: Town, rng: np.random.Generator, *, num_keyframes: int, 
     P_vlim = np.array([p.vlim for p in paths])
     P_lane = np.array([p.kind == "lane" for p in paths])
     P_dst = np.array([p.dst for p in paths])
-    P_cut = np.array([{"left": 1.0, "right": -1.0}.get(p.turn, 0.0) if p.kind == "connector" else 0.0
-                      for p in paths]) * bh.corner_cut  # m, shift to the inside at a turning connector's middle
+    P_cut = (
+        np.array([{"left": 1.0, "right": -1.0}.get(p.turn, 0.0) if p.kind == "connector" else 0.0 for p in paths])
+        * bh.corner_cut
+    )  # m, shift to the inside at a turning connector's middle
     signal = rng.random(len(town.junctions)) < bh.signalised  # junctions with traffic signals
-    P_lightJ = np.array([p.end[0] if p.kind == "lane" and p.end is not None and signal[p.end[0]] else -1
-                         for p in paths])
+    P_lightJ = np.array(
+        [p.end[0] if p.kind == "lane" and p.end is not None and signal[p.end[0]] else -1 for p in paths]
+    )
     P_phase = np.array([int(p.end[1] in "NS") if P_lightJ[i] >= 0 else 0 for i, p in enumerate(paths)])
     sibs: dict[tuple[int, int], list[int]] = {}
     for i, p in enumerate(paths):
@@ -215,7 +247,7 @@ def simulate_scene(town: Town, rng: np.random.Generator, *, num_keyframes: int, 
     total = warm + (K - 1) * STEPS_PER_KEYFRAME + 1
     for m in range(total):
         t = (m - warm) * DT
-        A = np.flatnonzero(fleet.alive[:fleet.n])
+        A = np.flatnonzero(fleet.alive[: fleet.n])
         pa = fleet.path[A].astype(np.int64)
         sa, va, la = fleet.s[A], fleet.v[A], fleet.len[A]
         order = np.lexsort((sa, pa))
@@ -243,19 +275,20 @@ def simulate_scene(town: Town, rng: np.random.Generator, *, num_keyframes: int, 
             rest = rest + np.where(hop >= 0, P_len[np.maximum(hop, 0)], 0.0)
         # signals: a red light is a standing obstacle at the lane end for those who can still stop
         tau = (t + cyc_off) % (cyc_g.sum(1) + 2 * ALL_RED)
-        green = np.where(tau < cyc_g[:, 0], 0, np.where(
-            (tau >= cyc_g[:, 0] + ALL_RED) & (tau < cyc_g.sum(1) + ALL_RED), 1, -1))
+        green = np.where(
+            tau < cyc_g[:, 0], 0, np.where((tau >= cyc_g[:, 0] + ALL_RED) & (tau < cyc_g.sum(1) + ALL_RED), 1, -1)
+        )
         lj = P_lightJ[pa]
         dist = P_len[pa] - sa
         red = (lj >= 0) & (green[np.maximum(lj, 0)] != P_phase[pa])
-        red &= (dist - 0.5 * la > va ** 2 / (2 * STOP_DECEL)) | (va < 0.5)
+        red &= (dist - 0.5 * la > va**2 / (2 * STOP_DECEL)) | (va < 0.5)
         sg = dist - 0.5 * la - 0.5
         upd = red & (sg < gap)
         gap[upd], vl[upd] = sg[upd], 0.0
         # IDM with a desired speed capped by the path's and the next path's curvature limits
         v0e = np.minimum(fleet.v0[A], P_vlim[pa])
         nlim = np.where(nx >= 0, P_vlim[np.maximum(nx, 0)], np.inf)
-        v0e = np.maximum(np.minimum(v0e, np.sqrt(nlim ** 2 + 2 * APPROACH_DECEL * np.maximum(dist, 0))), 0.5)
+        v0e = np.maximum(np.minimum(v0e, np.sqrt(nlim**2 + 2 * APPROACH_DECEL * np.maximum(dist, 0))), 0.5)
         T, amax, b = fleet.T[A], fleet.amax[A], fleet.b[A]
         s_star = 2.0 + np.maximum(0.0, va * T + va * (va - vl) / (2 * np.sqrt(amax * b)))
         acc = amax * (1 - (va / v0e) ** 4 - (s_star / np.maximum(gap, 0.2)) ** 2)
@@ -263,8 +296,9 @@ def simulate_scene(town: Town, rng: np.random.Generator, *, num_keyframes: int, 
         vn = np.maximum(0.0, va + acc * DT)
         # lateral position: the lane's offset (and lane-change blend), the driver's own offset and wander,
         # and the cut towards the inside of a turning connector
-        fleet.drift[A] += -fleet.drift[A] * DT / DRIFT_TAU + bh.lateral_drift * math.sqrt(2 * DT / DRIFT_TAU) \
-            * rng.standard_normal(len(A))
+        fleet.drift[A] += -fleet.drift[A] * DT / DRIFT_TAU + bh.lateral_drift * math.sqrt(
+            2 * DT / DRIFT_TAU
+        ) * rng.standard_normal(len(A))
         lat_a = fleet.lat[A] + own_lateral(A, pa, sa)
         geo = _lerp_geom(G, P_geom[pa], sa, lat_a)
         factor = np.where(P_lane[pa], np.maximum(1 - geo[:, 3] * lat_a, 0.3), 1.0)
@@ -273,7 +307,7 @@ def simulate_scene(town: Town, rng: np.random.Generator, *, num_keyframes: int, 
         # lane changes: start scheduled ones if the target lane is clear; lateral blend over distance
         for i in A[fleet.s[A] >= fleet.lc_at[A]]:
             tgt = int(fleet.lc_target[i])
-            on_t = np.flatnonzero(fleet.alive[:fleet.n] & (fleet.path[:fleet.n] == tgt))
+            on_t = np.flatnonzero(fleet.alive[: fleet.n] & (fleet.path[: fleet.n] == tgt))
             if np.any(np.abs(fleet.s[on_t] - fleet.s[i]) < 10.0) and P_len[tgt] - fleet.s[i] > 45.0:
                 fleet.lc_at[i] += 5.0
                 continue
@@ -297,12 +331,12 @@ def simulate_scene(town: Town, rng: np.random.Generator, *, num_keyframes: int, 
                     decide(i, nxt, fleet.s[i])
         for p in entries:
             if rng.random() < rate * DT:
-                on_p = np.flatnonzero(fleet.alive[:fleet.n] & (fleet.path[:fleet.n] == p))
+                on_p = np.flatnonzero(fleet.alive[: fleet.n] & (fleet.path[: fleet.n] == p))
                 if len(on_p) == 0 or fleet.s[on_p].min() > 20.0:
                     spawn(p, 0.0, rng.uniform(7.0, 11.0))
         if m >= warm and (m - warm) % STEPS_PER_KEYFRAME == 0:
             k = (m - warm) // STEPS_PER_KEYFRAME
-            A = np.flatnonzero(fleet.alive[:fleet.n])
+            A = np.flatnonzero(fleet.alive[: fleet.n])
             pa = fleet.path[A].astype(np.int64)
             pose = _lerp_geom(G, P_geom[pa], fleet.s[A], fleet.lat[A] + own_lateral(A, pa, fleet.s[A]))
             yaw = pose[:, 2].copy()
@@ -315,8 +349,17 @@ def simulate_scene(town: Town, rng: np.random.Generator, *, num_keyframes: int, 
     return _observe(town, G, rng, fleet, counts, K=K, bh=bh, obs_radius=obs_radius)
 
 
-def _observe(town: Town, G: dict, rng: np.random.Generator, fleet: _Fleet, counts: dict, *, K: int,
-             bh: Behaviour, obs_radius: float) -> SceneSim:
+def _observe(
+    town: Town,
+    G: dict,
+    rng: np.random.Generator,
+    fleet: _Fleet,
+    counts: dict,
+    *,
+    K: int,
+    bh: Behaviour,
+    obs_radius: float,
+) -> SceneSim:
     """Agents seen from a static ego point, with annotation noise; adds parked cars and pedestrians."""
     if rng.random() < 0.6:
         focal = town.junctions[int(rng.integers(len(town.junctions)))].center + rng.uniform(-12, 12, 2)
@@ -352,9 +395,12 @@ def _observe(town: Town, G: dict, rng: np.random.Generator, fleet: _Fleet, count
 
     # parked cars: in the parking strip on the right of a road direction, away from junctions and lanes
     lane_pts = np.concatenate(
-        [town.geoms[p.geom].poses[:, :2] + p.d * np.stack([-np.sin(town.geoms[p.geom].poses[:, 2]),
-                                                          np.cos(town.geoms[p.geom].poses[:, 2])], axis=1)
-         for p in town.paths])  # lane and connector centrelines
+        [
+            town.geoms[p.geom].poses[:, :2]
+            + p.d * np.stack([-np.sin(town.geoms[p.geom].poses[:, 2]), np.cos(town.geoms[p.geom].poses[:, 2])], axis=1)
+            for p in town.paths
+        ]
+    )  # lane and connector centrelines
     lane_tree = cKDTree(lane_pts)
     # candidate spots: random points in the strips of long lanes near the ego, then taken in turn if 7 m apart
     long_lanes = [p for p in town.paths if p.kind == "lane" and p.length >= 60.0]
@@ -367,8 +413,9 @@ def _observe(town: Town, G: dict, rng: np.random.Generator, fleet: _Fleet, count
     edge = rng.random(n_cand) < bh.parked_on_lane  # parked at the lane edge: 1.5-2 m from its centreline
     d_c = np.where(edge, outer - rng.uniform(1.5, 2.0, n_cand), strip)
     cand = _lerp_geom(G, np.array([p.geom for p in long_lanes])[pick], s_c, d_c)  # (n_cand, 4)
-    ok = (np.hypot(cand[:, 0] - focal[0], cand[:, 1] - focal[1]) <= obs_radius * 0.9) \
-        & (lane_tree.query(cand[:, :2])[0] >= np.where(edge, 1.4, 3.0))
+    ok = (np.hypot(cand[:, 0] - focal[0], cand[:, 1] - focal[1]) <= obs_radius * 0.9) & (
+        lane_tree.query(cand[:, :2])[0] >= np.where(edge, 1.4, 3.0)
+    )
     n_parked = int(rng.poisson(bh.parked))
     placed: list[np.ndarray] = []
     for x, y, yaw, _k in cand[ok]:
@@ -379,8 +426,9 @@ def _observe(town: Town, G: dict, rng: np.random.Generator, fleet: _Fleet, count
             continue
         placed.append(xy)
         xyn, yawn = noisy(np.tile(xy, (K, 1)), np.full(K, yaw), np.zeros(K))
-        agents.append(Agent("vehicle.car", (1.9, float(rng.uniform(4.2, 4.9)), 1.6), 0, xyn, yawn,
-                            np.zeros(K), parked=True))
+        agents.append(
+            Agent("vehicle.car", (1.9, float(rng.uniform(4.2, 4.9)), 1.6), 0, xyn, yawn, np.zeros(K), parked=True)
+        )
 
     # pedestrians: walk back and forth along a sidewalk
     kt = np.arange(K) * 0.5
@@ -404,6 +452,5 @@ def _observe(town: Town, G: dict, rng: np.random.Generator, fleet: _Fleet, count
         edges = np.flatnonzero(np.diff(np.r_[0, vis.astype(int), 0]))
         for a, b in zip(edges[::2], edges[1::2]):
             xy, yw = noisy(pose[a:b, :2], yaw[a:b], np.full(b - a, abs(speed)))
-            agents.append(Agent("human.pedestrian.adult", (0.7, 0.7, 1.75), int(a), xy, yw,
-                                np.full(b - a, abs(speed))))
+            agents.append(Agent("human.pedestrian.adult", (0.7, 0.7, 1.75), int(a), xy, yw, np.full(b - a, abs(speed))))
     return SceneSim(agents, ego, counts["turn"], counts["straight"])
