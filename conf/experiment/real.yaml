@@ -2,7 +2,7 @@
 # Real traffic: pre-train on the (calibrated) synthetic world, then fine-tune on every ScenarioNet scene of
 # data.dataroot, split by scene into train and val (4:1 for the 5 shared nuScenes-mini scenes).
 #   python train.py experiment=real data.dataroot=DIR
-# The pre-training is cached by config and commit (mtpp.pretrain), so folds and reruns share it.
+# The pre-training is cached by its config and code (mtpp.pretrain), so folds and reruns share it.
 # Model options beyond the paper (each one an ablation in the README): decoding relative to the constant-
 # velocity path, the MSE on the scale of position_scale^2, lane-label smoothing.
 defaults:

@@ -5,8 +5,9 @@
 
 The pre-training run is composed with the real Hydra from conf/train.yaml and those overrides, with the
 *model config of the run itself* (so its weights always fit), then trained in-process into
-`<paths.data_dir>/pretrain/<key>/`. The key hashes its composed config and the code commit, so the folds of a
-cross-validation and reruns share one pre-training. It is complete once `_COMPLETE` names its best checkpoint
+`<paths.data_dir>/pretrain/<key>/`. The key hashes its composed config and the source of the code that decides
+what it learns (`code_fingerprint`), so the folds of a cross-validation and reruns share one pre-training. It is
+complete once `_COMPLETE` names its best checkpoint
 (written atomically, last); an interrupted pre-training resumes from its `last.ckpt`.
 """
 
@@ -74,11 +75,18 @@ def pretrain_config(cfg: DictConfig) -> DictConfig:
     return pre
 
 
-def pretrain_key(pre: DictConfig) -> str:
-    from mtpp.cli import provenance
+def code_fingerprint() -> str:
+    """md5 of the source that decides what a pre-training learns (models, data, the world generator, training):
+    a commit elsewhere (docs, reports, other baselines) keeps the cache, a change there retrains."""
+    root = Path(__file__).resolve().parent
+    files = sorted([*root.glob("models/*.py"), *root.glob("data/*.py"), *root.glob("sources/**/*.py"),
+                    root / "train.py", root / "pretrain.py"])
+    return hashlib.md5(b"".join(p.read_bytes() for p in files)).hexdigest()[:12]
 
+
+def pretrain_key(pre: DictConfig) -> str:
     body = {k: v for k, v in OmegaConf.to_container(pre, resolve=False).items() if k not in ("paths", "hydra")}
-    blob = json.dumps(body, sort_keys=True, default=str) + "|" + provenance()["code/commit"]
+    blob = json.dumps(body, sort_keys=True, default=str) + "|" + code_fingerprint()
     return hashlib.md5(blob.encode()).hexdigest()[:10]
 
 
