@@ -8,13 +8,13 @@ change the cost of a forward or a step.
 
     python benchmarks/bench_trajectron.py [--rounds 10] [--threads 1] [data overrides, default experiment=quick]
 """
+
 from __future__ import annotations
 
 import argparse
 import time
 
 import numpy as np
-
 from _timing import interleave, load, load_note, ms, ratio_line
 
 
@@ -63,9 +63,11 @@ def main() -> None:
     model, registrar = build_model(tt, train.env, hp, "cpu")
     opt_t, _ = make_optimizer(registrar, hp)
     opt_m = torch.optim.Adam(module.parameters(), lr=5e-4)
-    print(f"set up in {time.perf_counter() - t0:.0f} s: {len(samples.splits['train'])} train / "
-          f"{len(samples.splits['test'])} test samples of `{' '.join(overrides)}`; torch threads "
-          f"{torch.get_num_threads()}; {load_note()}")
+    print(
+        f"set up in {time.perf_counter() - t0:.0f} s: {len(samples.splits['train'])} train / "
+        f"{len(samples.splits['test'])} test samples of `{' '.join(overrides)}`; torch threads "
+        f"{torch.get_num_threads()}; {load_note()}"
+    )
 
     def mtpp_batch(split: str, n: int):
         ds = dm.dataset(split)
@@ -82,16 +84,28 @@ def main() -> None:
 
         def call():
             with torch.no_grad():
-                return node.predict(inputs=x, inputs_st=x_st, first_history_indices=fhi, neighbors=nb,
-                                    neighbors_edge_value=nb_edge, robot=robot, map=None,
-                                    prediction_horizon=hp["prediction_horizon"], num_samples=1, z_mode=True,
-                                    gmm_mode=True, full_dist=False)
+                return node.predict(
+                    inputs=x,
+                    inputs_st=x_st,
+                    first_history_indices=fhi,
+                    neighbors=nb,
+                    neighbors_edge_value=nb_edge,
+                    robot=robot,
+                    map=None,
+                    prediction_horizon=hp["prediction_horizon"],
+                    num_samples=1,
+                    z_mode=True,
+                    gmm_mode=True,
+                    full_dist=False,
+                )
+
         return call
 
     def mtpp_predict(b):
         def call():
             with torch.no_grad():
                 return module(b).paths
+
         return call
 
     lines = []
@@ -105,10 +119,15 @@ def main() -> None:
         t = interleave(fns, rounds)
         after = load()
         per = [np.median(t[k]) * 1e3 / n for k in fns]
-        print(f"{f'predict batch={n}':<22} {ms(t['MTPP']):>22} {ms(t['Trajectron++']):>26} "
-              f"{f'{per[0]:.2f} / {per[1]:.2f}':>24}")
-        lines.append(ratio_line(f"predict batch={n} latency", "MTPP", "Trajectron++", t["Trajectron++"], t["MTPP"],
-                                before, after))
+        print(
+            f"{f'predict batch={n}':<22} {ms(t['MTPP']):>22} {ms(t['Trajectron++']):>26} "
+            f"{f'{per[0]:.2f} / {per[1]:.2f}':>24}"
+        )
+        lines.append(
+            ratio_line(
+                f"predict batch={n} latency", "MTPP", "Trajectron++", t["Trajectron++"], t["MTPP"], before, after
+            )
+        )
     module.train()
     registrar.model_dict.train()
     bm, bt = mtpp_batch("train", args.batch), tpp_batch(train, args.batch)
@@ -132,10 +151,21 @@ def main() -> None:
     t = interleave({"MTPP": mtpp_step, "Trajectron++": tpp_step}, args.rounds)
     after = load()
     sps = [args.batch / np.median(t[k]) for k in ("MTPP", "Trajectron++")]
-    print(f"{f'train step batch={args.batch}':<22} {ms(t['MTPP']):>22} {ms(t['Trajectron++']):>26} "
-          f"{f'{sps[0]:.0f} / {sps[1]:.0f} samples/s':>24}")
-    lines.append(ratio_line(f"training batch={args.batch} samples/s", "MTPP", "Trajectron++", t["Trajectron++"],
-                            t["MTPP"], before, after))
+    print(
+        f"{f'train step batch={args.batch}':<22} {ms(t['MTPP']):>22} {ms(t['Trajectron++']):>26} "
+        f"{f'{sps[0]:.0f} / {sps[1]:.0f} samples/s':>24}"
+    )
+    lines.append(
+        ratio_line(
+            f"training batch={args.batch} samples/s",
+            "MTPP",
+            "Trajectron++",
+            t["Trajectron++"],
+            t["MTPP"],
+            before,
+            after,
+        )
+    )
     print("\n".join(lines))
 
 

@@ -2,6 +2,7 @@
 import path (no `trajectron` needed); with the package (installed by `make install`, so CI runs these): MTPP's
 own samples as its items, a few training iterations on a tiny world through the CLI, its predictions file, their
 scoring by mtpp.compare, resume, causality and leave-one-scene-out (tests/test_trajectron_run.py)."""
+
 from __future__ import annotations
 
 import json
@@ -22,8 +23,10 @@ COL = {c: i for i, c in enumerate(VEHICLE_COLUMNS)}
 
 def _needs_trajectron():
     if not compat.available():
-        pytest.skip("the optional `trajectron` package (Trajectron++ 0.1.3) is not installed or not importable: "
-                    "make install (pip install --no-deps trajectron==0.1.3 && pip install -e '.[trajectron]')")
+        pytest.skip(
+            "the optional `trajectron` package (Trajectron++ 0.1.3) is not installed or not importable: "
+            "make install (pip install --no-deps trajectron==0.1.3 && pip install -e '.[trajectron]')"
+        )
     return compat.load()
 
 
@@ -37,8 +40,14 @@ def _track(xy, category="vehicle.car", valid=None, heading=None):
 
 
 def _scene(tracks: dict, T: int, name="scene-0001") -> Scene:
-    return Scene(name=name, map_name="boston-seaport", dt=DT, timestamps=np.arange(T) * DT, tracks=tracks,
-                 lanes=LaneGraph(centerlines={}))
+    return Scene(
+        name=name,
+        map_name="boston-seaport",
+        dt=DT,
+        timestamps=np.arange(T) * DT,
+        tracks=tracks,
+        lanes=LaneGraph(centerlines={}),
+    )
 
 
 def _straight(T, p0=(1000.0, 2000.0), v=(8.0, 3.0), a=(0.0, 0.0)):
@@ -63,6 +72,7 @@ def _demo_scene(T=30):
 
 
 # ----------------------------------------------------------------------------- conversion (fast)
+
 
 def test_scene_arrays_nodes_and_columns_match_our_tracks():
     scene = _demo_scene()
@@ -127,10 +137,17 @@ def test_node_rows_depend_on_the_past_only():
     yaw = np.full(T, 0.4)
     yaw[[2, 3, 12]] = np.nan
     scene = _scene({"car": _track(xy, heading=yaw)}, T)
-    edited = _scene({"car": _track(np.r_[xy[:K + 1], xy[K + 1:] + 30.0], heading=np.r_[yaw[:K + 1], np.full(T - K - 1, np.nan)])}, T)
+    edited = _scene(
+        {
+            "car": _track(
+                np.r_[xy[: K + 1], xy[K + 1 :] + 30.0], heading=np.r_[yaw[: K + 1], np.full(T - K - 1, np.nan)]
+            )
+        },
+        T,
+    )
     a, b = scene_arrays(scene, smoothing="filter"), scene_arrays(edited, smoothing="filter")
-    ra = a.nodes[0].data[:K + 1].copy()
-    rb = b.nodes[0].data[:K + 1].copy()
+    ra = a.nodes[0].data[: K + 1].copy()
+    rb = b.nodes[0].data[: K + 1].copy()
     np.testing.assert_array_equal(a.offset, b.offset)  # decided at the first keyframe
     np.testing.assert_allclose(ra, rb, atol=1e-9)
 
@@ -148,10 +165,15 @@ def test_sample_keys_are_full_windows_of_vehicles():
 
 # ----------------------------------------------------------------------------- predictions files (fast)
 
+
 def _arrays(n=3, k=1):
     rng = np.random.default_rng(1)
-    return dict(scene=np.array([f"scene-{i:04d}" for i in range(n)]), instance=np.array(["a", "b", "c"][:n]),
-                keyframe=np.arange(n) + 4, paths=rng.normal(size=(n, k, 12, 2)) * 10 + 1000)
+    return dict(
+        scene=np.array([f"scene-{i:04d}" for i in range(n)]),
+        instance=np.array(["a", "b", "c"][:n]),
+        keyframe=np.arange(n) + 4,
+        paths=rng.normal(size=(n, k, 12, 2)) * 10 + 1000,
+    )
 
 
 def test_write_and_load_npz_roundtrip(tmp_path):
@@ -164,19 +186,34 @@ def test_write_and_load_npz_roundtrip(tmp_path):
     np.testing.assert_array_equal(got["scene"], a["scene"])
     np.testing.assert_array_equal(got["keyframe"], a["keyframe"])
     np.testing.assert_allclose(got["paths"], a["paths"])
-    np.savez(tmp_path / "three_d.npz", scene=a["scene"], instance=a["instance"], keyframe=a["keyframe"], paths=a["paths"][:, 0])
+    np.savez(
+        tmp_path / "three_d.npz",
+        scene=a["scene"],
+        instance=a["instance"],
+        keyframe=a["keyframe"],
+        paths=a["paths"][:, 0],
+    )
     assert load_external_predictions(tmp_path / "three_d.npz")["paths"].shape == (3, 1, 12, 2)
 
 
 def test_load_json_both_forms(tmp_path):
     a = _arrays(2)
-    recs = [{"scene": str(a["scene"][i]), "instance": str(a["instance"][i]), "keyframe": int(a["keyframe"][i]),
-             "path": a["paths"][i, 0].tolist()} for i in range(2)]
+    recs = [
+        {
+            "scene": str(a["scene"][i]),
+            "instance": str(a["instance"][i]),
+            "keyframe": int(a["keyframe"][i]),
+            "path": a["paths"][i, 0].tolist(),
+        }
+        for i in range(2)
+    ]
     (tmp_path / "list.json").write_text(json.dumps(recs))
     got = load_external_predictions(tmp_path / "list.json")
     np.testing.assert_allclose(got["paths"], a["paths"])
-    multi = [{**{k: r[k] for k in ("scene", "instance", "keyframe")}, "paths": [r["path"], r["path"]], "probs": [0.7, 0.3]}
-             for r in recs]
+    multi = [
+        {**{k: r[k] for k in ("scene", "instance", "keyframe")}, "paths": [r["path"], r["path"]], "probs": [0.7, 0.3]}
+        for r in recs
+    ]
     (tmp_path / "obj.json").write_text(json.dumps({"predictions": multi}))
     got = load_external_predictions(tmp_path / "obj.json")
     assert got["paths"].shape == (2, 2, 12, 2)
@@ -191,15 +228,22 @@ def _bad_npz(tmp_path, name, **changes):
     return tmp_path / name
 
 
-@pytest.mark.parametrize("name,changes,needle", [
-    ("nokey.npz", dict(keyframe=None), "'keyframe'"),
-    ("shape.npz", dict(paths=np.zeros((3, 12, 3))), "'paths'"),
-    ("len.npz", dict(instance=np.array(["a", "b"])), "'instance'"),
-    ("nan.npz", dict(paths=np.full((3, 1, 12, 2), np.nan)), "non-finite"),
-    ("dup.npz", dict(scene=np.array(["s", "s", "t"]), instance=np.array(["a", "a", "b"]), keyframe=np.array([4, 4, 4])), "duplicate"),
-    ("neg.npz", dict(keyframe=np.array([-1, 2, 3])), "'keyframe'"),
-    ("probs.npz", dict(probs=np.ones((3, 2))), "'probs'"),
-])
+@pytest.mark.parametrize(
+    "name,changes,needle",
+    [
+        ("nokey.npz", dict(keyframe=None), "'keyframe'"),
+        ("shape.npz", dict(paths=np.zeros((3, 12, 3))), "'paths'"),
+        ("len.npz", dict(instance=np.array(["a", "b"])), "'instance'"),
+        ("nan.npz", dict(paths=np.full((3, 1, 12, 2), np.nan)), "non-finite"),
+        (
+            "dup.npz",
+            dict(scene=np.array(["s", "s", "t"]), instance=np.array(["a", "a", "b"]), keyframe=np.array([4, 4, 4])),
+            "duplicate",
+        ),
+        ("neg.npz", dict(keyframe=np.array([-1, 2, 3])), "'keyframe'"),
+        ("probs.npz", dict(probs=np.ones((3, 2))), "'probs'"),
+    ],
+)
 def test_load_npz_errors_name_file_and_key(tmp_path, name, changes, needle):
     p = _bad_npz(tmp_path, name, **changes)
     with pytest.raises(DataError) as e:
@@ -218,8 +262,12 @@ def test_load_steps_and_json_errors(tmp_path):
         "nokf.json": json.dumps([{"scene": "s", "instance": "a", "path": [[0, 0]] * 12}]),
         "kftype.json": json.dumps([{"scene": "s", "instance": "a", "keyframe": "4", "path": [[0, 0]] * 12}]),
         "badpath.json": json.dumps([{"scene": "s", "instance": "a", "keyframe": 4, "path": [[0, 0, 0]] * 12}]),
-        "mixed.json": json.dumps([{"scene": "s", "instance": "a", "keyframe": 4, "path": [[0, 0]] * 12},
-                                  {"scene": "s", "instance": "b", "keyframe": 4, "path": [[0, 0]] * 6}]),
+        "mixed.json": json.dumps(
+            [
+                {"scene": "s", "instance": "a", "keyframe": 4, "path": [[0, 0]] * 12},
+                {"scene": "s", "instance": "b", "keyframe": 4, "path": [[0, 0]] * 6},
+            ]
+        ),
         "empty.json": "[]",
     }
     for name, text in cases.items():
@@ -238,8 +286,15 @@ def test_cli_import_path(tmp_path):
     from mtpp.baselines.trajectron.run import main
 
     a = _arrays(2)
-    recs = [{"scene": str(a["scene"][i]), "instance": str(a["instance"][i]), "keyframe": int(a["keyframe"][i]),
-             "path": a["paths"][i, 0].tolist()} for i in range(2)]
+    recs = [
+        {
+            "scene": str(a["scene"][i]),
+            "instance": str(a["instance"][i]),
+            "keyframe": int(a["keyframe"][i]),
+            "path": a["paths"][i, 0].tolist(),
+        }
+        for i in range(2)
+    ]
     (tmp_path / "ext.json").write_text(json.dumps(recs))
     assert main(["import", str(tmp_path / "ext.json"), "--out", str(tmp_path / "out.npz")]) == 0
     assert load_external_predictions(tmp_path / "out.npz")["paths"].shape == (2, 1, 12, 2)
@@ -248,6 +303,7 @@ def test_cli_import_path(tmp_path):
 
 
 # ----------------------------------------------------------------------------- with the package
+
 
 def test_trajectron_nodes_from_our_arrays():
     tt = _needs_trajectron()
@@ -267,5 +323,6 @@ def test_trajectron_nodes_from_our_arrays():
     np.testing.assert_allclose(tt.derivative_of(xs, DT), sa.nodes[0].data[:, COL["velocity", "x"]], atol=1e-9)
     # a rotated copy keeps speeds and distances
     aug = scene.augmented[6]  # 90°
-    np.testing.assert_allclose(aug.nodes[0].data.data[:, COL["velocity", "norm"]],
-                               sa.nodes[0].data[:, COL["velocity", "norm"]], atol=1e-9)
+    np.testing.assert_allclose(
+        aug.nodes[0].data.data[:, COL["velocity", "norm"]], sa.nodes[0].data[:, COL["velocity", "norm"]], atol=1e-9
+    )

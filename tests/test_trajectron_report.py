@@ -1,5 +1,6 @@
 """Trajectron++ in the reports: Tables 3-4 take a matched comparison and state the training budget read from the
 run's trajectron.json; make results' synthetic and real blocks list the Trajectron++ steps and budgets."""
+
 from __future__ import annotations
 
 import json
@@ -10,12 +11,32 @@ from mtpp.report.runs import Comparison
 from mtpp.report.tables import RunIndex, render_markdown, table_trajectron
 from mtpp.report.trajectron import budget, budget_lines, summary_of
 
-ROW = {"iteration": 100, "epoch": 1.0, "seconds": 60.0, "train_loss": 30.0, "val_nll": 40.0, "val_ADE": 2.0,
-       "val_FDE_6s": 5.0, "lr": 0.003, "kl_weight": 1.0}
-SUMMARY = {"train_samples": 20000, "fit": {"batch_size": 128}, "epochs": 12.8, "iterations": 2000, "seconds": 2580.0,
-           "device": "cpu", "threads": 1, "stopped": "plateau", "best_val_nll": 12.5, "best_iteration": 1500,
-           "overrides": ["experiment=quick"], "first": ROW, "last": {**ROW, "iteration": 2000, "train_loss": 9.0,
-                                                                       "val_nll": 13.0}}
+ROW = {
+    "iteration": 100,
+    "epoch": 1.0,
+    "seconds": 60.0,
+    "train_loss": 30.0,
+    "val_nll": 40.0,
+    "val_ADE": 2.0,
+    "val_FDE_6s": 5.0,
+    "lr": 0.003,
+    "kl_weight": 1.0,
+}
+SUMMARY = {
+    "train_samples": 20000,
+    "fit": {"batch_size": 128},
+    "epochs": 12.8,
+    "iterations": 2000,
+    "seconds": 2580.0,
+    "device": "cpu",
+    "threads": 1,
+    "stopped": "plateau",
+    "best_val_nll": 12.5,
+    "best_iteration": 1500,
+    "overrides": ["experiment=quick"],
+    "first": ROW,
+    "last": {**ROW, "iteration": 2000, "train_loss": 9.0, "val_nll": 13.0},
+}
 
 
 def _run(tmp_path: Path) -> Path:
@@ -29,25 +50,47 @@ def _run(tmp_path: Path) -> Path:
 def test_budget_sentence_and_lookup(tmp_path):
     run = _run(tmp_path)
     text = budget(SUMMARY)
-    for part in ("20,000 training samples of `experiment=quick`", "batch 128", "2,000 iterations", "43.0 min",
-                 "cpu with 1 thread", "validation-loss plateau", "iteration 1,500", "30.00 / val NLL 40.00",
-                 "9.00 / 13.00"):
+    for part in (
+        "20,000 training samples of `experiment=quick`",
+        "batch 128",
+        "2,000 iterations",
+        "43.0 min",
+        "cpu with 1 thread",
+        "validation-loss plateau",
+        "iteration 1,500",
+        "30.00 / val NLL 40.00",
+        "9.00 / 13.00",
+    ):
         assert part in text, part
     assert summary_of(run / "predictions.npz") == SUMMARY
     (tmp_path / "real.json").write_text(json.dumps({"trained": SUMMARY, "ckpt": "best.pt"}))
     assert budget_lines({"T": str(tmp_path / "real.npz"), "CV": "baseline:cv"}) == [
-        f"- **T**: {text} (predicting with best.pt)."]
-    loso = {"folds": [{"train": ["a", "b", "c"], "stopped": "plateau"}] * 5, "iterations": 3000, "seconds": 900.0,
-            "device": "cpu", "threads": 1}
+        f"- **T**: {text} (predicting with best.pt)."
+    ]
+    loso = {
+        "folds": [{"train": ["a", "b", "c"], "stopped": "plateau"}] * 5,
+        "iterations": 3000,
+        "seconds": 900.0,
+        "device": "cpu",
+        "threads": 1,
+    }
     assert "leave-one-scene-out over 5 scenes" in budget(loso) and "3,000 iterations" in budget(loso)
 
 
 def test_tables_3_4_state_the_budget(tmp_path):
     run = _run(tmp_path)
-    methods = {n: {f"test/{m}_{t}s": v * t for m in ("ADE", "FDE") for t in range(1, 7)} | {"test/samples": 42.0}
-               for n, v in (("Trajectron++", 0.3), ("MTPP", 0.2), ("CV", 0.4))}
-    c = Comparison(tmp_path / "compare.json", "synthetic", None, "test", methods,
-                   {"Trajectron++": str(run / "predictions.npz"), "MTPP": "m.npz", "CV": "baseline:cv"})
+    methods = {
+        n: {f"test/{m}_{t}s": v * t for m in ("ADE", "FDE") for t in range(1, 7)} | {"test/samples": 42.0}
+        for n, v in (("Trajectron++", 0.3), ("MTPP", 0.2), ("CV", 0.4))
+    }
+    c = Comparison(
+        tmp_path / "compare.json",
+        "synthetic",
+        None,
+        "test",
+        methods,
+        {"Trajectron++": str(run / "predictions.npz"), "MTPP": "m.npz", "CV": "baseline:cv"},
+    )
     t = table_trajectron(RunIndex([], {}), [c], "FDE", "table4")
     ours = t.groups[1]
     assert ours.label == "ours (synthetic, 42 matched samples)"

@@ -2,6 +2,7 @@
 as its items, training through the CLI (learning curve, checkpoints, resume to identical weights), the predictions
 file of exactly MTPP's test samples, its scoring by mtpp.compare, causality of its predictions, and
 leave-one-scene-out. Needs the `trajectron` package, which `make install` (and so CI) installs."""
+
 from __future__ import annotations
 
 import copy
@@ -14,7 +15,9 @@ import torch
 from mtpp.baselines.trajectron import compat
 from mtpp.baselines.trajectron.external import load_external_predictions
 
-pytestmark = pytest.mark.skipif(not compat.available(), reason="the `trajectron` package is not installed: make install")
+pytestmark = pytest.mark.skipif(
+    not compat.available(), reason="the `trajectron` package is not installed: make install"
+)
 
 TRAIN = ["--batch-size", "16", "--val-every", "2", "--threads", "1", "--min-iters", "0"]
 
@@ -26,8 +29,12 @@ def data(tiny_world, tmp_path_factory):
 
     from mtpp.baselines.trajectron.samples import compose_data, load_samples
 
-    base = [f"paths.data_dir={tmp_path_factory.mktemp('data')}", "data=nuscenes", f"data.dataroot={tiny_world}",
-            "data.process_workers=1"]
+    base = [
+        f"paths.data_dir={tmp_path_factory.mktemp('data')}",
+        "data=nuscenes",
+        f"data.dataroot={tiny_world}",
+        "data.process_workers=1",
+    ]
     samples = load_samples(base)
     dm = instantiate(compose_data(base).data)
     dm.setup("test")
@@ -57,8 +64,9 @@ def test_items_are_mtpp_samples_with_its_inputs_and_targets(data):
     rows = np.asarray(dm.rows["test"])
     index = SampleIndex(tt, samples, samples.splits["test"], hyperparams())
     assert [it.key for it in index.items] == sample_keys(dm.cache, rows)
-    history = frame_to_world(dm.cache.arrays["history"][rows], dm.cache.arrays["origin"][rows],
-                             dm.cache.arrays["rotation"][rows])  # (N, 5, 2)
+    history = frame_to_world(
+        dm.cache.arrays["history"][rows], dm.cache.arrays["origin"][rows], dm.cache.arrays["rotation"][rows]
+    )  # (N, 5, 2)
     future = ground_truth_world(dm.cache, rows)
     for i, it in enumerate(index.items):
         offset = index.env.scenes[it.scene].offset
@@ -99,8 +107,15 @@ def test_predictions_scored_by_compare_on_common_samples(run, data, tmp_path):
 
     base, _, dm = data
     with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
-        cfg = compose("compare", overrides=[*base, f"paths.output_dir={tmp_path}", "baselines=[cv]",
-                                            f"predictions={{Trajectron++: {run / 'predictions.npz'}}}"])
+        cfg = compose(
+            "compare",
+            overrides=[
+                *base,
+                f"paths.output_dir={tmp_path}",
+                "baselines=[cv]",
+                f"predictions={{Trajectron++: {run / 'predictions.npz'}}}",
+            ],
+        )
         res = compare(cfg)
     n = len(dm.rows["test"])
     assert res["Trajectron++"]["test/samples"] == res["CV"]["test/samples"] == n
@@ -119,7 +134,7 @@ def test_resume_ends_with_the_same_weights(run, data, tmp_path):
     assert a["iteration"] == b["iteration"] == 4
     for k, v in a["state_dict"].items():
         assert torch.equal(v, b["state_dict"][k]), k
-    assert (resumed / "curve.csv").read_text() .splitlines()[1:] != []
+    assert (resumed / "curve.csv").read_text().splitlines()[1:] != []
     assert main(["train", "--run-dir", str(tmp_path / "none"), "--resume", *TRAIN, *data[0]]) == 2
 
 
@@ -135,10 +150,12 @@ def test_predictions_do_not_see_the_future(run, data):
     edited = copy.deepcopy(samples)
     for scene in edited.scenes.values():
         for tr in scene.tracks.values():
-            tr.xy[K + 1:] = tr.xy[K + 1:] + np.array([3.0, -2.0])
+            tr.xy[K + 1 :] = tr.xy[K + 1 :] + np.array([3.0, -2.0])
     paths = []
     for s in (samples, edited):
-        index = SampleIndex(tt, s, split, torch.load(run / "checkpoints" / "best.pt", weights_only=False)["hyperparams"])
+        index = SampleIndex(
+            tt, s, split, torch.load(run / "checkpoints" / "best.pt", weights_only=False)["hyperparams"]
+        )
         model, _ = load_model(tt, index.env, run / "checkpoints" / "best.pt")
         paths.append(most_likely(model, index))
     past = np.array([k[2] <= K for k in split.keys])

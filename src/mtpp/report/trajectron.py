@@ -5,13 +5,17 @@
 summary over its folds. `budget_of(path)` finds the summary of a predictions file and `budget(summary)` says, in
 one sentence, how it was trained (iterations, epochs, wall time, device, threads, why it stopped).
 """
+
 from __future__ import annotations
 
 import json
 from pathlib import Path
 
-STOPPED = {"plateau": "stopped at a validation-loss plateau", "max_iters": "stopped at its iteration cap",
-           "max_minutes": "stopped at its wall-time cap"}
+STOPPED = {
+    "plateau": "stopped at a validation-loss plateau",
+    "max_iters": "stopped at its iteration cap",
+    "max_minutes": "stopped at its wall-time cap",
+}
 
 
 def summary_of(predictions: str | Path) -> dict | None:
@@ -37,17 +41,21 @@ def budget(s: dict) -> str:
     if "folds" in s:
         folds = s["folds"]
         stops = sorted({STOPPED.get(f["stopped"], str(f["stopped"])) for f in folds})
-        return (f"leave-one-scene-out over {len(folds)} scenes (each fold trains on {', '.join(str(len(f['train'])) for f in folds[:1])}"
-                f" scenes, validates on 1, tests on 1): {s['iterations']:,} iterations in all, {s['seconds'] / 60:.1f} min "
-                f"wall time on {s.get('device', 'cpu')} with {_threads(s.get('threads', '?'))}; folds {'; '.join(stops)}")
+        return (
+            f"leave-one-scene-out over {len(folds)} scenes (each fold trains on {len(folds[0]['train'])} scenes, "
+            f"validates on 1, tests on 1): {s['iterations']:,} iterations in all, {s['seconds'] / 60:.1f} min "
+            f"wall time on {s.get('device', 'cpu')} with {_threads(s.get('threads', '?'))}; folds {'; '.join(stops)}"
+        )
     fit = s.get("fit", {})
     over = " ".join(s.get("overrides", [])) or "the default data"
-    return (f"trained on the {s['train_samples']:,} training samples of `{over}` (batch {fit.get('batch_size', '?')}, "
-            f"{s['epochs']:.1f} epochs): {s['iterations']:,} iterations, {s['seconds'] / 60:.1f} min wall time on "
-            f"{s.get('device', 'cpu')} with {_threads(s.get('threads', '?'))}, {STOPPED.get(s['stopped'], s['stopped'])}; "
-            f"best validation NLL {s['best_val_nll']:.2f} at iteration {s['best_iteration']:,}; learning curve from "
-            f"train loss {s['first']['train_loss']:.2f} / val NLL {s['first']['val_nll']:.2f} (iteration "
-            f"{s['first']['iteration']:,}) to {s['last']['train_loss']:.2f} / {s['last']['val_nll']:.2f}")
+    return (
+        f"trained on the {s['train_samples']:,} training samples of `{over}` (batch {fit.get('batch_size', '?')}, "
+        f"{s['epochs']:.1f} epochs): {s['iterations']:,} iterations, {s['seconds'] / 60:.1f} min wall time on "
+        f"{s.get('device', 'cpu')} with {_threads(s.get('threads', '?'))}, {STOPPED.get(s['stopped'], s['stopped'])}; "
+        f"best validation NLL {s['best_val_nll']:.2f} at iteration {s['best_iteration']:,}; learning curve from "
+        f"train loss {s['first']['train_loss']:.2f} / val NLL {s['first']['val_nll']:.2f} (iteration "
+        f"{s['first']['iteration']:,}) to {s['last']['train_loss']:.2f} / {s['last']['val_nll']:.2f}"
+    )
 
 
 def budget_lines(sources: dict[str, str]) -> list[str]:

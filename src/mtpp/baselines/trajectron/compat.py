@@ -16,6 +16,7 @@ Install (no pins; the package's own pins are torch 1.4, tensorflow etc. and are 
     pip install -c <(echo torch==$(python -c 'import torch;print(torch.__version__.split("+")[0])')) \
         ncls dill orjson pandas "numpy<2"   # or: pip install -e ".[trajectron]"
 """
+
 from __future__ import annotations
 
 import collections
@@ -26,8 +27,10 @@ import sys
 import types
 from pathlib import Path
 
-INSTALL_HINT = ("install it with `pip install --no-deps trajectron==0.1.3 && "
-                "pip install ncls dill orjson pandas` (keep numpy<2 and your torch; `make install` does both)")
+INSTALL_HINT = (
+    "install it with `pip install --no-deps trajectron==0.1.3 && "
+    "pip install ncls dill orjson pandas` (keep numpy<2 and your torch; `make install` does both)"
+)
 
 # Top-level names the package's modules import each other by.
 _TOP_LEVEL = ("model", "environment", "utils", "evaluation", "visualization")
@@ -87,7 +90,8 @@ def load() -> types.SimpleNamespace:
             if pkg.resolve() not in where.parents:
                 raise TrajectronUnavailable(
                     f"cannot import Trajectron++: a different top-level module {name!r} is already imported "
-                    f"from {where}; the trajectron package needs that name for its own {pkg / name}")
+                    f"from {where}; the trajectron package needs that name for its own {pkg / name}"
+                )
     for alias in ("Sequence", "Mapping", "MutableMapping", "Iterable", "Callable"):
         if not hasattr(collections, alias):
             setattr(collections, alias, getattr(collections.abc, alias))
@@ -109,8 +113,10 @@ def load() -> types.SimpleNamespace:
         if "arg_constraints" not in vars(gmm2d.GMM2D):
             gmm2d.GMM2D.arg_constraints = {}
     except ImportError as e:  # e.g. ncls / dill / orjson / pandas missing
-        raise TrajectronUnavailable(f"the `trajectron` package is installed at {pkg} but cannot be imported "
-                                    f"({type(e).__name__}: {e}); {INSTALL_HINT}") from e
+        raise TrajectronUnavailable(
+            f"the `trajectron` package is installed at {pkg} but cannot be imported "
+            f"({type(e).__name__}: {e}); {INSTALL_HINT}"
+        ) from e
     _LOADED = types.SimpleNamespace(
         package_dir=pkg,
         Trajectron=trajectron_mod.Trajectron,

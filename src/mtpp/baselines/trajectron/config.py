@@ -9,23 +9,29 @@ Deviations, all deliberate and listed: `prediction_horizon` 12 (6 s, the MTPP pa
 official nuScenes models use 6 = 3 s), only the VEHICLE node type (PEDESTRIAN entries dropped), and the
 train.py argument defaults folded in (edge filters, batch size 256, offline scene graph).
 """
+
 from __future__ import annotations
 
 import copy
 import math
 from typing import Final
 
-
 DT: Final[float] = 0.5  # s, nuScenes keyframes (process_data.py FREQUENCY = 2)
 
 # Node data columns, in order, as process_data.py's `data_columns_vehicle` (heading '°' is in radians).
 VEHICLE_COLUMNS: Final[tuple[tuple[str, str], ...]] = (
-    ("position", "x"), ("position", "y"),
-    ("velocity", "x"), ("velocity", "y"),
-    ("acceleration", "x"), ("acceleration", "y"),
-    ("heading", "x"), ("heading", "y"),
-    ("heading", "°"), ("heading", "d°"),
-    ("velocity", "norm"), ("acceleration", "norm"),
+    ("position", "x"),
+    ("position", "y"),
+    ("velocity", "x"),
+    ("velocity", "y"),
+    ("acceleration", "x"),
+    ("acceleration", "y"),
+    ("heading", "x"),
+    ("heading", "y"),
+    ("heading", "°"),
+    ("heading", "d°"),
+    ("velocity", "norm"),
+    ("acceleration", "norm"),
 )
 
 # process_data.py `standardization['VEHICLE']`.
@@ -34,8 +40,12 @@ STANDARDIZATION: Final[dict] = {
         "position": {"x": {"mean": 0, "std": 80}, "y": {"mean": 0, "std": 80}},
         "velocity": {"x": {"mean": 0, "std": 15}, "y": {"mean": 0, "std": 15}, "norm": {"mean": 0, "std": 15}},
         "acceleration": {"x": {"mean": 0, "std": 4}, "y": {"mean": 0, "std": 4}, "norm": {"mean": 0, "std": 4}},
-        "heading": {"x": {"mean": 0, "std": 1}, "y": {"mean": 0, "std": 1},
-                    "°": {"mean": 0, "std": math.pi}, "d°": {"mean": 0, "std": 1}},
+        "heading": {
+            "x": {"mean": 0, "std": 1},
+            "y": {"mean": 0, "std": 1},
+            "°": {"mean": 0, "std": math.pi},
+            "d°": {"mean": 0, "std": 1},
+        },
     }
 }
 
@@ -53,9 +63,18 @@ HYPERPARAMS: Final[dict] = {
     "prediction_horizon": 12,  # official: 6 (3 s); MTPP evaluates 6 s
     "minimum_history_length": 1,
     "maximum_history_length": 4,  # 2 s, MTPP's history (data.process.history_steps); official: 8 (4 s)
-    "map_encoder": {"VEHICLE": {"heading_state_index": 6, "patch_size": [50, 10, 50, 90], "map_channels": 3,
-                                "hidden_channels": [10, 20, 10, 1], "output_size": 32, "masks": [5, 5, 5, 3],
-                                "strides": [2, 2, 1, 1], "dropout": 0.5}},
+    "map_encoder": {
+        "VEHICLE": {
+            "heading_state_index": 6,
+            "patch_size": [50, 10, 50, 90],
+            "map_channels": 3,
+            "hidden_channels": [10, 20, 10, 1],
+            "output_size": 32,
+            "masks": [5, 5, 5, 3],
+            "strides": [2, 2, 1, 1],
+            "dropout": 0.5,
+        }
+    },
     "k": 1,
     "k_eval": 25,
     "kl_min": 0.07,
@@ -85,11 +104,16 @@ HYPERPARAMS: Final[dict] = {
     "z_logit_clip_final": 5.0,
     "z_logit_clip_crossover": 300,
     "z_logit_clip_divisor": 5,
-    "dynamic": {"VEHICLE": {"name": "Unicycle", "distribution": True,
-                            "limits": {"max_a": 4, "min_a": -5, "max_heading_change": 0.7,
-                                       "min_heading_change": -0.7}}},
-    "state": {"VEHICLE": {"position": ["x", "y"], "velocity": ["x", "y"], "acceleration": ["x", "y"],
-                          "heading": ["°", "d°"]}},
+    "dynamic": {
+        "VEHICLE": {
+            "name": "Unicycle",
+            "distribution": True,
+            "limits": {"max_a": 4, "min_a": -5, "max_heading_change": 0.7, "min_heading_change": -0.7},
+        }
+    },
+    "state": {
+        "VEHICLE": {"position": ["x", "y"], "velocity": ["x", "y"], "acceleration": ["x", "y"], "heading": ["°", "d°"]}
+    },
     "pred_state": {"VEHICLE": {"position": ["x", "y"]}},
     "log_histograms": False,
     "dynamic_edges": "yes",
@@ -125,5 +149,13 @@ def standardization() -> dict:
     return copy.deepcopy(STANDARDIZATION)
 
 
-__all__ = ["DT", "VEHICLE_COLUMNS", "STANDARDIZATION", "ATTENTION_RADIUS_VEHICLE", "AUGMENT_ANGLES_DEG",
-           "HYPERPARAMS", "hyperparams", "standardization"]
+__all__ = [
+    "DT",
+    "VEHICLE_COLUMNS",
+    "STANDARDIZATION",
+    "ATTENTION_RADIUS_VEHICLE",
+    "AUGMENT_ANGLES_DEG",
+    "HYPERPARAMS",
+    "hyperparams",
+    "standardization",
+]

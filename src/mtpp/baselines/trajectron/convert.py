@@ -5,8 +5,8 @@ Two layers. The first is plain numpy (no `trajectron` import, tested on its own)
 - `scene_arrays(scene)`: every vehicle track (category vehicle.*, not 'vehicle.ego') goes through
   our pipeline's `input_positions` (default: the causal forward Kalman filter, per contiguous valid segment,
   so the history Trajectron++ sees at t uses only observations up to t, as MTPP's; this replaces
-  process_data.py's NonlinearKinematicBicycle Kalman filter), then each contiguous finite-valid segment of >= 2 keyframes
-  becomes one node (process_data.py drops occluded tracks instead; we keep each run). Node id = the
+  process_data.py's NonlinearKinematicBicycle Kalman filter), then each contiguous finite-valid segment of >= 2
+  keyframes becomes one node (process_data.py drops occluded tracks instead; we keep each run). Node id = the
   instance token, or `token#start` when a track has several segments.
 - `vehicle_state(xy, heading, dt)`: the 12 columns of `config.VEHICLE_COLUMNS` exactly as process_data.py
   builds them: velocity/acceleration = first differences / dt (first row repeats the first difference,
@@ -26,14 +26,20 @@ Two layers. The first is plain numpy (no `trajectron` import, tested on its own)
 
 The second layer (`to_environment`) builds the package's objects and needs `compat.load()`.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
 
 import numpy as np
 
-from mtpp.baselines.trajectron.config import (ATTENTION_RADIUS_VEHICLE, AUGMENT_ANGLES_DEG, DT,
-                                              VEHICLE_COLUMNS, standardization)
+from mtpp.baselines.trajectron.config import (
+    ATTENTION_RADIUS_VEHICLE,
+    AUGMENT_ANGLES_DEG,
+    DT,
+    VEHICLE_COLUMNS,
+    standardization,
+)
 from mtpp.data.scene import Scene
 from mtpp.data.smoothing import input_positions, valid_segments
 
@@ -155,8 +161,14 @@ def vehicle_segments(scene: Scene, *, smoothing: str = "filter", smoothing_kwarg
             yield inst, a, len(segs), xy[a:b], np.asarray(track.heading, np.float64)[a:b]
 
 
-def scene_arrays(scene: Scene, *, smoothing: str = "filter", smoothing_kwargs: dict | None = None,
-                 counter: CurvatureCounter | None = None, hold_stationary: bool = False) -> SceneArrays:
+def scene_arrays(
+    scene: Scene,
+    *,
+    smoothing: str = "filter",
+    smoothing_kwargs: dict | None = None,
+    counter: CurvatureCounter | None = None,
+    hold_stationary: bool = False,
+) -> SceneArrays:
     """Plain-array version of the Trajectron++ scene (see the module docstring)."""
     if abs(scene.dt - DT) > 1e-6:
         raise ValueError(f"scene {scene.name}: Trajectron++ conversion expects dt={DT} s, got {scene.dt}")
@@ -194,16 +206,21 @@ def sample_keys(scene: Scene, history_steps: int = 4, future_steps: int = 12) ->
 
 # ----------------------------------------------------------------------------- Trajectron++ objects
 
+
 def _rotate(xy: np.ndarray, alpha: float) -> np.ndarray:
     c, s = np.cos(alpha), np.sin(alpha)
     return xy @ np.array([[c, s], [-s, c]])  # CCW by alpha, row vectors
 
 
 def _make_node(tt, node_type, na: NodeArrays, data: np.ndarray | None = None, non_aug_node=None):
-    node = tt.Node(node_type=node_type, node_id=na.node_id,
-                   data=tt.DoubleHeaderNumpyArray(na.data if data is None else data, list(VEHICLE_COLUMNS)),
-                   first_timestep=na.first_timestep, frequency_multiplier=na.frequency_multiplier,
-                   non_aug_node=non_aug_node)
+    node = tt.Node(
+        node_type=node_type,
+        node_id=na.node_id,
+        data=tt.DoubleHeaderNumpyArray(na.data if data is None else data, list(VEHICLE_COLUMNS)),
+        first_timestep=na.first_timestep,
+        frequency_multiplier=na.frequency_multiplier,
+        non_aug_node=non_aug_node,
+    )
     node.instance = na.instance
     return node
 
@@ -251,6 +268,7 @@ def to_environment(tt, arrays: list[SceneArrays], hyperparams: dict, *, augment:
     env = make_environment(tt)
     env.scenes = [to_trajectron_scene(tt, env, sa, augment=augment) for sa in arrays]
     for s in env.scenes:
-        s.calculate_scene_graph(env.attention_radius, hyperparams["edge_addition_filter"],
-                                hyperparams["edge_removal_filter"])
+        s.calculate_scene_graph(
+            env.attention_radius, hyperparams["edge_addition_filter"], hyperparams["edge_removal_filter"]
+        )
     return env

@@ -7,6 +7,7 @@ annotations by default), in the scene's local frame. `SampleDataset` is the torc
 the official 15° rotation augmentation drawn per (seed, epoch, item) so that a resumed run sees the same batches.
 The official node frequency multiplier (curvature-based, `node_freq_mult_train`) is an option, off by default.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -37,12 +38,24 @@ def _rotate(xy: np.ndarray, alpha: float) -> np.ndarray:
 class SampleIndex:
     """The Trajectron++ environment of the scenes holding `samples`, and one `Item` per sample key."""
 
-    def __init__(self, tt, sample_set: SampleSet, samples: SplitSamples, hyperparams: dict, *,
-                 augment: bool = False, node_freq_mult: bool = False):
+    def __init__(
+        self,
+        tt,
+        sample_set: SampleSet,
+        samples: SplitSamples,
+        hyperparams: dict,
+        *,
+        augment: bool = False,
+        node_freq_mult: bool = False,
+    ):
         self.tt, self.hp = tt, hyperparams
         counter = CurvatureCounter() if node_freq_mult else None
-        arrays = [scene_arrays(s, smoothing=sample_set.smoothing, smoothing_kwargs=sample_set.smoothing_kwargs,
-                               counter=counter) for s in sample_set.scenes_of(samples)]
+        arrays = [
+            scene_arrays(
+                s, smoothing=sample_set.smoothing, smoothing_kwargs=sample_set.smoothing_kwargs, counter=counter
+            )
+            for s in sample_set.scenes_of(samples)
+        ]
         self.env = to_environment(tt, arrays, hyperparams, augment=augment)
         for scene in self.env.scenes:
             for aug in getattr(scene, "augmented", None) or []:  # rotations keep distances: share the graph
@@ -61,8 +74,14 @@ class SampleIndex:
         for key, fut in zip(samples.keys, samples.future):
             name, inst, t = key
             si = by_name[name]
-            node = next((n for n in nodes.get((name, inst), ())
-                         if n.first_timestep <= t - min(ht, sample_set.history_steps) and t + ft <= n.last_timestep), None)
+            node = next(
+                (
+                    n
+                    for n in nodes.get((name, inst), ())
+                    if n.first_timestep <= t - min(ht, sample_set.history_steps) and t + ft <= n.last_timestep
+                ),
+                None,
+            )
             if node is None:
                 raise DataError(f"sample {key}: no Trajectron++ node of that vehicle spans its history and future")
             local = np.asarray(fut[:ft], np.float64) - self.env.scenes[si].offset
@@ -80,9 +99,20 @@ class SampleIndex:
             node = scene.get_node_by_id(node.id)
             target = _rotate(target, np.deg2rad(AUGMENT_ANGLES_DEG[rotation]))
         state, pred_state = self.hp["state"], self.hp["pred_state"]
-        el = list(self.tt.get_node_timestep_data(self.env, scene, np.int64(it.t), node, state, pred_state, self.edge_types,
-                                                 self.hp["maximum_history_length"], self.hp["prediction_horizon"],
-                                                 self.hp))
+        el = list(
+            self.tt.get_node_timestep_data(
+                self.env,
+                scene,
+                np.int64(it.t),
+                node,
+                state,
+                pred_state,
+                self.edge_types,
+                self.hp["maximum_history_length"],
+                self.hp["prediction_horizon"],
+                self.hp,
+            )
+        )
         x = el[1].numpy().astype(np.float64)  # (H+1, state) unstandardised history
         y_st = self.env.standardize(target, pred_state[node.type], node.type, mean=x[-1, 0:2])
         el[2] = torch.tensor(target, dtype=torch.float)  # (T, 2) the sample's own target

@@ -14,6 +14,7 @@ Our format (what `mtpp.compare` scores), one `.npz` with N samples and K modes:
      "paths": [[[x, y], ...], ...], "probs": [...]} # K modes (probs optional)
 All records need the same T and K. Every failure is one `DataError` line naming the file and key/record.
 """
+
 from __future__ import annotations
 
 import json
@@ -34,9 +35,13 @@ def write_predictions(path: str | os.PathLike, scene, instance, keyframe, paths,
         paths = paths[:, None]
     if probs is None:
         probs = np.ones(paths.shape[:2]) / paths.shape[1]
-    arrays = {"scene": np.asarray(scene, dtype=str), "instance": np.asarray(instance, dtype=str),
-              "keyframe": np.asarray(keyframe, dtype=np.int64), "paths": paths,
-              "probs": np.asarray(probs, dtype=np.float64)}
+    arrays = {
+        "scene": np.asarray(scene, dtype=str),
+        "instance": np.asarray(instance, dtype=str),
+        "keyframe": np.asarray(keyframe, dtype=np.int64),
+        "paths": paths,
+        "probs": np.asarray(probs, dtype=np.float64),
+    }
     out = Path(path)
     validate_predictions(arrays, str(out))
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -57,7 +62,9 @@ def validate_predictions(arrays: dict, where: str, expected_steps: int | None = 
     if paths.ndim == 3:
         paths = paths[:, None]
     if paths.ndim != 4 or paths.shape[-1] != 2 or paths.shape[1] < 1 or paths.shape[2] < 1:
-        raise DataError(f"{where}: key 'paths' must have shape (N, K, T, 2) or (N, T, 2), got {tuple(np.shape(arrays['paths']))}")
+        raise DataError(
+            f"{where}: key 'paths' must have shape (N, K, T, 2) or (N, T, 2), got {tuple(np.shape(arrays['paths']))}"
+        )
     n, k, t = paths.shape[:3]
     if expected_steps is not None and t != expected_steps:
         raise DataError(f"{where}: key 'paths' has {t} steps per path, expected {expected_steps}")
@@ -70,7 +77,9 @@ def validate_predictions(arrays: dict, where: str, expected_steps: int | None = 
     out["scene"] = out["scene"].astype(str)
     out["instance"] = out["instance"].astype(str)
     kf = out["keyframe"]
-    if kf.dtype.kind not in "iu" and not (kf.dtype.kind == "f" and np.all(np.isfinite(kf)) and np.all(kf == np.round(kf))):
+    if kf.dtype.kind not in "iu" and not (
+        kf.dtype.kind == "f" and np.all(np.isfinite(kf)) and np.all(kf == np.round(kf))
+    ):
         raise DataError(f"{where}: key 'keyframe' must hold integers, got dtype {kf.dtype}")
     out["keyframe"] = kf.astype(np.int64)
     if (out["keyframe"] < 0).any():
@@ -79,8 +88,10 @@ def validate_predictions(arrays: dict, where: str, expected_steps: int | None = 
     bad = ~np.isfinite(paths).all(axis=(1, 2, 3))
     if bad.any():
         i = int(np.flatnonzero(bad)[0])
-        raise DataError(f"{where}: key 'paths' has non-finite values at record {i} "
-                        f"({out['scene'][i]}, {out['instance'][i]}, {out['keyframe'][i]})")
+        raise DataError(
+            f"{where}: key 'paths' has non-finite values at record {i} "
+            f"({out['scene'][i]}, {out['instance'][i]}, {out['keyframe'][i]})"
+        )
     if "probs" in arrays and arrays["probs"] is not None:
         probs = np.asarray(arrays["probs"])
         if probs.dtype.kind not in "fiu":
@@ -133,12 +144,16 @@ def _from_json(path: Path) -> dict:
         try:
             p = np.asarray(rec["path"] if "path" in rec else rec["paths"], dtype=np.float64)
         except (TypeError, ValueError) as e:
-            raise DataError(f"{path}: record {i} key {'path' if 'path' in rec else 'paths'!r} is not a numeric array ({e})") from e
+            raise DataError(
+                f"{path}: record {i} key {'path' if 'path' in rec else 'paths'!r} is not a numeric array ({e})"
+            ) from e
         if "path" in rec:
             p = p[None]
         if p.ndim != 3 or p.shape[-1] != 2:
-            raise DataError(f"{path}: record {i} key {'path' if 'path' in rec else 'paths'!r} has shape "
-                            f"{p.shape[1:] if 'path' in rec else p.shape}, expected (T, 2) / (K, T, 2)")
+            raise DataError(
+                f"{path}: record {i} key {'path' if 'path' in rec else 'paths'!r} has shape "
+                f"{p.shape[1:] if 'path' in rec else p.shape}, expected (T, 2) / (K, T, 2)"
+            )
         if rows["paths"] and p.shape != rows["paths"][0].shape:
             raise DataError(f"{path}: record {i} has paths of shape {p.shape}, record 0 has {rows['paths'][0].shape}")
         if not isinstance(rec["keyframe"], int) or isinstance(rec["keyframe"], bool):
@@ -158,9 +173,13 @@ def _from_json(path: Path) -> dict:
                 raise DataError(f"{path}: record {i} key 'probs' must hold {p.shape[0]} numbers ({e})") from e
     if not rows["paths"]:
         raise DataError(f"{path}: no prediction records")
-    return {"scene": np.asarray(rows["scene"], dtype=str), "instance": np.asarray(rows["instance"], dtype=str),
-            "keyframe": np.asarray(rows["keyframe"], dtype=np.int64), "paths": np.stack(rows["paths"]),
-            "probs": np.stack(rows["probs"]) if has_probs else None}
+    return {
+        "scene": np.asarray(rows["scene"], dtype=str),
+        "instance": np.asarray(rows["instance"], dtype=str),
+        "keyframe": np.asarray(rows["keyframe"], dtype=np.int64),
+        "paths": np.stack(rows["paths"]),
+        "probs": np.stack(rows["probs"]) if has_probs else None,
+    }
 
 
 def load_external_predictions(path: str | os.PathLike, expected_steps: int | None = None) -> dict[str, np.ndarray]:

@@ -9,6 +9,7 @@ MTPP's validation samples are logged to `curve.csv` (and TensorBoard under `tb/`
 validation NLL, `last.pt` everything a resume needs. Training stops at a plateau: `patience` validations in a row
 without a relative improvement of `min_delta`, after `min_iters` (the annealers settle by ~800 iterations).
 """
+
 from __future__ import annotations
 
 import csv
@@ -49,7 +50,7 @@ class FitConfig:
 def batches(n: int, batch_size: int, seed: int, epoch: int) -> list[np.ndarray]:
     """Shuffled item indices of one epoch, a function of (seed, epoch) only."""
     order = np.random.default_rng([seed, epoch, 1]).permutation(n)
-    return [order[i:i + batch_size] for i in range(0, n, batch_size)]
+    return [order[i : i + batch_size] for i in range(0, n, batch_size)]
 
 
 def build_model(tt, env, hp: dict, device: str):
@@ -80,10 +81,20 @@ def most_likely(model, index: SampleIndex, batch_size: int = 256) -> np.ndarray:
     for b in range(0, len(ds), batch_size):
         ids = range(b, min(b + batch_size, len(ds)))
         (fhi, x, _y, x_st, _y_st, nb, nb_edge, robot, _map) = tt.collate([ds[i] for i in ids])
-        pred = node_model.predict(inputs=x.to(model.device), inputs_st=x_st.to(model.device),
-                                  first_history_indices=fhi, neighbors=nb, neighbors_edge_value=nb_edge,
-                                  robot=robot, map=None, prediction_horizon=index.hp["prediction_horizon"],
-                                  num_samples=1, z_mode=True, gmm_mode=True, full_dist=False)  # (1, B, T, 2)
+        pred = node_model.predict(
+            inputs=x.to(model.device),
+            inputs_st=x_st.to(model.device),
+            first_history_indices=fhi,
+            neighbors=nb,
+            neighbors_edge_value=nb_edge,
+            robot=robot,
+            map=None,
+            prediction_horizon=index.hp["prediction_horizon"],
+            num_samples=1,
+            z_mode=True,
+            gmm_mode=True,
+            full_dist=False,
+        )  # (1, B, T, 2)
         offsets = np.stack([index.env.scenes[index.items[i].scene].offset for i in ids])  # (B, 2)
         out.append(pred[0].cpu().numpy().astype(np.float64) + offsets[:, None])
     return np.concatenate(out) if out else np.zeros((0, index.hp["prediction_horizon"], 2))
@@ -107,9 +118,21 @@ def validate(model, registrar, index: SampleIndex, batch_size: int) -> dict[str,
 
 
 def _state(registrar, opt, sched, it, epoch, batch, seconds, best, wait, cfg, hp, stopped=None) -> dict:
-    return {"state_dict": registrar.model_dict.state_dict(), "hyperparams": hp, "iteration": it, "epoch": epoch,
-            "batch": batch, "seconds": seconds, "best": best, "wait": wait, "optimizer": opt.state_dict(),
-            "scheduler": sched.state_dict(), "torch_rng": torch.get_rng_state(), "fit": asdict(cfg), "stopped": stopped}
+    return {
+        "state_dict": registrar.model_dict.state_dict(),
+        "hyperparams": hp,
+        "iteration": it,
+        "epoch": epoch,
+        "batch": batch,
+        "seconds": seconds,
+        "best": best,
+        "wait": wait,
+        "optimizer": opt.state_dict(),
+        "scheduler": sched.state_dict(),
+        "torch_rng": torch.get_rng_state(),
+        "fit": asdict(cfg),
+        "stopped": stopped,
+    }
 
 
 def _save(obj: dict, path: Path) -> None:
@@ -118,8 +141,15 @@ def _save(obj: dict, path: Path) -> None:
     tmp.replace(path)
 
 
-def fit(train_index: SampleIndex, val_index: SampleIndex, cfg: FitConfig, run_dir: Path, *,
-        resume: bool = False, on_validation=None) -> dict:
+def fit(
+    train_index: SampleIndex,
+    val_index: SampleIndex,
+    cfg: FitConfig,
+    run_dir: Path,
+    *,
+    resume: bool = False,
+    on_validation=None,
+) -> dict:
     """Train in `run_dir` (curve.csv, tb/, checkpoints/{best,last}.pt); returns the summary of the run."""
     tt, hp = train_index.tt, train_index.hp
     run_dir = Path(run_dir)
@@ -128,7 +158,9 @@ def fit(train_index: SampleIndex, val_index: SampleIndex, cfg: FitConfig, run_di
     if cfg.threads:
         torch.set_num_threads(int(cfg.threads))
     if len(train_index) == 0 or len(val_index) == 0:
-        raise ConfigError(f"Trajectron++ needs training and validation samples, got {len(train_index)} and {len(val_index)}")
+        raise ConfigError(
+            f"Trajectron++ needs training and validation samples, got {len(train_index)} and {len(val_index)}"
+        )
     torch.manual_seed(cfg.seed)
     model, registrar = build_model(tt, train_index.env, hp, cfg.device)
     opt, sched = make_optimizer(registrar, hp)
@@ -149,10 +181,14 @@ def fit(train_index: SampleIndex, val_index: SampleIndex, cfg: FitConfig, run_di
             model.step_annealers(train_index.node_type)
         rows = read_curve(curve_path) if curve_path.is_file() else []
         _write_curve(curve_path, [r for r in rows if r["iteration"] <= it])
-        log.info("resumed %s at iteration %d (epoch %d, batch %d, %.0f s trained)", run_dir, it, epoch, start_batch, seconds)
+        log.info(
+            "resumed %s at iteration %d (epoch %d, batch %d, %.0f s trained)", run_dir, it, epoch, start_batch, seconds
+        )
         if st.get("stopped"):
-            log.info("that run had already stopped (%s); raise --max-iters/--max-minutes or --patience to go on",
-                     st["stopped"])
+            log.info(
+                "that run had already stopped (%s); raise --max-iters/--max-minutes or --patience to go on",
+                st["stopped"],
+            )
     else:
         _write_curve(curve_path, [])
     writer = _tensorboard(run_dir / "tb")
@@ -184,9 +220,15 @@ def fit(train_index: SampleIndex, val_index: SampleIndex, cfg: FitConfig, run_di
             if it % cfg.val_every == 0 or stopped:
                 v = validate(model, registrar, val_index, max(cfg.batch_size, 256))
                 node_model = model.node_models_dict[train_index.node_type]
-                row = {"iteration": it, "epoch": epoch + (b + 1) / len(plan), "seconds": round(elapsed, 2),
-                       "train_loss": float(np.mean(running)), **v, "lr": sched.get_last_lr()[0],
-                       "kl_weight": float(node_model.kl_weight)}
+                row = {
+                    "iteration": it,
+                    "epoch": epoch + (b + 1) / len(plan),
+                    "seconds": round(elapsed, 2),
+                    "train_loss": float(np.mean(running)),
+                    **v,
+                    "lr": sched.get_last_lr()[0],
+                    "kl_weight": float(node_model.kl_weight),
+                }
                 running = []
                 _append_curve(curve_path, row)
                 if writer is not None:
@@ -197,16 +239,29 @@ def fit(train_index: SampleIndex, val_index: SampleIndex, cfg: FitConfig, run_di
                 improved = v["val_nll"] < best - cfg.min_delta * abs(best) if math.isfinite(best) else True
                 if improved:
                     best, wait = v["val_nll"], 0
-                    _save(_state(registrar, opt, sched, it, epoch, b + 1, elapsed, best, wait, cfg, hp), ckpt_dir / "best.pt")
+                    _save(
+                        _state(registrar, opt, sched, it, epoch, b + 1, elapsed, best, wait, cfg, hp),
+                        ckpt_dir / "best.pt",
+                    )
                 else:
                     wait += 1
-                log.info("iter %d epoch %.2f: train %.3f val NLL %.3f ADE %.2f FDE6 %.2f (%.0f s)%s", it, row["epoch"],
-                         row["train_loss"], v["val_nll"], v["val_ADE"], v["val_FDE_6s"], elapsed,
-                         " best" if improved else f" (no improvement {wait}/{cfg.patience})")
+                log.info(
+                    "iter %d epoch %.2f: train %.3f val NLL %.3f ADE %.2f FDE6 %.2f (%.0f s)%s",
+                    it,
+                    row["epoch"],
+                    row["train_loss"],
+                    v["val_nll"],
+                    v["val_ADE"],
+                    v["val_FDE_6s"],
+                    elapsed,
+                    " best" if improved else f" (no improvement {wait}/{cfg.patience})",
+                )
                 if stopped is None and it >= cfg.min_iters and wait >= cfg.patience:
                     stopped = "plateau"
                 nxt = (epoch, b + 1) if b + 1 < len(plan) else (epoch + 1, 0)
-                _save(_state(registrar, opt, sched, it, *nxt, elapsed, best, wait, cfg, hp, stopped), ckpt_dir / "last.pt")
+                _save(
+                    _state(registrar, opt, sched, it, *nxt, elapsed, best, wait, cfg, hp, stopped), ckpt_dir / "last.pt"
+                )
                 if on_validation is not None:
                     on_validation(it)
             if stopped:
@@ -218,11 +273,22 @@ def fit(train_index: SampleIndex, val_index: SampleIndex, cfg: FitConfig, run_di
         writer.close()
     rows = read_curve(curve_path)
     best_row = min(rows, key=lambda r: r["val_nll"])
-    return {"iterations": it, "seconds": round(time.perf_counter() - t0, 1), "stopped": stopped,
-            "epochs": float(rows[-1]["epoch"]), "best_iteration": int(best_row["iteration"]),
-            "best_val_nll": float(best_row["val_nll"]), "first": rows[0], "last": rows[-1], "best": best_row,
-            "train_samples": len(train_index), "val_samples": len(val_index), "device": cfg.device,
-            "threads": torch.get_num_threads(), "fit": asdict(cfg)}
+    return {
+        "iterations": it,
+        "seconds": round(time.perf_counter() - t0, 1),
+        "stopped": stopped,
+        "epochs": float(rows[-1]["epoch"]),
+        "best_iteration": int(best_row["iteration"]),
+        "best_val_nll": float(best_row["val_nll"]),
+        "first": rows[0],
+        "last": rows[-1],
+        "best": best_row,
+        "train_samples": len(train_index),
+        "val_samples": len(val_index),
+        "device": cfg.device,
+        "threads": torch.get_num_threads(),
+        "fit": asdict(cfg),
+    }
 
 
 def read_curve(path: Path) -> list[dict]:
@@ -241,7 +307,8 @@ def _write_curve(path: Path, rows: list[dict]) -> None:
 def _append_curve(path: Path, row: dict) -> None:
     with path.open("a", newline="") as f:
         csv.DictWriter(f, fieldnames=CURVE_FIELDS).writerow(
-            {k: row[k] if k == "iteration" else f"{row[k]:.6g}" for k in CURVE_FIELDS})
+            {k: row[k] if k == "iteration" else f"{row[k]:.6g}" for k in CURVE_FIELDS}
+        )
 
 
 def _tensorboard(folder: Path):
@@ -263,7 +330,9 @@ def load_model(tt, env, path: Path, device: str = "cpu"):
     model, registrar = build_model(tt, env, st["hyperparams"], device)
     missing, unexpected = registrar.model_dict.load_state_dict(st["state_dict"], strict=False)
     if missing or unexpected:
-        raise DataError(f"{path}: checkpoint does not match the model (missing {missing[:1]}, unexpected {unexpected[:1]})")
+        raise DataError(
+            f"{path}: checkpoint does not match the model (missing {missing[:1]}, unexpected {unexpected[:1]})"
+        )
     registrar.model_dict.eval()
     return model, st
 

@@ -4,8 +4,10 @@ cross-validate over scenes, or import predictions made elsewhere.
     python -m mtpp.baselines.trajectron train --run-dir outputs/tpp experiment=quick          # to a plateau, then
                                                                   # outputs/tpp/predictions.npz of the test split
     python -m mtpp.baselines.trajectron train --run-dir outputs/tpp --resume                  # go on from last.pt
-    python -m mtpp.baselines.trajectron predict --run-dir outputs/tpp --out real.npz data=scenarionet data.dataroot=DIR 'data.split.ratios=[0,0,1]'
-    python -m mtpp.baselines.trajectron crossval --run-dir outputs/tpp-real data=scenarionet data.dataroot=DIR 'data.split.ratios=[0,0,1]'
+    python -m mtpp.baselines.trajectron predict --run-dir outputs/tpp --out real.npz \
+        data=scenarionet data.dataroot=DIR 'data.split.ratios=[0,0,1]'
+    python -m mtpp.baselines.trajectron crossval --run-dir outputs/tpp-real \
+        data=scenarionet data.dataroot=DIR 'data.split.ratios=[0,0,1]'
     python -m mtpp.baselines.trajectron import ext.json --out tpp.npz
 
 The trailing `key=value` arguments are the Hydra overrides `train.py`, `eval.py` and `mtpp.compare` take; they pick
@@ -13,6 +15,7 @@ the data, its processing and split, so the samples are MTPP's own (`mtpp.baselin
 predictions file has eval.py's format and is scored by `mtpp.compare` like any other method. Hyperparameters are
 the official nuScenes `int_ee` ones (`config.py`), with MTPP's 2 s history (`--max-history 8`: the official 4 s).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -47,10 +50,20 @@ def _hp(args) -> dict:
 def _fit_config(args):
     from mtpp.baselines.trajectron.fit import FitConfig
 
-    return FitConfig(batch_size=args.batch_size, max_iters=args.max_iters, max_minutes=args.max_minutes,
-                     val_every=args.val_every, patience=args.patience, min_delta=args.min_delta,
-                     min_iters=args.min_iters, seed=args.seed, augment=not args.no_augment,
-                     node_freq_mult=args.node_freq_mult, threads=args.threads, device=args.device)
+    return FitConfig(
+        batch_size=args.batch_size,
+        max_iters=args.max_iters,
+        max_minutes=args.max_minutes,
+        val_every=args.val_every,
+        patience=args.patience,
+        min_delta=args.min_delta,
+        min_iters=args.min_iters,
+        seed=args.seed,
+        augment=not args.no_augment,
+        node_freq_mult=args.node_freq_mult,
+        threads=args.threads,
+        device=args.device,
+    )
 
 
 def _write(out: Path, index, paths: np.ndarray) -> int:
@@ -90,23 +103,30 @@ def cmd_train(args) -> int:
     overrides = list(args.overrides)
     if args.resume:
         if not (run_dir / "checkpoints" / "last.pt").is_file():
-            raise ConfigError(f"--resume but {run_dir / 'checkpoints' / 'last.pt'} does not exist: train into this "
-                              f"run folder first")
+            raise ConfigError(
+                f"--resume but {run_dir / 'checkpoints' / 'last.pt'} does not exist: train into this run folder first"
+            )
         saved = _overrides(argparse.Namespace(overrides=[]), run_dir)
         if overrides and overrides != saved:
-            raise ConfigError(f"--resume in {run_dir}: that run was trained with the data overrides {saved}, "
-                              f"not {overrides} (leave them out to reuse the run's own)")
+            raise ConfigError(
+                f"--resume in {run_dir}: that run was trained with the data overrides {saved}, "
+                f"not {overrides} (leave them out to reuse the run's own)"
+            )
         overrides = saved
     else:  # written first, so that a killed run can be resumed with its own data
         _summary(run_dir, {"overrides": overrides, "running": True})
     samples = load_samples(overrides)
     hp = _hp(args)
-    train_index = _index(tt, samples, samples.splits["train"], hp, augment=hp["augment"], node_freq_mult=args.node_freq_mult)
+    train_index = _index(
+        tt, samples, samples.splits["train"], hp, augment=hp["augment"], node_freq_mult=args.node_freq_mult
+    )
     val_index = _index(tt, samples, samples.splits["val"], hp)
-    print(f"Trajectron++ on MTPP's samples: {len(samples.splits['train'])} train ({len(train_index)} items"
-          f"{' with the frequency multiplier' if args.node_freq_mult else ''}), {len(samples.splits['val'])} val, "
-          f"{len(samples.splits['test'])} test; batch {args.batch_size}, history {hp['maximum_history_length']} steps",
-          flush=True)
+    print(
+        f"Trajectron++ on MTPP's samples: {len(samples.splits['train'])} train ({len(train_index)} items"
+        f"{' with the frequency multiplier' if args.node_freq_mult else ''}), {len(samples.splits['val'])} val, "
+        f"{len(samples.splits['test'])} test; batch {args.batch_size}, history {hp['maximum_history_length']} steps",
+        flush=True,
+    )
     summary = fit(train_index, val_index, _fit_config(args), run_dir, resume=args.resume)
     out = {"overrides": overrides, **samples.choices, **summary, "test_samples": len(samples.splits["test"])}
     if not args.no_predict and len(samples.splits["test"]):
@@ -114,13 +134,19 @@ def cmd_train(args) -> int:
         model, _ = load_model(tt, test_index.env, run_dir / "checkpoints" / "best.pt", args.device)
         t0 = time.perf_counter()
         n = _write(run_dir / "predictions.npz", test_index, most_likely(model, test_index))
-        out.update(predictions=str(run_dir / "predictions.npz"), predicted=n, predict_seconds=round(time.perf_counter() - t0, 1))
+        out.update(
+            predictions=str(run_dir / "predictions.npz"),
+            predicted=n,
+            predict_seconds=round(time.perf_counter() - t0, 1),
+        )
     _summary(run_dir, out)
-    print(f"trained {summary['iterations']} iterations in {summary['seconds'] / 60:.1f} min ({summary['stopped']}, "
-          f"{summary['threads']} threads, {summary['device']}); best val NLL {summary['best_val_nll']:.3f} at iteration "
-          f"{summary['best_iteration']}; last train loss {summary['last']['train_loss']:.3f}, val NLL "
-          f"{summary['last']['val_nll']:.3f}, val FDE@6s {summary['last']['val_FDE_6s']:.2f} m"
-          + (f"; {out['predicted']} test predictions -> {out['predictions']}" if "predicted" in out else ""))
+    print(
+        f"trained {summary['iterations']} iterations in {summary['seconds'] / 60:.1f} min ({summary['stopped']}, "
+        f"{summary['threads']} threads, {summary['device']}); best val NLL {summary['best_val_nll']:.3f} at iteration "
+        f"{summary['best_iteration']}; last train loss {summary['last']['train_loss']:.3f}, val NLL "
+        f"{summary['last']['val_nll']:.3f}, val FDE@6s {summary['last']['val_FDE_6s']:.2f} m"
+        + (f"; {out['predicted']} test predictions -> {out['predictions']}" if "predicted" in out else "")
+    )
     return 0
 
 
@@ -144,10 +170,19 @@ def cmd_predict(args) -> int:
     from mtpp.cli import provenance, write_json_atomic
 
     trained = run_dir / SUMMARY
-    write_json_atomic(Path(args.out).with_suffix(".json"), {  # how these predictions were made (read by mtpp.report)
-        "ckpt": str(ckpt), "overrides": samples.overrides, "split": args.split, "predicted": n, **samples.choices,
-        "predict_seconds": round(time.perf_counter() - t0, 1), **provenance(),
-        "trained": json.loads(trained.read_text()) if trained.is_file() else {}})
+    write_json_atomic(
+        Path(args.out).with_suffix(".json"),
+        {  # how these predictions were made (read by mtpp.report)
+            "ckpt": str(ckpt),
+            "overrides": samples.overrides,
+            "split": args.split,
+            "predicted": n,
+            **samples.choices,
+            "predict_seconds": round(time.perf_counter() - t0, 1),
+            **provenance(),
+            "trained": json.loads(trained.read_text()) if trained.is_file() else {},
+        },
+    )
     print(f"predicted {n} {args.split} samples with {ckpt} -> {args.out}")
     return 0
 
@@ -167,23 +202,56 @@ def cmd_crossval(args) -> int:
         tr = _index(tt, samples, pool.subset(set(train)), hp, augment=hp["augment"], node_freq_mult=args.node_freq_mult)
         va, te = _index(tt, samples, pool.subset({val}), hp), _index(tt, samples, pool.subset({test}), hp)
         print(f"fold test={test} val={val}: {len(tr)} train items, {len(va)} val, {len(te)} test", flush=True)
-        s = fit(tr, va, _fit_config(args), fold_dir, resume=args.resume and (fold_dir / "checkpoints" / "last.pt").is_file())
+        s = fit(
+            tr, va, _fit_config(args), fold_dir, resume=args.resume and (fold_dir / "checkpoints" / "last.pt").is_file()
+        )
         model, _ = load_model(tt, te.env, fold_dir / "checkpoints" / "best.pt", args.device)
         paths.append(most_likely(model, te))
         keys += te.items
-        folds.append({"test": test, "val": val, "train": train, **{k: s[k] for k in (
-            "iterations", "seconds", "stopped", "best_iteration", "best_val_nll", "train_samples", "val_samples")},
-            "last_train_loss": s["last"]["train_loss"], "last_val_nll": s["last"]["val_nll"],
-            "test_samples": len(te)})
+        folds.append(
+            {
+                "test": test,
+                "val": val,
+                "train": train,
+                **{
+                    k: s[k]
+                    for k in (
+                        "iterations",
+                        "seconds",
+                        "stopped",
+                        "best_iteration",
+                        "best_val_nll",
+                        "train_samples",
+                        "val_samples",
+                    )
+                },
+                "last_train_loss": s["last"]["train_loss"],
+                "last_val_nll": s["last"]["val_nll"],
+                "test_samples": len(te),
+            }
+        )
     out = Path(args.out) if args.out else run_dir / "predictions.npz"
     allp = np.concatenate(paths)
     write_predictions(out, [i.key[0] for i in keys], [i.key[1] for i in keys], [i.key[2] for i in keys], allp[:, None])
     total = {"iterations": sum(f["iterations"] for f in folds), "seconds": round(sum(f["seconds"] for f in folds), 1)}
-    _summary(run_dir, {"overrides": list(args.overrides), **samples.choices, "folds": folds, **total,
-                       "device": args.device, "threads": _threads(), "fit": vars(_fit_config(args)),
-                       "predictions": str(out), "predicted": len(keys)})
-    print(f"leave-one-scene-out over {len(folds)} scenes: {total['iterations']} iterations in "
-          f"{total['seconds'] / 60:.1f} min; {len(keys)} pooled predictions -> {out}")
+    _summary(
+        run_dir,
+        {
+            "overrides": list(args.overrides),
+            **samples.choices,
+            "folds": folds,
+            **total,
+            "device": args.device,
+            "threads": _threads(),
+            "fit": vars(_fit_config(args)),
+            "predictions": str(out),
+            "predicted": len(keys),
+        },
+    )
+    print(
+        f"leave-one-scene-out over {len(folds)} scenes: {total['iterations']} iterations in "
+        f"{total['seconds'] / 60:.1f} min; {len(keys)} pooled predictions -> {out}"
+    )
     return 0
 
 
@@ -212,19 +280,30 @@ def _training_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("--seed", type=int, default=0)
     g.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
     g.add_argument("--no-augment", action="store_true", help="no random 15° rotation of training scenes")
-    g.add_argument("--node-freq-mult", action="store_true",
-                   help="the official curvature-based node frequency multiplier (off: each MTPP sample once)")
-    g.add_argument("--max-history", type=int, default=None, help="history keyframes (default 4 = MTPP's 2 s; official 8)")
+    g.add_argument(
+        "--node-freq-mult",
+        action="store_true",
+        help="the official curvature-based node frequency multiplier (off: each MTPP sample once)",
+    )
+    g.add_argument(
+        "--max-history", type=int, default=None, help="history keyframes (default 4 = MTPP's 2 s; official 8)"
+    )
     g.add_argument("--resume", action="store_true", help="continue from <run-dir>/checkpoints/last.pt")
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="python -m mtpp.baselines.trajectron", description=__doc__.split("\n")[0],
-                                formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__)
+    p = argparse.ArgumentParser(
+        prog="python -m mtpp.baselines.trajectron",
+        description=__doc__.split("\n")[0],
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog=__doc__,
+    )
     sub = p.add_subparsers(dest="command", required=True)
-    for name, fn, helptext in (("train", cmd_train, "train on the train split, validate on val, predict test"),
-                               ("predict", cmd_predict, "predict a split with a trained checkpoint"),
-                               ("crossval", cmd_crossval, "leave-one-scene-out over the scenes of a split")):
+    for name, fn, helptext in (
+        ("train", cmd_train, "train on the train split, validate on val, predict test"),
+        ("predict", cmd_predict, "predict a split with a trained checkpoint"),
+        ("crossval", cmd_crossval, "leave-one-scene-out over the scenes of a split"),
+    ):
         s = sub.add_parser(name, help=helptext)
         s.set_defaults(fn=fn)
         s.add_argument("--run-dir", required=True, help="run folder: checkpoints/, curve.csv, tb/, trajectron.json")

@@ -6,6 +6,7 @@ and split (`MTPPDataModule`), so Trajectron++ trains on exactly MTPP's training 
 samples `mtpp.compare` scores. Targets are the cache's futures in world coordinates (raw annotations by default,
 `data.process.target`), the same MTPP learns and is scored on; inputs are made by the same `input_positions`.
 """
+
 from __future__ import annotations
 
 import logging
@@ -29,7 +30,7 @@ class SplitSamples:
     def __len__(self) -> int:
         return len(self.keys)
 
-    def subset(self, scenes: set[str]) -> "SplitSamples":
+    def subset(self, scenes: set[str]) -> SplitSamples:
         keep = [i for i, k in enumerate(self.keys) if k[0] in scenes]
         return SplitSamples([self.keys[i] for i in keep], self.future[keep])
 
@@ -98,8 +99,16 @@ def load_samples(overrides: list[str], splits: tuple[str, ...] = ("train", "val"
         raise DataError(f"the source of the cache {dm.cache_folder} no longer yields scene(s) {sorted(lost)[:3]}")
     p = dm.process
     log.info("MTPP samples per split: %s (%d scenes)", {k: len(v) for k, v in out.items()}, len(scenes))
-    return SampleSet(out, scenes, p.smoothing, dict(p.smoothing_kwargs), p.history_steps, p.future_steps,
-                     dict(dm.evaluation_choices), list(overrides))
+    return SampleSet(
+        out,
+        scenes,
+        p.smoothing,
+        dict(p.smoothing_kwargs),
+        p.history_steps,
+        p.future_steps,
+        dict(dm.evaluation_choices),
+        list(overrides),
+    )
 
 
 def leave_one_scene_out(samples: SplitSamples) -> list[tuple[str, str, list[str]]]:
