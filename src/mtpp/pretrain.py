@@ -79,8 +79,15 @@ def code_fingerprint() -> str:
     """md5 of the source that decides what a pre-training learns (models, data, the world generator, training):
     a commit elsewhere (docs, reports, other baselines) keeps the cache, a change there retrains."""
     root = Path(__file__).resolve().parent
-    files = sorted([*root.glob("models/*.py"), *root.glob("data/*.py"), *root.glob("sources/**/*.py"),
-                    root / "train.py", root / "pretrain.py"])
+    files = sorted(
+        [
+            *root.glob("models/*.py"),
+            *root.glob("data/*.py"),
+            *root.glob("sources/**/*.py"),
+            root / "train.py",
+            root / "pretrain.py",
+        ]
+    )
     return hashlib.md5(b"".join(p.read_bytes() for p in files)).hexdigest()[:12]
 
 
