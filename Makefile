@@ -39,6 +39,7 @@ results: $(STAMP)
 # Lint (ruff, configured in pyproject.toml), as CI runs it.
 lint: $(STAMP)
 	$(BIN)/ruff check .
+	$(BIN)/ruff format --check .
 
 # The test suite CI runs (slow tests excluded; `make test-all` runs them too).
 test: $(STAMP)

@@ -117,7 +117,7 @@ class NuScenesSource:
         self.lane_resolution = float(lane_resolution)
         self.lane_polygons = lane_polygons
         self._check_tables()
-        from nuscenes import NuScenes  # noqa: deferred, the devkit import is slow
+        from nuscenes import NuScenes  # deferred: the devkit import is slow
 
         try:
             self.nusc = NuScenes(version=version, dataroot=str(self.dataroot), verbose=False)
