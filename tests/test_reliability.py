@@ -18,6 +18,7 @@ import lightning as L
 import numpy as np
 import pytest
 import torch
+from conftest import TINY_MODEL as CONFTEST_TINY_MODEL
 
 from mtpp.callbacks import FiniteLossGuard
 from mtpp.data.cache import MARKER, is_complete
@@ -27,18 +28,7 @@ from mtpp.errors import TrainingError
 from mtpp.models.module import MTPPModule
 
 ROOT = Path(__file__).resolve().parents[1]
-TINY_MODEL = dict(
-    d_model=16,
-    encoder_layers=1,
-    decoder_layers=1,
-    heads=2,
-    ff_dim=32,
-    fusion_dim=32,
-    map_dim=8,
-    classifier_dim=16,
-    generator_dim=16,
-    plot_every_n_epochs=0,
-)
+TINY_MODEL = {**CONFTEST_TINY_MODEL, "plot_every_n_epochs": 0}
 
 
 def source(root: Path) -> dict:
