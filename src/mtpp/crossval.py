@@ -21,7 +21,8 @@ import subprocess
 import sys
 from pathlib import Path
 
-HORIZONS = (1, 2, 3, 4, 5, 6)
+from mtpp.metrics import HORIZONS_S
+
 BASELINES = ("cv", "ca", "ctrv", "kalman")
 METHODS = {
     "recipe": ["experiment=real"],
@@ -129,7 +130,7 @@ def pooled(folds: dict[str, dict]) -> dict[str, dict[str, float]]:
             n = int(m["data/samples_test"])
             total += n
             for kind in ("ADE", "FDE"):
-                for t in HORIZONS:
+                for t in HORIZONS_S:
                     key = f"{kind}_{t}s"
                     sums[key] = sums.get(key, 0.0) + n * float(m[prefix + key])
             for key in ("lane_acc", "lane_acc_middle"):
@@ -149,7 +150,7 @@ def table(results: dict[str, dict[str, dict[str, float]]]) -> str:
             if name != "MTPP":
                 baselines.setdefault(name, r)
     rows += list(baselines.items())
-    cols = [f"ADE@{t}s" for t in HORIZONS] + [f"FDE@{t}s" for t in HORIZONS]
+    cols = [f"ADE@{t}s" for t in HORIZONS_S] + [f"FDE@{t}s" for t in HORIZONS_S]
     best = {c: min(r[c.replace("@", "_")] for _n, r in rows) for c in cols}
     lines = [
         "| method | " + " | ".join(cols) + " | lane acc (always middle) | samples |",

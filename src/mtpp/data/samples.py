@@ -288,7 +288,7 @@ def process_scene(scene: Scene, cfg: ProcessConfig) -> tuple[dict[str, np.ndarra
     rows: dict[str, list] = {k: [] for k in ARRAY_FIELDS if k not in ("scene", "raster")}
     instances: list[str] = []
     for inst, track in scene.tracks.items():
-        if not track.is_vehicle or track.category == "vehicle.ego":
+        if not track.is_other_vehicle:
             counts["tracks_not_vehicle"] += 1
             continue
         finite, xy_in, xy_target = track_series(track, scene.dt, cfg)

@@ -23,6 +23,7 @@ import numpy as np
 NUSC_DT: Final[float] = 0.5  # s, the nuScenes keyframe period (2 Hz)
 MAX_GAP_STEPS: Final[int] = 20  # slots (10 s at 2 Hz): a longer jump cuts the timeline
 HEADING_MIN_DISPLACEMENT_M: Final[float] = 2.0  # m, shortest past displacement a fallback heading is taken from
+EGO_CATEGORY: Final[str] = "vehicle.ego"  # the recording vehicle, kept as a track by sources that have it
 
 
 @dataclass
@@ -37,6 +38,11 @@ class Track:
     @property
     def is_vehicle(self) -> bool:
         return self.category.startswith("vehicle.")
+
+    @property
+    def is_other_vehicle(self) -> bool:
+        """A vehicle that is not the ego: the agents predicted, scored and counted."""
+        return self.is_vehicle and self.category != EGO_CATEGORY
 
 
 @dataclass

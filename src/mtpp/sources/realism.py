@@ -40,7 +40,6 @@ STATIONARY_M = 1.0  # m in the 8 s window
 ON_LANE_M = 2.0  # m from a centreline: the windows lane processing can keep (data.process.on_lane_distance)
 TURN_DEG = 30.0
 GO_MPS, STOP_MPS = 2.0, 0.5
-EGO_CATEGORY = "vehicle.ego"
 
 # name -> (label, format); the order of the printed table
 STATS = {
@@ -97,7 +96,7 @@ def scene_windows(scene: Scene) -> dict[str, np.ndarray]:
     }
     span = HISTORY + FUTURE + 1
     for track in scene.tracks.values():
-        if not track.is_vehicle or track.category == EGO_CATEGORY:
+        if not track.is_other_vehicle:
             continue
         ok = np.convolve(track.valid.astype(int), np.ones(span, int), "valid") == span  # window start is valid
         starts = np.flatnonzero(ok & np.isfinite(track.xy).all(1)[: len(ok)])
@@ -132,7 +131,7 @@ def statistics(scenes: Iterable[Scene]) -> dict[str, float]:
     parts, vehicles, n_scenes = [], 0, 0
     for scene in scenes:
         n_scenes += 1
-        vehicles += sum(t.is_vehicle and t.category != EGO_CATEGORY for t in scene.tracks.values())
+        vehicles += sum(t.is_other_vehicle for t in scene.tracks.values())
         parts.append(scene_windows(scene))
     if not parts:
         raise MTPPError("the source yielded no scenes")

@@ -49,13 +49,21 @@ import numpy as np
 import shapely
 from scipy.spatial import cKDTree
 
-from mtpp.data.scene import NUSC_DT, LaneGraph, Scene, Track, fill_headings, regular_timestamps, timeline_slots
+from mtpp.data.scene import (
+    EGO_CATEGORY,
+    NUSC_DT,
+    LaneGraph,
+    Scene,
+    Track,
+    fill_headings,
+    regular_timestamps,
+    timeline_slots,
+)
 from mtpp.errors import DataError
 
 log = logging.getLogger(__name__)
 
 SCENARIO_KEYS: Final[tuple[str, ...]] = ("tracks", "map_features", "metadata")
-EGO_CATEGORY: Final[str] = "vehicle.ego"
 FALLBACK_LANE_WIDTH_M: Final[float] = 3.5  # m, width of a buffered centreline without polygon
 SCENARIONET_TYPE_TO_CATEGORY: Final[dict[str, str]] = {
     "VEHICLE": "vehicle.car",

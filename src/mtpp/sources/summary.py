@@ -76,7 +76,7 @@ def summarize(scenes: Iterable[Scene]) -> dict:
     """Per scene (name, map, keyframes, vehicles, other agents, lanes, lanes with successors), and totals."""
     rows = []
     for s in scenes:
-        vehicles = [t for t in s.tracks.values() if t.is_vehicle and t.category != "vehicle.ego"]
+        vehicles = [t for t in s.tracks.values() if t.is_other_vehicle]
         with_succ = sum(1 for v in s.lanes.successors.values() if v)
         rows.append(
             (s.name, s.map_name, s.num_steps, len(vehicles), len(s.tracks) - len(vehicles), len(s.lanes), with_succ)

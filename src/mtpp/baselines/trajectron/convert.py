@@ -40,10 +40,9 @@ from mtpp.baselines.trajectron.config import (
     VEHICLE_COLUMNS,
     standardization,
 )
-from mtpp.data.scene import Scene
+from mtpp.data.scene import EGO_CATEGORY, Scene
 from mtpp.data.smoothing import input_positions, valid_segments
 
-EGO_CATEGORY = "vehicle.ego"
 STATIONARY_PATH_M = 1.0  # process_data.py: path length below this -> "not moving"
 HEADING_MIN_SPEED = 1.0  # m/s, process_data.py: heading x/y only where |v| > 1
 

@@ -1,5 +1,6 @@
 """Synthetic traffic world written in the exact nuScenes on-disk format (tables + map expansion), so the
-real devkit (`NuScenes`, `NuScenesMap`, `PredictHelper`) loads it. Knows nothing of mtpp.data.
+real devkit (`NuScenes`, `NuScenesMap`, `PredictHelper`) loads it. Knows nothing of mtpp.data (the table list
+it writes is the one the nuScenes source checks, `mtpp.sources.nusc.TABLES`).
 
     generate_world(out_dir, scenes=60, seed=0) -> summary dict
     ensure_world(root, **params) -> dataroot (generated once per parameter set, atomically)

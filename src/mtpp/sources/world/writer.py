@@ -15,6 +15,7 @@ import numpy as np
 from PIL import Image
 from shapely.geometry import Polygon
 
+from mtpp.sources.nusc import TABLES  # the 13 tables the devkit loads
 from mtpp.sources.world.geometry import arcline_records
 from mtpp.sources.world.roads import Town
 from mtpp.sources.world.shapes import TownShapes
@@ -209,24 +210,7 @@ def write_maps(dataroot: Path, towns: dict[str, tuple[Town, TownShapes]], salt: 
 
 def write_tables(dataroot: Path, version: str, scenes: list[tuple[str, str, SceneSim]], salt: str) -> dict:
     """The 13 tables and prediction_scenes.json. scenes: (scene name, map name, simulation) in order."""
-    T: dict[str, list] = {
-        k: []
-        for k in (
-            "category",
-            "attribute",
-            "visibility",
-            "instance",
-            "sensor",
-            "calibrated_sensor",
-            "ego_pose",
-            "log",
-            "scene",
-            "sample",
-            "sample_data",
-            "sample_annotation",
-            "map",
-        )
-    }
+    T: dict[str, list] = {k: [] for k in TABLES}
     cat_tok = {c: token(salt, "category", c) for c in CATEGORIES}
     T["category"] = [
         {"token": cat_tok[c], "name": c, "description": f"synthetic {c}", "index": i} for i, c in enumerate(CATEGORIES)
