@@ -55,6 +55,8 @@ def test_statistics_have_known_values():
     assert st["lane_distance_p50"] == pytest.approx(0.25)  # 0.5 m (cruise) and 0 (turner)
     assert st["onlane_moving_share"] == 1.0  # the standing boxes are 8-9 m from the lane
     assert st["cv_fde6"] == pytest.approx(4 * 12 * 0.01 / 16)  # exact except the jitter windows: 12 x 0.01 m
+    assert st["fast_share"] == 0.5  # the cruiser's 4 windows of the 8 moving ones are faster than 8 m/s
+    assert st["cv_fde6_fast"] == pytest.approx(0.0)  # and CV is exact on them
 
 
 def test_stop_and_go_and_cv_error():
@@ -65,6 +67,7 @@ def test_stop_and_go_and_cv_error():
     assert st["stop_and_go"] == 1.0
     cv = [abs((x[s + 4] + 12 * (x[s + 4] - x[s + 3])) - x[s + 16]) for s in range(4)]
     assert st["cv_fde6"] == pytest.approx(np.mean(cv))
+    assert st["fast_share"] == 0.0 and np.isnan(st["cv_fde6_fast"])  # 8 m/s is not faster than 8 m/s
 
 
 def _world_stats(tmp_path: Path, name: str, **params) -> dict[str, float]:

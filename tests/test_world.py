@@ -203,3 +203,38 @@ def test_deterministic_and_ensure_world(tmp_path):
     assert (first / "_COMPLETE").is_file() and (first / "v1.0-trainval" / "scene.json").is_file()
     assert ensure_world(root, **dict(params, seed=6)) != first
     assert not list(root.glob(".*tmp*"))
+
+
+def test_driving_ego_moves_with_the_traffic_and_is_not_annotated():
+    town = build_town("boston-seaport", CANVAS["boston-seaport"], np.random.default_rng(3), nx=4, ny=3)
+    standing = simulate_scene(town, np.random.default_rng(1), num_keyframes=20, behaviour=Behaviour(ego_driving=0.0))
+    assert np.ptp(standing.ego[:, :2], axis=0).max() == 0.0  # a static ego point
+    sim = simulate_scene(town, np.random.default_rng(1), num_keyframes=20, behaviour=Behaviour(ego_driving=1.0))
+    path = np.linalg.norm(np.diff(sim.ego[:, :2], axis=0), axis=1).sum()  # m driven in 9.5 s
+    assert path > 10.0
+    # the ego car is taken out of the annotations: no vehicle box sits on the ego at every keyframe
+    full = [a for a in sim.agents if a.category.startswith("vehicle.") and a.first == 0 and len(a.xy) == 20]
+    assert all(np.linalg.norm(a.xy - sim.ego[:, :2], axis=1).min() > 0.5 for a in full)
+    # agents are seen from where the ego is at each keyframe, not from where it started
+    for a in sim.agents:
+        ego_xy = sim.ego[a.first : a.first + len(a.xy), :2]
+        assert np.linalg.norm(a.xy - ego_xy, axis=1).max() < 90.0 + 1.0
+
+
+def test_block_length_sets_the_street_grid():
+    short = build_town("boston-seaport", CANVAS["boston-seaport"], np.random.default_rng(3), nx=4, ny=3)
+    long = build_town(
+        "boston-seaport", CANVAS["boston-seaport"], np.random.default_rng(3), nx=4, ny=3, block=(230.0, 260.0)
+    )
+    between = [np.linalg.norm(j.center - short.junctions[0].center) for j in short.junctions[1:]]
+    between_long = [np.linalg.norm(j.center - long.junctions[0].center) for j in long.junctions[1:]]
+    assert min(between_long) > 1.3 * min(between) and min(between_long) >= 230.0 * 105.0 / 115.0 - 1.0
+
+
+def test_new_knobs_at_their_defaults_keep_the_world_key(tmp_path):
+    from mtpp.sources.world import world_folder
+
+    base = world_folder(tmp_path, scenes=2)
+    assert world_folder(tmp_path, scenes=2, block=[115.0, 165.0], ego_driving=0.0) == base
+    assert world_folder(tmp_path, scenes=2, ego_driving=0.5) != base
+    assert world_folder(tmp_path, scenes=2, block=(150.0, 200.0)) != base

@@ -15,7 +15,8 @@ raw annotations, without smoothing:
     stop-and-go       speed at t > 2 m/s and, within the 6 s, a speed < 0.5 m/s; among windows with speed > 2 m/s
     lane distance     distance of x[t] to the nearest lane or connector centreline (m), of moving windows
     on-lane moving    the moving share among windows within 2 m of a centreline (those MTPP's samples come from)
-    CV FDE@6s         |x[t] + 12 (x[t] - x[t-1]) - x[t+12]| (m), over all windows
+    CV FDE@6s         |x[t] + 12 (x[t] - x[t-1]) - x[t+12]| (m), over all windows; also over the fast windows
+                      (moving, speed > 8 m/s): how often fast traffic brakes or turns
 
 `BOUNDS` are the ratios to the real scenes that the default world must meet (checked by `within_bounds`).
 """
@@ -40,6 +41,7 @@ STATIONARY_M = 1.0  # m in the 8 s window
 ON_LANE_M = 2.0  # m from a centreline: the windows lane processing can keep (data.process.on_lane_distance)
 TURN_DEG = 30.0
 GO_MPS, STOP_MPS = 2.0, 0.5
+FAST_MPS = 8.0  # m/s at the current keyframe: the fast windows, whose CV error says how eventful fast driving is
 
 # name -> (label, format); the order of the printed table
 STATS = {
@@ -59,6 +61,8 @@ STATS = {
     "lane_distance_p50": ("moving: distance to centreline p50 (m)", "{:.2f}"),
     "lane_distance_p90": ("moving: distance to centreline p90 (m)", "{:.2f}"),
     "cv_fde6": ("CV FDE@6s over all windows (m)", "{:.2f}"),
+    "fast_share": ("fast share (> 8 m/s) among moving", "{:.1%}"),
+    "cv_fde6_fast": ("CV FDE@6s of fast windows (m)", "{:.2f}"),
 }
 # statistic -> (lowest, highest) ratio of a source to the real scenes (issue "Real traffic")
 BOUNDS = {
@@ -70,6 +74,7 @@ BOUNDS = {
     "noise_p90": (0.5, 2.0),
     "lane_distance_p50": (0.5, 2.0),
     "cv_fde6": (0.7, 1.4),
+    "speed_p90": (0.7, 1.4),  # not in the issue's list: the fast tail decides the fast-road scenes
 }
 
 
@@ -138,6 +143,7 @@ def statistics(scenes: Iterable[Scene]) -> dict[str, float]:
     w = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
     moving, still = w["moved6"] > MOVING_M, w["moved8"] < STATIONARY_M
     going = w["speed"] > GO_MPS
+    fast = moving & (w["speed"] > FAST_MPS)
 
     def q(x: np.ndarray, p: float) -> float:
         x = x[np.isfinite(x)]
@@ -164,6 +170,8 @@ def statistics(scenes: Iterable[Scene]) -> dict[str, float]:
         "lane_distance_p50": q(w["lane_distance"][moving], 50),
         "lane_distance_p90": q(w["lane_distance"][moving], 90),
         "cv_fde6": float(w["cv_fde6"].mean()) if len(moving) else math.nan,
+        "fast_share": share(w["speed"] > FAST_MPS, moving),
+        "cv_fde6_fast": float(w["cv_fde6"][fast].mean()) if fast.any() else math.nan,
     }
 
 

@@ -9,8 +9,8 @@ it writes is the one the nuScenes source checks, `mtpp.sources.nusc.TABLES`).
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
-import inspect
 import json
 import os
 import shutil
@@ -50,6 +50,7 @@ WORLD_RANGES = {
     "parked": (0.0, 200.0, False),
     "parked_on_lane": (0.0, 1.0, False),
     "pedestrians": (0.0, 200.0, False),
+    "ego_driving": (0.0, 1.0, False),
 }
 
 
@@ -57,7 +58,7 @@ def check_world_params(params: dict, prefix: str = "world.") -> None:
     """Raise ConfigError for an unknown key or a value outside its range (names `<prefix><key>`)."""
     from mtpp.errors import ConfigError
 
-    known = [k for k in inspect.signature(generate_world).parameters if k != "out_dir"]
+    known = list(world_defaults())
     for key, value in params.items():
         name = key.replace("_", "-") if prefix == "--" else key  # command-line flags have dashes
         if key not in known:
@@ -76,16 +77,21 @@ def check_world_params(params: dict, prefix: str = "world.") -> None:
         maps = params["maps"]
         if isinstance(maps, str) or not maps or any(m not in MAP_NAMES for m in maps):
             raise ConfigError(f"{prefix}maps={maps!r}: must be a non-empty list of {list(MAP_NAMES)}")
-    for key, what in (("speed", "desired speeds in m/s"), ("accel", "largest accelerations in m/s^2")):
+    for key, what, top in (
+        ("speed", "desired speeds in m/s", 30),
+        ("accel", "largest accelerations in m/s^2", 30),
+        ("block", "block lengths in m", 400),
+    ):
         v = params.get(key)
         if v is not None and (
             isinstance(v, str)
             or not hasattr(v, "__len__")
             or len(v) != 2
             or any(not isinstance(x, (int, float)) or isinstance(x, bool) for x in v)
-            or not 0 < v[0] <= v[1] <= 30
+            or not (60 if key == "block" else 0) < v[0] <= v[1] <= top
         ):
-            raise ConfigError(f"{prefix}{key}={v!r}: must be [low, high] {what}, 0 < low <= high <= 30")
+            low = 60 if key == "block" else 0
+            raise ConfigError(f"{prefix}{key}={v!r}: must be [low, high] {what}, {low} < low <= high <= {top}")
     if "grid" in params:
         g = params["grid"]
         if isinstance(g, str) or len(g) != 2 or any(not isinstance(n, int) or isinstance(n, bool) or n < 2 for n in g):
@@ -107,42 +113,42 @@ def scene_names(n: int, rng: np.random.Generator) -> list[str]:
     return [names[i] for i in rng.permutation(len(names))]
 
 
-def generate_world(
-    out_dir: str | os.PathLike,
-    *,
-    scenes: int = 60,
-    seed: int = 0,
-    keyframes: int = 40,
-    density: float = 9.0,
-    missing_connectors: float = 0.05,
-    turn_ratio: float = 0.35,
-    noise: float = 0.04,
-    lane_change_prob: float = 0.3,
-    speed: tuple[float, float] = (7.0, 20.0),
-    accel: tuple[float, float] = (0.8, 1.6),
-    signalised: float = 0.4,
-    lateral_offset: float = 0.5,
-    lateral_drift: float = 0.25,
-    corner_cut: float = 1.0,
-    noise_bias: float = 0.1,
-    fixed_when_stopped: float = 0.6,
-    stationary_noise: float = 0.012,
-    parked: float = 24.0,
-    parked_on_lane: float = 0.25,
-    pedestrians: float = 8.0,
-    maps: tuple[str, ...] = ("boston-seaport", "singapore-onenorth"),
-    grid: tuple[int, int] = (5, 4),
-    version: str = "v1.0-trainval",
-) -> dict:
+# the generator's own parameters (the traffic and annotation ones are the fields of `traffic.Behaviour`)
+GENERATOR_DEFAULTS = {
+    "scenes": 60,
+    "seed": 0,
+    "keyframes": 40,
+    "missing_connectors": 0.05,
+    "maps": ("boston-seaport", "singapore-onenorth"),
+    "grid": (5, 4),
+    "block": (115.0, 165.0),
+    "version": "v1.0-trainval",
+}
+
+
+def world_defaults() -> dict:
+    """Every world parameter with its default: the generator's, then `traffic.Behaviour`'s (one place each)."""
+    return {**GENERATOR_DEFAULTS, **{f.name: f.default for f in dataclasses.fields(Behaviour)}}
+
+
+def generate_world(out_dir: str | os.PathLike, **params) -> dict:
     """Write a world of `scenes` scenes of `keyframes` samples (0.5 s apart) into out_dir (the dataroot).
 
-    missing_connectors: fraction of lane connectors left out of the map. The traffic and annotation
-    parameters (density, turn_ratio, noise, lane_change_prob, speed, signalised, lateral_offset,
-    lateral_drift, corner_cut, noise_bias, fixed_when_stopped, stationary_noise, parked, parked_on_lane,
-    pedestrians) are
-    those of `traffic.Behaviour`, which documents each. Scenes are spread over `maps` (round robin); the other
-    map names get empty but valid expansion files. Returns a summary dict.
+    params: any of `world_defaults()`. missing_connectors: fraction of lane connectors left out of the map; the
+    traffic and annotation parameters (density, turn_ratio, speed, ..., ego_driving) are the fields of
+    `traffic.Behaviour`, which documents each. Scenes are spread over `maps` (round robin); the other map names
+    get empty but valid expansion files. Returns a summary dict.
     """
+    unknown = sorted(set(params) - set(world_defaults()))
+    if unknown:
+        raise TypeError(f"generate_world: unknown parameter(s) {unknown}")
+    p = {**world_defaults(), **params}
+    scenes, seed, keyframes, maps, grid, version = (
+        p[k] for k in ("scenes", "seed", "keyframes", "maps", "grid", "version")
+    )
+    traffic = {f.name: p[f.name] for f in dataclasses.fields(Behaviour)}
+    for key in ("speed", "accel"):
+        traffic[key] = (float(traffic[key][0]), float(traffic[key][1]))
     t_start = time.perf_counter()
     for m in maps:
         if m not in MAP_NAMES:
@@ -160,29 +166,13 @@ def generate_world(
             np.random.default_rng([seed, 1, mi]),
             nx=grid[0],
             ny=grid[1],
-            missing_connectors=missing_connectors,
+            missing_connectors=p["missing_connectors"],
+            block=(float(p["block"][0]), float(p["block"][1])),
         )
         towns[m] = (town, town_shapes(town))
     write_maps(out, towns, salt)
     names = scene_names(scenes, np.random.default_rng([seed, 2]))
-    behaviour = Behaviour(
-        density=density,
-        turn_ratio=turn_ratio,
-        lane_change_prob=lane_change_prob,
-        speed=(float(speed[0]), float(speed[1])),
-        accel=(float(accel[0]), float(accel[1])),
-        signalised=signalised,
-        lateral_offset=lateral_offset,
-        lateral_drift=lateral_drift,
-        corner_cut=corner_cut,
-        noise=noise,
-        noise_bias=noise_bias,
-        fixed_when_stopped=fixed_when_stopped,
-        stationary_noise=stationary_noise,
-        parked=parked,
-        parked_on_lane=parked_on_lane,
-        pedestrians=pedestrians,
-    )
+    behaviour = Behaviour(**traffic)
     sims = []
     for si, name in enumerate(names):
         m = maps[si % len(maps)]
@@ -215,10 +205,16 @@ def generate_world(
     }
 
 
+# parameters added after generator version 2 whose defaults give that version's worlds bit for bit: they enter a
+# world's key only when set to something else, so the existing worlds (and the caches built on them) keep their keys
+KEY_IF_SET = {"block": (115.0, 165.0), "ego_driving": 0.0}
+
+
 def _params_key(params: dict) -> str:
-    bound = inspect.signature(generate_world).bind("x", **params)
-    bound.apply_defaults()
-    args = {k: v for k, v in bound.arguments.items() if k != "out_dir"}
+    args = {**world_defaults(), **params}
+    for k, default in KEY_IF_SET.items():
+        if args[k] == default or (isinstance(default, tuple) and list(args[k]) == list(default)):
+            del args[k]
     blob = json.dumps(args, sort_keys=True, default=list)
     if GENERATOR_VERSION > 1:  # version 1 worlds kept their keys
         blob += f"|generator-{GENERATOR_VERSION}"

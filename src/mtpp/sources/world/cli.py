@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from mtpp.errors import MTPPError
-from mtpp.sources.world import MAP_NAMES, check_world_params, generate_world
+from mtpp.sources.world import MAP_NAMES, check_world_params, generate_world, world_defaults
 from mtpp.sources.world.traffic import Behaviour
 
 _HELP = {
@@ -21,6 +21,7 @@ _HELP = {
     "seed": "random seed",
     "keyframes": "samples per scene (0.5 s apart)",
     "missing_connectors": "fraction of lane connectors left out of the map",
+    "block": "m, range of the street blocks' lengths along x (about 0.91 of it along y)",
 }
 # the help of each traffic parameter is its comment in `Behaviour` (one place documents it)
 _COMMENTS = re.findall(r"^    (\w+): [^=]+= [^#]+#\s*(.+)$", inspect.getsource(Behaviour), re.M)
@@ -95,10 +96,10 @@ def plot_world(
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="mtpp-world", description=__doc__)
     ap.add_argument("--out", required=True, help="dataroot folder to write")
-    for name, param in inspect.signature(generate_world).parameters.items():  # one flag per world parameter
-        if name in ("out_dir", "maps", "version", "grid"):
+    for name, default in world_defaults().items():  # one flag per world parameter
+        if name in ("maps", "version", "grid"):
             continue
-        flag, default = "--" + name.replace("_", "-"), param.default
+        flag = "--" + name.replace("_", "-")
         if isinstance(default, tuple):
             ap.add_argument(
                 flag,
@@ -119,8 +120,9 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     params = {k: v for k, v in vars(args).items() if k not in ("out", "plot")}
     params["maps"], params["grid"] = tuple(args.maps), tuple(args.grid)
-    for key in ("speed", "accel"):
-        params[key] = tuple(params[key])
+    for key, default in world_defaults().items():
+        if isinstance(default, tuple) and key in params:
+            params[key] = tuple(params[key])
     try:
         check_world_params(params, prefix="--")
         out = Path(args.out)

@@ -123,14 +123,16 @@ def build_town(
     nx: int = 5,
     ny: int = 4,
     missing_connectors: float = 0.05,
+    block: tuple[float, float] = (115.0, 165.0),
 ) -> Town:
-    """A rotated nx x ny street grid placed inside the map canvas (W, H) in metres."""
+    """A rotated nx x ny street grid placed inside the map canvas (W, H) in metres; blocks are `block` m long
+    along x (a range), about 0.91 of that along y."""
     w = float(rng.uniform(3.3, 3.7))
     alpha = float(rng.uniform(-0.6, 0.6))
     e1 = np.array([math.cos(alpha), math.sin(alpha)])
     e2 = np.array([-math.sin(alpha), math.cos(alpha)])
-    xs = np.concatenate([[0.0], np.cumsum(rng.uniform(115.0, 165.0, nx - 1))])
-    ys = np.concatenate([[0.0], np.cumsum(rng.uniform(105.0, 150.0, ny - 1))])
+    xs = np.concatenate([[0.0], np.cumsum(rng.uniform(block[0], block[1], nx - 1))])
+    ys = np.concatenate([[0.0], np.cumsum(rng.uniform(block[0] * 105.0 / 115.0, block[1] * 150.0 / 165.0, ny - 1))])
     center = np.array(canvas) / 2 + rng.uniform(-60.0, 60.0, 2)
     origin = center - xs[-1] / 2 * e1 - ys[-1] / 2 * e2
     node = {(i, j): origin + xs[i] * e1 + ys[j] * e2 for i in range(nx) for j in range(ny)}

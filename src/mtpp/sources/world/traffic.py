@@ -42,7 +42,7 @@ class Agent:
 @dataclass
 class SceneSim:
     agents: list[Agent]
-    ego: np.ndarray  # (K, 3) x, y, yaw of the (static) ego point
+    ego: np.ndarray  # (K, 3) x, y, yaw of the ego at each keyframe (driving or standing)
     turns: int  # junction movements planned: left or right
     straights: int  # junction movements planned: straight
 
@@ -141,6 +141,7 @@ class Behaviour:
     parked: float = 24.0  # mean number of parked cars per scene (fewer where the strips near the ego are full)
     parked_on_lane: float = 0.25  # share of them parked at the lane edge (1.5-2 m from the outer lane's centreline)
     pedestrians: float = 8.0  # mean number of pedestrians per scene
+    ego_driving: float = 0.0  # share of scenes whose ego drives with the traffic (the others: it stands)
 
 
 def simulate_scene(
@@ -360,13 +361,31 @@ def _observe(
     bh: Behaviour,
     obs_radius: float,
 ) -> SceneSim:
-    """Agents seen from a static ego point, with annotation noise; adds parked cars and pedestrians."""
-    if rng.random() < 0.6:
-        focal = town.junctions[int(rng.integers(len(town.junctions)))].center + rng.uniform(-12, 12, 2)
+    """Agents seen from the ego, with annotation noise; adds parked cars and pedestrians.
+
+    The ego drives in an `ego_driving` share of scenes: it is one of the simulated cars present at every keyframe
+    (taken out of the annotations), so vehicles moving with it stay in view as they do in recorded data. Otherwise
+    it stands at a junction (60 %) or in the middle of a road."""
+    cars = [
+        i for i in range(fleet.n) if fleet.cat[i] == "vehicle.car" and not np.isnan(fleet.rec[i, :, 0]).any()
+    ]  # candidates for a driving ego: cars in the town for the whole scene
+    drives = bh.ego_driving > 0 and bool(cars) and rng.random() < bh.ego_driving  # (no draw when off)
+    ego_id = int(cars[int(rng.integers(len(cars)))]) if drives else -1
+    if ego_id >= 0:
+        ego = fleet.rec[ego_id, :, :3].copy()  # (K, 3) x, y, yaw
     else:
-        g = town.geoms[town.roads[int(rng.integers(len(town.roads)))].geoms[1]]
-        focal = g.poses[len(g.s) // 2, :2] + rng.uniform(-5, 5, 2)
-    ego = np.tile([focal[0], focal[1], float(rng.uniform(-math.pi, math.pi))], (K, 1))
+        if rng.random() < 0.6:
+            focal = town.junctions[int(rng.integers(len(town.junctions)))].center + rng.uniform(-12, 12, 2)
+        else:
+            g = town.geoms[town.roads[int(rng.integers(len(town.roads)))].geoms[1]]
+            focal = g.poses[len(g.s) // 2, :2] + rng.uniform(-5, 5, 2)
+        ego = np.tile([focal[0], focal[1], float(rng.uniform(-math.pi, math.pi))], (K, 1))
+    route = cKDTree(ego[:, :2])  # the ego's positions: what is near them is what it sees
+
+    def seen(xy: np.ndarray) -> np.ndarray:
+        """(K,) keyframe k's point xy[k] (K, 2) is within obs_radius of the ego at k."""
+        return np.hypot(xy[:, 0] - ego[:, 0], xy[:, 1] - ego[:, 1]) <= obs_radius
+
     agents: list[Agent] = []
 
     def noisy(xy: np.ndarray, yaw: np.ndarray, speed: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -384,8 +403,10 @@ def _observe(
         return xy, yaw
 
     for i in range(fleet.n):
+        if i == ego_id:
+            continue
         rec = fleet.rec[i]
-        vis = ~np.isnan(rec[:, 0]) & (np.hypot(rec[:, 0] - focal[0], rec[:, 1] - focal[1]) <= obs_radius)
+        vis = ~np.isnan(rec[:, 0]) & seen(rec[:, :2])
         edges = np.flatnonzero(np.diff(np.r_[0, vis.astype(int), 0]))
         w, length, h = SIZES[fleet.cat[i]]
         size = (w + float(rng.uniform(-0.1, 0.1)), float(fleet.len[i]), h + float(rng.uniform(-0.1, 0.1)))
@@ -413,7 +434,7 @@ def _observe(
     edge = rng.random(n_cand) < bh.parked_on_lane  # parked at the lane edge: 1.5-2 m from its centreline
     d_c = np.where(edge, outer - rng.uniform(1.5, 2.0, n_cand), strip)
     cand = _lerp_geom(G, np.array([p.geom for p in long_lanes])[pick], s_c, d_c)  # (n_cand, 4)
-    ok = (np.hypot(cand[:, 0] - focal[0], cand[:, 1] - focal[1]) <= obs_radius * 0.9) & (
+    ok = (route.query(cand[:, :2])[0] <= obs_radius * 0.9) & (
         lane_tree.query(cand[:, :2])[0] >= np.where(edge, 1.4, 3.0)
     )
     n_parked = int(rng.poisson(bh.parked))
@@ -425,10 +446,12 @@ def _observe(
         if placed and np.min(np.hypot(*(np.array(placed) - xy).T)) < 7.0:
             continue
         placed.append(xy)
-        xyn, yawn = noisy(np.tile(xy, (K, 1)), np.full(K, yaw), np.zeros(K))
-        agents.append(
-            Agent("vehicle.car", (1.9, float(rng.uniform(4.2, 4.9)), 1.6), 0, xyn, yawn, np.zeros(K), parked=True)
-        )
+        edges = np.flatnonzero(np.diff(np.r_[0, seen(np.tile(xy, (K, 1))).astype(int), 0]))  # (all K: standing ego)
+        size = None  # drawn after the first stretch's noise (the draw order of generator-2 worlds)
+        for a, b in zip(edges[::2], edges[1::2]):
+            xyn, yawn = noisy(np.tile(xy, (b - a, 1)), np.full(b - a, yaw), np.zeros(b - a))
+            size = size or (1.9, float(rng.uniform(4.2, 4.9)), 1.6)
+            agents.append(Agent("vehicle.car", size, int(a), xyn, yawn, np.zeros(b - a), parked=True))
 
     # pedestrians: walk back and forth along a sidewalk
     kt = np.arange(K) * 0.5
@@ -438,7 +461,7 @@ def _observe(
             g = road.geoms[1]
             length = town.geoms[g].s[-1]
             s0 = rng.uniform(3.0, length - 3.0)
-            if np.hypot(*(town.geoms[g].poses[int(s0 / G["h"][g]), :2] - focal)) < obs_radius * 0.8:
+            if route.query(town.geoms[g].poses[int(s0 / G["h"][g]), :2])[0] < obs_radius * 0.8:
                 break
         d = rng.choice([-1.0, 1.0]) * (road.half_width + WALKWAY_WIDTH / 2)
         speed = rng.uniform(1.0, 1.6) * rng.choice([-1.0, 1.0])
@@ -448,7 +471,7 @@ def _observe(
         pose = _lerp_geom(G, np.full(K, g), s, np.full(K, d))
         forward = (u < span) == (speed > 0)
         yaw = pose[:, 2] + np.where(forward, 0.0, math.pi)
-        vis = np.hypot(pose[:, 0] - focal[0], pose[:, 1] - focal[1]) <= obs_radius
+        vis = seen(pose[:, :2])
         edges = np.flatnonzero(np.diff(np.r_[0, vis.astype(int), 0]))
         for a, b in zip(edges[::2], edges[1::2]):
             xy, yw = noisy(pose[a:b, :2], yaw[a:b], np.full(b - a, abs(speed)))
