@@ -42,8 +42,8 @@ class Step:
 
 # Trajectron++ (mtpp.baselines.trajectron): trained on the main job's training samples (experiment=quick) to a
 # validation plateau, one thread, batch 128 (measured: samples/s hardly depends on the batch, so smaller batches give
-# more updates per minute), at most 90 min (the CPU budget; the plateau or the cap, whichever comes first: the budget is printed beside
-# the rows); on the real scenes, with that model and leave-one-scene-out (at most 3 min per fold).
+# more updates per minute), at most 90 min (the CPU budget: the plateau or the cap, whichever comes first; the
+# budget is printed beside the rows); on the real scenes, with that model and leave-one-scene-out (<= 3 min per fold).
 TPP = "python", "-m", "mtpp.baselines.trajectron"
 TPP_RUN = f"{ROOT}/trajectron-synthetic"
 TPP_TRAIN = ("--threads", "1", "--batch-size", "128", "--max-minutes", "90")
@@ -311,7 +311,7 @@ def main(argv: list[str] | None = None) -> None:
         "--run",
         action="store_true",
         help=f"delete {ROOT}, then run every step (on 2 cores: MTPP "
-        f"~40 min, Trajectron++ to a plateau within 90 min + ~15 min of real-scene folds, the cross-validation ~40 min)",
+        f"~40 min, Trajectron++ to a plateau within 90 min + ~15 min of real-scene folds, cross-validation ~40 min)",
     )
     p.add_argument(
         "--tables", action="store_true", help="with --run: also the paper's Tables 1, 2 and 5 (4 runs, ~10 min more)"
