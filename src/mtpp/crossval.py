@@ -40,6 +40,14 @@ METHODS = {
     "no-pretrain": ["experiment=real", "pretrain=null", "model.lr=5.0e-4"],
     "no-prior": ["experiment=real", "model.prior=none"],
     "paper-loss": ["experiment=real", "model.mse_scale=1.0", "model.label_smoothing=0.0"],
+    # beyond the recipe: every sample in its heading frame (motion along +x), so no rotation augmentation
+    "heading": ["experiment=real", "data.process.frame=heading", "data.rotation=false"],
+    "heading-pretrained-only": [
+        "experiment=real",
+        "data.process.frame=heading",
+        "data.rotation=false",
+        "trainer.max_epochs=0",
+    ],
 }
 LABELS = {
     "recipe": "MTPP (experiment=real)",
@@ -49,6 +57,8 @@ LABELS = {
     "no-pretrain": "recipe without pre-training",
     "no-prior": "recipe without the CV prior",
     "paper-loss": "recipe with the paper's loss (MSE in m², no smoothing)",
+    "heading": "recipe in the heading frame (no rotation augmentation)",
+    "heading-pretrained-only": "recipe in the heading frame, without fine-tuning",
 }
 
 

@@ -4,7 +4,8 @@
       overrides: [data=synthetic, trainer.max_epochs=8]   # train.py overrides of the pre-training run
 
 The pre-training run is composed with the real Hydra from conf/train.yaml and those overrides, with the
-*model config of the run itself* (so its weights always fit), then trained in-process into
+*model config and the processing (data.process) of the run itself* (so its weights always fit, and it learns from
+inputs made as the run's are: the same frame, history, lanes), then trained in-process into
 `<paths.data_dir>/pretrain/<key>/`. The key hashes its composed config and the source of the code that decides
 what it learns (`code_fingerprint`), so the folds of a cross-validation and reruns share one pre-training. It is
 complete once `_COMPLETE` names its best checkpoint
@@ -60,12 +61,18 @@ def pretrain_config(cfg: DictConfig) -> DictConfig:
             "pretrain.overrides: the pre-training uses this run's model config; do not set model "
             f"(except {', '.join(OPTIMISER_KEYS)}), pretrain or init_from there"
         )
+    if any(o.split("=")[0].lstrip("+~").startswith("data.process") for o in overrides):
+        raise ConfigError(
+            "pretrain.overrides: the pre-training uses this run's processing (data.process: the frame, history, "
+            "lanes the model reads); set data.process on the run itself"
+        )
     try:
         pre = _compose(overrides)
     except Exception as e:  # an unknown group option or key in the overrides
         raise ConfigError(f"pretrain.overrides={overrides}: {str(e).splitlines()[0]}") from None
     with open_dict(pre):
         pre.model = OmegaConf.create(OmegaConf.to_container(cfg.model, resolve=False))
+        pre.data.process = OmegaConf.create(OmegaConf.to_container(cfg.data.process, resolve=False))
         for o in optimiser:
             key, value = o.split("=", 1)
             OmegaConf.update(pre, key, _number(value, o))
