@@ -89,7 +89,7 @@ def test_experiment_real_pretrains_once_then_fine_tunes(data_dir, tmp_path, tiny
     assert m2["pretrain/cached"] is True and m2["pretrain/ckpt"] == m1["pretrain/ckpt"]
     with pytest.raises(ConfigError, match="pretrain.overrides: the pre-training uses this run's model config"):
         train(tiny_config(data_dir, tmp_path / "bad", *over[:2], 'pretrain.overrides=["model.d_model=16"]'))
-    with pytest.raises(ConfigError, match=r"the pre-training uses this run's processing \(data.process"):
+    with pytest.raises(ConfigError, match=r"the pre-training uses this run's processing and augmentation"):
         train(tiny_config(data_dir, tmp_path / "bad", *over[:2], 'pretrain.overrides=["data.process.frame=heading"]'))
 
 
@@ -98,11 +98,21 @@ def test_pretraining_takes_the_runs_processing(data_dir, tmp_path, tiny_config):
 
     over = ("experiment=real", f"data.dataroot={REAL}", TINY_PRETRAIN)
     base = tiny_config(data_dir, tmp_path / "a", *over)
-    heading = tiny_config(data_dir, tmp_path / "b", *over, "data.process.frame=heading", "data.process.history_steps=3")
+    heading = tiny_config(
+        data_dir,
+        tmp_path / "b",
+        *over,
+        "data.process.frame=heading",
+        "data.process.history_steps=3",
+        "data.rotation=false",
+        "data.scale=[0.8,1.5]",
+    )
     pre, pre_h = pretrain_config(base), pretrain_config(heading)
     assert pre.data.source._target_.endswith("SyntheticSource")  # the overrides' data, the run's processing
     assert pre.data.process.frame == "translation" and pre_h.data.process.frame == "heading"
     assert pre_h.data.process.history_steps == 3 and pre_h.data.process == heading.data.process
+    assert pre.data.rotation is True and pre.data.scale is None  # and the run's augmentation
+    assert pre_h.data.rotation is False and list(pre_h.data.scale) == [0.8, 1.5]
     assert pretrain_key(pre) != pretrain_key(pre_h)
 
 

@@ -212,3 +212,48 @@ def test_agent_direction_uses_heading_when_stopped():
     np.testing.assert_allclose(agent_direction(xy, heading, 2, min_step=0.5), [3.0, 4.0])  # moving: X_t
     np.testing.assert_allclose(agent_direction(xy, heading, 3, min_step=0.5), [0.0, 1.0], atol=1e-12)  # stopped
     np.testing.assert_allclose(agent_direction(xy, np.full(4, np.nan), 3, min_step=0.5), [0.0, 0.0])  # unknown
+
+
+def test_scale_augmentation_known_answers(tmp_path):
+    from mtpp.data.augment import scale_factor, scale_patch
+
+    draws = range(2000)
+    s = np.array([scale_factor(d, 0.8, 1.5) for d in draws])
+    assert s.min() >= 0.8 and s.max() <= 1.5 and len(np.unique(s)) == len(s)
+    # log-uniform: the log-midpoint splits the draws in halves
+    assert abs(np.mean(s < np.sqrt(0.8 * 1.5)) - 0.5) < 0.05
+    assert scale_factor(7, 2.0, 2.0) == pytest.approx(2.0) and scale_factor(7, 0.8, 1.5) == scale_factor(7, 0.8, 1.5)
+    # a 5-cell patch magnified 2x about its centre (2): output cell i reads input round(2 + (i - 2) / 2)
+    patch = np.arange(25).reshape(5, 5)
+    np.testing.assert_array_equal(scale_patch(patch, 2.0)[0], [6, 7, 7, 7, 8])
+    np.testing.assert_array_equal(scale_patch(patch, 1.0), patch)
+
+    folder = build_cache(iter([straight_scene()]), CFG, tmp_path / "c", source={}, num_workers=1)
+    cache = SampleCache(folder)
+    rows = np.arange(len(cache))
+    plain = SampleDataset(cache, rows)[(3, 25)]
+    double = SampleDataset(cache, rows, scale_aug=(2.0, 2.0))[(3, 25)]  # scale only: the draw's angle is unused
+    torch.testing.assert_close(double.history, 2 * plain.history)
+    torch.testing.assert_close(double.future, 2 * plain.future)
+    torch.testing.assert_close(double.lanes, 2 * plain.lanes)
+    torch.testing.assert_close(double.features, 2 * plain.features)  # positions, velocities, accelerations x 2
+    assert double.lane_label == plain.lane_label and torch.equal(double.lane_mask, plain.lane_mask)
+    both = SampleDataset(cache, rows, rotate_aug=True, scale_aug=(2.0, 2.0))[(3, 25)]  # then rotated 15 degrees
+    assert float(both.rotation) == pytest.approx(float(plain.rotation) - np.deg2rad(15.0))
+    torch.testing.assert_close(both.future.norm(dim=-1), 2 * plain.future.norm(dim=-1))
+
+
+def test_scale_augmentation_config_is_checked(compose_config, tmp_path):
+    from hydra.utils import instantiate
+
+    from mtpp.errors import ConfigError
+
+    from hydra.errors import InstantiationException
+
+    cfg = compose_config("train", "data.scale=[1.5,0.8]", f"paths.data_dir={tmp_path}")
+    with pytest.raises(InstantiationException) as err:  # Hydra wraps it; mtpp.cli prints the cause in one line
+        instantiate(cfg.data)
+    assert isinstance(err.value.__cause__, ConfigError)
+    assert "data.scale=[1.5, 0.8]: must be null or [low, high]" in str(err.value.__cause__)
+    dm = instantiate(compose_config("train", "data.scale=[0.8,1.5]", f"paths.data_dir={tmp_path}").data)
+    assert dm.scale == (0.8, 1.5)

@@ -16,6 +16,8 @@ num_workers: 0                       # DataLoader workers (0 = main process)
 process_workers: 2                   # processes for the one-off pre-processing
 rotation: true                       # random k*15 deg rotation of training samples (paper, 24x)
 turn_upsampling: 6                   # turning training samples drawn this many times as often (1 = off)
+scale: null                          # [low, high]: random log-uniform spatial scale of training samples, for speeds
+                                     # the data lacks (beyond the paper; null = off)
 max_train_samples: null              # cap per split, for quick runs (null = all)
 max_eval_samples: null
 seed: ${oc.select:seed,0}              # training shuffle and rotation draws (mtpp.data.sampler); the run's seed

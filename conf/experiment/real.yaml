@@ -29,7 +29,6 @@ pretrain:
     - data.max_eval_samples=2000
     - test=false
     - model.lr=5.0e-4            # the paper's rate for pre-training (optimiser keys may differ)
-    - data.rotation=${data.rotation}  # the run's rotation augmentation (off with data.process.frame=heading)
 trainer:
   max_epochs: 20
 test: false                    # no test split here; `python -m mtpp.crossval` tests on held-out scenes

@@ -48,6 +48,10 @@ METHODS = {
         "data.rotation=false",
         "trainer.max_epochs=0",
     ],
+    # beyond the recipe: training samples at a random spatial scale of 0.8-1.5x, for the speeds the world lacks
+    "scale": ["experiment=real", "data.scale=[0.8,1.5]"],
+    "scale-pretrained-only": ["experiment=real", "data.scale=[0.8,1.5]", "trainer.max_epochs=0"],
+    "heading-scale": ["experiment=real", "data.process.frame=heading", "data.rotation=false", "data.scale=[0.8,1.5]"],
 }
 LABELS = {
     "recipe": "MTPP (experiment=real)",
@@ -59,6 +63,9 @@ LABELS = {
     "paper-loss": "recipe with the paper's loss (MSE in m², no smoothing)",
     "heading": "recipe in the heading frame (no rotation augmentation)",
     "heading-pretrained-only": "recipe in the heading frame, without fine-tuning",
+    "scale": "recipe with scale augmentation 0.8-1.5x",
+    "scale-pretrained-only": "recipe with scale augmentation, without fine-tuning",
+    "heading-scale": "recipe in the heading frame with scale augmentation",
 }
 
 

@@ -4,8 +4,8 @@
       overrides: [data=synthetic, trainer.max_epochs=8]   # train.py overrides of the pre-training run
 
 The pre-training run is composed with the real Hydra from conf/train.yaml and those overrides, with the
-*model config and the processing (data.process) of the run itself* (so its weights always fit, and it learns from
-inputs made as the run's are: the same frame, history, lanes), then trained in-process into
+*model config, processing (data.process) and augmentation (data.rotation, turn_upsampling, scale) of the run
+itself* (so its weights always fit, and it learns from inputs made and augmented as the run's are), then trained in-process into
 `<paths.data_dir>/pretrain/<key>/`. The key hashes its composed config and the source of the code that decides
 what it learns (`code_fingerprint`), so the folds of a cross-validation and reruns share one pre-training. It is
 complete once `_COMPLETE` names its best checkpoint
@@ -26,6 +26,8 @@ from mtpp.errors import ConfigError
 
 log = logging.getLogger("mtpp.pretrain")
 COMPLETE = "_COMPLETE"
+AUGMENT_KEYS = ("rotation", "turn_upsampling", "scale")  # data keys the pre-training takes from the run
+INHERITED_DATA = ("data.process", *(f"data.{k}" for k in AUGMENT_KEYS))
 OPTIMISER_KEYS = ("model.lr", "model.lr_decay")  # model keys the pre-training may set differently (shapes stay)
 
 
@@ -61,10 +63,11 @@ def pretrain_config(cfg: DictConfig) -> DictConfig:
             "pretrain.overrides: the pre-training uses this run's model config; do not set model "
             f"(except {', '.join(OPTIMISER_KEYS)}), pretrain or init_from there"
         )
-    if any(o.split("=")[0].lstrip("+~").startswith("data.process") for o in overrides):
+    if any(o.split("=")[0].lstrip("+~").startswith(INHERITED_DATA) for o in overrides):
         raise ConfigError(
-            "pretrain.overrides: the pre-training uses this run's processing (data.process: the frame, history, "
-            "lanes the model reads); set data.process on the run itself"
+            "pretrain.overrides: the pre-training uses this run's processing and augmentation (data.process: the "
+            "frame, history, lanes the model reads; data.rotation, data.turn_upsampling, data.scale); set them on "
+            "the run itself"
         )
     try:
         pre = _compose(overrides)
@@ -73,6 +76,8 @@ def pretrain_config(cfg: DictConfig) -> DictConfig:
     with open_dict(pre):
         pre.model = OmegaConf.create(OmegaConf.to_container(cfg.model, resolve=False))
         pre.data.process = OmegaConf.create(OmegaConf.to_container(cfg.data.process, resolve=False))
+        for key in AUGMENT_KEYS:
+            pre.data[key] = OmegaConf.to_container(cfg.data, resolve=True)[key]
         for o in optimiser:
             key, value = o.split("=", 1)
             OmegaConf.update(pre, key, _number(value, o))

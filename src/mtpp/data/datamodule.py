@@ -14,6 +14,7 @@ from hydra.utils import instantiate
 from torch.utils.data import DataLoader
 
 from mtpp.config_checks import plain
+from mtpp.errors import ConfigError
 from mtpp.data.augment import upsample_indices
 from mtpp.data.batch import Batch
 from mtpp.data.cache import SampleCache, build_cache, cache_key, input_fingerprint, is_complete, stale_reason
@@ -38,6 +39,8 @@ class MTPPDataModule(L.LightningDataModule):
         split: `{kind: random|challenge, ratios: [0.8, 0.1, 0.1], seed: int}`.
         rotation: random k*15 degree rotation of training samples.
         turn_upsampling: factor by which turning training samples are repeated (1 = off).
+        scale: (low, high) of a random log-uniform spatial scale of training samples (None = off, the paper):
+            speeds the data lacks, see mtpp.data.augment.
         seed: seed of the training shuffle and rotation draws (per epoch; see mtpp.data.sampler), so that a run
             resumed mid-epoch from a checkpoint continues with the same batches as an uninterrupted one.
     """
@@ -55,6 +58,7 @@ class MTPPDataModule(L.LightningDataModule):
         process_workers: int = 2,
         rotation: bool = True,
         turn_upsampling: int = 6,
+        scale: tuple[float, float] | None = None,
         max_train_samples: int | None = None,
         max_eval_samples: int | None = None,
         seed: int | None = 0,
@@ -73,6 +77,9 @@ class MTPPDataModule(L.LightningDataModule):
         self.batch_size, self.eval_batch_size = batch_size, eval_batch_size or batch_size
         self.num_workers, self.process_workers = num_workers, process_workers
         self.rotation, self.turn_upsampling = rotation, int(turn_upsampling)
+        self.scale = None if scale is None else tuple(float(x) for x in plain(scale))
+        if self.scale is not None and not (len(self.scale) == 2 and 0 < self.scale[0] <= self.scale[1] <= 10):
+            raise ConfigError(f"data.scale={list(self.scale)}: must be null or [low, high] with 0 < low <= high <= 10")
         self.max_train_samples, self.max_eval_samples = max_train_samples, max_eval_samples
         self.seed = int(seed or 0)
         self.cache: SampleCache | None = None
@@ -200,7 +207,9 @@ class MTPPDataModule(L.LightningDataModule):
         rows = self.rows[split]
         if augment:
             rows = upsample_indices(rows, np.asarray(self.cache.arrays["turn"]), self.turn_upsampling)
-        return SampleDataset(self.cache, rows, rotate_aug=augment and self.rotation)
+        return SampleDataset(
+            self.cache, rows, rotate_aug=augment and self.rotation, scale_aug=self.scale if augment else None
+        )
 
     def eval_dataloader(self, split: str) -> DataLoader:
         """The samples of `split` in cache order, unaugmented (val, test, predict, eval.py, compare)."""

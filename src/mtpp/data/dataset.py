@@ -6,7 +6,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from mtpp.data.augment import rotation_angle
+from mtpp.data.augment import scale_factor, scale_patch, rotation_angle
 from mtpp.data.batch import Batch
 from mtpp.data.cache import SampleCache
 from mtpp.data.raster import rotate_patch
@@ -25,8 +25,17 @@ def motion_features(history: np.ndarray, dt: float) -> np.ndarray:
 class SampleDataset(Dataset):
     """Rows `rows` (indices into the cache, may repeat for upsampling) of a SampleCache."""
 
-    def __init__(self, cache: SampleCache, rows: np.ndarray, *, rotate_aug: bool = False, dt: float = 0.5):
+    def __init__(
+        self,
+        cache: SampleCache,
+        rows: np.ndarray,
+        *,
+        rotate_aug: bool = False,
+        scale_aug: tuple[float, float] | None = None,
+        dt: float = 0.5,
+    ):
         self.cache, self.rows, self.rotate_aug, self.dt = cache, np.asarray(rows, np.int64), rotate_aug, dt
+        self.scale_aug = scale_aug  # (low, high) of a random spatial scale of training samples, None = off
         self.raster_size = int(cache.meta["process"]["raster_size"])
 
     def __len__(self) -> int:
@@ -43,9 +52,14 @@ class SampleDataset(Dataset):
         mask, rot = np.array(a["lane_mask"][row]), float(a["rotation"][row])
         R = self.raster_size
         raster = np.unpackbits(a["raster"][row])[: R * R].reshape(R, R) if R else np.zeros((0, 0), np.uint8)
+        if (self.rotate_aug or self.scale_aug) and draw is None:
+            draw = torch.randint(0, 2**31 - 1, ()).item()  # torch's RNG: seeded by seed_everything, per worker
+        if self.scale_aug:  # frame coordinates scaled about the agent; only training batches (no world coordinates)
+            s = scale_factor(int(draw), *self.scale_aug)
+            hist, fut = hist * s, fut * s
+            lanes = np.where(mask[:, None, None], lanes * s, 0.0).astype(np.float32)
+            raster = scale_patch(raster, s) if R else raster
         if self.rotate_aug:
-            if draw is None:  # torch's RNG: seeded by Lightning's seed_everything, per worker and per epoch.
-                draw = torch.randint(0, 2**31 - 1, ()).item()
             ang = rotation_angle(int(draw))
             hist, fut = rotate(hist, ang), rotate(fut, ang)
             lanes = np.where(mask[:, None, None], rotate(lanes, ang), 0.0).astype(np.float32)
