@@ -244,11 +244,10 @@ def test_scale_augmentation_known_answers(tmp_path):
 
 
 def test_scale_augmentation_config_is_checked(compose_config, tmp_path):
+    from hydra.errors import InstantiationException
     from hydra.utils import instantiate
 
     from mtpp.errors import ConfigError
-
-    from hydra.errors import InstantiationException
 
     cfg = compose_config("train", "data.scale=[1.5,0.8]", f"paths.data_dir={tmp_path}")
     with pytest.raises(InstantiationException) as err:  # Hydra wraps it; mtpp.cli prints the cause in one line

@@ -14,7 +14,6 @@ from hydra.utils import instantiate
 from torch.utils.data import DataLoader
 
 from mtpp.config_checks import plain
-from mtpp.errors import ConfigError
 from mtpp.data.augment import upsample_indices
 from mtpp.data.batch import Batch
 from mtpp.data.cache import SampleCache, build_cache, cache_key, input_fingerprint, is_complete, stale_reason
@@ -22,7 +21,7 @@ from mtpp.data.dataset import SampleDataset
 from mtpp.data.sampler import ResumableDataLoader, ResumableShuffleSampler
 from mtpp.data.samples import ProcessConfig
 from mtpp.data.split import make_split
-from mtpp.errors import DataError
+from mtpp.errors import ConfigError, DataError
 from mtpp.sources.base import Source
 
 log = logging.getLogger(__name__)

@@ -6,7 +6,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from mtpp.data.augment import scale_factor, scale_patch, rotation_angle
+from mtpp.data.augment import rotation_angle, scale_factor, scale_patch
 from mtpp.data.batch import Batch
 from mtpp.data.cache import SampleCache
 from mtpp.data.raster import rotate_patch
