@@ -6,10 +6,10 @@
 The pre-training run is composed with the real Hydra from conf/train.yaml and those overrides, with the
 *model config, processing (data.process) and augmentation (data.rotation, turn_upsampling, scale) of the run
 itself* (so its weights always fit, and it learns from inputs made and augmented as the run's are), then
-trained in-process into `<paths.data_dir>/pretrain/<key>/`. The key hashes its composed config and the source of the code that decides
-what it learns (`code_fingerprint`), so the folds of a cross-validation and reruns share one pre-training. It is
-complete once `_COMPLETE` names its best checkpoint
-(written atomically, last); an interrupted pre-training resumes from its `last.ckpt`.
+trained in-process into `<paths.data_dir>/pretrain/<key>/`. The key hashes its composed config and the source
+of the code that decides what it learns (`code_fingerprint`), so the folds of a cross-validation and reruns
+share one pre-training. It is complete once `_COMPLETE` names its best checkpoint (written atomically, last);
+an interrupted pre-training resumes from its `last.ckpt`.
 """
 
 from __future__ import annotations
