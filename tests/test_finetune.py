@@ -156,3 +156,19 @@ def test_crossval_pools_the_folds(data_dir, tmp_path):
     assert summary["methods"]["recipe"]["CV"] == summary["methods"]["paper"]["CV"]  # the same test samples
     assert summary["methods"]["recipe"]["MTPP"]["samples"] == sum(n.values())
     assert "| MTPP (experiment=real) |" in r.stdout and "| CV |" in r.stdout
+
+
+def test_every_crossval_method_composes(compose_config, tmp_path):
+    """Each method's overrides compose with the real Hydra, and its pre-training (if any) too."""
+    from mtpp.crossval import LABELS, METHODS
+    from mtpp.pretrain import pretrain_config
+
+    assert set(LABELS) == set(METHODS)
+    for name, overrides in METHODS.items():
+        cfg = compose_config("train", *overrides, f"data.dataroot={tmp_path}", f"paths.data_dir={tmp_path}")
+        assert cfg.data.source._target_.endswith("ScenarioNetSource"), name
+        if cfg.pretrain is not None:
+            pre = pretrain_config(cfg)
+            assert pre.data.process == cfg.data.process and pre.data.scale == cfg.data.scale, name
+    scaled = compose_config("train", *METHODS["heading-scale"], f"data.dataroot={tmp_path}")
+    assert scaled.data.process.frame == "heading" and list(scaled.data.scale) == [0.8, 1.5] and not scaled.data.rotation
