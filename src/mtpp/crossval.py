@@ -52,6 +52,8 @@ METHODS = {
     "scale": ["experiment=real", "data.scale=[0.8,1.5]"],
     "scale-pretrained-only": ["experiment=real", "data.scale=[0.8,1.5]", "trainer.max_epochs=0"],
     "heading-scale": ["experiment=real", "data.process.frame=heading", "data.rotation=false", "data.scale=[0.8,1.5]"],
+    # scale augmentation with a gentler fine-tuning: 5 epochs at lr 5e-5 instead of 20 at 2e-4
+    "scale-gentle": ["experiment=real", "data.scale=[0.8,1.5]", "model.lr=5.0e-5", "trainer.max_epochs=5"],
 }
 LABELS = {
     "recipe": "MTPP (experiment=real)",
@@ -66,6 +68,7 @@ LABELS = {
     "scale": "recipe with scale augmentation 0.8-1.5x",
     "scale-pretrained-only": "recipe with scale augmentation, without fine-tuning",
     "heading-scale": "recipe in the heading frame with scale augmentation",
+    "scale-gentle": "recipe with scale augmentation, fine-tuned 5 epochs at lr 5e-5",
 }
 
 
