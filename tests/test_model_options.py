@@ -53,6 +53,27 @@ def test_cv_prior_starts_as_cv_and_offsets_grow_with_the_horizon():
     torch.testing.assert_close(net(b.features, b.lanes, b.lane_mask, b.raster).paths, offset, atol=1e-4, rtol=0)
 
 
+def test_prior_power_shapes_the_offsets_growth():
+    torch.manual_seed(0)
+    b = batch(4)
+    b.features[..., :2] = b.history
+    nets = {p: MTPPNet(map_encoder="lane", prior="cv", prior_power=p, **TINY).eval() for p in (1.0, 2.0)}
+    nets[2.0].load_state_dict(nets[1.0].state_dict())
+    for net in nets.values():
+        with torch.no_grad():
+            net.decoder.generator.fc2.bias.copy_(torch.tensor([0.3, -0.2]))
+    cv = torch.as_tensor(constant_velocity(b.history.double().numpy(), steps=12, dt=0.5), dtype=torch.float32)
+    cv = (cv - b.history[:, -1:])[:, None]
+    t = torch.arange(1, 13) / 12
+    for p, net in nets.items():  # a constant output c: offset 10 m * c * ((t + 1) / 12)^p
+        want = cv + 10.0 * torch.tensor([0.3, -0.2]) * (t**p)[:, None]
+        torch.testing.assert_close(net(b.features, b.lanes, b.lane_mask, b.raster).paths, want.expand(-1, 3, -1, -1))
+    # at 1 s (step 2) the quadratic ramp keeps 1/6 of the linear one's offset; both agree at 6 s
+    assert float(t[1] ** 2 / t[1]) == pytest.approx(1 / 6) and float(t[-1] ** 2) == 1.0
+    with pytest.raises(ValueError, match="prior_power must be > 0"):
+        MTPPNet(prior="cv", prior_power=0.0)
+
+
 def test_speed_gate_keeps_standing_cars_standing():
     torch.manual_seed(0)
     b = batch(3)

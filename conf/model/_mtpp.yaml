@@ -27,6 +27,7 @@ mse_scale: 1.0  # m^2 the MSE is divided by in the loss (paper: 1; 100 = positio
 label_smoothing: 0.0  # lane classifier label smoothing over the existing lanes (paper: 0)
 prior: none  # none (paper: paths are decoded as positions) | cv: offsets from the constant-velocity path, x (t+1)/T
 prior_gate: 0.0  # m per 0.5 s step; prior=cv: offsets x min(1, last input step / prior_gate): a standing car stands (0: off)
+prior_power: 1.0  # prior=cv: the offsets grow as ((t+1)/T)^prior_power (1: linear; 2: as a constant acceleration departs from CV)
 lr: 5.0e-4  # Adam initial learning rate (paper: 0.0005)
 lr_decay: 0.9999  # ExponentialLR gamma, applied every optimizer step (paper: 0.9999)
 incremental: true  # key/value-cached decoding for rollouts (false: naive re-run, reference)

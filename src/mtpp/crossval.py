@@ -54,6 +54,14 @@ METHODS = {
     "heading-scale": ["experiment=real", "data.process.frame=heading", "data.rotation=false", "data.scale=[0.8,1.5]"],
     # scale augmentation with a gentler fine-tuning: 5 epochs at lr 5e-5 instead of 20 at 2e-4
     "scale-gentle": ["experiment=real", "data.scale=[0.8,1.5]", "model.lr=5.0e-5", "trainer.max_epochs=5"],
+    # scale augmentation with offsets that grow as t^2 (a constant acceleration's departure from CV)
+    "scale-quadratic": ["experiment=real", "data.scale=[0.8,1.5]", "model.prior_power=2.0"],
+    "scale-quadratic-pretrained-only": [
+        "experiment=real",
+        "data.scale=[0.8,1.5]",
+        "model.prior_power=2.0",
+        "trainer.max_epochs=0",
+    ],
 }
 LABELS = {
     "recipe": "MTPP (experiment=real)",
@@ -69,6 +77,8 @@ LABELS = {
     "scale-pretrained-only": "recipe with scale augmentation, without fine-tuning",
     "heading-scale": "recipe in the heading frame with scale augmentation",
     "scale-gentle": "recipe with scale augmentation, fine-tuned 5 epochs at lr 5e-5",
+    "scale-quadratic": "recipe with scale augmentation and t^2 offsets",
+    "scale-quadratic-pretrained-only": "recipe with scale augmentation and t^2 offsets, without fine-tuning",
 }
 
 

@@ -44,6 +44,7 @@ class NetConfig:
     prior_gate: float = (
         0.0  # m per step; prior=cv: offsets x min(1, last step / prior_gate), a standing car stays (0: off)
     )
+    prior_power: float = 1.0  # prior=cv: the offsets grow as ((t+1)/T)^power (2: as a constant acceleration's)
 
 
 NET_KEYS = tuple(f.name for f in fields(NetConfig))
@@ -75,6 +76,8 @@ class MTPPNet(nn.Module):
             raise ValueError(f"decoding must be one of {DECODINGS}, got {c.decoding!r}")
         if c.prior not in PRIORS:
             raise ValueError(f"prior must be one of {PRIORS}, got {c.prior!r}")
+        if not c.prior_power > 0:
+            raise ValueError(f"prior_power must be > 0, got {c.prior_power!r}")
         self.cfg = c
         self.map_kind, self.decoding, self.incremental = c.map_encoder, c.decoding, c.incremental
         self.future_steps, self.num_paths = c.future_steps, c.num_paths
@@ -99,9 +102,11 @@ class MTPPNet(nn.Module):
             max(64, c.future_steps + 1),
             c.position_scale,
         )
-        # prior=cv: step t's offset from the CV path is the decoder's output times (t + 1) / T, so that short
-        # horizons, where CV is hard to beat, stay close to it; the output layer starts at zero (= exactly CV)
-        self.register_buffer("offset_ramp", torch.arange(1, c.future_steps + 1) / c.future_steps, persistent=False)
+        # prior=cv: step t's offset from the CV path is the decoder's output times ((t + 1) / T)^prior_power, so
+        # that short horizons, where CV is hard to beat, stay close to it (power 2: the way a constant
+        # acceleration departs from CV, a t^2 / 2); the output layer starts at zero (= exactly CV)
+        ramp = (torch.arange(1, c.future_steps + 1) / c.future_steps) ** c.prior_power
+        self.register_buffer("offset_ramp", ramp, persistent=False)
         if c.prior == "cv":
             nn.init.zeros_(self.decoder.generator.fc2.weight)
             nn.init.zeros_(self.decoder.generator.fc2.bias)
