@@ -136,3 +136,23 @@ def test_loss_scale_and_label_smoothing_have_known_values():
 def test_bad_loss_options_are_refused(bad):
     with pytest.raises(ConfigError, match=f"model.{next(iter(bad))}"):
         MTPPModule(**bad)
+
+
+def test_freeze_keeps_the_frozen_parts_and_trains_the_rest():
+    torch.manual_seed(0)
+    module = MTPPModule(map_encoder="lane", prior="cv", freeze=["motion_encoder", "decoder"], **TINY)
+    before = {k: v.clone() for k, v in module.state_dict().items()}
+    opt = module.configure_optimizers()["optimizer"]
+    trainable = {id(p) for g in opt.param_groups for p in g["params"]}
+    assert all(id(p) not in trainable for p in module.net.decoder.parameters())
+    assert all(id(p) in trainable for p in module.net.classifier.parameters())
+    b = batch(4)
+    out = module(b)
+    loss = out.paths.square().mean() + F.cross_entropy(out.logits, b.lane_label)
+    loss.backward()
+    opt.step()
+    after = module.state_dict()
+    changed = {k.split(".")[1] for k in before if not torch.equal(before[k], after[k])}
+    assert "classifier" in changed and not changed & {"motion_encoder", "decoder"}
+    with pytest.raises(ConfigError, match="model.freeze: 'head' is not a part of the network"):
+        MTPPModule(map_encoder="lane", freeze=["head"], **TINY)

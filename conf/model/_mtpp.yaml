@@ -30,6 +30,7 @@ prior_gate: 0.0  # m per 0.5 s step; prior=cv: offsets x min(1, last input step 
 prior_power: 1.0  # prior=cv: the offsets grow as ((t+1)/T)^prior_power (1: linear; 2: as a constant acceleration departs from CV)
 lr: 5.0e-4  # Adam initial learning rate (paper: 0.0005)
 lr_decay: 0.9999  # ExponentialLR gamma, applied every optimizer step (paper: 0.9999)
+freeze: []  # network parts not trained (fine-tuning): motion_encoder, map_encoder, fusion, classifier, memory_proj, cond_proj, decoder
 incremental: true  # key/value-cached decoding for rollouts (false: naive re-run, reference)
 plot_every_n_epochs: 1  # TensorBoard prediction figures every n validation epochs (0: never)
 process: ${data.process}  # the processing the model is trained on: saved in the checkpoint for eval and Predictor

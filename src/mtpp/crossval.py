@@ -62,6 +62,12 @@ METHODS = {
         "model.prior_power=2.0",
         "trainer.max_epochs=0",
     ],
+    # scale augmentation, fine-tuning only the lane classifier (the pre-trained paths are kept)
+    "scale-classifier": [
+        "experiment=real",
+        "data.scale=[0.8,1.5]",
+        "model.freeze=[motion_encoder,map_encoder,fusion,memory_proj,cond_proj,decoder]",
+    ],
 }
 LABELS = {
     "recipe": "MTPP (experiment=real)",
@@ -79,6 +85,7 @@ LABELS = {
     "scale-gentle": "recipe with scale augmentation, fine-tuned 5 epochs at lr 5e-5",
     "scale-quadratic": "recipe with scale augmentation and t^2 offsets",
     "scale-quadratic-pretrained-only": "recipe with scale augmentation and t^2 offsets, without fine-tuning",
+    "scale-classifier": "recipe with scale augmentation, fine-tuning the lane classifier only",
 }
 
 

@@ -75,6 +75,7 @@ def pretrain_config(cfg: DictConfig) -> DictConfig:
         raise ConfigError(f"pretrain.overrides={overrides}: {str(e).splitlines()[0]}") from None
     with open_dict(pre):
         pre.model = OmegaConf.create(OmegaConf.to_container(cfg.model, resolve=False))
+        pre.model.freeze = []  # what the fine-tuning freezes, the pre-training trains
         pre.data.process = OmegaConf.create(OmegaConf.to_container(cfg.data.process, resolve=False))
         for key in AUGMENT_KEYS:
             pre.data[key] = OmegaConf.to_container(cfg.data, resolve=True)[key]

@@ -3,7 +3,7 @@ alpha * MSE(labelled path) + (1 - alpha) * CE(lane logits), and scores it with t
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import asdict
 
 import lightning as L
@@ -25,6 +25,8 @@ class MTPPModule(L.LightningModule):
 
     Args:
         alpha, lr, lr_decay, plot_every_n_epochs: the loss weight and optimiser (conf/model/_mtpp.yaml).
+        freeze: names of the network's parts (motion_encoder, map_encoder, fusion, classifier, memory_proj,
+            cond_proj, decoder) that are not trained, e.g. to fine-tune only the lane classifier.
         process: the data processing (`data.process`) the model is trained on, saved in the checkpoint so that
             eval and the Predictor feed it the same inputs; its sizes must equal the network's.
         **net: NetConfig fields. All hyper-parameters are plain values, so load_from_checkpoint rebuilds it.
@@ -40,6 +42,7 @@ class MTPPModule(L.LightningModule):
         process: Mapping | None = None,
         mse_scale: float = 1.0,
         label_smoothing: float = 0.0,
+        freeze: Sequence[str] = (),
         **net,
     ) -> None:
         super().__init__()
@@ -53,8 +56,9 @@ class MTPPModule(L.LightningModule):
         if unknown:
             raise ConfigError(
                 f"model.{unknown[0]}: not a setting of MTPPModule (known: alpha, lr, lr_decay, "
-                f"plot_every_n_epochs, process, mse_scale, label_smoothing, {', '.join(NET_KEYS)})"
+                f"plot_every_n_epochs, process, mse_scale, label_smoothing, freeze, {', '.join(NET_KEYS)})"
             )
+        freeze = [str(f) for f in (list(freeze) if freeze is not None else [])]  # a ListConfig from Hydra too
         self.net_cfg = NetConfig(**net)
         process = plain(process)
         if process is not None:
@@ -71,9 +75,15 @@ class MTPPModule(L.LightningModule):
                 "process": process,
                 "mse_scale": mse_scale,
                 "label_smoothing": label_smoothing,
+                "freeze": freeze,
             }
         )
         self.net = MTPPNet(self.net_cfg)
+        parts = dict(self.net.named_children())
+        for name in freeze:  # fine-tuning: these parts keep their (initial) weights
+            if name not in parts:
+                raise ConfigError(f"model.freeze: {name!r} is not a part of the network (parts: {', '.join(parts)})")
+            parts[name].requires_grad_(False)
         self.val_metrics = displacement_metrics("val/", self.net_cfg.num_paths)
         self.test_metrics = displacement_metrics("test/", self.net_cfg.num_paths)
         self.val_lane_acc, self.test_lane_acc = LaneAccuracy(), LaneAccuracy()
@@ -178,6 +188,6 @@ class MTPPModule(L.LightningModule):
         self.logger.experiment.add_figure("val/predictions", fig, global_step=self.global_step, close=True)
 
     def configure_optimizers(self):
-        optimizer = torch.optim.Adam(self.parameters(), lr=self.hparams.lr)
+        optimizer = torch.optim.Adam([p for p in self.parameters() if p.requires_grad], lr=self.hparams.lr)
         scheduler = torch.optim.lr_scheduler.ExponentialLR(optimizer, gamma=self.hparams.lr_decay)
         return {"optimizer": optimizer, "lr_scheduler": {"scheduler": scheduler, "interval": "step"}}
