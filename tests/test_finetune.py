@@ -87,6 +87,8 @@ def test_experiment_real_pretrains_once_then_fine_tunes(data_dir, tmp_path, tiny
     train(tiny_config(data_dir, tmp_path / "two", *over))
     m2 = json.loads((tmp_path / "two" / "metrics.json").read_text())
     assert m2["pretrain/cached"] is True and m2["pretrain/ckpt"] == m1["pretrain/ckpt"]
+    with pytest.raises(ConfigError, match=r"model.freeze=\['decoder'\] keeps parts at their starting weights"):
+        train(tiny_config(data_dir, tmp_path / "bad", *over[:2], "pretrain=null", "model.freeze=[decoder]"))
     with pytest.raises(ConfigError, match="pretrain.overrides: the pre-training uses this run's model config"):
         train(tiny_config(data_dir, tmp_path / "bad", *over[:2], 'pretrain.overrides=["model.d_model=16"]'))
     with pytest.raises(ConfigError, match=r"the pre-training uses this run's processing and augmentation"):
@@ -111,7 +113,7 @@ def test_pretraining_takes_the_runs_processing(data_dir, tmp_path, tiny_config):
     assert pre.data.source._target_.endswith("SyntheticSource")  # the overrides' data, the run's processing
     assert pre.data.process.frame == "translation" and pre_h.data.process.frame == "heading"
     assert pre_h.data.process.history_steps == 3 and pre_h.data.process == heading.data.process
-    assert pre.data.rotation is True and pre.data.scale is None  # and the run's augmentation
+    assert pre.data.rotation is True and list(pre.data.scale) == [0.8, 1.5]  # and the run's augmentation
     assert pre_h.data.rotation is False and list(pre_h.data.scale) == [0.8, 1.5]
     assert pretrain_key(pre) != pretrain_key(pre_h)
 
@@ -170,5 +172,10 @@ def test_every_crossval_method_composes(compose_config, tmp_path):
         if cfg.pretrain is not None:
             pre = pretrain_config(cfg)
             assert pre.data.process == cfg.data.process and pre.data.scale == cfg.data.scale, name
-    scaled = compose_config("train", *METHODS["heading-scale"], f"data.dataroot={tmp_path}")
-    assert scaled.data.process.frame == "heading" and list(scaled.data.scale) == [0.8, 1.5] and not scaled.data.rotation
+    recipe = compose_config("train", *METHODS["recipe"], f"data.dataroot={tmp_path}")
+    assert list(recipe.data.scale) == [0.8, 1.5] and "classifier" not in recipe.model.freeze
+    assert "decoder" in recipe.model.freeze and pretrain_config(recipe).model.freeze == []
+    for name in ("paper", "no-pretrain"):  # trained from scratch: nothing may be frozen
+        assert compose_config("train", *METHODS[name], f"data.dataroot={tmp_path}").model.freeze == [], name
+    heading = compose_config("train", *METHODS["heading"], f"data.dataroot={tmp_path}")
+    assert heading.data.process.frame == "heading" and heading.data.scale is None and not heading.data.rotation

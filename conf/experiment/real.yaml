@@ -1,10 +1,13 @@
 # @package _global_
-# Real traffic: pre-train on the (calibrated) synthetic world, then fine-tune on every ScenarioNet scene of
-# data.dataroot, split by scene into train and val (4:1 for the 5 shared nuScenes-mini scenes).
+# Real traffic: pre-train on the (calibrated) synthetic world with scale augmentation, then fine-tune the lane
+# classifier on every ScenarioNet scene of data.dataroot, split by scene into train and val (4:1 for the 5 shared
+# nuScenes-mini scenes).
 #   python train.py experiment=real data.dataroot=DIR
-# The pre-training is cached by its config and code (mtpp.pretrain), so folds and reruns share it.
-# Model options beyond the paper (each one an ablation in the README): decoding relative to the constant-
-# velocity path, the MSE on the scale of position_scale^2, lane-label smoothing.
+# The pre-training is cached by its config and code (mtpp.pretrain), so folds and reruns share it; it uses this
+# run's model, processing and augmentation. Options beyond the paper (each one an ablation in the README's
+# cross-validation): decoding relative to the constant-velocity path, gated for standing cars; the MSE on the scale
+# of position_scale^2; lane-label smoothing; scale augmentation; a fine-tuning that leaves the paths' network as
+# pre-trained (fine-tuning all of it on 4 real scenes made held-out scenes worse, most of all a fast road).
 defaults:
   - override /data: scenarionet
 model:
@@ -18,8 +21,10 @@ model:
   mse_scale: 100.0
   label_smoothing: 0.1
   lr: 2.0e-4                   # fine-tuning (the pre-training uses the paper's 5e-4, below)
+  freeze: [motion_encoder, map_encoder, fusion, memory_proj, cond_proj, decoder]  # fine-tune the classifier only
 data:
   batch_size: 64
+  scale: [0.8, 1.5]            # speeds beyond the world's: its moving speed p90 is ~0.75x the real scenes
   split: {kind: random, ratios: [0.8, 0.2, 0.0], seed: 0}
 pretrain:
   overrides:

@@ -33,59 +33,52 @@ METHODS = {
         "model.mse_scale=1.0",
         "model.label_smoothing=0.0",
         "model.lr=5.0e-4",
+        "model.freeze=[]",
+        "data.scale=null",
     ],
-    # ablations: the recipe with one thing changed back
+    # ablations: the recipe with one or two things changed
     "pretrained-only": ["experiment=real", "trainer.max_epochs=0"],  # the pre-trained weights, no fine-tuning
-    "no-gate": ["experiment=real", "model.prior_gate=0.0"],  # standing cars get the decoded offsets too
-    "no-pretrain": ["experiment=real", "pretrain=null", "model.lr=5.0e-4"],
-    "no-prior": ["experiment=real", "model.prior=none"],
-    "paper-loss": ["experiment=real", "model.mse_scale=1.0", "model.label_smoothing=0.0"],
-    # beyond the recipe: every sample in its heading frame (motion along +x), so no rotation augmentation
-    "heading": ["experiment=real", "data.process.frame=heading", "data.rotation=false"],
+    "full-finetune": ["experiment=real", "model.freeze=[]"],  # fine-tune the whole network
+    "gentle-finetune": ["experiment=real", "model.freeze=[]", "model.lr=5.0e-5", "trainer.max_epochs=5"],
+    "quadratic": ["experiment=real", "model.freeze=[]", "model.prior_power=2.0"],  # offsets grow as t^2
+    "quadratic-pretrained-only": ["experiment=real", "model.prior_power=2.0", "trainer.max_epochs=0"],
+    "no-scale": ["experiment=real", "data.scale=null", "model.freeze=[]"],  # the previous recipe
+    "no-scale-pretrained-only": ["experiment=real", "data.scale=null", "trainer.max_epochs=0"],
+    "heading": [  # the previous recipe in the heading frame (motion along +x), so without rotation augmentation
+        "experiment=real",
+        "data.scale=null",
+        "model.freeze=[]",
+        "data.process.frame=heading",
+        "data.rotation=false",
+    ],
     "heading-pretrained-only": [
         "experiment=real",
+        "data.scale=null",
         "data.process.frame=heading",
         "data.rotation=false",
         "trainer.max_epochs=0",
     ],
-    # beyond the recipe: training samples at a random spatial scale of 0.8-1.5x, for the speeds the world lacks
-    "scale": ["experiment=real", "data.scale=[0.8,1.5]"],
-    "scale-pretrained-only": ["experiment=real", "data.scale=[0.8,1.5]", "trainer.max_epochs=0"],
-    "heading-scale": ["experiment=real", "data.process.frame=heading", "data.rotation=false", "data.scale=[0.8,1.5]"],
-    # scale augmentation with a gentler fine-tuning: 5 epochs at lr 5e-5 instead of 20 at 2e-4
-    "scale-gentle": ["experiment=real", "data.scale=[0.8,1.5]", "model.lr=5.0e-5", "trainer.max_epochs=5"],
-    # scale augmentation with offsets that grow as t^2 (a constant acceleration's departure from CV)
-    "scale-quadratic": ["experiment=real", "data.scale=[0.8,1.5]", "model.prior_power=2.0"],
-    "scale-quadratic-pretrained-only": [
-        "experiment=real",
-        "data.scale=[0.8,1.5]",
-        "model.prior_power=2.0",
-        "trainer.max_epochs=0",
-    ],
-    # scale augmentation, fine-tuning only the lane classifier (the pre-trained paths are kept)
-    "scale-classifier": [
-        "experiment=real",
-        "data.scale=[0.8,1.5]",
-        "model.freeze=[motion_encoder,map_encoder,fusion,memory_proj,cond_proj,decoder]",
-    ],
+    "no-gate": ["experiment=real", "model.prior_gate=0.0"],  # standing cars get the decoded offsets too
+    "no-pretrain": ["experiment=real", "pretrain=null", "model.freeze=[]", "model.lr=5.0e-4"],
+    "no-prior": ["experiment=real", "model.prior=none"],
+    "paper-loss": ["experiment=real", "model.mse_scale=1.0", "model.label_smoothing=0.0"],
 }
 LABELS = {
     "recipe": "MTPP (experiment=real)",
     "paper": "MTPP (paper defaults, real only)",
     "pretrained-only": "recipe without fine-tuning (synthetic only)",
+    "full-finetune": "recipe fine-tuning the whole network",
+    "gentle-finetune": "recipe fine-tuning the whole network, 5 epochs at lr 5e-5",
+    "quadratic": "recipe fine-tuning the whole network, offsets as t^2",
+    "quadratic-pretrained-only": "recipe with offsets as t^2, without fine-tuning",
+    "no-scale": "previous recipe (no scale augmentation, whole network fine-tuned)",
+    "no-scale-pretrained-only": "previous recipe without fine-tuning",
+    "heading": "previous recipe in the heading frame",
+    "heading-pretrained-only": "previous recipe in the heading frame, without fine-tuning",
     "no-gate": "recipe without the speed gate",
     "no-pretrain": "recipe without pre-training",
     "no-prior": "recipe without the CV prior",
     "paper-loss": "recipe with the paper's loss (MSE in m², no smoothing)",
-    "heading": "recipe in the heading frame (no rotation augmentation)",
-    "heading-pretrained-only": "recipe in the heading frame, without fine-tuning",
-    "scale": "recipe with scale augmentation 0.8-1.5x",
-    "scale-pretrained-only": "recipe with scale augmentation, without fine-tuning",
-    "heading-scale": "recipe in the heading frame with scale augmentation",
-    "scale-gentle": "recipe with scale augmentation, fine-tuned 5 epochs at lr 5e-5",
-    "scale-quadratic": "recipe with scale augmentation and t^2 offsets",
-    "scale-quadratic-pretrained-only": "recipe with scale augmentation and t^2 offsets, without fine-tuning",
-    "scale-classifier": "recipe with scale augmentation, fine-tuning the lane classifier only",
 }
 
 

@@ -93,6 +93,11 @@ def train(cfg: DictConfig) -> dict[str, float]:
     out_dir = Path(cfg.paths.output_dir)
     init_from = cfg.get("init_from")
     pre = {}
+    if cfg.model.get("freeze") and not (init_from or cfg.get("pretrain") or cfg.get("ckpt_path")):
+        raise ConfigError(
+            f"model.freeze={list(cfg.model.freeze)} keeps parts at their starting weights: give them with "
+            "init_from=<ckpt> or pretrain (or set model.freeze=[])"
+        )
     if cfg.get("pretrain"):
         if init_from:
             raise ConfigError("init_from and pretrain both give the starting weights; set one of them (pretrain=null)")
