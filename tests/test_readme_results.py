@@ -79,6 +79,19 @@ def test_blocks_and_fill(tmp_path: Path, monkeypatch):
     )
     out = readme.blocks()
     assert set(out) == {"main", "realism", "compare-synthetic", "compare-real", "processing", "crossval"}
+    # with the seed replicates: their table, one row per seed and the mean, and CV
+    keys = [f"{k}_{t}s" for k in ("ADE", "FDE") for t in range(1, 7)]
+    base = json.loads((tmp_path / "crossval" / "crossval.json").read_text())
+    for seed, v in ((0, 1.0), (1, 2.0), (2, 4.5)):
+        folder = tmp_path / ("crossval" if seed == 0 else f"crossval-seed{seed}")
+        folder.mkdir(exist_ok=True)
+        methods = {m: {"MTPP": dict.fromkeys(keys, v), "CV": dict.fromkeys(keys, 9.0)} for m in readme.SEED_METHODS}
+        (folder / "crossval.json").write_text(json.dumps({**base, "methods": methods, "code/commit": f"c{seed}"}))
+    seeded = readme.blocks()["crossval-seeds"]
+    assert "| MTPP (experiment=real) | 1 | 2.00 | 2.00 |" in seeded and "| 2 | 4.50 |" in seeded
+    assert "| MTPP (experiment=real) | mean of 3 | 2.50 |" in seeded and "| CV | – | 9.00 |" in seeded
+    assert "`c0, c1, c2`" in seeded and "--extra seed=2" in seeded
+    (tmp_path / "crossval" / "crossval.json").write_text(json.dumps(base))
     assert "| moving share (> 3 m in 6 s) | 100.0% | 50.0% | 2.00 ✗ | 0.7-1.4x |" in out["realism"]
     assert "scene-1, scene-2; no samples, so no fold: scene-3" in out["crossval"] and "| cv table |" in out["crossval"]
     assert "recipe 11 min" in out["crossval"] and "pre-training 9 min" in out["crossval"]
@@ -101,5 +114,14 @@ def test_blocks_and_fill(tmp_path: Path, monkeypatch):
 
 def test_readme_has_every_block():
     text = (Path(__file__).parents[1] / "README.md").read_text()
-    for name in ("main", "realism", "compare-synthetic", "compare-real", "processing", "tables", "crossval"):
+    for name in (
+        "main",
+        "realism",
+        "compare-synthetic",
+        "compare-real",
+        "processing",
+        "tables",
+        "crossval",
+        "crossval-seeds",
+    ):
         assert f"<!-- results:{name} -->" in text and f"<!-- /results:{name} -->" in text

@@ -19,6 +19,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from mtpp.cli import summary_table
+from mtpp.crossval import LABELS
 from mtpp.report.trajectron import budget_lines
 from mtpp.sources.realism import table as realism_table
 
@@ -132,7 +133,30 @@ CROSSVAL = Step(
     ),
     hydra=False,
 )
-STEPS = STEPS + (CROSSVAL,)
+# The same cross-validation with other training seeds (the pre-training and the fine-tuning): how much of the
+# difference between the recipe, its pre-trained weights and the previous recipe is one training run's luck
+SEED_METHODS = ("recipe", "pretrained-only", "no-scale-pretrained-only")
+CROSSVAL_SEEDS = tuple(
+    Step(
+        f"crossval-seed{seed}",
+        (
+            "python",
+            "-m",
+            "mtpp.crossval",
+            "--dataroot",
+            REAL,
+            "--out",
+            f"{ROOT}/crossval-seed{seed}",
+            "--methods",
+            *SEED_METHODS,
+            "--extra",
+            f"seed={seed}",
+        ),
+        hydra=False,
+    )
+    for seed in (1, 2)
+)
+STEPS = STEPS + (CROSSVAL, *CROSSVAL_SEEDS)
 # Tables 1, 2, 5 from the reduced runs; Tables 3-4 from the synthetic comparison (MTPP main job vs Trajectron++)
 TABLES = Step(
     "tables",
@@ -298,7 +322,41 @@ def blocks() -> dict[str, str]:
         + ".\n\n"
         + cv["table"]
     )
+    if not all((ROOT / st.name / "crossval.json").is_file() for st in CROSSVAL_SEEDS):
+        return out  # no seed replicates run: no block
+    seeds = {0: cv} | {
+        int(st.name.removeprefix("crossval-seed")): _read(ROOT / st.name / "crossval.json") for st in CROSSVAL_SEEDS
+    }
+    out["crossval-seeds"] = (
+        _stamp(
+            {**cv, "code/commit": ", ".join(sorted({str(c["code/commit"]) for c in seeds.values()}))},
+            [CROSSVAL.command(), *(st.command() for st in CROSSVAL_SEEDS)],
+        )
+        + "\n"
+        + seeds_table(seeds)
+    )
     return out
+
+
+def seeds_table(seeds: dict[int, dict]) -> str:
+    """Markdown: for each of SEED_METHODS, its pooled cross-validation row per training seed and their mean, then
+    CV (the same on every seed: physics has no seed)."""
+    cols = [("ADE", 1), ("FDE", 1), ("FDE", 2), ("FDE", 3), ("FDE", 4), ("FDE", 5), ("FDE", 6)]
+    head = "| method | seed | " + " | ".join(f"{k}@{t}s" for k, t in cols) + " |"
+    lines = [head, "|---|---:|" + "---:|" * len(cols)]
+
+    def cells(r: dict) -> str:
+        return " | ".join(f"{r[f'{k}_{t}s']:.2f}" for k, t in cols)
+
+    for method in SEED_METHODS:
+        rows = {s: c["methods"][method]["MTPP"] for s, c in sorted(seeds.items()) if method in c["methods"]}
+        for s, r in rows.items():
+            lines.append(f"| {LABELS.get(method, method)} | {s} | {cells(r)} |")
+        mean = {key: sum(r[key] for r in rows.values()) / len(rows) for key in next(iter(rows.values()))}
+        lines.append(f"| {LABELS.get(method, method)} | mean of {len(rows)} | {cells(mean)} |")
+    cv_row = next(iter(seeds.values()))["methods"]["recipe"]["CV"]
+    lines.append(f"| CV | – | {cells(cv_row)} |")
+    return "\n".join(lines)
 
 
 def fill(readme: str, new: dict[str, str]) -> str:
