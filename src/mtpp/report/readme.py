@@ -329,7 +329,12 @@ def blocks() -> dict[str, str]:
     }
     out["crossval-seeds"] = (
         _stamp(
-            {**cv, "code/commit": ", ".join(sorted({str(c["code/commit"]) for c in seeds.values()}))},
+            {
+                **cv,
+                "code/commit": ", ".join(
+                    sorted({x for c in seeds.values() for x in str(c["code/commit"]).split(", ")})
+                ),
+            },
             [CROSSVAL.command(), *(st.command() for st in CROSSVAL_SEEDS)],
         )
         + "\n"
