@@ -82,15 +82,15 @@ def test_blocks_and_fill(tmp_path: Path, monkeypatch):
     # with the seed replicates: their table, one row per seed and the mean, and CV
     keys = [f"{k}_{t}s" for k in ("ADE", "FDE") for t in range(1, 7)]
     base = json.loads((tmp_path / "crossval" / "crossval.json").read_text())
-    for seed, v in ((0, 1.0), (1, 2.0), (2, 4.5)):
+    for seed, v in ((0, 1.0), (1, 2.0), (2, 4.5), (3, 1.0), (4, 4.0)):
         folder = tmp_path / ("crossval" if seed == 0 else f"crossval-seed{seed}")
         folder.mkdir(exist_ok=True)
         methods = {m: {"MTPP": dict.fromkeys(keys, v), "CV": dict.fromkeys(keys, 9.0)} for m in readme.SEED_METHODS}
         (folder / "crossval.json").write_text(json.dumps({**base, "methods": methods, "code/commit": f"c{seed}"}))
     seeded = readme.blocks()["crossval-seeds"]
     assert "| MTPP (experiment=real) | 1 | 2.00 | 2.00 |" in seeded and "| 2 | 4.50 |" in seeded
-    assert "| MTPP (experiment=real) | mean of 3 | 2.50 |" in seeded and "| CV | – | 9.00 |" in seeded
-    assert "`c0, c1, c2`" in seeded and "--extra seed=2" in seeded
+    assert "| MTPP (experiment=real) | mean of 5 | 2.50 |" in seeded and "| CV | – | 9.00 |" in seeded
+    assert "`c0, c1, c2, c3, c4`" in seeded and "--extra seed=4" in seeded
     (tmp_path / "crossval" / "crossval.json").write_text(json.dumps(base))
     assert "| moving share (> 3 m in 6 s) | 100.0% | 50.0% | 2.00 ✗ | 0.7-1.4x |" in out["realism"]
     assert "scene-1, scene-2; no samples, so no fold: scene-3" in out["crossval"] and "| cv table |" in out["crossval"]

@@ -154,7 +154,7 @@ CROSSVAL_SEEDS = tuple(
         ),
         hydra=False,
     )
-    for seed in (1, 2)
+    for seed in (1, 2, 3, 4)
 )
 STEPS = STEPS + (CROSSVAL, *CROSSVAL_SEEDS)
 # Tables 1, 2, 5 from the reduced runs; Tables 3-4 from the synthetic comparison (MTPP main job vs Trajectron++)
