@@ -381,7 +381,7 @@ def main(argv: list[str] | None = None) -> None:
         "--run",
         action="store_true",
         help=f"delete {ROOT}, then run every step (on 2 cores: MTPP "
-        f"~25 min, Trajectron++ to a plateau within 90 min + ~15 min of real-scene folds, cross-validations ~90 min)",
+        f"~25 min, Trajectron++ to a plateau within 90 min + ~15 min of real-scene folds, cross-validations ~110 min)",
     )
     p.add_argument(
         "--tables", action="store_true", help="with --run: also the paper's Tables 1, 2 and 5 (4 runs, ~10 min more)"
