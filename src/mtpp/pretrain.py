@@ -77,8 +77,9 @@ def pretrain_config(cfg: DictConfig) -> DictConfig:
         pre.model = OmegaConf.create(OmegaConf.to_container(cfg.model, resolve=False))
         pre.model.freeze = []  # what the fine-tuning freezes, the pre-training trains
         pre.data.process = OmegaConf.create(OmegaConf.to_container(cfg.data.process, resolve=False))
+        run_data = OmegaConf.to_container(cfg.data, resolve=True)
         for key in AUGMENT_KEYS:
-            pre.data[key] = OmegaConf.to_container(cfg.data, resolve=True)[key]
+            pre.data[key] = run_data[key]
         for o in optimiser:
             key, value = o.split("=", 1)
             OmegaConf.update(pre, key, _number(value, o))

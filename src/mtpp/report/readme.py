@@ -107,18 +107,18 @@ STEPS = (
         ),
     ),
 )
+
+
+def crossval_step(name: str, methods: tuple[str, ...], *extra: str) -> Step:
+    """`python -m mtpp.crossval` over the real scenes into ROOT/name (`extra`: train.py overrides of every fold)."""
+    argv = ("python", "-m", "mtpp.crossval", "--dataroot", REAL, "--out", f"{ROOT}/{name}", "--methods", *methods)
+    return Step(name, argv + (("--extra", *extra) if extra else ()), hydra=False)
+
+
 # Real traffic: leave-one-scene-out over the real scenes, the recipe, the paper's defaults and the recipe's ablations
-CROSSVAL = Step(
+CROSSVAL = crossval_step(
     "crossval",
     (
-        "python",
-        "-m",
-        "mtpp.crossval",
-        "--dataroot",
-        REAL,
-        "--out",
-        f"{ROOT}/crossval",
-        "--methods",
         "recipe",
         "pretrained-only",
         "full-finetune",
@@ -131,31 +131,11 @@ CROSSVAL = Step(
         "heading-pretrained-only",
         "paper",
     ),
-    hydra=False,
 )
 # The same cross-validation with other training seeds (the pre-training and the fine-tuning): how much of the
 # difference between the recipe, its pre-trained weights and the previous recipe is one training run's luck
 SEED_METHODS = ("recipe", "pretrained-only", "no-scale-pretrained-only")
-CROSSVAL_SEEDS = tuple(
-    Step(
-        f"crossval-seed{seed}",
-        (
-            "python",
-            "-m",
-            "mtpp.crossval",
-            "--dataroot",
-            REAL,
-            "--out",
-            f"{ROOT}/crossval-seed{seed}",
-            "--methods",
-            *SEED_METHODS,
-            "--extra",
-            f"seed={seed}",
-        ),
-        hydra=False,
-    )
-    for seed in (1, 2, 3, 4)
-)
+CROSSVAL_SEEDS = tuple(crossval_step(f"crossval-seed{seed}", SEED_METHODS, f"seed={seed}") for seed in (1, 2, 3, 4))
 STEPS = STEPS + (CROSSVAL, *CROSSVAL_SEEDS)
 # Tables 1, 2, 5 from the reduced runs; Tables 3-4 from the synthetic comparison (MTPP main job vs Trajectron++)
 TABLES = Step(
