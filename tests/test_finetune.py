@@ -50,6 +50,11 @@ def test_init_from_loads_weights_and_refuses_other_shapes(data_dir, tmp_path, ti
     init_weights(model, str(ckpt))
     saved = torch.load(ckpt, map_location="cpu", weights_only=False)["state_dict"]
     assert all(torch.equal(v, saved[k]) for k, v in model.state_dict().items())
+    # a fine-tuning-only part (the offsets' per-step factors) may be missing: it starts at 1
+    scaled = instantiate(tiny_config(data_dir, tmp_path / "b", "model.prior=cv", "model.offset_scale=true").model)
+    init_weights(scaled, str(ckpt))
+    assert torch.equal(scaled.net.offset_scale.factor, torch.ones(12))
+    assert all(torch.equal(v, saved[k]) for k, v in scaled.state_dict().items() if k in saved)
     wider = instantiate(tiny_config(data_dir, tmp_path / "c", "model.d_model=64").model)
     with pytest.raises(ConfigError, match=r"does not fit the model config: .* differ in shape"):
         init_weights(wider, str(ckpt))
@@ -116,6 +121,9 @@ def test_pretraining_takes_the_runs_processing(data_dir, tmp_path, tiny_config):
     assert pre.data.rotation is True and list(pre.data.scale) == [0.8, 1.5]  # and the run's augmentation
     assert pre_h.data.rotation is False and list(pre_h.data.scale) == [0.8, 1.5]
     assert pretrain_key(pre) != pretrain_key(pre_h)
+    # the offsets' factors are the fine-tuning's: a run with them shares the pre-training of a run without
+    scaled = pretrain_config(tiny_config(data_dir, tmp_path / "c", *over, "model.offset_scale=true"))
+    assert scaled.model.offset_scale is False and pretrain_key(scaled) == pretrain_key(pre)
 
 
 @pytest.mark.skipif(not REAL.is_dir(), reason="the shared real scenes are not here")

@@ -156,3 +156,55 @@ def test_freeze_keeps_the_frozen_parts_and_trains_the_rest():
     assert "classifier" in changed and not changed & {"motion_encoder", "decoder"}
     with pytest.raises(ConfigError, match="model.freeze: 'head' is not a part of the network"):
         MTPPModule(map_encoder="lane", freeze=["head"], **TINY)
+
+
+def test_offset_scale_starts_as_the_network_and_shrinks_toward_cv():
+    torch.manual_seed(0)
+    b = batch(4)
+    b.features[..., :2] = b.history
+    plain_net = MTPPNet(map_encoder="lane", prior="cv", **TINY).eval()
+    with torch.no_grad():
+        plain_net.decoder.generator.fc2.bias.copy_(torch.tensor([0.3, -0.2]))
+    scaled = MTPPNet(map_encoder="lane", prior="cv", offset_scale=True, **TINY).eval()
+    missing = scaled.load_state_dict(plain_net.state_dict(), strict=False).missing_keys
+    assert missing == ["offset_scale.factor"]  # the one tensor a pre-training without it lacks
+    args = (b.features, b.lanes, b.lane_mask, b.raster)
+    torch.testing.assert_close(scaled(*args).paths, plain_net(*args).paths)  # factor 1: the network as it was
+    cv = torch.as_tensor(constant_velocity(b.history.double().numpy(), steps=12, dt=0.5), dtype=torch.float32)
+    cv = (cv - b.history[:, -1:])[:, None].expand(-1, 3, -1, -1)
+    factor = torch.linspace(0.0, 1.0, 12)  # step 0 is CV itself, step 11 the decoded offset in full
+    with torch.no_grad():
+        scaled.offset_scale.factor.copy_(factor)
+    want = cv + (plain_net(*args).paths - cv) * factor[:, None]
+    torch.testing.assert_close(scaled(*args).paths, want, atol=1e-5, rtol=0)
+    torch.testing.assert_close(scaled(*args).paths[:, :, 0], cv[:, :, 0], atol=1e-6, rtol=0)
+    with pytest.raises(ValueError, match="offset_scale .* needs prior='cv'"):
+        MTPPNet(prior="none", offset_scale=True)
+
+
+def test_offset_scale_has_its_own_rate_and_fits_the_residual():
+    """Everything else frozen, the factors alone are a least-squares fit: with decoded offsets d (a constant
+    output) and true residuals 0.5 d, Adam at the factors' rate brings every factor to ~0.5."""
+    torch.manual_seed(0)
+    parts = ["motion_encoder", "map_encoder", "fusion", "classifier", "memory_proj", "cond_proj", "decoder"]
+    module = MTPPModule(
+        map_encoder="lane", prior="cv", offset_scale=True, offset_scale_lr=0.05, freeze=parts, **TINY
+    ).eval()
+    with torch.no_grad():
+        module.net.decoder.generator.fc2.bias.copy_(torch.tensor([0.3, -0.2]))
+    opt = module.configure_optimizers()["optimizer"]
+    assert [g["lr"] for g in opt.param_groups] == [0.05]  # only the factors train, at their own rate
+    b = batch(8)
+    b.features[..., :2] = b.history
+    with torch.no_grad():
+        cv = module.net.prior_path(b.features)  # (B, T, 2)
+        offset = module(b).paths[:, 0] - cv  # factor 1
+    target = cv + 0.5 * offset
+    for _ in range(200):
+        opt.zero_grad()
+        out = module(b)
+        F.mse_loss(out.paths[:, 0], target).backward()
+        opt.step()
+    torch.testing.assert_close(module.net.offset_scale.factor.detach(), torch.full((12,), 0.5), atol=0.02, rtol=0)
+    both = MTPPModule(map_encoder="lane", prior="cv", offset_scale=True, lr=1e-4, **TINY).configure_optimizers()
+    assert [g["lr"] for g in both["optimizer"].param_groups] == [1e-4, 1e-2]

@@ -27,10 +27,12 @@ mse_scale: 1.0  # m^2 the MSE is divided by in the loss (paper: 1; 100 = positio
 label_smoothing: 0.0  # lane classifier label smoothing over the existing lanes (paper: 0)
 prior: none  # none (paper: paths are decoded as positions) | cv: offsets from the constant-velocity path, x (t+1)/T
 prior_gate: 0.0  # m per 0.5 s step; prior=cv: offsets x min(1, last input step / prior_gate): a standing car stands (0: off)
+offset_scale: false  # prior=cv: a learned factor per future step on the offsets, 1 at start (0 = CV), fitted by a fine-tuning; a pre-training has none
+offset_scale_lr: 1.0e-2  # Adam rate of those factors (the network's lr would barely move them in a fine-tuning)
 prior_power: 1.0  # prior=cv: the offsets grow as ((t+1)/T)^prior_power (1: linear; 2: as a constant acceleration departs from CV)
 lr: 5.0e-4  # Adam initial learning rate (paper: 0.0005)
 lr_decay: 0.9999  # ExponentialLR gamma, applied every optimizer step (paper: 0.9999)
-freeze: []  # network parts not trained (fine-tuning): motion_encoder, map_encoder, fusion, classifier, memory_proj, cond_proj, decoder
+freeze: []  # network parts not trained (fine-tuning): motion_encoder, map_encoder, fusion, classifier, memory_proj, cond_proj, decoder, offset_scale
 incremental: true  # key/value-cached decoding for rollouts (false: naive re-run, reference)
 plot_every_n_epochs: 1  # TensorBoard prediction figures every n validation epochs (0: never)
 process: ${data.process}  # the processing the model is trained on: saved in the checkpoint for eval and Predictor

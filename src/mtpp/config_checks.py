@@ -273,11 +273,12 @@ def check_checkpoint(path: str | Path, key: str = "ckpt_path") -> dict:
     return ckpt
 
 
-def check_state_fits(ckpt: dict, path: str | Path, model) -> None:
-    """ConfigError when the checkpoint's tensors do not fit `model` (built from the config), naming the first."""
+def check_state_fits(ckpt: dict, path: str | Path, model, optional: tuple[str, ...] = ()) -> None:
+    """ConfigError when the checkpoint's tensors do not fit `model` (built from the config), naming the first;
+    tensors whose names start with one of `optional` may be missing from the checkpoint (they keep their start)."""
     own = model.state_dict()
     theirs = ckpt["state_dict"]
-    missing = [k for k in own if k not in theirs]
+    missing = [k for k in own if k not in theirs and not k.startswith(optional)]
     unexpected = [k for k in theirs if k not in own]
     wrong = [k for k in own if k in theirs and tuple(own[k].shape) != tuple(theirs[k].shape)]
     if not (missing or unexpected or wrong):

@@ -38,6 +38,7 @@ METHODS = {
     ],
     # ablations: the recipe with one or two things changed
     "pretrained-only": ["experiment=real", "trainer.max_epochs=0"],  # the pre-trained weights, no fine-tuning
+    "offset-scale": ["experiment=real", "model.offset_scale=true"],  # + per-step factors on the offsets, fine-tuned
     "full-finetune": ["experiment=real", "model.freeze=[]"],  # fine-tune the whole network
     "gentle-finetune": ["experiment=real", "model.freeze=[]", "model.lr=5.0e-5", "trainer.max_epochs=5"],
     "quadratic": ["experiment=real", "model.freeze=[]", "model.prior_power=2.0"],  # offsets grow as t^2
@@ -67,6 +68,7 @@ LABELS = {
     "recipe": "MTPP (experiment=real)",
     "paper": "MTPP (paper defaults, real only)",
     "pretrained-only": "recipe without fine-tuning (synthetic only)",
+    "offset-scale": "recipe fine-tuning per-step factors on the offsets too",
     "full-finetune": "recipe fine-tuning the whole network",
     "gentle-finetune": "recipe fine-tuning the whole network, 5 epochs at lr 5e-5",
     "quadratic": "recipe fine-tuning the whole network, offsets as t^2",

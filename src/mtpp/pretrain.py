@@ -76,6 +76,8 @@ def pretrain_config(cfg: DictConfig) -> DictConfig:
     with open_dict(pre):
         pre.model = OmegaConf.create(OmegaConf.to_container(cfg.model, resolve=False))
         pre.model.freeze = []  # what the fine-tuning freezes, the pre-training trains
+        if "offset_scale" in pre.model:  # the offsets' per-step factors are the fine-tuning's (they start at 1)
+            pre.model.offset_scale = False
         pre.data.process = OmegaConf.create(OmegaConf.to_container(cfg.data.process, resolve=False))
         run_data = OmegaConf.to_container(cfg.data, resolve=True)
         for key in AUGMENT_KEYS:

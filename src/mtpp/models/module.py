@@ -26,7 +26,9 @@ class MTPPModule(L.LightningModule):
     Args:
         alpha, lr, lr_decay, plot_every_n_epochs: the loss weight and optimiser (conf/model/_mtpp.yaml).
         freeze: names of the network's parts (motion_encoder, map_encoder, fusion, classifier, memory_proj,
-            cond_proj, decoder) that are not trained, e.g. to fine-tune only the lane classifier.
+            cond_proj, decoder, offset_scale) that are not trained, e.g. to fine-tune only the lane classifier.
+        offset_scale_lr: the Adam rate of the per-step offset factors (model.offset_scale): a few hundred
+            fine-tuning steps at the network's rate would leave them where they start.
         process: the data processing (`data.process`) the model is trained on, saved in the checkpoint so that
             eval and the Predictor feed it the same inputs; its sizes must equal the network's.
         **net: NetConfig fields. All hyper-parameters are plain values, so load_from_checkpoint rebuilds it.
@@ -43,6 +45,7 @@ class MTPPModule(L.LightningModule):
         mse_scale: float = 1.0,
         label_smoothing: float = 0.0,
         freeze: Sequence[str] = (),
+        offset_scale_lr: float = 1e-2,
         **net,
     ) -> None:
         super().__init__()
@@ -50,13 +53,15 @@ class MTPPModule(L.LightningModule):
             raise ConfigError(f"model.alpha={alpha}: weights MSE against CE and must lie in [0, 1]")
         if not mse_scale > 0:
             raise ConfigError(f"model.mse_scale={mse_scale}: the MSE (m^2) is divided by it and must be > 0")
+        if not offset_scale_lr > 0:
+            raise ConfigError(f"model.offset_scale_lr={offset_scale_lr}: a learning rate, must be > 0")
         if not 0.0 <= label_smoothing < 1.0:
             raise ConfigError(f"model.label_smoothing={label_smoothing}: must lie in [0, 1)")
         unknown = sorted(set(net) - set(NET_KEYS))
         if unknown:
             raise ConfigError(
                 f"model.{unknown[0]}: not a setting of MTPPModule (known: alpha, lr, lr_decay, "
-                f"plot_every_n_epochs, process, mse_scale, label_smoothing, freeze, {', '.join(NET_KEYS)})"
+                f"plot_every_n_epochs, process, mse_scale, label_smoothing, freeze, offset_scale_lr, {', '.join(NET_KEYS)})"
             )
         freeze = [str(f) for f in (list(freeze) if freeze is not None else [])]  # a ListConfig from Hydra too
         self.net_cfg = NetConfig(**net)
@@ -76,6 +81,7 @@ class MTPPModule(L.LightningModule):
                 "mse_scale": mse_scale,
                 "label_smoothing": label_smoothing,
                 "freeze": freeze,
+                "offset_scale_lr": offset_scale_lr,
             }
         )
         self.net = MTPPNet(self.net_cfg)
@@ -188,6 +194,12 @@ class MTPPModule(L.LightningModule):
         self.logger.experiment.add_figure("val/predictions", fig, global_step=self.global_step, close=True)
 
     def configure_optimizers(self):
-        optimizer = torch.optim.Adam([p for p in self.parameters() if p.requires_grad], lr=self.hparams.lr)
+        scale = self.net.offset_scale
+        own = {id(p) for p in scale.parameters()} if scale is not None else set()
+        groups = [{"params": [p for p in self.parameters() if p.requires_grad and id(p) not in own]}]
+        if scale is not None and scale.factor.requires_grad:
+            groups.append({"params": [scale.factor], "lr": self.hparams.get("offset_scale_lr", 1e-2)})
+        groups = [g for g in groups if g["params"]]
+        optimizer = torch.optim.Adam(groups, lr=self.hparams.lr)
         scheduler = torch.optim.lr_scheduler.ExponentialLR(optimizer, gamma=self.hparams.lr_decay)
         return {"optimizer": optimizer, "lr_scheduler": {"scheduler": scheduler, "interval": "step"}}

@@ -45,6 +45,9 @@ class NetConfig:
         0.0  # m per step; prior=cv: offsets x min(1, last step / prior_gate), a standing car stays (0: off)
     )
     prior_power: float = 1.0  # prior=cv: the offsets grow as ((t+1)/T)^power (2: as a constant acceleration's)
+    offset_scale: bool = (
+        False  # prior=cv: a learned factor per future step on the offsets (starts at 1, see OffsetScale)
+    )
 
 
 NET_KEYS = tuple(f.name for f in fields(NetConfig))
@@ -78,6 +81,8 @@ class MTPPNet(nn.Module):
             raise ValueError(f"prior must be one of {PRIORS}, got {c.prior!r}")
         if not c.prior_power > 0:
             raise ValueError(f"prior_power must be > 0, got {c.prior_power!r}")
+        if c.offset_scale and c.prior != "cv":
+            raise ValueError("offset_scale scales the offsets from the CV path: it needs prior='cv'")
         self.cfg = c
         self.map_kind, self.decoding, self.incremental = c.map_encoder, c.decoding, c.incremental
         self.future_steps, self.num_paths = c.future_steps, c.num_paths
@@ -110,6 +115,7 @@ class MTPPNet(nn.Module):
         if c.prior == "cv":
             nn.init.zeros_(self.decoder.generator.fc2.weight)
             nn.init.zeros_(self.decoder.generator.fc2.bias)
+        self.offset_scale = OffsetScale(c.future_steps) if c.offset_scale else None
 
     def forward(
         self,
@@ -161,9 +167,10 @@ class MTPPNet(nn.Module):
             paths = self.decoder.rollout_naive(memory, self.future_steps)  # (B*K, T, 2)
         paths = paths.view(b, k, -1, 2)
         if prior is not None:  # (B, K, T, 2): offsets from constant velocity, grown with the horizon -> positions
-            paths = prior.unsqueeze(1) + paths * (
-                self.offset_ramp.to(paths.dtype)[:, None] * self.offset_gate(features)[:, None, None, None]
-            )
+            ramp = self.offset_ramp.to(paths.dtype)  # (T,)
+            if self.offset_scale is not None:  # on the outputs only: the decoder's own space stays the ramp's
+                ramp = ramp * self.offset_scale.factor
+            paths = prior.unsqueeze(1) + paths * (ramp[:, None] * self.offset_gate(features)[:, None, None, None])
         return ModelOutput(paths, logits, probs)
 
     def offset_gate(self, features: torch.Tensor) -> torch.Tensor:
@@ -183,3 +190,14 @@ class MTPPNet(nn.Module):
         step = features[:, -1, :2] - features[:, -2, :2]  # (B, 2) m per future step
         n = torch.arange(1, self.future_steps + 1, device=features.device, dtype=features.dtype)  # (T,)
         return step.unsqueeze(1) * n[None, :, None]  # (B, T, 2)
+
+
+class OffsetScale(nn.Module):
+    """prior=cv: one learned factor per future step on the decoded offsets from the CV path, 1 at the start
+    (the network as it was). Fitted by a fine-tuning that leaves the decoder as it is (model.freeze), it is a
+    per-horizon least-squares shrinkage of the offsets toward CV: 0 is CV itself, 1 the decoder's offsets in
+    full. It is absent from a pre-training (mtpp.pretrain), whose checkpoint the fine-tuning starts from."""
+
+    def __init__(self, steps: int) -> None:
+        super().__init__()
+        self.factor = nn.Parameter(torch.ones(steps))  # (T,)
