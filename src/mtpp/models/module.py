@@ -61,7 +61,8 @@ class MTPPModule(L.LightningModule):
         if unknown:
             raise ConfigError(
                 f"model.{unknown[0]}: not a setting of MTPPModule (known: alpha, lr, lr_decay, "
-                f"plot_every_n_epochs, process, mse_scale, label_smoothing, freeze, offset_scale_lr, {', '.join(NET_KEYS)})"
+                "plot_every_n_epochs, process, mse_scale, label_smoothing, freeze, offset_scale_lr, "
+                f"{', '.join(NET_KEYS)})"
             )
         freeze = [str(f) for f in (list(freeze) if freeze is not None else [])]  # a ListConfig from Hydra too
         self.net_cfg = NetConfig(**net)
