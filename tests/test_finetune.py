@@ -170,6 +170,8 @@ def test_crossval_pools_the_folds(data_dir, tmp_path):
 
 def test_every_crossval_method_composes(compose_config, tmp_path):
     """Each method's overrides compose with the real Hydra, and its pre-training (if any) too."""
+    from hydra.utils import instantiate
+
     from mtpp.crossval import LABELS, METHODS
     from mtpp.pretrain import pretrain_config
 
@@ -177,12 +179,15 @@ def test_every_crossval_method_composes(compose_config, tmp_path):
     for name, overrides in METHODS.items():
         cfg = compose_config("train", *overrides, f"data.dataroot={tmp_path}", f"paths.data_dir={tmp_path}")
         assert cfg.data.source._target_.endswith("ScenarioNetSource"), name
+        instantiate(cfg.model)  # the model options agree (e.g. offset_scale needs prior=cv)
         if cfg.pretrain is not None:
             pre = pretrain_config(cfg)
             assert pre.data.process == cfg.data.process and pre.data.scale == cfg.data.scale, name
     recipe = compose_config("train", *METHODS["recipe"], f"data.dataroot={tmp_path}")
     assert list(recipe.data.scale) == [0.8, 1.5] and "classifier" not in recipe.model.freeze
     assert "decoder" in recipe.model.freeze and pretrain_config(recipe).model.freeze == []
+    assert recipe.model.offset_scale and "offset_scale" not in recipe.model.freeze  # fitted by the fine-tuning
+    assert pretrain_config(recipe).model.offset_scale is False
     for name in ("paper", "no-pretrain"):  # trained from scratch: nothing may be frozen
         assert compose_config("train", *METHODS[name], f"data.dataroot={tmp_path}").model.freeze == [], name
     heading = compose_config("train", *METHODS["heading"], f"data.dataroot={tmp_path}")

@@ -7,7 +7,8 @@
 # run's model, processing and augmentation. Options beyond the paper (each one an ablation in the README's
 # cross-validation): decoding relative to the constant-velocity path, gated for standing cars; the MSE on the scale
 # of position_scale^2; lane-label smoothing; scale augmentation; a fine-tuning that leaves the paths' network as
-# pre-trained (fine-tuning all of it on 4 real scenes made held-out scenes worse, most of all a fast road).
+# pre-trained (fine-tuning all of it on 4 real scenes made held-out scenes worse, most of all a fast road) but for
+# the lane classifier and one factor per future step on the offsets from CV (model.offset_scale).
 defaults:
   - override /data: scenarionet
 model:
@@ -21,7 +22,8 @@ model:
   mse_scale: 100.0
   label_smoothing: 0.1
   lr: 2.0e-4                   # fine-tuning (the pre-training uses the paper's 5e-4, below)
-  freeze: [motion_encoder, map_encoder, fusion, memory_proj, cond_proj, decoder]  # fine-tune the classifier only
+  offset_scale: true           # per-step factors on the offsets, fitted by the fine-tuning (the shrinkage toward CV)
+  freeze: [motion_encoder, map_encoder, fusion, memory_proj, cond_proj, decoder]  # fine-tune the classifier + factors
 data:
   batch_size: 64
   scale: [0.8, 1.5]            # speeds beyond the world's: its moving speed p90 is ~0.75x the real scenes

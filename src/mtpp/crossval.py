@@ -30,6 +30,7 @@ METHODS = {
         "experiment=real",
         "pretrain=null",
         "model.prior=none",
+        "model.offset_scale=false",
         "model.mse_scale=1.0",
         "model.label_smoothing=0.0",
         "model.lr=5.0e-4",
@@ -38,7 +39,7 @@ METHODS = {
     ],
     # ablations: the recipe with one or two things changed
     "pretrained-only": ["experiment=real", "trainer.max_epochs=0"],  # the pre-trained weights, no fine-tuning
-    "offset-scale": ["experiment=real", "model.offset_scale=true"],  # + per-step factors on the offsets, fine-tuned
+    "classifier-only": ["experiment=real", "model.offset_scale=false"],  # the previous recipe: no offsets' factors
     "full-finetune": ["experiment=real", "model.freeze=[]"],  # fine-tune the whole network
     "gentle-finetune": ["experiment=real", "model.freeze=[]", "model.lr=5.0e-5", "trainer.max_epochs=5"],
     "quadratic": ["experiment=real", "model.freeze=[]", "model.prior_power=2.0"],  # offsets grow as t^2
@@ -61,14 +62,14 @@ METHODS = {
     ],
     "no-gate": ["experiment=real", "model.prior_gate=0.0"],  # standing cars get the decoded offsets too
     "no-pretrain": ["experiment=real", "pretrain=null", "model.freeze=[]", "model.lr=5.0e-4"],
-    "no-prior": ["experiment=real", "model.prior=none"],
+    "no-prior": ["experiment=real", "model.prior=none", "model.offset_scale=false"],
     "paper-loss": ["experiment=real", "model.mse_scale=1.0", "model.label_smoothing=0.0"],
 }
 LABELS = {
     "recipe": "MTPP (experiment=real)",
     "paper": "MTPP (paper defaults, real only)",
     "pretrained-only": "recipe without fine-tuning (synthetic only)",
-    "offset-scale": "recipe fine-tuning per-step factors on the offsets too",
+    "classifier-only": "recipe fine-tuning the lane classifier only (no offsets' factors)",
     "full-finetune": "recipe fine-tuning the whole network",
     "gentle-finetune": "recipe fine-tuning the whole network, 5 epochs at lr 5e-5",
     "quadratic": "recipe fine-tuning the whole network, offsets as t^2",

@@ -118,23 +118,11 @@ def crossval_step(name: str, methods: tuple[str, ...], *extra: str) -> Step:
 # Real traffic: leave-one-scene-out over the real scenes, the recipe, the paper's defaults and the recipe's ablations
 CROSSVAL = crossval_step(
     "crossval",
-    (
-        "recipe",
-        "pretrained-only",
-        "full-finetune",
-        "gentle-finetune",
-        "quadratic",
-        "quadratic-pretrained-only",
-        "no-scale",
-        "no-scale-pretrained-only",
-        "heading",
-        "heading-pretrained-only",
-        "paper",
-    ),
+    ("recipe", "classifier-only", "pretrained-only", "full-finetune", "gentle-finetune", "no-gate", "paper"),
 )
 # The same cross-validation with other training seeds (the pre-training and the fine-tuning): how much of the
-# difference between the recipe, its pre-trained weights and the previous recipe is one training run's luck
-SEED_METHODS = ("recipe", "pretrained-only", "no-scale-pretrained-only")
+# difference between the recipe, the previous recipe (no offsets' factors) and their pre-trained weights is luck
+SEED_METHODS = ("recipe", "classifier-only", "pretrained-only")
 CROSSVAL_SEEDS = tuple(crossval_step(f"crossval-seed{seed}", SEED_METHODS, f"seed={seed}") for seed in (1, 2, 3, 4))
 STEPS = STEPS + (CROSSVAL, *CROSSVAL_SEEDS)
 # Tables 1, 2, 5 from the reduced runs; Tables 3-4 from the synthetic comparison (MTPP main job vs Trajectron++)
@@ -284,6 +272,15 @@ def blocks() -> dict[str, str]:
     )
     if tables_block is not None:
         out["tables"] = tables_block
+    return out | crossval_blocks()
+
+
+CROSSVAL_BLOCKS = ("crossval", "crossval-seeds")
+
+
+def crossval_blocks() -> dict[str, str]:
+    """The cross-validation blocks alone (`--only crossval crossval-seeds`: their runs are the slowest to make)."""
+    out: dict[str, str] = {}
     cv = _read(ROOT / "crossval" / "crossval.json")
     secs = cv.get("seconds", {})
     took = ", ".join(f"{m} {sum(v for v in f.values() if v) / 60:.0f} min" for m, f in secs.items())
@@ -367,17 +364,27 @@ def main(argv: list[str] | None = None) -> None:
         "--tables", action="store_true", help="with --run: also the paper's Tables 1, 2 and 5 (4 runs, ~10 min more)"
     )
     p.add_argument("--readme", type=Path, default=Path("README.md"))
+    p.add_argument(
+        "--only",
+        nargs="+",
+        choices=CROSSVAL_BLOCKS,
+        help="rewrite these blocks only, from their runs alone (the other blocks stay as they are); with --run, "
+        "run (afresh) only the cross-validation steps (~110 min)",
+    )
     args = p.parse_args(argv)
     if args.run:
-        if ROOT.exists():
-            print(f"removing the previous results in {ROOT}")
-            shutil.rmtree(ROOT)
-        run_steps(STEPS + ((TABLES,) if args.tables else ()))
-    text = fill(args.readme.read_text(), blocks())
+        steps = (CROSSVAL, *CROSSVAL_SEEDS) if args.only else STEPS + ((TABLES,) if args.tables else ())
+        for folder in [ROOT / st.name for st in steps] if args.only else [ROOT]:
+            if folder.exists():
+                print(f"removing the previous results in {folder}")
+                shutil.rmtree(folder)
+        run_steps(steps)
+    new = blocks() if not args.only else {k: v for k, v in crossval_blocks().items() if k in args.only}
+    text = fill(args.readme.read_text(), new)
     tmp = args.readme.with_suffix(".md.tmp")
     tmp.write_text(text)
     tmp.replace(args.readme)
-    print(f"rewrote {len(STEPS)} steps' results into {args.readme}")
+    print(f"rewrote the blocks {', '.join(new)} into {args.readme}")
 
 
 if __name__ == "__main__":
