@@ -90,7 +90,7 @@ def test_blocks_and_fill(tmp_path: Path, monkeypatch):
     seeded = readme.blocks()["crossval-seeds"]
     assert "| MTPP (experiment=real) | 1 | 2.00 | 2.00 |" in seeded and "| 2 | 4.50 |" in seeded
     assert "| MTPP (experiment=real) | mean of 5 | 2.50 |" in seeded and "| CV | – | 9.00 |" in seeded
-    assert "`c0, c1, c2, c3, c4`" in seeded and "--extra seed=4" in seeded
+    assert "`c0, c1, c2, c3, c4`" in seeded and "--extra seed=4" in seeded and "--extra seed=0" in seeded
     assert set(readme.crossval_blocks()) == {"crossval", "crossval-seeds"}  # what --only rewrites, alone
     (tmp_path / "crossval" / "crossval.json").write_text(json.dumps(base))
     assert "| moving share (> 3 m in 6 s) | 100.0% | 50.0% | 2.00 ✗ | 0.7-1.4x |" in out["realism"]

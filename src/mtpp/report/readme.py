@@ -119,6 +119,7 @@ def crossval_step(name: str, methods: tuple[str, ...], *extra: str) -> Step:
 CROSSVAL = crossval_step(
     "crossval",
     ("recipe", "classifier-only", "pretrained-only", "full-finetune", "gentle-finetune", "no-gate", "paper"),
+    "seed=0",  # the seed table's seed 0 (train.py's default seed is 42)
 )
 # The same cross-validation with other training seeds (the pre-training and the fine-tuning): how much of the
 # difference between the recipe, the previous recipe (no offsets' factors) and their pre-trained weights is luck
