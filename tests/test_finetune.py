@@ -100,6 +100,14 @@ def test_experiment_real_pretrains_once_then_fine_tunes(data_dir, tmp_path, tiny
         train(tiny_config(data_dir, tmp_path / "bad", *over[:2], 'pretrain.overrides=["data.process.frame=heading"]'))
 
 
+def test_pretraining_cache_follows_the_code_that_trains():
+    from mtpp.pretrain import fingerprint_files
+
+    names = {f"{p.parent.name}/{p.name}" for p in fingerprint_files()}
+    assert {"models/network.py", "data/augment.py", "world/traffic.py", "mtpp/train.py", "mtpp/pretrain.py"} <= names
+    assert not names & {"sources/realism.py", "sources/summary.py", "mtpp/crossval.py", "report/readme.py"}
+
+
 def test_pretraining_takes_the_runs_processing(data_dir, tmp_path, tiny_config):
     from mtpp.pretrain import pretrain_config, pretrain_key
 

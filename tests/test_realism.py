@@ -57,6 +57,7 @@ def test_statistics_have_known_values():
     assert st["cv_fde6"] == pytest.approx(4 * 12 * 0.01 / 16)  # exact except the jitter windows: 12 x 0.01 m
     assert st["fast_share"] == 0.5  # the cruiser's 4 windows of the 8 moving ones are faster than 8 m/s
     assert st["cv_fde6_fast"] == pytest.approx(0.0)  # and CV is exact on them
+    assert st["cv_along6_fast"] == pytest.approx(0.0)
 
 
 def test_stop_and_go_and_cv_error():
@@ -68,6 +69,14 @@ def test_stop_and_go_and_cv_error():
     cv = [abs((x[s + 4] + 12 * (x[s + 4] - x[s + 3])) - x[s + 16]) for s in range(4)]
     assert st["cv_fde6"] == pytest.approx(np.mean(cv))
     assert st["fast_share"] == 0.0 and np.isnan(st["cv_fde6_fast"])  # 8 m/s is not faster than 8 m/s
+
+
+def test_fast_braking_falls_behind_cv():
+    v = np.maximum(16.0 - 1.0 * np.arange(T) * 0.5, 0.0)  # 16 m/s at keyframe 0, braking at 1 m/s^2
+    x = np.r_[0.0, np.cumsum(v[:-1] * 0.5)]
+    st = realism.statistics([_scene({"braker": _track(np.stack([x, np.zeros(T)], axis=1))})])
+    gap = [(x[s + 16] - (x[s + 4] + 12 * (x[s + 4] - x[s + 3]))) for s in range(4)]  # all behind CV
+    assert st["fast_share"] == 1.0 and st["cv_along6_fast"] == pytest.approx(np.mean(gap)) and np.mean(gap) < -15
 
 
 def _world_stats(tmp_path: Path, name: str, **params) -> dict[str, float]:

@@ -91,20 +91,18 @@ def pretrain_config(cfg: DictConfig) -> DictConfig:
     return pre
 
 
-def code_fingerprint() -> str:
-    """md5 of the source that decides what a pre-training learns (models, data, the world generator, training):
-    a commit elsewhere (docs, reports, other baselines) keeps the cache, a change there retrains."""
+def fingerprint_files() -> list[Path]:
+    """The source that decides what a pre-training learns (models, data, the world generator, training); a commit
+    elsewhere (docs, reports such as the realism and data summaries, other baselines) keeps the cache."""
     root = Path(__file__).resolve().parent
-    files = sorted(
-        [
-            *root.glob("models/*.py"),
-            *root.glob("data/*.py"),
-            *root.glob("sources/**/*.py"),
-            root / "train.py",
-            root / "pretrain.py",
-        ]
-    )
-    return hashlib.md5(b"".join(p.read_bytes() for p in files)).hexdigest()[:12]
+    reports = {root / "sources" / "realism.py", root / "sources" / "summary.py"}  # read data, never make it
+    code = {*root.glob("models/*.py"), *root.glob("data/*.py"), *root.glob("sources/**/*.py")}
+    return sorted(code - reports | {root / "train.py", root / "pretrain.py"})
+
+
+def code_fingerprint() -> str:
+    """md5 of `fingerprint_files()`: a change there retrains."""
+    return hashlib.md5(b"".join(p.read_bytes() for p in fingerprint_files())).hexdigest()[:12]
 
 
 def pretrain_key(pre: DictConfig) -> str:

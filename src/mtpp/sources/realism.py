@@ -16,7 +16,8 @@ raw annotations, without smoothing:
     lane distance     distance of x[t] to the nearest lane or connector centreline (m), of moving windows
     on-lane moving    the moving share among windows within 2 m of a centreline (those MTPP's samples come from)
     CV FDE@6s         |x[t] + 12 (x[t] - x[t-1]) - x[t+12]| (m), over all windows; also over the fast windows
-                      (moving, speed > 8 m/s): how often fast traffic brakes or turns
+                      (moving, speed > 8 m/s): how often fast traffic brakes or turns; and its along-track
+                      part, mean over the fast windows (< 0: they end behind CV, i.e. they slow down)
 
 `BOUNDS` are the ratios to the real scenes that the default world must meet (checked by `within_bounds`).
 """
@@ -63,6 +64,7 @@ STATS = {
     "cv_fde6": ("CV FDE@6s over all windows (m)", "{:.2f}"),
     "fast_share": ("fast share (> 8 m/s) among moving", "{:.1%}"),
     "cv_fde6_fast": ("CV FDE@6s of fast windows (m)", "{:.2f}"),
+    "cv_along6_fast": ("fast windows at 6 s: along-track gap to CV (m, < 0 behind: braking)", "{:.2f}"),
 }
 # statistic -> (lowest, highest) ratio of a source to the real scenes (issue "Real traffic")
 BOUNDS = {
@@ -97,7 +99,7 @@ def _lane_distance(scene: Scene, points: np.ndarray) -> np.ndarray:
 def scene_windows(scene: Scene) -> dict[str, np.ndarray]:
     """Per-window raw quantities of one scene's vehicles (arrays of equal length, one entry per window)."""
     out: dict[str, list] = {
-        k: [] for k in ("moved6", "moved8", "noise", "speed", "turn", "curv", "vmin", "cv_fde6", "xy")
+        k: [] for k in ("moved6", "moved8", "noise", "speed", "turn", "curv", "vmin", "cv_fde6", "cv_along6", "xy")
     }
     span = HISTORY + FUTURE + 1
     for track in scene.tracks.values():
@@ -124,6 +126,9 @@ def scene_windows(scene: Scene) -> dict[str, np.ndarray]:
         out["vmin"].append(speed[:, t:].min(1))  # speeds at t+1 .. t+11
         cv = xy[:, t] + FUTURE * (xy[:, t] - xy[:, t - 1])
         out["cv_fde6"].append(np.linalg.norm(cv - xy[:, t + FUTURE], axis=-1))
+        last = xy[:, t] - xy[:, t - 1]  # (W, 2): the direction CV extrapolates
+        unit = last / np.maximum(np.linalg.norm(last, axis=-1, keepdims=True), 1e-9)
+        out["cv_along6"].append(((xy[:, t + FUTURE] - cv) * unit).sum(-1))  # > 0 ahead of CV, < 0 behind (braking)
         out["xy"].append(xy[:, t])
     arrays = {k: (np.concatenate(v) if v else np.zeros((0, 2) if k == "xy" else 0)) for k, v in out.items()}
     arrays["lane_distance"] = _lane_distance(scene, arrays["xy"])  # every window: also the on-lane share
@@ -172,6 +177,7 @@ def statistics(scenes: Iterable[Scene]) -> dict[str, float]:
         "cv_fde6": float(w["cv_fde6"].mean()) if len(moving) else math.nan,
         "fast_share": share(w["speed"] > FAST_MPS, moving),
         "cv_fde6_fast": float(w["cv_fde6"][fast].mean()) if fast.any() else math.nan,
+        "cv_along6_fast": float(w["cv_along6"][fast].mean()) if fast.any() else math.nan,
     }
 
 
