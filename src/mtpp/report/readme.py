@@ -118,7 +118,21 @@ def crossval_step(name: str, methods: tuple[str, ...], *extra: str) -> Step:
 # Real traffic: leave-one-scene-out over the real scenes, the recipe, the paper's defaults and the recipe's ablations
 CROSSVAL = crossval_step(
     "crossval",
-    ("recipe", "classifier-only", "pretrained-only", "full-finetune", "gentle-finetune", "no-gate", "paper"),
+    (
+        "recipe",
+        "classifier-only",
+        "pretrained-only",
+        "full-finetune",
+        "gentle-finetune",
+        "no-gate",
+        "quadratic",
+        "quadratic-pretrained-only",
+        "no-scale",
+        "no-scale-pretrained-only",
+        "heading",
+        "heading-pretrained-only",
+        "paper",
+    ),
     "seed=0",  # the seed table's seed 0 (train.py's default seed is 42)
 )
 # The same cross-validation with other training seeds (the pre-training and the fine-tuning): how much of the
