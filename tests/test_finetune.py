@@ -199,4 +199,5 @@ def test_every_crossval_method_composes(compose_config, tmp_path):
     for name in ("paper", "no-pretrain"):  # trained from scratch: nothing may be frozen
         assert compose_config("train", *METHODS[name], f"data.dataroot={tmp_path}").model.freeze == [], name
     heading = compose_config("train", *METHODS["heading"], f"data.dataroot={tmp_path}")
-    assert heading.data.process.frame == "heading" and list(heading.data.scale) == [0.8, 1.5] and not heading.data.rotation
+    assert heading.data.process.frame == "heading" and not heading.data.rotation
+    assert list(heading.data.scale) == [0.8, 1.5]  # the recipe's augmentation but for the rotation
