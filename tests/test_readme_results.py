@@ -92,6 +92,13 @@ def test_blocks_and_fill(tmp_path: Path, monkeypatch):
     assert "| MTPP (experiment=real) | mean of 5 | 2.50 |" in seeded and "| CV | – | 9.00 |" in seeded
     assert "`c0, c1, c2, c3, c4`" in seeded and "--extra seed=4" in seeded and "--extra seed=0" in seeded
     assert set(readme.crossval_blocks()) == {"crossval", "crossval-seeds"}  # what --only rewrites, alone
+    assert readme.realism_block()["realism"] == out["realism"]
+    page = tmp_path / "README.md"  # --only rewrites the named block and leaves the others as they are
+    page.write_text(
+        "<!-- results:realism -->\nold\n<!-- /results:realism -->\n<!-- results:main -->\nkept\n<!-- /results:main -->\n"
+    )
+    readme.main(["--only", "realism", "--readme", str(page)])
+    assert out["realism"] in page.read_text() and "kept" in page.read_text() and "old" not in page.read_text()
     (tmp_path / "crossval" / "crossval.json").write_text(json.dumps(base))
     assert "| moving share (> 3 m in 6 s) | 100.0% | 50.0% | 2.00 ✗ | 0.7-1.4x |" in out["realism"]
     assert "scene-1, scene-2; no samples, so no fold: scene-3" in out["crossval"] and "| cv table |" in out["crossval"]

@@ -252,12 +252,7 @@ def blocks() -> dict[str, str]:
         + took
         + summary_table(main, main.get("run/baseline_rows", []))
     }
-    realism = _read(ROOT / "realism" / "realism.json")
-    out["realism"] = (
-        _stamp(realism, [step["realism"].command()], choices=False)
-        + "\nRaw annotations (no smoothing); the last column is the ratio the issue bounds.\n\n"
-        + realism_table(realism["sources"], realism["reference"])
-    )
+    out |= realism_block()
     for kind in ("synthetic", "real"):
         eval_step, cmp_step = step[f"eval-{kind}"], step[f"compare-{kind}"]
         res = _read(ROOT / cmp_step.name / "compare.json")
@@ -290,7 +285,14 @@ def blocks() -> dict[str, str]:
     return out | crossval_blocks()
 
 
-CROSSVAL_BLOCKS = ("crossval", "crossval-seeds")
+def realism_block() -> dict[str, str]:
+    realism = _read(ROOT / "realism" / "realism.json")
+    command = next(st for st in STEPS if st.name == "realism").command()
+    return {
+        "realism": _stamp(realism, [command], choices=False)
+        + "\nRaw annotations (no smoothing); the last column is the ratio the issue bounds.\n\n"
+        + realism_table(realism["sources"], realism["reference"])
+    }
 
 
 def crossval_blocks() -> dict[str, str]:
@@ -356,6 +358,14 @@ def seeds_table(seeds: dict[int, dict]) -> str:
     return "\n".join(lines)
 
 
+# blocks `--only` rewrites alone: (their builder, the steps that make their runs)
+ONLY = {
+    "realism": (realism_block, ("realism",)),
+    "crossval": (crossval_blocks, (CROSSVAL.name,)),
+    "crossval-seeds": (crossval_blocks, (CROSSVAL.name, *(st.name for st in CROSSVAL_SEEDS))),
+}
+
+
 def fill(readme: str, new: dict[str, str]) -> str:
     for name, body in new.items():
         pat = re.compile(rf"(<!-- results:{re.escape(name)} -->\n).*?(<!-- /results:{re.escape(name)} -->)", re.S)
@@ -382,19 +392,24 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument(
         "--only",
         nargs="+",
-        choices=CROSSVAL_BLOCKS,
+        choices=list(ONLY),
         help="rewrite these blocks only, from their runs alone (the other blocks stay as they are); with --run, "
-        "run (afresh) only the cross-validation steps (~110 min)",
+        "run (afresh) only their steps (the cross-validations ~110 min, the realism report ~1 min)",
     )
     args = p.parse_args(argv)
     if args.run:
-        steps = (CROSSVAL, *CROSSVAL_SEEDS) if args.only else STEPS + ((TABLES,) if args.tables else ())
+        named = {st.name: st for st in STEPS}
+        only = [named[n] for b in args.only or () for n in ONLY[b][1]]
+        steps = tuple(dict.fromkeys(only)) if args.only else STEPS + ((TABLES,) if args.tables else ())
         for folder in [ROOT / st.name for st in steps] if args.only else [ROOT]:
             if folder.exists():
                 print(f"removing the previous results in {folder}")
                 shutil.rmtree(folder)
         run_steps(steps)
-    new = blocks() if not args.only else {k: v for k, v in crossval_blocks().items() if k in args.only}
+    if args.only:
+        new = {k: v for b in dict.fromkeys(args.only) for k, v in ONLY[b][0]().items() if k in args.only}
+    else:
+        new = blocks()
     text = fill(args.readme.read_text(), new)
     tmp = args.readme.with_suffix(".md.tmp")
     tmp.write_text(text)
