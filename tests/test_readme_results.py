@@ -95,7 +95,8 @@ def test_blocks_and_fill(tmp_path: Path, monkeypatch):
     assert readme.realism_block()["realism"] == out["realism"]
     page = tmp_path / "README.md"  # --only rewrites the named block and leaves the others as they are
     page.write_text(
-        "<!-- results:realism -->\nold\n<!-- /results:realism -->\n<!-- results:main -->\nkept\n<!-- /results:main -->\n"
+        "<!-- results:realism -->\nold\n<!-- /results:realism -->\n"
+        "<!-- results:main -->\nkept\n<!-- /results:main -->\n"
     )
     readme.main(["--only", "realism", "--readme", str(page)])
     assert out["realism"] in page.read_text() and "kept" in page.read_text() and "old" not in page.read_text()
