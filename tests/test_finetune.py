@@ -92,6 +92,22 @@ def test_experiment_real_pretrains_once_then_fine_tunes(data_dir, tmp_path, tiny
     train(tiny_config(data_dir, tmp_path / "two", *over))
     m2 = json.loads((tmp_path / "two" / "metrics.json").read_text())
     assert m2["pretrain/cached"] is True and m2["pretrain/ckpt"] == m1["pretrain/ckpt"]
+    # the offsets' factors: the least-squares fit of the pre-trained offsets on the training split, then fixed
+    from hydra.utils import instantiate
+
+    from mtpp.callbacks import fit_offset_scale
+    from mtpp.models import MTPPModule
+
+    best = MTPPModule.load_from_checkpoint(m1["ckpt/best"], map_location="cpu")
+    cfg = tiny_config(data_dir, tmp_path / "one", *over)
+    dm = instantiate(cfg.data)
+    dm.prepare_data()
+    dm.setup("fit")
+    start = instantiate(cfg.model)
+    init_weights(start, m1["pretrain/ckpt"])
+    want = fit_offset_scale(start, dm.eval_dataloader("train"))
+    torch.testing.assert_close(best.net.offset_scale.factor.detach(), want)
+    assert not torch.allclose(want, torch.ones_like(want))
     with pytest.raises(ConfigError, match=r"model.freeze=\['decoder'\] keeps parts at their starting weights"):
         train(tiny_config(data_dir, tmp_path / "bad", *over[:2], "pretrain=null", "model.freeze=[decoder]"))
     with pytest.raises(ConfigError, match="pretrain.overrides: the pre-training uses this run's model config"):
@@ -191,4 +207,5 @@ def test_every_crossval_method_composes(compose_config, tmp_path):
     for name in ("paper", "no-pretrain"):  # trained from scratch: nothing may be frozen
         assert compose_config("train", *METHODS[name], f"data.dataroot={tmp_path}").model.freeze == [], name
     heading = compose_config("train", *METHODS["heading"], f"data.dataroot={tmp_path}")
-    assert heading.data.process.frame == "heading" and heading.data.scale is None and not heading.data.rotation
+    assert heading.data.process.frame == "heading" and not heading.data.rotation
+    assert list(heading.data.scale) == [0.8, 1.5]  # the recipe's augmentation but for the rotation

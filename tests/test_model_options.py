@@ -208,3 +208,29 @@ def test_offset_scale_has_its_own_rate_and_fits_the_residual():
     torch.testing.assert_close(module.net.offset_scale.factor.detach(), torch.full((12,), 0.5), atol=0.02, rtol=0)
     both = MTPPModule(map_encoder="lane", prior="cv", offset_scale=True, lr=1e-4, **TINY).configure_optimizers()
     assert [g["lr"] for g in both["optimizer"].param_groups] == [1e-4, 1e-2]
+
+
+def test_offset_scale_least_squares_fit():
+    """Decoded offsets d (a constant output), truths CV + 0.5 d: the fit gives 0.5 at every step, exactly; truths
+    CV - 0.5 d would flip the offsets, so the fit stops at 0 (CV itself). The factors in place are kept."""
+    from mtpp.callbacks import fit_offset_scale
+
+    torch.manual_seed(0)
+    module = MTPPModule(map_encoder="lane", prior="cv", offset_scale=True, **TINY)
+    with torch.no_grad():
+        module.net.decoder.generator.fc2.bias.copy_(torch.tensor([0.3, -0.2]))
+        module.net.offset_scale.factor.fill_(2.0)  # a fit reads the offsets at factor 1, whatever is in place
+    batches = [batch(6), batch(5)]
+    for b in batches:
+        b.features[..., :2] = b.history
+        with torch.no_grad():
+            cv = module.net.prior_path(b.features)
+            offset = (module(b).paths[torch.arange(len(b)), b.lane_label] - cv) / 2.0
+        b.future = cv + 0.5 * offset
+    torch.testing.assert_close(fit_offset_scale(module, batches), torch.full((12,), 0.5))
+    assert torch.equal(module.net.offset_scale.factor, torch.full((12,), 2.0)) and module.training
+    for b in batches:
+        with torch.no_grad():
+            cv = module.net.prior_path(b.features)
+        b.future = cv - (b.future - cv)
+    torch.testing.assert_close(fit_offset_scale(module, batches), torch.zeros(12))

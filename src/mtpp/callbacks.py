@@ -1,5 +1,6 @@
 """Lightning callbacks of mtpp. `FiniteLossGuard` stops training on a NaN/inf loss with a message naming the
 batch's sample rows and, where the DataModule has a cache, their (scene, instance, keyframe) ids.
+`FitOffsetScale` fits model.offset_scale's per-step factors in closed form before the first epoch.
 
 `MTPPModule.model_step` already raises `NonFiniteLossError` on a non-finite loss; the guard then only adds the
 sample ids to that error. For any other module it does the check itself, before backward (so no NaN
@@ -95,3 +96,53 @@ class FiniteLossGuard(L.Callback):
             return [cache.sample_id(r) for r in self._rows]
         except (IndexError, KeyError):  # rows that are not cache rows: ids unknown
             return []
+
+
+class FitOffsetScale(L.Callback):
+    """model.offset_scale: before the first epoch, set the per-step factors on the offsets from CV to their
+    least-squares values on the training split (unaugmented, starting weights), then keep them fixed.
+
+    For step t, with o the decoded offset of the labelled path (factor 1) and r = truth - CV, the factor
+    minimising the squared error sum |f o - r|^2 is f = sum <o, r> / sum <o, o> (over samples and x, y); it is
+    clamped at 0 (a shrinkage toward CV never flips the offsets). This is the exact minimiser of the training MSE
+    that a gradient fit only approaches: a few hundred fine-tuning steps, checkpoint-chosen every few epochs, left
+    the factors short of it. A run resumed from its own checkpoint keeps the factors it saved; a run of 0 epochs
+    (the starting weights as they are) and a model without factors are left alone. `callbacks.offset_scale_fit=null`
+    leaves the factors to the optimiser (at `model.offset_scale_lr`).
+    """
+
+    def on_fit_start(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
+        scale = getattr(getattr(pl_module, "net", None), "offset_scale", None)
+        if scale is None or trainer.ckpt_path or not trainer.max_epochs:
+            return
+        factor = fit_offset_scale(pl_module, trainer.datamodule.eval_dataloader("train"))
+        with torch.no_grad():
+            scale.factor.copy_(factor)
+        scale.factor.requires_grad_(False)  # fitted: the optimiser leaves them (no gradient reaches them)
+        log.info("offset_scale: least-squares factors per step %s", [round(float(f), 3) for f in factor])
+
+
+@torch.no_grad()
+def fit_offset_scale(pl_module: L.LightningModule, loader) -> torch.Tensor:
+    """(T,) the least-squares factors of `pl_module`'s offsets (its labelled paths) on `loader`'s samples."""
+    net = pl_module.net
+    was_training = pl_module.training
+    pl_module.eval()
+    saved = net.offset_scale.factor.detach().clone()
+    net.offset_scale.factor.fill_(1.0)
+    num = torch.zeros(net.future_steps, dtype=torch.float64)
+    den = torch.zeros(net.future_steps, dtype=torch.float64)
+    try:
+        for batch in loader:
+            batch = batch.to(pl_module.device)
+            out = pl_module(batch)
+            label = pl_module.classification_target(out, batch)  # (B,)
+            chosen = out.paths[torch.arange(len(batch), device=label.device), label]  # (B, T, 2)
+            prior = net.prior_path(batch.features)  # (B, T, 2)
+            offset, residual = (chosen - prior).double(), (batch.future - prior).double()
+            num += (offset * residual).sum(dim=(0, 2)).cpu()
+            den += (offset * offset).sum(dim=(0, 2)).cpu()
+    finally:
+        net.offset_scale.factor.copy_(saved)
+        pl_module.train(was_training)
+    return torch.where(den > 0, num / den.clamp(min=1e-12), torch.ones_like(num)).clamp(min=0.0).float()

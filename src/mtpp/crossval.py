@@ -40,22 +40,17 @@ METHODS = {
     # ablations: the recipe with one or two things changed
     "pretrained-only": ["experiment=real", "trainer.max_epochs=0"],  # the pre-trained weights, no fine-tuning
     "classifier-only": ["experiment=real", "model.offset_scale=false"],  # the previous recipe: no offsets' factors
+    "gradient-factors": ["experiment=real", "callbacks.offset_scale_fit=null"],  # the factors fitted by Adam instead
     "full-finetune": ["experiment=real", "model.freeze=[]"],  # fine-tune the whole network
     "gentle-finetune": ["experiment=real", "model.freeze=[]", "model.lr=5.0e-5", "trainer.max_epochs=5"],
-    "quadratic": ["experiment=real", "model.freeze=[]", "model.prior_power=2.0"],  # offsets grow as t^2
+    "quadratic": ["experiment=real", "model.prior_power=2.0"],  # offsets grow as t^2
     "quadratic-pretrained-only": ["experiment=real", "model.prior_power=2.0", "trainer.max_epochs=0"],
-    "no-scale": ["experiment=real", "data.scale=null", "model.freeze=[]"],  # the previous recipe
+    "no-scale": ["experiment=real", "data.scale=null"],  # without scale augmentation in the pre-training
     "no-scale-pretrained-only": ["experiment=real", "data.scale=null", "trainer.max_epochs=0"],
-    "heading": [  # the previous recipe in the heading frame (motion along +x), so without rotation augmentation
-        "experiment=real",
-        "data.scale=null",
-        "model.freeze=[]",
-        "data.process.frame=heading",
-        "data.rotation=false",
-    ],
+    # the heading frame (motion along +x), so without rotation augmentation
+    "heading": ["experiment=real", "data.process.frame=heading", "data.rotation=false"],
     "heading-pretrained-only": [
         "experiment=real",
-        "data.scale=null",
         "data.process.frame=heading",
         "data.rotation=false",
         "trainer.max_epochs=0",
@@ -70,14 +65,15 @@ LABELS = {
     "paper": "MTPP (paper defaults, real only)",
     "pretrained-only": "recipe without fine-tuning (synthetic only)",
     "classifier-only": "recipe fine-tuning the lane classifier only (no offsets' factors)",
+    "gradient-factors": "recipe with the offsets' factors fitted by Adam (lr 1e-2), not least squares",
     "full-finetune": "recipe fine-tuning the whole network",
     "gentle-finetune": "recipe fine-tuning the whole network, 5 epochs at lr 5e-5",
-    "quadratic": "recipe fine-tuning the whole network, offsets as t^2",
+    "quadratic": "recipe with offsets as t^2",
     "quadratic-pretrained-only": "recipe with offsets as t^2, without fine-tuning",
-    "no-scale": "previous recipe (no scale augmentation, whole network fine-tuned)",
-    "no-scale-pretrained-only": "previous recipe without fine-tuning",
-    "heading": "previous recipe in the heading frame",
-    "heading-pretrained-only": "previous recipe in the heading frame, without fine-tuning",
+    "no-scale": "recipe without scale augmentation",
+    "no-scale-pretrained-only": "recipe without scale augmentation, without fine-tuning",
+    "heading": "recipe in the heading frame",
+    "heading-pretrained-only": "recipe in the heading frame, without fine-tuning",
     "no-gate": "recipe without the speed gate",
     "no-pretrain": "recipe without pre-training",
     "no-prior": "recipe without the CV prior",
