@@ -1,5 +1,4 @@
-# Checkpoints (best by val/FDE_6s; last.ckpt every epoch and every N steps), the offsets' factors (model.offset_scale),
-# non-finite loss guard, lr, progress bar.
+# Checkpoints (best by val/FDE_6s; last.ckpt every epoch and every N steps), non-finite loss guard, lr, progress bar.
 model_checkpoint:
   _target_: lightning.pytorch.callbacks.ModelCheckpoint
   dirpath: ${paths.output_dir}/checkpoints
@@ -16,8 +15,6 @@ last_checkpoint:
   save_last: true              # last.ckpt
   save_top_k: 0
   every_n_train_steps: 100     # optimizer steps between last.ckpt refreshes (also written at epoch end)
-offset_scale_fit:              # model.offset_scale: the factors' least-squares fit on the training split, then fixed
-  _target_: mtpp.callbacks.FitOffsetScale
 finite_loss:
   _target_: mtpp.callbacks.FiniteLossGuard
   max_ids: 5                   # samples (row and scene/instance/keyframe) named in the error

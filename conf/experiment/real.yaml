@@ -36,6 +36,9 @@ pretrain:
     - data.max_eval_samples=2000
     - test=false
     - model.lr=5.0e-4            # the paper's rate for pre-training (optimiser keys may differ)
+callbacks:
+  offset_scale_fit:            # the offsets' factors: least squares on the training split before epoch 1, then fixed
+    _target_: mtpp.callbacks.FitOffsetScale
 trainer:
   max_epochs: 20
 test: false                    # no test split here; `python -m mtpp.crossval` tests on held-out scenes

@@ -27,8 +27,8 @@ mse_scale: 1.0  # m^2 the MSE is divided by in the loss (paper: 1; 100 = positio
 label_smoothing: 0.0  # lane classifier label smoothing over the existing lanes (paper: 0)
 prior: none  # none (paper: paths are decoded as positions) | cv: offsets from the constant-velocity path, x (t+1)/T
 prior_gate: 0.0  # m per 0.5 s step; prior=cv: offsets x min(1, last input step / prior_gate): a standing car stands (0: off)
-offset_scale: false  # prior=cv: a factor per future step on the offsets, 1 at start (0 = CV), fitted by least squares on the training split before the first epoch (callbacks.offset_scale_fit), then fixed; a pre-training has none
-offset_scale_lr: 1.0e-2  # Adam rate of those factors when the optimiser fits them instead (callbacks.offset_scale_fit=null)
+offset_scale: false  # prior=cv: a factor per future step on the offsets, 1 at start (0 = CV), fitted by a fine-tuning: by least squares on the training split before the first epoch, then fixed, where callbacks.offset_scale_fit is set (experiment=real), else by the optimiser; a pre-training has none
+offset_scale_lr: 1.0e-2  # Adam rate of those factors when the optimiser fits them (no callbacks.offset_scale_fit)
 prior_power: 1.0  # prior=cv: the offsets grow as ((t+1)/T)^prior_power (1: linear; 2: as a constant acceleration departs from CV)
 lr: 5.0e-4  # Adam initial learning rate (paper: 0.0005)
 lr_decay: 0.9999  # ExponentialLR gamma, applied every optimizer step (paper: 0.9999)

@@ -107,8 +107,8 @@ class FitOffsetScale(L.Callback):
     clamped at 0 (a shrinkage toward CV never flips the offsets). This is the exact minimiser of the training MSE
     that a gradient fit only approaches: a few hundred fine-tuning steps, checkpoint-chosen every few epochs, left
     the factors short of it. A run resumed from its own checkpoint keeps the factors it saved; a run of 0 epochs
-    (the starting weights as they are) and a model without factors are left alone. `callbacks.offset_scale_fit=null`
-    leaves the factors to the optimiser (at `model.offset_scale_lr`).
+    (the starting weights as they are) and a model without factors are left alone. experiment=real sets it as
+    `callbacks.offset_scale_fit`; without it the optimiser fits the factors (at `model.offset_scale_lr`).
     """
 
     def on_fit_start(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
