@@ -40,6 +40,7 @@ METHODS = {
     # ablations: the recipe with one or two things changed
     "pretrained-only": ["experiment=real", "trainer.max_epochs=0"],  # the pre-trained weights, no fine-tuning
     "classifier-only": ["experiment=real", "model.offset_scale=false"],  # the previous recipe: no offsets' factors
+    "gradient-factors": ["experiment=real", "callbacks.offset_scale_fit=null"],  # the factors fitted by Adam instead
     "full-finetune": ["experiment=real", "model.freeze=[]"],  # fine-tune the whole network
     "gentle-finetune": ["experiment=real", "model.freeze=[]", "model.lr=5.0e-5", "trainer.max_epochs=5"],
     "quadratic": ["experiment=real", "model.prior_power=2.0"],  # offsets grow as t^2
@@ -64,6 +65,7 @@ LABELS = {
     "paper": "MTPP (paper defaults, real only)",
     "pretrained-only": "recipe without fine-tuning (synthetic only)",
     "classifier-only": "recipe fine-tuning the lane classifier only (no offsets' factors)",
+    "gradient-factors": "recipe with the offsets' factors fitted by Adam (lr 1e-2), not least squares",
     "full-finetune": "recipe fine-tuning the whole network",
     "gentle-finetune": "recipe fine-tuning the whole network, 5 epochs at lr 5e-5",
     "quadratic": "recipe with offsets as t^2",
