@@ -120,6 +120,7 @@ CROSSVAL = crossval_step(
     "crossval",
     (
         "recipe",
+        "gradient-factors",
         "classifier-only",
         "pretrained-only",
         "full-finetune",
@@ -136,8 +137,9 @@ CROSSVAL = crossval_step(
     "seed=0",  # the seed table's seed 0 (train.py's default seed is 42)
 )
 # The same cross-validation with other training seeds (the pre-training and the fine-tuning): how much of the
-# difference between the recipe, the previous recipe (no offsets' factors) and their pre-trained weights is luck
-SEED_METHODS = ("recipe", "classifier-only", "pretrained-only")
+# difference between the recipe, its factors fitted by Adam, the previous recipe (no factors) and their pre-trained
+# weights is luck
+SEED_METHODS = ("recipe", "gradient-factors", "classifier-only", "pretrained-only")
 CROSSVAL_SEEDS = tuple(crossval_step(f"crossval-seed{seed}", SEED_METHODS, f"seed={seed}") for seed in (1, 2, 3, 4))
 STEPS = STEPS + (CROSSVAL, *CROSSVAL_SEEDS)
 # Tables 1, 2, 5 from the reduced runs; Tables 3-4 from the synthetic comparison (MTPP main job vs Trajectron++)
