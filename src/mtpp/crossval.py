@@ -24,10 +24,22 @@ from pathlib import Path
 from mtpp.metrics import HORIZONS_S
 
 BASELINES = ("cv", "ca", "ctrv", "kalman")
+
+
+def _recipe(*changes: str) -> list[str]:
+    """The recipe's overrides with `changes` (an ablation)."""
+    return ["experiment=real", *changes]
+
+
+def _untuned(*changes: str) -> list[str]:
+    """An ablation's pre-trained weights as they are (0 fine-tuning epochs): what the fine-tuning adds."""
+    return _recipe(*changes, "trainer.max_epochs=0")
+
+
+HEADING = ("data.process.frame=heading", "data.rotation=false")  # motion along +x, so no rotation augmentation
 METHODS = {
-    "recipe": ["experiment=real"],
-    "paper": [
-        "experiment=real",
+    "recipe": _recipe(),
+    "paper": _recipe(
         "pretrain=null",
         "model.prior=none",
         "model.offset_scale=false",
@@ -36,29 +48,23 @@ METHODS = {
         "model.lr=5.0e-4",
         "model.freeze=[]",
         "data.scale=null",
-    ],
+    ),
     # ablations: the recipe with one or two things changed
-    "pretrained-only": ["experiment=real", "trainer.max_epochs=0"],  # the pre-trained weights, no fine-tuning
-    "classifier-only": ["experiment=real", "model.offset_scale=false"],  # the previous recipe: no offsets' factors
-    "gradient-factors": ["experiment=real", "callbacks.offset_scale_fit=null"],  # the factors fitted by Adam instead
-    "full-finetune": ["experiment=real", "model.freeze=[]"],  # fine-tune the whole network
-    "gentle-finetune": ["experiment=real", "model.freeze=[]", "model.lr=5.0e-5", "trainer.max_epochs=5"],
-    "quadratic": ["experiment=real", "model.prior_power=2.0"],  # offsets grow as t^2
-    "quadratic-pretrained-only": ["experiment=real", "model.prior_power=2.0", "trainer.max_epochs=0"],
-    "no-scale": ["experiment=real", "data.scale=null"],  # without scale augmentation in the pre-training
-    "no-scale-pretrained-only": ["experiment=real", "data.scale=null", "trainer.max_epochs=0"],
-    # the heading frame (motion along +x), so without rotation augmentation
-    "heading": ["experiment=real", "data.process.frame=heading", "data.rotation=false"],
-    "heading-pretrained-only": [
-        "experiment=real",
-        "data.process.frame=heading",
-        "data.rotation=false",
-        "trainer.max_epochs=0",
-    ],
-    "no-gate": ["experiment=real", "model.prior_gate=0.0"],  # standing cars get the decoded offsets too
-    "no-pretrain": ["experiment=real", "pretrain=null", "model.freeze=[]", "model.lr=5.0e-4"],
-    "no-prior": ["experiment=real", "model.prior=none", "model.offset_scale=false"],
-    "paper-loss": ["experiment=real", "model.mse_scale=1.0", "model.label_smoothing=0.0"],
+    "pretrained-only": _untuned(),
+    "classifier-only": _recipe("model.offset_scale=false"),  # the previous recipe: no offsets' factors
+    "gradient-factors": _recipe("callbacks.offset_scale_fit=null"),  # the factors fitted by Adam instead
+    "full-finetune": _recipe("model.freeze=[]"),  # fine-tune the whole network
+    "gentle-finetune": _recipe("model.freeze=[]", "model.lr=5.0e-5", "trainer.max_epochs=5"),
+    "quadratic": _recipe("model.prior_power=2.0"),  # offsets grow as t^2
+    "quadratic-pretrained-only": _untuned("model.prior_power=2.0"),
+    "no-scale": _recipe("data.scale=null"),  # without scale augmentation in the pre-training
+    "no-scale-pretrained-only": _untuned("data.scale=null"),
+    "heading": _recipe(*HEADING),
+    "heading-pretrained-only": _untuned(*HEADING),
+    "no-gate": _recipe("model.prior_gate=0.0"),  # standing cars get the decoded offsets too
+    "no-pretrain": _recipe("pretrain=null", "model.freeze=[]", "model.lr=5.0e-4"),
+    "no-prior": _recipe("model.prior=none", "model.offset_scale=false"),
+    "paper-loss": _recipe("model.mse_scale=1.0", "model.label_smoothing=0.0"),
 }
 LABELS = {
     "recipe": "MTPP (experiment=real)",
