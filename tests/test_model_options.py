@@ -234,3 +234,17 @@ def test_offset_scale_least_squares_fit():
             cv = module.net.prior_path(b.features)
         b.future = cv - (b.future - cv)
     torch.testing.assert_close(fit_offset_scale(module, batches), torch.zeros(12))
+
+
+def test_offset_scale_fit_needs_the_runs_datamodule(tmp_path):
+    import lightning as L
+
+    from mtpp.callbacks import FitOffsetScale
+    from mtpp.errors import MTPPError
+
+    module = MTPPModule(map_encoder="lane", prior="cv", offset_scale=True, **TINY)
+    trainer = L.Trainer(max_epochs=1, logger=False, enable_checkpointing=False, default_root_dir=tmp_path)
+    with pytest.raises(MTPPError, match="callbacks.offset_scale_fit: fits on the training split"):
+        FitOffsetScale().on_fit_start(trainer, module)
+    FitOffsetScale().on_fit_start(L.Trainer(max_epochs=0, logger=False, default_root_dir=tmp_path), module)  # 0 epochs
+    assert torch.equal(module.net.offset_scale.factor, torch.ones(12))

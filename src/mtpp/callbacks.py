@@ -16,7 +16,7 @@ from typing import Any
 import lightning as L
 import torch
 
-from mtpp.errors import NonFiniteLossError
+from mtpp.errors import MTPPError, NonFiniteLossError
 
 log = logging.getLogger(__name__)
 
@@ -115,7 +115,10 @@ class FitOffsetScale(L.Callback):
         scale = getattr(getattr(pl_module, "net", None), "offset_scale", None)
         if scale is None or trainer.ckpt_path or not trainer.max_epochs:
             return
-        factor = fit_offset_scale(pl_module, trainer.datamodule.eval_dataloader("train"))
+        dm = trainer.datamodule
+        if dm is None or not hasattr(dm, "eval_dataloader"):
+            raise MTPPError("callbacks.offset_scale_fit: fits on the training split of an MTPPDataModule; none is here")
+        factor = fit_offset_scale(pl_module, dm.eval_dataloader("train"))
         with torch.no_grad():
             scale.factor.copy_(factor)
         scale.factor.requires_grad_(False)  # fitted: the optimiser leaves them (no gradient reaches them)
