@@ -312,9 +312,9 @@ def crossval_blocks() -> dict[str, str]:
             if cv.get("scenes_without_samples")
             else ""
         )
-        + ". Metres, most probable path, raw annotations. Training time per method, all folds (the "
-        f"first recipe fold includes the pre-training): {took}"
-        + (f"; the shared pre-training {pre / 60:.0f} min" if pre else "")
+        + ". Metres, most probable path, raw annotations. Training time per method, all folds (a "
+        f"method's first fold includes a pre-training where it was the one to make it; the cache shares them): {took}"
+        + (f"; the longest pre-training {pre / 60:.0f} min" if pre else "")
         + ".\n\n"
         + cv["table"]
     )
