@@ -385,7 +385,7 @@ def main(argv: list[str] | None = None) -> None:
         "--run",
         action="store_true",
         help=f"delete {ROOT}, then run every step (on 2 cores: MTPP "
-        f"~25 min, Trajectron++ to a plateau within 90 min + ~15 min of real-scene folds, cross-validations ~110 min)",
+        f"~25 min, Trajectron++ to a plateau within 90 min + ~15 min of real-scene folds, cross-validations ~2.5 h)",
     )
     p.add_argument(
         "--tables", action="store_true", help="with --run: also the paper's Tables 1, 2 and 5 (4 runs, ~10 min more)"
@@ -396,7 +396,7 @@ def main(argv: list[str] | None = None) -> None:
         nargs="+",
         choices=list(ONLY),
         help="rewrite these blocks only, from their runs alone (the other blocks stay as they are); with --run, "
-        "run (afresh) only their steps (the cross-validations ~110 min, the realism report ~1 min)",
+        "run (afresh) only their steps (the cross-validations ~2.5 h, the realism report ~1 min)",
     )
     args = p.parse_args(argv)
     if args.run:
