@@ -108,6 +108,15 @@ def test_experiment_real_pretrains_once_then_fine_tunes(data_dir, tmp_path, tiny
     want = fit_offset_scale(start, dm.eval_dataloader("train"))
     torch.testing.assert_close(best.net.offset_scale.factor.detach(), want)
     assert not torch.allclose(want, torch.ones_like(want))
+    # a resumed run keeps its factors fixed: no refit, and the optimiser does not move them either
+    last = tmp_path / "one" / "checkpoints" / "last.ckpt"
+    before = torch.load(last, map_location="cpu", weights_only=False)["state_dict"]["net.offset_scale.factor"]
+    more = f"trainer.max_epochs={int(cfg.trainer.max_epochs) + 1}"
+    train(tiny_config(data_dir, tmp_path / "one", *over, f"ckpt_path={last}", more))
+    after = torch.load(last, map_location="cpu", weights_only=False)
+    assert after["epoch"] == int(cfg.trainer.max_epochs) + 1 and torch.equal(
+        after["state_dict"]["net.offset_scale.factor"], before
+    )
     with pytest.raises(ConfigError, match=r"model.freeze=\['decoder'\] keeps parts at their starting weights"):
         train(tiny_config(data_dir, tmp_path / "bad", *over[:2], "pretrain=null", "model.freeze=[decoder]"))
     with pytest.raises(ConfigError, match="pretrain.overrides: the pre-training uses this run's model config"):

@@ -113,16 +113,20 @@ class FitOffsetScale(L.Callback):
 
     def on_fit_start(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
         scale = getattr(getattr(pl_module, "net", None), "offset_scale", None)
-        if scale is None or trainer.ckpt_path or not trainer.max_epochs:
+        if scale is None or not trainer.max_epochs:
             return
-        dm = trainer.datamodule
-        if dm is None or not hasattr(dm, "eval_dataloader"):
-            raise MTPPError("callbacks.offset_scale_fit: fits on the training split of an MTPPDataModule; none is here")
-        factor = fit_offset_scale(pl_module, dm.eval_dataloader("train"))
-        with torch.no_grad():
-            scale.factor.copy_(factor)
-        scale.factor.requires_grad_(False)  # fitted: the optimiser leaves them (no gradient reaches them)
-        log.info("offset_scale: least-squares factors per step %s", [round(float(f), 3) for f in factor])
+        if not trainer.ckpt_path:  # a resumed run has its factors from its checkpoint: no refit
+            dm = trainer.datamodule
+            if dm is None or not hasattr(dm, "eval_dataloader"):
+                raise MTPPError(
+                    "callbacks.offset_scale_fit: fits on the training split of an MTPPDataModule; none is here"
+                )
+            factor = fit_offset_scale(pl_module, dm.eval_dataloader("train"))
+            with torch.no_grad():
+                scale.factor.copy_(factor)
+            log.info("offset_scale: least-squares factors per step %s", [round(float(f), 3) for f in factor])
+        # fixed, resumed or not: no gradient reaches them, so the optimiser (set up before this hook) leaves them
+        scale.factor.requires_grad_(False)
 
 
 @torch.no_grad()
