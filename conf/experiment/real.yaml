@@ -1,7 +1,7 @@
 # @package _global_
 # Real traffic: pre-train on the (calibrated) synthetic world with scale augmentation, then fine-tune the lane
-# classifier on every ScenarioNet scene of data.dataroot, split by scene into train and val (4:1 for the 5 shared
-# nuScenes-mini scenes).
+# classifier, with the offsets' per-step factors fitted by least squares, on every ScenarioNet scene of
+# data.dataroot, split by scene into train and val (4:1 for the 5 shared nuScenes-mini scenes).
 #   python train.py experiment=real data.dataroot=DIR
 # The pre-training is cached by its config and code (mtpp.pretrain), so folds and reruns share it; it uses this
 # run's model, processing and augmentation. Options beyond the paper (each one an ablation in the README's
