@@ -16,6 +16,13 @@ from mtpp.models import MTPPModule, MTPPNet
 from mtpp.models.network import ModelOutput
 
 
+def _constant_output(net: MTPPNet, value=(0.3, -0.2)) -> None:
+    """The decoder's output layer set to the constant `value` (x, y): every decoded offset is `value`."""
+    _silence_generator(net)
+    with torch.no_grad():
+        net.decoder.generator.fc2.bias.copy_(torch.tensor(value))
+
+
 def _silence_generator(net: MTPPNet) -> None:
     """The decoder's output layer set to zero: every decoded offset (or position) is exactly 0."""
     torch.nn.init.zeros_(net.decoder.generator.fc2.weight)
@@ -46,8 +53,7 @@ def test_cv_prior_starts_as_cv_and_offsets_grow_with_the_horizon():
     cv = torch.as_tensor(constant_velocity(b.history.double().numpy(), steps=12, dt=0.5), dtype=torch.float32)
     out = net(b.features, b.lanes, b.lane_mask, b.raster)
     torch.testing.assert_close(out.paths, (cv - b.history[:, -1:])[:, None].expand(-1, 3, -1, -1), atol=1e-5, rtol=0)
-    with torch.no_grad():  # a constant decoder output c: offset c * (t + 1) / 12 at step t, in metres
-        net.decoder.generator.fc2.bias.copy_(torch.tensor([0.3, -0.2]))
+    _constant_output(net)  # a constant decoder output c: offset c * (t + 1) / 12 at step t, in metres
     ramp = torch.arange(1, 13) / 12
     offset = out.paths + (10.0 * torch.tensor([0.3, -0.2]) * ramp[:, None])  # position_scale 10 m
     torch.testing.assert_close(net(b.features, b.lanes, b.lane_mask, b.raster).paths, offset, atol=1e-4, rtol=0)
@@ -60,8 +66,7 @@ def test_prior_power_shapes_the_offsets_growth():
     nets = {p: MTPPNet(map_encoder="lane", prior="cv", prior_power=p, **TINY).eval() for p in (1.0, 2.0)}
     nets[2.0].load_state_dict(nets[1.0].state_dict())
     for net in nets.values():
-        with torch.no_grad():
-            net.decoder.generator.fc2.bias.copy_(torch.tensor([0.3, -0.2]))
+        _constant_output(net)
     cv = torch.as_tensor(constant_velocity(b.history.double().numpy(), steps=12, dt=0.5), dtype=torch.float32)
     cv = (cv - b.history[:, -1:])[:, None]
     t = torch.arange(1, 13) / 12
@@ -81,8 +86,7 @@ def test_speed_gate_keeps_standing_cars_standing():
     b.features[0, -1, :2] = b.features[0, -2, :2]  # sample 0 stands still; sample 1 moves 0.25 m per step
     b.features[1, -1, :2] = b.features[1, -2, :2] + torch.tensor([0.15, 0.2])
     net = MTPPNet(map_encoder="lane", prior="cv", prior_gate=0.5, **TINY).eval()
-    with torch.no_grad():
-        net.decoder.generator.fc2.bias.copy_(torch.tensor([0.3, -0.2]))
+    _constant_output(net)
     ungated = MTPPNet(map_encoder="lane", prior="cv", **TINY).eval()
     ungated.load_state_dict(net.state_dict())
     gated, free = (n(b.features, b.lanes, b.lane_mask, b.raster).paths for n in (net, ungated))
@@ -163,8 +167,7 @@ def test_offset_scale_starts_as_the_network_and_shrinks_toward_cv():
     b = batch(4)
     b.features[..., :2] = b.history
     plain_net = MTPPNet(map_encoder="lane", prior="cv", **TINY).eval()
-    with torch.no_grad():
-        plain_net.decoder.generator.fc2.bias.copy_(torch.tensor([0.3, -0.2]))
+    _constant_output(plain_net)
     scaled = MTPPNet(map_encoder="lane", prior="cv", offset_scale=True, **TINY).eval()
     missing = scaled.load_state_dict(plain_net.state_dict(), strict=False).missing_keys
     assert missing == ["offset_scale.factor"]  # the one tensor a pre-training without it lacks
@@ -190,8 +193,7 @@ def test_offset_scale_has_its_own_rate_and_fits_the_residual():
     module = MTPPModule(
         map_encoder="lane", prior="cv", offset_scale=True, offset_scale_lr=0.05, freeze=parts, **TINY
     ).eval()
-    with torch.no_grad():
-        module.net.decoder.generator.fc2.bias.copy_(torch.tensor([0.3, -0.2]))
+    _constant_output(module.net)
     opt = module.configure_optimizers()["optimizer"]
     assert [g["lr"] for g in opt.param_groups] == [0.05]  # only the factors train, at their own rate
     b = batch(8)
@@ -217,8 +219,8 @@ def test_offset_scale_least_squares_fit():
 
     torch.manual_seed(0)
     module = MTPPModule(map_encoder="lane", prior="cv", offset_scale=True, **TINY)
+    _constant_output(module.net)
     with torch.no_grad():
-        module.net.decoder.generator.fc2.bias.copy_(torch.tensor([0.3, -0.2]))
         module.net.offset_scale.factor.fill_(2.0)  # a fit reads the offsets at factor 1, whatever is in place
     batches = [batch(6), batch(5)]
     for b in batches:

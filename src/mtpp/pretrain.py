@@ -29,6 +29,9 @@ COMPLETE = "_COMPLETE"
 AUGMENT_KEYS = ("rotation", "turn_upsampling", "scale")  # data keys the pre-training takes from the run
 INHERITED_DATA = ("data.process", *(f"data.{k}" for k in AUGMENT_KEYS))
 OPTIMISER_KEYS = ("model.lr", "model.lr_decay")  # model keys the pre-training may set differently (shapes stay)
+# model keys that belong to the fine-tuning, and their pre-training values: what it freezes, the pre-training
+# trains; the offsets' per-step factors start at 1 when it begins (a pre-training has none)
+FINETUNE_ONLY = {"freeze": [], "offset_scale": False}
 
 
 def _compose(overrides: list[str]) -> DictConfig:
@@ -75,9 +78,9 @@ def pretrain_config(cfg: DictConfig) -> DictConfig:
         raise ConfigError(f"pretrain.overrides={overrides}: {str(e).splitlines()[0]}") from None
     with open_dict(pre):
         pre.model = OmegaConf.create(OmegaConf.to_container(cfg.model, resolve=False))
-        pre.model.freeze = []  # what the fine-tuning freezes, the pre-training trains
-        if "offset_scale" in pre.model:  # the offsets' per-step factors are the fine-tuning's (they start at 1)
-            pre.model.offset_scale = False
+        for key, value in FINETUNE_ONLY.items():
+            if key in pre.model:
+                pre.model[key] = value
         pre.data.process = OmegaConf.create(OmegaConf.to_container(cfg.data.process, resolve=False))
         run_data = OmegaConf.to_container(cfg.data, resolve=True)
         for key in AUGMENT_KEYS:

@@ -17,8 +17,6 @@ from mtpp.config_checks import check_checkpoint, check_config, check_state_fits
 from mtpp.errors import ConfigError
 
 log = logging.getLogger("mtpp.train")
-# parts a starting checkpoint may lack: they start as the identity (model.offset_scale is fine-tuning only)
-START_AT_IDENTITY = ("net.offset_scale.",)
 
 
 def choices() -> dict[str, str]:
@@ -84,7 +82,7 @@ def init_weights(model, path: str) -> None:
     """Fine-tuning: the weights of checkpoint `path` only (the optimiser, scheduler and epoch start afresh);
     a checkpoint that does not fit the model config is refused with one line naming the first tensor."""
     ckpt = check_checkpoint(path, key="init_from")
-    check_state_fits(ckpt, path, model, optional=START_AT_IDENTITY)
+    check_state_fits(ckpt, path, model, optional=getattr(model, "start_at_identity", ()))
     model.load_state_dict(ckpt["state_dict"], strict=False)  # check_state_fits: all of it fits, none unexpected
     log.info("init_from: weights of %s (trained %s epochs); new optimiser", path, ckpt.get("epoch", "?"))
 

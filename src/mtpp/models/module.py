@@ -34,6 +34,10 @@ class MTPPModule(L.LightningModule):
         **net: NetConfig fields. All hyper-parameters are plain values, so load_from_checkpoint rebuilds it.
     """
 
+    # tensors a starting checkpoint (init_from) may lack: they start as the identity (model.offset_scale is the
+    # fine-tuning's, a pre-training has none)
+    start_at_identity: tuple[str, ...] = ("net.offset_scale.",)
+
     def __init__(
         self,
         *,

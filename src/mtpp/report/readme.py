@@ -401,8 +401,10 @@ def main(argv: list[str] | None = None) -> None:
     args = p.parse_args(argv)
     if args.run:
         named = {st.name: st for st in STEPS}
-        only = [named[n] for b in args.only or () for n in ONLY[b][1]]
-        steps = tuple(dict.fromkeys(only)) if args.only else STEPS + ((TABLES,) if args.tables else ())
+        if args.only:  # their steps only, each once
+            steps = tuple(dict.fromkeys(named[n] for b in args.only for n in ONLY[b][1]))
+        else:
+            steps = STEPS + ((TABLES,) if args.tables else ())
         for folder in [ROOT / st.name for st in steps] if args.only else [ROOT]:
             if folder.exists():
                 print(f"removing the previous results in {folder}")

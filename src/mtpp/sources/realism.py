@@ -124,9 +124,9 @@ def scene_windows(scene: Scene) -> dict[str, np.ndarray]:
         out["turn"].append(dh)
         out["curv"].append(np.where(length > 0, dh / np.maximum(length, 1e-9), 0.0))
         out["vmin"].append(speed[:, t:].min(1))  # speeds at t+1 .. t+11
-        cv = xy[:, t] + FUTURE * (xy[:, t] - xy[:, t - 1])
+        last = xy[:, t] - xy[:, t - 1]  # (W, 2): the displacement CV extrapolates
+        cv = xy[:, t] + FUTURE * last
         out["cv_fde6"].append(np.linalg.norm(cv - xy[:, t + FUTURE], axis=-1))
-        last = xy[:, t] - xy[:, t - 1]  # (W, 2): the direction CV extrapolates
         unit = last / np.maximum(np.linalg.norm(last, axis=-1, keepdims=True), 1e-9)
         out["cv_along6"].append(((xy[:, t + FUTURE] - cv) * unit).sum(-1))  # > 0 ahead of CV, < 0 behind (braking)
         out["xy"].append(xy[:, t])
