@@ -182,6 +182,27 @@ def test_backward_candidate_is_discarded():
     assert sel.lane_ids[1] == ("A", "B")  # (B, on the middle line, is also the right lane)
 
 
+@pytest.mark.parametrize("backtrack", [False, True])
+def test_folding_candidate_is_discarded_with_a_join_angle(backtrack):
+    # R (an oncoming lane's chunk, continued by Q) starts 20 m ahead of v = (35, 0) and runs back towards it:
+    # every point is ahead, so the paper's rule takes it (nearest to v) and the lane input folds back; B
+    # continues straight ahead, 2 m further from v
+    raw = {"A": line(0, 0, 30, 0), "R": line(55.5, 0.5, 35.5, 0.5), "Q": line(35.5, 0.5, -100, 0.5)}
+    raw["B"] = line(37, 0, 150, 0)
+    paper, _ = both(raw, (1, 0.2), E, backtrack=backtrack)
+    assert paper.lane_ids[1] == ("A", "R", "Q")
+    assert (np.diff(paper.points[1, :, 0]) < 0).any()  # it turns back
+    sel, _ = both(raw, (1, 0.2), E, backtrack=backtrack, max_join_angle_deg=90.0)
+    assert sel.lane_ids[1] == ("A", "B")
+    np.testing.assert_allclose(sel.points[1, :, 0], 5.0 * np.arange(18), atol=1e-6)  # l_a = (0, 0)
+    # a join that turns by 60 degrees (a side lane starting 4 m to the left of v) passes 90 but not 45
+    raw = {"A": line(0, 0, 30, 0), "L": line(32, 3.5, 150, 3.5)}
+    assert both(raw, (1, 0.2), E, max_join_angle_deg=90.0)[0].lane_ids[1] == ("A", "L")
+    assert both(raw, (1, 0.2), E, max_join_angle_deg=45.0) == (None, "extension_failed")
+    with pytest.raises(ConfigError, match="max_join_angle_deg"):
+        both(raw, (1, 0.2), E, max_join_angle_deg=0.0)
+
+
 def test_all_candidates_discarded_drops_the_agent():
     assert both({"A": line(0, 0, 30, 0), "O": line(60, 0.8, -40, 0.8)}, (1, 0.2), E) == (None, "extension_failed")
     assert both({"A": line(0, 0, 30, 0), "F": line(50, 0, 150, 0)}, (1, 0.2), E) == (None, "extension_failed")
@@ -221,6 +242,7 @@ def test_lane_index_equals_reference_on_random_agents(extension):
     reasons = set()
     for k, (p, v) in enumerate(zip(pos, vel)):
         kw = dict(extension=extension, min_side_offset=1.5 if k % 4 == 0 else 0.0)
+        kw.update(max_join_angle_deg=60.0 if k % 3 == 0 else 180.0, backtrack=k % 5 == 0)
         fast = index.select(p, v, **kw)
         ref = select_lanes_with_reason(p, v, index.resampled, successors=succ, **kw)
         assert bench.same_result(fast, ref), (k, fast, ref)

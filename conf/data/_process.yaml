@@ -22,6 +22,8 @@ unextendable_side: mask   # a side lane that cannot be extended is masked (mask)
 lane_radius: 20.0         # m, surrounding lanes have a centre point this close (paper: unstated)
 extension: geometric      # geometric (paper, nearest point to the virtual point) | graph (lane successors)
 max_join_distance: 10.0   # m, an extension candidate needs a centre point this close to the virtual point
+max_join_angle_deg: 90.0  # deg, an extension candidate may turn the lane at most this much where it joins
+                          # (no lane input folding back on itself); 180 = the paper's rule (no test)
 min_side_offset: 1.5      # m, lanes closer than this to the middle lane's line (its own next/previous
                           # chunks) are not side lanes; 0 = the paper's literal rule (see docs)
 raster_size: 64           # px per side of the drivable-area patch for model=map (0 = none)

@@ -32,6 +32,7 @@ RANGES: dict[str, tuple[str, float | None, float | None]] = {
     "data.process.on_lane_distance": (FLOAT, 0, None),
     "data.process.lane_radius": (POS_FLOAT, 0, None),
     "data.process.max_join_distance": (POS_FLOAT, 0, None),
+    "data.process.max_join_angle_deg": (POS_FLOAT, 0, 180),
     "data.process.min_side_offset": (FLOAT, 0, None),
     "data.process.raster_size": (INT, 0, None),
     "data.process.raster_extent": (POS_FLOAT, 0, None),
@@ -178,6 +179,7 @@ INPUT_KEYS = (
     "lane_radius",
     "extension",
     "max_join_distance",
+    "max_join_angle_deg",
     "min_side_offset",
     "min_direction_speed",
 )

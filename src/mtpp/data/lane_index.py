@@ -16,7 +16,6 @@ import numpy as np
 
 from mtpp.data.lanes import (
     EXTENSION_FAILED,
-    JOIN_TOL_M,
     LANE_SPACING_M,
     MAX_EXTENSION_STEPS,
     NO_LANE_IN_DIRECTION,
@@ -35,6 +34,8 @@ from mtpp.data.lanes import (
     cos_between,
     cos_limit,
     direction_ok,
+    join_skip,
+    join_turn_ok,
     point_dist2,
     resample_lanes,
     resample_polyline,
@@ -128,9 +129,11 @@ class LaneIndex:
             keys.append((-cos_between(self._dx[end], self._dy[end], self._dx[first], self._dy[first]), s))
         return [s for _, s in sorted(keys)]
 
-    def _next_candidates(self, lane: int, extension: str, max_join: float, backtrack: bool = False) -> list[int]:
+    def _next_candidates(
+        self, lane: int, extension: str, max_join: float, backtrack: bool = False, join_cos: float = -2.0
+    ) -> list[int]:
         """Lanes that may follow `lane`, best first, before excluding the ones already stitched."""
-        key = (lane, extension, max_join, backtrack)
+        key = (lane, extension, max_join, backtrack, join_cos)
         if key in self._next_cache:
             return self._next_cache[key]
         end = self._start[lane] + self._count[lane] - 1
@@ -150,16 +153,26 @@ class LaneIndex:
                 result += [c for c in self._graph_candidates(lane) if c not in result]
         else:
             result = self._graph_candidates(lane)
+        ex, ey = self._x[end], self._y[end]
+        lines = [self._xy[self._start[c] : self._start[c] + self._count[c]] for c in result]
+        result = [c for c, line in zip(result, lines) if join_turn_ok(lx, ly, ex, ey, line, join_cos)]
         self._next_cache[key] = result
         return result
 
     def _extend(
-        self, lane: int, a: int, n_points: int, extension: str, max_join: float, backtrack: bool = False
+        self,
+        lane: int,
+        a: int,
+        n_points: int,
+        extension: str,
+        max_join: float,
+        backtrack: bool = False,
+        join_cos: float = -2.0,
     ) -> tuple[np.ndarray, tuple[str, ...]] | None:
         """Lane `lane` from its point a on, stitched until long enough and resampled to n_points exactly
         `spacing` apart along the polyline: ((n, 2), lane ids) or None; memoised. Without `backtrack` the
         first candidate not yet stitched is final; with it, depth first (as `lanes._extend`)."""
-        key = (lane, a, n_points, extension, max_join, backtrack)
+        key = (lane, a, n_points, extension, max_join, backtrack, join_cos)
         if key in self._ext_cache:
             return self._ext_cache[key]
         reach = stitch_reach(n_points, self.spacing)
@@ -170,7 +183,9 @@ class LaneIndex:
             if arc_length(line)[-1] >= reach:
                 return resample_polyline(line, self.spacing, n_points), tuple(self.ids[i] for i in stitched)
             cands = [
-                c for c in self._next_candidates(stitched[-1], extension, max_join, backtrack) if c not in stitched
+                c
+                for c in self._next_candidates(stitched[-1], extension, max_join, backtrack, join_cos)
+                if c not in stitched
             ]
             end = self._start[stitched[-1]] + self._count[stitched[-1]] - 1
             for nxt in cands if backtrack else cands[:1]:
@@ -178,9 +193,8 @@ class LaneIndex:
                     if budget[0] <= 0:
                         return None
                     budget[0] -= 1
-                c0 = self._start[nxt]
-                skip = int(point_dist2(self._x[c0], self._y[c0], self._x[end], self._y[end]) <= JOIN_TOL_M**2)
-                found = grow(pieces + [self._xy[c0 + skip : c0 + self._count[nxt]]], stitched + [nxt])
+                cand = self._xy[self._start[nxt] : self._start[nxt] + self._count[nxt]]
+                found = grow(pieces + [cand[join_skip(cand, self._x[end], self._y[end]) :]], stitched + [nxt])
                 if found is not None:
                     return found
             return None
@@ -208,6 +222,7 @@ class LaneIndex:
         moving_lane_distance: float = 0.0,
         backtrack: bool = False,
         unextendable_side: UnextendableSide = "drop",
+        max_join_angle_deg: float = 180.0,
     ) -> tuple[LaneSelection | None, str | None]:
         """Same as `select_lanes_with_reason(position, direction, self.resampled, ..., region=self.region)`."""
         check_args(
@@ -222,6 +237,7 @@ class LaneIndex:
             on_lane,
             moving_lane_distance,
             unextendable_side,
+            max_join_angle_deg,
         )
         px, py = float(position[0]), float(position[1])
         dx, dy = float(direction[0]), float(direction[1])
@@ -270,7 +286,13 @@ class LaneIndex:
                 continue
             lane = int(near[k])
             ext = self._extend(
-                lane, int(pa[k] - self._start[lane]), points_ahead + 1, extension, float(max_join_distance), backtrack
+                lane,
+                int(pa[k] - self._start[lane]),
+                points_ahead + 1,
+                extension,
+                float(max_join_distance),
+                backtrack,
+                cos_limit(max_join_angle_deg),
             )
             if ext is None and slot != 1 and unextendable_side == "mask":
                 slots.append(None)

@@ -46,6 +46,11 @@ Choices where the paper is ambiguous (each one has a test in tests/test_lanes.py
   follow its geometric candidates), at most `MAX_EXTENSION_STEPS` candidate tries per lane input. Without
   it (the paper) the first candidate is final, so a straight-on lane that ends at the map's edge drops a car
   that turns onto a lane which does continue.
+- `max_join_angle_deg` (180 = the paper: no test; the pipeline uses 90): a candidate (geometric or graph)
+  is discarded if stitching it turns the polyline by more than that at a corner of the join (the last
+  direction L_k -> the join segment -> the candidate's first segment; `join_turn_ok`). The geometric rule
+  alone accepts a lane that starts ahead of v and runs back towards it (every point is ahead), which
+  folds the lane input back on itself: 17 % of the shared real scenes' samples had such a lane.
 - If the middle lane cannot be extended, the agent is dropped ("extension_failed"); a side lane that
   cannot be extended drops it too with `unextendable_side="drop"` (the paper), or is padded and masked
   with "mask" (the lane mask exists for missing side lanes).
@@ -138,6 +143,25 @@ def ahead_of(x: Num, y: Num, vx: Num, vy: Num, lx: Num, ly: Num, norm: Num) -> N
 def cos_between(ax: Num, ay: Num, bx: Num, by: Num) -> Num:
     """Cosine of the angle between two non-zero directions."""
     return (ax * bx + ay * by) / (np.sqrt(ax * ax + ay * ay) * np.sqrt(bx * bx + by * by))
+
+
+def join_skip(cand: np.ndarray, end_x: float, end_y: float) -> int:
+    """1 if the candidate's first point is the last stitched point (a shared chunk endpoint, not repeated)."""
+    return int(point_dist2(cand[0, 0], cand[0, 1], end_x, end_y) <= JOIN_TOL_M**2)
+
+
+def join_turn_ok(lx: float, ly: float, end_x: float, end_y: float, cand: np.ndarray, join_cos: float) -> bool:
+    """Whether stitching `cand` ((n, 2) centre points) after a polyline ending at (end_x, end_y) with last
+    direction (lx, ly) turns by at most the join angle at each corner it makes: L_k -> the join segment
+    (end -> first point taken) -> the candidate's first segment. A zero-length join is no corner."""
+    if join_cos <= -1.0:  # 180 degrees: no test (the paper)
+        return True
+    pts = cand[join_skip(cand, end_x, end_y) :]
+    dirs = [(lx, ly)]
+    for (ax, ay), (bx, by) in zip([(end_x, end_y), *pts[:1]], pts[:2]):
+        if point_dist2(bx, by, ax, ay) > JOIN_TOL_M**2:
+            dirs.append((bx - ax, by - ay))
+    return all(bool(direction_ok(a[0], a[1], b[0], b[1], join_cos)) for a, b in zip(dirs, dirs[1:]))
 
 
 def arc_length(points: np.ndarray) -> np.ndarray:
@@ -249,8 +273,11 @@ def check_args(
     on_lane: str = "centreline",
     moving_lane_distance: float = 0.0,
     unextendable_side: str = "drop",
+    max_join_angle_deg: float = 180.0,
 ) -> None:
     """Raise ConfigError for a parameter combination that cannot work."""
+    if not 0.0 < max_join_angle_deg <= 180.0:
+        raise ConfigError(f"max_join_angle_deg must lie in (0, 180], got {max_join_angle_deg}")
     if on_lane not in ("centreline", "region"):
         raise ConfigError(f"on_lane must be 'centreline' or 'region', got {on_lane!r}")
     if unextendable_side not in ("drop", "mask"):
@@ -315,14 +342,19 @@ def next_candidates(
     spacing: float,
     max_join: float,
     backtrack: bool,
+    join_cos: float = -2.0,
 ) -> list[str]:
-    """Every lane that may follow lane_id, best first (stitched ones are skipped by the caller)."""
+    """Every lane that may follow lane_id, best first (stitched ones are skipped by the caller); with a
+    join angle (`join_cos` > -1) only those whose join turns by at most that angle (`join_turn_ok`)."""
     if extension == "graph":
-        return _graph_candidates(lanes, lane_id, successors)
-    out = _geometric_candidates(lanes, lanes[lane_id], spacing, max_join)
-    if backtrack:
-        out += [c for c in _graph_candidates(lanes, lane_id, successors) if c not in out]
-    return out
+        out = _graph_candidates(lanes, lane_id, successors)
+    else:
+        out = _geometric_candidates(lanes, lanes[lane_id], spacing, max_join)
+        if backtrack:
+            out += [c for c in _graph_candidates(lanes, lane_id, successors) if c not in out]
+    last = lanes[lane_id]
+    lx, ly = _lane_direction(last, len(last) - 1)
+    return [c for c in out if join_turn_ok(lx, ly, last[-1, 0], last[-1, 1], lanes[c], join_cos)]
 
 
 def _extend(
@@ -335,6 +367,7 @@ def _extend(
     successors: Mapping[str, Sequence[str]] | None,
     max_join: float,
     backtrack: bool = False,
+    join_cos: float = -2.0,
 ) -> tuple[np.ndarray, tuple[str, ...]] | None:
     """Lane lane_id from its point start on, stitched with following lanes until the polyline is long
     enough, resampled to n_points exactly spacing apart along it; (points (n, 2), ids) or None.
@@ -347,7 +380,7 @@ def _extend(
             return resample_polyline(np.concatenate(pieces), spacing, n_points), tuple(ids)
         cands = [
             c
-            for c in next_candidates(lanes, ids[-1], extension, successors, spacing, max_join, backtrack)
+            for c in next_candidates(lanes, ids[-1], extension, successors, spacing, max_join, backtrack, join_cos)
             if c not in ids
         ]
         last = lanes[ids[-1]]
@@ -357,8 +390,7 @@ def _extend(
                     return None
                 budget[0] -= 1
             cand = lanes[nxt]
-            skip = int(point_dist2(cand[0, 0], cand[0, 1], last[-1, 0], last[-1, 1]) <= JOIN_TOL_M**2)
-            found = grow(pieces + [cand[skip:]], ids + [nxt])
+            found = grow(pieces + [cand[join_skip(cand, last[-1, 0], last[-1, 1]) :]], ids + [nxt])
             if found is not None:
                 return found
         return None
@@ -400,6 +432,7 @@ def select_lanes_with_reason(
     moving_lane_distance: float = 0.0,
     backtrack: bool = False,
     unextendable_side: UnextendableSide = "drop",
+    max_join_angle_deg: float = 180.0,
 ) -> tuple[LaneSelection | None, str | None]:
     """Select the agent's three lanes; returns (selection, None) or (None, reason it was dropped).
 
@@ -420,6 +453,7 @@ def select_lanes_with_reason(
         on_lane,
         moving_lane_distance,
         unextendable_side,
+        max_join_angle_deg,
     )
     if on_lane == "region" and region is None:
         raise ConfigError("on_lane='region' needs the map's LaneRegion (full-resolution centrelines, polygons)")
@@ -473,7 +507,16 @@ def select_lanes_with_reason(
             slots.append(None)
             continue
         ext = _extend(
-            lanes, item[1], item[2], points_ahead + 1, spacing, extension, successors, max_join_distance, backtrack
+            lanes,
+            item[1],
+            item[2],
+            points_ahead + 1,
+            spacing,
+            extension,
+            successors,
+            max_join_distance,
+            backtrack,
+            cos_limit(max_join_angle_deg),
         )
         if ext is None and k != 1 and unextendable_side == "mask":
             slots.append(None)

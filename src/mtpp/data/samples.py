@@ -62,6 +62,7 @@ class ProcessConfig:
     lane_radius: float = 20.0  # m, surrounding lanes have a centre point this close
     extension: str = "geometric"  # "geometric" (paper) | "graph" (follow successors)
     max_join_distance: float = 10.0  # m, extension candidates need a point this close to the virtual point
+    max_join_angle_deg: float = 90.0  # extension candidates may turn the lane by at most this at the join (180 = paper)
     min_side_offset: float = 1.5  # m, side lanes closer than this to the middle lane's line are not side lanes
     raster_size: int = 64  # pixels per side of the drivable-area patch (0 = no raster)
     raster_extent: float = 128.0  # m covered by a patch side (6 s reach at 50 km/h is ~83 m)
@@ -111,6 +112,7 @@ class ProcessConfig:
             moving_lane_distance=self.moving_lane_distance,
             backtrack=bool(self.extension_backtrack),
             unextendable_side=self.unextendable_side,
+            max_join_angle_deg=self.max_join_angle_deg,
         )
 
 
