@@ -166,7 +166,13 @@ def test_lane_index_equals_reference_with_the_new_rules():
 def test_real_scenes_keep_more_moving_vehicles():
     from mtpp.sources.scenarionet import ScenarioNetSource
 
-    paper = ProcessConfig(on_lane="centreline", extension_backtrack=False, unextendable_side="drop", raster_size=0)
+    paper = ProcessConfig(
+        on_lane="centreline",
+        extension_backtrack=False,
+        unextendable_side="drop",
+        max_join_angle_deg=180.0,
+        raster_size=0,
+    )
     new = ProcessConfig(raster_size=0)
     counts = {"paper": Counter(), "new": Counter()}
     for scene in ScenarioNetSource(REAL).scenes():
@@ -193,3 +199,25 @@ def test_mtpp_data_prints_the_moving_drop_counts(capsys):
     out = {line.split()[0]: line.split()[1] for line in capsys.readouterr().out.splitlines()[-12:] if line[:2] == "  "}
     assert (out["kept"], out["dropped_off_lane"], out["dropped_extension_failed"]) == ("693", "821", "137")
     assert (out["dropped_moving_off_lane"], out["dropped_moving_extension_failed"]) == ("24", "96")
+
+
+def folded_lanes(arrays: dict[str, np.ndarray]) -> int:
+    """Samples with a lane input (of those that exist) that turns back: consecutive 5 m steps more than 90° apart."""
+    steps = np.diff(arrays["lanes"].astype(np.float64), axis=2)  # (N, 3, P - 1, 2)
+    dots = (steps[:, :, 1:] * steps[:, :, :-1]).sum(-1)  # (N, 3, P - 2)
+    return int(((dots < 0).any(-1) & arrays["lane_mask"]).any(-1).sum())
+
+
+@pytest.mark.skipif(not REAL.is_dir(), reason="shared ScenarioNet scenes not found")
+def test_real_lane_inputs_never_fold_back():
+    from mtpp.sources.scenarionet import ScenarioNetSource
+
+    folded = Counter()
+    for scene in ScenarioNetSource(REAL).scenes():
+        for angle in (90.0, 180.0):  # the pipeline's join-angle test, and none (the paper's rule)
+            arrays, _, counts = process_scene(scene, ProcessConfig(raster_size=0, max_join_angle_deg=angle))
+            folded[angle] += folded_lanes(arrays)
+            folded[f"kept {angle}"] += counts["kept"]
+    assert folded[90.0] == 0
+    assert folded[180.0] == 144 and folded["kept 180.0"] == 854  # 17 % of the samples without the test
+    assert folded["kept 90.0"] == 821  # the rest had no continuation but the folding one

@@ -78,7 +78,19 @@ def test_blocks_and_fill(tmp_path: Path, monkeypatch):
         )
     )
     out = readme.blocks()
-    assert set(out) == {"main", "realism", "compare-synthetic", "compare-real", "processing", "crossval"}
+    assert set(out) == {
+        "main",
+        "realism",
+        "compare-synthetic",
+        "compare-real",
+        "processing",
+        "crossval",
+        "crossval-ablations",
+    }
+    assert (
+        out["crossval-ablations"].startswith("Not run at this commit")
+        and "--methods full-finetune" in out["crossval-ablations"]
+    )
     # with the seed replicates: their table, one row per seed and the mean, and CV
     keys = [f"{k}_{t}s" for k in ("ADE", "FDE") for t in range(1, 7)]
     base = json.loads((tmp_path / "crossval" / "crossval.json").read_text())
@@ -87,11 +99,15 @@ def test_blocks_and_fill(tmp_path: Path, monkeypatch):
         folder.mkdir(exist_ok=True)
         methods = {m: {"MTPP": dict.fromkeys(keys, v), "CV": dict.fromkeys(keys, 9.0)} for m in readme.SEED_METHODS}
         (folder / "crossval.json").write_text(json.dumps({**base, "methods": methods, "code/commit": f"c{seed}"}))
+        if seed == 2:  # seeds 1 and 2 only: their rows, and the seeds not run named with their commands
+            part = readme.blocks()["crossval-seeds"]
+            assert "mean of 3" in part and "--extra seed=3`" in part and "Not run at this commit: seed 3" in part
     seeded = readme.blocks()["crossval-seeds"]
+    assert "Not run" not in seeded
     assert "| MTPP (experiment=real) | 1 | 2.00 | 2.00 |" in seeded and "| 2 | 4.50 |" in seeded
     assert "| MTPP (experiment=real) | mean of 5 | 2.50 |" in seeded and "| CV | – | 9.00 |" in seeded
     assert "`c0, c1, c2, c3, c4`" in seeded and "--extra seed=4" in seeded and "--extra seed=0" in seeded
-    assert set(readme.crossval_blocks()) == {"crossval", "crossval-seeds"}  # what --only rewrites, alone
+    assert set(readme.crossval_blocks()) == {"crossval", "crossval-ablations", "crossval-seeds"}  # --only's, alone
     assert readme.realism_block()["realism"] == out["realism"]
     page = tmp_path / "README.md"  # --only rewrites the named block and leaves the others as they are
     page.write_text(
@@ -132,5 +148,6 @@ def test_readme_has_every_block():
         "tables",
         "crossval",
         "crossval-seeds",
+        "crossval-ablations",
     ):
         assert f"<!-- results:{name} -->" in text and f"<!-- /results:{name} -->" in text

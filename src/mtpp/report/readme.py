@@ -115,14 +115,16 @@ def crossval_step(name: str, methods: tuple[str, ...], *extra: str) -> Step:
     return Step(name, argv + (("--extra", *extra) if extra else ()), hydra=False)
 
 
-# Real traffic: leave-one-scene-out over the real scenes, the recipe, the paper's defaults and the recipe's ablations
+# Real traffic: leave-one-scene-out over the real scenes, the recipe, its variants and the paper's defaults
 CROSSVAL = crossval_step(
     "crossval",
+    ("recipe", "gradient-factors", "classifier-only", "pretrained-only", "paper"),
+    "seed=0",  # the seed table's seed 0 (train.py's default seed is 42)
+)
+# The recipe's ablations (seed 0), a step and a block of their own: 4 more pre-trainings, ~1.5 h on 2 cores
+CROSSVAL_ABLATIONS = crossval_step(
+    "crossval-ablations",
     (
-        "recipe",
-        "gradient-factors",
-        "classifier-only",
-        "pretrained-only",
         "full-finetune",
         "gentle-finetune",
         "no-gate",
@@ -132,16 +134,15 @@ CROSSVAL = crossval_step(
         "no-scale-pretrained-only",
         "heading",
         "heading-pretrained-only",
-        "paper",
     ),
-    "seed=0",  # the seed table's seed 0 (train.py's default seed is 42)
+    "seed=0",
 )
 # The same cross-validation with other training seeds (the pre-training and the fine-tuning): how much of the
 # difference between the recipe, its factors fitted by Adam, the previous recipe (no factors) and their pre-trained
 # weights is luck
 SEED_METHODS = ("recipe", "gradient-factors", "classifier-only", "pretrained-only")
 CROSSVAL_SEEDS = tuple(crossval_step(f"crossval-seed{seed}", SEED_METHODS, f"seed={seed}") for seed in (1, 2, 3, 4))
-STEPS = STEPS + (CROSSVAL, *CROSSVAL_SEEDS)
+STEPS = STEPS + (CROSSVAL, *CROSSVAL_SEEDS, CROSSVAL_ABLATIONS)
 # Tables 1, 2, 5 from the reduced runs; Tables 3-4 from the synthetic comparison (MTPP main job vs Trajectron++)
 TABLES = Step(
     "tables",
@@ -318,10 +319,20 @@ def crossval_blocks() -> dict[str, str]:
         + ".\n\n"
         + cv["table"]
     )
-    if not all((ROOT / st.name / "crossval.json").is_file() for st in CROSSVAL_SEEDS):
+    ablations = ROOT / CROSSVAL_ABLATIONS.name / "crossval.json"
+    if ablations.is_file():
+        ab = _read(ablations)
+        out["crossval-ablations"] = _stamp(ab, [CROSSVAL_ABLATIONS.command()]) + "\n" + ab["table"]
+    else:  # the slowest step: said so, with its command, rather than numbers from other code
+        out["crossval-ablations"] = (
+            f"Not run at this commit (about 1.5 h on 2 cores): `{CROSSVAL_ABLATIONS.command()}`."
+        )
+    present = [st for st in CROSSVAL_SEEDS if (ROOT / st.name / "crossval.json").is_file()]
+    if not present:
         return out  # no seed replicates run: no block
+    missing = [st for st in CROSSVAL_SEEDS if st not in present]
     seeds = {0: cv} | {
-        int(st.name.removeprefix("crossval-seed")): _read(ROOT / st.name / "crossval.json") for st in CROSSVAL_SEEDS
+        int(st.name.removeprefix("crossval-seed")): _read(ROOT / st.name / "crossval.json") for st in present
     }
     out["crossval-seeds"] = (
         _stamp(
@@ -331,10 +342,17 @@ def crossval_blocks() -> dict[str, str]:
                     sorted({x for c in seeds.values() for x in str(c["code/commit"]).split(", ")})
                 ),
             },
-            [CROSSVAL.command(), *(st.command() for st in CROSSVAL_SEEDS)],
+            [CROSSVAL.command(), *(st.command() for st in present)],
         )
         + "\n"
         + seeds_table(seeds)
+        + (
+            "\n\nNot run at this commit: "
+            + ", ".join(f"seed {st.name.removeprefix('crossval-seed')} (`{st.command()}`)" for st in missing)
+            + "."
+            if missing
+            else ""
+        )
     )
     return out
 
@@ -364,6 +382,7 @@ def seeds_table(seeds: dict[int, dict]) -> str:
 ONLY = {
     "realism": (realism_block, ("realism",)),
     "crossval": (crossval_blocks, (CROSSVAL.name,)),
+    "crossval-ablations": (crossval_blocks, (CROSSVAL.name, CROSSVAL_ABLATIONS.name)),
     "crossval-seeds": (crossval_blocks, (CROSSVAL.name, *(st.name for st in CROSSVAL_SEEDS))),
 }
 

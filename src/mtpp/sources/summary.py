@@ -96,7 +96,8 @@ def process_counts(scenes: Iterable[Scene], paper_lanes: bool = False) -> dict[s
 
     from mtpp.data.samples import ProcessConfig, process_scene
 
-    rules = dict(on_lane="centreline", extension_backtrack=False, unextendable_side="drop") if paper_lanes else {}
+    paper = dict(on_lane="centreline", extension_backtrack=False, unextendable_side="drop", max_join_angle_deg=180.0)
+    rules = paper if paper_lanes else {}
     cfg = ProcessConfig(raster_size=0, **rules)
     total: Counter = Counter()
     for scene in scenes:
@@ -112,7 +113,7 @@ def _summary_arguments(p: argparse.ArgumentParser) -> None:
         "--paper-lanes",
         action="store_true",
         help="with --process: the paper-literal lane rules (on_lane=centreline, no backtracking, "
-        "drop on an unextendable side lane)",
+        "drop on an unextendable side lane, no join-angle test)",
     )
 
 
