@@ -243,6 +243,43 @@ def test_scale_augmentation_known_answers(tmp_path):
     torch.testing.assert_close(both.future.norm(dim=-1), 2 * plain.future.norm(dim=-1))
 
 
+def test_mirror_augmentation_known_answers(tmp_path):
+    from mtpp.data.augment import mirror_sample, mirrored, scale_factor
+
+    # one hand-built sample: a car at 5 m/s with a left lane 3.5 m away (its label) and no right lane
+    hist = np.array([[-10.0, 1.0], [-5.0, 0.5], [0.0, 0.0]])
+    lanes = np.zeros((3, 2, 2))
+    lanes[0], lanes[1] = [[0.0, 3.5], [5.0, 3.5]], [[0.0, 0.0], [5.0, 0.0]]
+    raster = np.arange(9).reshape(3, 3)
+    h, f, ln, m, lab, r = mirror_sample(hist, hist[::-1], lanes, np.array([True, True, False]), 0, raster)
+    np.testing.assert_array_equal(h, [[-10.0, -1.0], [-5.0, -0.5], [0.0, 0.0]])
+    np.testing.assert_array_equal(ln[2], [[0.0, -3.5], [5.0, -3.5]])  # the left lane is now on the right
+    np.testing.assert_array_equal(ln[0], 0.0)  # and the missing right lane on the left
+    assert m.tolist() == [False, True, True] and lab == 2
+    np.testing.assert_array_equal(r, [[6, 7, 8], [3, 4, 5], [0, 1, 2]])  # rows run along -y
+    twice = mirror_sample(h, f, ln, m, lab, r)
+    np.testing.assert_array_equal(twice[0], hist)
+    np.testing.assert_array_equal(twice[5], raster)
+    assert twice[4] == 0 and twice[3].tolist() == [True, True, False]
+    # the draw decides with probability p, independently of the scale it also decides
+    draws = range(4000)
+    flips = np.array([mirrored(d, 0.5) for d in draws])
+    assert abs(flips.mean() - 0.5) < 0.03 and not mirrored(3, 0.0) and all(mirrored(d, 1.0) for d in range(50))
+    big = np.array([scale_factor(d, 0.8, 1.5) for d in draws]) > np.sqrt(0.8 * 1.5)
+    assert abs(np.mean(flips[big]) - np.mean(flips[~big])) < 0.05
+    # through the dataset: every coordinate's y (position, velocity, acceleration) changes sign
+    folder = build_cache(iter([straight_scene()]), CFG, tmp_path / "c", source={}, num_workers=1)
+    cache = SampleCache(folder)
+    rows = np.arange(len(cache))
+    plain = SampleDataset(cache, rows)[(3, 25)]
+    mirror = SampleDataset(cache, rows, mirror_aug=1.0)[(3, 25)]
+    flip = torch.tensor([1.0, -1.0])
+    torch.testing.assert_close(mirror.future, plain.future * flip)
+    torch.testing.assert_close(mirror.features, plain.features * flip.repeat(3))
+    torch.testing.assert_close(mirror.lanes, (plain.lanes * flip)[[2, 1, 0]])
+    assert int(mirror.lane_label) == [2, 1, 0][int(plain.lane_label)]
+
+
 def test_scale_augmentation_config_is_checked(compose_config, tmp_path):
     from hydra.errors import InstantiationException
     from hydra.utils import instantiate
@@ -256,3 +293,6 @@ def test_scale_augmentation_config_is_checked(compose_config, tmp_path):
     assert "data.scale=[1.5, 0.8]: must be null or [low, high]" in str(err.value.__cause__)
     dm = instantiate(compose_config("train", "data.scale=[0.8,1.5]", f"paths.data_dir={tmp_path}").data)
     assert dm.scale == (0.8, 1.5)
+    with pytest.raises(InstantiationException) as err:
+        instantiate(compose_config("train", "data.mirror=1.5", f"paths.data_dir={tmp_path}").data)
+    assert "data.mirror=1.5: must be a probability in [0, 1]" in str(err.value.__cause__)

@@ -18,6 +18,8 @@ rotation: true                       # random k*15 deg rotation of training samp
 turn_upsampling: 6                   # turning training samples drawn this many times as often (1 = off)
 scale: null                          # [low, high]: random log-uniform spatial scale of training samples, for speeds
                                      # the data lacks (beyond the paper; null = off)
+mirror: 0.0                          # probability of a mirrored training sample (y -> -y, left/right lanes swapped):
+                                     # left-hand traffic from a right-hand world (beyond the paper; 0 = off)
 max_train_samples: null              # cap per split, for quick runs (null = all)
 max_eval_samples: null
 seed: ${oc.select:seed,0}              # training shuffle and rotation draws (mtpp.data.sampler); the run's seed

@@ -62,6 +62,8 @@ METHODS = {
     "heading": _recipe(*HEADING),
     "heading-pretrained-only": _untuned(*HEADING),
     "no-gate": _recipe("model.prior_gate=0.0"),  # standing cars get the decoded offsets too
+    "mirror": _recipe("data.mirror=0.5"),  # half the training samples mirrored: left-hand traffic too
+    "mirror-pretrained-only": _untuned("data.mirror=0.5"),
     "no-pretrain": _recipe("pretrain=null", "model.freeze=[]", "model.lr=5.0e-4"),
     "no-prior": _recipe("model.prior=none", "model.offset_scale=false"),
     "paper-loss": _recipe("model.mse_scale=1.0", "model.label_smoothing=0.0"),
@@ -81,6 +83,8 @@ LABELS = {
     "heading": "recipe in the heading frame",
     "heading-pretrained-only": "recipe in the heading frame, without fine-tuning",
     "no-gate": "recipe without the speed gate",
+    "mirror": "recipe with mirror augmentation (p 0.5)",
+    "mirror-pretrained-only": "recipe with mirror augmentation (p 0.5), without fine-tuning",
     "no-pretrain": "recipe without pre-training",
     "no-prior": "recipe without the CV prior",
     "paper-loss": "recipe with the paper's loss (MSE in m², no smoothing)",

@@ -26,7 +26,7 @@ from mtpp.errors import ConfigError
 
 log = logging.getLogger("mtpp.pretrain")
 COMPLETE = "_COMPLETE"
-AUGMENT_KEYS = ("rotation", "turn_upsampling", "scale")  # data keys the pre-training takes from the run
+AUGMENT_KEYS = ("rotation", "turn_upsampling", "scale", "mirror")  # data keys the pre-training takes from the run
 INHERITED_DATA = ("data.process", *(f"data.{k}" for k in AUGMENT_KEYS))
 OPTIMISER_KEYS = ("model.lr", "model.lr_decay")  # model keys the pre-training may set differently (shapes stay)
 # model keys that belong to the fine-tuning, and their pre-training values: what it freezes, the pre-training
@@ -69,8 +69,8 @@ def pretrain_config(cfg: DictConfig) -> DictConfig:
     if any(o.split("=")[0].lstrip("+~").startswith(INHERITED_DATA) for o in overrides):
         raise ConfigError(
             "pretrain.overrides: the pre-training uses this run's processing and augmentation (data.process: the "
-            "frame, history, lanes the model reads; data.rotation, data.turn_upsampling, data.scale); set them on "
-            "the run itself"
+            "frame, history, lanes the model reads; data.rotation, data.turn_upsampling, data.scale, data.mirror); "
+            "set them on the run itself"
         )
     try:
         pre = _compose(overrides)

@@ -1,7 +1,8 @@
 """Augmentation, on the fly: the paper's rotation by k*15 degrees and turn upsampling by index repetition, and
 (beyond the paper, off by default) a random spatial scale of the whole sample, which covers speeds the training
 data lacks: history, future and lanes scaled by s are the same manoeuvre driven s times as fast on a road s times
-as large (speeds and accelerations x s, curvature / s)."""
+as large (speeds and accelerations x s, curvature / s); and a random mirror image (y -> -y), which turns
+right-hand traffic into left-hand traffic (nuScenes drives on the right in Boston, on the left in Singapore)."""
 
 from __future__ import annotations
 
@@ -21,6 +22,26 @@ def scale_factor(draw: int, low: float, high: float) -> float:
     independent of `rotation_angle(draw)`, which uses the draw's residue mod 24."""
     u = np.random.default_rng([int(draw), 1]).random()
     return float(np.exp(np.log(low) + u * (np.log(high) - np.log(low))))
+
+
+LANE_MIRROR = np.array([2, 1, 0])  # lane slots (left, middle, right) of a mirrored sample: left <-> right
+
+
+def mirrored(draw: int, p: float) -> bool:
+    """Whether the sample of random integer `draw` is mirrored (probability p); independent of the rotation
+    and the scale of the same draw."""
+    return p > 0 and bool(np.random.default_rng([int(draw), 2]).random() < p)
+
+
+def mirror_sample(
+    hist: np.ndarray, fut: np.ndarray, lanes: np.ndarray, mask: np.ndarray, label: int, raster: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, int, np.ndarray]:
+    """The sample reflected about its frame's x axis (y -> -y): hist (H, 2), fut (T, 2), lanes (3, P, 2) with
+    their mask (3,) and label, raster (R, R) (rows run along -y, so they flip; (0, 0) = none). The left and
+    right lanes swap slots, so the label follows its lane."""
+    flip = np.array([1.0, -1.0], dtype=hist.dtype)
+    patch = np.ascontiguousarray(raster[::-1]) if raster.size else raster
+    return hist * flip, fut * flip, (lanes * flip)[LANE_MIRROR], mask[LANE_MIRROR], int(LANE_MIRROR[label]), patch
 
 
 def scale_patch(patch: np.ndarray, s: float) -> np.ndarray:

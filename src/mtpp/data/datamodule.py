@@ -40,6 +40,8 @@ class MTPPDataModule(L.LightningDataModule):
         turn_upsampling: factor by which turning training samples are repeated (1 = off).
         scale: (low, high) of a random log-uniform spatial scale of training samples (None = off, the paper):
             speeds the data lacks, see mtpp.data.augment.
+        mirror: probability of a mirrored training sample (y -> -y, left and right lanes swapped; 0 = off, the
+            paper): left-hand traffic from a right-hand world.
         seed: seed of the training shuffle and rotation draws (per epoch; see mtpp.data.sampler), so that a run
             resumed mid-epoch from a checkpoint continues with the same batches as an uninterrupted one.
     """
@@ -58,6 +60,7 @@ class MTPPDataModule(L.LightningDataModule):
         rotation: bool = True,
         turn_upsampling: int = 6,
         scale: tuple[float, float] | None = None,
+        mirror: float = 0.0,
         max_train_samples: int | None = None,
         max_eval_samples: int | None = None,
         seed: int | None = 0,
@@ -79,6 +82,9 @@ class MTPPDataModule(L.LightningDataModule):
         self.scale = None if scale is None else tuple(float(x) for x in plain(scale))
         if self.scale is not None and not (len(self.scale) == 2 and 0 < self.scale[0] <= self.scale[1] <= 10):
             raise ConfigError(f"data.scale={list(self.scale)}: must be null or [low, high] with 0 < low <= high <= 10")
+        self.mirror = float(mirror)
+        if not 0.0 <= self.mirror <= 1.0:
+            raise ConfigError(f"data.mirror={mirror}: must be a probability in [0, 1]")
         self.max_train_samples, self.max_eval_samples = max_train_samples, max_eval_samples
         self.seed = int(seed or 0)
         self.cache: SampleCache | None = None
@@ -207,7 +213,11 @@ class MTPPDataModule(L.LightningDataModule):
         if augment:
             rows = upsample_indices(rows, np.asarray(self.cache.arrays["turn"]), self.turn_upsampling)
         return SampleDataset(
-            self.cache, rows, rotate_aug=augment and self.rotation, scale_aug=self.scale if augment else None
+            self.cache,
+            rows,
+            rotate_aug=augment and self.rotation,
+            scale_aug=self.scale if augment else None,
+            mirror_aug=self.mirror if augment else 0.0,
         )
 
     def eval_dataloader(self, split: str) -> DataLoader:

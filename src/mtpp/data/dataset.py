@@ -6,7 +6,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from mtpp.data.augment import rotation_angle, scale_factor, scale_patch
+from mtpp.data.augment import mirror_sample, mirrored, rotation_angle, scale_factor, scale_patch
 from mtpp.data.batch import Batch
 from mtpp.data.cache import SampleCache
 from mtpp.data.raster import rotate_patch
@@ -32,10 +32,12 @@ class SampleDataset(Dataset):
         *,
         rotate_aug: bool = False,
         scale_aug: tuple[float, float] | None = None,
+        mirror_aug: float = 0.0,
         dt: float = 0.5,
     ):
         self.cache, self.rows, self.rotate_aug, self.dt = cache, np.asarray(rows, np.int64), rotate_aug, dt
         self.scale_aug = scale_aug  # (low, high) of a random spatial scale of training samples, None = off
+        self.mirror_aug = float(mirror_aug)  # probability of a mirrored training sample, 0 = off
         self.raster_size = int(cache.meta["process"]["raster_size"])
 
     def __len__(self) -> int:
@@ -52,8 +54,11 @@ class SampleDataset(Dataset):
         mask, rot = np.array(a["lane_mask"][row]), float(a["rotation"][row])
         R = self.raster_size
         raster = np.unpackbits(a["raster"][row])[: R * R].reshape(R, R) if R else np.zeros((0, 0), np.uint8)
-        if (self.rotate_aug or self.scale_aug) and draw is None:
+        label = int(a["lane_label"][row])
+        if (self.rotate_aug or self.scale_aug or self.mirror_aug) and draw is None:
             draw = torch.randint(0, 2**31 - 1, ()).item()  # torch's RNG: seeded by seed_everything, per worker
+        if self.mirror_aug and mirrored(int(draw), self.mirror_aug):  # training batches only, like the scale
+            hist, fut, lanes, mask, label, raster = mirror_sample(hist, fut, lanes, mask, label, raster)
         if self.scale_aug:  # frame coordinates scaled about the agent; only training batches (no world coordinates)
             s = scale_factor(int(draw), *self.scale_aug)
             hist, fut = hist * s, fut * s
@@ -71,7 +76,7 @@ class SampleDataset(Dataset):
             future=torch.from_numpy(fut.astype(np.float32)),
             lanes=torch.from_numpy(lanes.astype(np.float32)),
             lane_mask=torch.from_numpy(mask),
-            lane_label=torch.tensor(int(a["lane_label"][row])),
+            lane_label=torch.tensor(label),
             raster=torch.from_numpy(raster.astype(np.float32))[None],
             origin=torch.from_numpy(np.array(a["origin"][row], np.float64)),
             rotation=torch.tensor(rot, dtype=torch.float64),
