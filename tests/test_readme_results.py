@@ -108,6 +108,12 @@ def test_blocks_and_fill(tmp_path: Path, monkeypatch):
     assert "| MTPP (experiment=real) | mean of 5 | 2.50 |" in seeded and "| CV | – | 9.00 |" in seeded
     assert "`c0, c1, c2, c3, c4`" in seeded and "--extra seed=4" in seeded and "--extra seed=0" in seeded
     assert set(readme.crossval_blocks()) == {"crossval", "crossval-ablations", "crossval-seeds"}  # --only's, alone
+    (tmp_path / "crossval-ablations").mkdir()  # some ablations run: their table, and the others named
+    (tmp_path / "crossval-ablations" / "crossval.json").write_text(
+        json.dumps({**base, "methods": {m: {} for m in readme.ABLATION_METHODS[1:]}, "table": "| ablations |"})
+    )
+    ablations = readme.crossval_blocks()["crossval-ablations"]
+    assert "| ablations |" in ablations and ablations.endswith("Not run at this commit: full-finetune.")
     assert readme.realism_block()["realism"] == out["realism"]
     page = tmp_path / "README.md"  # --only rewrites the named block and leaves the others as they are
     page.write_text(

@@ -121,22 +121,21 @@ CROSSVAL = crossval_step(
     ("recipe", "gradient-factors", "classifier-only", "pretrained-only", "paper"),
     "seed=0",  # the seed table's seed 0 (train.py's default seed is 42)
 )
-# The recipe's ablations (seed 0), a step and a block of their own: 4 more pre-trainings, ~1.5 h on 2 cores
-CROSSVAL_ABLATIONS = crossval_step(
-    "crossval-ablations",
-    (
-        "full-finetune",
-        "gentle-finetune",
-        "no-gate",
-        "quadratic",
-        "quadratic-pretrained-only",
-        "no-scale",
-        "no-scale-pretrained-only",
-        "heading",
-        "heading-pretrained-only",
-    ),
-    "seed=0",
+# The recipe's ablations (seed 0), a step and a block of their own: 5 more pre-trainings, ~1.5 h on 2 cores
+ABLATION_METHODS = (
+    "full-finetune",
+    "gentle-finetune",
+    "no-gate",
+    "quadratic",
+    "quadratic-pretrained-only",
+    "no-scale",
+    "no-scale-pretrained-only",
+    "heading",
+    "heading-pretrained-only",
+    "mirror",
+    "mirror-pretrained-only",
 )
+CROSSVAL_ABLATIONS = crossval_step("crossval-ablations", ABLATION_METHODS, "seed=0")
 # The same cross-validation with other training seeds (the pre-training and the fine-tuning): how much of the
 # difference between the recipe, its factors fitted by Adam, the previous recipe (no factors) and their pre-trained
 # weights is luck
@@ -322,7 +321,13 @@ def crossval_blocks() -> dict[str, str]:
     ablations = ROOT / CROSSVAL_ABLATIONS.name / "crossval.json"
     if ablations.is_file():
         ab = _read(ablations)
-        out["crossval-ablations"] = _stamp(ab, [CROSSVAL_ABLATIONS.command()]) + "\n" + ab["table"]
+        missing = [m for m in ABLATION_METHODS if m not in ab["methods"]]
+        out["crossval-ablations"] = (
+            _stamp(ab, [CROSSVAL_ABLATIONS.command()])
+            + "\n"
+            + ab["table"]
+            + (f"\n\nNot run at this commit: {', '.join(missing)}." if missing else "")
+        )
     else:  # the slowest step: said so, with its command, rather than numbers from other code
         out["crossval-ablations"] = (
             f"Not run at this commit (about 1.5 h on 2 cores): `{CROSSVAL_ABLATIONS.command()}`."
