@@ -9,6 +9,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
@@ -176,6 +177,7 @@ def test_crossval_pools_the_folds(data_dir, tmp_path):
             "paper",
             "--extra",
             "debug=tiny",
+            "trainer.limit_test_batches=1.0",  # every test sample (the speed report below predicts them all)
             f"paths.data_dir={data_dir}",
             "logger=csv",
             TINY_PRETRAIN,
@@ -199,6 +201,14 @@ def test_crossval_pools_the_folds(data_dir, tmp_path):
     assert summary["methods"]["recipe"]["CV"] == summary["methods"]["paper"]["CV"]  # the same test samples
     assert summary["methods"]["recipe"]["MTPP"]["samples"] == sum(n.values())
     assert "| MTPP (experiment=real) |" in r.stdout and "| CV |" in r.stdout
+    # by speed: the tested checkpoints again on the same test samples; all bands pooled = the pooled metrics
+    from mtpp.report.speed import fold_rows, speed_table
+
+    rows = np.concatenate([fold_rows(out / "recipe" / s) for s in folds])
+    assert len(rows) == sum(n.values())
+    assert rows[:, 1].mean() == pytest.approx(summary["methods"]["recipe"]["MTPP"]["FDE_6s"], rel=1e-4)
+    assert rows[:, 2].mean() == pytest.approx(summary["methods"]["recipe"]["CV"]["FDE_6s"], rel=1e-4)
+    assert f"| all | {len(rows)} | {rows[:, 1].mean():.2f} | {rows[:, 2].mean():.2f} |" in speed_table(rows)
 
 
 def test_every_crossval_method_composes(compose_config, tmp_path):

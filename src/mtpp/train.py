@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import os
 import time
 from pathlib import Path
 
@@ -17,6 +18,17 @@ from mtpp.config_checks import check_checkpoint, check_config, check_state_fits
 from mtpp.errors import ConfigError
 
 log = logging.getLogger("mtpp.train")
+
+
+def save_final(trainer: L.Trainer, path: Path) -> Path:
+    """The trainer's current weights and state as the checkpoint `path`, written beside it and then renamed (a
+    reader never sees half a file); every rank calls it, rank 0 writes."""
+    tmp = path.with_name(f".{path.name}.{os.getpid()}")
+    trainer.save_checkpoint(tmp)
+    if trainer.is_global_zero:
+        os.replace(tmp, path)
+    trainer.strategy.barrier()
+    return path
 
 
 def choices() -> dict[str, str]:
@@ -129,13 +141,17 @@ def train(cfg: DictConfig) -> dict[str, float]:
         **pre,
     }
     if run_test:
-        if not has_best:
+        if has_best:
+            tested = str(trainer.checkpoint_callback.best_model_path)
+        else:
+            tested = str(save_final(trainer, out_dir / "checkpoints" / "final.ckpt"))
             log.warning(
                 "no best checkpoint was written (no validation ran after a checkpoint step?): testing the "
-                "final weights; metrics.json records ckpt/tested=final"
+                "final weights, saved as %s (ckpt/tested)",
+                tested,
             )
         results = trainer.test(model, datamodule=dm, ckpt_path="best" if has_best else None)
-        metrics_ckpt["ckpt/tested"] = str(trainer.checkpoint_callback.best_model_path) if has_best else "final"
+        metrics_ckpt["ckpt/tested"] = tested
         if not results:
             raise ConfigError(
                 f"testing returned no metrics (test split sizes: {dm.split_sizes()}); check trainer.limit_test_batches"

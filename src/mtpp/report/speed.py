@@ -1,0 +1,99 @@
+"""A cross-validated method's errors by the agents' current speed, beside CV on the same samples.
+
+    python -m mtpp.report.speed outputs/results/crossval/recipe      # one folder per test scene (mtpp.crossval)
+
+For each fold it loads the tested checkpoint (`ckpt/tested` of the fold's metrics.json) and the run's own data
+config, predicts its test samples and pools, per band of the speed of the input's last step: FDE@6s of the most
+probable path and of CV, and how far ahead of CV along the direction of motion each ends at 6 s (negative:
+behind, i.e. braking), with the truth's for reference. The pooled "all" row equals the fold runs' pooled test
+metrics. The README's cross-validation reading (which speeds MTPP gains or loses on) comes from it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from mtpp.errors import ConfigError
+
+BANDS = (0.0, 1.0, 4.0, 8.0, 11.0, 14.0)  # m/s, lower edges; the last band is open
+
+
+def fold_rows(run: Path) -> np.ndarray:
+    """(N, 5) per test sample of one fold run: speed (m/s), FDE@6s of MTPP and of CV, and how far MTPP and the
+    truth end ahead of CV at 6 s along the input's last step (m; negative: behind)."""
+    from hydra.utils import instantiate
+    from omegaconf import OmegaConf
+
+    from mtpp.baselines.evaluate import baseline_paths
+    from mtpp.data.scene import NUSC_DT
+    from mtpp.models import MTPPModule
+
+    metrics = json.loads((run / "metrics.json").read_text())
+    ckpt = metrics.get("ckpt/tested")
+    if ckpt in (None, "final"):  # older runs tested their final weights without saving them
+        raise ConfigError(f"{run}: metrics.json names no tested checkpoint file (ckpt/tested={ckpt}); rerun the fold")
+    path = Path(ckpt)
+    if not path.is_file():
+        raise ConfigError(f"{run}: its tested checkpoint {path} (ckpt/tested) is missing")
+    cfg = OmegaConf.load(run / ".hydra" / "config.yaml")
+    dm = instantiate(cfg.data)
+    dm.prepare_data()
+    dm.setup("test")
+    model = MTPPModule.load_from_checkpoint(path, map_location="cpu").eval()
+    rows = []
+    with torch.no_grad():
+        for b in dm.test_dataloader():
+            out = model(b)
+            top = out.paths[torch.arange(len(b)), out.probs.argmax(-1)]  # (B, T, 2)
+            cv = baseline_paths("cv", b)[:, 0]  # (B, T, 2)
+            step = b.history[:, -1] - b.history[:, -2]  # (B, 2) the input's last step
+            unit = step / step.norm(dim=-1, keepdim=True).clamp(min=1e-6)
+            rows.append(
+                torch.stack(
+                    [
+                        step.norm(dim=-1) / NUSC_DT,
+                        (top[:, -1] - b.future[:, -1]).norm(dim=-1),
+                        (cv[:, -1] - b.future[:, -1]).norm(dim=-1),
+                        ((top[:, -1] - cv[:, -1]) * unit).sum(-1),
+                        ((b.future[:, -1] - cv[:, -1]) * unit).sum(-1),
+                    ],
+                    1,
+                )
+            )
+    return torch.cat(rows).double().numpy()
+
+
+def speed_table(rows: np.ndarray, bands: tuple[float, ...] = BANDS) -> str:
+    """Markdown: one line per speed band (and all samples) of the pooled rows of `fold_rows`."""
+    lines = [
+        "| speed (m/s) | samples | FDE@6s MTPP | FDE@6s CV | MTPP ahead of CV at 6 s (m) | truth ahead of CV (m) |",
+        "|---|---:|---:|---:|---:|---:|",
+    ]
+    edges = list(bands) + [np.inf]
+    for (lo, hi), label in [
+        ((a, b), f"{a:g}-{b:g}" if b < np.inf else f">= {a:g}") for a, b in zip(edges, edges[1:])
+    ] + [((-np.inf, np.inf), "all")]:
+        k = (rows[:, 0] >= lo) & (rows[:, 0] < hi)
+        if k.any():
+            r = rows[k].mean(0)
+            lines.append(f"| {label} | {int(k.sum())} | {r[1]:.2f} | {r[2]:.2f} | {r[3]:+.2f} | {r[4]:+.2f} |")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> None:
+    p = argparse.ArgumentParser(prog="python -m mtpp.report.speed", description=__doc__.split("\n")[0])
+    p.add_argument("method_dir", type=Path, help="a method's folder of fold runs (<crossval --out>/<method>)")
+    args = p.parse_args(argv)
+    runs = sorted(d for d in args.method_dir.iterdir() if (d / "metrics.json").is_file())
+    if not runs:
+        raise SystemExit(f"mtpp: error: {args.method_dir}: no fold runs (folders with a metrics.json)")
+    print(speed_table(np.concatenate([fold_rows(run) for run in runs])))
+
+
+if __name__ == "__main__":
+    main()
