@@ -155,5 +155,6 @@ def test_readme_has_every_block():
         "crossval",
         "crossval-seeds",
         "crossval-ablations",
+        "crossval-speed",
     ):
         assert f"<!-- results:{name} -->" in text and f"<!-- /results:{name} -->" in text

@@ -18,6 +18,8 @@ import sys
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
+
 from mtpp.cli import summary_table
 from mtpp.crossval import LABELS
 from mtpp.report.trajectron import budget_lines
@@ -318,6 +320,15 @@ def crossval_blocks() -> dict[str, str]:
         + ".\n\n"
         + cv["table"]
     )
+    recipe_runs = sorted((ROOT / CROSSVAL.name / "recipe").glob("*/metrics.json"))
+    if recipe_runs:  # the recipe's folds again, by speed (loads their tested checkpoints: ~1 min)
+        from mtpp.report.speed import fold_rows, speed_table
+
+        rows = np.concatenate([fold_rows(m.parent) for m in recipe_runs])
+        out["crossval-speed"] = (
+            f"Printed by `python -m mtpp.report.speed {ROOT / CROSSVAL.name / 'recipe'}` (the seed-0 recipe's "
+            f"folds above, their tested checkpoints on their test samples).\n\n{speed_table(rows)}"
+        )
     ablations = ROOT / CROSSVAL_ABLATIONS.name / "crossval.json"
     if ablations.is_file():
         ab = _read(ablations)
@@ -388,6 +399,7 @@ ONLY = {
     "realism": (realism_block, ("realism",)),
     "crossval": (crossval_blocks, (CROSSVAL.name,)),
     "crossval-ablations": (crossval_blocks, (CROSSVAL.name, CROSSVAL_ABLATIONS.name)),
+    "crossval-speed": (crossval_blocks, (CROSSVAL.name,)),
     "crossval-seeds": (crossval_blocks, (CROSSVAL.name, *(st.name for st in CROSSVAL_SEEDS))),
 }
 
@@ -409,7 +421,7 @@ def main(argv: list[str] | None = None) -> None:
         "--run",
         action="store_true",
         help=f"delete {ROOT}, then run every step (on 2 cores: MTPP "
-        f"~25 min, Trajectron++ to a plateau within 90 min + ~15 min of real-scene folds, cross-validations ~2.5 h)",
+        f"~25 min, Trajectron++ to a plateau within 90 min + ~15 min of real-scene folds, cross-validations ~2.7 h)",
     )
     p.add_argument(
         "--tables", action="store_true", help="with --run: also the paper's Tables 1, 2 and 5 (4 runs, ~10 min more)"
@@ -420,7 +432,7 @@ def main(argv: list[str] | None = None) -> None:
         nargs="+",
         choices=list(ONLY),
         help="rewrite these blocks only, from their runs alone (the other blocks stay as they are); with --run, "
-        "run (afresh) only their steps (the cross-validations ~2.5 h, the realism report ~1 min)",
+        "run (afresh) only their steps (the cross-validations ~2.7 h, the realism report ~1 min)",
     )
     args = p.parse_args(argv)
     if args.run:
