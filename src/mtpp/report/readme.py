@@ -286,7 +286,7 @@ def blocks() -> dict[str, str]:
     )
     if tables_block is not None:
         out["tables"] = tables_block
-    return out | crossval_blocks()
+    return out | crossval_blocks() | speed_block()
 
 
 def realism_block() -> dict[str, str]:
@@ -320,15 +320,6 @@ def crossval_blocks() -> dict[str, str]:
         + ".\n\n"
         + cv["table"]
     )
-    recipe_runs = sorted((ROOT / CROSSVAL.name / "recipe").glob("*/metrics.json"))
-    if recipe_runs:  # the recipe's folds again, by speed (loads their tested checkpoints: ~1 min)
-        from mtpp.report.speed import fold_rows, speed_table
-
-        rows = np.concatenate([fold_rows(m.parent) for m in recipe_runs])
-        out["crossval-speed"] = (
-            f"Printed by `python -m mtpp.report.speed {ROOT / CROSSVAL.name / 'recipe'}` (the seed-0 recipe's "
-            f"folds above, their tested checkpoints on their test samples).\n\n{speed_table(rows)}"
-        )
     ablations = ROOT / CROSSVAL_ABLATIONS.name / "crossval.json"
     if ablations.is_file():
         ab = _read(ablations)
@@ -373,6 +364,20 @@ def crossval_blocks() -> dict[str, str]:
     return out
 
 
+def speed_block() -> dict[str, str]:
+    """The seed-0 recipe's folds by speed (loads their tested checkpoints and predicts: ~1 min); none without them."""
+    recipe_runs = sorted((ROOT / CROSSVAL.name / "recipe").glob("*/metrics.json"))
+    if not recipe_runs:
+        return {}
+    from mtpp.report.speed import fold_rows, speed_table
+
+    rows = np.concatenate([fold_rows(m.parent) for m in recipe_runs])
+    return {
+        "crossval-speed": f"Printed by `python -m mtpp.report.speed {ROOT / CROSSVAL.name / 'recipe'}` (the seed-0 "
+        f"recipe's folds above, their tested checkpoints on their test samples).\n\n{speed_table(rows)}"
+    }
+
+
 def seeds_table(seeds: dict[int, dict]) -> str:
     """Markdown: for each of SEED_METHODS, its pooled cross-validation row per training seed and their mean, then
     CV (the same on every seed: physics has no seed)."""
@@ -399,7 +404,7 @@ ONLY = {
     "realism": (realism_block, ("realism",)),
     "crossval": (crossval_blocks, (CROSSVAL.name,)),
     "crossval-ablations": (crossval_blocks, (CROSSVAL.name, CROSSVAL_ABLATIONS.name)),
-    "crossval-speed": (crossval_blocks, (CROSSVAL.name,)),
+    "crossval-speed": (speed_block, (CROSSVAL.name,)),
     "crossval-seeds": (crossval_blocks, (CROSSVAL.name, *(st.name for st in CROSSVAL_SEEDS))),
 }
 

@@ -31,20 +31,17 @@ def fold_rows(run: Path) -> np.ndarray:
 
     from mtpp.baselines.evaluate import baseline_paths
     from mtpp.data.scene import NUSC_DT
-    from mtpp.models import MTPPModule
+    from mtpp.eval import load_module
 
     metrics = json.loads((run / "metrics.json").read_text())
     ckpt = metrics.get("ckpt/tested")
     if ckpt in (None, "final"):  # older runs tested their final weights without saving them
         raise ConfigError(f"{run}: metrics.json names no tested checkpoint file (ckpt/tested={ckpt}); rerun the fold")
-    path = Path(ckpt)
-    if not path.is_file():
-        raise ConfigError(f"{run}: its tested checkpoint {path} (ckpt/tested) is missing")
     cfg = OmegaConf.load(run / ".hydra" / "config.yaml")
     dm = instantiate(cfg.data)
     dm.prepare_data()
     dm.setup("test")
-    model = MTPPModule.load_from_checkpoint(path, map_location="cpu").eval()
+    model = load_module(ckpt, dm).eval()  # one-line errors for a missing or unfitting checkpoint
     rows = []
     with torch.no_grad():
         for b in dm.test_dataloader():
