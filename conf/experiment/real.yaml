@@ -23,6 +23,7 @@ model:
   label_smoothing: 0.1
   lr: 2.0e-4                   # fine-tuning (the pre-training uses the paper's 5e-4, below)
   offset_scale: true           # per-step factors on the offsets, fitted by the fine-tuning (the shrinkage toward CV)
+  offset_bands: [8.0]          # m/s: factors of their own below and from 8 m/s (the realism report's "fast")
   freeze: [motion_encoder, map_encoder, fusion, memory_proj, cond_proj, decoder]  # fine-tune the classifier + factors
 data:
   batch_size: 64

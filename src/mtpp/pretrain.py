@@ -30,8 +30,8 @@ AUGMENT_KEYS = ("rotation", "turn_upsampling", "scale", "mirror")  # data keys t
 INHERITED_DATA = ("data.process", *(f"data.{k}" for k in AUGMENT_KEYS))
 OPTIMISER_KEYS = ("model.lr", "model.lr_decay")  # model keys the pre-training may set differently (shapes stay)
 # model keys that belong to the fine-tuning, and their pre-training values: what it freezes, the pre-training
-# trains; the offsets' per-step factors start at 1 when it begins (a pre-training has none)
-FINETUNE_ONLY = {"freeze": [], "offset_scale": False}
+# trains; the offsets' per-step factors (and their speed bands) start at 1 when it begins (a pre-training has none)
+FINETUNE_ONLY = {"freeze": [], "offset_scale": False, "offset_bands": []}
 
 
 def _compose(overrides: list[str]) -> DictConfig:

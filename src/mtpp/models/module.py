@@ -69,6 +69,8 @@ class MTPPModule(L.LightningModule):
                 f"{', '.join(NET_KEYS)})"
             )
         freeze = [str(f) for f in (list(freeze) if freeze is not None else [])]  # a ListConfig from Hydra too
+        if net.get("offset_bands") is not None:  # a ListConfig from Hydra, a list from a checkpoint
+            net["offset_bands"] = tuple(float(e) for e in net["offset_bands"])
         self.net_cfg = NetConfig(**net)
         process = plain(process)
         if process is not None:

@@ -13,6 +13,8 @@ from mtpp.models.encoders import MotionEncoder
 from mtpp.models.layers import MLP
 from mtpp.models.map_encoders import build_map_encoder
 
+STEP_S = 0.5  # s between input steps (nuScenes keyframes, 2 Hz): a step's length / STEP_S is the speed in m/s
+
 DECODINGS = ("ar", "nar")
 PRIORS = ("none", "cv")
 
@@ -48,6 +50,7 @@ class NetConfig:
     offset_scale: bool = (
         False  # prior=cv: a learned factor per future step on the offsets (starts at 1, see OffsetScale)
     )
+    offset_bands: tuple[float, ...] = ()  # m/s; offset_scale: speed edges of bands with factors of their own
 
 
 NET_KEYS = tuple(f.name for f in fields(NetConfig))
@@ -83,6 +86,10 @@ class MTPPNet(nn.Module):
             raise ValueError(f"prior_power must be > 0, got {c.prior_power!r}")
         if c.offset_scale and c.prior != "cv":
             raise ValueError("offset_scale scales the offsets from the CV path: it needs prior='cv'")
+        if c.offset_bands and not c.offset_scale:
+            raise ValueError("offset_bands are speed bands of the offsets' factors: they need offset_scale=true")
+        if list(c.offset_bands) != sorted(set(c.offset_bands)) or any(e <= 0 for e in c.offset_bands):
+            raise ValueError(f"offset_bands must be increasing speeds > 0 (m/s), got {list(c.offset_bands)}")
         self.cfg = c
         self.map_kind, self.decoding, self.incremental = c.map_encoder, c.decoding, c.incremental
         self.future_steps, self.num_paths = c.future_steps, c.num_paths
@@ -115,7 +122,7 @@ class MTPPNet(nn.Module):
         if c.prior == "cv":
             nn.init.zeros_(self.decoder.generator.fc2.weight)
             nn.init.zeros_(self.decoder.generator.fc2.bias)
-        self.offset_scale = OffsetScale(c.future_steps) if c.offset_scale else None
+        self.offset_scale = OffsetScale(c.future_steps, c.offset_bands) if c.offset_scale else None
 
     def forward(
         self,
@@ -167,10 +174,10 @@ class MTPPNet(nn.Module):
             paths = self.decoder.rollout_naive(memory, self.future_steps)  # (B*K, T, 2)
         paths = paths.view(b, k, -1, 2)
         if prior is not None:  # (B, K, T, 2): offsets from constant velocity, grown with the horizon -> positions
-            ramp = self.offset_ramp.to(paths.dtype)  # (T,)
+            ramp = self.offset_ramp.to(paths.dtype)[None].expand(b, -1)  # (B, T)
             if self.offset_scale is not None:  # on the outputs only: the decoder's own space stays the ramp's
-                ramp = ramp * self.offset_scale.factor
-            paths = prior.unsqueeze(1) + paths * (ramp[:, None] * self.offset_gate(features)[:, None, None, None])
+                ramp = ramp * self.offset_scale(self.speed(features)).to(paths.dtype)
+            paths = prior.unsqueeze(1) + paths * (ramp * self.offset_gate(features)[:, None])[:, None, :, None]
         return ModelOutput(paths, logits, probs)
 
     def offset_gate(self, features: torch.Tensor) -> torch.Tensor:
@@ -181,6 +188,10 @@ class MTPPNet(nn.Module):
             return features.new_ones(features.shape[0])
         step = (features[:, -1, :2] - features[:, -2, :2]).norm(dim=-1)  # (B,) m
         return (step / self.cfg.prior_gate).clamp(max=1.0)
+
+    def speed(self, features: torch.Tensor) -> torch.Tensor:
+        """(B,) m/s: the length of the last input step over STEP_S (the speed CV extrapolates)."""
+        return (features[:, -1, :2] - features[:, -2, :2]).norm(dim=-1) / STEP_S
 
     def prior_path(self, features: torch.Tensor) -> torch.Tensor | None:
         """prior=cv: (B, T, 2) the constant-velocity path in the frame (the last displacement of the input
@@ -194,10 +205,26 @@ class MTPPNet(nn.Module):
 
 class OffsetScale(nn.Module):
     """prior=cv: one learned factor per future step on the decoded offsets from the CV path, 1 at the start
-    (the network as it was). Fitted by a fine-tuning that leaves the decoder as it is (model.freeze), it is a
-    per-horizon least-squares shrinkage of the offsets toward CV: 0 is CV itself, 1 the decoder's offsets in
-    full. It is absent from a pre-training (mtpp.pretrain), whose checkpoint the fine-tuning starts from."""
+    (the network as it was), per band of the agents' speed (`edges`, m/s; none: one band). Fitted by a
+    fine-tuning that leaves the decoder as it is (model.freeze), it is a per-horizon (and per-speed)
+    least-squares shrinkage of the offsets toward CV: 0 is CV itself, 1 the decoder's offsets in full. It is
+    absent from a pre-training (mtpp.pretrain), whose checkpoint the fine-tuning starts from."""
 
-    def __init__(self, steps: int) -> None:
+    def __init__(self, steps: int, edges: tuple[float, ...] = ()) -> None:
         super().__init__()
-        self.factor = nn.Parameter(torch.ones(steps))  # (T,)
+        self.factor = nn.Parameter(torch.ones(len(edges) + 1, steps))  # (bands, T)
+        self.register_buffer("edges", torch.tensor(edges, dtype=torch.float32), persistent=False)  # (bands - 1,)
+
+    def band(self, speed: torch.Tensor) -> torch.Tensor:
+        """(B,) long: the band of each speed (m/s); an edge belongs to the band above it."""
+        return torch.bucketize(speed, self.edges.to(speed.dtype), right=True)
+
+    def forward(self, speed: torch.Tensor) -> torch.Tensor:
+        """(B, T): each agent's factors, from its speed (B,) in m/s."""
+        return self.factor[self.band(speed)]
+
+    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs) -> None:
+        key = prefix + "factor"
+        if key in state_dict and state_dict[key].dim() == 1:  # (T,): a checkpoint from before the speed bands
+            state_dict[key] = state_dict[key][None]
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
