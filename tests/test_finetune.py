@@ -54,7 +54,7 @@ def test_init_from_loads_weights_and_refuses_other_shapes(data_dir, tmp_path, ti
     # a fine-tuning-only part (the offsets' per-step factors) may be missing: it starts at 1
     scaled = instantiate(tiny_config(data_dir, tmp_path / "b", "model.prior=cv", "model.offset_scale=true").model)
     init_weights(scaled, str(ckpt))
-    assert torch.equal(scaled.net.offset_scale.factor, torch.ones(12))
+    assert torch.equal(scaled.net.offset_scale.factor, torch.ones(1, 12))
     assert all(torch.equal(v, saved[k]) for k, v in scaled.state_dict().items() if k in saved)
     wider = instantiate(tiny_config(data_dir, tmp_path / "c", "model.d_model=64").model)
     with pytest.raises(ConfigError, match=r"does not fit the model config: .* differ in shape"):
@@ -93,7 +93,8 @@ def test_experiment_real_pretrains_once_then_fine_tunes(data_dir, tmp_path, tiny
     train(tiny_config(data_dir, tmp_path / "two", *over))
     m2 = json.loads((tmp_path / "two" / "metrics.json").read_text())
     assert m2["pretrain/cached"] is True and m2["pretrain/ckpt"] == m1["pretrain/ckpt"]
-    # the offsets' factors: the least-squares fit of the pre-trained offsets on the training split, then fixed
+    # the offsets' factors: the least-squares fit of the pre-trained offsets on the training split, per speed band,
+    # shrunk by the nested leave-one-training-scene-out choice, then fixed
     from hydra.utils import instantiate
 
     from mtpp.callbacks import fit_offset_scale
@@ -106,9 +107,13 @@ def test_experiment_real_pretrains_once_then_fine_tunes(data_dir, tmp_path, tiny
     dm.setup("fit")
     start = instantiate(cfg.model)
     init_weights(start, m1["pretrain/ckpt"])
-    want = fit_offset_scale(start, dm.eval_dataloader("train"))
+    scenes = torch.as_tensor(np.asarray(dm.cache.arrays["scene"]))
+    want = fit_offset_scale(start, dm.eval_dataloader("train"), scenes, cfg.callbacks.offset_scale_fit.shrink)
+    assert want.shape == (2, 12)  # below and from 8 m/s
     torch.testing.assert_close(best.net.offset_scale.factor.detach(), want)
     assert not torch.allclose(want, torch.ones_like(want))
+    plain = fit_offset_scale(start, dm.eval_dataloader("train"))  # no shrink: the least-squares factors
+    assert (want <= plain + 1e-6).all() and not torch.equal(want, plain)  # shrunk somewhere, never grown
     # a resumed run keeps its factors fixed: no refit, and the optimiser does not move them either
     last = tmp_path / "one" / "checkpoints" / "last.ckpt"
     before = torch.load(last, map_location="cpu", weights_only=False)["state_dict"]["net.offset_scale.factor"]

@@ -171,6 +171,7 @@ def test_offset_scale_starts_as_the_network_and_shrinks_toward_cv():
     scaled = MTPPNet(map_encoder="lane", prior="cv", offset_scale=True, **TINY).eval()
     missing = scaled.load_state_dict(plain_net.state_dict(), strict=False).missing_keys
     assert missing == ["offset_scale.factor"]  # the one tensor a pre-training without it lacks
+    assert scaled.offset_scale.factor.shape == (1, 12)  # one speed band (model.offset_bands=[])
     args = (b.features, b.lanes, b.lane_mask, b.raster)
     torch.testing.assert_close(scaled(*args).paths, plain_net(*args).paths)  # factor 1: the network as it was
     cv = torch.as_tensor(constant_velocity(b.history.double().numpy(), steps=12, dt=0.5), dtype=torch.float32)
@@ -207,7 +208,7 @@ def test_offset_scale_has_its_own_rate_and_fits_the_residual():
         out = module(b)
         F.mse_loss(out.paths[:, 0], target).backward()
         opt.step()
-    torch.testing.assert_close(module.net.offset_scale.factor.detach(), torch.full((12,), 0.5), atol=0.02, rtol=0)
+    torch.testing.assert_close(module.net.offset_scale.factor.detach(), torch.full((1, 12), 0.5), atol=0.02, rtol=0)
     both = MTPPModule(map_encoder="lane", prior="cv", offset_scale=True, lr=1e-4, **TINY).configure_optimizers()
     assert [g["lr"] for g in both["optimizer"].param_groups] == [1e-4, 1e-2]
 
@@ -229,13 +230,13 @@ def test_offset_scale_least_squares_fit():
             cv = module.net.prior_path(b.features)
             offset = (module(b).paths[torch.arange(len(b)), b.lane_label] - cv) / 2.0
         b.future = cv + 0.5 * offset
-    torch.testing.assert_close(fit_offset_scale(module, batches), torch.full((12,), 0.5))
-    assert torch.equal(module.net.offset_scale.factor, torch.full((12,), 2.0)) and module.training
+    torch.testing.assert_close(fit_offset_scale(module, batches), torch.full((1, 12), 0.5))
+    assert torch.equal(module.net.offset_scale.factor, torch.full((1, 12), 2.0)) and module.training
     for b in batches:
         with torch.no_grad():
             cv = module.net.prior_path(b.features)
         b.future = cv - (b.future - cv)
-    torch.testing.assert_close(fit_offset_scale(module, batches), torch.zeros(12))
+    torch.testing.assert_close(fit_offset_scale(module, batches), torch.zeros(1, 12))
 
 
 def test_offset_scale_fit_needs_the_runs_datamodule(tmp_path):
@@ -249,4 +250,67 @@ def test_offset_scale_fit_needs_the_runs_datamodule(tmp_path):
     with pytest.raises(MTPPError, match="callbacks.offset_scale_fit: fits on the training split"):
         FitOffsetScale().on_fit_start(trainer, module)
     FitOffsetScale().on_fit_start(L.Trainer(max_epochs=0, logger=False, default_root_dir=tmp_path), module)  # 0 epochs
-    assert torch.equal(module.net.offset_scale.factor, torch.ones(12))
+    assert torch.equal(module.net.offset_scale.factor, torch.ones(1, 12))
+
+
+def test_offset_bands_give_each_speed_its_factors():
+    """Bands split at 8 m/s (4 m per 0.5 s step): factors 0 below (CV itself), 1 from 8 m/s on (the network's
+    offsets in full); a speed exactly at the edge belongs to the band above."""
+    torch.manual_seed(0)
+    b = batch(3)
+    step = torch.tensor([2.0, 4.0, 6.0])  # m per step: 4, 8 and 12 m/s
+    for i, d in enumerate(step):
+        b.history[i] = torch.stack([torch.arange(-4, 1) * d, torch.zeros(5)], -1)
+    b.features[..., :2] = b.history
+    plain_net = MTPPNet(map_encoder="lane", prior="cv", **TINY).eval()
+    _constant_output(plain_net)
+    banded = MTPPNet(map_encoder="lane", prior="cv", offset_scale=True, offset_bands=(8.0,), **TINY).eval()
+    banded.load_state_dict(plain_net.state_dict(), strict=False)
+    assert banded.offset_scale.band(banded.speed(b.features)).tolist() == [0, 1, 1]
+    with torch.no_grad():
+        banded.offset_scale.factor.copy_(torch.stack([torch.zeros(12), torch.ones(12)]))
+    args = (b.features, b.lanes, b.lane_mask, b.raster)
+    got, want = banded(*args).paths, plain_net(*args).paths
+    cv = banded.prior_path(b.features)[:, None].expand_as(got)
+    torch.testing.assert_close(got[0], cv[0])
+    torch.testing.assert_close(got[1:], want[1:])
+    assert not torch.allclose(want[0], cv[0])
+    with pytest.raises(ValueError, match="offset_bands .* need offset_scale=true"):
+        MTPPNet(prior="cv", offset_bands=(8.0,))
+    with pytest.raises(ValueError, match="offset_bands must be increasing speeds > 0"):
+        MTPPNet(prior="cv", offset_scale=True, offset_bands=(8.0, 4.0))
+    # checkpoints from before the bands hold (T,) factors: they load as the one band
+    one = MTPPNet(map_encoder="lane", prior="cv", offset_scale=True, **TINY)
+    one.offset_scale.load_state_dict({"factor": torch.full((12,), 0.5)})
+    assert torch.equal(one.offset_scale.factor, torch.full((1, 12), 0.5))
+
+
+def test_least_squares_factors_per_band_with_the_nested_choice():
+    """Hand-built offsets o and residuals r (truth - CV). Band 0, three scenes, r = 0.5 o everywhere: factor 0.5,
+    kept whole (each left-out scene is predicted exactly at multiplier 1). Band 1, two scenes of equal offsets:
+    scene A r = o, scene B r = 0; least squares gives 0.5, but fitted without A (f = 0) A's error is |o| whatever
+    the multiplier and fitted without B (f = 1) B's error is m |o|: multiplier 0, CV. Band 2 has no samples: it
+    takes the factor of all samples pooled. Without shrink: the least-squares factors."""
+    from mtpp.callbacks import FitOffsetScale, least_squares_factors
+
+    g = torch.Generator().manual_seed(0)
+    o0 = torch.randn(9, 12, 2, generator=g, dtype=torch.float64)
+    o1 = torch.randn(4, 12, 2, generator=g, dtype=torch.float64)
+    o1 = torch.cat([o1, o1])  # scenes A and B: the same offsets
+    o = torch.cat([o0, o1])
+    r = torch.cat([0.5 * o0, o1[:4], torch.zeros_like(o1[:4])])
+    band = torch.tensor([0] * 9 + [1] * 8)
+    scene = torch.tensor([0, 1, 2] * 3 + [3] * 4 + [4] * 4)
+    pooled = (o * r).sum(dim=(0, 2)) / (o * o).sum(dim=(0, 2))
+    plain = least_squares_factors(o, r, band, 3)
+    torch.testing.assert_close(plain[0], torch.full((12,), 0.5, dtype=torch.float64))
+    torch.testing.assert_close(plain[1], torch.full((12,), 0.5, dtype=torch.float64))
+    torch.testing.assert_close(plain[2], pooled)
+    shrunk = least_squares_factors(o, r, band, 3, scene, [0.0, 0.25, 0.5, 0.75, 1.0])
+    torch.testing.assert_close(shrunk[0], plain[0])
+    assert torch.equal(shrunk[1], torch.zeros(12, dtype=torch.float64))
+    torch.testing.assert_close(shrunk[2], pooled)  # one scene or none: nothing to choose on
+    flipped = least_squares_factors(o, -r, band, 1)  # residuals against the offsets: clamped at 0
+    assert torch.equal(flipped, torch.zeros(1, 12, dtype=torch.float64))
+    with pytest.raises(ConfigError, match=r"callbacks.offset_scale_fit.shrink=\[2.0\]: multipliers"):
+        FitOffsetScale(shrink=[2.0])

@@ -8,7 +8,9 @@
 # cross-validation): decoding relative to the constant-velocity path, gated for standing cars; the MSE on the scale
 # of position_scale^2; lane-label smoothing; scale augmentation; a fine-tuning that leaves the paths' network as
 # pre-trained (fine-tuning all of it on 4 real scenes made held-out scenes worse, most of all a fast road) but for
-# the lane classifier and one factor per future step on the offsets from CV (model.offset_scale).
+# the lane classifier and one factor per future step and speed band on the offsets from CV (model.offset_scale,
+# model.offset_bands), least squares on the training scenes, each kept only as far as a nested
+# leave-one-training-scene-out says it carries over to a scene it was not fitted on (shrink).
 defaults:
   - override /data: scenarionet
 model:
@@ -38,8 +40,9 @@ pretrain:
     - test=false
     - model.lr=5.0e-4            # the paper's rate for pre-training (optimiser keys may differ)
 callbacks:
-  offset_scale_fit:            # the offsets' factors: least squares on the training split before epoch 1, then fixed
-    _target_: mtpp.callbacks.FitOffsetScale
+  offset_scale_fit:            # the offsets' factors: least squares on the training split before epoch 1, then fixed,
+    _target_: mtpp.callbacks.FitOffsetScale   # each shrunk by the multiplier a leave-one-training-scene-out picks
+    shrink: [0.0, 0.25, 0.5, 0.75, 1.0]
 trainer:
   max_epochs: 20
 test: false                    # no test split here; `python -m mtpp.crossval` tests on held-out scenes

@@ -1,6 +1,6 @@
 """Lightning callbacks of mtpp. `FiniteLossGuard` stops training on a NaN/inf loss with a message naming the
 batch's sample rows and, where the DataModule has a cache, their (scene, instance, keyframe) ids.
-`FitOffsetScale` fits model.offset_scale's per-step factors in closed form before the first epoch.
+`FitOffsetScale` fits model.offset_scale's per-step (per speed band) factors in closed form before the first epoch.
 
 `MTPPModule.model_step` already raises `NonFiniteLossError` on a non-finite loss; the guard then only adds the
 sample ids to that error. For any other module it does the check itself, before backward (so no NaN
@@ -11,12 +11,14 @@ ModelCheckpoint last): the last good checkpoint stays.
 from __future__ import annotations
 
 import logging
+from collections.abc import Sequence
 from typing import Any
 
 import lightning as L
+import numpy as np
 import torch
 
-from mtpp.errors import MTPPError, NonFiniteLossError
+from mtpp.errors import ConfigError, MTPPError, NonFiniteLossError
 
 log = logging.getLogger(__name__)
 
@@ -99,17 +101,32 @@ class FiniteLossGuard(L.Callback):
 
 
 class FitOffsetScale(L.Callback):
-    """model.offset_scale: before the first epoch, set the per-step factors on the offsets from CV to their
-    least-squares values on the training split (unaugmented, starting weights), then keep them fixed.
+    """model.offset_scale: before the first epoch, set the per-step factors on the offsets from CV (one row per
+    speed band, model.offset_bands) to their least-squares values on the training split (unaugmented, starting
+    weights), then keep them fixed.
 
-    For step t, with o the decoded offset of the labelled path (factor 1) and r = truth - CV, the factor
-    minimising the squared error sum |f o - r|^2 is f = sum <o, r> / sum <o, o> (over samples and x, y); it is
-    clamped at 0 (a shrinkage toward CV never flips the offsets). This is the exact minimiser of the training MSE
-    that a gradient fit only approaches: a few hundred fine-tuning steps, checkpoint-chosen every few epochs, left
-    the factors short of it. A run resumed from its own checkpoint keeps the factors it saved; a run of 0 epochs
-    (the starting weights as they are) and a model without factors are left alone. experiment=real sets it as
-    `callbacks.offset_scale_fit`; without it the optimiser fits the factors (at `model.offset_scale_lr`).
+    For step t of a band, with o the decoded offset of the labelled path (factor 1) and r = truth - CV, the factor
+    minimising the squared error sum |f o - r|^2 is f = sum <o, r> / sum <o, o> (over the band's samples and x,
+    y); it is clamped at 0 (a shrinkage toward CV never flips the offsets). This is the exact minimiser of the
+    training MSE that a gradient fit only approaches. `shrink` (multipliers in [0, 1], e.g. [0, 0.25, 0.5, 0.75,
+    1]) then scales each band's factor at each step by the multiplier whose factors, fitted without one training
+    scene, predict that scene best (mean displacement at that step, summed over the left-out scenes): a nested
+    leave-one-scene-out choice that keeps an offset only where it carries over to scenes it was not fitted on.
+    None keeps the least-squares factors as they are. A run resumed from its own checkpoint keeps the factors it
+    saved; a run of 0 epochs (the starting weights as they are) and a model without factors are left alone.
+    experiment=real sets it as `callbacks.offset_scale_fit`; without it the optimiser fits the factors (at
+    `model.offset_scale_lr`).
     """
+
+    def __init__(self, shrink: Sequence[float] | None = None) -> None:
+        if shrink is not None:
+            shrink = sorted({float(m) for m in shrink})
+            if not shrink or not all(0.0 <= m <= 1.0 for m in shrink):
+                raise ConfigError(
+                    f"callbacks.offset_scale_fit.shrink={shrink}: multipliers of the fitted factors, in [0, 1], "
+                    "at least one (or null: none)"
+                )
+        self.shrink = shrink
 
     def on_fit_start(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
         scale = getattr(getattr(pl_module, "net", None), "offset_scale", None)
@@ -117,28 +134,31 @@ class FitOffsetScale(L.Callback):
             return
         if not trainer.ckpt_path:  # a resumed run has its factors from its checkpoint: no refit
             dm = trainer.datamodule
-            if dm is None or not hasattr(dm, "eval_dataloader"):
+            if dm is None or not hasattr(dm, "eval_dataloader") or getattr(dm, "cache", None) is None:
                 raise MTPPError(
                     "callbacks.offset_scale_fit: fits on the training split of an MTPPDataModule; none is here"
                 )
-            factor = fit_offset_scale(pl_module, dm.eval_dataloader("train"))
+            scenes = torch.as_tensor(np.asarray(dm.cache.arrays["scene"]))  # (N,) scene per cache row
+            factor = fit_offset_scale(pl_module, dm.eval_dataloader("train"), scenes, self.shrink)
             with torch.no_grad():
                 scale.factor.copy_(factor)
-            log.info("offset_scale: least-squares factors per step %s", [round(float(f), 3) for f in factor])
+            log.info("offset_scale: factors per band and step %s", [[round(float(f), 3) for f in r] for r in factor])
         # fixed, resumed or not: no gradient reaches them, so the optimiser (set up before this hook) leaves them
         scale.factor.requires_grad_(False)
 
 
 @torch.no_grad()
-def fit_offset_scale(pl_module: L.LightningModule, loader) -> torch.Tensor:
-    """(T,) the least-squares factors of `pl_module`'s offsets (its labelled paths) on `loader`'s samples."""
+def fit_offset_scale(
+    pl_module: L.LightningModule, loader, scenes: torch.Tensor | None = None, shrink: Sequence[float] | None = None
+) -> torch.Tensor:
+    """(bands, T) the factors of `pl_module`'s offsets (its labelled paths) fitted on `loader`'s samples
+    (`least_squares_factors`); `scenes` (cache rows -> scene) is needed for `shrink`."""
     net = pl_module.net
     was_training = pl_module.training
     pl_module.eval()
     saved = net.offset_scale.factor.detach().clone()
     net.offset_scale.factor.fill_(1.0)
-    num = torch.zeros(net.future_steps, dtype=torch.float64)
-    den = torch.zeros(net.future_steps, dtype=torch.float64)
+    offsets, residuals, bands, rows = [], [], [], []
     try:
         for batch in loader:
             batch = batch.to(pl_module.device)
@@ -146,10 +166,58 @@ def fit_offset_scale(pl_module: L.LightningModule, loader) -> torch.Tensor:
             label = pl_module.classification_target(out, batch)  # (B,)
             chosen = out.paths[torch.arange(len(batch), device=label.device), label]  # (B, T, 2)
             prior = net.prior_path(batch.features)  # (B, T, 2)
-            offset, residual = (chosen - prior).double(), (batch.future - prior).double()
-            num += (offset * residual).sum(dim=(0, 2)).cpu()
-            den += (offset * offset).sum(dim=(0, 2)).cpu()
+            offsets.append((chosen - prior).double().cpu())
+            residuals.append((batch.future - prior).double().cpu())
+            bands.append(net.offset_scale.band(net.speed(batch.features)).cpu())
+            rows.append(batch.index.cpu())
     finally:
         net.offset_scale.factor.copy_(saved)
         pl_module.train(was_training)
-    return torch.where(den > 0, num / den.clamp(min=1e-12), torch.ones_like(num)).clamp(min=0.0).float()
+    scene = None if scenes is None or shrink is None else scenes[torch.cat(rows)]
+    return least_squares_factors(
+        torch.cat(offsets), torch.cat(residuals), torch.cat(bands), len(saved), scene, shrink
+    ).float()
+
+
+def _ls(o: torch.Tensor, r: torch.Tensor, fallback: torch.Tensor) -> torch.Tensor:
+    """(T,) per-step least-squares factor of offsets o on residuals r, both (N, T, 2), clamped at 0; `fallback`
+    (T,) where the offsets are all zero (no samples)."""
+    num, den = (o * r).sum(dim=(0, 2)), (o * o).sum(dim=(0, 2))
+    return torch.where(den > 0, num / den.clamp(min=1e-12), fallback).clamp(min=0.0)
+
+
+def least_squares_factors(
+    offsets: torch.Tensor,
+    residuals: torch.Tensor,
+    band: torch.Tensor,
+    bands: int,
+    scene: torch.Tensor | None = None,
+    shrink: Sequence[float] | None = None,
+) -> torch.Tensor:
+    """(bands, T): per speed band and step, the least-squares factor f of `offsets` (N, T, 2) on `residuals`
+    (N, T, 2) (truth - CV), over the samples of that band (`band` (N,) long); a band without offsets takes the
+    factor fitted on all samples (and 1 where there are none at all). With `shrink` and `scene` (N,), each
+    factor is multiplied by the multiplier m of `shrink` minimising, over the band's training scenes s, the
+    summed displacement |m f_(-s) o - r| of scene s's samples at that step, with f_(-s) fitted without s; fewer
+    than two scenes leave the factors as they are (nothing to choose on)."""
+    ones = torch.ones(offsets.shape[1], dtype=offsets.dtype)
+    pooled = _ls(offsets, residuals, ones)
+    out = torch.empty(bands, offsets.shape[1], dtype=offsets.dtype)
+    for k in range(bands):
+        o, r = offsets[band == k], residuals[band == k]
+        out[k] = _ls(o, r, pooled)
+        if shrink is None or scene is None:
+            continue
+        s = scene[band == k]
+        names = torch.unique(s)
+        if len(names) < 2:
+            continue
+        grid = torch.tensor(sorted(shrink), dtype=offsets.dtype)  # (G,)
+        err = torch.zeros(len(grid), offsets.shape[1], dtype=offsets.dtype)  # (G, T)
+        for name in names:
+            held = s == name
+            f = _ls(o[~held], r[~held], pooled)  # (T,)
+            pred = grid[:, None, None, None] * (f[:, None] * o[held])[None]  # (G, n, T, 2)
+            err += (pred - r[held][None]).norm(dim=-1).sum(dim=1)
+        out[k] = out[k] * grid[err.argmin(dim=0)]  # the first (smallest) multiplier on a tie
+    return out

@@ -37,12 +37,14 @@ def _untuned(*changes: str) -> list[str]:
 
 
 HEADING = ("data.process.frame=heading", "data.rotation=false")  # motion along +x, so no rotation augmentation
+NO_FACTORS = ("model.offset_scale=false", "model.offset_bands=[]")  # no factors, so no speed bands of them
+NO_SHRINK = "callbacks.offset_scale_fit.shrink=null"  # the least-squares factors as they are
 METHODS = {
     "recipe": _recipe(),
     "paper": _recipe(
         "pretrain=null",
         "model.prior=none",
-        "model.offset_scale=false",
+        *NO_FACTORS,
         "model.mse_scale=1.0",
         "model.label_smoothing=0.0",
         "model.lr=5.0e-4",
@@ -51,7 +53,13 @@ METHODS = {
     ),
     # ablations: the recipe with one or two things changed
     "pretrained-only": _untuned(),
-    "classifier-only": _recipe("model.offset_scale=false"),  # the previous recipe: no offsets' factors
+    "classifier-only": _recipe(*NO_FACTORS),  # an earlier recipe: no offsets' factors
+    "ls-factors": _recipe("model.offset_bands=[]", NO_SHRINK),  # the previous recipe: one band, least squares
+    "no-bands": _recipe("model.offset_bands=[]"),  # one band of factors, shrunk by the nested choice
+    "no-shrink": _recipe(NO_SHRINK),  # two speed bands, the least-squares factors as they are
+    "bands-6": _recipe("model.offset_bands=[6.0]"),  # the bands' edge at 6 m/s instead of 8
+    "bands-10": _recipe("model.offset_bands=[10.0]"),  # ... at 10 m/s
+    "bands-4-8-12": _recipe("model.offset_bands=[4.0,8.0,12.0]"),  # four bands
     "gradient-factors": _recipe("callbacks.offset_scale_fit=null"),  # the factors fitted by Adam instead
     "full-finetune": _recipe("model.freeze=[]"),  # fine-tune the whole network
     "gentle-finetune": _recipe("model.freeze=[]", "model.lr=5.0e-5", "trainer.max_epochs=5"),
@@ -65,7 +73,7 @@ METHODS = {
     "mirror": _recipe("data.mirror=0.5"),  # half the training samples mirrored: left-hand traffic too
     "mirror-pretrained-only": _untuned("data.mirror=0.5"),
     "no-pretrain": _recipe("pretrain=null", "model.freeze=[]", "model.lr=5.0e-4"),
-    "no-prior": _recipe("model.prior=none", "model.offset_scale=false"),
+    "no-prior": _recipe("model.prior=none", *NO_FACTORS),
     "paper-loss": _recipe("model.mse_scale=1.0", "model.label_smoothing=0.0"),
 }
 LABELS = {
@@ -73,6 +81,12 @@ LABELS = {
     "paper": "MTPP (paper defaults, real only)",
     "pretrained-only": "recipe without fine-tuning (synthetic only)",
     "classifier-only": "recipe fine-tuning the lane classifier only (no offsets' factors)",
+    "ls-factors": "recipe with one band of least-squares factors, not shrunk (the previous recipe)",
+    "no-bands": "recipe with one band of factors (no speed bands)",
+    "no-shrink": "recipe with the least-squares factors not shrunk (no nested choice)",
+    "bands-6": "recipe with the speed bands split at 6 m/s",
+    "bands-10": "recipe with the speed bands split at 10 m/s",
+    "bands-4-8-12": "recipe with four speed bands (4, 8, 12 m/s)",
     "gradient-factors": "recipe with the offsets' factors fitted by Adam (lr 1e-2), not least squares",
     "full-finetune": "recipe fine-tuning the whole network",
     "gentle-finetune": "recipe fine-tuning the whole network, 5 epochs at lr 5e-5",
