@@ -89,7 +89,7 @@ def test_blocks_and_fill(tmp_path: Path, monkeypatch):
     }
     assert (
         out["crossval-ablations"].startswith("Not run at this commit")
-        and "--methods full-finetune" in out["crossval-ablations"]
+        and "--methods no-bands no-shrink" in out["crossval-ablations"]
     )
     # with the seed replicates: their table, one row per seed and the mean, and CV
     keys = [f"{k}_{t}s" for k in ("ADE", "FDE") for t in range(1, 7)]
@@ -113,7 +113,7 @@ def test_blocks_and_fill(tmp_path: Path, monkeypatch):
         json.dumps({**base, "methods": {m: {} for m in readme.ABLATION_METHODS[1:]}, "table": "| ablations |"})
     )
     ablations = readme.crossval_blocks()["crossval-ablations"]
-    assert "| ablations |" in ablations and ablations.endswith("Not run at this commit: full-finetune.")
+    assert "| ablations |" in ablations and ablations.endswith("Not run at this commit: no-bands.")
     assert readme.realism_block()["realism"] == out["realism"]
     page = tmp_path / "README.md"  # --only rewrites the named block and leaves the others as they are
     page.write_text(

@@ -120,11 +120,17 @@ def crossval_step(name: str, methods: tuple[str, ...], *extra: str) -> Step:
 # Real traffic: leave-one-scene-out over the real scenes, the recipe, its variants and the paper's defaults
 CROSSVAL = crossval_step(
     "crossval",
-    ("recipe", "gradient-factors", "classifier-only", "pretrained-only", "paper"),
+    ("recipe", "ls-factors", "classifier-only", "pretrained-only", "paper"),
     "seed=0",  # the seed table's seed 0 (train.py's default seed is 42)
 )
-# The recipe's ablations (seed 0), a step and a block of their own: 5 more pre-trainings, ~1.5 h on 2 cores
+# The recipe's ablations (seed 0), a step and a block of their own: 4 more pre-trainings, ~1.5 h on 2 cores
 ABLATION_METHODS = (
+    "no-bands",
+    "no-shrink",
+    "bands-6",
+    "bands-10",
+    "bands-4-8-12",
+    "gradient-factors",
     "full-finetune",
     "gentle-finetune",
     "no-gate",
@@ -139,9 +145,9 @@ ABLATION_METHODS = (
 )
 CROSSVAL_ABLATIONS = crossval_step("crossval-ablations", ABLATION_METHODS, "seed=0")
 # The same cross-validation with other training seeds (the pre-training and the fine-tuning): how much of the
-# difference between the recipe, its factors fitted by Adam, the previous recipe (no factors) and their pre-trained
-# weights is luck
-SEED_METHODS = ("recipe", "gradient-factors", "classifier-only", "pretrained-only")
+# difference between the recipe, the previous recipe (one band of least-squares factors), the one before it (no
+# factors) and their pre-trained weights is luck
+SEED_METHODS = ("recipe", "ls-factors", "classifier-only", "pretrained-only")
 CROSSVAL_SEEDS = tuple(crossval_step(f"crossval-seed{seed}", SEED_METHODS, f"seed={seed}") for seed in (1, 2, 3, 4))
 STEPS = STEPS + (CROSSVAL, *CROSSVAL_SEEDS, CROSSVAL_ABLATIONS)
 # Tables 1, 2, 5 from the reduced runs; Tables 3-4 from the synthetic comparison (MTPP main job vs Trajectron++)
@@ -426,7 +432,7 @@ def main(argv: list[str] | None = None) -> None:
         "--run",
         action="store_true",
         help=f"delete {ROOT}, then run every step (on 2 cores: MTPP "
-        f"~25 min, Trajectron++ to a plateau within 90 min + ~15 min of real-scene folds, cross-validations ~2.7 h)",
+        f"~25 min, Trajectron++ to a plateau within 90 min + ~15 min of real-scene folds, cross-validations ~3 h)",
     )
     p.add_argument(
         "--tables", action="store_true", help="with --run: also the paper's Tables 1, 2 and 5 (4 runs, ~10 min more)"
@@ -437,7 +443,7 @@ def main(argv: list[str] | None = None) -> None:
         nargs="+",
         choices=list(ONLY),
         help="rewrite these blocks only, from their runs alone (the other blocks stay as they are); with --run, "
-        "run (afresh) only their steps (the cross-validations ~2.7 h, the realism report ~1 min)",
+        "run (afresh) only their steps (the cross-validations ~3 h, the realism report ~1 min)",
     )
     args = p.parse_args(argv)
     if args.run:
