@@ -214,6 +214,17 @@ def test_crossval_pools_the_folds(data_dir, tmp_path):
     assert rows[:, 1].mean() == pytest.approx(summary["methods"]["recipe"]["MTPP"]["FDE_6s"], rel=1e-4)
     assert rows[:, 2].mean() == pytest.approx(summary["methods"]["recipe"]["CV"]["FDE_6s"], rel=1e-4)
     assert f"| all | {len(rows)} | {rows[:, 1].mean():.2f} | {rows[:, 2].mean():.2f} |" in speed_table(rows)
+    # the factors of each fold's tested checkpoint: two bands (8 m/s), as saved; none for the paper's model
+    from mtpp.report.speed import factor_table, fold_factors
+
+    edges, factor = fold_factors(out / "recipe" / folds[0])
+    saved = torch.load(metrics[folds[0]]["ckpt/tested"], map_location="cpu", weights_only=False)
+    assert edges == [8.0] and np.array_equal(factor, saved["state_dict"]["net.offset_scale.factor"].double().numpy())
+    assert fold_factors(out / "paper" / folds[0]) is None
+    table = factor_table({folds[0]: (edges, factor)})
+    assert (
+        f"| {folds[0]} | 0-8 | {factor[0, 1]:.2f} |" in table and f"| {folds[0]} | >= 8 | {factor[1, 1]:.2f} |" in table
+    )
 
 
 def test_every_crossval_method_composes(compose_config, tmp_path):

@@ -6,7 +6,8 @@ For each fold it loads the tested checkpoint (`ckpt/tested` of the fold's metric
 config, predicts its test samples and pools, per band of the speed of the input's last step: FDE@6s of the most
 probable path and of CV, and how far ahead of CV along the direction of motion each ends at 6 s (negative:
 behind, i.e. braking), with the truth's for reference. The pooled "all" row equals the fold runs' pooled test
-metrics. The README's cross-validation reading (which speeds MTPP gains or loses on) comes from it.
+metrics. Then, for a method with offsets' factors (model.offset_scale), each fold's factors per speed band at
+1-6 s. The README's cross-validation reading (which speeds MTPP gains or loses on) comes from it.
 """
 
 from __future__ import annotations
@@ -82,6 +83,31 @@ def speed_table(rows: np.ndarray, bands: tuple[float, ...] = BANDS) -> str:
     return "\n".join(lines)
 
 
+def fold_factors(run: Path) -> tuple[list[float], np.ndarray] | None:
+    """(speed edges in m/s, (bands, T) factors) of the offsets in a fold run's tested checkpoint; None without."""
+    metrics = json.loads((run / "metrics.json").read_text())
+    ckpt = torch.load(metrics["ckpt/tested"], map_location="cpu", weights_only=False)
+    factor = ckpt["state_dict"].get("net.offset_scale.factor")
+    if factor is None:
+        return None
+    edges = list(ckpt.get("hyper_parameters", {}).get("offset_bands") or ())
+    return edges, factor.reshape(-1, factor.shape[-1]).double().numpy()
+
+
+def factor_table(folds: dict[str, tuple[list[float], np.ndarray]], steps_per_s: int = 2) -> str:
+    """Markdown: per fold (its test scene) and speed band, the factors on the offsets at 1-6 s (0: CV itself)."""
+    t = [steps_per_s * h - 1 for h in range(1, 7)]  # the step index of each whole second
+    lines = ["| fold (test scene) | speed band (m/s) | " + " | ".join(f"{h} s" for h in range(1, 7)) + " |"]
+    lines.append("|---|---|" + "---:|" * len(t))
+    for scene, (edges, factor) in sorted(folds.items()):
+        bounds = [0.0, *edges, np.inf]
+        for k, row in enumerate(factor):
+            lo, hi = bounds[k], bounds[k + 1]
+            band = f"{lo:g}-{hi:g}" if hi < np.inf else f">= {lo:g}"
+            lines.append(f"| {scene} | {band} | " + " | ".join(f"{row[i]:.2f}" for i in t) + " |")
+    return "\n".join(lines)
+
+
 def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(prog="python -m mtpp.report.speed", description=__doc__.split("\n")[0])
     p.add_argument("method_dir", type=Path, help="a method's folder of fold runs (<crossval --out>/<method>)")
@@ -90,6 +116,10 @@ def main(argv: list[str] | None = None) -> None:
     if not runs:
         raise SystemExit(f"mtpp: error: {args.method_dir}: no fold runs (folders with a metrics.json)")
     print(speed_table(np.concatenate([fold_rows(run) for run in runs])))
+    factors = {run.name: f for run in runs if (f := fold_factors(run)) is not None}
+    if factors:
+        print("\nThe offsets' factors of each fold's tested checkpoint (0: CV itself, 1: the network's offsets):\n")
+        print(factor_table(factors))
 
 
 if __name__ == "__main__":
