@@ -32,7 +32,7 @@ install-trajectron: $(STAMP)
 run: $(STAMP)
 	$(BIN)/python train.py experiment=quick $(ARGS)
 
-# Every results table of the README, regenerated from runs of this commit (about 5.5 h on a 2-core machine: MTPP ~25 min, Trajectron++ to its plateau <= 90 min + ~15 min of real folds, the cross-validations ~3 h (9 pre-trainings, 38 methods x 5 folds), Tables 1-5 ~15 min).
+# Every results table of the README, regenerated from runs of this commit (about 5.5 h on a 2-core machine: MTPP ~25 min, Trajectron++ to its plateau <= 90 min + ~15 min of real folds, the cross-validations ~3 h (10 pre-trainings, 38 methods x 5 folds), Tables 1-5 ~15 min).
 results: $(STAMP)
 	$(BIN)/python -m mtpp.report.readme --run --tables $(ARGS)
 

@@ -502,6 +502,8 @@ def test_cli_eval_truncated_checkpoint(ckpt, tmp_path, tiny_world):
         ("trainer.max_epochs=0", ["trainer.max_epochs=0", "untrained"]),
         ("data.split.ratios=[0.5,0.5]", ["data.split.ratios", "three"]),
         ("data.process.smoothing=yes", ["data.process.smoothing", "filter"]),
+        ("model.offset_bands=8", ["model.offset_bands=8", "a list of speeds"]),
+        ("model.offset_bands=null", ["model.offset_bands=None", "a list of speeds"]),
     ],
 )
 def test_config_values_checked(tmp_path, override, names, tiny_config):

@@ -289,28 +289,55 @@ def test_least_squares_factors_per_band_with_the_nested_choice():
     """Hand-built offsets o and residuals r (truth - CV). Band 0, three scenes, r = 0.5 o everywhere: factor 0.5,
     kept whole (each left-out scene is predicted exactly at multiplier 1). Band 1, two scenes of equal offsets:
     scene A r = o, scene B r = 0; least squares gives 0.5, but fitted without A (f = 0) A's error is |o| whatever
-    the multiplier and fitted without B (f = 1) B's error is m |o|: multiplier 0, CV. Band 2 has no samples: it
-    takes the factor of all samples pooled. Without shrink: the least-squares factors."""
+    the multiplier and fitted without B (f = 1) B's error is m |o|: multiplier 0, CV. Band 2 has no samples: the
+    factor of all samples pooled; band 3 one scene, r = 0.25 o: factor 0.25. Both take the multipliers chosen on
+    all samples pooled (what one band of everything gets). Without shrink: the least-squares factors."""
     from mtpp.callbacks import FitOffsetScale, least_squares_factors
 
     g = torch.Generator().manual_seed(0)
     o0 = torch.randn(9, 12, 2, generator=g, dtype=torch.float64)
     o1 = torch.randn(4, 12, 2, generator=g, dtype=torch.float64)
     o1 = torch.cat([o1, o1])  # scenes A and B: the same offsets
-    o = torch.cat([o0, o1])
-    r = torch.cat([0.5 * o0, o1[:4], torch.zeros_like(o1[:4])])
-    band = torch.tensor([0] * 9 + [1] * 8)
-    scene = torch.tensor([0, 1, 2] * 3 + [3] * 4 + [4] * 4)
+    o3 = torch.randn(3, 12, 2, generator=g, dtype=torch.float64)
+    o = torch.cat([o0, o1, o3])
+    r = torch.cat([0.5 * o0, o1[:4], torch.zeros_like(o1[:4]), 0.25 * o3])
+    band = torch.tensor([0] * 9 + [1] * 8 + [3] * 3)
+    scene = torch.tensor([0, 1, 2] * 3 + [3] * 4 + [4] * 4 + [5] * 3)
+    grid = [0.0, 0.25, 0.5, 0.75, 1.0]
     pooled = (o * r).sum(dim=(0, 2)) / (o * o).sum(dim=(0, 2))
-    plain = least_squares_factors(o, r, band, 3)
-    torch.testing.assert_close(plain[0], torch.full((12,), 0.5, dtype=torch.float64))
-    torch.testing.assert_close(plain[1], torch.full((12,), 0.5, dtype=torch.float64))
-    torch.testing.assert_close(plain[2], pooled)
-    shrunk = least_squares_factors(o, r, band, 3, scene, [0.0, 0.25, 0.5, 0.75, 1.0])
-    torch.testing.assert_close(shrunk[0], plain[0])
+    plain = least_squares_factors(o, r, band, 4)
+    half, quarter = (torch.full((12,), v, dtype=torch.float64) for v in (0.5, 0.25))
+    torch.testing.assert_close(plain, torch.stack([half, half, pooled, quarter]))
+    shrunk = least_squares_factors(o, r, band, 4, scene, grid)
+    torch.testing.assert_close(shrunk[0], half)
     assert torch.equal(shrunk[1], torch.zeros(12, dtype=torch.float64))
-    torch.testing.assert_close(shrunk[2], pooled)  # one scene or none: nothing to choose on
+    everything = torch.zeros_like(band)
+    chosen = least_squares_factors(o, r, everything, 1, scene, grid)[0] / pooled  # the pooled multipliers
+    assert set(chosen.round(decimals=6).tolist()) <= set(grid)
+    torch.testing.assert_close(shrunk[2], pooled * chosen)  # no samples: the pooled factor and choice
+    torch.testing.assert_close(shrunk[3], quarter * chosen)  # one scene: its factor, the pooled choice
+    one_scene = least_squares_factors(o, r, band, 4, torch.zeros_like(scene), grid)  # nothing to choose on
+    torch.testing.assert_close(one_scene, plain)
     flipped = least_squares_factors(o, -r, band, 1)  # residuals against the offsets: clamped at 0
     assert torch.equal(flipped, torch.zeros(1, 12, dtype=torch.float64))
     with pytest.raises(ConfigError, match=r"callbacks.offset_scale_fit.shrink=\[2.0\]: multipliers"):
         FitOffsetScale(shrink=[2.0])
+    with pytest.raises(ConfigError, match="shrink=0.5: a list of multipliers"):
+        FitOffsetScale(shrink=0.5)
+
+
+def test_checkpoints_from_before_the_speed_bands_still_fit(tmp_path):
+    """A checkpoint with (T,) factors fits a one-band model (init_from, resume: check_state_fits) and loads as
+    (1, T); a two-band model refuses it in one line."""
+    from mtpp.config_checks import check_state_fits
+
+    old = MTPPModule(map_encoder="lane", prior="cv", offset_scale=True, **TINY)
+    state = {k: v.clone() for k, v in old.state_dict().items()}
+    state["net.offset_scale.factor"] = torch.full((12,), 0.5)  # as saved before the bands
+    ckpt = {"state_dict": state, "hyper_parameters": {}}
+    check_state_fits(ckpt, "old.ckpt", old)
+    old.load_state_dict(state)
+    assert torch.equal(old.net.offset_scale.factor, torch.full((1, 12), 0.5))
+    two = MTPPModule(map_encoder="lane", prior="cv", offset_scale=True, offset_bands=[8.0], **TINY)
+    with pytest.raises(ConfigError, match=r"offset_scale.factor: checkpoint \(12,\), config \(2, 12\)"):
+        check_state_fits(ckpt, "old.ckpt", two)

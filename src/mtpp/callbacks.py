@@ -110,8 +110,9 @@ class FitOffsetScale(L.Callback):
     y); it is clamped at 0 (a shrinkage toward CV never flips the offsets). This is the exact minimiser of the
     training MSE that a gradient fit only approaches. `shrink` (multipliers in [0, 1], e.g. [0, 0.25, 0.5, 0.75,
     1]) then scales each band's factor at each step by the multiplier whose factors, fitted without one training
-    scene, predict that scene best (mean displacement at that step, summed over the left-out scenes): a nested
-    leave-one-scene-out choice that keeps an offset only where it carries over to scenes it was not fitted on.
+    scene, predict that scene best (displacement at that step, summed over the left-out scenes' samples): a
+    nested leave-one-scene-out choice that keeps an offset only where it carries over to scenes it was not fitted
+    on (a band with fewer than two training scenes takes the choice made on all bands pooled).
     None keeps the least-squares factors as they are. A run resumed from its own checkpoint keeps the factors it
     saved; a run of 0 epochs (the starting weights as they are) and a model without factors are left alone.
     experiment=real sets it as `callbacks.offset_scale_fit`; without it the optimiser fits the factors (at
@@ -120,6 +121,8 @@ class FitOffsetScale(L.Callback):
 
     def __init__(self, shrink: Sequence[float] | None = None) -> None:
         if shrink is not None:
+            if isinstance(shrink, (str, int, float)):
+                raise ConfigError(f"callbacks.offset_scale_fit.shrink={shrink!r}: a list of multipliers, or null")
             shrink = sorted({float(m) for m in shrink})
             if not shrink or not all(0.0 <= m <= 1.0 for m in shrink):
                 raise ConfigError(
@@ -138,7 +141,7 @@ class FitOffsetScale(L.Callback):
                 raise MTPPError(
                     "callbacks.offset_scale_fit: fits on the training split of an MTPPDataModule; none is here"
                 )
-            scenes = torch.as_tensor(np.asarray(dm.cache.arrays["scene"]))  # (N,) scene per cache row
+            scenes = torch.from_numpy(np.array(dm.cache.arrays["scene"], dtype=np.int64))  # (N,) scene per cache row
             factor = fit_offset_scale(pl_module, dm.eval_dataloader("train"), scenes, self.shrink)
             with torch.no_grad():
                 scale.factor.copy_(factor)
@@ -186,6 +189,24 @@ def _ls(o: torch.Tensor, r: torch.Tensor, fallback: torch.Tensor) -> torch.Tenso
     return torch.where(den > 0, num / den.clamp(min=1e-12), fallback).clamp(min=0.0)
 
 
+def _nested_multiplier(
+    o: torch.Tensor, r: torch.Tensor, scene: torch.Tensor, grid: torch.Tensor
+) -> torch.Tensor | None:
+    """(T,) the multiplier of `grid` (G,) per step whose factors, refitted without each scene s of `scene` (N,),
+    best predict s's samples (summed displacement over the left-out scenes' samples); None with fewer than two
+    scenes (nothing to choose on)."""
+    names = torch.unique(scene)
+    if len(names) < 2:
+        return None
+    err = torch.zeros(len(grid), o.shape[1], dtype=o.dtype)  # (G, T)
+    for name in names:
+        held = scene == name
+        f = _ls(o[~held], r[~held], torch.ones(o.shape[1], dtype=o.dtype))  # (T,) without the held-out scene
+        pred = grid[:, None, None, None] * (f[:, None] * o[held])[None]  # (G, n, T, 2)
+        err += (pred - r[held][None]).norm(dim=-1).sum(dim=1)
+    return grid[err.argmin(dim=0)]  # the first (smallest) multiplier on a tie
+
+
 def least_squares_factors(
     offsets: torch.Tensor,
     residuals: torch.Tensor,
@@ -198,26 +219,21 @@ def least_squares_factors(
     (N, T, 2) (truth - CV), over the samples of that band (`band` (N,) long); a band without offsets takes the
     factor fitted on all samples (and 1 where there are none at all). With `shrink` and `scene` (N,), each
     factor is multiplied by the multiplier m of `shrink` minimising, over the band's training scenes s, the
-    summed displacement |m f_(-s) o - r| of scene s's samples at that step, with f_(-s) fitted without s; fewer
-    than two scenes leave the factors as they are (nothing to choose on)."""
+    summed displacement |m f_(-s) o - r| of scene s's samples at that step, with f_(-s) fitted without s. A band
+    with fewer than two scenes takes the multipliers chosen so on all samples pooled (its own factors unchecked
+    would be a one-scene fit); with fewer than two scenes in all, the factors stay as fitted (logged)."""
     ones = torch.ones(offsets.shape[1], dtype=offsets.dtype)
     pooled = _ls(offsets, residuals, ones)
+    grid = None if shrink is None or scene is None else torch.tensor(sorted(shrink), dtype=offsets.dtype)
+    pooled_choice = None if grid is None else _nested_multiplier(offsets, residuals, scene, grid)
+    if grid is not None and pooled_choice is None:
+        log.warning("offset_scale: fewer than two training scenes, so no nested choice: the factors are not shrunk")
     out = torch.empty(bands, offsets.shape[1], dtype=offsets.dtype)
     for k in range(bands):
         o, r = offsets[band == k], residuals[band == k]
         out[k] = _ls(o, r, pooled)
-        if shrink is None or scene is None:
+        if grid is None or pooled_choice is None:
             continue
-        s = scene[band == k]
-        names = torch.unique(s)
-        if len(names) < 2:
-            continue
-        grid = torch.tensor(sorted(shrink), dtype=offsets.dtype)  # (G,)
-        err = torch.zeros(len(grid), offsets.shape[1], dtype=offsets.dtype)  # (G, T)
-        for name in names:
-            held = s == name
-            f = _ls(o[~held], r[~held], pooled)  # (T,)
-            pred = grid[:, None, None, None] * (f[:, None] * o[held])[None]  # (G, n, T, 2)
-            err += (pred - r[held][None]).norm(dim=-1).sum(dim=1)
-        out[k] = out[k] * grid[err.argmin(dim=0)]  # the first (smallest) multiplier on a tie
+        own = _nested_multiplier(o, r, scene[band == k], grid)
+        out[k] = out[k] * (own if own is not None else pooled_choice)
     return out

@@ -126,6 +126,13 @@ def check_config(cfg: DictConfig, task: str = "train") -> None:
             f"model.heads={model.heads} must divide model.d_model={model.d_model} "
             f"(each attention head gets d_model / heads channels)"
         )
+    bands = [] if model is None else model.get("offset_bands", [])
+    if (
+        bands is None
+        or isinstance(bands, (str, int, float))
+        or not all(isinstance(e, (int, float)) and not isinstance(e, bool) for e in bands)
+    ):
+        raise ConfigError(f"model.offset_bands={bands!r}: a list of speeds in m/s ([] for one band, e.g. [8.0])")
     process = OmegaConf.select(cfg, "data.process", default=None)
     if model is not None and process is not None and "map_encoder" in model:
         problems = shared_size_errors(model, process)
@@ -275,6 +282,12 @@ def check_checkpoint(path: str | Path, key: str = "ckpt_path") -> dict:
     return ckpt
 
 
+def _as_loaded(key: str, shape: tuple[int, ...]) -> tuple[int, ...]:
+    """The shape a checkpoint tensor takes when loaded: the offsets' factors of checkpoints from before the speed
+    bands, (T,), load as one band, (1, T) (OffsetScale._load_from_state_dict)."""
+    return (1, *shape) if key.endswith("offset_scale.factor") and len(shape) == 1 else shape
+
+
 def check_state_fits(ckpt: dict, path: str | Path, model, optional: tuple[str, ...] = ()) -> None:
     """ConfigError when the checkpoint's tensors do not fit `model` (built from the config), naming the first;
     tensors whose names start with one of `optional` may be missing from the checkpoint (they keep their start)."""
@@ -282,7 +295,7 @@ def check_state_fits(ckpt: dict, path: str | Path, model, optional: tuple[str, .
     theirs = ckpt["state_dict"]
     missing = [k for k in own if k not in theirs and not k.startswith(optional)]
     unexpected = [k for k in theirs if k not in own]
-    wrong = [k for k in own if k in theirs and tuple(own[k].shape) != tuple(theirs[k].shape)]
+    wrong = [k for k in own if k in theirs and tuple(own[k].shape) != _as_loaded(k, tuple(theirs[k].shape))]
     if not (missing or unexpected or wrong):
         return
     if wrong:

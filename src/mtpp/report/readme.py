@@ -123,7 +123,7 @@ CROSSVAL = crossval_step(
     ("recipe", "ls-factors", "classifier-only", "pretrained-only", "paper"),
     "seed=0",  # the seed table's seed 0 (train.py's default seed is 42)
 )
-# The recipe's ablations (seed 0), a step and a block of their own: 4 more pre-trainings, ~1.5 h on 2 cores
+# The recipe's ablations (seed 0), a step and a block of their own: 5 more pre-trainings, ~1.5 h on 2 cores
 ABLATION_METHODS = (
     "no-bands",
     "no-shrink",

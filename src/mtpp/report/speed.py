@@ -96,8 +96,10 @@ def fold_factors(run: Path) -> tuple[list[float], np.ndarray] | None:
 
 def factor_table(folds: dict[str, tuple[list[float], np.ndarray]], steps_per_s: int = 2) -> str:
     """Markdown: per fold (its test scene) and speed band, the factors on the offsets at 1-6 s (0: CV itself)."""
-    t = [steps_per_s * h - 1 for h in range(1, 7)]  # the step index of each whole second
-    lines = ["| fold (test scene) | speed band (m/s) | " + " | ".join(f"{h} s" for h in range(1, 7)) + " |"]
+    steps = min(f.shape[1] for _e, f in folds.values())
+    secs = [h for h in range(1, 7) if steps_per_s * h <= steps]  # the whole seconds the factors reach
+    t = [steps_per_s * h - 1 for h in secs]  # their step indices
+    lines = ["| fold (test scene) | speed band (m/s) | " + " | ".join(f"{h} s" for h in secs) + " |"]
     lines.append("|---|---|" + "---:|" * len(t))
     for scene, (edges, factor) in sorted(folds.items()):
         bounds = [0.0, *edges, np.inf]
