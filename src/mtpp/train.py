@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import logging
-import os
 import time
 from pathlib import Path
 
@@ -18,17 +17,6 @@ from mtpp.config_checks import check_checkpoint, check_config, check_state_fits
 from mtpp.errors import ConfigError
 
 log = logging.getLogger("mtpp.train")
-
-
-def save_final(trainer: L.Trainer, path: Path) -> Path:
-    """The trainer's current weights and state as the checkpoint `path`, written beside it and then renamed (a
-    reader never sees half a file); every rank calls it, rank 0 writes."""
-    tmp = path.with_name(f".{path.name}.{os.getpid()}")
-    trainer.save_checkpoint(tmp)
-    if trainer.is_global_zero:
-        os.replace(tmp, path)
-    trainer.strategy.barrier()
-    return path
 
 
 def choices() -> dict[str, str]:
@@ -144,7 +132,8 @@ def train(cfg: DictConfig) -> dict[str, float]:
         if has_best:
             tested = str(trainer.checkpoint_callback.best_model_path)
         else:
-            tested = str(save_final(trainer, out_dir / "checkpoints" / "final.ckpt"))
+            tested = str(out_dir / "checkpoints" / "final.ckpt")
+            trainer.save_checkpoint(tested)  # Lightning writes it in an fsspec transaction: temp file, then moved
             log.warning(
                 "no best checkpoint was written (no validation ran after a checkpoint step?): testing the "
                 "final weights, saved as %s (ckpt/tested)",

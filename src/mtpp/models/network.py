@@ -8,12 +8,11 @@ from dataclasses import dataclass, fields, replace
 import torch
 from torch import nn
 
+from mtpp.data.scene import NUSC_DT
 from mtpp.models.decoders import MotionDecoder
 from mtpp.models.encoders import MotionEncoder
 from mtpp.models.layers import MLP
 from mtpp.models.map_encoders import build_map_encoder
-
-STEP_S = 0.5  # s between input steps (nuScenes keyframes, 2 Hz): a step's length / STEP_S is the speed in m/s
 
 DECODINGS = ("ar", "nar")
 PRIORS = ("none", "cv")
@@ -186,19 +185,23 @@ class MTPPNet(nn.Module):
         stand (as CV does); from prior_gate / 0.5 s on (1 m/s at 0.5 m), the offsets count fully."""
         if self.cfg.prior_gate <= 0:
             return features.new_ones(features.shape[0])
-        step = (features[:, -1, :2] - features[:, -2, :2]).norm(dim=-1)  # (B,) m
-        return (step / self.cfg.prior_gate).clamp(max=1.0)
+        return (self.last_step(features).norm(dim=-1) / self.cfg.prior_gate).clamp(max=1.0)
+
+    @staticmethod
+    def last_step(features: torch.Tensor) -> torch.Tensor:
+        """(B, 2) m: the input history's last displacement (features[..., :2] are positions), what CV repeats."""
+        return features[:, -1, :2] - features[:, -2, :2]
 
     def speed(self, features: torch.Tensor) -> torch.Tensor:
-        """(B,) m/s: the length of the last input step over STEP_S (the speed CV extrapolates)."""
-        return (features[:, -1, :2] - features[:, -2, :2]).norm(dim=-1) / STEP_S
+        """(B,) m/s: the last input step's length over the keyframe period (the speed CV extrapolates)."""
+        return self.last_step(features).norm(dim=-1) / NUSC_DT
 
     def prior_path(self, features: torch.Tensor) -> torch.Tensor | None:
         """prior=cv: (B, T, 2) the constant-velocity path in the frame (the last displacement of the input
         history, features[..., :2], repeated: exactly the CV baseline on the same inputs); prior=none: None."""
         if self.cfg.prior == "none":
             return None
-        step = features[:, -1, :2] - features[:, -2, :2]  # (B, 2) m per future step
+        step = self.last_step(features)  # (B, 2) m per future step
         n = torch.arange(1, self.future_steps + 1, device=features.device, dtype=features.dtype)  # (T,)
         return step.unsqueeze(1) * n[None, :, None]  # (B, T, 2)
 

@@ -18,8 +18,6 @@ import sys
 from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
-
 from mtpp.cli import summary_table
 from mtpp.crossval import LABELS
 from mtpp.report.trajectron import budget_lines
@@ -375,19 +373,13 @@ def speed_block() -> dict[str, str]:
     recipe_runs = sorted((ROOT / CROSSVAL.name / "recipe").glob("*/metrics.json"))
     if not recipe_runs:
         return {}
-    from mtpp.report.speed import factor_table, fold_factors, fold_rows, speed_table
+    from mtpp.report.speed import report
 
-    rows = np.concatenate([fold_rows(m.parent) for m in recipe_runs])
-    factors = {m.parent.name: f for m in recipe_runs if (f := fold_factors(m.parent)) is not None}
     text = (
         f"Printed by `python -m mtpp.report.speed {ROOT / CROSSVAL.name / 'recipe'}` (the seed-0 "
-        f"recipe's folds above, their tested checkpoints on their test samples).\n\n{speed_table(rows)}"
+        f"recipe's folds above, their tested checkpoints on their test samples).\n\n"
+        + report([m.parent for m in recipe_runs])
     )
-    if factors:
-        text += (
-            "\n\nThe offsets' factors of each fold's tested checkpoint (0: CV itself, 1: the network's offsets):"
-            f"\n\n{factor_table(factors)}"
-        )
     return {"crossval-speed": text}
 
 

@@ -31,7 +31,6 @@ def fold_rows(run: Path) -> np.ndarray:
     from omegaconf import OmegaConf
 
     from mtpp.baselines.evaluate import baseline_paths
-    from mtpp.data.scene import NUSC_DT
     from mtpp.eval import load_module
 
     metrics = json.loads((run / "metrics.json").read_text())
@@ -49,12 +48,12 @@ def fold_rows(run: Path) -> np.ndarray:
             out = model(b)
             top = out.paths[torch.arange(len(b)), out.probs.argmax(-1)]  # (B, T, 2)
             cv = baseline_paths("cv", b)[:, 0]  # (B, T, 2)
-            step = b.history[:, -1] - b.history[:, -2]  # (B, 2) the input's last step
+            step = model.net.last_step(b.features)  # (B, 2) the input's last step, as the model's bands read it
             unit = step / step.norm(dim=-1, keepdim=True).clamp(min=1e-6)
             rows.append(
                 torch.stack(
                     [
-                        step.norm(dim=-1) / NUSC_DT,
+                        model.net.speed(b.features),
                         (top[:, -1] - b.future[:, -1]).norm(dim=-1),
                         (cv[:, -1] - b.future[:, -1]).norm(dim=-1),
                         ((top[:, -1] - cv[:, -1]) * unit).sum(-1),
@@ -110,6 +109,18 @@ def factor_table(folds: dict[str, tuple[list[float], np.ndarray]], steps_per_s: 
     return "\n".join(lines)
 
 
+def report(runs: list[Path]) -> str:
+    """Markdown: the speed table of the fold runs pooled, then (for a method with factors) their factor table."""
+    text = speed_table(np.concatenate([fold_rows(run) for run in runs]))
+    factors = {run.name: f for run in runs if (f := fold_factors(run)) is not None}
+    if factors:
+        text += (
+            "\n\nThe offsets' factors of each fold's tested checkpoint (0: CV itself, 1: the network's offsets):"
+            f"\n\n{factor_table(factors)}"
+        )
+    return text
+
+
 def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(prog="python -m mtpp.report.speed", description=__doc__.split("\n")[0])
     p.add_argument("method_dir", type=Path, help="a method's folder of fold runs (<crossval --out>/<method>)")
@@ -117,11 +128,7 @@ def main(argv: list[str] | None = None) -> None:
     runs = sorted(d for d in args.method_dir.iterdir() if (d / "metrics.json").is_file())
     if not runs:
         raise SystemExit(f"mtpp: error: {args.method_dir}: no fold runs (folders with a metrics.json)")
-    print(speed_table(np.concatenate([fold_rows(run) for run in runs])))
-    factors = {run.name: f for run in runs if (f := fold_factors(run)) is not None}
-    if factors:
-        print("\nThe offsets' factors of each fold's tested checkpoint (0: CV itself, 1: the network's offsets):\n")
-        print(factor_table(factors))
+    print(report(runs))
 
 
 if __name__ == "__main__":
