@@ -219,8 +219,10 @@ def test_killed_training_resumes_from_last_ckpt(tmp_path):
     assert not diff, f"resumed run differs from the uninterrupted one in {len(diff)}/{len(keys)} metrics: {diff}"
     ja = json.loads((tmp_path / "A" / "metrics.json").read_text())
     jb = json.loads((run_b / "metrics.json").read_text())
-    assert ja.keys() == jb.keys() and all(
-        math.isclose(ja[k], jb[k], rel_tol=1e-6, abs_tol=1e-9) for k in ja if isinstance(ja[k], float)
+    assert ja.keys() == jb.keys() and all(  # wall-clock times aside (run B resumed: it ran a part of the run)
+        math.isclose(ja[k], jb[k], rel_tol=1e-6, abs_tol=1e-9)
+        for k in ja
+        if isinstance(ja[k], float) and not k.endswith("/seconds")
     )
 
 
