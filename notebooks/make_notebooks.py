@@ -134,7 +134,7 @@ batches only: the pictures show the mechanics, not a trained model."""),
 CKPT = os.environ.get("MTPP_NB_CKPT")"""
     ),
     new_code_cell("""\
-from mtpp.train import train
+from mtpp.stages import train
 
 if not CKPT:
     run_dir = DATA_DIR / "notebook_runs" / ("tiny" if TINY else "quick")

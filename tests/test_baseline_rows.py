@@ -10,7 +10,7 @@ from omegaconf import OmegaConf
 
 from mtpp.baselines.evaluate import evaluate_baseline
 from mtpp.data.datamodule import MTPPDataModule
-from mtpp.train import baseline_metrics
+from mtpp.fit import baseline_metrics
 
 
 @pytest.fixture(scope="module")

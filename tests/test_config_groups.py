@@ -61,7 +61,7 @@ def test_option_composes_and_builds(config, group, option, compose_config, tmp_p
         want = {"gpu": ("auto", 1, None), "ddp": ("gpu", -1, "ddp")}[option]
         assert (cfg.trainer.accelerator, cfg.trainer.devices, cfg.trainer.get("strategy")) == want
         return
-    from mtpp.train import build_trainer
+    from mtpp.fit import build_trainer
 
     trainer = build_trainer(cfg, tmp_path)
     assert trainer.max_epochs == (1 if cfg.trainer.get("fast_dev_run") else cfg.trainer.max_epochs)

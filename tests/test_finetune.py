@@ -15,7 +15,8 @@ import torch
 
 from mtpp.data.split import make_split
 from mtpp.errors import ConfigError
-from mtpp.train import init_weights, train
+from mtpp.fit import init_weights
+from mtpp.stages import train
 
 ROOT = Path(__file__).resolve().parents[1]
 REAL = ROOT.parent / "shared" / "data" / "nuscenes-mini-scenarionet"
@@ -132,15 +133,17 @@ def test_experiment_real_pretrains_once_then_fine_tunes(data_dir, tmp_path, tiny
 
 
 def test_pretraining_cache_follows_the_code_that_trains():
-    from mtpp.pretrain import fingerprint_files
+    from mtpp.stages import fingerprint_files
 
     names = {f"{p.parent.name}/{p.name}" for p in fingerprint_files()}
-    assert {"models/network.py", "data/augment.py", "world/traffic.py", "mtpp/train.py", "mtpp/pretrain.py"} <= names
-    assert not names & {"sources/realism.py", "sources/summary.py", "mtpp/crossval.py", "report/readme.py"}
+    assert {"models/network.py", "data/augment.py", "world/traffic.py", "mtpp/fit.py"} <= names  # the core
+    # the stage runner and the entry point decide nothing the weights learn: editing them keeps the cache
+    assert not names & {"mtpp/stages.py", "mtpp/train.py", "sources/realism.py", "sources/summary.py"}
+    assert not names & {"mtpp/crossval.py", "report/readme.py"}
 
 
 def test_pretraining_takes_the_runs_processing(data_dir, tmp_path, tiny_config):
-    from mtpp.pretrain import pretrain_config, pretrain_key
+    from mtpp.stages import pretrain_config, pretrain_key
 
     over = ("experiment=real", f"data.dataroot={REAL}", TINY_PRETRAIN)
     base = tiny_config(data_dir, tmp_path / "a", *over)
@@ -160,6 +163,9 @@ def test_pretraining_takes_the_runs_processing(data_dir, tmp_path, tiny_config):
     assert pre.data.rotation is True and list(pre.data.scale) == [0.8, 1.5]  # and the run's augmentation
     assert pre_h.data.rotation is False and list(pre_h.data.scale) == [0.8, 1.5]
     assert pretrain_key(pre) != pretrain_key(pre_h)
+    # an optimiser key of the overrides (Hydra's parse, a float) applies to the copied model; shapes stay the run's
+    assert pre.model.lr == 1e-3 and base.model.lr == 2e-4 and pre.model.d_model == base.model.d_model
+    assert list(pre.model.freeze) == [] and list(base.model.freeze)  # the fine-tuning freezes, the pre-training not
     # the offsets' factors are the fine-tuning's: a run with them shares the pre-training of a run without
     scaled = pretrain_config(tiny_config(data_dir, tmp_path / "c", *over, "model.offset_scale=true"))
     assert scaled.model.offset_scale is False and pretrain_key(scaled) == pretrain_key(pre)
@@ -232,7 +238,7 @@ def test_every_crossval_method_composes(compose_config, tmp_path):
     from hydra.utils import instantiate
 
     from mtpp.crossval import LABELS, METHODS
-    from mtpp.pretrain import pretrain_config
+    from mtpp.stages import pretrain_config
 
     assert set(LABELS) == set(METHODS)
     for name, overrides in METHODS.items():

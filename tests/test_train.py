@@ -11,7 +11,7 @@ import pytest
 import torch
 from omegaconf import OmegaConf
 
-from mtpp.train import train
+from mtpp.stages import train
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -3,7 +3,7 @@
 # classifier, with the offsets' per-step factors fitted by least squares, on every ScenarioNet scene of
 # data.dataroot, split by scene into train and val (4:1 for the 5 shared nuScenes-mini scenes).
 #   python train.py experiment=real data.dataroot=DIR
-# The pre-training is cached by its config and code (mtpp.pretrain), so folds and reruns share it; it uses this
+# The pre-training is cached by its config and code (mtpp.stages), so folds and reruns share it; it uses this
 # run's model, processing and augmentation. Options beyond the paper (each one an ablation in the README's
 # cross-validation): decoding relative to the constant-velocity path, gated for standing cars; the MSE on the scale
 # of position_scale^2; lane-label smoothing; scale augmentation; a fine-tuning that leaves the paths' network as

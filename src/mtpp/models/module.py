@@ -18,6 +18,10 @@ from mtpp.metrics import LaneAccuracy, displacement_metrics
 from mtpp.models.network import NET_KEYS, ModelOutput, MTPPNet, NetConfig
 
 STAGES = ("train", "val", "test")
+OPTIMISER_KEYS = ("lr", "lr_decay")  # model keys a pre-training may set differently from its run (no shapes)
+# model keys that belong to a fine-tuning, at their pre-training values: what it freezes, the pre-training trains;
+# the offsets' per-step factors (and their speed bands) start at 1 when it begins (a pre-training has none)
+FINETUNE_ONLY = {"freeze": [], "offset_scale": False, "offset_bands": []}
 
 
 class MTPPModule(L.LightningModule):

@@ -211,7 +211,7 @@ class OffsetScale(nn.Module):
     (the network as it was), per band of the agents' speed (`edges`, m/s; none: one band). Fitted by a
     fine-tuning that leaves the decoder as it is (model.freeze), it is a per-horizon (and per-speed)
     least-squares shrinkage of the offsets toward CV: 0 is CV itself, 1 the decoder's offsets in full. It is
-    absent from a pre-training (mtpp.pretrain), whose checkpoint the fine-tuning starts from."""
+    absent from a pre-training (mtpp.stages), whose checkpoint the fine-tuning starts from."""
 
     def __init__(self, steps: int, edges: tuple[float, ...] = ()) -> None:
         super().__init__()

@@ -1,15 +1,16 @@
-"""Pre-training before a run (`pretrain:` in conf/train.yaml; `experiment=real` pre-trains on the synthetic world).
+"""The stages above the training core: where a run's starting weights come from (`init_from`, or a cached
+pre-training, `pretrain:` in conf/train.yaml), then `mtpp.fit.fit_and_test`.
 
     pretrain:
       overrides: [data=synthetic, trainer.max_epochs=8]   # train.py overrides of the pre-training run
 
 The pre-training run is composed with the real Hydra from conf/train.yaml and those overrides, with the
-*model config, processing (data.process) and augmentation (data.rotation, turn_upsampling, scale) of the run
-itself* (so its weights always fit, and it learns from inputs made and augmented as the run's are), then
-trained in-process into `<paths.data_dir>/pretrain/<key>/`. The key hashes its composed config and the source
-of the code that decides what it learns (`code_fingerprint`), so the folds of a cross-validation and reruns
-share one pre-training. It is complete once `_COMPLETE` names its best checkpoint (written atomically, last);
-an interrupted pre-training resumes from its `last.ckpt`.
+*model config, processing (data.process) and augmentation (data.rotation, turn_upsampling, scale, mirror) of the
+run itself* (so its weights always fit, and it learns from inputs made and augmented as the run's are), then
+fitted by the core into `<paths.data_dir>/pretrain/<key>/`. The key hashes its composed config and the source of
+the code that decides what it learns (`code_fingerprint`: models, data, sources, the world, the core; not this
+runner), so the folds of a cross-validation and reruns share one pre-training. It is complete once `_COMPLETE`
+names its best checkpoint (written atomically, last); an interrupted pre-training resumes from its `last.ckpt`.
 """
 
 from __future__ import annotations
@@ -20,18 +21,38 @@ import logging
 import time
 from pathlib import Path
 
+from hydra.core.override_parser.overrides_parser import OverridesParser
 from omegaconf import DictConfig, OmegaConf, open_dict
 
+from mtpp.cli import write_json_atomic
+from mtpp.config_checks import check_config
 from mtpp.errors import ConfigError
+from mtpp.fit import fit_and_test
+from mtpp.models.module import FINETUNE_ONLY, OPTIMISER_KEYS
 
-log = logging.getLogger("mtpp.pretrain")
+log = logging.getLogger("mtpp.stages")
 COMPLETE = "_COMPLETE"
 AUGMENT_KEYS = ("rotation", "turn_upsampling", "scale", "mirror")  # data keys the pre-training takes from the run
 INHERITED_DATA = ("data.process", *(f"data.{k}" for k in AUGMENT_KEYS))
-OPTIMISER_KEYS = ("model.lr", "model.lr_decay")  # model keys the pre-training may set differently (shapes stay)
-# model keys that belong to the fine-tuning, and their pre-training values: what it freezes, the pre-training
-# trains; the offsets' per-step factors (and their speed bands) start at 1 when it begins (a pre-training has none)
-FINETUNE_ONLY = {"freeze": [], "offset_scale": False, "offset_bands": []}
+
+
+def train(cfg: DictConfig) -> dict[str, float]:
+    """Run `cfg`: resolve its starting weights (init_from, or its pre-training, trained unless cached), then fit
+    and test it; returns the test metrics (metrics.json also names the pre-training: pretrain/*)."""
+    started = time.perf_counter()
+    check_config(cfg, "train")
+    init_from = cfg.get("init_from")
+    if cfg.model.get("freeze") and not (init_from or cfg.get("pretrain") or cfg.get("ckpt_path")):
+        raise ConfigError(
+            f"model.freeze={list(cfg.model.freeze)} keeps parts at their starting weights: give them with "
+            "init_from=<ckpt> or pretrain (or set model.freeze=[])"
+        )
+    notes = {}
+    if cfg.get("pretrain"):
+        if init_from:
+            raise ConfigError("init_from and pretrain both give the starting weights; set one of them (pretrain=null)")
+        init_from, notes = pretrained_checkpoint(cfg)
+    return fit_and_test(cfg, init_from, notes, started)
 
 
 def _compose(overrides: list[str]) -> DictConfig:
@@ -46,34 +67,38 @@ def _compose(overrides: list[str]) -> DictConfig:
         return compose("train", overrides=overrides)
 
 
-def _number(text: str, override: str) -> float:
+def _parsed(overrides: list[str]) -> list:
+    """Hydra's own parse of the override strings (key, value), so no key or number is read by hand."""
     try:
-        return float(text)
-    except ValueError:
-        raise ConfigError(f"pretrain.overrides: {override!r} must set a number") from None
+        return OverridesParser.create().parse_overrides(overrides)
+    except Exception as e:  # a malformed override
+        raise ConfigError(f"pretrain.overrides={overrides}: {str(e).splitlines()[0]}") from None
 
 
 def pretrain_config(cfg: DictConfig) -> DictConfig:
-    """The pre-training run's config: conf/train.yaml + `cfg.pretrain.overrides`, with `cfg`'s model and seed."""
+    """The pre-training run's config: conf/train.yaml + `cfg.pretrain.overrides`, with `cfg`'s model (at its
+    pre-training values of the model's fine-tune-only keys; optimiser keys may be overridden) and seed."""
     overrides = cfg.pretrain.get("overrides") if isinstance(cfg.pretrain, DictConfig) else None
     if overrides is None or isinstance(overrides, str):
         raise ConfigError("pretrain: must be {overrides: [train.py overrides, ...]} (e.g. [data=synthetic])")
     overrides = [str(o) for o in overrides]
-    optimiser = [o for o in overrides if o.split("=")[0] in OPTIMISER_KEYS]  # applied to the copied model
-    overrides = [o for o in overrides if o not in optimiser]
-    if any(o.split("=")[0].lstrip("+~").startswith(("model", "pretrain", "init_from")) for o in overrides):
+    parsed = _parsed(overrides)
+    optimiser = {f"model.{k}" for k in OPTIMISER_KEYS}
+    rest = [text for text, o in zip(overrides, parsed) if o.key_or_group not in optimiser]
+    keys = [o.key_or_group for o in parsed if o.key_or_group not in optimiser]
+    if any(k.split(".")[0] in ("model", "pretrain", "init_from") for k in keys):
         raise ConfigError(
             "pretrain.overrides: the pre-training uses this run's model config; do not set model "
-            f"(except {', '.join(OPTIMISER_KEYS)}), pretrain or init_from there"
+            f"(except {', '.join(sorted(optimiser))}), pretrain or init_from there"
         )
-    if any(o.split("=")[0].lstrip("+~").startswith(INHERITED_DATA) for o in overrides):
+    if any(k == p or k.startswith(p + ".") for k in keys for p in INHERITED_DATA):
         raise ConfigError(
             "pretrain.overrides: the pre-training uses this run's processing and augmentation (data.process: the "
             "frame, history, lanes the model reads; data.rotation, data.turn_upsampling, data.scale, data.mirror); "
             "set them on the run itself"
         )
     try:
-        pre = _compose(overrides)
+        pre = _compose(rest)
     except Exception as e:  # an unknown group option or key in the overrides
         raise ConfigError(f"pretrain.overrides={overrides}: {str(e).splitlines()[0]}") from None
     with open_dict(pre):
@@ -85,9 +110,12 @@ def pretrain_config(cfg: DictConfig) -> DictConfig:
         run_data = OmegaConf.to_container(cfg.data, resolve=True)
         for key in AUGMENT_KEYS:
             pre.data[key] = run_data[key]
-        for o in optimiser:
-            key, value = o.split("=", 1)
-            OmegaConf.update(pre, key, _number(value, o))
+        for o in parsed:
+            if o.key_or_group in optimiser:
+                value = o.value()
+                if isinstance(value, bool) or not isinstance(value, (int, float)):
+                    raise ConfigError(f"pretrain.overrides: {o.input_line!r} must set a number")
+                OmegaConf.update(pre, o.key_or_group, float(value))
         pre.seed, pre.pretrain, pre.init_from, pre.ckpt_path = cfg.seed, None, None, None
         pre.paths = OmegaConf.create(OmegaConf.to_container(cfg.paths, resolve=False))
         pre.task_name = "pretrain"
@@ -95,12 +123,12 @@ def pretrain_config(cfg: DictConfig) -> DictConfig:
 
 
 def fingerprint_files() -> list[Path]:
-    """The source that decides what a pre-training learns (models, data, the world generator, training); a commit
-    elsewhere (docs, reports such as the realism and data summaries, other baselines) keeps the cache."""
+    """The source that decides what a pre-training learns (models, data, the sources and the world generator, the
+    training core); a commit elsewhere (this runner, docs, reports, other baselines) keeps the cache."""
     root = Path(__file__).resolve().parent
     reports = {root / "sources" / "realism.py", root / "sources" / "summary.py"}  # read data, never make it
     code = {*root.glob("models/*.py"), *root.glob("data/*.py"), *root.glob("sources/**/*.py")}
-    return sorted(code - reports | {root / "train.py", root / "pretrain.py"})
+    return sorted(code - reports | {root / "fit.py"})
 
 
 def code_fingerprint() -> str:
@@ -116,9 +144,6 @@ def pretrain_key(pre: DictConfig) -> str:
 
 def pretrained_checkpoint(cfg: DictConfig) -> tuple[str, dict]:
     """(best checkpoint of the pre-training, metrics.json entries about it); trains it unless cached."""
-    from mtpp.cli import write_json_atomic
-    from mtpp.train import train
-
     pre = pretrain_config(cfg)
     folder = Path(cfg.paths.data_dir) / "pretrain" / pretrain_key(pre)
     done = folder / COMPLETE
@@ -139,7 +164,7 @@ def pretrained_checkpoint(cfg: DictConfig) -> tuple[str, dict]:
         pre.ckpt_path = str(last) if last.is_file() else None  # an interrupted pre-training resumes
     log.info("pretrain: training into %s (%s)", folder, list(cfg.pretrain.overrides))
     started = time.perf_counter()
-    train(pre)
+    fit_and_test(pre)
     summary = json.loads((folder / "metrics.json").read_text())
     best = summary.get("ckpt/best")
     if not best:

@@ -1,0 +1,188 @@
+"""The training core: fit one composed config, test its best checkpoint, write metrics.json, print the table.
+
+It knows nothing of stages: a pre-training or `init_from` is resolved above it (mtpp.stages), which hands it the
+starting weights as `init_from`."""
+
+from __future__ import annotations
+
+import logging
+import time
+from pathlib import Path
+
+import lightning as L
+from hydra.core.hydra_config import HydraConfig
+from hydra.utils import instantiate
+from omegaconf import DictConfig
+
+from mtpp.cli import provenance, summary_table, write_json_atomic
+from mtpp.config_checks import check_checkpoint, check_config, check_state_fits
+from mtpp.errors import ConfigError
+
+log = logging.getLogger("mtpp.fit")
+
+
+def choices() -> dict[str, str]:
+    """The config-group choices of this run (model, decoding, data, ...), for metrics.json and hparams."""
+    try:
+        ch = HydraConfig.get().runtime.choices
+    except ValueError:  # composed outside @hydra.main (tests)
+        return {}
+    return {k: str(v) for k, v in ch.items() if not k.startswith("hydra") and v is not None}
+
+
+def check_combination(cfg: DictConfig, dm) -> None:
+    """Refuse configurations that cannot work, with a message that says what to change."""
+    report = dm.cache.report
+    encoder = cfg.model.get("map_encoder", "none")
+    if encoder == "map" and report.get("samples_without_drivable_area", 0) >= report.get("kept", 0) > 0:
+        raise ConfigError("model=map needs a drivable area, and this data source has none")
+    if report.get("kept", 0) == 0:
+        raise ConfigError("no samples survived lane processing (is there lane data?); see the cache's report.json")
+
+
+def build_trainer(cfg: DictConfig, out_dir: Path) -> L.Trainer:
+    callbacks = [instantiate(c) for c in (cfg.get("callbacks") or {}).values() if c is not None]
+    loggers = [instantiate(c) for c in (cfg.get("logger") or {}).values() if c is not None]
+    return instantiate(cfg.trainer, callbacks=callbacks, logger=loggers or False, default_root_dir=str(out_dir))
+
+
+def resolve_ckpt(ckpt_path: str | None, out_dir: Path, model=None) -> str | None:
+    """The checkpoint to resume from: "last" is <run dir>/checkpoints/last.ckpt. A file that is missing, a folder,
+    unreadable, or whose tensors do not fit `model` is refused with one line."""
+    if ckpt_path == "last":
+        last = out_dir / "checkpoints" / "last.ckpt"
+        if not last.exists():
+            raise ConfigError(
+                f"ckpt_path=last but {last} does not exist; rerun in that run's folder with hydra.run.dir=<run dir>"
+            )
+        ckpt_path = str(last)
+    if ckpt_path is not None:
+        ckpt = check_checkpoint(ckpt_path)
+        if model is not None:
+            check_state_fits(ckpt, ckpt_path, model)
+    return ckpt_path
+
+
+def wants_test(cfg: DictConfig, dm) -> bool:
+    """cfg.test, unless the random split gives the test split no share (then testing is skipped, with a warning)."""
+    if not cfg.get("test", True):
+        return False
+    if dm.split_cfg["kind"] == "scenes" and not dm.split_cfg.get("test"):
+        log.warning("data.split.kind=scenes names no test scene: testing is skipped")
+        return False
+    if dm.split_cfg["kind"] == "random" and float(list(dm.split_cfg["ratios"])[2]) == 0:
+        log.warning(
+            "data.split.ratios=%s gives the test split no share: testing is skipped, metrics.json holds no "
+            "test metrics",
+            list(dm.split_cfg["ratios"]),
+        )
+        return False
+    return True
+
+
+def init_weights(model, path: str) -> None:
+    """Fine-tuning: the weights of checkpoint `path` only (the optimiser, scheduler and epoch start afresh);
+    a checkpoint that does not fit the model config is refused with one line naming the first tensor."""
+    ckpt = check_checkpoint(path, key="init_from")
+    check_state_fits(ckpt, path, model, optional=getattr(model, "start_at_identity", ()))
+    model.load_state_dict(ckpt["state_dict"], strict=False)  # check_state_fits: all of it fits, none unexpected
+    log.info("init_from: weights of %s (trained %s epochs); new optimiser", path, ckpt.get("epoch", "?"))
+
+
+def fit_and_test(
+    cfg: DictConfig, init_from: str | None = None, notes: dict | None = None, started: float | None = None
+) -> dict[str, float]:
+    """Fit `cfg` (resuming from `cfg.ckpt_path`; weights only from `init_from`), test its best checkpoint, write
+    metrics.json (with `notes`, the stage runner's entries) and return the test metrics. `started`
+    (time.perf_counter()) is when the run began, for run/seconds (default: now)."""
+    started = time.perf_counter() if started is None else started
+    check_config(cfg, "train")
+    out_dir = Path(cfg.paths.output_dir)
+    L.seed_everything(cfg.seed, workers=True)
+    dm = instantiate(cfg.data)
+    dm.prepare_data()
+    dm.setup("fit")
+    check_combination(cfg, dm)
+    run_test = wants_test(cfg, dm)
+    dm.check_splits(test=run_test)  # before training: an empty val/test split must not cost a training run
+    log.info("data: %s", dm.report)
+    model = instantiate(cfg.model)
+    ckpt_path = resolve_ckpt(cfg.get("ckpt_path"), out_dir, model)
+    if init_from and ckpt_path is None:  # a resumed run restores its own weights
+        init_weights(model, str(init_from))
+    trainer = build_trainer(cfg, out_dir)
+    hparams = {"choices": choices(), "data_report": dm.report, "seed": cfg.seed}
+    for lg in trainer.loggers:
+        lg.log_hyperparams(hparams)
+    trainer.fit(model, datamodule=dm, ckpt_path=ckpt_path)
+    metrics: dict[str, float] = {}
+    has_best = trainer.checkpoint_callback is not None and trainer.checkpoint_callback.best_model_path
+    metrics_ckpt: dict = {
+        "ckpt/best": str(trainer.checkpoint_callback.best_model_path) if has_best else None,
+        "ckpt/init_from": str(init_from) if init_from else None,
+        **(notes or {}),
+    }
+    if run_test:
+        if has_best:
+            tested = str(trainer.checkpoint_callback.best_model_path)
+        else:
+            tested = str(out_dir / "checkpoints" / "final.ckpt")
+            trainer.save_checkpoint(tested)  # Lightning writes it in an fsspec transaction: temp file, then moved
+            log.warning(
+                "no best checkpoint was written (no validation ran after a checkpoint step?): testing the "
+                "final weights, saved as %s (ckpt/tested)",
+                tested,
+            )
+        results = trainer.test(model, datamodule=dm, ckpt_path="best" if has_best else None)
+        metrics_ckpt["ckpt/tested"] = tested
+        if not results:
+            raise ConfigError(
+                f"testing returned no metrics (test split sizes: {dm.split_sizes()}); check trainer.limit_test_batches"
+            )
+        metrics.update({k: float(v) for k, v in results[0].items()})
+        metrics.update(baseline_metrics(cfg, dm, trainer))
+    log_hparams_with_metrics(trainer, hparams, metrics)
+    summary = {
+        **metrics,
+        **{f"choice/{k}": v for k, v in choices().items()},
+        **dm.evaluation_choices,
+        **{f"data/{k}": v for k, v in dm.report.items()},
+        **provenance(),
+        "run/baseline_rows": [str(b) for b in cfg.get("baseline_rows") or []],
+        **metrics_ckpt,
+        "run/seconds": round(time.perf_counter() - started, 1),
+    }
+    write_json_atomic(out_dir / "metrics.json", summary)
+    if metrics:
+        print(summary_table(metrics, cfg.get("baseline_rows")))
+        print(f"metrics written to {out_dir / 'metrics.json'}")
+    return metrics
+
+
+def log_hparams_with_metrics(trainer: L.Trainer, hparams: dict, metrics: dict[str, float]) -> None:
+    """TensorBoard's HPARAMS tab shows runs side by side only when hparams come with metrics."""
+    from lightning.pytorch.loggers import TensorBoardLogger
+
+    keys = [f"test/{m}_{t}s" for m in ("ADE", "FDE") for t in (1, 3, 6)] + ["test/minFDE_3_6s", "test/lane_acc"]
+    hp_metrics = {f"hp/{k.split('/', 1)[1]}": metrics[k] for k in keys if k in metrics}
+    for lg in trainer.loggers:
+        if isinstance(lg, TensorBoardLogger) and hp_metrics:
+            lg.log_hyperparams(hparams, metrics=hp_metrics)
+
+
+def baseline_metrics(cfg: DictConfig, dm, trainer: L.Trainer | None = None) -> dict[str, float]:
+    """Physics baselines on exactly the test batches MTPP was scored on (the first `trainer.num_test_batches`
+    of the unshuffled test loader, so `limit_test_batches` applies to both)."""
+    import itertools
+
+    from mtpp.baselines.evaluate import evaluate_baseline
+
+    limit = None
+    if trainer is not None and trainer.num_test_batches:
+        n = trainer.num_test_batches[0]
+        limit = None if n == float("inf") else int(n)
+    out = {}
+    for name in cfg.get("baseline_rows") or []:
+        for k, v in evaluate_baseline(name, itertools.islice(dm.test_dataloader(), limit)).items():
+            out[f"baseline/{name}/{k}"] = v
+    return out
