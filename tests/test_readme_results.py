@@ -8,6 +8,7 @@ from pathlib import Path
 import pytest
 
 from mtpp.cli import summary_table
+from mtpp.crossval import GROUPS
 from mtpp.report import readme
 
 
@@ -97,7 +98,7 @@ def test_blocks_and_fill(tmp_path: Path, monkeypatch):
     for seed, v in ((0, 1.0), (1, 2.0), (2, 4.5), (3, 1.0), (4, 4.0)):
         folder = tmp_path / ("crossval" if seed == 0 else f"crossval-seed{seed}")
         folder.mkdir(exist_ok=True)
-        methods = {m: {"MTPP": dict.fromkeys(keys, v), "CV": dict.fromkeys(keys, 9.0)} for m in readme.SEED_METHODS}
+        methods = {m: {"MTPP": dict.fromkeys(keys, v), "CV": dict.fromkeys(keys, 9.0)} for m in GROUPS["seeds"]}
         (folder / "crossval.json").write_text(json.dumps({**base, "methods": methods, "code/commit": f"c{seed}"}))
         if seed == 2:  # seeds 1 and 2 only: their rows, and the seeds not run named with their commands
             part = readme.blocks()["crossval-seeds"]
@@ -110,7 +111,7 @@ def test_blocks_and_fill(tmp_path: Path, monkeypatch):
     assert set(readme.crossval_blocks()) == {"crossval", "crossval-ablations", "crossval-seeds"}  # --only's, alone
     (tmp_path / "crossval-ablations").mkdir()  # some ablations run: their table, and the others named
     (tmp_path / "crossval-ablations" / "crossval.json").write_text(
-        json.dumps({**base, "methods": {m: {} for m in readme.ABLATION_METHODS[1:]}, "table": "| ablations |"})
+        json.dumps({**base, "methods": {m: {} for m in GROUPS["ablations"][1:]}, "table": "| ablations |"})
     )
     ablations = readme.crossval_blocks()["crossval-ablations"]
     assert "| ablations |" in ablations and ablations.endswith("Not run at this commit: no-bands.")

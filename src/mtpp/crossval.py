@@ -6,9 +6,9 @@ is no held-out validation scene, so the checkpoint is chosen on the training sce
 baselines are scored by the same run on exactly MTPP's test samples. Pooled over the folds, each fold weighted
 by its number of test samples (a pooled mean over all test samples), the table gives ADE/FDE at 1-6 s.
 
-Methods (each a list of train.py overrides, `METHODS`): `recipe` is `experiment=real` (pre-training on the
-synthetic world, cached, then fine-tuning with the model options); `paper` is the paper's model and loss
-(no prior, MSE in m^2, no label smoothing, lr 5e-4), trained on the real scenes only with the same budget.
+Methods (each a label and a list of train.py overrides, in conf/crossval.yaml): `recipe` is `experiment=real`
+(pre-training on the synthetic world, cached, then fine-tuning with the model options); `paper` is the paper's model
+and loss (no prior, MSE in m^2, no label smoothing, lr 5e-4), trained on the real scenes only with the same budget.
 A fold whose metrics.json exists is not rerun (delete the folder, or pass --rerun).
 """
 
@@ -21,88 +21,33 @@ import subprocess
 import sys
 from pathlib import Path
 
+from mtpp.cli import CONF_DIR
 from mtpp.metrics import HORIZONS_S
 
 BASELINES = ("cv", "ca", "ctrv", "kalman")
 
 
-def _recipe(*changes: str) -> list[str]:
-    """The recipe's overrides with `changes` (an ablation)."""
-    return ["experiment=real", *changes]
+def load_methods(path: Path | None = None) -> tuple[dict[str, list[str]], dict[str, str], dict[str, tuple[str, ...]]]:
+    """(methods: {name: train.py overrides}, labels: {name: table label}, groups: {name: method names}) of
+    conf/crossval.yaml (`path`); a method without a label or a list of overrides, or a group naming an unknown
+    method, is a one-line error."""
+    from omegaconf import OmegaConf
+
+    path = Path(CONF_DIR) / "crossval.yaml" if path is None else path
+    conf = OmegaConf.to_container(OmegaConf.load(path), resolve=True)
+    methods, labels = {}, {}
+    for name, m in conf["methods"].items():
+        if not isinstance(m, dict) or not isinstance(m.get("label"), str) or not isinstance(m.get("overrides"), list):
+            raise SystemExit(f"mtpp: error: {path}: method {name!r} needs a label and a list of overrides")
+        methods[name], labels[name] = [str(o) for o in m["overrides"]], m["label"]
+    groups = {name: tuple(members) for name, members in conf["groups"].items()}
+    for name, members in groups.items():
+        if unknown := [m for m in members if m not in methods]:
+            raise SystemExit(f"mtpp: error: {path}: group {name!r} names unknown methods {unknown}")
+    return methods, labels, groups
 
 
-def _untuned(*changes: str) -> list[str]:
-    """An ablation's pre-trained weights as they are (0 fine-tuning epochs): what the fine-tuning adds."""
-    return _recipe(*changes, "trainer.max_epochs=0")
-
-
-HEADING = ("data.process.frame=heading", "data.rotation=false")  # motion along +x, so no rotation augmentation
-NO_FACTORS = ("model.offset_scale=false", "model.offset_bands=[]")  # no factors, so no speed bands of them
-NO_SHRINK = "callbacks.offset_scale_fit.shrink=null"  # the least-squares factors as they are
-METHODS = {
-    "recipe": _recipe(),
-    "paper": _recipe(
-        "pretrain=null",
-        "model.prior=none",
-        *NO_FACTORS,
-        "model.mse_scale=1.0",
-        "model.label_smoothing=0.0",
-        "model.lr=5.0e-4",
-        "model.freeze=[]",
-        "data.scale=null",
-    ),
-    # ablations: the recipe with one or two things changed
-    "pretrained-only": _untuned(),
-    "classifier-only": _recipe(*NO_FACTORS),  # an earlier recipe: no offsets' factors
-    "ls-factors": _recipe("model.offset_bands=[]", NO_SHRINK),  # the previous recipe: one band, least squares
-    "no-bands": _recipe("model.offset_bands=[]"),  # one band of factors, shrunk by the nested choice
-    "no-shrink": _recipe(NO_SHRINK),  # two speed bands, the least-squares factors as they are
-    "bands-6": _recipe("model.offset_bands=[6.0]"),  # the bands' edge at 6 m/s instead of 8
-    "bands-10": _recipe("model.offset_bands=[10.0]"),  # ... at 10 m/s
-    "bands-4-8-12": _recipe("model.offset_bands=[4.0,8.0,12.0]"),  # four bands
-    "gradient-factors": _recipe("callbacks.offset_scale_fit=null"),  # the factors fitted by Adam instead
-    "full-finetune": _recipe("model.freeze=[]"),  # fine-tune the whole network
-    "gentle-finetune": _recipe("model.freeze=[]", "model.lr=5.0e-5", "trainer.max_epochs=5"),
-    "quadratic": _recipe("model.prior_power=2.0"),  # offsets grow as t^2
-    "quadratic-pretrained-only": _untuned("model.prior_power=2.0"),
-    "no-scale": _recipe("data.scale=null"),  # without scale augmentation in the pre-training
-    "no-scale-pretrained-only": _untuned("data.scale=null"),
-    "heading": _recipe(*HEADING),
-    "heading-pretrained-only": _untuned(*HEADING),
-    "no-gate": _recipe("model.prior_gate=0.0"),  # standing cars get the decoded offsets too
-    "mirror": _recipe("data.mirror=0.5"),  # half the training samples mirrored: left-hand traffic too
-    "mirror-pretrained-only": _untuned("data.mirror=0.5"),
-    "no-pretrain": _recipe("pretrain=null", "model.freeze=[]", "model.lr=5.0e-4"),
-    "no-prior": _recipe("model.prior=none", *NO_FACTORS),
-    "paper-loss": _recipe("model.mse_scale=1.0", "model.label_smoothing=0.0"),
-}
-LABELS = {
-    "recipe": "MTPP (experiment=real)",
-    "paper": "MTPP (paper defaults, real only)",
-    "pretrained-only": "recipe without fine-tuning (synthetic only)",
-    "classifier-only": "recipe fine-tuning the lane classifier only (no offsets' factors)",
-    "ls-factors": "recipe with one band of least-squares factors, not shrunk (the previous recipe)",
-    "no-bands": "recipe with one band of factors (no speed bands)",
-    "no-shrink": "recipe with the least-squares factors not shrunk (no nested choice)",
-    "bands-6": "recipe with the speed bands split at 6 m/s",
-    "bands-10": "recipe with the speed bands split at 10 m/s",
-    "bands-4-8-12": "recipe with four speed bands (4, 8, 12 m/s)",
-    "gradient-factors": "recipe with the offsets' factors fitted by Adam (lr 1e-2), not least squares",
-    "full-finetune": "recipe fine-tuning the whole network",
-    "gentle-finetune": "recipe fine-tuning the whole network, 5 epochs at lr 5e-5",
-    "quadratic": "recipe with offsets as t^2",
-    "quadratic-pretrained-only": "recipe with offsets as t^2, without fine-tuning",
-    "no-scale": "recipe without scale augmentation",
-    "no-scale-pretrained-only": "recipe without scale augmentation, without fine-tuning",
-    "heading": "recipe in the heading frame",
-    "heading-pretrained-only": "recipe in the heading frame, without fine-tuning",
-    "no-gate": "recipe without the speed gate",
-    "mirror": "recipe with mirror augmentation (p 0.5)",
-    "mirror-pretrained-only": "recipe with mirror augmentation (p 0.5), without fine-tuning",
-    "no-pretrain": "recipe without pre-training",
-    "no-prior": "recipe without the CV prior",
-    "paper-loss": "recipe with the paper's loss (MSE in m², no smoothing)",
-}
+METHODS, LABELS, GROUPS = load_methods()
 
 
 def samples_per_scene(dataroot: str, extra: list[str]) -> dict[str, int]:
@@ -110,8 +55,6 @@ def samples_per_scene(dataroot: str, extra: list[str]) -> dict[str, int]:
     import numpy as np
     from hydra import compose, initialize_config_dir
     from hydra.utils import instantiate
-
-    from mtpp.cli import CONF_DIR
 
     data_extra = [o for o in extra if o.startswith(("data.", "+data.", "paths."))]
     with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
@@ -226,7 +169,7 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument(
         "--methods",
         nargs="+",
-        default=["recipe", "paper"],
+        default=list(GROUPS["default"]),
         choices=list(METHODS),
         help="the recipe, the paper's defaults, and ablations of the recipe",
     )

@@ -3,7 +3,8 @@ under outputs/results/, then rewrite every results block of README.md from what 
 
 A block is the text between `<!-- results:NAME -->` and `<!-- /results:NAME -->`. Each one is regenerated with
 the exact commands that made it and the commit (`code/commit` in the run's metrics.json / compare.json), so no
-number in the README is typed by hand. Without `--run`, the blocks are rebuilt from existing runs only.
+number in the README is typed by hand. Without `--run`, the blocks are rebuilt from existing runs only. The steps
+(their commands, folders and runner) are mtpp.report.pipeline's; this module renders the blocks.
 """
 
 from __future__ import annotations
@@ -11,186 +12,14 @@ from __future__ import annotations
 import argparse
 import json
 import re
-import shlex
 import shutil
-import subprocess
-import sys
-from dataclasses import dataclass
 from pathlib import Path
 
 from mtpp.cli import summary_table
-from mtpp.crossval import LABELS
+from mtpp.crossval import GROUPS, LABELS
+from mtpp.report.pipeline import CROSSVAL, CROSSVAL_ABLATIONS, CROSSVAL_SEEDS, ROOT, STEPS, TABLES, TPP_STEPS, run_steps
 from mtpp.report.trajectron import budget_lines
 from mtpp.sources.realism import table as realism_table
-
-ROOT = Path("outputs/results")
-REAL = "../shared/data/nuscenes-mini-scenarionet"
-REAL_DATA = ["data=scenarionet", f"data.dataroot={REAL}", "data.split.ratios=[0,0,1]"]
-BASELINES = "baselines=[cv,ca,ctrv,kalman]"
-
-
-@dataclass(frozen=True)
-class Step:
-    name: str  # folder under ROOT
-    argv: tuple[str, ...]  # the command, as a user types it (with {best} for the main job's best checkpoint)
-    hydra: bool = True  # a Hydra app (its run folder is appended); plain CLIs name their outputs in argv
-
-    def command(self) -> str:
-        argv = [a.replace("{best}", f"{ROOT}/main/checkpoints/<best>.ckpt") for a in self.argv]
-        cmd = " ".join(shlex.quote(a) if any(c in a for c in " {}[]") else a for a in argv)
-        return cmd + (f" hydra.run.dir={ROOT / self.name}" if self.hydra else "")
-
-
-# Trajectron++ (mtpp.baselines.trajectron): trained on the main job's training samples (experiment=quick) to a
-# validation plateau, one thread, batch 128 (measured: samples/s hardly depends on the batch, so smaller batches give
-# more updates per minute), at most 90 min (the issue's CPU budget: the plateau or the cap, whichever comes first; the
-# budget is printed beside the rows); on the real scenes, with that model and leave-one-scene-out (<= 3 min per fold).
-TPP = "python", "-m", "mtpp.baselines.trajectron"
-TPP_RUN = f"{ROOT}/trajectron-synthetic"
-TPP_TRAIN = ("--threads", "1", "--batch-size", "128", "--max-minutes", "90")
-TPP_LOSO = (
-    "--threads",
-    "1",
-    "--batch-size",
-    "32",
-    "--val-every",
-    "25",
-    "--min-iters",
-    "400",
-    "--patience",
-    "4",
-    "--max-minutes",
-    "3",
-)
-STEPS = (
-    Step(
-        "realism",
-        ("python", "-m", "mtpp.sources.realism", "default", f"real={REAL}", "--json", f"{ROOT}/realism/realism.json"),
-        hydra=False,
-    ),
-    Step("main", ("python", "train.py", "experiment=quick")),
-    Step("eval-synthetic", ("python", "eval.py", "ckpt_path={best}", "data.max_eval_samples=3000")),
-    Step("trajectron-synthetic", (*TPP, "train", "--run-dir", TPP_RUN, *TPP_TRAIN, "experiment=quick"), hydra=False),
-    Step(
-        "compare-synthetic",
-        (
-            "python",
-            "-m",
-            "mtpp.compare",
-            "data.max_eval_samples=3000",
-            f"predictions={{MTPP: {ROOT}/eval-synthetic/predictions.npz, Trajectron++: {TPP_RUN}/predictions.npz}}",
-            BASELINES,
-        ),
-    ),
-    Step("eval-real", ("python", "eval.py", "ckpt_path={best}", *REAL_DATA)),
-    Step(
-        "trajectron-real",
-        (*TPP, "predict", "--run-dir", TPP_RUN, "--out", f"{ROOT}/trajectron-real/predictions.npz", *REAL_DATA),
-        hydra=False,
-    ),
-    Step(
-        "trajectron-real-loso",
-        (*TPP, "crossval", "--run-dir", f"{ROOT}/trajectron-real-loso", *TPP_LOSO, *REAL_DATA),
-        hydra=False,
-    ),
-    Step(
-        "compare-real",
-        (
-            "python",
-            "-m",
-            "mtpp.compare",
-            *REAL_DATA,
-            f"predictions={{MTPP-synthetic: {ROOT}/eval-real/predictions.npz, "
-            f"Trajectron++-synthetic: {ROOT}/trajectron-real/predictions.npz, "
-            f"Trajectron++-real-LOSO: {ROOT}/trajectron-real-loso/predictions.npz}}",
-            BASELINES,
-        ),
-    ),
-)
-
-
-def crossval_step(name: str, methods: tuple[str, ...], *extra: str) -> Step:
-    """`python -m mtpp.crossval` over the real scenes into ROOT/name (`extra`: train.py overrides of every fold)."""
-    argv = ("python", "-m", "mtpp.crossval", "--dataroot", REAL, "--out", f"{ROOT}/{name}", "--methods", *methods)
-    return Step(name, argv + (("--extra", *extra) if extra else ()), hydra=False)
-
-
-# Real traffic: leave-one-scene-out over the real scenes, the recipe, its variants and the paper's defaults
-CROSSVAL = crossval_step(
-    "crossval",
-    ("recipe", "ls-factors", "classifier-only", "pretrained-only", "paper"),
-    "seed=0",  # the seed table's seed 0 (train.py's default seed is 42)
-)
-# The recipe's ablations (seed 0), a step and a block of their own: 5 more pre-trainings, ~1.5 h on 2 cores
-ABLATION_METHODS = (
-    "no-bands",
-    "no-shrink",
-    "bands-6",
-    "bands-10",
-    "bands-4-8-12",
-    "gradient-factors",
-    "full-finetune",
-    "gentle-finetune",
-    "no-gate",
-    "quadratic",
-    "quadratic-pretrained-only",
-    "no-scale",
-    "no-scale-pretrained-only",
-    "heading",
-    "heading-pretrained-only",
-    "mirror",
-    "mirror-pretrained-only",
-)
-CROSSVAL_ABLATIONS = crossval_step("crossval-ablations", ABLATION_METHODS, "seed=0")
-# The same cross-validation with other training seeds (the pre-training and the fine-tuning): how much of the
-# difference between the recipe, the previous recipe (one band of least-squares factors), the one before it (no
-# factors) and their pre-trained weights is luck
-SEED_METHODS = ("recipe", "ls-factors", "classifier-only", "pretrained-only")
-CROSSVAL_SEEDS = tuple(crossval_step(f"crossval-seed{seed}", SEED_METHODS, f"seed={seed}") for seed in (1, 2, 3, 4))
-STEPS = STEPS + (CROSSVAL, *CROSSVAL_SEEDS, CROSSVAL_ABLATIONS)
-# Tables 1, 2, 5 from the reduced runs; Tables 3-4 from the synthetic comparison (MTPP main job vs Trajectron++)
-TABLES = Step(
-    "tables",
-    (
-        "python",
-        "-m",
-        "mtpp.report",
-        f"{ROOT}/tables",
-        f"{ROOT}/compare-synthetic",
-        "--run-missing",
-        "--experiment",
-        "tables",
-        "--sweeps",
-        "decoding",
-        "ablation",
-        "--out",
-        f"{ROOT}/tables",
-    ),
-    hydra=False,
-)
-TPP_STEPS = {
-    "synthetic": ("trajectron-synthetic",),
-    "real": ("trajectron-synthetic", "trajectron-real", "trajectron-real-loso"),
-}
-
-
-def best_checkpoint(run: Path) -> Path:
-    found = sorted((run / "checkpoints").glob("epoch*.ckpt"))
-    if not found:
-        raise SystemExit(f"mtpp: error: no best checkpoint under {run / 'checkpoints'}: run the main job first")
-    return found[-1]
-
-
-def run_steps(steps: tuple[Step, ...]) -> None:
-    for step in steps:
-        argv = [sys.executable if a == "python" else a for a in step.argv]
-        if any("{best}" in a for a in argv):
-            argv = [a.replace("{best}", str(best_checkpoint(ROOT / "main"))) for a in argv]
-        if step.hydra:
-            argv.append(f"hydra.run.dir={ROOT / step.name}")
-        print("+", step.command(), flush=True)
-        if subprocess.run(argv).returncode != 0:
-            raise SystemExit(f"mtpp: error: step {step.name!r} failed: {step.command()}")
 
 
 def _read(path: Path) -> dict:
@@ -327,7 +156,7 @@ def crossval_blocks() -> dict[str, str]:
     ablations = ROOT / CROSSVAL_ABLATIONS.name / "crossval.json"
     if ablations.is_file():
         ab = _read(ablations)
-        missing = [m for m in ABLATION_METHODS if m not in ab["methods"]]
+        missing = [m for m in GROUPS["ablations"] if m not in ab["methods"]]
         out["crossval-ablations"] = (
             _stamp(ab, [CROSSVAL_ABLATIONS.command()])
             + "\n"
@@ -384,8 +213,8 @@ def speed_block() -> dict[str, str]:
 
 
 def seeds_table(seeds: dict[int, dict]) -> str:
-    """Markdown: for each of SEED_METHODS, its pooled cross-validation row per training seed and their mean, then
-    CV (the same on every seed: physics has no seed)."""
+    """Markdown: for each method of conf/crossval.yaml's group `seeds`, its pooled cross-validation row per training
+    seed and their mean, then CV (the same on every seed: physics has no seed)."""
     cols = [("ADE", 1), ("FDE", 1), ("FDE", 2), ("FDE", 3), ("FDE", 4), ("FDE", 5), ("FDE", 6)]
     head = "| method | seed | " + " | ".join(f"{k}@{t}s" for k, t in cols) + " |"
     lines = [head, "|---|---:|" + "---:|" * len(cols)]
@@ -393,7 +222,7 @@ def seeds_table(seeds: dict[int, dict]) -> str:
     def cells(r: dict) -> str:
         return " | ".join(f"{r[f'{k}_{t}s']:.2f}" for k, t in cols)
 
-    for method in SEED_METHODS:
+    for method in GROUPS["seeds"]:
         rows = {s: c["methods"][method]["MTPP"] for s, c in sorted(seeds.items()) if method in c["methods"]}
         for s, r in rows.items():
             lines.append(f"| {LABELS.get(method, method)} | {s} | {cells(r)} |")
