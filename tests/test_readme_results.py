@@ -159,3 +159,11 @@ def test_readme_has_every_block():
         "crossval-speed",
     ):
         assert f"<!-- results:{name} -->" in text and f"<!-- /results:{name} -->" in text
+
+
+def test_only_blocks_have_their_steps():
+    from mtpp.report import pipeline
+
+    assert list(readme.ONLY) == list(pipeline.BLOCK_STEPS)
+    names = {st.name for st in pipeline.STEPS}
+    assert all(set(steps) <= names for steps in pipeline.BLOCK_STEPS.values())

@@ -137,6 +137,14 @@ TPP_STEPS = {
     "synthetic": ("trajectron-synthetic",),
     "real": ("trajectron-synthetic", "trajectron-real", "trajectron-real-loso"),
 }
+# the blocks `--only` rewrites alone, and the steps that make their runs
+BLOCK_STEPS = {
+    "realism": ("realism",),
+    "crossval": (CROSSVAL.name,),
+    "crossval-ablations": (CROSSVAL.name, CROSSVAL_ABLATIONS.name),
+    "crossval-speed": (CROSSVAL.name,),
+    "crossval-seeds": (CROSSVAL.name, *(st.name for st in CROSSVAL_SEEDS)),
+}
 
 
 def best_checkpoint(run: Path) -> Path:

@@ -17,7 +17,17 @@ from pathlib import Path
 
 from mtpp.cli import summary_table
 from mtpp.crossval import GROUPS, LABELS
-from mtpp.report.pipeline import CROSSVAL, CROSSVAL_ABLATIONS, CROSSVAL_SEEDS, ROOT, STEPS, TABLES, TPP_STEPS, run_steps
+from mtpp.report.pipeline import (
+    BLOCK_STEPS,
+    CROSSVAL,
+    CROSSVAL_ABLATIONS,
+    CROSSVAL_SEEDS,
+    ROOT,
+    STEPS,
+    TABLES,
+    TPP_STEPS,
+    run_steps,
+)
 from mtpp.report.trajectron import budget_lines
 from mtpp.sources.realism import table as realism_table
 
@@ -233,13 +243,13 @@ def seeds_table(seeds: dict[int, dict]) -> str:
     return "\n".join(lines)
 
 
-# blocks `--only` rewrites alone: (their builder, the steps that make their runs)
+# blocks `--only` rewrites alone: their builder (the steps that make their runs: pipeline.BLOCK_STEPS)
 ONLY = {
-    "realism": (realism_block, ("realism",)),
-    "crossval": (crossval_blocks, (CROSSVAL.name,)),
-    "crossval-ablations": (crossval_blocks, (CROSSVAL.name, CROSSVAL_ABLATIONS.name)),
-    "crossval-speed": (speed_block, (CROSSVAL.name,)),
-    "crossval-seeds": (crossval_blocks, (CROSSVAL.name, *(st.name for st in CROSSVAL_SEEDS))),
+    "realism": realism_block,
+    "crossval": crossval_blocks,
+    "crossval-ablations": crossval_blocks,
+    "crossval-speed": speed_block,
+    "crossval-seeds": crossval_blocks,
 }
 
 
@@ -277,7 +287,7 @@ def main(argv: list[str] | None = None) -> None:
     if args.run:
         named = {st.name: st for st in STEPS}
         if args.only:  # their steps only, each once
-            steps = tuple(dict.fromkeys(named[n] for b in args.only for n in ONLY[b][1]))
+            steps = tuple(dict.fromkeys(named[n] for b in args.only for n in BLOCK_STEPS[b]))
         else:
             steps = STEPS + ((TABLES,) if args.tables else ())
         for folder in [ROOT / st.name for st in steps] if args.only else [ROOT]:
@@ -286,7 +296,7 @@ def main(argv: list[str] | None = None) -> None:
                 shutil.rmtree(folder)
         run_steps(steps)
     if args.only:
-        new = {k: v for b in dict.fromkeys(args.only) for k, v in ONLY[b][0]().items() if k in args.only}
+        new = {k: v for b in dict.fromkeys(args.only) for k, v in ONLY[b]().items() if k in args.only}
     else:
         new = blocks()
     text = fill(args.readme.read_text(), new)
