@@ -54,7 +54,7 @@ def test_init_from_loads_weights_and_refuses_other_shapes(data_dir, tmp_path, ti
     # a fine-tuning-only part (the offsets' per-step factors) may be missing: it starts at 1
     scaled = instantiate(tiny_config(data_dir, tmp_path / "b", "model.prior=cv", "model.offset_scale=true").model)
     init_weights(scaled, str(ckpt))
-    assert torch.equal(scaled.net.offset_scale.factor, torch.ones(1, 12))
+    assert torch.equal(scaled.net.residual.offset_scale.factor, torch.ones(1, 12))
     assert all(torch.equal(v, saved[k]) for k, v in scaled.state_dict().items() if k in saved)
     wider = instantiate(tiny_config(data_dir, tmp_path / "c", "model.d_model=64").model)
     with pytest.raises(ConfigError, match=r"does not fit the model config: .* differ in shape"):
@@ -97,8 +97,8 @@ def test_experiment_real_pretrains_once_then_fine_tunes(data_dir, tmp_path, tiny
     # shrunk by the nested leave-one-training-scene-out choice, then fixed
     from hydra.utils import instantiate
 
-    from mtpp.callbacks import fit_offset_scale
     from mtpp.models import MTPPModule
+    from mtpp.models.residual import fit_offset_scale
 
     best = MTPPModule.load_from_checkpoint(m1["ckpt/best"], map_location="cpu")
     cfg = tiny_config(data_dir, tmp_path / "one", *over)
@@ -110,18 +110,18 @@ def test_experiment_real_pretrains_once_then_fine_tunes(data_dir, tmp_path, tiny
     scenes = torch.as_tensor(np.asarray(dm.cache.arrays["scene"]))
     want = fit_offset_scale(start, dm.eval_dataloader("train"), scenes, cfg.callbacks.offset_scale_fit.shrink)
     assert want.shape == (2, 12)  # below and from 8 m/s
-    torch.testing.assert_close(best.net.offset_scale.factor.detach(), want)
+    torch.testing.assert_close(best.net.residual.offset_scale.factor.detach(), want)
     assert not torch.allclose(want, torch.ones_like(want))
     plain = fit_offset_scale(start, dm.eval_dataloader("train"))  # no shrink: the least-squares factors
     assert (want <= plain + 1e-6).all() and not torch.equal(want, plain)  # shrunk somewhere, never grown
     # a resumed run keeps its factors fixed: no refit, and the optimiser does not move them either
     last = tmp_path / "one" / "checkpoints" / "last.ckpt"
-    before = torch.load(last, map_location="cpu", weights_only=False)["state_dict"]["net.offset_scale.factor"]
+    before = torch.load(last, map_location="cpu", weights_only=False)["state_dict"]["net.residual.offset_scale.factor"]
     more = f"trainer.max_epochs={int(cfg.trainer.max_epochs) + 1}"
     train(tiny_config(data_dir, tmp_path / "one", *over, f"ckpt_path={last}", more))
     after = torch.load(last, map_location="cpu", weights_only=False)
     assert after["epoch"] == int(cfg.trainer.max_epochs) + 1 and torch.equal(
-        after["state_dict"]["net.offset_scale.factor"], before
+        after["state_dict"]["net.residual.offset_scale.factor"], before
     )
     with pytest.raises(ConfigError, match=r"model.freeze=\['decoder'\] keeps parts at their starting weights"):
         train(tiny_config(data_dir, tmp_path / "bad", *over[:2], "pretrain=null", "model.freeze=[decoder]"))
@@ -219,7 +219,9 @@ def test_crossval_pools_the_folds(data_dir, tmp_path):
 
     edges, factor = fold_factors(out / "recipe" / folds[0])
     saved = torch.load(metrics[folds[0]]["ckpt/tested"], map_location="cpu", weights_only=False)
-    assert edges == [8.0] and np.array_equal(factor, saved["state_dict"]["net.offset_scale.factor"].double().numpy())
+    assert edges == [8.0] and np.array_equal(
+        factor, saved["state_dict"]["net.residual.offset_scale.factor"].double().numpy()
+    )
     assert fold_factors(out / "paper" / folds[0]) is None
     table = factor_table({folds[0]: (edges, factor)})
     assert (

@@ -170,15 +170,15 @@ def test_offset_scale_starts_as_the_network_and_shrinks_toward_cv():
     _constant_output(plain_net)
     scaled = MTPPNet(map_encoder="lane", prior="cv", offset_scale=True, **TINY).eval()
     missing = scaled.load_state_dict(plain_net.state_dict(), strict=False).missing_keys
-    assert missing == ["offset_scale.factor"]  # the one tensor a pre-training without it lacks
-    assert scaled.offset_scale.factor.shape == (1, 12)  # one speed band (model.offset_bands=[])
+    assert missing == ["residual.offset_scale.factor"]  # the one tensor a pre-training without it lacks
+    assert scaled.residual.offset_scale.factor.shape == (1, 12)  # one speed band (model.offset_bands=[])
     args = (b.features, b.lanes, b.lane_mask, b.raster)
     torch.testing.assert_close(scaled(*args).paths, plain_net(*args).paths)  # factor 1: the network as it was
     cv = torch.as_tensor(constant_velocity(b.history.double().numpy(), steps=12, dt=0.5), dtype=torch.float32)
     cv = (cv - b.history[:, -1:])[:, None].expand(-1, 3, -1, -1)
     factor = torch.linspace(0.0, 1.0, 12)  # step 0 is CV itself, step 11 the decoded offset in full
     with torch.no_grad():
-        scaled.offset_scale.factor.copy_(factor)
+        scaled.residual.offset_scale.factor.copy_(factor)
     want = cv + (plain_net(*args).paths - cv) * factor[:, None]
     torch.testing.assert_close(scaled(*args).paths, want, atol=1e-5, rtol=0)
     torch.testing.assert_close(scaled(*args).paths[:, :, 0], cv[:, :, 0], atol=1e-6, rtol=0)
@@ -200,7 +200,7 @@ def test_offset_scale_has_its_own_rate_and_fits_the_residual():
     b = batch(8)
     b.features[..., :2] = b.history
     with torch.no_grad():
-        cv = module.net.prior_path(b.features)  # (B, T, 2)
+        cv = module.net.residual.cv_path(b.features)  # (B, T, 2)
         offset = module(b).paths[:, 0] - cv  # factor 1
     target = cv + 0.5 * offset
     for _ in range(200):
@@ -208,7 +208,9 @@ def test_offset_scale_has_its_own_rate_and_fits_the_residual():
         out = module(b)
         F.mse_loss(out.paths[:, 0], target).backward()
         opt.step()
-    torch.testing.assert_close(module.net.offset_scale.factor.detach(), torch.full((1, 12), 0.5), atol=0.02, rtol=0)
+    torch.testing.assert_close(
+        module.net.residual.offset_scale.factor.detach(), torch.full((1, 12), 0.5), atol=0.02, rtol=0
+    )
     both = MTPPModule(map_encoder="lane", prior="cv", offset_scale=True, lr=1e-4, **TINY).configure_optimizers()
     assert [g["lr"] for g in both["optimizer"].param_groups] == [1e-4, 1e-2]
 
@@ -216,25 +218,25 @@ def test_offset_scale_has_its_own_rate_and_fits_the_residual():
 def test_offset_scale_least_squares_fit():
     """Decoded offsets d (a constant output), truths CV + 0.5 d: the fit gives 0.5 at every step, exactly; truths
     CV - 0.5 d would flip the offsets, so the fit stops at 0 (CV itself). The factors in place are kept."""
-    from mtpp.callbacks import fit_offset_scale
+    from mtpp.models.residual import fit_offset_scale
 
     torch.manual_seed(0)
     module = MTPPModule(map_encoder="lane", prior="cv", offset_scale=True, **TINY)
     _constant_output(module.net)
     with torch.no_grad():
-        module.net.offset_scale.factor.fill_(2.0)  # a fit reads the offsets at factor 1, whatever is in place
+        module.net.residual.offset_scale.factor.fill_(2.0)  # a fit reads the offsets at factor 1, whatever is in place
     batches = [batch(6), batch(5)]
     for b in batches:
         b.features[..., :2] = b.history
         with torch.no_grad():
-            cv = module.net.prior_path(b.features)
+            cv = module.net.residual.cv_path(b.features)
             offset = (module(b).paths[torch.arange(len(b)), b.lane_label] - cv) / 2.0
         b.future = cv + 0.5 * offset
     torch.testing.assert_close(fit_offset_scale(module, batches), torch.full((1, 12), 0.5))
-    assert torch.equal(module.net.offset_scale.factor, torch.full((1, 12), 2.0)) and module.training
+    assert torch.equal(module.net.residual.offset_scale.factor, torch.full((1, 12), 2.0)) and module.training
     for b in batches:
         with torch.no_grad():
-            cv = module.net.prior_path(b.features)
+            cv = module.net.residual.cv_path(b.features)
         b.future = cv - (b.future - cv)
     torch.testing.assert_close(fit_offset_scale(module, batches), torch.zeros(1, 12))
 
@@ -250,7 +252,7 @@ def test_offset_scale_fit_needs_the_runs_datamodule(tmp_path):
     with pytest.raises(MTPPError, match="callbacks.offset_scale_fit: fits on the training split"):
         FitOffsetScale().on_fit_start(trainer, module)
     FitOffsetScale().on_fit_start(L.Trainer(max_epochs=0, logger=False, default_root_dir=tmp_path), module)  # 0 epochs
-    assert torch.equal(module.net.offset_scale.factor, torch.ones(1, 12))
+    assert torch.equal(module.net.residual.offset_scale.factor, torch.ones(1, 12))
 
 
 def test_offset_bands_give_each_speed_its_factors():
@@ -266,12 +268,12 @@ def test_offset_bands_give_each_speed_its_factors():
     _constant_output(plain_net)
     banded = MTPPNet(map_encoder="lane", prior="cv", offset_scale=True, offset_bands=(8.0,), **TINY).eval()
     banded.load_state_dict(plain_net.state_dict(), strict=False)
-    assert banded.offset_scale.band(banded.speed(b.features)).tolist() == [0, 1, 1]
+    assert banded.residual.band(b.features).tolist() == [0, 1, 1]
     with torch.no_grad():
-        banded.offset_scale.factor.copy_(torch.stack([torch.zeros(12), torch.ones(12)]))
+        banded.residual.offset_scale.factor.copy_(torch.stack([torch.zeros(12), torch.ones(12)]))
     args = (b.features, b.lanes, b.lane_mask, b.raster)
     got, want = banded(*args).paths, plain_net(*args).paths
-    cv = banded.prior_path(b.features)[:, None].expand_as(got)
+    cv = banded.residual.cv_path(b.features)[:, None].expand_as(got)
     torch.testing.assert_close(got[0], cv[0])
     torch.testing.assert_close(got[1:], want[1:])
     assert not torch.allclose(want[0], cv[0])
@@ -281,8 +283,9 @@ def test_offset_bands_give_each_speed_its_factors():
         MTPPNet(prior="cv", offset_scale=True, offset_bands=(8.0, 4.0))
     # checkpoints from before the bands hold (T,) factors: they load as the one band
     one = MTPPNet(map_encoder="lane", prior="cv", offset_scale=True, **TINY)
-    one.offset_scale.load_state_dict({"factor": torch.full((12,), 0.5)})
-    assert torch.equal(one.offset_scale.factor, torch.full((1, 12), 0.5))
+    state = {k: v for k, v in one.state_dict().items() if "offset_scale" not in k}
+    one.load_state_dict({**state, "offset_scale.factor": torch.full((12,), 0.5)})  # their name, before the head
+    assert torch.equal(one.residual.offset_scale.factor, torch.full((1, 12), 0.5))
 
 
 def test_least_squares_factors_per_band_with_the_nested_choice():
@@ -292,7 +295,8 @@ def test_least_squares_factors_per_band_with_the_nested_choice():
     the multiplier and fitted without B (f = 1) B's error is m |o|: multiplier 0, CV. Band 2 has no samples: the
     factor of all samples pooled; band 3 one scene, r = 0.25 o: factor 0.25. Both take the multipliers chosen on
     all samples pooled (what one band of everything gets). Without shrink: the least-squares factors."""
-    from mtpp.callbacks import FitOffsetScale, least_squares_factors
+    from mtpp.callbacks import FitOffsetScale
+    from mtpp.models.residual import least_squares_factors
 
     g = torch.Generator().manual_seed(0)
     o0 = torch.randn(9, 12, 2, generator=g, dtype=torch.float64)
@@ -332,12 +336,12 @@ def test_checkpoints_from_before_the_speed_bands_still_fit(tmp_path):
     from mtpp.config_checks import check_state_fits
 
     old = MTPPModule(map_encoder="lane", prior="cv", offset_scale=True, **TINY)
-    state = {k: v.clone() for k, v in old.state_dict().items()}
-    state["net.offset_scale.factor"] = torch.full((12,), 0.5)  # as saved before the bands
+    state = {k: v.clone() for k, v in old.state_dict().items() if "offset_scale" not in k}
+    state["net.offset_scale.factor"] = torch.full((12,), 0.5)  # as saved before the bands (and the head)
     ckpt = {"state_dict": state, "hyper_parameters": {}}
     check_state_fits(ckpt, "old.ckpt", old)
     old.load_state_dict(state)
-    assert torch.equal(old.net.offset_scale.factor, torch.full((1, 12), 0.5))
+    assert torch.equal(old.net.residual.offset_scale.factor, torch.full((1, 12), 0.5))
     two = MTPPModule(map_encoder="lane", prior="cv", offset_scale=True, offset_bands=[8.0], **TINY)
     with pytest.raises(ConfigError, match=r"offset_scale.factor: checkpoint \(12,\), config \(2, 12\)"):
         check_state_fits(ckpt, "old.ckpt", two)

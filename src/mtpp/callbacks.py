@@ -1,6 +1,7 @@
 """Lightning callbacks of mtpp. `FiniteLossGuard` stops training on a NaN/inf loss with a message naming the
 batch's sample rows and, where the DataModule has a cache, their (scene, instance, keyframe) ids.
-`FitOffsetScale` fits model.offset_scale's per-step (per speed band) factors in closed form before the first epoch.
+`FitOffsetScale` fits model.offset_scale's per-step (per speed band) factors in closed form before the first epoch
+(mtpp.models.residual.least_squares_factors).
 
 `MTPPModule.model_step` already raises `NonFiniteLossError` on a non-finite loss; the guard then only adds the
 sample ids to that error. For any other module it does the check itself, before backward (so no NaN
@@ -19,6 +20,7 @@ import numpy as np
 import torch
 
 from mtpp.errors import ConfigError, MTPPError, NonFiniteLossError
+from mtpp.models.residual import fit_offset_scale
 
 log = logging.getLogger(__name__)
 
@@ -132,7 +134,7 @@ class FitOffsetScale(L.Callback):
         self.shrink = shrink
 
     def on_fit_start(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
-        scale = getattr(getattr(pl_module, "net", None), "offset_scale", None)
+        scale = getattr(getattr(getattr(pl_module, "net", None), "residual", None), "offset_scale", None)
         if scale is None or not trainer.max_epochs:
             return
         if not trainer.ckpt_path:  # a resumed run has its factors from its checkpoint: no refit
@@ -148,92 +150,3 @@ class FitOffsetScale(L.Callback):
             log.info("offset_scale: factors per band and step %s", [[round(float(f), 3) for f in r] for r in factor])
         # fixed, resumed or not: no gradient reaches them, so the optimiser (set up before this hook) leaves them
         scale.factor.requires_grad_(False)
-
-
-@torch.no_grad()
-def fit_offset_scale(
-    pl_module: L.LightningModule, loader, scenes: torch.Tensor | None = None, shrink: Sequence[float] | None = None
-) -> torch.Tensor:
-    """(bands, T) the factors of `pl_module`'s offsets (its labelled paths) fitted on `loader`'s samples
-    (`least_squares_factors`); `scenes` (cache rows -> scene) is needed for `shrink`."""
-    net = pl_module.net
-    was_training = pl_module.training
-    pl_module.eval()
-    saved = net.offset_scale.factor.detach().clone()
-    net.offset_scale.factor.fill_(1.0)
-    offsets, residuals, bands, rows = [], [], [], []
-    try:
-        for batch in loader:
-            batch = batch.to(pl_module.device)
-            out = pl_module(batch)
-            label = pl_module.classification_target(out, batch)  # (B,)
-            chosen = out.paths[torch.arange(len(batch), device=label.device), label]  # (B, T, 2)
-            prior = net.prior_path(batch.features)  # (B, T, 2)
-            offsets.append((chosen - prior).double().cpu())
-            residuals.append((batch.future - prior).double().cpu())
-            bands.append(net.offset_scale.band(net.speed(batch.features)).cpu())
-            rows.append(batch.index.cpu())
-    finally:
-        net.offset_scale.factor.copy_(saved)
-        pl_module.train(was_training)
-    scene = None if scenes is None or shrink is None else scenes[torch.cat(rows)]
-    return least_squares_factors(
-        torch.cat(offsets), torch.cat(residuals), torch.cat(bands), len(saved), scene, shrink
-    ).float()
-
-
-def _ls(o: torch.Tensor, r: torch.Tensor, fallback: torch.Tensor) -> torch.Tensor:
-    """(T,) per-step least-squares factor of offsets o on residuals r, both (N, T, 2), clamped at 0; `fallback`
-    (T,) where the offsets are all zero (no samples)."""
-    num, den = (o * r).sum(dim=(0, 2)), (o * o).sum(dim=(0, 2))
-    return torch.where(den > 0, num / den.clamp(min=1e-12), fallback).clamp(min=0.0)
-
-
-def _nested_multiplier(
-    o: torch.Tensor, r: torch.Tensor, scene: torch.Tensor, grid: torch.Tensor
-) -> torch.Tensor | None:
-    """(T,) the multiplier of `grid` (G,) per step whose factors, refitted without each scene s of `scene` (N,),
-    best predict s's samples (summed displacement over the left-out scenes' samples); None with fewer than two
-    scenes (nothing to choose on)."""
-    names = torch.unique(scene)
-    if len(names) < 2:
-        return None
-    err = torch.zeros(len(grid), o.shape[1], dtype=o.dtype)  # (G, T)
-    for name in names:
-        held = scene == name
-        f = _ls(o[~held], r[~held], torch.ones(o.shape[1], dtype=o.dtype))  # (T,) without the held-out scene
-        pred = grid[:, None, None, None] * (f[:, None] * o[held])[None]  # (G, n, T, 2)
-        err += (pred - r[held][None]).norm(dim=-1).sum(dim=1)
-    return grid[err.argmin(dim=0)]  # the first (smallest) multiplier on a tie
-
-
-def least_squares_factors(
-    offsets: torch.Tensor,
-    residuals: torch.Tensor,
-    band: torch.Tensor,
-    bands: int,
-    scene: torch.Tensor | None = None,
-    shrink: Sequence[float] | None = None,
-) -> torch.Tensor:
-    """(bands, T): per speed band and step, the least-squares factor f of `offsets` (N, T, 2) on `residuals`
-    (N, T, 2) (truth - CV), over the samples of that band (`band` (N,) long); a band without offsets takes the
-    factor fitted on all samples (and 1 where there are none at all). With `shrink` and `scene` (N,), each
-    factor is multiplied by the multiplier m of `shrink` minimising, over the band's training scenes s, the
-    summed displacement |m f_(-s) o - r| of scene s's samples at that step, with f_(-s) fitted without s. A band
-    with fewer than two scenes takes the multipliers chosen so on all samples pooled (its own factors unchecked
-    would be a one-scene fit); with fewer than two scenes in all, the factors stay as fitted (logged)."""
-    ones = torch.ones(offsets.shape[1], dtype=offsets.dtype)
-    pooled = _ls(offsets, residuals, ones)
-    grid = None if shrink is None or scene is None else torch.tensor(sorted(shrink), dtype=offsets.dtype)
-    pooled_choice = None if grid is None else _nested_multiplier(offsets, residuals, scene, grid)
-    if grid is not None and pooled_choice is None:
-        log.warning("offset_scale: fewer than two training scenes, so no nested choice: the factors are not shrunk")
-    out = torch.empty(bands, offsets.shape[1], dtype=offsets.dtype)
-    for k in range(bands):
-        o, r = offsets[band == k], residuals[band == k]
-        out[k] = _ls(o, r, pooled)
-        if grid is None or pooled_choice is None:
-            continue
-        own = _nested_multiplier(o, r, scene[band == k], grid)
-        out[k] = out[k] * (own if own is not None else pooled_choice)
-    return out

@@ -282,20 +282,16 @@ def check_checkpoint(path: str | Path, key: str = "ckpt_path") -> dict:
     return ckpt
 
 
-def _as_loaded(key: str, shape: tuple[int, ...]) -> tuple[int, ...]:
-    """The shape a checkpoint tensor takes when loaded: the offsets' factors of checkpoints from before the speed
-    bands, (T,), load as one band, (1, T) (OffsetScale._load_from_state_dict)."""
-    return (1, *shape) if key.endswith("offset_scale.factor") and len(shape) == 1 else shape
-
-
 def check_state_fits(ckpt: dict, path: str | Path, model, optional: tuple[str, ...] = ()) -> None:
     """ConfigError when the checkpoint's tensors do not fit `model` (built from the config), naming the first;
     tensors whose names start with one of `optional` may be missing from the checkpoint (they keep their start)."""
+    from mtpp.models.residual import loaded_name, loaded_shape
+
     own = model.state_dict()
-    theirs = ckpt["state_dict"]
+    theirs = {loaded_name(k): v for k, v in ckpt["state_dict"].items()}  # older names as they load
     missing = [k for k in own if k not in theirs and not k.startswith(optional)]
     unexpected = [k for k in theirs if k not in own]
-    wrong = [k for k in own if k in theirs and tuple(own[k].shape) != _as_loaded(k, tuple(theirs[k].shape))]
+    wrong = [k for k in own if k in theirs and tuple(own[k].shape) != loaded_shape(k, tuple(theirs[k].shape))]
     if not (missing or unexpected or wrong):
         return
     if wrong:

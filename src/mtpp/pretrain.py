@@ -23,15 +23,13 @@ from pathlib import Path
 from omegaconf import DictConfig, OmegaConf, open_dict
 
 from mtpp.errors import ConfigError
+from mtpp.models import FINETUNE_ONLY
 
 log = logging.getLogger("mtpp.pretrain")
 COMPLETE = "_COMPLETE"
 AUGMENT_KEYS = ("rotation", "turn_upsampling", "scale", "mirror")  # data keys the pre-training takes from the run
 INHERITED_DATA = ("data.process", *(f"data.{k}" for k in AUGMENT_KEYS))
 OPTIMISER_KEYS = ("model.lr", "model.lr_decay")  # model keys the pre-training may set differently (shapes stay)
-# model keys that belong to the fine-tuning, and their pre-training values: what it freezes, the pre-training
-# trains; the offsets' per-step factors (and their speed bands) start at 1 when it begins (a pre-training has none)
-FINETUNE_ONLY = {"freeze": [], "offset_scale": False, "offset_bands": []}
 
 
 def _compose(overrides: list[str]) -> DictConfig:

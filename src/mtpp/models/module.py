@@ -16,6 +16,7 @@ from mtpp.data.batch import Batch
 from mtpp.errors import ConfigError, NonFiniteLossError
 from mtpp.metrics import LaneAccuracy, displacement_metrics
 from mtpp.models.network import NET_KEYS, ModelOutput, MTPPNet, NetConfig
+from mtpp.models.residual import STARTS_AT_IDENTITY
 
 STAGES = ("train", "val", "test")
 
@@ -36,7 +37,7 @@ class MTPPModule(L.LightningModule):
 
     # tensors a starting checkpoint (init_from) may lack: they start as the identity (model.offset_scale is the
     # fine-tuning's, a pre-training has none)
-    start_at_identity: tuple[str, ...] = ("net.offset_scale.",)
+    start_at_identity: tuple[str, ...] = tuple(f"net.{p}" for p in STARTS_AT_IDENTITY)
 
     def __init__(
         self,
@@ -93,6 +94,7 @@ class MTPPModule(L.LightningModule):
         )
         self.net = MTPPNet(self.net_cfg)
         parts = dict(self.net.named_children())
+        parts.update(parts.pop("residual").named_children())  # the head's parts (offset_scale) are the network's
         for name in freeze:  # fine-tuning: these parts keep their (initial) weights
             if name not in parts:
                 raise ConfigError(f"model.freeze: {name!r} is not a part of the network (parts: {', '.join(parts)})")
@@ -201,12 +203,7 @@ class MTPPModule(L.LightningModule):
         self.logger.experiment.add_figure("val/predictions", fig, global_step=self.global_step, close=True)
 
     def configure_optimizers(self):
-        scale = self.net.offset_scale
-        own = {id(p) for p in scale.parameters()} if scale is not None else set()
-        groups = [{"params": [p for p in self.parameters() if p.requires_grad and id(p) not in own]}]
-        if scale is not None and scale.factor.requires_grad:
-            groups.append({"params": [scale.factor], "lr": self.hparams.get("offset_scale_lr", 1e-2)})
-        groups = [g for g in groups if g["params"]]
+        groups = self.net.residual.param_groups(self.parameters(), self.hparams.get("offset_scale_lr", 1e-2))
         optimizer = torch.optim.Adam(groups, lr=self.hparams.lr)
         scheduler = torch.optim.lr_scheduler.ExponentialLR(optimizer, gamma=self.hparams.lr_decay)
         return {"optimizer": optimizer, "lr_scheduler": {"scheduler": scheduler, "interval": "step"}}

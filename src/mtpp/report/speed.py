@@ -42,18 +42,19 @@ def fold_rows(run: Path) -> np.ndarray:
     dm.prepare_data()
     dm.setup("test")
     model = load_module(ckpt, dm).eval()  # one-line errors for a missing or unfitting checkpoint
+    head = model.net.residual  # the model's own reading of the speed
     rows = []
     with torch.no_grad():
         for b in dm.test_dataloader():
             out = model(b)
             top = out.paths[torch.arange(len(b)), out.probs.argmax(-1)]  # (B, T, 2)
             cv = baseline_paths("cv", b)[:, 0]  # (B, T, 2)
-            step = model.net.last_step(b.features)  # (B, 2) the input's last step, as the model's bands read it
+            step = head.last_step(b.features)  # (B, 2) the input's last step, as the model's bands read it
             unit = step / step.norm(dim=-1, keepdim=True).clamp(min=1e-6)
             rows.append(
                 torch.stack(
                     [
-                        model.net.speed(b.features),
+                        head.speed(b.features),
                         (top[:, -1] - b.future[:, -1]).norm(dim=-1),
                         (cv[:, -1] - b.future[:, -1]).norm(dim=-1),
                         ((top[:, -1] - cv[:, -1]) * unit).sum(-1),
@@ -84,13 +85,11 @@ def speed_table(rows: np.ndarray, bands: tuple[float, ...] = BANDS) -> str:
 
 def fold_factors(run: Path) -> tuple[list[float], np.ndarray] | None:
     """(speed edges in m/s, (bands, T) factors) of the offsets in a fold run's tested checkpoint; None without."""
+    from mtpp.models.residual import saved_factors
+
     metrics = json.loads((run / "metrics.json").read_text())
-    ckpt = torch.load(metrics["ckpt/tested"], map_location="cpu", weights_only=False)
-    factor = ckpt["state_dict"].get("net.offset_scale.factor")
-    if factor is None:
-        return None
-    edges = list(ckpt.get("hyper_parameters", {}).get("offset_bands") or ())
-    return edges, factor.reshape(-1, factor.shape[-1]).double().numpy()
+    saved = saved_factors(torch.load(metrics["ckpt/tested"], map_location="cpu", weights_only=False))
+    return None if saved is None else (saved[0], saved[1].double().numpy())
 
 
 def factor_table(folds: dict[str, tuple[list[float], np.ndarray]], steps_per_s: int = 2) -> str:
