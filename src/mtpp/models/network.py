@@ -46,7 +46,7 @@ class NetConfig:
     )
     prior_power: float = 1.0  # prior=cv: the offsets grow as ((t+1)/T)^power (2: as a constant acceleration's)
     offset_scale: bool = (
-        False  # prior=cv: a learned factor per future step on the offsets (starts at 1, see OffsetScale)
+        False  # prior=cv: a learned factor per future step on the offsets (starts at 1, see models.residual)
     )
     offset_bands: tuple[float, ...] = ()  # m/s; offset_scale: speed edges of bands with factors of their own
 
