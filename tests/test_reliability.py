@@ -11,7 +11,6 @@ import signal
 import subprocess
 import sys
 import textwrap
-import time
 from pathlib import Path
 
 import lightning as L
@@ -28,6 +27,7 @@ from mtpp.errors import TrainingError
 from mtpp.models.module import MTPPModule
 
 ROOT = Path(__file__).resolve().parents[1]
+HERE = Path(__file__).resolve().parent
 TINY_MODEL = {**CONFTEST_TINY_MODEL, "plot_every_n_epochs": 0}
 
 
@@ -54,17 +54,23 @@ def reference_cache(tiny_world, tmp_path_factory) -> Path:
 # ---- cache integrity ------------------------------------------------------------------------------------
 def test_sigkill_during_preprocessing_leaves_nothing_complete(tiny_world, tmp_path, reference_cache):
     cache_dir = tmp_path / "cache"
+    # a deterministic kill: the build SIGKILLs itself right after writing its second array into the temporary
+    # folder (the middle of the write, where an interrupted build must not be taken as complete)
     script = textwrap.dedent(f"""
+        import os, signal
+        import numpy as np
         from mtpp.data.datamodule import MTPPDataModule
+        save, written = np.save, []
+        def save_then_die(*args, **kwargs):
+            save(*args, **kwargs)
+            written.append(args[0])
+            if len(written) == 2:
+                os.kill(os.getpid(), signal.SIGKILL)
+        np.save = save_then_die
         MTPPDataModule(source={source(tiny_world)!r}, cache_dir={str(cache_dir)!r}, process_workers=1).prepare_data()
     """)
-    proc = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    deadline = time.monotonic() + 120
-    while not list(cache_dir.glob(".tmp-*")):  # build_cache has started writing
-        assert proc.poll() is None and time.monotonic() < deadline, "the build ended before it could be killed"
-        time.sleep(0.005)
-    proc.send_signal(signal.SIGKILL)
-    assert proc.wait(timeout=30) == -signal.SIGKILL
+    proc = subprocess.run([sys.executable, "-c", script], capture_output=True, timeout=300)
+    assert proc.returncode == -signal.SIGKILL, proc.stderr.decode()[-2000:]
     folder = cache_dir / reference_cache.name
     assert not is_complete(folder) and not (folder / MARKER).exists()  # nothing taken as complete
     leftovers = list(cache_dir.glob(".tmp-*"))
@@ -176,27 +182,24 @@ def test_killed_training_resumes_from_last_ckpt(tmp_path):
     assert a.returncode == 0, a.stderr[-3000:]
 
     run_b = tmp_path / "B"
-    proc = subprocess.Popen(train_cmd(run_b, data_dir), cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    # killed by its own callback (tests/kill_at_step.py) as step 11 starts: last.ckpt then holds step 10, inside
+    # epoch 1 (8 steps per epoch; last.ckpt is refreshed every 2 steps)
+    kill = ["+callbacks.kill._target_=kill_at_step.KillAtStep", "+callbacks.kill.step=10"]
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [str(HERE), os.environ.get("PYTHONPATH")]))}
+    proc = subprocess.run(train_cmd(run_b, data_dir, *kill), cwd=ROOT, env=env, capture_output=True, timeout=600)
+    assert proc.returncode == -signal.SIGKILL, proc.stderr.decode()[-3000:]
     last = run_b / "checkpoints" / "last.ckpt"
-    deadline, seen, step = time.monotonic() + 300, None, 0
-    while step <= 8:  # last.ckpt is refreshed every 2 steps: kill at once after the first one inside epoch 1
-        assert proc.poll() is None and time.monotonic() < deadline, "run B ended before a checkpoint in epoch 1"
-        if last.exists() and (mtime := last.stat().st_mtime_ns) != seen:
-            try:
-                step = torch.load(last, map_location="cpu", weights_only=False)["global_step"]
-                seen = mtime
-            except Exception:  # caught mid-write: read it again
-                pass
-        if step <= 8:
-            time.sleep(0.01)
-    os.kill(proc.pid, signal.SIGKILL)
-    proc.wait(timeout=30)
     step = torch.load(last, map_location="cpu", weights_only=False)["global_step"]
-    assert 8 < step < 16 and step % 8, step  # killed inside epoch 1 (8 steps per epoch)
+    assert step == 10, step  # killed inside epoch 1 (8 steps per epoch), after its step-10 checkpoint
     assert not (run_b / "metrics.json").exists()
 
     b = subprocess.run(
-        train_cmd(run_b, data_dir, "ckpt_path=last"), cwd=ROOT, capture_output=True, text=True, timeout=600
+        train_cmd(run_b, data_dir, "ckpt_path=last", "callbacks.kill=null"),  # the resume keeps its overrides
+        cwd=ROOT,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=600,
     )
     assert b.returncode == 0, b.stderr[-3000:]
     # Compare the final weights and the test metrics of those final weights, not only metrics.json: train.py tests
