@@ -29,7 +29,7 @@ def scene_inputs(tmp: Path, want: int) -> dict:
     from mtpp.data.samples import ProcessConfig, sample_inputs
     from mtpp.data.smoothing import input_positions
     from mtpp.sources.nusc import NuScenesSource
-    from mtpp.sources.world import generate_world
+    from mtpp.world import generate_world
 
     generate_world(tmp / "world", scenes=1, seed=0)
     scene = next(iter(NuScenesSource(tmp / "world").scenes()))

@@ -18,8 +18,9 @@ from collections import Counter
 
 import numpy as np
 
+from mtpp.data.lane_geometry import LaneSelection
 from mtpp.data.lane_index import LaneIndex
-from mtpp.data.lanes import LaneSelection, select_lanes_with_reason
+from mtpp.data.lanes_reference import select_lanes_with_reason
 
 _LEFT = np.array([[0.0, -1.0], [1.0, 0.0]])  # rotates a direction 90 degrees CCW
 

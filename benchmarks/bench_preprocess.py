@@ -25,7 +25,8 @@ from pathlib import Path
 import numpy as np
 from _timing import load, load_note, ratio_line
 
-from mtpp.data.lanes import resample_lanes, select_lanes_with_reason
+from mtpp.data.lane_geometry import resample_lanes
+from mtpp.data.lanes_reference import select_lanes_with_reason
 from mtpp.data.raster import SceneRaster
 from mtpp.data.samples import (
     ARRAY_FIELDS,
@@ -39,7 +40,7 @@ from mtpp.data.samples import (
     stack_rows,
     track_series,
 )
-from mtpp.data.scene import Scene
+from mtpp.domain import Scene
 
 TRAINVAL_SCENES, KEYFRAMES, VEHICLES = 850, 40, 30  # assumption for the extrapolation (see README)
 
@@ -179,7 +180,7 @@ def main() -> None:
         from mtpp.sources.nusc import NuScenesSource
 
         if args.dataroot is None:
-            from mtpp.sources.world import generate_world
+            from mtpp.world import generate_world
 
             t0 = time.perf_counter()
             summary = generate_world(tmp / "world", scenes=args.scenes, seed=args.seed, version=args.version)

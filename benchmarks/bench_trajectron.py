@@ -23,7 +23,7 @@ def mtpp_parts(overrides: list[str], threads: int | None):
     import torch
     from hydra.utils import instantiate
 
-    from mtpp.baselines.trajectron.samples import compose_data
+    from mtpp.baselines.trajectron.shared_samples import compose_data
 
     if threads:
         torch.set_num_threads(threads)
@@ -41,9 +41,9 @@ def main() -> None:
 
     from mtpp.baselines.trajectron import compat
     from mtpp.baselines.trajectron.config import hyperparams
-    from mtpp.baselines.trajectron.dataset import SampleDataset, SampleIndex
+    from mtpp.baselines.trajectron.dataset import SampleIndex, TrajectronDataset
     from mtpp.baselines.trajectron.fit import build_model, make_optimizer
-    from mtpp.baselines.trajectron.samples import load_samples
+    from mtpp.baselines.trajectron.shared_samples import load_samples
     from mtpp.data.batch import Batch
 
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -74,7 +74,7 @@ def main() -> None:
         return Batch.collate([ds[i] for i in range(min(n, len(ds)))])
 
     def tpp_batch(index, n: int):
-        ds = SampleDataset(index)
+        ds = TrajectronDataset(index)
         return tt.collate([ds[i] for i in range(min(n, len(ds)))])
 
     node = model.node_models_dict[test.node_type]

@@ -50,7 +50,7 @@ NB1 = [
 This notebook walks through the data side of `mtpp`:
 
 1. a **source** (here the synthetic world, written in the real nuScenes format and read with the devkit)
-   yields `mtpp.data.scene.Scene` objects: tracks on a 2 Hz keyframe timeline plus a lane graph;
+   yields `mtpp.domain.Scene` objects: tracks on a 2 Hz keyframe timeline plus a lane graph;
 2. the paper's **lane processing** turns each vehicle at each keyframe into a sample with three candidate
    lanes (direction filter, nearest three lanes, lane extension);
 3. the processed samples are **cached** once and served as typed `Batch`es.

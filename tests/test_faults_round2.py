@@ -35,11 +35,12 @@ from test_faults import (
     write,
 )
 
-from mtpp.config_checks import check_checkpoint, check_config, check_state_fits
+from mtpp.checkpoints import check_checkpoint, check_state_fits
+from mtpp.config_checks import check_config
 from mtpp.data.cache import SampleCache
 from mtpp.data.datamodule import MTPPDataModule
 from mtpp.data.samples import ProcessConfig, process_scene
-from mtpp.data.scene import fill_headings, timeline_slots
+from mtpp.domain import fill_headings, timeline_slots
 from mtpp.errors import ConfigError, DataError, MTPPError
 from mtpp.models.module import MTPPModule
 from mtpp.sources import NuScenesSource
@@ -237,7 +238,7 @@ def test_error_mid_build_leaves_no_temporary(tmp_path):
 
 
 def test_stale_temporaries_of_dead_processes_are_removed(world, tmp_path, tiny_world):
-    from mtpp.sources.world import ensure_world
+    from mtpp.world import ensure_world
 
     dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
     pid = int(dead.stdout)  # a process that has exited
@@ -528,7 +529,7 @@ def test_cli_config_value_and_unknown_group(tmp_path):
 def test_mtpp_world_arguments(tmp_path):
     for args, name in ((["--scenes", "0"], "--scenes"), (["--missing-connectors", "2"], "--missing-connectors")):
         r = subprocess.run(
-            [sys.executable, "-m", "mtpp.sources.world.cli", "--out", str(tmp_path / "w"), *args],
+            [sys.executable, "-m", "mtpp.world.cli", "--out", str(tmp_path / "w"), *args],
             cwd=ROOT,
             capture_output=True,
             text=True,

@@ -136,7 +136,7 @@ def test_pretraining_cache_follows_the_code_that_trains():
 
     names = {f"{p.parent.name}/{p.name}" for p in fingerprint_files()}
     assert {"models/network.py", "data/augment.py", "world/traffic.py", "mtpp/train.py", "mtpp/pretrain.py"} <= names
-    assert not names & {"sources/realism.py", "sources/summary.py", "mtpp/crossval.py", "report/readme.py"}
+    assert not names & {"report/realism.py", "report/summary.py", "mtpp/crossval.py", "report/readme.py"}
 
 
 def test_pretraining_takes_the_runs_processing(data_dir, tmp_path, tiny_config):

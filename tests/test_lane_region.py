@@ -11,8 +11,9 @@ import numpy as np
 import pytest
 import shapely
 
+from mtpp.data.lane_geometry import LaneRegion
 from mtpp.data.lane_index import LaneIndex
-from mtpp.data.lanes import LaneRegion, select_lanes_with_reason
+from mtpp.data.lanes_reference import select_lanes_with_reason
 from mtpp.data.samples import ProcessConfig, process_scene
 from mtpp.errors import ConfigError
 
@@ -193,7 +194,7 @@ def test_real_scenes_keep_more_moving_vehicles():
 
 @pytest.mark.skipif(not REAL.is_dir(), reason="shared ScenarioNet scenes not found")
 def test_mtpp_data_prints_the_moving_drop_counts(capsys):
-    from mtpp.sources.summary import main
+    from mtpp.report.summary import main
 
     main(["--source", "scenarionet", "--dataroot", str(REAL), "--process", "--paper-lanes"])
     out = {line.split()[0]: line.split()[1] for line in capsys.readouterr().out.splitlines()[-12:] if line[:2] == "  "}

@@ -13,8 +13,9 @@ import numpy as np
 import pytest
 import shapely
 
+from mtpp.data.lane_geometry import JOIN_TOL_M, arc_length, resample_polyline
 from mtpp.data.lane_index import LaneIndex
-from mtpp.data.lanes import JOIN_TOL_M, arc_length, resample_polyline, select_lanes_with_reason
+from mtpp.data.lanes_reference import select_lanes_with_reason
 
 _BENCH = Path(__file__).resolve().parents[1] / "benchmarks" / "bench_lanes.py"
 _spec = importlib.util.spec_from_file_location("bench_lanes", _BENCH)

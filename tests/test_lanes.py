@@ -10,13 +10,9 @@ import numpy as np
 import pytest
 import shapely
 
+from mtpp.data.lane_geometry import resample_centerline, resample_lanes
 from mtpp.data.lane_index import LaneIndex
-from mtpp.data.lanes import (
-    resample_centerline,
-    resample_lanes,
-    select_lanes,
-    select_lanes_with_reason,
-)
+from mtpp.data.lanes_reference import select_lanes, select_lanes_with_reason
 from mtpp.errors import ConfigError, DataError
 
 _BENCH = Path(__file__).resolve().parents[1] / "benchmarks" / "bench_lanes.py"

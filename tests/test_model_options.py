@@ -329,7 +329,7 @@ def test_least_squares_factors_per_band_with_the_nested_choice():
 def test_checkpoints_from_before_the_speed_bands_still_fit(tmp_path):
     """A checkpoint with (T,) factors fits a one-band model (init_from, resume: check_state_fits) and loads as
     (1, T); a two-band model refuses it in one line."""
-    from mtpp.config_checks import check_state_fits
+    from mtpp.checkpoints import check_state_fits
 
     old = MTPPModule(map_encoder="lane", prior="cv", offset_scale=True, **TINY)
     state = {k: v.clone() for k, v in old.state_dict().items()}

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from shapely.geometry import Point
 
-from mtpp.data.scene import Scene
+from mtpp.domain import Scene
 from mtpp.errors import DataError
 from mtpp.sources import NuScenesSource
 

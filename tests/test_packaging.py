@@ -93,6 +93,6 @@ def test_installed_package_runs_outside_the_checkout(wheel, tmp_path):
     assert r.returncode == 0, r.stderr[-3000:]
     assert "_target_: mtpp.models.module.MTPPModule" in r.stdout and "map_encoder: map" in r.stdout
     assert "decoding: nar" in r.stdout and "_target_: mtpp.data.datamodule.MTPPDataModule" in r.stdout
-    r = script("mtpp-world", "mtpp.sources.world.cli", "--help")
+    r = script("mtpp-world", "mtpp.world.cli", "--help")
     assert r.returncode == 0 and "usage: mtpp-world" in r.stdout, r.stderr[-3000:]
     assert not list(elsewhere.iterdir())  # --cfg job writes no run folder

@@ -14,10 +14,10 @@ from torch.utils.data import DataLoader
 from mtpp.data.batch import Batch
 from mtpp.data.cache import SampleCache, build_cache
 from mtpp.data.dataset import SampleDataset
-from mtpp.data.lanes import OFF_LANE
+from mtpp.data.lane_geometry import OFF_LANE
 from mtpp.data.samples import ProcessConfig, scene_bounds
-from mtpp.data.scene import LaneGraph, Scene, Track
 from mtpp.data.smoothing import filter_track
+from mtpp.domain import LaneGraph, Scene, Track
 from mtpp.errors import ConfigError
 from mtpp.models import MTPPModule
 from mtpp.predictor import HISTORY_NOT_FINITE, HISTORY_TOO_SHORT, Predictor

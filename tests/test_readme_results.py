@@ -7,8 +7,8 @@ from pathlib import Path
 
 import pytest
 
-from mtpp.cli import summary_table
 from mtpp.report import readme
+from mtpp.report.text import summary_table
 
 
 def _metrics(scale: float) -> dict:

@@ -12,10 +12,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from mtpp.data.scene import LaneGraph, Scene, Track
-from mtpp.sources import realism
+from mtpp.domain import LaneGraph, Scene, Track
+from mtpp.report import realism
 from mtpp.sources.nusc import NuScenesSource
-from mtpp.sources.world import generate_world
+from mtpp.world import generate_world
 
 REAL = Path(__file__).resolve().parents[2] / "shared" / "data" / "nuscenes-mini-scenarionet"
 T = 20  # keyframes of the hand-built scene: 20 - 16 = 4 windows per full track
@@ -108,7 +108,7 @@ def test_world_parked_boxes_are_fixed(tmp_path):
 
 def _cli(*args: str, cwd: Path) -> subprocess.CompletedProcess:
     return subprocess.run(
-        [sys.executable, "-m", "mtpp.sources.realism", *args], cwd=cwd, capture_output=True, text=True, timeout=300
+        [sys.executable, "-m", "mtpp.report.realism", *args], cwd=cwd, capture_output=True, text=True, timeout=300
     )
 
 

@@ -11,8 +11,8 @@ from mtpp.data.augment import rotation_angle, upsample_indices
 from mtpp.data.cache import SampleCache, build_cache, cache_key, is_complete
 from mtpp.data.dataset import SampleDataset, motion_features
 from mtpp.data.samples import ProcessConfig, heading_change, lane_label, polyline_distance, process_scene, rotate
-from mtpp.data.scene import LaneGraph, Scene, Track
 from mtpp.data.split import challenge_split, random_split
+from mtpp.domain import LaneGraph, Scene, Track
 
 
 def straight_scene(name: str = "scene-0001", T: int = 40) -> Scene:

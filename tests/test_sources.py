@@ -1,20 +1,17 @@
-"""The Source protocol, `mtpp-data` built from the Hydra data configs, and the one-way imports between
-mtpp.data and mtpp.sources."""
+"""The Source protocol and `mtpp-data` built from the Hydra data configs (the one-way imports between mtpp.data
+and mtpp.sources: tests/test_imports.py)."""
 
 from __future__ import annotations
 
-import ast
 from collections.abc import Sized
-from pathlib import Path
 
 import pytest
 
 from mtpp.data.datamodule import MTPPDataModule
+from mtpp.domain import Source
 from mtpp.errors import DataError
-from mtpp.sources import NuScenesSource, Source
-from mtpp.sources.summary import build_source, main
-
-SRC = Path(__file__).resolve().parents[1] / "src" / "mtpp"
+from mtpp.report.summary import build_source, main
+from mtpp.sources import NuScenesSource
 
 
 def test_sources_satisfy_the_protocol(tiny_world):
@@ -47,17 +44,3 @@ def test_datamodule_refuses_what_is_not_a_source(tmp_path):
     dm = MTPPDataModule(source={"_target_": "builtins.dict"}, cache_dir=str(tmp_path))
     with pytest.raises(DataError, match="data.source._target_=builtins.dict: not a data source"):
         dm.prepare_data()
-
-
-def imports(path: Path) -> set[str]:
-    tree = ast.parse(path.read_text())
-    return {n.module for n in ast.walk(tree) if isinstance(n, ast.ImportFrom) and n.module} | {
-        a.name for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names
-    }
-
-
-def test_data_imports_no_source_but_the_protocol():
-    """Sources produce Scenes (mtpp.data.scene); mtpp.data reads only the Source protocol, never an adapter."""
-    for path in sorted((SRC / "data").glob("*.py")):
-        wrong = {m for m in imports(path) if m.startswith("mtpp.sources") and m != "mtpp.sources.base"}
-        assert not wrong, f"{path.name} imports {wrong}"

@@ -14,8 +14,8 @@ from mtpp.baselines.trajectron import compat
 from mtpp.baselines.trajectron.config import DT, VEHICLE_COLUMNS
 from mtpp.baselines.trajectron.convert import sample_keys, scene_arrays, vehicle_state
 from mtpp.baselines.trajectron.external import load_external_predictions, write_predictions
-from mtpp.data.scene import LaneGraph, Scene, Track
 from mtpp.data.smoothing import filter_track
+from mtpp.domain import LaneGraph, Scene, Track
 from mtpp.errors import DataError
 
 COL = {c: i for i, c in enumerate(VEHICLE_COLUMNS)}

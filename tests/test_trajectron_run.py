@@ -27,7 +27,7 @@ def data(tiny_world, tmp_path_factory):
     """Data overrides for the 3-scene tiny world (1 train, 1 val, 1 test scene), its MTPP samples and DataModule."""
     from hydra.utils import instantiate
 
-    from mtpp.baselines.trajectron.samples import compose_data, load_samples
+    from mtpp.baselines.trajectron.shared_samples import compose_data, load_samples
 
     base = [
         f"paths.data_dir={tmp_path_factory.mktemp('data')}",

@@ -9,10 +9,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from mtpp.sources.world import MAP_NAMES, ensure_world, generate_world
-from mtpp.sources.world.roads import build_town
-from mtpp.sources.world.traffic import Behaviour, simulate_scene
-from mtpp.sources.world.writer import CANVAS
+from mtpp.world import MAP_NAMES, ensure_world, generate_world
+from mtpp.world.roads import build_town
+from mtpp.world.traffic import Behaviour, simulate_scene
+from mtpp.world.writer import CANVAS
 
 
 @pytest.fixture(scope="module")
@@ -232,7 +232,7 @@ def test_block_length_sets_the_street_grid():
 
 
 def test_new_knobs_at_their_defaults_keep_the_world_key(tmp_path):
-    from mtpp.sources.world import world_folder
+    from mtpp.world import world_folder
 
     base = world_folder(tmp_path, scenes=2)
     assert world_folder(tmp_path, scenes=2, block=[115.0, 165.0], ego_driving=0.0) == base

@@ -1,6 +1,6 @@
 """mtpp: Multi-modal Transformer Path Prediction, as a Lightning/Hydra experiment framework."""
 
-__version__ = "0.1.0"
+from mtpp._version import __version__ as __version__
 
 
 def __getattr__(name: str):

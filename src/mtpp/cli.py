@@ -1,8 +1,7 @@
-"""Shared CLI plumbing: the conf/ location, one-line errors with exit code 2, metric tables."""
+"""Shared CLI plumbing: the conf/ location, one-line errors with exit code 2, the code a result came from."""
 
 from __future__ import annotations
 
-import json
 import logging
 import os
 import shutil
@@ -16,7 +15,6 @@ from typing import NoReturn
 from hydra.errors import InstantiationException
 
 from mtpp.errors import MTPPError
-from mtpp.fsutil import atomic_write
 
 # The configs: mtpp/conf/ inside an installed wheel (setup.py copies conf/ there), else the checkout's conf/.
 _PACKAGE_CONF, _CHECKOUT_CONF = Path(__file__).resolve().parent / "conf", Path(__file__).resolve().parents[2] / "conf"
@@ -109,32 +107,6 @@ def _check_creatable(key: str, folder: Path) -> None:
         os.unlink(probe)
     except OSError as e:
         fail(f"{key}={folder}: cannot create or write the folder ({e.strerror or e}: {e.filename or folder})")
-
-
-def write_json_atomic(path: Path, obj: dict) -> None:
-    atomic_write(path, lambda f: json.dump(obj, f, indent=1, sort_keys=True))
-
-
-def metric_table(rows: dict[str, dict[str, float]], prefix: str = "test/") -> str:
-    """Markdown table: one row per method, ADE and FDE at 1-6 s as columns."""
-    from mtpp.metrics import HORIZONS_S  # torch, only when printing
-
-    cols = [f"ADE_{t}s" for t in HORIZONS_S] + [f"FDE_{t}s" for t in HORIZONS_S]
-    lines = ["| method | " + " | ".join(cols) + " |", "|---|" + "---|" * len(cols)]
-    for name, m in rows.items():
-        vals = [m.get(prefix + c, float("nan")) for c in cols]
-        lines.append(f"| {name} | " + " | ".join(f"{v:.2f}" for v in vals) + " |")
-    return "\n".join(lines)
-
-
-def summary_table(metrics: dict[str, float], baseline_rows=()) -> str:
-    """The table train.py prints after testing: MTPP, then each baseline scored on the same batches."""
-    rows = {"MTPP": metrics}
-    for name in baseline_rows or []:
-        rows[str(name).upper()] = {
-            k.split(f"baseline/{name}/", 1)[1]: v for k, v in metrics.items() if k.startswith(f"baseline/{name}/")
-        }
-    return metric_table(rows)
 
 
 def provenance() -> dict:

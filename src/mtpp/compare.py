@@ -21,8 +21,9 @@ import numpy as np
 import torch
 from omegaconf import DictConfig, OmegaConf
 
-from mtpp.cli import CONF_DIR, provenance, run_guarded, write_json_atomic
+from mtpp.cli import CONF_DIR, provenance, run_guarded
 from mtpp.errors import ConfigError, DataError
+from mtpp.fsutil import write_json_atomic
 from mtpp.metrics import HORIZONS_S as HORIZONS
 from mtpp.metrics import STEPS_PER_SECOND, displacement_metrics
 from mtpp.metrics.offroad import OffRoadRate, offroad_flags

@@ -1,5 +1,6 @@
 """Checks of the composed config, before anything is built: every numeric knob against its allowed range
-(a `ConfigError` naming the key and the range), and checkpoint files (`ConfigError`/`DataError` naming the file).
+(a `ConfigError` naming the key and the range), and the sizes the model shares with the data (checkpoint files
+are checked in `mtpp.checkpoints`).
 
 A rule is one row of `RANGES`: key -> (kind, low, high), where kind is "int" or "float", low/high are
 inclusive bounds (None = open), and a "(" prefix on the kind makes the low bound exclusive (> low).
@@ -9,11 +10,10 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping
-from pathlib import Path
 
 from omegaconf import DictConfig, ListConfig, OmegaConf
 
-from mtpp.errors import ConfigError, DataError
+from mtpp.errors import ConfigError
 
 INT, FLOAT, POS_FLOAT = "int", "float", "(float"  # POS_FLOAT: > low
 RANGES: dict[str, tuple[str, float | None, float | None]] = {
@@ -165,32 +165,10 @@ def check_config(cfg: DictConfig, task: str = "train") -> None:
     if OmegaConf.select(cfg, "data._target_", default="").endswith("MTPPDataModule") and str(
         OmegaConf.select(cfg, "data.source._target_", default="")
     ).endswith("SyntheticSource"):
-        from mtpp.sources.world import check_world_params
+        from mtpp.world import check_world_params
 
         world = OmegaConf.select(cfg, "world", default=None)
         check_world_params(OmegaConf.to_container(world, resolve=True) if world is not None else {})
-
-
-# data.process keys that change what a trained model is fed: the same sample gets other inputs with another
-# value. The other keys choose which samples exist (on_lane_distance), how turns are counted or what the
-# inputs are scored against (target). The raster keys count for map_encoder=map only.
-INPUT_KEYS = (
-    "history_steps",
-    "future_steps",
-    "frame",
-    "smoothing",
-    "smoothing_kwargs",
-    "max_angle_deg",
-    "points_ahead",
-    "spacing",
-    "lane_radius",
-    "extension",
-    "max_join_distance",
-    "max_join_angle_deg",
-    "min_side_offset",
-    "min_direction_speed",
-)
-RASTER_KEYS = ("raster_size", "raster_extent", "raster_resolution")
 
 
 def shared_size_errors(model, process) -> list[str]:
@@ -230,85 +208,3 @@ def shared_size_errors(model, process) -> list[str]:
             f"model.num_paths={model['num_paths']} but model=lane predicts one path per candidate lane ({NUM_LANES})"
         )
     return out
-
-
-def input_differences(trained, given, map_encoder: str) -> list[str]:
-    """`key=trained value (given value)` for each data.process key in which `given` feeds a model trained on
-    `trained` other inputs (INPUT_KEYS, plus RASTER_KEYS for map_encoder=map). Both are ProcessConfig dicts."""
-    keys = INPUT_KEYS + (RASTER_KEYS if map_encoder == "map" else ())
-    return [f"{k}={trained.get(k)!r} (here {given.get(k)!r})" for k in keys if trained.get(k) != given.get(k)]
-
-
-def check_trained_processing(hp, process, where: str) -> None:
-    """ConfigError naming `where` when data processed as `process` (data.process keys) would feed the model of
-    hyper-parameters `hp` other inputs than it was trained on (`hp["process"]`, when the checkpoint has it) or
-    inputs of other sizes."""
-    from mtpp.data.samples import ProcessConfig
-
-    given = ProcessConfig(**process).to_dict()
-    if hp.get("process") is not None:
-        diff = input_differences(ProcessConfig(**hp["process"]).to_dict(), given, hp.get("map_encoder", "lane"))
-        if diff:
-            raise ConfigError(
-                f"{where}: the model was trained on data processed with {', '.join(diff)}: another "
-                f"value changes its inputs; keep the checkpoint's processing"
-            )
-    problems = shared_size_errors(hp, given)
-    if problems:
-        raise ConfigError(f"{where}: {problems[0]}")
-
-
-def check_checkpoint(path: str | Path, key: str = "ckpt_path") -> dict:
-    """Load the checkpoint file `path` (the value of config key `key`) on the CPU; one-line errors for a missing
-    file, a folder, a truncated file or a file that is not a Lightning checkpoint. Returns the loaded dict."""
-    import torch
-
-    p = Path(path)
-    if not p.exists():
-        raise ConfigError(f"{key}={path}: no such checkpoint file")
-    if p.is_dir():
-        found = sorted(q.name for q in p.rglob("*.ckpt"))[:3]
-        hint = f" (it holds {', '.join(found)})" if found else ""
-        raise ConfigError(f"{key}={path}: is a folder, not a checkpoint file{hint}")
-    try:
-        ckpt = torch.load(p, map_location="cpu", weights_only=False)
-    except Exception as e:  # truncated zip, not a torch file at all, unpickling errors
-        msg = str(e).splitlines()[0] if str(e) else ""
-        raise DataError(
-            f"{p}: not a readable checkpoint, truncated or of another format ({type(e).__name__}: {msg[:200]})"
-        ) from None
-    if not isinstance(ckpt, dict) or "state_dict" not in ckpt:
-        raise DataError(f"{p}: not a Lightning checkpoint (no 'state_dict')")
-    return ckpt
-
-
-def _as_loaded(key: str, shape: tuple[int, ...]) -> tuple[int, ...]:
-    """The shape a checkpoint tensor takes when loaded: the offsets' factors of checkpoints from before the speed
-    bands, (T,), load as one band, (1, T) (OffsetScale._load_from_state_dict)."""
-    return (1, *shape) if key.endswith("offset_scale.factor") and len(shape) == 1 else shape
-
-
-def check_state_fits(ckpt: dict, path: str | Path, model, optional: tuple[str, ...] = ()) -> None:
-    """ConfigError when the checkpoint's tensors do not fit `model` (built from the config), naming the first;
-    tensors whose names start with one of `optional` may be missing from the checkpoint (they keep their start)."""
-    own = model.state_dict()
-    theirs = ckpt["state_dict"]
-    missing = [k for k in own if k not in theirs and not k.startswith(optional)]
-    unexpected = [k for k in theirs if k not in own]
-    wrong = [k for k in own if k in theirs and tuple(own[k].shape) != _as_loaded(k, tuple(theirs[k].shape))]
-    if not (missing or unexpected or wrong):
-        return
-    if wrong:
-        k = wrong[0]
-        detail = (
-            f"{len(wrong)} tensors differ in shape, e.g. {k}: checkpoint {tuple(theirs[k].shape)}, "
-            f"config {tuple(own[k].shape)}"
-        )
-    else:
-        detail = f"{len(missing)} tensors missing, {len(unexpected)} unexpected (e.g. {(missing or unexpected)[0]})"
-    hp = ckpt.get("hyper_parameters") or {}
-    shown = {k: hp[k] for k in ("map_encoder", "d_model", "encoder_layers", "decoder_layers", "heads") if k in hp}
-    raise ConfigError(
-        f"{path}: the checkpoint does not fit the model config: {detail}; use the model settings it "
-        f"was trained with ({shown})"
-    )

@@ -17,13 +17,13 @@ import numpy as np
 import torch
 from torch import nn
 
-from mtpp.config_checks import check_trained_processing
+from mtpp.checkpoints import check_trained_processing
 from mtpp.data.dataset import motion_features
 from mtpp.data.lane_index import LaneIndex
 from mtpp.data.raster import SceneRaster
 from mtpp.data.samples import ProcessConfig, frame_inputs, frame_to_world, sample_inputs
-from mtpp.data.scene import NUSC_DT
 from mtpp.data.smoothing import input_positions
+from mtpp.domain import NUSC_DT
 from mtpp.errors import ConfigError, DataError
 from mtpp.models.module import MTPPModule
 from mtpp.models.network import MTPPNet
@@ -118,7 +118,7 @@ class Predictor:
     ) -> None:
         """The processing is the checkpoint's (`module.hparams.process`); `process` (a ProcessConfig, or a dict of
         some of its fields) and keyword arguments override fields of it that do not change the model's inputs
-        (on_lane_distance, ...). Overriding one that does (config_checks.INPUT_KEYS) is a ConfigError."""
+        (on_lane_distance, ...). Overriding one that does (mtpp.checkpoints.INPUT_KEYS) is a ConfigError."""
         hp = module.hparams
         trained = hp.get("process")
         base = ProcessConfig(**trained) if trained is not None else ProcessConfig()

@@ -98,9 +98,9 @@ def fingerprint_files() -> list[Path]:
     """The source that decides what a pre-training learns (models, data, the world generator, training); a commit
     elsewhere (docs, reports such as the realism and data summaries, other baselines) keeps the cache."""
     root = Path(__file__).resolve().parent
-    reports = {root / "sources" / "realism.py", root / "sources" / "summary.py"}  # read data, never make it
     code = {*root.glob("models/*.py"), *root.glob("data/*.py"), *root.glob("sources/**/*.py")}
-    return sorted(code - reports | {root / "train.py", root / "pretrain.py"})
+    code |= {*root.glob("world/**/*.py"), root / "domain.py"}  # the generator; the scene model (was in data/)
+    return sorted(code | {root / "train.py", root / "pretrain.py"})
 
 
 def code_fingerprint() -> str:
@@ -116,7 +116,7 @@ def pretrain_key(pre: DictConfig) -> str:
 
 def pretrained_checkpoint(cfg: DictConfig) -> tuple[str, dict]:
     """(best checkpoint of the pre-training, metrics.json entries about it); trains it unless cached."""
-    from mtpp.cli import write_json_atomic
+    from mtpp.fsutil import write_json_atomic
     from mtpp.train import train
 
     pre = pretrain_config(cfg)

@@ -12,9 +12,12 @@ from hydra.core.hydra_config import HydraConfig
 from hydra.utils import instantiate
 from omegaconf import DictConfig
 
-from mtpp.cli import CONF_DIR, check_group_options, provenance, run_guarded, summary_table, write_json_atomic
-from mtpp.config_checks import check_checkpoint, check_config, check_state_fits
+from mtpp.checkpoints import check_checkpoint, check_state_fits
+from mtpp.cli import CONF_DIR, check_group_options, provenance, run_guarded
+from mtpp.config_checks import check_config
 from mtpp.errors import ConfigError
+from mtpp.fsutil import write_json_atomic
+from mtpp.report.text import summary_table
 
 log = logging.getLogger("mtpp.train")
 

@@ -20,7 +20,6 @@ import hashlib
 import json
 import logging
 import os
-import shutil
 from collections import Counter
 from collections.abc import Iterable
 from multiprocessing import get_context
@@ -30,11 +29,11 @@ import numpy as np
 import shapely
 from tqdm.auto import tqdm
 
-from mtpp import __version__
+from mtpp._version import __version__
 from mtpp.data.samples import ARRAY_FIELDS, ProcessConfig, process_scene
-from mtpp.data.scene import Scene
+from mtpp.domain import Scene
 from mtpp.errors import DataError
-from mtpp.fsutil import remove_stale_temporaries
+from mtpp.fsutil import build_folder_atomically
 
 log = logging.getLogger(__name__)
 
@@ -125,35 +124,27 @@ def build_cache(
     folder = Path(folder)
     if is_complete(folder) and not force:
         return folder
-    try:
-        folder.parent.mkdir(parents=True, exist_ok=True)
-        tmp = folder.parent / f".tmp-{folder.name}-{os.getpid()}"
-        remove_stale_temporaries(folder.parent, ".tmp-*-*")
-        shutil.rmtree(tmp, ignore_errors=True)
-        tmp.mkdir()
-    except OSError as e:
-        raise DataError(
-            f"{e.filename or folder.parent}: cannot write the cache ({e.strerror or e}); "
-            f"set paths.cache_dir to a writable folder"
-        ) from e
-    try:
-        _build_into(tmp, scenes, cfg, source=source, num_workers=num_workers, total=total, inputs=inputs)
-        if is_complete(folder) and not force:  # a parallel job (sweep launcher) finished the same cache first:
-            shutil.rmtree(tmp, ignore_errors=True)  # never delete a complete cache another job may be reading
-            return folder
-        if folder.exists():  # an incomplete leftover from an interrupted run, or a stale cache
-            shutil.rmtree(folder)
-        os.replace(tmp, folder)
-    except OSError as e:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise DataError(
+
+    def error(e: OSError, preparing: bool) -> DataError:
+        if preparing:
+            return DataError(
+                f"{e.filename or folder.parent}: cannot write the cache ({e.strerror or e}); "
+                f"set paths.cache_dir to a writable folder"
+            )
+        return DataError(
             f"{e.filename or tmp}: cannot write the cache ({e.strerror or e}); free disk space or "
             f"set paths.cache_dir to a writable folder"
-        ) from e
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
-    return folder
+        )
+
+    tmp = folder.parent / f".tmp-{folder.name}-{os.getpid()}"
+    return build_folder_atomically(
+        folder,
+        tmp,
+        lambda into: _build_into(into, scenes, cfg, source=source, num_workers=num_workers, total=total, inputs=inputs),
+        stale=".tmp-*-*",
+        done=lambda f: is_complete(f) and not force,  # a parallel job (sweep launcher) finished the same cache first
+        error=error,
+    )
 
 
 def _build_into(

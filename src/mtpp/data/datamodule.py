@@ -21,8 +21,8 @@ from mtpp.data.dataset import SampleDataset
 from mtpp.data.sampler import ResumableDataLoader, ResumableShuffleSampler
 from mtpp.data.samples import ProcessConfig
 from mtpp.data.split import make_split
+from mtpp.domain import Source
 from mtpp.errors import ConfigError, DataError
-from mtpp.sources.base import Source
 
 log = logging.getLogger(__name__)
 
@@ -112,7 +112,7 @@ class MTPPDataModule(L.LightningDataModule):
         if not isinstance(source, Source):
             raise DataError(
                 f"data.source._target_={self.source_cfg.get('_target_')}: not a data source (it has no "
-                f"scenes() method; see mtpp.sources.base.Source)"
+                f"scenes() method; see mtpp.domain.Source)"
             )
         total = len(source) if isinstance(source, Sized) else None
         inputs = input_fingerprint(self.source_cfg)  # after instantiating: the synthetic world exists now

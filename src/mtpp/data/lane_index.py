@@ -1,7 +1,7 @@
 """Fast path for lane selection: a map's lanes resampled once into flat numpy arrays.
 
-`LaneIndex.select` gives the same result as `mtpp.data.lanes.select_lanes_with_reason` on
-`LaneIndex.resampled` (same lanes, bit-identical points, same reasons). Per agent it is vectorised over
+`LaneIndex.select` gives the same result as the slow reference `mtpp.data.lanes_reference.select_lanes_with_reason`
+on `LaneIndex.resampled` (same lanes, bit-identical points, same reasons). Per agent it is vectorised over
 the lanes whose bounding box reaches the agent; a lane's extension from a given start point depends
 only on the map, so it is computed once (per parameter set) and memoised. The on-lane test of
 `on_lane="region"` is the same `LaneRegion` object for both.
@@ -14,7 +14,7 @@ from collections.abc import Mapping, Sequence
 
 import numpy as np
 
-from mtpp.data.lanes import (
+from mtpp.data.lane_geometry import (
     EXTENSION_FAILED,
     LANE_SPACING_M,
     MAX_EXTENSION_STEPS,
@@ -171,7 +171,7 @@ class LaneIndex:
     ) -> tuple[np.ndarray, tuple[str, ...]] | None:
         """Lane `lane` from its point a on, stitched until long enough and resampled to n_points exactly
         `spacing` apart along the polyline: ((n, 2), lane ids) or None; memoised. Without `backtrack` the
-        first candidate not yet stitched is final; with it, depth first (as `lanes._extend`)."""
+        first candidate not yet stitched is final; with it, depth first (as `lanes_reference._extend`)."""
         key = (lane, a, n_points, extension, max_join, backtrack, join_cos)
         if key in self._ext_cache:
             return self._ext_cache[key]

@@ -18,8 +18,8 @@ import numpy as np
 
 from mtpp.data.lane_index import LaneIndex
 from mtpp.data.raster import SceneRaster
-from mtpp.data.scene import Scene
 from mtpp.data.smoothing import INPUT_MODES, input_positions, smooth_track
+from mtpp.domain import Scene
 
 TARGET_MODES = ("raw", "smoothed")
 MOVING_REPORT_M = 3.0  # m over the 6 s future: a "moving" candidate in the report's *_moving_* counts

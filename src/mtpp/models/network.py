@@ -8,7 +8,7 @@ from dataclasses import dataclass, fields, replace
 import torch
 from torch import nn
 
-from mtpp.data.scene import NUSC_DT
+from mtpp.domain import NUSC_DT
 from mtpp.models.decoders import MotionDecoder
 from mtpp.models.encoders import MotionEncoder
 from mtpp.models.layers import MLP

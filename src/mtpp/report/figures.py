@@ -21,10 +21,10 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from mtpp.config_checks import check_trained_processing  # noqa: E402
+from mtpp.checkpoints import check_trained_processing  # noqa: E402
 from mtpp.data.cache import SampleCache  # noqa: E402
+from mtpp.data.lane_geometry import cos_limit, direction_ok, point_dist2, virtual_point  # noqa: E402
 from mtpp.data.lane_index import LaneIndex  # noqa: E402
-from mtpp.data.lanes import cos_limit, direction_ok, point_dist2, virtual_point  # noqa: E402
 from mtpp.data.samples import ProcessConfig, frame_to_world, sample_inputs, track_series  # noqa: E402
 from mtpp.errors import DataError  # noqa: E402
 from mtpp.predictions import Pred, baseline_predictions, by_row, load_predictions, predictions_of  # noqa: E402

@@ -18,10 +18,10 @@ import sys
 from dataclasses import dataclass
 from pathlib import Path
 
-from mtpp.cli import summary_table
 from mtpp.crossval import LABELS
+from mtpp.report.realism import table as realism_table
+from mtpp.report.text import summary_table
 from mtpp.report.trajectron import budget_lines
-from mtpp.sources.realism import table as realism_table
 
 ROOT = Path("outputs/results")
 REAL = "../shared/data/nuscenes-mini-scenarionet"
@@ -65,7 +65,7 @@ TPP_LOSO = (
 STEPS = (
     Step(
         "realism",
-        ("python", "-m", "mtpp.sources.realism", "default", f"real={REAL}", "--json", f"{ROOT}/realism/realism.json"),
+        ("python", "-m", "mtpp.report.realism", "default", f"real={REAL}", "--json", f"{ROOT}/realism/realism.json"),
         hydra=False,
     ),
     Step("main", ("python", "train.py", "experiment=quick")),

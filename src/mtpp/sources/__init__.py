@@ -1,8 +1,7 @@
 """Data sources: adapters from raw datasets (nuScenes devkit, ScenarioNet, the synthetic world) to the
-internal `mtpp.data.scene.Scene` model, each satisfying `Source` (mtpp.sources.base)."""
+internal `mtpp.domain.Scene` model, each satisfying `mtpp.domain.Source`."""
 
-from mtpp.sources.base import Source
 from mtpp.sources.nusc import NuScenesSource
 from mtpp.sources.scenarionet import ScenarioNetSource
 
-__all__ = ["Source", "NuScenesSource", "ScenarioNetSource"]
+__all__ = ["NuScenesSource", "ScenarioNetSource"]

@@ -1,5 +1,5 @@
 """nuScenes source: reads scenes through the real devkit (`NuScenes` tables, `NuScenesMap` expansion) into
-the internal `mtpp.data.scene.Scene` model. Any malformed input raises a one-line `DataError` naming the file.
+the internal `mtpp.domain.Scene` model. Any malformed input raises a one-line `DataError` naming the file.
 
 Rules, stated once:
 - Tables must load with the devkit, hold unique tokens, and every scene must reference an existing log.
@@ -8,12 +8,12 @@ Rules, stated once:
 - A scene's timeline is its `sample` records (by `scene_token`) sorted by timestamp; tracks are built from
   the annotations of those samples by `instance_token`. The `prev`/`next` pointers are not trusted: a
   broken chain only logs a warning.
-- The timeline is checked against the 2 Hz keyframe rate (`mtpp.data.scene.timeline_slots`): missing
+- The timeline is checked against the 2 Hz keyframe rate (`mtpp.domain.timeline_slots`): missing
   keyframes become empty slots, off-rate keyframes are dropped, a jump of more than 10 s (a sample moved to
   another scene) cuts the timeline; all counted in `Scene.counts` and warned about.
 - A non-finite (NaN/inf/null) translation stays `valid` with NaN xy, so the sample stage counts it as
   `points_not_finite`. A NaN/inf or all-zero rotation quaternion is an invalid heading: counted, replaced by
-  the past displacement direction (`mtpp.data.scene.fill_headings`), warned about.
+  the past displacement direction (`mtpp.domain.fill_headings`), warned about.
 - Lanes whose centreline has fewer than 2 distinct points, or whose `arcline_path_3` list is empty, stay in
   the lane graph without links (placed by their polygon), so the lane stage counts them as `lanes_unusable`.
 - Lane and lane-connector polygons (`lane_polygons`, on by default) go into `LaneGraph.polygons`: the lane
@@ -35,7 +35,7 @@ import numpy as np
 from shapely.geometry import box
 from shapely.ops import unary_union
 
-from mtpp.data.scene import NUSC_DT, LaneGraph, Scene, Track, fill_headings, regular_timestamps, timeline_slots
+from mtpp.domain import NUSC_DT, LaneGraph, Scene, Track, fill_headings, regular_timestamps, timeline_slots
 from mtpp.errors import DataError
 
 log = logging.getLogger(__name__)

@@ -8,11 +8,11 @@ Rules, stated once:
   builtins (dict, list, str, numbers, ...) and numpy arrays, dtypes and scalars. Anything else (a class, a
   function such as `os.system` behind a `__reduce__`) is refused with a `DataError` naming the file and the
   type, before any of it runs. Still, only read ScenarioNet data from a source you trust.
-- Timeline: `metadata.ts` is checked against `sample_rate` (`mtpp.data.scene.timeline_slots`): missing steps
+- Timeline: `metadata.ts` is checked against `sample_rate` (`mtpp.domain.timeline_slots`): missing steps
   become invalid steps, off-rate steps are dropped, a jump of more than 10 s cuts the timeline (the longest
   part is kept); counted in `Scene.counts` and warned about.
 - Headings: a NaN/inf heading at a valid step is replaced by the past displacement direction
-  (`mtpp.data.scene.fill_headings`), counted and warned about.
+  (`mtpp.domain.fill_headings`), counted and warned about.
 - Tracks: every object becomes a `Track` (cones and barriers too; later stages filter on category).
   Positions/headings at invalid steps are set to NaN (the pickle stores zeros there). Tracks with no
   valid keyframe are dropped. The category is the nuScenes name in `tracks[id].metadata.type`, else the
@@ -49,7 +49,7 @@ import numpy as np
 import shapely
 from scipy.spatial import cKDTree
 
-from mtpp.data.scene import (
+from mtpp.domain import (
     EGO_CATEGORY,
     NUSC_DT,
     LaneGraph,

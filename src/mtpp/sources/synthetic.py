@@ -6,7 +6,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from mtpp.sources.nusc import NuScenesSource
-from mtpp.sources.world import COMPLETE_MARKER, ensure_world, world_folder
+from mtpp.world import COMPLETE_MARKER, ensure_world, world_folder
 
 
 class SyntheticSource(NuScenesSource):

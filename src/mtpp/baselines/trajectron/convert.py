@@ -1,4 +1,4 @@
-"""Our `mtpp.data.scene.Scene` -> Trajectron++ `Environment` / `Scene` / `Node`, at dt 0.5 s.
+"""Our `mtpp.domain.Scene` -> Trajectron++ `Environment` / `Scene` / `Node`, at dt 0.5 s.
 
 Two layers. The first is plain numpy (no `trajectron` import, tested on its own):
 
@@ -40,8 +40,8 @@ from mtpp.baselines.trajectron.config import (
     VEHICLE_COLUMNS,
     standardization,
 )
-from mtpp.data.scene import EGO_CATEGORY, Scene
 from mtpp.data.smoothing import input_positions, valid_segments
+from mtpp.domain import EGO_CATEGORY, Scene
 
 STATIONARY_PATH_M = 1.0  # process_data.py: path length below this -> "not moving"
 HEADING_MIN_SPEED = 1.0  # m/s, process_data.py: heading x/y only where |v| > 1

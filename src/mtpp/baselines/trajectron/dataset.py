@@ -3,8 +3,8 @@
 `SampleIndex` converts the scenes holding the samples (every vehicle becomes a node, so every sample keeps all its
 neighbours), finds each sample's node and builds the package's own batch element with `get_node_timestep_data`
 (history, neighbours, edge masks), then replaces its future by the sample's target: MTPP's cache future (raw
-annotations by default), in the scene's local frame. `SampleDataset` is the torch Dataset over such an index, with
-the official 15° rotation augmentation drawn per (seed, epoch, item) so that a resumed run sees the same batches.
+annotations by default), in the scene's local frame. `TrajectronDataset` is the torch Dataset over such an index,
+with the official 15° rotation augmentation drawn per (seed, epoch, item) so that a resumed run sees the same batches.
 The official node frequency multiplier (curvature-based, `node_freq_mult_train`) is an option, off by default.
 """
 
@@ -17,7 +17,7 @@ import torch
 
 from mtpp.baselines.trajectron.config import AUGMENT_ANGLES_DEG
 from mtpp.baselines.trajectron.convert import CurvatureCounter, scene_arrays, to_environment
-from mtpp.baselines.trajectron.samples import SampleSet, SplitSamples
+from mtpp.baselines.trajectron.shared_samples import SampleSet, SplitSamples
 from mtpp.errors import DataError
 
 
@@ -120,7 +120,7 @@ class SampleIndex:
         return tuple(el)
 
 
-class SampleDataset(torch.utils.data.Dataset):
+class TrajectronDataset(torch.utils.data.Dataset):
     """Items of a `SampleIndex`; with `augment`, item i of epoch e is drawn in rotated copy
     rng(seed, e).integers(24)[i] (the official augmentation, reproducible across a resume)."""
 

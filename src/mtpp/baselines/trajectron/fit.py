@@ -23,7 +23,7 @@ import numpy as np
 import torch
 
 from mtpp.baselines.trajectron import compat
-from mtpp.baselines.trajectron.dataset import SampleDataset, SampleIndex
+from mtpp.baselines.trajectron.dataset import SampleIndex, TrajectronDataset
 from mtpp.errors import ConfigError, TrainingError
 
 log = logging.getLogger(__name__)
@@ -75,7 +75,7 @@ def make_optimizer(registrar, hp: dict):
 def most_likely(model, index: SampleIndex, batch_size: int = 256) -> np.ndarray:
     """(N, T, 2) world-coordinate most likely path of every item (z mode, GMM mode: the official "most likely")."""
     tt, nt = index.tt, index.node_type
-    ds = SampleDataset(index)
+    ds = TrajectronDataset(index)
     node_model = model.node_models_dict[nt]
     out = []
     for b in range(0, len(ds), batch_size):
@@ -104,7 +104,7 @@ def most_likely(model, index: SampleIndex, batch_size: int = 256) -> np.ndarray:
 def validate(model, registrar, index: SampleIndex, batch_size: int) -> dict[str, float]:
     """Validation NLL (sample-weighted mean of eval_loss) and ADE / FDE@6 s of the most likely path (m)."""
     registrar.model_dict.eval()
-    ds = SampleDataset(index)
+    ds = TrajectronDataset(index)
     nll, n = 0.0, 0
     for b in range(0, len(ds), batch_size):
         ids = list(range(b, min(b + batch_size, len(ds))))
@@ -192,7 +192,7 @@ def fit(
     else:
         _write_curve(curve_path, [])
     writer = _tensorboard(run_dir / "tb")
-    ds = SampleDataset(train_index, augment=cfg.augment, seed=cfg.seed)
+    ds = TrajectronDataset(train_index, augment=cfg.augment, seed=cfg.seed)
     running: list[float] = []
     t0 = time.perf_counter() - seconds
     while stopped is None:

@@ -11,9 +11,9 @@ cross-validate over scenes, or import predictions made elsewhere.
     python -m mtpp.baselines.trajectron import ext.json --out tpp.npz
 
 The trailing `key=value` arguments are the Hydra overrides `train.py`, `eval.py` and `mtpp.compare` take; they pick
-the data, its processing and split, so the samples are MTPP's own (`mtpp.baselines.trajectron.samples`). The
-predictions file has eval.py's format and is scored by `mtpp.compare` like any other method. Hyperparameters are
-the official nuScenes `int_ee` ones (`config.py`), with MTPP's 2 s history (`--max-history 8`: the official 4 s).
+the data, its processing and split, so the samples are MTPP's own (`mtpp.baselines.trajectron.shared_samples`).
+The predictions file has eval.py's format and is scored by `mtpp.compare` like any other method. Hyperparameters
+are the official nuScenes `int_ee` ones (`config.py`), with MTPP's 2 s history (`--max-history 8`: the official 4 s).
 """
 
 from __future__ import annotations
@@ -73,7 +73,8 @@ def _write(out: Path, index, paths: np.ndarray) -> int:
 
 
 def _summary(run_dir: Path, body: dict) -> dict:
-    from mtpp.cli import provenance, write_json_atomic
+    from mtpp.cli import provenance
+    from mtpp.fsutil import write_json_atomic
 
     body = {**body, **provenance()}
     write_json_atomic(run_dir / SUMMARY, body)
@@ -96,7 +97,7 @@ def _index(tt, samples, split_samples, hp, **kw):
 
 def cmd_train(args) -> int:
     from mtpp.baselines.trajectron.fit import fit, load_model, most_likely
-    from mtpp.baselines.trajectron.samples import load_samples
+    from mtpp.baselines.trajectron.shared_samples import load_samples
 
     tt = compat.load()
     run_dir = Path(args.run_dir)
@@ -152,7 +153,7 @@ def cmd_train(args) -> int:
 
 def cmd_predict(args) -> int:
     from mtpp.baselines.trajectron.fit import load_model, most_likely
-    from mtpp.baselines.trajectron.samples import load_samples
+    from mtpp.baselines.trajectron.shared_samples import load_samples
 
     tt = compat.load()
     run_dir = Path(args.run_dir)
@@ -167,7 +168,8 @@ def cmd_predict(args) -> int:
     model, _ = load_model(tt, index.env, ckpt, args.device)
     t0 = time.perf_counter()
     n = _write(Path(args.out), index, most_likely(model, index))
-    from mtpp.cli import provenance, write_json_atomic
+    from mtpp.cli import provenance
+    from mtpp.fsutil import write_json_atomic
 
     trained = run_dir / SUMMARY
     write_json_atomic(
@@ -189,7 +191,7 @@ def cmd_predict(args) -> int:
 
 def cmd_crossval(args) -> int:
     from mtpp.baselines.trajectron.fit import fit, load_model, most_likely
-    from mtpp.baselines.trajectron.samples import leave_one_scene_out, load_samples
+    from mtpp.baselines.trajectron.shared_samples import leave_one_scene_out, load_samples
 
     tt = compat.load()
     run_dir = Path(args.run_dir)

@@ -11,8 +11,8 @@ import numpy as np
 from shapely.geometry import LineString, MultiPoint, Polygon
 from shapely.ops import unary_union
 
-from mtpp.sources.world.geometry import Prim, clip, offset, sample
-from mtpp.sources.world.roads import WALKWAY_WIDTH, Town
+from mtpp.world.geometry import Prim, clip, offset, sample
+from mtpp.world.roads import WALKWAY_WIDTH, Town
 
 POLY_STEP = 1.0  # m, sampling of curves for polygons
 

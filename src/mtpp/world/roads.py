@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from mtpp.sources.world.geometry import STRAIGHT_RADIUS, Prim, chain, connect, offset, path_length, reverse, sample
+from mtpp.world.geometry import STRAIGHT_RADIUS, Prim, chain, connect, offset, path_length, reverse, sample
 
 ARM_ANGLES = {"E": 0.0, "N": math.pi / 2, "W": math.pi, "S": -math.pi / 2}  # rad, in the grid frame
 OPPOSITE = {"E": "W", "W": "E", "N": "S", "S": "N"}

@@ -16,10 +16,10 @@ from PIL import Image
 from shapely.geometry import Polygon
 
 from mtpp.sources.nusc import TABLES  # the 13 tables the devkit loads
-from mtpp.sources.world.geometry import arcline_records
-from mtpp.sources.world.roads import Town
-from mtpp.sources.world.shapes import TownShapes
-from mtpp.sources.world.traffic import SceneSim
+from mtpp.world.geometry import arcline_records
+from mtpp.world.roads import Town
+from mtpp.world.shapes import TownShapes
+from mtpp.world.traffic import SceneSim
 
 MAP_NAMES = ("singapore-onenorth", "singapore-hollandvillage", "singapore-queenstown", "boston-seaport")
 CANVAS = {

@@ -1,4 +1,4 @@
-"""MTPP's own samples for Trajectron++: the (scene, instance, keyframe) keys, targets and scenes of each split.
+"""The samples Trajectron++ shares with MTPP: the (scene, instance, keyframe) keys, targets and scenes per split.
 
 The data config is composed by Hydra from the same overrides `train.py` / `eval.py` / `mtpp.compare` take
 (`experiment=quick`, `data=scenarionet data.dataroot=...`, ...), and the keys come from the same processed cache
@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from mtpp.data.scene import Scene
+from mtpp.domain import Scene
 from mtpp.errors import ConfigError, DataError
 
 log = logging.getLogger(__name__)

@@ -1,6 +1,6 @@
 """How much a data source looks like real traffic: window statistics of its vehicles, side by side.
 
-    python -m mtpp.sources.realism default /path/to/scenarionet-scenes      (also `mtpp-realism`)
+    python -m mtpp.report.realism default /path/to/scenarionet-scenes      (also `mtpp-realism`)
 
 Every source is read through its own adapter (the synthetic world through the nuScenes devkit), so the
 statistics describe exactly what training sees. A *window* is a vehicle (not the ego) at keyframe t with
@@ -33,7 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
-from mtpp.data.scene import Scene
+from mtpp.domain import Scene
 from mtpp.errors import MTPPError
 
 HISTORY, FUTURE = 4, 12  # keyframes: 2 s and 6 s at 2 Hz

@@ -13,8 +13,8 @@ from pathlib import Path
 import numpy as np
 
 from mtpp.errors import MTPPError
-from mtpp.sources.world import MAP_NAMES, check_world_params, generate_world, world_defaults
-from mtpp.sources.world.traffic import Behaviour
+from mtpp.world import MAP_NAMES, check_world_params, generate_world, world_defaults
+from mtpp.world.traffic import Behaviour
 
 _HELP = {
     "scenes": "scenes to write",

@@ -13,17 +13,16 @@ import dataclasses
 import hashlib
 import json
 import os
-import shutil
 import time
 from pathlib import Path
 
 import numpy as np
 
-from mtpp.fsutil import remove_stale_temporaries
-from mtpp.sources.world.roads import build_town
-from mtpp.sources.world.shapes import town_shapes
-from mtpp.sources.world.traffic import Behaviour, simulate_scene
-from mtpp.sources.world.writer import CANVAS, MAP_NAMES, write_maps, write_tables
+from mtpp.fsutil import build_folder_atomically
+from mtpp.world.roads import build_town
+from mtpp.world.shapes import town_shapes
+from mtpp.world.traffic import Behaviour, simulate_scene
+from mtpp.world.writer import CANVAS, MAP_NAMES, write_maps, write_tables
 
 __all__ = ["generate_world", "ensure_world", "world_folder", "check_world_params", "scene_names", "MAP_NAMES"]
 
@@ -240,31 +239,24 @@ def ensure_world(root: str | os.PathLike, **params) -> Path:
     final = world_folder(root, **params)
     if (final / COMPLETE_MARKER).exists():
         return final
-    tmp = root / f".{final.name}.tmp-{os.getpid()}"
-    try:
-        root.mkdir(parents=True, exist_ok=True)
-        remove_stale_temporaries(root, ".world-*.tmp-*")  # a killed generation's folders
-        shutil.rmtree(tmp, ignore_errors=True)
-        return _generate_into(tmp, final, params)
-    except OSError as e:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise DataError(
+
+    def error(e: OSError, _preparing: bool) -> DataError:
+        return DataError(
             f"{e.filename or root}: cannot write the synthetic world ({e.strerror or e}); set "
             f"paths.data_dir to a writable folder with free space"
-        ) from e
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
+        )
+
+    return build_folder_atomically(
+        final,
+        root / f".{final.name}.tmp-{os.getpid()}",
+        lambda tmp: _generate_into(tmp, final, params),
+        stale=".world-*.tmp-*",  # a killed generation's folders
+        done=lambda f: (f / COMPLETE_MARKER).exists(),  # another process finished first
+        error=error,
+    )
 
 
-def _generate_into(tmp: Path, final: Path, params: dict) -> Path:
+def _generate_into(tmp: Path, final: Path, params: dict) -> None:
     summary = generate_world(tmp, **params)
     summary["dataroot"] = str(final)
     (tmp / COMPLETE_MARKER).write_text(json.dumps(summary, indent=1))
-    if final.exists():
-        if (final / COMPLETE_MARKER).exists():  # another process finished first
-            shutil.rmtree(tmp, ignore_errors=True)
-            return final
-        shutil.rmtree(final)
-    os.rename(tmp, final)
-    return final

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
-from mtpp.sources.world.roads import PARKING_WIDTH, WALKWAY_WIDTH, Town
+from mtpp.world.roads import PARKING_WIDTH, WALKWAY_WIDTH, Town
 
 DT = 0.1  # s, simulation step
 STEPS_PER_KEYFRAME = 5  # 0.5 s keyframes

@@ -1,4 +1,5 @@
-"""The one internal scene model: every source yields these, and no later stage imports a source.
+"""What every stage shares: the one internal scene model (`Scene`, its `Track`s and `LaneGraph`) and the
+`Source` protocol. Every source yields Scenes, and no later stage imports a source.
 
 Also the two integrity rules the sources share, stated once:
 - Timeline (`timeline_slots`): keyframe timestamps are placed on the source's regular grid of `dt`. A step of
@@ -15,8 +16,9 @@ Also the two integrity rules the sources share, stated once:
 from __future__ import annotations
 
 from collections import Counter
+from collections.abc import Iterator
 from dataclasses import dataclass, field
-from typing import Final
+from typing import Final, Protocol, runtime_checkable
 
 import numpy as np
 
@@ -74,6 +76,25 @@ class Scene:
     @property
     def num_steps(self) -> int:
         return len(self.timestamps)
+
+
+@runtime_checkable
+class Source(Protocol):
+    """What a data source is: the one small interface every adapter (nuScenes devkit, ScenarioNet, the synthetic
+    world) gives the rest of the pipeline, which sees nothing but `Scene` objects. A source is built from its Hydra
+    config (`conf/data/<name>.yaml: source:`) and then only iterated.
+
+    - The constructor checks what it can without reading every record (the folder and its tables exist, ...) and
+      raises `mtpp.errors.DataError` naming the file or folder at fault.
+    - `scenes()` yields every `Scene` in a fixed order, each with its lanes in the same world frame as its
+      tracks. A record that cannot be read raises `DataError` naming the file and record; a record that is
+      merely unusable for prediction (a track too short, an unknown category) is not an error.
+    - Optionally, `__len__` gives the number of scenes `scenes()` yields (a progress total; `collections.abc
+      .Sized`), and the class's static `input_files(**config)` returns `(base folder, files read)`, or None while
+      they do not exist yet, so the cache can tell when its inputs changed.
+    """
+
+    def scenes(self) -> Iterator[Scene]: ...
 
 
 def timeline_slots(ts: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray, Counter]:

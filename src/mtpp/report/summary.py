@@ -16,9 +16,8 @@ from collections.abc import Callable, Iterable
 
 import numpy as np
 
-from mtpp.data.scene import Scene
+from mtpp.domain import Scene, Source
 from mtpp.errors import ConfigError, MTPPError
-from mtpp.sources.base import Source
 
 SOURCES = ("synthetic", "nuscenes", "scenarionet")  # conf/data/<name>.yaml
 
@@ -140,13 +139,13 @@ def run_summary(a: argparse.Namespace) -> None:
 
 
 def _realism_arguments(p: argparse.ArgumentParser) -> None:
-    from mtpp.sources.realism import add_arguments
+    from mtpp.report.realism import add_arguments
 
     add_arguments(p)
 
 
 def run_realism(a: argparse.Namespace) -> None:
-    from mtpp.sources.realism import run
+    from mtpp.report.realism import run
 
     run(a)
 
@@ -154,7 +153,7 @@ def run_realism(a: argparse.Namespace) -> None:
 # name -> (add the subcommand's arguments, run it); the first is the default when no name is given
 COMMANDS: dict[str, tuple[Callable[[argparse.ArgumentParser], None], Callable[[argparse.Namespace], None]]] = {
     "summary": (_summary_arguments, run_summary),
-    "realism": (_realism_arguments, run_realism),  # window statistics side by side (mtpp.sources.realism)
+    "realism": (_realism_arguments, run_realism),  # window statistics side by side (mtpp.report.realism)
 }
 
 

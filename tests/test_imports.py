@@ -1,0 +1,144 @@
+"""The import graph of src/mtpp, read with `ast` (imports inside functions count too): no import circle, the
+sources and the world generator import nothing of mtpp.data, the model imports no source and no devkit, and
+mtpp.data reads only the Source protocol (mtpp.domain), never an adapter."""
+
+from __future__ import annotations
+
+import ast
+from pathlib import Path
+
+SRC = Path(__file__).resolve().parents[1] / "src"
+
+# Import circles that exist today and are removed by another change; the integrator empties this set.
+KNOWN_CIRCLES = {("mtpp.pretrain", "mtpp.train")}  # removed by the training-core change
+
+
+def module_name(path: Path) -> str:
+    parts = path.relative_to(SRC).with_suffix("").parts
+    return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+
+
+MODULES = {module_name(p): p for p in sorted((SRC / "mtpp").rglob("*.py"))}
+
+
+def imported_names(name: str) -> set[str]:
+    """Every dotted name module `name` imports (absolute; `from a import b` gives a and a.b)."""
+    path = MODULES[name]
+    package = name if path.name == "__init__.py" else name.rpartition(".")[0]
+    out = set()
+    for node in ast.walk(ast.parse(path.read_text(), str(path))):
+        if isinstance(node, ast.Import):
+            out |= {a.name for a in node.names}
+        elif isinstance(node, ast.ImportFrom):
+            if node.level:  # relative: from the package, `level - 1` packages up
+                base = package.split(".")[: len(package.split(".")) - (node.level - 1)]
+                module = ".".join(base + ([node.module] if node.module else []))
+            else:
+                module = node.module
+            out.add(module)
+            out |= {f"{module}.{a.name}" for a in node.names}
+    return out
+
+
+def mtpp_module(dotted: str) -> str | None:
+    """The module of ours that a dotted import name loads (`mtpp.world.X` -> mtpp.world), or None."""
+    while dotted and dotted not in MODULES:
+        dotted = dotted.rpartition(".")[0]
+    return dotted or None
+
+
+def edges(name: str) -> set[str]:
+    """Our modules that `name` imports directly, anywhere in it."""
+    found = {mtpp_module(d) for d in imported_names(name) if d == "mtpp" or d.startswith("mtpp.")}
+    return {m for m in found if m is not None and m != name}
+
+
+GRAPH = {name: edges(name) for name in MODULES}
+
+
+def circles() -> set[tuple[str, ...]]:
+    """Every import circle: the strongly connected components of more than one module (Tarjan), each sorted."""
+    index: dict[str, int] = {}
+    low: dict[str, int] = {}
+    stack: list[str] = []
+    on_stack: set[str] = set()
+    out: set[tuple[str, ...]] = set()
+
+    def visit(v: str) -> None:
+        index[v] = low[v] = len(index)
+        stack.append(v)
+        on_stack.add(v)
+        for w in sorted(GRAPH[v]):
+            if w not in index:
+                visit(w)
+                low[v] = min(low[v], low[w])
+            elif w in on_stack:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            component = []
+            while True:
+                w = stack.pop()
+                on_stack.discard(w)
+                component.append(w)
+                if w == v:
+                    break
+            if len(component) > 1:
+                out.add(tuple(sorted(component)))
+
+    for v in sorted(GRAPH):
+        if v not in index:
+            visit(v)
+    return out
+
+
+def loaded(name: str) -> set[str]:
+    """Every module of ours that `name` imports, directly or through others (anywhere in them)."""
+    seen: set[str] = set()
+    todo = [name]
+    while todo:
+        v = todo.pop()
+        for w in GRAPH[v]:
+            if w not in seen:
+                seen.add(w)
+                todo.append(w)
+    return seen - {name}
+
+
+def under(*packages: str) -> list[str]:
+    return [m for m in MODULES if any(m == p or m.startswith(p + ".") for p in packages)]
+
+
+SOURCES = set(under("mtpp.sources", "mtpp.world"))  # the adapters and the world generator
+
+
+def test_the_walk_sees_the_package():
+    assert {"mtpp.domain", "mtpp.world", "mtpp.world.writer", "mtpp.data.lane_index"} <= set(MODULES)
+    assert "mtpp.domain" in GRAPH["mtpp.sources.nusc"] and "mtpp.world" in GRAPH["mtpp.sources.synthetic"]
+    assert "mtpp.world" in GRAPH["mtpp.config_checks"]  # an import inside a function counts
+
+
+def test_no_import_circle():
+    found = circles()
+    new = sorted(found - KNOWN_CIRCLES)
+    assert not new, "import circles: " + "; ".join(" <-> ".join(c) for c in new)
+    gone = sorted(KNOWN_CIRCLES - found)
+    assert not gone, f"no longer circles, remove them from KNOWN_CIRCLES: {gone}"
+
+
+def test_sources_and_world_import_nothing_of_data():
+    for name in under("mtpp.sources", "mtpp.world"):
+        wrong = sorted(m for m in loaded(name) if m == "mtpp.data" or m.startswith("mtpp.data."))
+        assert not wrong, f"{name} imports {wrong} (directly or through others): only mtpp.domain and non-data modules"
+
+
+def test_models_import_no_source_and_no_devkit():
+    for name in under("mtpp.models"):
+        wrong = sorted(d for d in imported_names(name) if d.split(".")[0] == "nuscenes" or mtpp_module(d) in SOURCES)
+        assert not wrong, f"{name} imports {wrong}: the model knows no source, no world and no devkit"
+
+
+def test_data_imports_no_source_but_the_protocol():
+    """Sources produce Scenes (mtpp.domain); mtpp.data reads only the Source protocol there, never an adapter."""
+    for name in under("mtpp.data"):
+        wrong = sorted(GRAPH[name] & SOURCES)
+        assert not wrong, f"{name} imports {wrong}"
