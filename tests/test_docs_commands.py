@@ -252,7 +252,7 @@ COMMANDS: list[tuple[str, Run | Skip]] = [
         Skip("trains 2 methods x 4 folds for minutes each; tests/test_finetune.py runs the command with tiny folds"),
     ),
     (
-        r"^python -m mtpp\.sources\.realism default ",
+        r"^python -m mtpp\.report\.realism default ",
         Skip("reads the full default world (~30 s); tests/test_realism.py runs the same command on a small world"),
     ),
 ]
