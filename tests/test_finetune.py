@@ -136,9 +136,15 @@ def test_pretraining_cache_follows_the_code_that_trains():
     from mtpp.stages import fingerprint_files
 
     names = {f"{p.parent.name}/{p.name}" for p in fingerprint_files()}
-    assert {"models/network.py", "data/augment.py", "world/traffic.py", "mtpp/fit.py"} <= names  # the core
+    assert {
+        "models/network.py",
+        "data/augment.py",
+        "world/traffic.py",
+        "mtpp/domain.py",
+        "mtpp/fit.py",
+    } <= names  # the core
     # the stage runner and the entry point decide nothing the weights learn: editing them keeps the cache
-    assert not names & {"mtpp/stages.py", "mtpp/train.py", "sources/realism.py", "sources/summary.py"}
+    assert not names & {"mtpp/stages.py", "mtpp/train.py", "report/realism.py", "report/summary.py"}
     assert not names & {"mtpp/crossval.py", "report/readme.py"}
 
 

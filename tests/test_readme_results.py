@@ -7,9 +7,9 @@ from pathlib import Path
 
 import pytest
 
-from mtpp.cli import summary_table
 from mtpp.crossval import GROUPS
 from mtpp.report import readme
+from mtpp.report.text import summary_table
 
 
 def _metrics(scale: float) -> dict:

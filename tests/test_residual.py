@@ -88,7 +88,7 @@ def test_factors_scale_the_offsets_per_speed_band_and_have_their_own_group():
 def test_state_dicts_from_before_the_head_load(tmp_path):
     """Checkpoints saved before the head hold the factors as net.offset_scale.factor, (T,) or (bands, T): they load
     (load_state_dict, init_from and resume's check_state_fits, load_from_checkpoint) under the head's name."""
-    from mtpp.config_checks import check_state_fits
+    from mtpp.checkpoints import check_state_fits
     from mtpp.train import init_weights
 
     torch.manual_seed(0)

@@ -14,9 +14,12 @@ from hydra.core.hydra_config import HydraConfig
 from hydra.utils import instantiate
 from omegaconf import DictConfig
 
-from mtpp.cli import provenance, summary_table, write_json_atomic
-from mtpp.config_checks import check_checkpoint, check_config, check_state_fits
+from mtpp.checkpoints import check_checkpoint, check_state_fits
+from mtpp.cli import provenance
+from mtpp.config_checks import check_config
 from mtpp.errors import ConfigError
+from mtpp.fsutil import write_json_atomic
+from mtpp.report.text import summary_table
 
 log = logging.getLogger("mtpp.fit")
 

@@ -24,10 +24,10 @@ from pathlib import Path
 from hydra.core.override_parser.overrides_parser import OverridesParser
 from omegaconf import DictConfig, OmegaConf, open_dict
 
-from mtpp.cli import write_json_atomic
 from mtpp.config_checks import check_config
 from mtpp.errors import ConfigError
 from mtpp.fit import fit_and_test
+from mtpp.fsutil import write_json_atomic
 from mtpp.models.module import FINETUNE_ONLY, OPTIMISER_KEYS
 
 log = logging.getLogger("mtpp.stages")
@@ -126,9 +126,9 @@ def fingerprint_files() -> list[Path]:
     """The source that decides what a pre-training learns (models, data, the sources and the world generator, the
     training core); a commit elsewhere (this runner, docs, reports, other baselines) keeps the cache."""
     root = Path(__file__).resolve().parent
-    reports = {root / "sources" / "realism.py", root / "sources" / "summary.py"}  # read data, never make it
     code = {*root.glob("models/*.py"), *root.glob("data/*.py"), *root.glob("sources/**/*.py")}
-    return sorted(code - reports | {root / "fit.py"})
+    code |= {*root.glob("world/**/*.py"), root / "domain.py"}  # the generator; the scene model
+    return sorted(code | {root / "fit.py"})
 
 
 def code_fingerprint() -> str:

@@ -15,15 +15,15 @@ from mtpp.config_checks import plain, shared_size_errors
 from mtpp.data.batch import Batch
 from mtpp.errors import ConfigError, NonFiniteLossError
 from mtpp.metrics import LaneAccuracy, displacement_metrics
-from mtpp.models import residual
 from mtpp.models.network import NET_KEYS, ModelOutput, MTPPNet, NetConfig
+from mtpp.models.residual import FINETUNE_ONLY as HEAD_FINETUNE_ONLY
 from mtpp.models.residual import STARTS_AT_IDENTITY
 
 STAGES = ("train", "val", "test")
 OPTIMISER_KEYS = ("lr", "lr_decay")  # model keys a pre-training may set differently from its run (no shapes)
 # model keys that belong to a fine-tuning, at their pre-training values: what it freezes, the pre-training trains;
 # and the CV-residual head's own (its factors start at 1 when a fine-tuning begins)
-FINETUNE_ONLY = {"freeze": [], **residual.FINETUNE_ONLY}
+FINETUNE_ONLY = {"freeze": [], **HEAD_FINETUNE_ONLY}
 
 
 class MTPPModule(L.LightningModule):

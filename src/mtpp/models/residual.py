@@ -10,7 +10,7 @@ from collections.abc import Iterable, Sequence
 import torch
 from torch import nn
 
-from mtpp.data.scene import NUSC_DT
+from mtpp.domain import NUSC_DT
 
 log = logging.getLogger(__name__)
 

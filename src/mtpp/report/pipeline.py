@@ -55,7 +55,7 @@ TPP_LOSO = (
 STEPS = (
     Step(
         "realism",
-        ("python", "-m", "mtpp.sources.realism", "default", f"real={REAL}", "--json", f"{ROOT}/realism/realism.json"),
+        ("python", "-m", "mtpp.report.realism", "default", f"real={REAL}", "--json", f"{ROOT}/realism/realism.json"),
         hydra=False,
     ),
     Step("main", ("python", "train.py", "experiment=quick")),

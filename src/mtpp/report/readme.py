@@ -15,7 +15,6 @@ import re
 import shutil
 from pathlib import Path
 
-from mtpp.cli import summary_table
 from mtpp.crossval import GROUPS, LABELS
 from mtpp.report.pipeline import (
     BLOCK_STEPS,
@@ -28,8 +27,9 @@ from mtpp.report.pipeline import (
     TPP_STEPS,
     run_steps,
 )
+from mtpp.report.realism import table as realism_table
+from mtpp.report.text import summary_table
 from mtpp.report.trajectron import budget_lines
-from mtpp.sources.realism import table as realism_table
 
 
 def _read(path: Path) -> dict:
