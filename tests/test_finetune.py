@@ -94,27 +94,18 @@ def test_experiment_real_pretrains_once_then_fine_tunes(data_dir, tmp_path, tiny
     train(tiny_config(data_dir, tmp_path / "two", *over))
     m2 = json.loads((tmp_path / "two" / "metrics.json").read_text())
     assert m2["pretrain/cached"] is True and m2["pretrain/ckpt"] == m1["pretrain/ckpt"]
-    # the offsets' factors: the least-squares fit of the pre-trained offsets on the training split, per speed band,
-    # shrunk by the nested leave-one-training-scene-out choice, then fixed
-    from hydra.utils import instantiate
-
+    # the offsets' factors: fitted on the training split before epoch 1 (their values on hand-built offsets are
+    # tested in test_residual.py), one row per speed band, then fixed. Known answers through the real callback: the
+    # fit moved them from their start (1), and a shrink grid of [0] alone sets every one of them to exactly 0
     from mtpp.models import MTPPModule
-    from mtpp.models.residual import fit_offset_scale
 
-    best = MTPPModule.load_from_checkpoint(m1["ckpt/best"], map_location="cpu")
+    best = MTPPModule.load_from_checkpoint(m1["ckpt/best"], map_location="cpu").net.residual.offset_scale.factor
+    assert best.shape == (2, 12) and not torch.equal(best, torch.ones_like(best))  # below and from 8 m/s
+    train(tiny_config(data_dir, tmp_path / "zero", *over, "callbacks.offset_scale_fit.shrink=[0.0]"))
+    m0 = json.loads((tmp_path / "zero" / "metrics.json").read_text())
+    zero = MTPPModule.load_from_checkpoint(m0["ckpt/best"], map_location="cpu").net.residual.offset_scale.factor
+    assert torch.equal(zero.detach(), torch.zeros(2, 12)) and m0["pretrain/cached"] is True
     cfg = tiny_config(data_dir, tmp_path / "one", *over)
-    dm = instantiate(cfg.data)
-    dm.prepare_data()
-    dm.setup("fit")
-    start = instantiate(cfg.model)
-    init_weights(start, m1["pretrain/ckpt"])
-    scenes = torch.as_tensor(np.asarray(dm.cache.arrays["scene"]))
-    want = fit_offset_scale(start, dm.eval_dataloader("train"), scenes, cfg.callbacks.offset_scale_fit.shrink)
-    assert want.shape == (2, 12)  # below and from 8 m/s
-    torch.testing.assert_close(best.net.residual.offset_scale.factor.detach(), want)
-    assert not torch.allclose(want, torch.ones_like(want))
-    plain = fit_offset_scale(start, dm.eval_dataloader("train"))  # no shrink: the least-squares factors
-    assert (want <= plain + 1e-6).all() and not torch.equal(want, plain)  # shrunk somewhere, never grown
     # a resumed run keeps its factors fixed: no refit, and the optimiser does not move them either
     last = tmp_path / "one" / "checkpoints" / "last.ckpt"
     before = torch.load(last, map_location="cpu", weights_only=False)["state_dict"]["net.residual.offset_scale.factor"]
