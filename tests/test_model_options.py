@@ -75,7 +75,7 @@ def test_prior_power_shapes_the_offsets_growth():
         torch.testing.assert_close(net(b.features, b.lanes, b.lane_mask, b.raster).paths, want.expand(-1, 3, -1, -1))
     # at 1 s (step 2) the quadratic ramp keeps 1/6 of the linear one's offset; both agree at 6 s
     assert float(t[1] ** 2 / t[1]) == pytest.approx(1 / 6) and float(t[-1] ** 2) == 1.0
-    with pytest.raises(ValueError, match="prior_power must be > 0"):
+    with pytest.raises(ValueError, match=r"model.prior_power=0.0: must be a number > 0"):
         MTPPNet(prior="cv", prior_power=0.0)
 
 
@@ -108,7 +108,7 @@ def test_no_prior_with_zero_outputs_stands_still():
 
 
 def test_unknown_prior_is_refused():
-    with pytest.raises(ValueError, match="prior must be one of"):
+    with pytest.raises(ValueError, match="model.prior='lane': must be one of none, cv"):
         MTPPNet(prior="lane")
 
 

@@ -295,4 +295,4 @@ def test_scale_augmentation_config_is_checked(compose_config, tmp_path):
     assert dm.scale == (0.8, 1.5)
     with pytest.raises(InstantiationException) as err:
         instantiate(compose_config("train", "data.mirror=1.5", f"paths.data_dir={tmp_path}").data)
-    assert "data.mirror=1.5: must be a probability in [0, 1]" in str(err.value.__cause__)
+    assert "data.mirror=1.5: must be a number in [0, 1]" in str(err.value.__cause__)

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from mtpp.config_checks import shared_size_errors
 from mtpp.errors import ConfigError, DataError
 
 # data.process keys that change what a trained model is fed: the same sample gets other inputs with another
@@ -42,6 +41,7 @@ def check_trained_processing(hp, process, where: str) -> None:
     hyper-parameters `hp` other inputs than it was trained on (`hp["process"]`, when the checkpoint has it) or
     inputs of other sizes."""
     from mtpp.data.samples import ProcessConfig
+    from mtpp.models.network import shared_size_errors  # torch, only when checking
 
     given = ProcessConfig(**process).to_dict()
     if hp.get("process") is not None:

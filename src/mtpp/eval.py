@@ -13,12 +13,13 @@ from omegaconf import DictConfig, open_dict
 
 from mtpp.checkpoints import check_checkpoint, check_trained_processing, input_differences
 from mtpp.cli import CONF_DIR, check_group_options, provenance, run_guarded
-from mtpp.config_checks import check_config, plain
+from mtpp.config_checks import check_config
 from mtpp.data.samples import ProcessConfig
 from mtpp.errors import ConfigError, DataError
 from mtpp.fsutil import write_json_atomic
 from mtpp.predictions import baseline_predictions, concat, predictions_of, save_predictions
 from mtpp.report.text import metric_table
+from mtpp.rules import plain
 
 log = logging.getLogger("mtpp.eval")
 

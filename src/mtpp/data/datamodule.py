@@ -13,7 +13,6 @@ import torch
 from hydra.utils import instantiate
 from torch.utils.data import DataLoader
 
-from mtpp.config_checks import plain
 from mtpp.data.augment import upsample_indices
 from mtpp.data.batch import Batch
 from mtpp.data.cache import SampleCache, build_cache, cache_key, input_fingerprint, is_complete, stale_reason
@@ -23,8 +22,20 @@ from mtpp.data.samples import ProcessConfig
 from mtpp.data.split import make_split
 from mtpp.domain import Source
 from mtpp.errors import ConfigError, DataError
+from mtpp.rules import check_table, integer, number, plain
 
 log = logging.getLogger(__name__)
+# the allowed values of the datamodule's numeric settings (data.<name>; data.process.* are ProcessConfig's)
+RULES = {
+    "batch_size": integer(1),
+    "eval_batch_size": integer(1),
+    "num_workers": integer(0),
+    "process_workers": integer(1),
+    "turn_upsampling": integer(1),
+    "max_train_samples": integer(1),
+    "max_eval_samples": integer(1),
+    "mirror": number(0, 1),  # a probability
+}
 
 
 class MTPPDataModule(L.LightningDataModule):
@@ -66,6 +77,11 @@ class MTPPDataModule(L.LightningDataModule):
         seed: int | None = 0,
     ):
         super().__init__()
+        counts = dict(batch_size=batch_size, eval_batch_size=eval_batch_size, num_workers=num_workers)
+        counts.update(process_workers=process_workers, turn_upsampling=turn_upsampling, mirror=mirror)
+        check_table(
+            RULES, dict(counts, max_train_samples=max_train_samples, max_eval_samples=max_eval_samples), "data."
+        )
         self.dataroot = dataroot
         self.source_cfg = plain(source)
         self.process = ProcessConfig(**plain(process or {}))
@@ -83,8 +99,6 @@ class MTPPDataModule(L.LightningDataModule):
         if self.scale is not None and not (len(self.scale) == 2 and 0 < self.scale[0] <= self.scale[1] <= 10):
             raise ConfigError(f"data.scale={list(self.scale)}: must be null or [low, high] with 0 < low <= high <= 10")
         self.mirror = float(mirror)
-        if not 0.0 <= self.mirror <= 1.0:
-            raise ConfigError(f"data.mirror={mirror}: must be a probability in [0, 1]")
         self.max_train_samples, self.max_eval_samples = max_train_samples, max_eval_samples
         self.seed = int(seed or 0)
         self.cache: SampleCache | None = None

@@ -67,6 +67,7 @@ import numpy as np
 import shapely
 
 from mtpp.errors import ConfigError, DataError
+from mtpp.rules import Rule, check_table, integer, number, one_of, positive
 
 LANE_SPACING_M: Final[float] = 5.0  # m between centre points, as in the paper
 OFF_LANE: Final[str] = "off_lane"
@@ -262,6 +263,23 @@ class LaneRegion:
         return bool(len(self._lines.query(pt, predicate="dwithin", distance=distance)))
 
 
+# The allowed values of the selection's arguments; ProcessConfig's fields of the same names (lane_radius: radius)
+# take these rules, so data.process.* is checked by them too.
+SELECT_RULES: Final[dict[str, Rule]] = {
+    "max_join_angle_deg": positive(180),
+    "on_lane": one_of("region", "centreline"),
+    "unextendable_side": one_of("mask", "drop"),
+    "moving_lane_distance": number(0),
+    "max_angle_deg": number(0, 180),
+    "points_ahead": integer(0),  # 0: one point per lane (the pipeline needs >= 1, see ProcessConfig)
+    "spacing": positive(),
+    "on_lane_distance": number(0),
+    "radius": positive(),
+    "max_join_distance": positive(),
+    "extension": one_of("geometric", "graph"),
+}
+
+
 def check_args(
     max_angle_deg: float,
     points_ahead: int,
@@ -276,23 +294,21 @@ def check_args(
     unextendable_side: str = "drop",
     max_join_angle_deg: float = 180.0,
 ) -> None:
-    """Raise ConfigError for a parameter combination that cannot work."""
-    if not 0.0 < max_join_angle_deg <= 180.0:
-        raise ConfigError(f"max_join_angle_deg must lie in (0, 180], got {max_join_angle_deg}")
-    if on_lane not in ("centreline", "region"):
-        raise ConfigError(f"on_lane must be 'centreline' or 'region', got {on_lane!r}")
-    if unextendable_side not in ("drop", "mask"):
-        raise ConfigError(f"unextendable_side must be 'drop' or 'mask', got {unextendable_side!r}")
-    if not moving_lane_distance >= 0:
-        raise ConfigError(f"moving_lane_distance must be >= 0 m, got {moving_lane_distance}")
-    if not 0.0 <= max_angle_deg <= 180.0:
-        raise ConfigError(f"max_angle_deg must lie in [0, 180], got {max_angle_deg}")
-    if int(points_ahead) != points_ahead or points_ahead < 0:
-        raise ConfigError(f"points_ahead must be a non-negative integer, got {points_ahead}")
-    if spacing <= 0 or on_lane_distance < 0 or radius <= 0 or max_join_distance <= 0:
-        raise ConfigError("spacing, radius and max_join_distance must be > 0, on_lane_distance >= 0")
-    if extension not in ("geometric", "graph"):
-        raise ConfigError(f"extension must be 'geometric' or 'graph', got {extension!r}")
+    """Raise ConfigError for a parameter combination that cannot work (each value against `SELECT_RULES`)."""
+    given = dict(
+        max_join_angle_deg=max_join_angle_deg,
+        on_lane=on_lane,
+        unextendable_side=unextendable_side,
+        moving_lane_distance=moving_lane_distance,
+        max_angle_deg=max_angle_deg,
+        points_ahead=points_ahead,
+        spacing=spacing,
+        on_lane_distance=on_lane_distance,
+        radius=radius,
+        max_join_distance=max_join_distance,
+        extension=extension,
+    )
+    check_table(SELECT_RULES, given, "")
     if extension == "graph" and successors is None:
         raise ConfigError("extension='graph' needs the lane successors")
 

@@ -16,12 +16,13 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
+from mtpp.data.lane_geometry import SELECT_RULES
 from mtpp.data.lane_index import LaneIndex
 from mtpp.data.raster import SceneRaster
 from mtpp.data.smoothing import INPUT_MODES, input_positions, smooth_track
 from mtpp.domain import Scene
+from mtpp.rules import check_fields, integer, number, one_of, positive, setting
 
-TARGET_MODES = ("raw", "smoothed")
 MOVING_REPORT_M = 3.0  # m over the 6 s future: a "moving" candidate in the report's *_moving_* counts
 
 # Array names and per-sample shapes written to the cache (N = number of samples).
@@ -45,30 +46,42 @@ ARRAY_FIELDS = (
 class ProcessConfig:
     """Every knob of the pre-processing; its dict is part of the cache key."""
 
-    history_steps: int = 4  # past keyframes (2 s at 2 Hz) besides the current one
-    future_steps: int = 12  # future keyframes (6 s), all must be valid
-    frame: str = "translation"  # "translation" (paper) | "heading" (agent heading along +x)
-    smoothing: str = "filter"  # input positions: "filter" (causal Kalman) | "none" (raw) | "track" (RTS, leaks!)
+    history_steps: int = setting(4, integer(1))  # past keyframes (2 s at 2 Hz) besides the current one
+    future_steps: int = setting(12, integer(1))  # future keyframes (6 s), all must be valid
+    # "translation" (paper) | "heading" (agent heading along +x)
+    frame: str = setting("translation", one_of("translation", "heading"))
+    # input positions: "filter" (causal Kalman) | "none" (raw) | "track" (RTS, leaks!)
+    smoothing: str = setting("filter", one_of(*INPUT_MODES, False))
     smoothing_kwargs: dict = field(default_factory=dict)  # noise levels of the Kalman model (smoothing.py)
-    target: str = "raw"  # future the model learns and is scored on: "raw" annotations | "smoothed" (RTS)
-    max_angle_deg: float = 30.0  # direction filter threshold
-    points_ahead: int = 17  # lane points after the nearest one (18 in all, 85 m)
-    spacing: float = 5.0  # m between lane centre points
-    on_lane_distance: float = 2.0  # m, agents farther from every lane are dropped
-    on_lane: str = "region"  # "region" (in a lane polygon or near a full-resolution centreline) | "centreline"
-    moving_lane_distance: float = 3.5  # m, with on_lane=region: tolerance for an agent moving now (from its past)
+    # future the model learns and is scored on: "raw" annotations | "smoothed" (RTS)
+    target: str = setting("raw", one_of("raw", "smoothed"))
+    max_angle_deg: float = setting(30.0, SELECT_RULES["max_angle_deg"])  # direction filter threshold
+    points_ahead: int = setting(17, integer(1))  # lane points after the nearest one (18 in all, 85 m)
+    spacing: float = setting(5.0, SELECT_RULES["spacing"])  # m between lane centre points
+    # m, agents farther from every lane are dropped
+    on_lane_distance: float = setting(2.0, SELECT_RULES["on_lane_distance"])
+    # "region" (in a lane polygon or near a full-resolution centreline) | "centreline"
+    on_lane: str = setting("region", SELECT_RULES["on_lane"])
+    # m, with on_lane=region: tolerance for an agent moving now (from its past)
+    moving_lane_distance: float = setting(3.5, SELECT_RULES["moving_lane_distance"])
     extension_backtrack: bool = True  # try the next candidate when a continuation ends short (False = paper)
-    unextendable_side: str = "mask"  # a side lane that cannot be extended: "mask" it | "drop" the agent (paper)
-    lane_radius: float = 20.0  # m, surrounding lanes have a centre point this close
-    extension: str = "geometric"  # "geometric" (paper) | "graph" (follow successors)
-    max_join_distance: float = 10.0  # m, extension candidates need a point this close to the virtual point
-    max_join_angle_deg: float = 90.0  # extension candidates may turn the lane by at most this at the join (180 = paper)
-    min_side_offset: float = 1.5  # m, side lanes closer than this to the middle lane's line are not side lanes
-    raster_size: int = 64  # pixels per side of the drivable-area patch (0 = no raster)
-    raster_extent: float = 128.0  # m covered by a patch side (6 s reach at 50 km/h is ~83 m)
-    raster_resolution: float = 0.5  # m per cell of the pre-rasterised scene grid
-    turn_threshold_deg: float = 30.0  # heading change over the future that makes a "turn"
-    min_direction_speed: float = 1.0  # m/s; slower agents take their direction from the annotated heading
+    # a side lane that cannot be extended: "mask" it | "drop" the agent (paper)
+    unextendable_side: str = setting("mask", SELECT_RULES["unextendable_side"])
+    lane_radius: float = setting(20.0, SELECT_RULES["radius"])  # m, surrounding lanes have a centre point this close
+    # "geometric" (paper) | "graph" (follow successors)
+    extension: str = setting("geometric", SELECT_RULES["extension"])
+    # m, extension candidates need a point this close to the virtual point
+    max_join_distance: float = setting(10.0, SELECT_RULES["max_join_distance"])
+    # extension candidates may turn the lane by at most this at the join (180 = paper)
+    max_join_angle_deg: float = setting(90.0, SELECT_RULES["max_join_angle_deg"])
+    # m, side lanes closer than this to the middle lane's line are not side lanes
+    min_side_offset: float = setting(1.5, number(0))
+    raster_size: int = setting(64, integer(0))  # pixels per side of the drivable-area patch (0 = no raster)
+    raster_extent: float = setting(128.0, positive())  # m covered by a patch side (6 s reach at 50 km/h is ~83 m)
+    raster_resolution: float = setting(0.5, positive())  # m per cell of the pre-rasterised scene grid
+    turn_threshold_deg: float = setting(30.0, number(0, 180))  # heading change over the future that makes a "turn"
+    # m/s; slower agents take their direction from the annotated heading
+    min_direction_speed: float = setting(1.0, number(0))
 
     def __post_init__(self) -> None:
         if self.smoothing is False:  # YAML `false`, the old switch: raw inputs
@@ -79,16 +92,7 @@ class ProcessConfig:
                 f"('true' used to mean whole-track smoothing, which leaks the future: say 'track' "
                 f"to get it, or 'filter' for the causal default)"
             )
-        if self.target not in TARGET_MODES:
-            raise ValueError(f"data.process.target must be one of {list(TARGET_MODES)}, got {self.target!r}")
-        if self.frame not in ("translation", "heading"):
-            raise ValueError(f"data.frame must be 'translation' or 'heading', got {self.frame!r}")
-        if self.extension not in ("geometric", "graph"):
-            raise ValueError(f"data.extension must be 'geometric' or 'graph', got {self.extension!r}")
-        if self.on_lane not in ("region", "centreline"):
-            raise ValueError(f"data.process.on_lane must be 'region' or 'centreline', got {self.on_lane!r}")
-        if self.unextendable_side not in ("mask", "drop"):
-            raise ValueError(f"data.process.unextendable_side must be 'mask' or 'drop', got {self.unextendable_side!r}")
+        check_fields(self, "data.process.", ValueError, skip=("smoothing",))
 
     def to_dict(self) -> dict:
         return asdict(self)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from mtpp.errors import ConfigError
+from mtpp.rules import one_of
 
 SPLITS = ("train", "val", "test")
 
@@ -63,6 +64,9 @@ def scene_split(scene_names: list[str], test: list[str], val: list[str] | str | 
     return {"train": train, "val": list(train) if reuse else sorted(val), "test": sorted(test)}
 
 
+KINDS = one_of("random", "challenge", "scenes")  # data.split.kind
+
+
 def make_split(
     kind: str,
     scene_names: list[str],
@@ -77,4 +81,4 @@ def make_split(
         return challenge_split(scene_names)
     if kind == "scenes":
         return scene_split(scene_names, list(test or []), val if isinstance(val, str) or val is None else list(val))
-    raise ConfigError(f"data.split.kind must be 'random', 'challenge' or 'scenes', got {kind!r}")
+    raise ConfigError(f"data.split.kind={kind!r}: must be {KINDS.span()}")

@@ -12,6 +12,9 @@ import torch.nn.functional as F
 from torch import nn
 
 from mtpp.errors import DataError
+from mtpp.rules import one_of
+
+MAP_ENCODERS = one_of("none", "map", "lane")  # model.map_encoder
 
 
 class NoMapEncoder(nn.Module):
@@ -106,4 +109,4 @@ def build_map_encoder(kind: str, raster_size: int, lane_points: int, num_lanes: 
         return RasterEncoder(raster_size, map_dim)
     if kind == "lane":
         return LaneEncoder(lane_points, num_lanes, map_dim)
-    raise ValueError(f"map_encoder must be 'none', 'map' or 'lane', got {kind!r}")
+    raise ValueError(f"model.map_encoder={kind!r}: must be {MAP_ENCODERS.span()}")

@@ -11,19 +11,29 @@ import torch
 import torch.nn.functional as F
 from lightning.pytorch.loggers import TensorBoardLogger
 
-from mtpp.config_checks import plain, shared_size_errors
 from mtpp.data.batch import Batch
 from mtpp.errors import ConfigError, NonFiniteLossError
 from mtpp.metrics import LaneAccuracy, displacement_metrics
-from mtpp.models.network import NET_KEYS, ModelOutput, MTPPNet, NetConfig
+from mtpp.models.network import NET_KEYS, ModelOutput, MTPPNet, NetConfig, shared_size_errors
 from mtpp.models.residual import FINETUNE_ONLY as HEAD_FINETUNE_ONLY
 from mtpp.models.residual import STARTS_AT_IDENTITY
+from mtpp.rules import check_table, integer, number, plain, positive
 
 STAGES = ("train", "val", "test")
 OPTIMISER_KEYS = ("lr", "lr_decay")  # model keys a pre-training may set differently from its run (no shapes)
 # model keys that belong to a fine-tuning, at their pre-training values: what it freezes, the pre-training trains;
 # and the CV-residual head's own (its factors start at 1 when a fine-tuning begins)
 FINETUNE_ONLY = {"freeze": [], **HEAD_FINETUNE_ONLY}
+# the allowed values of MTPPModule's own numeric settings (model.<name>; the network's are NetConfig's)
+RULES = {
+    "alpha": number(0, 1),  # weights MSE against CE
+    "lr": positive(),
+    "lr_decay": positive(1),
+    "plot_every_n_epochs": integer(0),
+    "mse_scale": positive(),  # the MSE (m^2) is divided by it
+    "label_smoothing": number(0, 1, high_open=True),
+    "offset_scale_lr": positive(),  # a learning rate
+}
 
 
 class MTPPModule(L.LightningModule):
@@ -59,14 +69,10 @@ class MTPPModule(L.LightningModule):
         **net,
     ) -> None:
         super().__init__()
-        if not 0.0 <= alpha <= 1.0:
-            raise ConfigError(f"model.alpha={alpha}: weights MSE against CE and must lie in [0, 1]")
-        if not mse_scale > 0:
-            raise ConfigError(f"model.mse_scale={mse_scale}: the MSE (m^2) is divided by it and must be > 0")
-        if not offset_scale_lr > 0:
-            raise ConfigError(f"model.offset_scale_lr={offset_scale_lr}: a learning rate, must be > 0")
-        if not 0.0 <= label_smoothing < 1.0:
-            raise ConfigError(f"model.label_smoothing={label_smoothing}: must lie in [0, 1)")
+        values = dict(
+            alpha=alpha, lr=lr, lr_decay=lr_decay, plot_every_n_epochs=plot_every_n_epochs, mse_scale=mse_scale
+        )
+        check_table(RULES, dict(values, label_smoothing=label_smoothing, offset_scale_lr=offset_scale_lr), "model.")
         unknown = sorted(set(net) - set(NET_KEYS))
         if unknown:
             raise ConfigError(

@@ -8,50 +8,94 @@ from dataclasses import dataclass, fields, replace
 import torch
 from torch import Tensor, nn
 
+from mtpp.data.batch import HISTORY_FEATURES, NUM_LANES
 from mtpp.models.decoders import MotionDecoder
 from mtpp.models.encoders import MotionEncoder
 from mtpp.models.layers import MLP
-from mtpp.models.map_encoders import build_map_encoder
-from mtpp.models.residual import CVResidual, upgrade_state_dict
-
-DECODINGS = ("ar", "nar")
+from mtpp.models.map_encoders import MAP_ENCODERS, build_map_encoder
+from mtpp.models.residual import PRIOR, PRIOR_POWER, CVResidual, upgrade_state_dict
+from mtpp.rules import check_fields, integer, number, one_of, positive, setting
 
 
 @dataclass(frozen=True)
 class NetConfig:
-    """Every size and switch of MTPPNet (conf/model/_mtpp.yaml sets the same keys, with units)."""
+    """Every size and switch of MTPPNet (conf/model/_mtpp.yaml sets the same keys, with units), with its rule."""
 
-    map_encoder: str = "lane"  # none | map | lane: which map input conditions the paths
-    decoding: str = "ar"  # ar | nar: own outputs fed back in training, or teacher forcing
-    d_model: int = 128  # Transformer width
-    encoder_layers: int = 6  # motion encoder layers (paper: 6)
-    decoder_layers: int = 6  # motion decoder layers (paper: 6)
-    heads: int = 8  # attention heads per layer (paper: 8)
-    ff_dim: int = 512  # feed-forward hidden size per layer (paper: 512)
-    dropout: float = 0.1  # dropout probability in the Transformer layers
-    fusion_dim: int = 512  # fusion linear layer output size (paper: 512)
-    map_dim: int = 32  # map/lane encoder FC output size (paper: 32), per lane in lane mode
-    history_features: int = 6  # per-step history features (mtpp.data.batch.HISTORY_FEATURES)
-    future_steps: int = 12  # predicted steps: 6 s at 2 Hz (= data.process.future_steps)
-    num_paths: int = 3  # predicted paths: one per candidate lane, or learned modes
-    lane_points: int = 18  # centreline points per lane (= data.process.points_ahead + 1)
-    raster_size: int = 64  # raster side in cells (= data.process.raster_size; map_encoder=map only)
-    classifier_dim: int = 256  # lane classifier hidden size (paper: MLP {256, 3})
-    generator_dim: int = 256  # trajectory generator hidden size (paper: MLP {256, 2})
-    position_scale: float = 10.0  # m; decoder positions are divided by it on input, outputs multiplied
+    map_encoder: str = setting("lane", MAP_ENCODERS)  # none | map | lane: which map input conditions the paths
+    decoding: str = setting("ar", one_of("ar", "nar"))  # ar | nar: own outputs fed back in training, or teacher forcing
+    d_model: int = setting(128, integer(1))  # Transformer width
+    encoder_layers: int = setting(6, integer(1))  # motion encoder layers (paper: 6)
+    decoder_layers: int = setting(6, integer(1))  # motion decoder layers (paper: 6)
+    heads: int = setting(8, integer(1))  # attention heads per layer (paper: 8)
+    ff_dim: int = setting(512, integer(1))  # feed-forward hidden size per layer (paper: 512)
+    dropout: float = setting(0.1, number(0, 0.99))  # dropout probability in the Transformer layers
+    fusion_dim: int = setting(512, integer(1))  # fusion linear layer output size (paper: 512)
+    map_dim: int = setting(32, integer(1))  # map/lane encoder FC output size (paper: 32), per lane in lane mode
+    history_features: int = setting(6, integer(1))  # per-step history features (mtpp.data.batch.HISTORY_FEATURES)
+    future_steps: int = setting(12, integer(1))  # predicted steps: 6 s at 2 Hz (= data.process.future_steps)
+    num_paths: int = setting(3, integer(1))  # predicted paths: one per candidate lane, or learned modes
+    lane_points: int = setting(18, integer(2))  # centreline points per lane (= data.process.points_ahead + 1)
+    # raster side in cells (= data.process.raster_size; map_encoder=map only)
+    raster_size: int = setting(64, integer(0))
+    classifier_dim: int = setting(256, integer(1))  # lane classifier hidden size (paper: MLP {256, 3})
+    generator_dim: int = setting(256, integer(1))  # trajectory generator hidden size (paper: MLP {256, 2})
+    # m; decoder positions are divided by it on input, outputs multiplied
+    position_scale: float = setting(10.0, positive())
     incremental: bool = True  # key/value-cached rollout (False: the naive re-run, reference)
-    prior: str = "none"  # none (paper: the decoder outputs positions) | cv: offsets from constant velocity, x (t+1)/T
+    # none (paper: the decoder outputs positions) | cv: offsets from constant velocity, x (t+1)/T
+    prior: str = setting("none", PRIOR)
     prior_gate: float = (
         0.0  # m per step; prior=cv: offsets x min(1, last step / prior_gate), a standing car stays (0: off)
     )
-    prior_power: float = 1.0  # prior=cv: the offsets grow as ((t+1)/T)^power (2: as a constant acceleration's)
+    # prior=cv: the offsets grow as ((t+1)/T)^power (2: as a constant acceleration's)
+    prior_power: float = setting(1.0, PRIOR_POWER)
     offset_scale: bool = (
         False  # prior=cv: a learned factor per future step on the offsets (starts at 1, see models.residual)
     )
     offset_bands: tuple[float, ...] = ()  # m/s; offset_scale: speed edges of bands with factors of their own
 
+    def __post_init__(self) -> None:
+        check_fields(self, "model.", ValueError)
+
 
 NET_KEYS = tuple(f.name for f in fields(NetConfig))
+
+
+def shared_size_errors(model, process) -> list[str]:
+    """The sizes the model shares with the data, as one message per mismatch: `model` holds the model keys
+    (lane_points, future_steps, raster_size, history_features, num_paths, map_encoder), `process` the
+    data.process keys. conf/model/_mtpp.yaml interpolates all but lane_points and history_features."""
+    out = []
+    points = process.get("points_ahead", 17) + 1
+    if model.get("lane_points", points) != points:
+        out.append(
+            f"model.lane_points={model['lane_points']} but data.process.points_ahead="
+            f"{process.get('points_ahead', 17)} gives {points} points per lane; make them agree"
+        )
+    steps = process.get("future_steps", 12)
+    if model.get("future_steps", steps) != steps:
+        out.append(
+            f"model.future_steps={model['future_steps']} but data.process.future_steps={steps}; make them "
+            f"agree (conf/model/_mtpp.yaml interpolates it)"
+        )
+    raster = process.get("raster_size", 64)
+    if model.get("map_encoder") == "map" and raster <= 0:
+        out.append("model=map needs a drivable-area raster: set data.process.raster_size > 0")
+    if model.get("map_encoder") == "map" and model.get("raster_size", raster) != raster:
+        out.append(
+            f"model.raster_size={model['raster_size']} but data.process.raster_size={raster}; make them "
+            f"agree (conf/model/_mtpp.yaml interpolates it)"
+        )
+    if model.get("history_features", HISTORY_FEATURES) != HISTORY_FEATURES:
+        out.append(
+            f"model.history_features={model['history_features']} but the data gives {HISTORY_FEATURES} "
+            f"features per step (rel x, y, vx, vy, ax, ay)"
+        )
+    if model.get("map_encoder") == "lane" and model.get("num_paths", NUM_LANES) != NUM_LANES:
+        out.append(
+            f"model.num_paths={model['num_paths']} but model=lane predicts one path per candidate lane ({NUM_LANES})"
+        )
+    return out
 
 
 @dataclass
@@ -76,8 +120,6 @@ class MTPPNet(nn.Module):
         """`MTPPNet(NetConfig(...))`, or keyword arguments naming NetConfig fields (`MTPPNet(map_encoder="map")`)."""
         super().__init__()
         c = replace(cfg or NetConfig(), **kwargs)
-        if c.decoding not in DECODINGS:
-            raise ValueError(f"decoding must be one of {DECODINGS}, got {c.decoding!r}")
         residual = CVResidual(c.prior, c.prior_gate, c.prior_power, c.offset_scale, c.offset_bands, c.future_steps)
         self.cfg = c
         self.map_kind, self.decoding, self.incremental = c.map_encoder, c.decoding, c.incremental

@@ -11,10 +11,12 @@ import torch
 from torch import nn
 
 from mtpp.domain import NUSC_DT
+from mtpp.rules import one_of, positive
 
 log = logging.getLogger(__name__)
 
-PRIORS = ("none", "cv")
+PRIOR = one_of("none", "cv")  # model.prior
+PRIOR_POWER = positive()  # model.prior_power
 # model keys of the head that belong to a fine-tuning, at their pre-training values: the offsets' per-step factors
 # (and their speed bands) start at 1 when it begins (a pre-training has none); models.module.FINETUNE_ONLY adds freeze
 FINETUNE_ONLY = {"offset_scale": False, "offset_bands": []}
@@ -58,10 +60,8 @@ class CVResidual(nn.Module):
         self, prior: str, gate: float, power: float, offset_scale: bool, bands: tuple[float, ...], steps: int
     ) -> None:
         super().__init__()
-        if prior not in PRIORS:
-            raise ValueError(f"prior must be one of {PRIORS}, got {prior!r}")
-        if not power > 0:
-            raise ValueError(f"prior_power must be > 0, got {power!r}")
+        PRIOR.check("model.prior", prior, ValueError)
+        PRIOR_POWER.check("model.prior_power", power, ValueError)
         if offset_scale and prior != "cv":
             raise ValueError("offset_scale scales the offsets from the CV path: it needs prior='cv'")
         if bands and not offset_scale:
