@@ -89,7 +89,7 @@ def test_state_dicts_from_before_the_head_load(tmp_path):
     """Checkpoints saved before the head hold the factors as net.offset_scale.factor, (T,) or (bands, T): they load
     (load_state_dict, init_from and resume's check_state_fits, load_from_checkpoint) under the head's name."""
     from mtpp.checkpoints import check_state_fits
-    from mtpp.train import init_weights
+    from mtpp.fit import init_weights
 
     torch.manual_seed(0)
     new = MTPPModule(map_encoder="lane", prior="cv", offset_scale=True, offset_bands=[8.0], **TINY)
