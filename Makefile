@@ -41,12 +41,15 @@ lint: $(STAMP)
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
 
-# The test suite CI runs (slow tests excluded; `make test-all` runs them too).
+# The test suite CI runs (slow tests excluded; `make test-all` runs them too), one pytest-xdist worker per core
+# (PYTEST_WORKERS=0: in one process), each worker's torch on one thread so the workers do not oversubscribe the cores.
+PYTEST_WORKERS ?= auto
+PYTEST := OMP_NUM_THREADS=1 $(BIN)/python -m pytest -n $(PYTEST_WORKERS)
 test: $(STAMP)
-	$(BIN)/python -m pytest -m "not slow" $(ARGS)
+	$(PYTEST) -m "not slow" $(ARGS)
 
 test-all: $(STAMP)
-	$(BIN)/python -m pytest $(ARGS)
+	$(PYTEST) $(ARGS)
 
 clean:
 	rm -rf $(VENV) outputs multirun data/cache
