@@ -143,3 +143,28 @@ def test_data_imports_no_source_but_the_protocol():
     for name in under("mtpp.data"):
         wrong = sorted(GRAPH[name] & SOURCES)
         assert not wrong, f"{name} imports {wrong}"
+
+
+RESIDUAL_NAMES = (
+    "OffsetScale",
+    "CVResidual",
+    "least_squares_factors",
+    "fit_offset_scale",
+    "cv_path",
+    "upgrade_state_dict",
+)
+
+
+def test_the_cv_residual_head_has_one_home():
+    """Every CV-residual name is defined in mtpp.models.residual only, and MTPPNet.forward reads like the paper
+    (at most 30 lines, one call into the head for positions)."""
+    for name, path in MODULES.items():
+        tree = ast.parse(path.read_text())
+        defined = {n.name for n in ast.walk(tree) if isinstance(n, (ast.FunctionDef, ast.ClassDef))}
+        if name != "mtpp.models.residual":
+            assert not defined & set(RESIDUAL_NAMES), (name, sorted(defined & set(RESIDUAL_NAMES)))
+    tree = ast.parse(MODULES["mtpp.models.network"].read_text())
+    forward = next(n for n in ast.walk(tree) if isinstance(n, ast.FunctionDef) and n.name == "forward")
+    assert forward.end_lineno - forward.lineno + 1 <= 30
+    calls = [ast.unparse(n.func) for n in ast.walk(forward) if isinstance(n, ast.Call)]
+    assert calls.count("self.residual.to_positions") == 1
