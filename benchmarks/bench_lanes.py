@@ -7,7 +7,7 @@ chunks; each method prints one RATIO line (per-chunk speed-ups: median and p10-p
 
     python benchmarks/bench_lanes.py [--blocks 3] [--agents 1000] [--chunks 10] [--extension geometric graph]
 
-`make_grid_map` and `random_agents` are also used by tests/test_lanes.py.
+`make_grid_map` and `random_agents` are also used by tests/unit/test_lanes.py.
 """
 
 from __future__ import annotations

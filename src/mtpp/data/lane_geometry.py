@@ -6,7 +6,7 @@ below, so every comparison sees bit-identical floats.
 The keyword defaults of both are the paper-literal rules; the pipeline's defaults (`ProcessConfig`:
 on_lane="region", backtrack, unextendable_side="mask") keep moving vehicles near junctions (README).
 
-Choices where the paper is ambiguous (each one has a test in tests/test_lanes.py):
+Choices where the paper is ambiguous (each one has a test in tests/unit/test_lanes.py):
 - Centre points are resampled at 0, 5, 10, ... m along the line; no partial step is added at the end, a
   line shorter than 5 m keeps its start and end. Lanes with < 2 distinct finite points are skipped.
 - Consecutive duplicate points are removed first, so every lane direction is non-zero.
@@ -31,7 +31,7 @@ Choices where the paper is ambiguous (each one has a test in tests/test_lanes.py
   points_ahead * spacing m of arc length from l_a (`resample_polyline`). Lanes are stitched until the
   polyline is that long, so a chunk's dropped partial step no longer shortens a step at the join.
   Direction filter, nearest point, sides and the extension's candidates use the per-lane points.
-  (Tests: tests/test_lane_spacing.py.)
+  (Tests: tests/unit/test_lane_spacing.py.)
 - Extension ("geometric", the paper): v = l_k + spacing * L_k / |L_k|, L_k the last direction of the
   last stitched lane. Candidates are all usable lanes not yet stitched into this input with a centre
   point within `max_join_distance` (10 m) of v, ordered by that distance (ties by id). A candidate with

@@ -48,7 +48,7 @@ def _stamp(meta: dict, commands: list[str], choices: bool = True) -> str:
         else ""
     )
     cmds = "\n".join(commands)
-    # a `text` fence: these are make results' own steps (tests/test_docs_commands.py runs the ```bash blocks)
+    # a `text` fence: these are make results' own steps (tests/docs/test_docs_commands.py runs the ```bash blocks)
     return f"Made by `make results` at commit `{commit}`{dirty}{how}. The steps:\n\n```text\n{cmds}\n```\n"
 
 

@@ -17,7 +17,7 @@ from mtpp.data.lanes_reference import select_lanes_with_reason
 from mtpp.data.samples import ProcessConfig, process_scene
 from mtpp.errors import ConfigError
 
-_BENCH = Path(__file__).resolve().parents[1] / "benchmarks" / "bench_lanes.py"
+_BENCH = Path(__file__).resolve().parents[2] / "benchmarks" / "bench_lanes.py"
 _spec = importlib.util.spec_from_file_location("bench_lanes", _BENCH)
 bench = importlib.util.module_from_spec(_spec)
 _spec.loader.exec_module(bench)
@@ -25,7 +25,7 @@ _spec.loader.exec_module(bench)
 E = np.array([1.0, 0.0])  # heading +x
 PAPER = dict(on_lane="centreline", backtrack=False, unextendable_side="drop")
 NEW = dict(on_lane="region", moving_lane_distance=3.5, backtrack=True, unextendable_side="mask")
-REAL = Path(__file__).parents[2] / "shared" / "data" / "nuscenes-mini-scenarionet"
+REAL = Path(__file__).parents[3] / "shared" / "data" / "nuscenes-mini-scenarionet"
 
 
 def line(x0: float, y0: float, x1: float, y1: float, step: float = 1.0) -> np.ndarray:

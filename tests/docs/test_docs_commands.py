@@ -32,7 +32,7 @@ from pathlib import Path
 
 import pytest
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 DOC_FILES = [
     "README.md",
     *sorted(str(p.relative_to(ROOT)) for p in (ROOT / "docs").glob("*.md")),
@@ -249,11 +249,14 @@ COMMANDS: list[tuple[str, Run | Skip]] = [
     (r"^mtpp-data ", Run()),
     (
         r"^python -m mtpp\.crossval ",
-        Skip("trains 2 methods x 4 folds for minutes each; tests/test_finetune.py runs the command with tiny folds"),
+        Skip(
+            "trains 2 methods x 4 folds for minutes each; tests/integration/test_finetune.py runs the command with "
+            "tiny folds"
+        ),
     ),
     (
         r"^python -m mtpp\.report\.realism default ",
-        Skip("reads the full default world (~30 s); tests/test_realism.py runs the same command on a small world"),
+        Skip("reads the full default world (~30 s); tests/unit/test_realism.py runs the same command on a small world"),
     ),
 ]
 
@@ -324,7 +327,7 @@ def to_argv(command: str, action: Run, ctx: dict[str, str]) -> tuple[list[str], 
 def console_script(name: str) -> list[str]:
     """argv that runs the checkout's entry point `name` (pyproject.toml [project.scripts]) with this interpreter,
     as the installed console script would: an entry point that moved is tested before the venv is reinstalled
-    (tests/test_packaging.py checks the installed scripts of a built wheel)."""
+    (tests/integration/test_packaging.py checks the installed scripts of a built wheel)."""
     import tomllib
 
     scripts = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["scripts"]
@@ -439,7 +442,7 @@ class _Summary:
     """Prints the count of documented commands run vs skipped at the end of the pytest session."""
 
     def pytest_terminal_summary(self, terminalreporter):
-        terminalreporter.write_sep("-", "documented commands (tests/test_docs_commands.py)")
+        terminalreporter.write_sep("-", "documented commands (tests/docs/test_docs_commands.py)")
         for line in summary_lines():
             terminalreporter.write_line(line)
 

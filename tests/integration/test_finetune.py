@@ -18,7 +18,7 @@ from mtpp.errors import ConfigError
 from mtpp.fit import init_weights
 from mtpp.stages import train
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 REAL = ROOT.parent / "shared" / "data" / "nuscenes-mini-scenarionet"
 TINY_PRETRAIN = 'pretrain.overrides=["data=synthetic","debug=tiny","test=false","model.lr=1e-3"]'
 

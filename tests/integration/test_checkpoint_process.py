@@ -18,7 +18,7 @@ from mtpp.eval import use_checkpoint_process
 from mtpp.models import MTPPModule
 from mtpp.predictor import Predictor
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 TINY = {**TINY_MODEL, "plot_every_n_epochs": 0}
 TRAINED = ProcessConfig(frame="heading", on_lane_distance=2.5, raster_size=16, smoothing_kwargs={"process_noise": 3.0})
 

@@ -46,7 +46,7 @@ from mtpp.models.module import MTPPModule
 from mtpp.sources import NuScenesSource
 from mtpp.sources.scenarionet import ScenarioNetSource
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 TINY_MODEL = {**TINY_MODEL, "plot_every_n_epochs": 0}
 
 

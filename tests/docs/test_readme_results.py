@@ -145,7 +145,7 @@ def test_blocks_and_fill(tmp_path: Path, monkeypatch):
 
 
 def test_readme_has_every_block():
-    text = (Path(__file__).parents[1] / "README.md").read_text()
+    text = (Path(__file__).parents[2] / "README.md").read_text()
     for name in (
         "main",
         "realism",

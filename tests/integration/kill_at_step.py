@@ -1,7 +1,7 @@
 """A Lightning callback for the interruption tests: the run SIGKILLs itself when training step `step` + 1 starts,
 so every checkpoint of steps up to `step` is on disk and none after it (a deterministic kill, no polling).
 Not a test module: train.py subprocesses load it by `+callbacks.kill._target_=kill_at_step.KillAtStep` with
-tests/ on their PYTHONPATH."""
+tests/integration/ on their PYTHONPATH."""
 
 from __future__ import annotations
 

@@ -15,7 +15,7 @@ from mtpp.sources.scenarionet import EGO_CATEGORY, ScenarioNetSource, connect_la
 
 
 def _data_dir() -> Path | None:
-    shared = Path(__file__).parents[2] / "shared" / "data" / "nuscenes-mini-scenarionet"
+    shared = Path(__file__).parents[3] / "shared" / "data" / "nuscenes-mini-scenarionet"
     if shared.is_dir():
         return shared
     env = os.environ.get("MTPP_SCENARIONET_DIR")

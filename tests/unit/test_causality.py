@@ -112,7 +112,7 @@ def test_whole_track_smoothing_fails_the_same_check(world_scene, tmp_path):
     assert {"history", "origin", "prediction:cv", "prediction:mtpp"} <= set(changed)
 
 
-SCENARIONET = Path(__file__).parents[2] / "shared" / "data" / "nuscenes-mini-scenarionet"
+SCENARIONET = Path(__file__).parents[3] / "shared" / "data" / "nuscenes-mini-scenarionet"
 
 
 @pytest.mark.skipif(not SCENARIONET.is_dir(), reason="shared ScenarioNet scenes not found")

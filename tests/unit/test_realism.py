@@ -17,7 +17,7 @@ from mtpp.report import realism
 from mtpp.sources.nusc import NuScenesSource
 from mtpp.world import generate_world
 
-REAL = Path(__file__).resolve().parents[2] / "shared" / "data" / "nuscenes-mini-scenarionet"
+REAL = Path(__file__).resolve().parents[3] / "shared" / "data" / "nuscenes-mini-scenarionet"
 T = 20  # keyframes of the hand-built scene: 20 - 16 = 4 windows per full track
 
 

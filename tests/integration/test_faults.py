@@ -28,7 +28,7 @@ from mtpp.errors import ConfigError, DataError
 from mtpp.sources import NuScenesSource
 from mtpp.sources.scenarionet import ScenarioNetSource
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 VERSION = "v1.0-trainval"
 SCENARIONET = ROOT.parent / "shared" / "data" / "nuscenes-mini-scenarionet"
 needs_scenarionet = pytest.mark.skipif(
@@ -390,7 +390,7 @@ def test_summary(capsys, request):
     if selected != defined or not SCENARIONET.is_dir():
         pytest.skip("only part of test_faults.py ran: the README's counts are checked on the whole file")
     documented = re.search(
-        r"tests/test_faults\.py`, (\d+) cases: (\d+) end in such an error, (\d+) are dropped",
+        r"tests/integration/test_faults\.py`, (\d+) cases: (\d+) end in such an error, (\d+) are dropped",
         (ROOT / "README.md").read_text(),
     )
     assert documented, "README.md no longer states the fault-injection counts"

@@ -13,7 +13,7 @@ from omegaconf import OmegaConf
 
 from mtpp.stages import train
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 
 @pytest.fixture(scope="session")

@@ -1,5 +1,5 @@
 """The Source protocol and `mtpp-data` built from the Hydra data configs (the one-way imports between mtpp.data
-and mtpp.sources: tests/test_imports.py)."""
+and mtpp.sources: tests/unit/test_imports.py)."""
 
 from __future__ import annotations
 

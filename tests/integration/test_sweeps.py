@@ -14,7 +14,7 @@ from omegaconf import OmegaConf
 
 from mtpp.report.build import sweep_jobs
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 EXPECTED = {
     "ablation": {"model": "none,map,lane", "decoding": "ar"},
     "decoding": {"decoding": "ar,nar", "model": "lane"},

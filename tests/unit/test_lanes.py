@@ -15,7 +15,7 @@ from mtpp.data.lane_index import LaneIndex
 from mtpp.data.lanes_reference import select_lanes, select_lanes_with_reason
 from mtpp.errors import ConfigError, DataError
 
-_BENCH = Path(__file__).resolve().parents[1] / "benchmarks" / "bench_lanes.py"
+_BENCH = Path(__file__).resolve().parents[2] / "benchmarks" / "bench_lanes.py"
 _spec = importlib.util.spec_from_file_location("bench_lanes", _BENCH)
 bench = importlib.util.module_from_spec(_spec)
 _spec.loader.exec_module(bench)

@@ -1,5 +1,5 @@
 """The cross-validation methods of conf/crossval.yaml: their overrides and labels, the named groups, and every
-method's fold command composing with the real Hydra (no training: tests/test_finetune.py runs folds)."""
+method's fold command composing with the real Hydra (no training: tests/integration/test_finetune.py runs folds)."""
 
 from __future__ import annotations
 

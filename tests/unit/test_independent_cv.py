@@ -18,7 +18,7 @@ from mtpp.compare import score_predictions
 from mtpp.data.datamodule import MTPPDataModule
 from mtpp.predictions import baseline_predictions
 
-DATA = Path(__file__).parents[2] / "shared" / "data" / "nuscenes-mini-scenarionet"
+DATA = Path(__file__).parents[3] / "shared" / "data" / "nuscenes-mini-scenarionet"
 pytestmark = pytest.mark.skipif(not DATA.is_dir(), reason="shared ScenarioNet scenes not found")
 DT, STEPS = 0.5, 12
 Q_STD, R_STD = 2.0, 0.1  # the documented defaults of data.process.smoothing_kwargs

@@ -85,7 +85,7 @@ def test_plot_cli(cache, tmp_path):
     assert F.resolve_sample(cache, f"{sid[0]}/{sid[1]}/{sid[2]}") == 3
 
 
-SCENARIONET = __import__("pathlib").Path(__file__).parents[2] / "shared" / "data" / "nuscenes-mini-scenarionet"
+SCENARIONET = __import__("pathlib").Path(__file__).parents[3] / "shared" / "data" / "nuscenes-mini-scenarionet"
 
 
 @pytest.mark.skipif(not SCENARIONET.is_dir(), reason="shared ScenarioNet scenes not found")

@@ -26,7 +26,7 @@ from mtpp.data.samples import ARRAY_FIELDS
 from mtpp.errors import TrainingError
 from mtpp.models.module import MTPPModule
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 HERE = Path(__file__).resolve().parent
 TINY_MODEL = {**CONFTEST_TINY_MODEL, "plot_every_n_epochs": 0}
 
@@ -182,8 +182,8 @@ def test_killed_training_resumes_from_last_ckpt(tmp_path):
     assert a.returncode == 0, a.stderr[-3000:]
 
     run_b = tmp_path / "B"
-    # killed by its own callback (tests/kill_at_step.py) as step 11 starts: last.ckpt then holds step 10, inside
-    # epoch 1 (8 steps per epoch; last.ckpt is refreshed every 2 steps)
+    # killed by its own callback (tests/integration/kill_at_step.py) as step 11 starts: last.ckpt then holds step
+    # 10, inside epoch 1 (8 steps per epoch; last.ckpt is refreshed every 2 steps)
     kill = ["+callbacks.kill._target_=kill_at_step.KillAtStep", "+callbacks.kill.step=10"]
     env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [str(HERE), os.environ.get("PYTHONPATH")]))}
     proc = subprocess.run(train_cmd(run_b, data_dir, *kill), cwd=ROOT, env=env, capture_output=True, timeout=600)

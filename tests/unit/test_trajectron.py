@@ -1,7 +1,7 @@
 """Trajectron++ baseline: conversion of our scenes to its node state, the predictions file format and the
 import path (no `trajectron` needed); with the package (installed by `make install`, so CI runs these): MTPP's
 own samples as its items, a few training iterations on a tiny world through the CLI, its predictions file, their
-scoring by mtpp.compare, resume, causality and leave-one-scene-out (tests/test_trajectron_run.py)."""
+scoring by mtpp.compare, resume, causality and leave-one-scene-out (tests/integration/test_trajectron_run.py)."""
 
 from __future__ import annotations
 

@@ -17,7 +17,7 @@ from mtpp.data.lane_geometry import JOIN_TOL_M, arc_length, resample_polyline
 from mtpp.data.lane_index import LaneIndex
 from mtpp.data.lanes_reference import select_lanes_with_reason
 
-_BENCH = Path(__file__).resolve().parents[1] / "benchmarks" / "bench_lanes.py"
+_BENCH = Path(__file__).resolve().parents[2] / "benchmarks" / "bench_lanes.py"
 _spec = importlib.util.spec_from_file_location("bench_lanes", _BENCH)
 bench = importlib.util.module_from_spec(_spec)
 _spec.loader.exec_module(bench)
