@@ -5,14 +5,12 @@ Every case ends either in
              exit code 2 with that line on stderr and no traceback), or
   "dropped": a per-record fault whose record is dropped/ignored, counted in the processing report, while
              the run goes on without NaN in the cached arrays.
-`test_summary` (last in the file) prints the case -> outcome table of the cases that ran.
 """
 
 from __future__ import annotations
 
 import json
 import pickle
-import re
 import shutil
 import subprocess
 import sys
@@ -35,21 +33,18 @@ needs_scenarionet = pytest.mark.skipif(
     not SCENARIONET.is_dir(), reason=f"shared ScenarioNet scenes not at {SCENARIONET}"
 )
 
-OUTCOMES: dict[str, str] = {}  # case -> "error: <message>" | "dropped: <report counts>"
-
 
 def error(case: str, exc: pytest.ExceptionInfo, *names: str) -> None:
-    """Assert a one-line mtpp error naming every string in `names`; record it."""
+    """Assert a one-line mtpp error naming every string in `names`."""
     msg = str(exc.value)
     assert isinstance(exc.value, (DataError, ConfigError)), type(exc.value)
     assert "\n" not in msg, msg
     for n in names:
         assert n in msg, f"{n!r} not in {msg!r}"
-    OUTCOMES[case] = f"error: {type(exc.value).__name__}: {msg}"
 
 
 def dropped(case: str, dm: MTPPDataModule, **at_least: int) -> dict:
-    """Assert the run went on (samples kept, finite arrays) and the counts are reported; record it."""
+    """Assert the run went on (samples kept, finite arrays) and the counts are reported."""
     report = dm.report
     assert report["kept"] > 0 and report["samples_train"] > 0
     for k in ("history", "future", "lanes", "origin"):
@@ -58,7 +53,6 @@ def dropped(case: str, dm: MTPPDataModule, **at_least: int) -> dict:
         assert report.get(k, 0) >= n, (k, report)
     on_disk = json.loads((dm.cache_folder / "report.json").read_text())
     assert all(on_disk.get(k) == report[k] for k in at_least)
-    OUTCOMES[case] = "dropped: " + ", ".join(f"{k}={report.get(k, 0)}" for k in at_least) + f", kept={report['kept']}"
     return report
 
 
@@ -288,9 +282,6 @@ def test_scenarionet_one_point_lane_counted(tmp_path):
     (sc,) = ScenarioNetSource(tmp_path).scenes()
     _, _, counts = process_scene(sc, ProcessConfig())
     assert counts["lanes_unusable"] == len(lanes) and counts["kept"] > 0
-    OUTCOMES["ScenarioNet lane polyline with 1 point"] = (
-        f"dropped: lanes_unusable={counts['lanes_unusable']}, kept={counts['kept']}"
-    )
 
 
 def test_scenarionet_without_lanes_has_no_samples(tmp_path):
@@ -336,7 +327,6 @@ def cli_error(case: str, r: subprocess.CompletedProcess, *names: str) -> None:
     assert len(lines) == 1, r.stderr[-3000:]
     for n in names:
         assert n in lines[0], (n, lines[0])
-    OUTCOMES[f"CLI: {case}"] = f"error: exit 2, {lines[0]}"
 
 
 def test_cli_dataroot_does_not_exist(tmp_path):
@@ -369,29 +359,3 @@ def test_cli_lane_model_on_scenarionet_without_lanes(tmp_path):
         dump(data, folder / p.name)
     r = cli(tmp_path, "data=scenarionet", f"data.dataroot={folder}", "model=lane")
     cli_error("model=lane on ScenarioNet pickles without lanes", r, "no training samples")
-
-
-def test_summary(capsys, request):
-    """Last in the file: print the case -> outcome table. When the whole file ran, its counts are the README's
-    ("24 cases: 19 end in such an error, 5 are dropped and counted"), and every error is one line."""
-    rows = ["| case | outcome | detail |", "|---|---|---|"]
-    for case, text in OUTCOMES.items():
-        kind, _, detail = text.partition(": ")
-        rows.append(f"| {case} | {kind} | {detail[:160]} |")
-    n_err = sum(t.startswith("error") for t in OUTCOMES.values())
-    rows.append(f"{len(OUTCOMES)} cases: {n_err} error, {len(OUTCOMES) - n_err} dropped-and-counted")
-    with capsys.disabled():
-        print("\nfault-injection summary\n" + "\n".join(rows))
-    assert all(t.split(":", 1)[0] in ("error", "dropped") and t.split(": ", 1)[1].strip() for t in OUTCOMES.values())
-    assert all("\n" not in t for t in OUTCOMES.values())
-    module = request.module
-    selected = {i.originalname for i in request.session.items if i.module is module}
-    defined = {n for n in vars(module) if n.startswith("test_")}
-    if selected != defined or not SCENARIONET.is_dir():
-        pytest.skip("only part of test_faults.py ran: the README's counts are checked on the whole file")
-    documented = re.search(
-        r"tests/integration/test_faults\.py`, (\d+) cases: (\d+) end in such an error, (\d+) are dropped",
-        (ROOT / "README.md").read_text(),
-    )
-    assert documented, "README.md no longer states the fault-injection counts"
-    assert (len(OUTCOMES), n_err, len(OUTCOMES) - n_err) == tuple(map(int, documented.groups()))

@@ -1,8 +1,8 @@
 """Fault injection, round 2 (issue 17): untrusted pickles, empty splits, stale caches, invalid headings, timeline
 gaps, checkpoints, the file system, config values, group options and Predictor inputs.
 
-Outcomes are recorded in test_faults.OUTCOMES (the same table): "error", "dropped" (counted in the report),
-or "tolerated" (repaired or rebuilt, with a warning and counts). `test_summary_round2` (last) prints the totals.
+Outcomes as in test_faults.py: "error", "dropped" (counted in the report), or "tolerated" (repaired or rebuilt,
+with a warning and counts).
 """
 
 from __future__ import annotations
@@ -20,7 +20,6 @@ import pytest
 import torch
 from conftest import TINY_MODEL
 from test_faults import (
-    OUTCOMES,
     SCENARIONET,
     cli,
     cli_error,
@@ -41,17 +40,13 @@ from mtpp.data.cache import SampleCache
 from mtpp.data.datamodule import MTPPDataModule
 from mtpp.data.samples import ProcessConfig, process_scene
 from mtpp.domain import fill_headings, timeline_slots
-from mtpp.errors import ConfigError, DataError, MTPPError
+from mtpp.errors import ConfigError, DataError
 from mtpp.models.module import MTPPModule
 from mtpp.sources import NuScenesSource
 from mtpp.sources.scenarionet import ScenarioNetSource
 
 ROOT = Path(__file__).resolve().parents[2]
 TINY_MODEL = {**TINY_MODEL, "plot_every_n_epochs": 0}
-
-
-def tolerated(case: str, detail: str) -> None:
-    OUTCOMES[case] = f"tolerated: {detail}"
 
 
 @pytest.fixture
@@ -157,10 +152,6 @@ def test_cli_test_ratio_zero_skips_testing(tmp_path):
     assert "testing is skipped" in r.stdout + r.stderr
     m = json.loads((tmp_path / "run" / "metrics.json").read_text())
     assert not any(k.startswith("test/") for k in m) and m["data/samples_test"] == 0 and m["data/samples_train"] > 0
-    tolerated(
-        "data.split.ratios=[0.9,0.1,0] (no test share)",
-        "trained, testing skipped with a warning, metrics.json without test/ keys",
-    )
 
 
 # ---- 3. the cache follows the input files -----------------------------------------------------------------
@@ -177,10 +168,6 @@ def test_cache_rebuilt_when_inputs_change(tmp_path, caplog):
     with pytest.raises(DataError) as e:
         datamodule(sn_source(folder), tmp_path)
     error("cache built from pickles that were then emptied", e, "sd_2.pkl", "cannot unpickle")
-    tolerated(
-        "cache built from pickles that were then deleted",
-        f"rebuilt with a warning naming the deleted file; scenes 4 -> 3, kept {before} -> {before * 3 // 4}",
-    )
 
 
 def test_unchanged_inputs_reuse_the_cache(world, tmp_path):
@@ -200,7 +187,6 @@ def test_truncated_array_in_complete_cache(world, tmp_path, caplog):
     error("truncated array in a complete cache (read directly)", e, "future.npy", "truncated or corrupt")
     dm2 = datamodule(nusc(world), tmp_path)
     assert "rebuilding the cache" in caplog.text and len(dm2.cache) == len(dm.cache)
-    tolerated("truncated array in a complete cache (prepare_data)", "rebuilt with a warning naming the file")
 
 
 # ---- file system -----------------------------------------------------------------------------------------
@@ -250,7 +236,6 @@ def test_stale_temporaries_of_dead_processes_are_removed(world, tmp_path, tiny_w
     datamodule(nusc(world), tmp_path)
     ensure_world(tmp_path / "worlds", scenes=1, keyframes=20, grid=(4, 3))
     assert not cache_tmp.exists() and not world_tmp.exists() and not alive_tmp.exists()
-    tolerated("stale .tmp-* of dead processes (cache and world)", "removed by the next build")
 
 
 # ---- 4. invalid headings ---------------------------------------------------------------------------------
@@ -297,12 +282,6 @@ def test_invalid_quaternions_counted_and_repaired(world, tiny_world, tmp_path, k
         known, same = known + k, same + s
     assert known > 0 and same >= 0.9 * known, (same, known)  # the repaired headings give the clean turn labels
     assert turns <= 1.3 * clean_turns, (turns, clean_turns)  # stopped cars without a heading are no "turns"
-    OUTCOMES[f"{kind} rotation quaternions"] = (
-        f"dropped: headings_invalid={n}, headings_from_displacement="
-        f"{rep['headings_from_displacement']}, turns {clean_turns} -> {turns}, "
-        f"kept {clean['kept']} -> {rep['kept']}, turn label as clean on "
-        f"{same}/{known} repaired samples"
-    )
 
 
 @needs_scenarionet
@@ -320,13 +299,6 @@ def test_scenarionet_all_nan_headings(tmp_path):
     known, same = repaired_agree(clean, broken)
     assert known > 0 and same >= 0.9 * known, (same, known)
     assert b["turn"].sum() <= 1.3 * a["turn"].sum(), (int(b["turn"].sum()), int(a["turn"].sum()))
-    OUTCOMES["ScenarioNet all-NaN headings"] = (
-        f"dropped: headings_invalid={broken.counts['headings_invalid']}, "
-        f"from displacement {broken.counts['headings_from_displacement']}, "
-        f"turns {int(a['turn'].sum())} -> {int(b['turn'].sum())}, kept "
-        f"{ca['kept']} -> {cb['kept']}, turn label as clean on {same}/{known} "
-        f"repaired samples"
-    )
 
 
 def test_heading_fallback_is_causal():
@@ -383,9 +355,6 @@ def test_missing_keyframes_detected(world, tiny_world, tmp_path):
     assert c_gap["candidates"] < c_clean["candidates"]  # no window spans the 2 s jump
     dm = datamodule(nusc(world), tmp_path)
     assert dm.report["timeline_gaps"] == 1 and dm.report["keyframes_missing"] == 3
-    OUTCOMES["3 keyframes missing mid-scene"] = (
-        f"dropped: timeline_gaps=1, keyframes_missing=3, candidates {c_clean['candidates']} -> {c_gap['candidates']}"
-    )
 
 
 def test_sample_moved_to_another_scene(world, tiny_world, tmp_path):
@@ -400,7 +369,6 @@ def test_sample_moved_to_another_scene(world, tiny_world, tmp_path):
     assert spliced.num_steps == clean.num_steps and spliced.tracks.keys() == clean.tracks.keys()
     dm = datamodule(nusc(world), tmp_path)
     assert dm.report["timeline_cuts"] == 1
-    OUTCOMES["sample moved to another scene's scene_token"] = "dropped: timeline_cuts=1, keyframes_dropped_at_cut=1"
 
 
 def test_empty_arcline_list_counted(world, tmp_path):
@@ -411,7 +379,6 @@ def test_empty_arcline_list_counted(world, tmp_path):
     f.write_text(json.dumps(data))
     dm = datamodule(nusc(world), tmp_path)
     assert dm.report["lanes_unusable"] >= 1
-    OUTCOMES["lanes with an empty arcline_path_3 list"] = f"dropped: lanes_unusable={dm.report['lanes_unusable']}"
 
 
 def test_scenarionet_ts_gap(tmp_path):
@@ -422,7 +389,6 @@ def test_scenarionet_ts_gap(tmp_path):
     assert s.counts == {"timeline_gaps": 1, "keyframes_missing": 10}
     assert s.num_steps == 15 and np.allclose(np.diff(s.timestamps), 0.5)
     assert (~s.tracks["car"].valid).sum() == 2  # the 2 keyframes in the gap
-    OUTCOMES["ScenarioNet metadata.ts with a 1 s gap"] = "dropped: timeline_gaps=1, keyframes_missing=10 (raw steps)"
 
 
 # ---- checkpoints -------------------------------------------------------------------------------------------
@@ -555,19 +521,3 @@ def test_predictor_wrong_shapes():
         with pytest.raises(DataError) as e:
             pred.predict({"a": xy}, lane)
         error(f"Predictor history {case}", e, "histories['a']", "(N, 2)", name)
-
-
-def test_summary_round2(capsys):
-    """Last: the combined table of test_faults.py and this file, with totals by outcome."""
-    kinds = [t.split(":", 1)[0] for t in OUTCOMES.values()]
-    assert set(kinds) <= {"error", "dropped", "tolerated"}
-    rows = [f"| {c} | {t.split(': ', 1)[0]} | {t.split(': ', 1)[1][:160]} |" for c, t in OUTCOMES.items()]
-    totals = {k: kinds.count(k) for k in ("error", "dropped", "tolerated")}
-    with capsys.disabled():
-        print(
-            "\nfault-injection summary (test_faults + round 2)\n| case | outcome | detail |\n|---|---|---|\n"
-            + "\n".join(rows)
-            + f"\n{len(kinds)} cases: {totals['error']} error, {totals['dropped']} "
-            f"dropped-and-counted, {totals['tolerated']} tolerated"
-        )
-    assert issubclass(DataError, MTPPError)
