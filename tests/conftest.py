@@ -1,5 +1,7 @@
-"""Shared fixtures: one tiny synthetic nuScenes-format world per test session."""
+"""Shared fixtures: one tiny synthetic nuScenes-format world per test session (and private copies of it to break,
+for the fault-injection cases: tests/faults.py)."""
 
+import shutil
 from pathlib import Path
 
 import pytest
@@ -13,6 +15,12 @@ def tiny_world(tmp_path_factory: pytest.TempPathFactory) -> Path:
     from mtpp.world import ensure_world
 
     return ensure_world(tmp_path_factory.mktemp("worlds"), **TINY_WORLD)
+
+
+@pytest.fixture
+def world(tiny_world: Path, tmp_path: Path) -> Path:
+    """A private copy of the 3-scene tiny world, to break."""
+    return Path(shutil.copytree(tiny_world, tmp_path / "world"))
 
 
 @pytest.fixture(scope="session")

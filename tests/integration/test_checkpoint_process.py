@@ -1,5 +1,7 @@
 """The checkpoint carries its processing config: the module checks its sizes against it, and eval.py and the
-Predictor feed the model data processed that way, refusing (one line) settings that change its inputs."""
+Predictor feed the model data processed that way, refusing (one line) settings that change its inputs; a truncated,
+foreign or missing checkpoint, or one whose shapes disagree with the config, ends in one line (fault injection,
+tests/faults.py)."""
 
 from __future__ import annotations
 
@@ -11,9 +13,12 @@ import lightning as L
 import pytest
 import torch
 from conftest import TINY_MODEL
+from faults import cli_error, error
 
+from mtpp.checkpoints import check_checkpoint, check_state_fits
+from mtpp.data.datamodule import MTPPDataModule
 from mtpp.data.samples import ProcessConfig
-from mtpp.errors import ConfigError
+from mtpp.errors import ConfigError, DataError
 from mtpp.eval import use_checkpoint_process
 from mtpp.models import MTPPModule
 from mtpp.predictor import Predictor
@@ -87,3 +92,56 @@ def test_eval_cli_refuses_data_processed_differently(ckpt, tmp_path):
     assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr[-3000:]
     line = [ln for ln in r.stderr.splitlines() if ln.startswith("mtpp: error:")]
     assert len(line) == 1 and "model.ckpt" in line[0] and "frame='heading' (here 'translation')" in line[0], line
+
+
+# ---- fault injection (tests/faults.py): broken checkpoints end in one line -------------------------------
+@pytest.fixture
+def plain_ckpt(tmp_path) -> Path:
+    """A checkpoint of the tiny model with the default processing."""
+    return save(MTPPModule(**TINY), tmp_path / "model.ckpt")
+
+
+def test_checkpoint_faults(plain_ckpt, tmp_path):
+    from mtpp.eval import load_module
+
+    dm = MTPPDataModule(source={}, process={})
+    assert isinstance(load_module(str(plain_ckpt), dm), MTPPModule)  # the good one loads
+    cut = tmp_path / "cut.ckpt"
+    cut.write_bytes(plain_ckpt.read_bytes()[:1000])
+    junk = tmp_path / "junk.ckpt"
+    junk.write_text("not a checkpoint")
+    cases = {
+        "truncated checkpoint": (cut, "cut.ckpt"),
+        "not a checkpoint": (junk, "junk.ckpt"),
+        "checkpoint path is a folder": (tmp_path, "is a folder"),
+        "checkpoint does not exist": (tmp_path / "nope.ckpt", "no such checkpoint"),
+    }
+    for case, (path, name) in cases.items():
+        with pytest.raises((DataError, ConfigError)) as e:
+            load_module(str(path), dm)
+        error(case, e, name)
+    with pytest.raises(ConfigError) as e:
+        check_state_fits(check_checkpoint(plain_ckpt), plain_ckpt, MTPPModule(**{**TINY, "d_model": 32, "heads": 4}))
+    error("checkpoint whose shapes disagree with the config", e, "model.ckpt", "differ in shape", "d_model")
+
+
+def test_cli_eval_truncated_checkpoint(plain_ckpt, tmp_path, tiny_world):
+    cut = tmp_path / "cut.ckpt"
+    cut.write_bytes(plain_ckpt.read_bytes()[:1000])
+    r = subprocess.run(
+        [
+            sys.executable,
+            "eval.py",
+            "data=nuscenes",
+            f"data.dataroot={tiny_world}",
+            f"paths.data_dir={tmp_path / 'data'}",
+            f"hydra.run.dir={tmp_path / 'run'}",
+            "data.process_workers=1",
+            f"ckpt_path={cut}",
+        ],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    cli_error("eval.py with a truncated checkpoint", r, "cut.ckpt", "not a readable checkpoint")

@@ -1,5 +1,6 @@
 """Predictor: online inference equals the training pipeline (process_scene -> cache -> SampleDataset ->
-MTPPModule.forward) mapped to world coordinates, on a hand-built scene and a real Lightning checkpoint."""
+MTPPModule.forward) mapped to world coordinates, on a hand-built scene and a real Lightning checkpoint; histories of
+the wrong shape end in one line (fault injection, tests/faults.py)."""
 
 from __future__ import annotations
 
@@ -8,6 +9,7 @@ import numpy as np
 import pytest
 import torch
 from conftest import TINY_MODEL
+from faults import error
 from shapely.geometry import box
 from torch.utils.data import DataLoader
 
@@ -18,7 +20,7 @@ from mtpp.data.lane_geometry import OFF_LANE
 from mtpp.data.samples import ProcessConfig, scene_bounds
 from mtpp.data.smoothing import filter_track
 from mtpp.domain import LaneGraph, Scene, Track
-from mtpp.errors import ConfigError
+from mtpp.errors import ConfigError, DataError
 from mtpp.models import MTPPModule
 from mtpp.predictor import HISTORY_NOT_FINITE, HISTORY_TOO_SHORT, Predictor
 
@@ -214,3 +216,19 @@ def test_naive_and_exported_match_cached(checkpoint, tmp_path):
             np.testing.assert_allclose(got[k].paths, want[k].paths, atol=1e-4)
             np.testing.assert_allclose(got[k].probs, want[k].probs, atol=1e-6)
     np.testing.assert_allclose(single["east"].paths, want["east"].paths, atol=1e-4)
+
+
+# ---- Predictor inputs ------------------------------------------------------------------------------------
+def test_predictor_wrong_shapes():
+    pred = Predictor(MTPPModule(**TINY_MODEL, plot_every_n_epochs=0).eval())
+    lane = {"L": np.stack([np.arange(0, 200.0, 1.0), np.zeros(200)], 1)}
+    good = np.stack([np.arange(10.0), np.zeros(10)], 1)
+    assert pred.predict({"a": good}, lane)["a"].paths is not None
+    for case, xy, name in (
+        ("xyz instead of xy", np.c_[good, np.zeros(10)], "xy[:, :2]"),
+        ("transposed", good.T, "xy.T"),
+        ("flat", good.ravel(), "(20,)"),
+    ):
+        with pytest.raises(DataError) as e:
+            pred.predict({"a": xy}, lane)
+        error(f"Predictor history {case}", e, "histories['a']", "(N, 2)", name)

@@ -1,16 +1,19 @@
 """Every option of every config group composes with the real Hydra (train, eval and compare), passes the config
 checks, and what can be built on a CPU is built: the model, the DataModule, loggers, callbacks and the Trainer
-(train.build_trainer, as a run builds it); trainer=gpu|ddp are checked as composed (no GPU here)."""
+(train.build_trainer, as a run builds it); trainer=gpu|ddp are checked as composed (no GPU here). Config values out
+of range are refused at composition time in one line (fault injection, tests/faults.py)."""
 
 from __future__ import annotations
 
 from pathlib import Path
 
 import pytest
+from faults import error
 from hydra.utils import instantiate
 
 from mtpp.cli import CONF_DIR
 from mtpp.config_checks import check_config
+from mtpp.errors import ConfigError
 
 CONF = Path(CONF_DIR)
 PRIMARY = ("train", "eval", "compare")  # conf/<name>.yaml
@@ -74,3 +77,33 @@ def test_option_composes_and_builds(config, group, option, compose_config, tmp_p
         assert [type(lg).__name__ for lg in trainer.loggers] == [kind]
     if group == "experiment":
         assert module.net_cfg.d_model == 64
+
+
+# ---- config values at composition time ---------------------------------------------------------------------
+@pytest.mark.parametrize(
+    "override,names",
+    [
+        ("data.batch_size=-1", ["data.batch_size", ">= 1"]),
+        ("data.turn_upsampling=0", ["data.turn_upsampling", ">= 1"]),
+        ("data.process.spacing=0", ["data.process.spacing", "> 0"]),
+        ("model.heads=3", ["model.heads=3", "model.d_model=32"]),
+        ("model.alpha=1.5", ["model.alpha", "[0, 1]"]),
+        ("world.scenes=0", ["world.scenes", "[1, 624]"]),
+        ("+world.foo=1", ["world.foo", "unknown"]),
+        ("trainer.max_epochs=0", ["trainer.max_epochs=0", "untrained"]),
+        ("data.split.ratios=[0.5,0.5]", ["data.split.ratios", "three"]),
+        ("data.process.smoothing=yes", ["data.process.smoothing", "filter"]),
+        ("model.offset_bands=8", ["model.offset_bands=8", "a list of speeds"]),
+        ("model.offset_bands=null", ["model.offset_bands=None", "a list of speeds"]),
+    ],
+)
+def test_config_values_checked(tmp_path, override, names, tiny_config):
+    cfg = tiny_config(tmp_path / "data", tmp_path, override)
+    with pytest.raises(ConfigError) as e:
+        check_config(cfg, "train")
+    error(f"config value {override}", e, *names)
+
+
+def test_default_configs_pass(tmp_path, tiny_config):
+    for extra in ([], ["experiment=quick"], ["model=map"], ["model=none", "decoding=nar"]):
+        check_config(tiny_config(tmp_path / "data", tmp_path, *extra), "train")

@@ -1,4 +1,6 @@
-"""NuScenesSource over the synthetic world: the tracks and lanes the generator wrote, and DataError cases."""
+"""NuScenesSource over the synthetic world: the tracks and lanes the generator wrote, and DataError cases; fault
+injection (tests/faults.py): broken tables and map files end in one-line errors, broken records are dropped and
+counted."""
 
 import json
 import math
@@ -6,8 +8,11 @@ import shutil
 
 import numpy as np
 import pytest
+from faults import VERSION, datamodule, dropped, error, nusc, table, vehicle_annotations, write
 from shapely.geometry import Point
 
+from mtpp.data.samples import ProcessConfig, process_scene
+from mtpp.data.split import random_split
 from mtpp.domain import Scene
 from mtpp.errors import DataError
 from mtpp.sources import NuScenesSource
@@ -120,3 +125,166 @@ def test_outdated_map_version(tiny_world, tmp_path):
         f.write_text(json.dumps(data))
     with pytest.raises(DataError, match=r"expansion/.*\.json.*outdated"):
         list(NuScenesSource(root).scenes())
+
+
+# ---- nuScenes tables: errors -----------------------------------------------------------------------------
+def missing_table(world):
+    (world / VERSION / "visibility.json").unlink()
+    return "visibility.json", "missing"
+
+
+def invalid_json_table(content):
+    def breaks(world):
+        (world / VERSION / "sample.json").write_text(content)
+        return ("sample.json",)
+
+    return breaks
+
+
+def dangling_instance_token(world):
+    anns = table(world, "sample_annotation")
+    anns[5]["instance_token"] = "deadbeef"
+    write(world, "sample_annotation", anns)
+    return "sample_annotation.json", anns[5]["token"], "instance_token", "deadbeef"
+
+
+def dangling_log_token(world):
+    scenes = table(world, "scene")
+    scenes[1]["log_token"] = "deadbeef"
+    write(world, "scene", scenes)
+    return "scene.json", "log_token", "deadbeef"
+
+
+def duplicate_tokens(name):
+    def breaks(world):
+        rows = table(world, name)
+        rows.append(dict(rows[3]))
+        write(world, name, rows)
+        return f"{name}.json", "duplicate token", rows[3]["token"]
+
+    return breaks
+
+
+# case -> a function that breaks the world's tables and returns the names the error must hold
+TABLE_FAULTS = {
+    "missing table file": missing_table,
+    "invalid JSON table (truncated)": invalid_json_table('[{"token": "a", '),
+    "invalid JSON table (dict, not list)": invalid_json_table('{"token": "not a list"}'),
+    "dangling token (sample_annotation.instance_token)": dangling_instance_token,
+    "dangling token (scene.log_token)": dangling_log_token,
+    "duplicate token (sample_annotation)": duplicate_tokens("sample_annotation"),
+    "duplicate token (instance)": duplicate_tokens("instance"),
+}
+
+
+@pytest.mark.parametrize("case", TABLE_FAULTS)
+def test_broken_table(world, case):
+    names = TABLE_FAULTS[case](world)
+    with pytest.raises(DataError) as e:
+        NuScenesSource(world)
+    error(case, e, *names)
+
+
+# ---- map expansion: errors -------------------------------------------------------------------------------
+def missing_map_expansion(world):
+    (world / "maps" / "expansion" / "boston-seaport.json").unlink()
+    return "boston-seaport.json", "missing"
+
+
+def wrong_map_version(world):
+    f = world / "maps" / "expansion" / "singapore-onenorth.json"
+    data = json.loads(f.read_text())
+    data["version"] = "1.0"
+    f.write_text(json.dumps(data))
+    return "singapore-onenorth.json", "outdated"
+
+
+MAP_FAULTS = {"missing map expansion file": missing_map_expansion, "wrong map version": wrong_map_version}
+
+
+@pytest.mark.parametrize("case", MAP_FAULTS)
+def test_broken_map_expansion(world, case):
+    names = MAP_FAULTS[case](world)
+    with pytest.raises(DataError) as e:
+        list(NuScenesSource(world).scenes())
+    error(case, e, *names)
+
+
+# ---- nuScenes per-record faults: dropped and counted -----------------------------------------------------
+def test_nan_inf_translation_counted(world, tiny_world, tmp_path):
+    anns = {a["token"]: a for a in table(world, "sample_annotation")}
+    bad = vehicle_annotations(world)[:3]
+    for a, value in zip(bad, [float("nan"), float("inf"), None]):
+        anns[a["token"]]["translation"][0] = value
+    write(world, "sample_annotation", list(anns.values()))
+    clean = {s.name: len(s.lanes) for s in NuScenesSource(tiny_world).scenes()}
+    assert {s.name: len(s.lanes) for s in NuScenesSource(world).scenes()} == clean  # map window not emptied
+    dropped("NaN / inf / null translation", datamodule(nusc(world), tmp_path), points_not_finite=3)
+
+
+def test_broken_annotation_chain_ignored(world, tiny_world, tmp_path, caplog):
+    anns = table(world, "sample_annotation")
+    mid = {a["token"] for a in vehicle_annotations(world)[:20]}
+    for a in anns:
+        if a["token"] in mid:
+            a["next"] = "deadbeef"  # points to nothing
+    write(world, "sample_annotation", anns)
+    samples = table(world, "sample")
+    samples[10]["next"] = ""  # the sample chain is cut too
+    write(world, "sample", samples)
+    broken = {s.name: s for s in NuScenesSource(world).scenes()}
+    assert "dangling prev/next" in caplog.text
+    for s in NuScenesSource(tiny_world).scenes():  # tracks come from instance + sample order, not pointers
+        assert broken[s.name].num_steps == s.num_steps
+        for k, t in s.tracks.items():
+            np.testing.assert_array_equal(broken[s.name].tracks[k].xy, t.xy)
+    dm = datamodule(nusc(world), tmp_path)
+    dropped("broken prev/next chain (ignored: tracks by instance + timestamp)", dm, tracks_vehicle=1)
+
+
+def test_cut_track_drops_windows(world, tiny_world, tmp_path):
+    victim = vehicle_annotations(world)[0]
+    write(world, "sample_annotation", [a for a in table(world, "sample_annotation") if a["token"] != victim["token"]])
+    cfg = ProcessConfig()
+    clean = sum(process_scene(s, cfg)[2]["candidates"] for s in NuScenesSource(tiny_world).scenes())
+    cut = sum(process_scene(s, cfg)[2]["candidates"] for s in NuScenesSource(world).scenes())
+    assert cut < clean  # the windows through the gap are gone, the rest of the track is kept
+    dropped("chain cut (an annotation missing mid-track)", datamodule(nusc(world), tmp_path), candidates=1)
+
+
+def test_zero_length_arcline_counted(world, tmp_path):
+    f = world / "maps" / "expansion" / "boston-seaport.json"
+    data = json.loads(f.read_text())
+    for token in list(data["arcline_path_3"])[:10]:
+        for arc in data["arcline_path_3"][token]:
+            arc["segment_length"] = [0.0, 0.0, 0.0]  # discretizes to one repeated point
+    f.write_text(json.dumps(data))
+    dropped("lane with < 2 points (zero-length arcline)", datamodule(nusc(world), tmp_path), lanes_unusable=1)
+
+
+def test_empty_arcline_list_counted(world, tmp_path):
+    f = world / "maps" / "expansion" / "boston-seaport.json"
+    data = json.loads(f.read_text())
+    for token in list(data["arcline_path_3"])[:10]:
+        data["arcline_path_3"][token] = []
+    f.write_text(json.dumps(data))
+    dm = datamodule(nusc(world), tmp_path)
+    assert dm.report["lanes_unusable"] >= 1
+
+
+def test_scene_without_vehicles(world, tmp_path):
+    cats = {c["name"]: c["token"] for c in table(world, "category")}
+    names = [s["name"] for s in table(world, "scene")]
+    victim = random_split(names, (0.8, 0.1, 0.1), 0)["test"][0]  # a test scene: training goes on
+    scene0 = next(s for s in table(world, "scene") if s["name"] == victim)
+    in_scene0 = {s["token"] for s in table(world, "sample") if s["scene_token"] == scene0["token"]}
+    insts = {a["instance_token"] for a in table(world, "sample_annotation") if a["sample_token"] in in_scene0}
+    rows = table(world, "instance")
+    for r in rows:
+        if r["token"] in insts:
+            r["category_token"] = cats["human.pedestrian.adult"]
+    write(world, "instance", rows)
+    (sc,) = NuScenesSource(world, scenes=[scene0["name"]]).scenes()
+    _, _, counts = process_scene(sc, ProcessConfig())
+    assert counts["tracks_vehicle"] == 0 and counts["kept"] == 0 and counts["tracks_not_vehicle"] == len(insts)
+    dropped("scene with no vehicles", datamodule(nusc(world), tmp_path), tracks_not_vehicle=len(insts), scenes=3)

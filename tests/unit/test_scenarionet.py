@@ -1,4 +1,5 @@
-"""ScenarioNetSource on the 5 shared nuScenes-mini scenes, plus hand-made fake/broken pickles."""
+"""ScenarioNetSource on the 5 shared nuScenes-mini scenes, plus hand-made fake/broken pickles; fault injection
+(tests/faults.py): untrusted or broken pickles end in one-line errors, unusable lanes are counted."""
 
 from __future__ import annotations
 
@@ -9,7 +10,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 import shapely
+from faults import SCENARIONET, datamodule, dump, error, fake_scenario, needs_scenarionet
 
+from mtpp.data.samples import ProcessConfig, process_scene
 from mtpp.errors import DataError
 from mtpp.sources.scenarionet import EGO_CATEGORY, ScenarioNetSource, connect_lanes
 
@@ -203,3 +206,85 @@ def test_rebuilt_connectivity_without_links(tmp_path: Path):
     _dump(_fake_scenario(with_links=False), tmp_path / "s.pkl")
     s = next(ScenarioNetSource(tmp_path).scenes())
     assert s.lanes.successors == {"L1": ["L2"], "L2": []}
+
+
+# ---- fault injection: broken and untrusted pickles -----------------------------------------------------
+def missing_key(data: dict) -> tuple[str, ...]:
+    del data["metadata"]["sample_rate"]
+    return ("metadata.sample_rate",)
+
+
+def foreign_class(data: dict) -> tuple[str, ...]:
+    from collections import Counter
+
+    data["metadata"]["extra"] = Counter(a=1)
+    return ("collections.Counter",)
+
+
+# case -> (file name, a function that breaks a fake scenario and returns the names the error must hold)
+PICKLE_FAULTS = {
+    "ScenarioNet pickle with a missing key": ("sd_broken.pkl", missing_key),
+    "ScenarioNet pickle with a class outside the allow-list": ("sd_class.pkl", foreign_class),
+}
+
+
+@pytest.mark.parametrize("case", PICKLE_FAULTS)
+def test_broken_pickle(tmp_path, case):
+    name, breaks = PICKLE_FAULTS[case]
+    data = fake_scenario()
+    names = breaks(data)
+    dump(data, tmp_path / name)
+    with pytest.raises(DataError) as e:
+        list(ScenarioNetSource(tmp_path).scenes())
+    error(case, e, name, *names)
+
+
+class RunsCode:
+    def __init__(self, marker: Path):
+        self.marker = marker
+
+    def __reduce__(self):
+        return os.system, (f"touch {self.marker}",)
+
+
+def test_pickle_running_code_is_refused(tmp_path):
+    marker = tmp_path / "pwned"
+    data = fake_scenario()
+    data["id"] = RunsCode(marker)
+    dump(data, tmp_path / "sd_evil.pkl")
+    with pytest.raises(DataError) as e:
+        list(ScenarioNetSource(tmp_path).scenes())
+    assert not marker.exists()  # the command never ran
+    error("ScenarioNet pickle with code (__reduce__ -> os.system)", e, "sd_evil.pkl", "system", "refusing")
+
+
+def test_scenarionet_other_format(tmp_path):
+    dump({"sd_x.pkl": {"id": "x"}}, tmp_path / "dataset_summary.pkl")
+    dump(["a", "list"], tmp_path / "dataset_mapping.pkl")
+    src = ScenarioNetSource(tmp_path)
+    with pytest.raises(DataError) as e:
+        list(src.scenes())
+    assert len(src.skipped) == 2  # each is skipped with a warning; none left is the error
+    error("ScenarioNet pickles of another format only", e, str(tmp_path), "2 other pickles skipped")
+
+
+@needs_scenarionet
+def test_scenarionet_one_point_lane_counted(tmp_path):
+    src_pkl = sorted(SCENARIONET.glob("*.pkl"))[0]
+    data = pickle.loads(src_pkl.read_bytes())
+    lanes = [k for k, v in data["map_features"].items() if str(v.get("type", "")).startswith("LANE")][:5]
+    for k in lanes:
+        data["map_features"][k]["polyline"] = data["map_features"][k]["polyline"][:1]
+    dump(data, tmp_path / src_pkl.name)
+    (sc,) = ScenarioNetSource(tmp_path).scenes()
+    _, _, counts = process_scene(sc, ProcessConfig())
+    assert counts["lanes_unusable"] == len(lanes) and counts["kept"] > 0
+
+
+def test_scenarionet_without_lanes_has_no_samples(tmp_path):
+    (tmp_path / "data").mkdir()
+    for n in "abcd":
+        dump(fake_scenario(lanes=False), tmp_path / "data" / f"sd_{n}.pkl")
+    with pytest.raises(DataError) as e:
+        datamodule({"_target_": "mtpp.sources.scenarionet.ScenarioNetSource", "root": str(tmp_path / "data")}, tmp_path)
+    error("ScenarioNet data without lanes", e, "no training samples", "report.json")

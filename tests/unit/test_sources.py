@@ -1,17 +1,20 @@
 """The Source protocol and `mtpp-data` built from the Hydra data configs (the one-way imports between mtpp.data
-and mtpp.sources: tests/unit/test_imports.py)."""
+and mtpp.sources: tests/unit/test_imports.py); an empty or missing data folder ends in one line for either source
+(fault injection, tests/faults.py)."""
 
 from __future__ import annotations
 
 from collections.abc import Sized
 
 import pytest
+from faults import error
 
 from mtpp.data.datamodule import MTPPDataModule
 from mtpp.domain import Source
 from mtpp.errors import DataError
 from mtpp.report.summary import build_source, main
 from mtpp.sources import NuScenesSource
+from mtpp.sources.scenarionet import ScenarioNetSource
 
 
 def test_sources_satisfy_the_protocol(tiny_world):
@@ -44,3 +47,15 @@ def test_datamodule_refuses_what_is_not_a_source(tmp_path):
     dm = MTPPDataModule(source={"_target_": "builtins.dict"}, cache_dir=str(tmp_path))
     with pytest.raises(DataError, match="data.source._target_=builtins.dict: not a data source"):
         dm.prepare_data()
+
+
+# ---- empty / missing folders -----------------------------------------------------------------------------
+@pytest.mark.parametrize("kind", ["nuscenes", "scenarionet"])
+def test_empty_and_missing_dataroot(tmp_path, kind):
+    make = (lambda p: NuScenesSource(p)) if kind == "nuscenes" else (lambda p: ScenarioNetSource(p))
+    with pytest.raises(DataError) as e:
+        make(tmp_path)
+    error(f"empty data folder ({kind})", e, str(tmp_path))
+    with pytest.raises(DataError) as e:
+        make(tmp_path / "does-not-exist")
+    error(f"dataroot does not exist ({kind})", e, "does-not-exist")
