@@ -17,7 +17,7 @@ from mtpp.models.module import MTPPModule
 from mtpp.models.network import NetConfig
 from mtpp.rules import integer, number, one_of, positive
 
-SRC = Path(__file__).resolve().parents[1] / "src" / "mtpp"
+SRC = Path(__file__).resolve().parents[2] / "src" / "mtpp"
 
 
 def test_every_rule_names_a_key_of_the_configs(compose_config):
