@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from mtpp.fsutil import build_folder_atomically
+from mtpp.rules import integer, number
 from mtpp.world.roads import build_town
 from mtpp.world.shapes import town_shapes
 from mtpp.world.traffic import Behaviour, simulate_scene
@@ -29,27 +30,27 @@ __all__ = ["generate_world", "ensure_world", "world_folder", "check_world_params
 COMPLETE_MARKER = "_COMPLETE"
 GENERATOR_VERSION = 2  # part of a world's folder key: bump when the same parameters would give another world
 MAX_SCENES = 624  # most scenes `scene_names` can name: 80% of them come from the 500 official train[200:]
-# key -> (lowest, highest, integer): the allowed range of each numeric generator parameter
-WORLD_RANGES = {
-    "scenes": (1, MAX_SCENES, True),
-    "seed": (0, None, True),
-    "keyframes": (2, None, True),
-    "density": (0.0, None, False),
-    "missing_connectors": (0.0, 1.0, False),
-    "turn_ratio": (0.0, None, False),
-    "noise": (0.0, None, False),
-    "lane_change_prob": (0.0, 1.0, False),
-    "signalised": (0.0, 1.0, False),
-    "lateral_offset": (0.0, 2.0, False),
-    "lateral_drift": (0.0, 2.0, False),
-    "corner_cut": (0.0, 3.0, False),
-    "noise_bias": (0.0, 2.0, False),
-    "fixed_when_stopped": (0.0, 1.0, False),
-    "stationary_noise": (0.0, None, False),
-    "parked": (0.0, 200.0, False),
-    "parked_on_lane": (0.0, 1.0, False),
-    "pedestrians": (0.0, 200.0, False),
-    "ego_driving": (0.0, 1.0, False),
+# the allowed values of each numeric generator parameter (mtpp.rules: one message format for every setting)
+WORLD_RULES = {
+    "scenes": integer(1, MAX_SCENES),
+    "seed": integer(0),
+    "keyframes": integer(2),
+    "density": number(0.0, low_open=True),  # vehicles per km: 0 would make scenes without traffic
+    "missing_connectors": number(0.0, 1.0),
+    "turn_ratio": number(0.0),
+    "noise": number(0.0),
+    "lane_change_prob": number(0.0, 1.0),
+    "signalised": number(0.0, 1.0),
+    "lateral_offset": number(0.0, 2.0),
+    "lateral_drift": number(0.0, 2.0),
+    "corner_cut": number(0.0, 3.0),
+    "noise_bias": number(0.0, 2.0),
+    "fixed_when_stopped": number(0.0, 1.0),
+    "stationary_noise": number(0.0),
+    "parked": number(0.0, 200.0),
+    "parked_on_lane": number(0.0, 1.0),
+    "pedestrians": number(0.0, 200.0),
+    "ego_driving": number(0.0, 1.0),
 }
 
 
@@ -62,16 +63,8 @@ def check_world_params(params: dict, prefix: str = "world.") -> None:
         name = key.replace("_", "-") if prefix == "--" else key  # command-line flags have dashes
         if key not in known:
             raise ConfigError(f"{prefix}{name}: unknown world parameter; known: {', '.join(known)}")
-        if key in WORLD_RANGES:
-            lo, hi, integer = WORLD_RANGES[key]
-            ok = (
-                isinstance(value, (int, float)) and not isinstance(value, bool) and (not integer or int(value) == value)
-            )
-            strict = key == "density"  # vehicles per km: 0 would make scenes without traffic
-            if not ok or value < lo or (strict and value == lo) or (hi is not None and value > hi):
-                kind = "an integer" if integer else "a number"
-                span = f"{'>' if strict else '>='} {lo}" if hi is None else f"in [{lo}, {hi}]"
-                raise ConfigError(f"{prefix}{name}={value!r}: must be {kind} {span}")
+        if key in WORLD_RULES:
+            WORLD_RULES[key].check(f"{prefix}{name}", value)
     if "maps" in params:
         maps = params["maps"]
         if isinstance(maps, str) or not maps or any(m not in MAP_NAMES for m in maps):
