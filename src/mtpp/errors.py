@@ -13,6 +13,11 @@ class ConfigError(MTPPError):
     """A configuration combination that cannot work."""
 
 
+class SettingError(ConfigError, ValueError):
+    """A constructor argument outside its allowed values (ProcessConfig, NetConfig, the CV-residual head): a
+    ConfigError for the CLIs and callers catching MTPPError, a ValueError for Python callers as before."""
+
+
 class TrainingError(MTPPError):
     """Training cannot go on (for example a non-finite loss)."""
 

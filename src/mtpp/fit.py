@@ -100,6 +100,8 @@ def fit_and_test(
     (time.perf_counter()) is when the run began, for run/seconds (default: now)."""
     started = time.perf_counter() if started is None else started
     check_config(cfg, "train")
+    if init_from is None and (cfg.get("init_from") or cfg.get("pretrain")):  # they are the stages' to resolve
+        raise ConfigError("fit_and_test: init_from / pretrain in the config are resolved by mtpp.stages.train")
     out_dir = Path(cfg.paths.output_dir)
     L.seed_everything(cfg.seed, workers=True)
     dm = instantiate(cfg.data)

@@ -168,3 +168,10 @@ def test_the_cv_residual_head_has_one_home():
     assert forward.end_lineno - forward.lineno + 1 <= 30
     calls = [ast.unparse(n.func) for n in ast.walk(forward) if isinstance(n, ast.Call)]
     assert calls.count("self.residual.to_positions") == 1
+
+
+def test_the_network_loads_old_checkpoints_on_old_torch_too():
+    """The head's state-dict upgrade is registered through the hook API torch has had since 1.10 (the public
+    `register_load_state_dict_pre_hook` needs torch 2.5, and pyproject allows torch >= 2.1)."""
+    text = MODULES["mtpp.models.network"].read_text()
+    assert "_register_load_state_dict_pre_hook(upgrade_state_dict, with_module=True)" in text

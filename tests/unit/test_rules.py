@@ -92,3 +92,35 @@ def test_no_range_is_restated():
     for path in ["data/samples.py", "data/lane_geometry.py", "models/network.py", "models/module.py"]:
         text = (SRC / path).read_text()
         assert not re.search(r"must (lie|be) in \[|<= 180\.0|not 0\.0 <=|must be > 0", text), path
+
+
+def test_a_constructor_setting_error_is_a_config_error_and_a_value_error():
+    """ProcessConfig and NetConfig raise SettingError: the CLIs' ConfigError (one line, exit 2) and the
+    ValueError Python callers caught before."""
+    from mtpp.errors import SettingError
+
+    for build in (lambda: ProcessConfig(max_angle_deg=200.0), lambda: NetConfig(decoding="xx")):
+        with pytest.raises(SettingError) as e:
+            build()
+        assert isinstance(e.value, ConfigError) and isinstance(e.value, ValueError)
+
+
+def test_check_args_refuses_every_time_though_it_checks_a_set_of_values_once():
+    ok = (30.0, 17, 5.0, 2.0, "geometric", None, 50.0, 10.0)
+    check_args(*ok)
+    check_args(*ok)  # the cached answer
+    for _ in range(2):  # a refused set raises on every call (nothing cached for it)
+        with pytest.raises(ConfigError, match=r"^max_angle_deg=200.0: must be a number in \[0, 180\]$"):
+            check_args(200.0, *ok[1:])
+    with pytest.raises(ConfigError, match="on_lane="):  # an unhashable value is checked too
+        check_args(*ok, on_lane=["region"])
+
+
+def test_the_training_core_leaves_the_stages_to_the_runner(compose_config, tmp_path):
+    """fit_and_test(cfg) with init_from (or pretrain) in the config, but no starting weights given, refuses:
+    only mtpp.stages.train resolves them, so a 0-epoch core run cannot score untrained weights as MTPP."""
+    from mtpp.fit import fit_and_test
+
+    cfg = compose_config("train", "debug=tiny", f"paths.output_dir={tmp_path}", "init_from=some.ckpt")
+    with pytest.raises(ConfigError, match="resolved by mtpp.stages.train"):
+        fit_and_test(cfg)

@@ -58,6 +58,7 @@ Choices where the paper is ambiguous (each one has a test in tests/unit/test_lan
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -280,6 +281,13 @@ SELECT_RULES: Final[dict[str, Rule]] = {
 }
 
 
+@functools.lru_cache(maxsize=64)
+def _check_values(*values) -> None:
+    """`SELECT_RULES` on `values` (in its order); each set of values is checked once (a select runs per agent),
+    a refused one raises every time (lru_cache keeps no exceptions)."""
+    check_table(SELECT_RULES, dict(zip(SELECT_RULES, values)), "")
+
+
 def check_args(
     max_angle_deg: float,
     points_ahead: int,
@@ -295,20 +303,13 @@ def check_args(
     max_join_angle_deg: float = 180.0,
 ) -> None:
     """Raise ConfigError for a parameter combination that cannot work (each value against `SELECT_RULES`)."""
-    given = dict(
-        max_join_angle_deg=max_join_angle_deg,
-        on_lane=on_lane,
-        unextendable_side=unextendable_side,
-        moving_lane_distance=moving_lane_distance,
-        max_angle_deg=max_angle_deg,
-        points_ahead=points_ahead,
-        spacing=spacing,
-        on_lane_distance=on_lane_distance,
-        radius=radius,
-        max_join_distance=max_join_distance,
-        extension=extension,
-    )
-    check_table(SELECT_RULES, given, "")
+    values = (max_join_angle_deg, on_lane, unextendable_side, moving_lane_distance, max_angle_deg, points_ahead)
+    values += (spacing, on_lane_distance, radius, max_join_distance, extension)
+    try:
+        hash(values)
+    except TypeError:  # an unhashable value (a list, say): checked, and refused, without the cache
+        check_table(SELECT_RULES, dict(zip(SELECT_RULES, values)), "")
+    _check_values(*values)
     if extension == "graph" and successors is None:
         raise ConfigError("extension='graph' needs the lane successors")
 

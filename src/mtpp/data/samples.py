@@ -21,6 +21,7 @@ from mtpp.data.lane_index import LaneIndex
 from mtpp.data.raster import SceneRaster
 from mtpp.data.smoothing import INPUT_MODES, input_positions, smooth_track
 from mtpp.domain import Scene
+from mtpp.errors import SettingError
 from mtpp.rules import check_fields, integer, number, one_of, positive, setting
 
 MOVING_REPORT_M = 3.0  # m over the 6 s future: a "moving" candidate in the report's *_moving_* counts
@@ -92,7 +93,7 @@ class ProcessConfig:
                 f"('true' used to mean whole-track smoothing, which leaks the future: say 'track' "
                 f"to get it, or 'filter' for the causal default)"
             )
-        check_fields(self, "data.process.", ValueError, skip=("smoothing",))
+        check_fields(self, "data.process.", SettingError, skip=("smoothing",))
 
     def to_dict(self) -> dict:
         return asdict(self)

@@ -9,6 +9,7 @@ import torch
 from torch import Tensor, nn
 
 from mtpp.data.batch import HISTORY_FEATURES, NUM_LANES
+from mtpp.errors import SettingError
 from mtpp.models.decoders import MotionDecoder
 from mtpp.models.encoders import MotionEncoder
 from mtpp.models.layers import MLP
@@ -55,7 +56,7 @@ class NetConfig:
     offset_bands: tuple[float, ...] = ()  # m/s; offset_scale: speed edges of bands with factors of their own
 
     def __post_init__(self) -> None:
-        check_fields(self, "model.", ValueError)
+        check_fields(self, "model.", SettingError)
 
 
 NET_KEYS = tuple(f.name for f in fields(NetConfig))
@@ -147,7 +148,7 @@ class MTPPNet(nn.Module):
         )
         residual.init_output(self.decoder.generator.fc2)  # prior=cv: the decoder starts as exactly CV
         self.residual = residual  # decoder outputs -> positions (prior=cv: offsets from constant velocity)
-        self.register_load_state_dict_pre_hook(upgrade_state_dict)  # older checkpoints' factors
+        self._register_load_state_dict_pre_hook(upgrade_state_dict, with_module=True)  # older checkpoints' factors
 
     def forward(
         self, features: Tensor, lanes: Tensor, lane_mask: Tensor, raster: Tensor, future: Tensor | None = None

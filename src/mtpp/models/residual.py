@@ -11,6 +11,7 @@ import torch
 from torch import nn
 
 from mtpp.domain import NUSC_DT
+from mtpp.errors import SettingError
 from mtpp.rules import one_of, positive
 
 log = logging.getLogger(__name__)
@@ -60,8 +61,8 @@ class CVResidual(nn.Module):
         self, prior: str, gate: float, power: float, offset_scale: bool, bands: tuple[float, ...], steps: int
     ) -> None:
         super().__init__()
-        PRIOR.check("model.prior", prior, ValueError)
-        PRIOR_POWER.check("model.prior_power", power, ValueError)
+        PRIOR.check("model.prior", prior, SettingError)
+        PRIOR_POWER.check("model.prior_power", power, SettingError)
         if offset_scale and prior != "cv":
             raise ValueError("offset_scale scales the offsets from the CV path: it needs prior='cv'")
         if bands and not offset_scale:
