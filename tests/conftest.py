@@ -24,6 +24,22 @@ def world(tiny_world: Path, tmp_path: Path) -> Path:
 
 
 @pytest.fixture(scope="session")
+def tiny_datamodule(tiny_world: Path):
+    """`tiny_datamodule(cache_dir, **kwargs)`: an MTPPDataModule over the tiny world (devkit source, one process),
+    prepared and set up; kwargs are its other arguments (process, eval_batch_size, ...)."""
+    from mtpp.data.datamodule import MTPPDataModule
+
+    def make(cache_dir: Path, **kwargs):
+        source = {"_target_": "mtpp.sources.NuScenesSource", "dataroot": str(tiny_world), "version": "v1.0-trainval"}
+        dm = MTPPDataModule(source=source, cache_dir=str(cache_dir), process_workers=1, **kwargs)
+        dm.prepare_data()
+        dm.setup()
+        return dm
+
+    return make
+
+
+@pytest.fixture(scope="session")
 def compose_config():
     """`compose_config(config="train", *overrides, hydra=False)`: the real conf/ composed by the real Hydra, as
     the entry points compose it (`hydra=True` keeps the `hydra:` node, e.g. its sweeper params)."""

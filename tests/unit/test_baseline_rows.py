@@ -9,21 +9,12 @@ import pytest
 from omegaconf import OmegaConf
 
 from mtpp.baselines.evaluate import evaluate_baseline
-from mtpp.data.datamodule import MTPPDataModule
 from mtpp.fit import baseline_metrics
 
 
 @pytest.fixture(scope="module")
-def dm(tiny_world, tmp_path_factory):
-    dm = MTPPDataModule(
-        source={"_target_": "mtpp.sources.NuScenesSource", "dataroot": str(tiny_world), "version": "v1.0-trainval"},
-        cache_dir=str(tmp_path_factory.mktemp("cache")),
-        process_workers=1,
-        eval_batch_size=16,
-    )
-    dm.prepare_data()
-    dm.setup()
-    return dm
+def dm(tiny_datamodule, tmp_path_factory):
+    return tiny_datamodule(tmp_path_factory.mktemp("cache"), eval_batch_size=16)
 
 
 def test_baselines_follow_the_batches_mtpp_saw(dm):

@@ -8,7 +8,6 @@ import numpy as np
 import pytest
 import torch
 
-from mtpp.data.datamodule import MTPPDataModule
 from mtpp.errors import DataError
 from mtpp.export_challenge import load_lookup, main, sample_token_lookup, to_challenge_records
 from mtpp.metrics import ADE, MinADE, MinFDE
@@ -18,16 +17,8 @@ K = 3
 
 
 @pytest.fixture(scope="module")
-def dm(tiny_world, tmp_path_factory):
-    dm = MTPPDataModule(
-        source={"_target_": "mtpp.sources.NuScenesSource", "dataroot": str(tiny_world), "version": "v1.0-trainval"},
-        process={"smoothing": False},
-        cache_dir=str(tmp_path_factory.mktemp("cache")),
-        process_workers=1,
-    )
-    dm.prepare_data()
-    dm.setup()
-    return dm
+def dm(tiny_datamodule, tmp_path_factory):
+    return tiny_datamodule(tmp_path_factory.mktemp("cache"), process={"smoothing": False})
 
 
 @pytest.fixture(scope="module")

@@ -9,24 +9,14 @@ import pytest
 
 from mtpp.baselines.evaluate import evaluate_baseline
 from mtpp.compare import compare, comparison_table, score_predictions
-from mtpp.data.datamodule import MTPPDataModule
 from mtpp.data.samples import frame_to_world
 from mtpp.errors import DataError
 from mtpp.predictions import baseline_predictions, ground_truth_world, predictions_of, save_predictions
 
 
 @pytest.fixture(scope="module")
-def dm(tiny_world, tmp_path_factory):
-    dm = MTPPDataModule(
-        source={"_target_": "mtpp.sources.NuScenesSource", "dataroot": str(tiny_world), "version": "v1.0-trainval"},
-        process={"smoothing": False},
-        cache_dir=str(tmp_path_factory.mktemp("cache")),
-        process_workers=1,
-        eval_batch_size=64,
-    )
-    dm.prepare_data()
-    dm.setup()
-    return dm
+def dm(tiny_datamodule, tmp_path_factory):
+    return tiny_datamodule(tmp_path_factory.mktemp("cache"), process={"smoothing": False}, eval_batch_size=64)
 
 
 def as_predictions(dm, rows, paths, probs=None) -> dict[str, np.ndarray]:

@@ -196,17 +196,22 @@ def test_write_and_load_npz_roundtrip(tmp_path):
     assert load_external_predictions(tmp_path / "three_d.npz")["paths"].shape == (3, 1, 12, 2)
 
 
-def test_load_json_both_forms(tmp_path):
-    a = _arrays(2)
-    recs = [
+def _records(a: dict) -> list[dict]:
+    """The JSON list form of predictions `a`: one record per sample, its first path."""
+    return [
         {
             "scene": str(a["scene"][i]),
             "instance": str(a["instance"][i]),
             "keyframe": int(a["keyframe"][i]),
             "path": a["paths"][i, 0].tolist(),
         }
-        for i in range(2)
+        for i in range(len(a["scene"]))
     ]
+
+
+def test_load_json_both_forms(tmp_path):
+    a = _arrays(2)
+    recs = _records(a)
     (tmp_path / "list.json").write_text(json.dumps(recs))
     got = load_external_predictions(tmp_path / "list.json")
     np.testing.assert_allclose(got["paths"], a["paths"])
@@ -286,15 +291,7 @@ def test_cli_import_path(tmp_path):
     from mtpp.baselines.trajectron.run import main
 
     a = _arrays(2)
-    recs = [
-        {
-            "scene": str(a["scene"][i]),
-            "instance": str(a["instance"][i]),
-            "keyframe": int(a["keyframe"][i]),
-            "path": a["paths"][i, 0].tolist(),
-        }
-        for i in range(2)
-    ]
+    recs = _records(a)
     (tmp_path / "ext.json").write_text(json.dumps(recs))
     assert main(["import", str(tmp_path / "ext.json"), "--out", str(tmp_path / "out.npz")]) == 0
     assert load_external_predictions(tmp_path / "out.npz")["paths"].shape == (2, 1, 12, 2)
