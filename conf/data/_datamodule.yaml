@@ -12,7 +12,8 @@ split:
   val: null                          # kind=scenes: val scene names, or "train" to validate on the training scenes
 batch_size: 256                      # samples per training batch (paper)
 eval_batch_size: 512                 # samples per val/test batch
-num_workers: 0                       # DataLoader workers (0 = main process)
+num_workers: null                    # DataLoader workers: null = auto (0 without a GPU; else CPUs per GPU - 1, <= 8)
+pin_memory: null                     # page-locked batches for host-to-GPU copies: null = auto (when CUDA is available)
 process_workers: 2                   # processes for the one-off pre-processing
 rotation: true                       # random k*15 deg rotation of training samples (paper, 24x)
 turn_upsampling: 6                   # turning training samples drawn this many times as often (1 = off)

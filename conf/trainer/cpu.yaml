@@ -3,6 +3,7 @@ _target_: lightning.Trainer
 default_root_dir: ${paths.output_dir}
 accelerator: cpu              # cpu | gpu | auto
 devices: 1
+use_distributed_sampler: false  # mtpp shards its data per process itself (unpadded val/test; mtpp.data.sampler)
 max_epochs: 20                # passes over the (upsampled) training split
 max_steps: -1                 # -1 = no step limit
 precision: 32-true

@@ -4,4 +4,5 @@ defaults:
   - _self_
 accelerator: auto
 devices: 1
-precision: 32-true            # bf16-mixed on Ampere or newer is safe for this model
+precision: bf16-mixed         # bfloat16 autocast (Ampere or newer; older GPUs: 16-mixed or 32-true, see
+                              # mtpp.config_checks.precision_problem); the weights stay float32

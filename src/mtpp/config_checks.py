@@ -96,6 +96,15 @@ def check_config(cfg: DictConfig, task: str = "train") -> None:
                 f"{key}=0 trains nothing, and the untrained model would be reported as MTPP; "
                 f"train at least one epoch, or score a checkpoint with eval.py ckpt_path=..."
             )
+    trainer = cfg.get("trainer") or {}
+    if trainer.get("precision") is not None:
+        import torch
+
+        cuda = torch.cuda.is_available()
+        bf16 = cuda and torch.cuda.is_bf16_supported()
+        problem = precision_problem(str(trainer.precision), str(trainer.get("accelerator", "auto")), cuda, bf16)
+        if problem:
+            raise ConfigError(problem)
     if OmegaConf.select(cfg, "data._target_", default="").endswith("MTPPDataModule") and str(
         OmegaConf.select(cfg, "data.source._target_", default="")
     ).endswith("SyntheticSource"):
@@ -103,3 +112,17 @@ def check_config(cfg: DictConfig, task: str = "train") -> None:
 
         world = OmegaConf.select(cfg, "world", default=None)
         check_world_params(OmegaConf.to_container(world, resolve=True) if world is not None else {})
+
+
+def precision_problem(precision: str, accelerator: str, cuda: bool, bf16: bool) -> str | None:
+    """Why `trainer.precision` cannot run here (None: it can). trainer=gpu asks for bf16-mixed: bfloat16 has
+    float32's range, so the model needs no loss scaling (the -inf of padded lanes and the CE stay finite), and
+    Ampere or newer GPUs run it natively; CPUs run it too (slowly, in emulation where they lack bf16 units).
+    Older GPUs (V100, T4) have no bf16: they need 16-mixed (float16 with loss scaling) or 32-true."""
+    on_gpu = accelerator in ("gpu", "cuda") or (accelerator == "auto" and cuda)
+    if precision.startswith("bf16") and on_gpu and cuda and not bf16:
+        return (
+            f"trainer.precision={precision}: this GPU has no bfloat16 (it needs compute capability 8.0, Ampere, "
+            "or newer); set trainer.precision=16-mixed or 32-true"
+        )
+    return None

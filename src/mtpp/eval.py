@@ -118,6 +118,11 @@ def evaluate(cfg: DictConfig) -> dict[str, float]:
     else:
         model = load_module(cfg.ckpt_path, dm)
         trainer = instantiate(cfg.trainer, default_root_dir=str(out_dir))
+        if trainer.world_size > 1:
+            raise ConfigError(
+                f"eval scores in one process (trainer.devices={cfg.trainer.devices} gives {trainer.world_size}): "
+                "set trainer.devices=1 (train.py tests on every process, each sample once)"
+            )
         metrics = {k: float(v) for k, v in trainer.test(model, dataloaders=loader)[0].items()}
         name = "MTPP"
         pred = None

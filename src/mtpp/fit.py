@@ -157,6 +157,8 @@ def fit_and_test(
         **metrics_ckpt,
         "run/seconds": round(time.perf_counter() - started, 1),
     }
+    if not trainer.is_global_zero:  # data parallelism: every process holds the same metrics; rank 0 writes them
+        return metrics
     write_json_atomic(out_dir / "metrics.json", summary)
     if metrics:
         print(summary_table(metrics, cfg.get("baseline_rows")))
@@ -176,18 +178,26 @@ def log_hparams_with_metrics(trainer: L.Trainer, hparams: dict, metrics: dict[st
 
 
 def baseline_metrics(cfg: DictConfig, dm, trainer: L.Trainer | None = None) -> dict[str, float]:
-    """Physics baselines on exactly the test batches MTPP was scored on (the first `trainer.num_test_batches`
-    of the unshuffled test loader, so `limit_test_batches` applies to both)."""
+    """Physics baselines on exactly the test batches MTPP was scored on: the first `trainer.num_test_batches`
+    of each process's share of the unshuffled test split (all of it for one process), so `limit_test_batches`
+    applies to both. Every process scores every share (the baselines are cheap), so all hold the same rows."""
     import itertools
 
     from mtpp.baselines.evaluate import evaluate_baseline
+    from mtpp.data.datamodule import gather
 
-    limit = None
+    world = 1 if trainer is None else int(trainer.world_size)
+    limits = [None] * world
     if trainer is not None and trainer.num_test_batches:
         n = trainer.num_test_batches[0]
-        limit = None if n == float("inf") else int(n)
+        limits = gather(None if n == float("inf") else int(n))  # a share's batch count, per rank
+
+    def batches():
+        for rank, limit in enumerate(limits):
+            yield from itertools.islice(dm.eval_dataloader("test", (rank, world)), limit)
+
     out = {}
     for name in cfg.get("baseline_rows") or []:
-        for k, v in evaluate_baseline(name, itertools.islice(dm.test_dataloader(), limit)).items():
+        for k, v in evaluate_baseline(name, batches()).items():
             out[f"baseline/{name}/{k}"] = v
     return out

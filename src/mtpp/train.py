@@ -22,7 +22,8 @@ def main() -> None:
 
     from mtpp.resume import resume_argv
 
-    sys.argv[1:] = resume_argv(sys.argv[1:])
+    if not any(a.startswith("hydra.job.name=train_ddp_process_") for a in sys.argv[1:]):
+        sys.argv[1:] = resume_argv(sys.argv[1:])  # not in a DDP child: Lightning hands it the rewritten argv
     check_group_options("train")
     _hydra_main()
 

@@ -20,8 +20,8 @@ def dm(tiny_datamodule, tmp_path_factory):
 def test_baselines_follow_the_batches_mtpp_saw(dm):
     assert len(dm.test_dataloader()) >= 2
     cfg = OmegaConf.create({"baseline_rows": ["cv"]})
-    one = baseline_metrics(cfg, dm, SimpleNamespace(num_test_batches=[1]))
-    every = baseline_metrics(cfg, dm, SimpleNamespace(num_test_batches=[float("inf")]))
+    one = baseline_metrics(cfg, dm, SimpleNamespace(num_test_batches=[1], world_size=1))
+    every = baseline_metrics(cfg, dm, SimpleNamespace(num_test_batches=[float("inf")], world_size=1))
     first = evaluate_baseline("cv", itertools.islice(dm.test_dataloader(), 1))
     full = evaluate_baseline("cv", dm.test_dataloader())
     assert one["baseline/cv/test/FDE_6s"] == pytest.approx(first["test/FDE_6s"])

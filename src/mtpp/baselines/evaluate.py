@@ -31,7 +31,7 @@ def baseline_paths(name: str, batch: Batch) -> torch.Tensor:
 def evaluate_baseline(name: str, batches: Iterable[Batch], prefix: str = "test/") -> dict[str, float]:
     """ADE_{t}s / FDE_{t}s of baseline `name`'s single path at 1-6 s, keys prefixed. A single-path method
     has no minADE/minFDE keys (they would equal ADE/FDE), as in mtpp.compare."""
-    metrics = displacement_metrics(prefix, num_paths=1)
+    metrics = displacement_metrics(prefix, num_paths=1, sync_on_compute=False)  # `batches` are all it scores
     for batch in batches:
         paths = baseline_paths(name, batch)
         metrics.update(paths, torch.ones(paths.shape[:2]), batch.future.float())

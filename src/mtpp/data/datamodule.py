@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 from collections.abc import Sized
 from pathlib import Path
 
@@ -17,7 +18,7 @@ from mtpp.data.augment import upsample_indices
 from mtpp.data.batch import Batch
 from mtpp.data.cache import SampleCache, build_cache, cache_key, input_fingerprint, is_complete, stale_reason
 from mtpp.data.dataset import SampleDataset
-from mtpp.data.sampler import ResumableDataLoader, ResumableShuffleSampler
+from mtpp.data.sampler import ResumableDataLoader, ResumableShuffleSampler, ShardSampler
 from mtpp.data.samples import ProcessConfig
 from mtpp.data.split import make_split
 from mtpp.domain import Source
@@ -29,7 +30,7 @@ log = logging.getLogger(__name__)
 RULES = {
     "batch_size": integer(1),
     "eval_batch_size": integer(1),
-    "num_workers": integer(0),
+    "num_workers": integer(0),  # null = auto (worker_count)
     "process_workers": integer(1),
     "turn_upsampling": integer(1),
     "max_train_samples": integer(1),
@@ -55,6 +56,13 @@ class MTPPDataModule(L.LightningDataModule):
             paper): left-hand traffic from a right-hand world.
         seed: seed of the training shuffle and rotation draws (per epoch; see mtpp.data.sampler), so that a run
             resumed mid-epoch from a checkpoint continues with the same batches as an uninterrupted one.
+        num_workers: DataLoader worker processes; None = auto (`worker_count`: 0 without a GPU, else a share of
+            the CPUs per GPU).
+        pin_memory: page-locked batches for faster host-to-GPU copies; None = auto (when CUDA is available).
+
+    Under data parallelism (trainer.strategy=ddp) each process trains on its share of every epoch's shuffle and
+    scores its share of val/test (mtpp.data.sampler): Lightning's DistributedSampler is not used
+    (trainer.use_distributed_sampler=false), because it pads evaluation splits with repeated samples.
     """
 
     def __init__(
@@ -66,7 +74,8 @@ class MTPPDataModule(L.LightningDataModule):
         split: dict | None = None,
         batch_size: int = 256,
         eval_batch_size: int | None = None,
-        num_workers: int = 0,
+        num_workers: int | None = 0,
+        pin_memory: bool | None = None,
         process_workers: int = 2,
         rotation: bool = True,
         turn_upsampling: int = 6,
@@ -93,7 +102,9 @@ class MTPPDataModule(L.LightningDataModule):
         self.cache_dir = Path(cache_dir)
         self.split_cfg = {"kind": "random", "ratios": (0.8, 0.1, 0.1), "seed": 0, **plain(split or {})}
         self.batch_size, self.eval_batch_size = batch_size, eval_batch_size or batch_size
-        self.num_workers, self.process_workers = num_workers, process_workers
+        self.num_workers = worker_count() if num_workers is None else int(num_workers)
+        self.pin_memory = torch.cuda.is_available() if pin_memory is None else bool(pin_memory)
+        self.process_workers = process_workers
         self.rotation, self.turn_upsampling = rotation, int(turn_upsampling)
         self.scale = None if scale is None else tuple(float(x) for x in plain(scale))
         if self.scale is not None and not (len(self.scale) == 2 and 0 < self.scale[0] <= self.scale[1] <= 10):
@@ -234,14 +245,24 @@ class MTPPDataModule(L.LightningDataModule):
             mirror_aug=self.mirror if augment else 0.0,
         )
 
-    def eval_dataloader(self, split: str) -> DataLoader:
-        """The samples of `split` in cache order, unaugmented (val, test, predict, eval.py, compare)."""
+    def eval_dataloader(self, split: str, shard: tuple[int, int] = (0, 1)) -> DataLoader:
+        """The samples of `split` in cache order, unaugmented (val, test, predict, eval.py, compare); `shard`
+        (rank, world) gives a rank's share of them, unpadded (every sample is in one share only)."""
+        ds = self.dataset(split)
+        rank, world = shard
+        if world > 1 and len(ds) < world:
+            raise DataError(
+                f"the {split} split has {len(ds)} samples, fewer than the {world} processes that score it: "
+                "use fewer trainer.devices"
+            )
         # an own generator: iterating draws the workers' base seed from it, not from torch's global RNG
         return DataLoader(
-            self.dataset(split),
+            ds,
             batch_size=self.eval_batch_size,
+            sampler=ShardSampler(len(ds), rank, world) if world > 1 else None,
             shuffle=False,
             num_workers=self.num_workers,
+            pin_memory=self.pin_memory,
             generator=torch.Generator().manual_seed(self.seed),
             collate_fn=Batch.collate,
             persistent_workers=False,
@@ -256,15 +277,25 @@ class MTPPDataModule(L.LightningDataModule):
             return None
         return int(trainer.fit_loop.epoch_loop.batch_progress.current.ready)
 
+    def shard(self) -> tuple[int, int]:
+        """(rank, number of processes) of the attached trainer; (0, 1) without one."""
+        trainer = getattr(self, "trainer", None)
+        return (0, 1) if trainer is None else (int(trainer.global_rank), int(trainer.world_size))
+
     def state_dict(self) -> dict:
-        """Saved in every checkpoint: torch's global RNG (dropout), so a run resumed mid-epoch continues its stream
-        where the checkpoint was taken instead of from the re-seeded start."""
-        return {"torch_rng_state": torch.get_rng_state()}
+        """Saved in every checkpoint: torch's global RNG (dropout) of every process, so a run resumed mid-epoch
+        continues each stream where the checkpoint was taken instead of from the re-seeded start. Lightning
+        builds a checkpoint on every rank (rank 0 writes it), so gathering the ranks' states here is safe."""
+        state = torch.get_rng_state()
+        return {"torch_rng_state": state, "torch_rng_states": gather(state)}
 
     def load_state_dict(self, state: dict) -> None:
         trainer = getattr(self, "trainer", None)
-        if "torch_rng_state" in state and trainer is not None and trainer.state.fn == "fit":
-            torch.set_rng_state(state["torch_rng_state"])
+        if "torch_rng_state" not in state or trainer is None or trainer.state.fn != "fit":
+            return
+        rank, world = self.shard()
+        states = state.get("torch_rng_states") or [state["torch_rng_state"]]
+        torch.set_rng_state(states[rank] if len(states) == world else state["torch_rng_state"])
 
     def train_dataloader(self) -> DataLoader:
         ds = self.dataset("train", augment=True)
@@ -281,21 +312,42 @@ class MTPPDataModule(L.LightningDataModule):
         gen = torch.Generator().manual_seed(self.seed)
         return ResumableDataLoader(
             ds,
-            sampler=ResumableShuffleSampler(len(ds), self.seed),
+            sampler=ResumableShuffleSampler(len(ds), self.seed, *self.shard()),
             consumed=self._batches_trained,
             generator=gen,
             batch_size=self.batch_size,
             num_workers=self.num_workers,
+            pin_memory=self.pin_memory,
             collate_fn=Batch.collate,
             persistent_workers=False,
             drop_last=False,
         )
 
     def val_dataloader(self) -> DataLoader:
-        return self.eval_dataloader("val")
+        return self.eval_dataloader("val", self.shard())
 
     def test_dataloader(self) -> DataLoader:
-        return self.eval_dataloader("test")
+        return self.eval_dataloader("test", self.shard())
 
     def predict_dataloader(self) -> DataLoader:
         return self.test_dataloader()
+
+
+def worker_count() -> int:
+    """data.num_workers=null: 0 without CUDA (batches are cheap beside a CPU step, and workers compete with it for
+    the cores), else the CPUs per visible GPU less one (the training process), at most 8."""
+    if not torch.cuda.is_available():
+        return 0
+    cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+    return max(1, min(8, cpus // max(1, torch.cuda.device_count()) - 1))
+
+
+def gather(obj) -> list:
+    """`obj` of every process of the default process group, by rank; `[obj]` without one."""
+    import torch.distributed as dist
+
+    if not (dist.is_available() and dist.is_initialized()) or dist.get_world_size() == 1:
+        return [obj]
+    out = [None] * dist.get_world_size()
+    dist.all_gather_object(out, obj)
+    return out

@@ -147,19 +147,21 @@ def displacement_metrics(
     num_paths: int = 3,
     horizons_s: tuple[int, ...] = HORIZONS_S,
     steps_per_second: int = STEPS_PER_SECOND,
+    **metric_kwargs,
 ) -> MetricCollection:
     """ADE_{t}s, FDE_{t}s, minADE_{K}_{t}s, minFDE_{K}_{t}s for each horizon t (s), keys prefixed.
 
     With num_paths == 1 (a single-path method) there are no min keys: minADE_1 would equal ADE. Update the
-    collection as one metric: update(paths, probs, target, valid=None)."""
+    collection as one metric: update(paths, probs, target, valid=None). `metric_kwargs` go to every metric
+    (torchmetrics' own, e.g. sync_on_compute=False for a score that one process computes on every sample)."""
     if not isinstance(num_paths, int) or num_paths < 1:
         raise ValueError(f"num_paths must be a positive int, got {num_paths!r}")
     metrics: dict[str, Metric] = {}
     for t in horizons_s:
         steps = t * steps_per_second
-        metrics[f"ADE_{t}s"] = ADE(steps)
-        metrics[f"FDE_{t}s"] = FDE(steps)
+        metrics[f"ADE_{t}s"] = ADE(steps, **metric_kwargs)
+        metrics[f"FDE_{t}s"] = FDE(steps, **metric_kwargs)
         if num_paths > 1:
-            metrics[f"minADE_{num_paths}_{t}s"] = MinADE(steps)
-            metrics[f"minFDE_{num_paths}_{t}s"] = MinFDE(steps)
+            metrics[f"minADE_{num_paths}_{t}s"] = MinADE(steps, **metric_kwargs)
+            metrics[f"minFDE_{num_paths}_{t}s"] = MinFDE(steps, **metric_kwargs)
     return MetricCollection(metrics, prefix=prefix, compute_groups=False)

@@ -10,6 +10,7 @@ import lightning as L
 import torch
 import torch.nn.functional as F
 from lightning.pytorch.loggers import TensorBoardLogger
+from torchmetrics import SumMetric
 
 from mtpp.data.batch import Batch
 from mtpp.errors import ConfigError, NonFiniteLossError
@@ -114,6 +115,7 @@ class MTPPModule(L.LightningModule):
         self.test_metrics = displacement_metrics("test/", self.net_cfg.num_paths)
         self.val_lane_acc, self.test_lane_acc = LaneAccuracy(), LaneAccuracy()
         self.val_middle_acc, self.test_middle_acc = LaneAccuracy(), LaneAccuracy()  # "always the middle lane"
+        self.val_samples, self.test_samples = SumMetric(), SumMetric()  # samples scored, over every process
 
     def forward(self, batch: Batch, future: torch.Tensor | None = None) -> ModelOutput:
         """future (B, T, 2) turns on teacher forcing for NAR training; None rolls out."""
@@ -158,9 +160,10 @@ class MTPPModule(L.LightningModule):
                 stage=stage,
             )
         b = len(batch)
-        self.log(f"{stage}/loss", loss, batch_size=b, prog_bar=True)
-        self.log(f"{stage}/mse", mse, batch_size=b)
-        self.log(f"{stage}/ce", ce, batch_size=b)
+        sync = stage != "train"  # val/test: epoch means over every process's share (summed once, at epoch end)
+        self.log(f"{stage}/loss", loss, batch_size=b, prog_bar=True, sync_dist=sync)
+        self.log(f"{stage}/mse", mse, batch_size=b, sync_dist=sync)
+        self.log(f"{stage}/ce", ce, batch_size=b, sync_dist=sync)
         if stage != "train":
             metrics = self.val_metrics if stage == "val" else self.test_metrics
             lane_acc = self.val_lane_acc if stage == "val" else self.test_lane_acc
@@ -175,6 +178,9 @@ class MTPPModule(L.LightningModule):
             lane_acc.update(out.probs, label)
             self.log_dict(metrics, batch_size=b)
             self.log(f"{stage}/lane_acc", lane_acc, batch_size=b)
+            samples = self.val_samples if stage == "val" else self.test_samples
+            samples.update(torch.tensor(float(b)))
+            self.log(f"{stage}/samples", samples, batch_size=b)
             if self.net_cfg.map_encoder == "lane":  # the reference a lane classifier has to beat
                 middle = self.val_middle_acc if stage == "val" else self.test_middle_acc
                 middle.update(F.one_hot(torch.ones_like(label), out.probs.shape[-1]).float(), label)
