@@ -39,7 +39,8 @@ def score_method(
     cache, rows: np.ndarray, paths: np.ndarray, probs: np.ndarray, prefix: str = "test/", top_k: int = TOP_K
 ) -> dict[str, float]:
     """Metrics of (N, K, T, 2) world paths on cache rows `rows` (N,): ADE/FDE at 1-6 s of the most
-    probable path, minADE/minFDE over the top min(top_k, K) paths where K > 1, and the off-road rate.
+    probable path, minADE/minFDE over the top min(top_k, K) paths where K > 1, and the off-road rate of its first
+    t seconds, at each horizon t the paths reach (`horizon_s`: the longest; 2 Hz steps).
 
     Only paths with probability > 0 exist: the top-k and the min are taken among them (a sample with
     fewer than k real paths uses the ones it has), keyed minADE_{k} with k = min(top_k, K) all the same.
@@ -66,12 +67,16 @@ def score_method(
         top, torch.take_along_dim(probs_t, order, dim=1), target, valid=torch.take_along_dim(real, order, dim=1)
     )
     out = {name: float(v) for name, v in metrics.compute().items() if K > 1 or "min" not in name}
+    out[f"{prefix}horizon_s"] = float(horizons[-1])
     best = top[:, 0].numpy()  # (N, T, 2), the most probable path
-    offroad, known = offroad_flags(best, np.asarray(cache.arrays["scene"])[rows], cache)
-    rate = OffRoadRate()
-    rate.update(torch.from_numpy(offroad), torch.from_numpy(known))
-    out[f"{prefix}offroad_rate"] = float(rate.compute())
-    out[f"{prefix}offroad_excluded"] = float(rate.excluded)
+    scenes = np.asarray(cache.arrays["scene"])[rows]
+    for t in horizons:  # over the first t seconds: a 3 s file has no 6 s rate
+        offroad, known = offroad_flags(best[:, : t * STEPS_PER_SECOND], scenes, cache)
+        rate = OffRoadRate()
+        rate.update(torch.from_numpy(offroad), torch.from_numpy(known))
+        if known.any():  # no drivable geometry at all: no rate (never NaN in compare.json)
+            out[f"{prefix}offroad_rate_{t}s"] = float(rate.compute())
+        out[f"{prefix}offroad_excluded"] = float(rate.excluded)
     return out
 
 
@@ -86,7 +91,7 @@ def score_predictions(
 
     Returns:
         {method: {f"{split}/ADE_1s": m, ..., f"{split}/minADE_3_6s" (K > 1; over the paths with probs > 0),
-        f"{split}/offroad_rate": r,
+        f"{split}/offroad_rate_6s": r (per horizon the paths reach), f"{split}/horizon_s": the longest,
         f"{split}/offroad_excluded": samples without drivable geometry, f"{split}/samples": n (scored, common
         to all), f"{split}/predictions": rows in the method's file, f"{split}/matched": samples of the split
         it covers, f"{split}/coverage": matched / split size}}.
@@ -134,19 +139,21 @@ def score_predictions(
 
 
 def comparison_table(results: dict[str, dict[str, float]], prefix: str = "test/", top_k: int = TOP_K) -> str:
-    """Markdown: methods as rows; ADE/FDE at 1-6 s, minADE/minFDE at 6 s, off-road rate, coverage."""
+    """Markdown: methods as rows; ADE/FDE at 1-6 s, minADE/minFDE and the off-road rate at 6 s ("–" for a method
+    whose paths end earlier), coverage."""
     cols = (
         [(f"ADE_{t}s", f"ADE {t}s") for t in HORIZONS]
         + [(f"FDE_{t}s", f"FDE {t}s") for t in HORIZONS]
         + [(f"minADE_{top_k}_6s", f"minADE_{top_k} 6s"), (f"minFDE_{top_k}_6s", f"minFDE_{top_k} 6s")]
     )
     lines = [
-        "| method | " + " | ".join(c[1] for c in cols) + " | off-road % | samples | coverage % |",
+        "| method | " + " | ".join(c[1] for c in cols) + " | off-road % 6s | samples | coverage % |",
         "|---|" + "---:|" * (len(cols) + 3),
     ]
     for name, m in results.items():
         vals = [f"{m[prefix + c]:.2f}" if prefix + c in m else "–" for c, _ in cols]
-        vals.append(f"{100 * m.get(prefix + 'offroad_rate', float('nan')):.1f}")
+        rate = m.get(prefix + "offroad_rate_6s")
+        vals.append("–" if rate is None else f"{100 * rate:.1f}")
         vals.append(f"{int(m.get(prefix + 'samples', 0))}")
         vals.append(f"{100 * m.get(prefix + 'coverage', float('nan')):.1f}")
         lines.append(f"| {name} | " + " | ".join(vals) + " |")
@@ -216,6 +223,7 @@ def compare(cfg: DictConfig) -> dict[str, dict[str, float]]:
             },
             "table": table,
         },
+        allow_nan=False,
     )
     print(table)
     return results

@@ -92,6 +92,7 @@ def atomic_write(path: str | os.PathLike, write: Callable[[IO], None], binary: b
     return path
 
 
-def write_json_atomic(path: Path, obj: dict) -> None:
-    """`obj` as indented JSON with sorted keys, written through `atomic_write`."""
-    atomic_write(path, lambda f: json.dump(obj, f, indent=1, sort_keys=True))
+def write_json_atomic(path: Path, obj: dict, *, allow_nan: bool = True) -> None:
+    """`obj` as indented JSON with sorted keys, written through `atomic_write` (allow_nan=False: strict JSON, a
+    ValueError for NaN/inf)."""
+    atomic_write(path, lambda f: json.dump(obj, f, indent=1, sort_keys=True, allow_nan=allow_nan))

@@ -7,6 +7,7 @@ import json
 import numpy as np
 import pytest
 import torch
+from faults import error, table, write
 
 from mtpp.errors import DataError
 from mtpp.export_challenge import load_lookup, main, sample_token_lookup, to_challenge_records
@@ -97,4 +98,44 @@ def test_unknown_sample_and_short_paths(dm, helper):
     with pytest.raises(DataError, match="needs 12"):
         to_challenge_records({**pred, "paths": pred["paths"][:, :, :6]}, helper)
     with pytest.raises(DataError, match="no sample for scene"):
-        to_challenge_records({**pred, "keyframe": np.array([999, 999])}, helper)
+        to_challenge_records({**pred, "keyframe": np.array([999, 998])}, helper)
+
+
+def test_export_refuses_what_the_challenge_cannot_score(dm, helper, tiny_world, tmp_path, capsys):
+    """Fault injection: NaN, a duplicate record, a negative probability and an empty file end in one line naming
+    the file (through the CLI: exit 2, no submission written); the submission is strict JSON."""
+    pred = cv_predictions(dm, dm.rows["test"][:6])
+    nan, neg = pred["paths"].copy(), pred["probs"].copy()
+    nan[1, 2, 3, 0] = np.nan
+    neg[2, 1] = -0.2
+    cases = {
+        "nan": ({"paths": nan}, ("'paths'", "non-finite", "record 1")),
+        "duplicate": ({k: np.concatenate([v, v[:1]]) for k, v in pred.items()}, ("duplicate sample",)),
+        "negative": ({"probs": neg}, ("'probs'", "negative", "record 2")),
+        "empty": ({k: v[:0] for k, v in pred.items()}, ("empty submission",)),
+    }
+    for case, (change, names) in cases.items():
+        path = tmp_path / f"{case}.npz"
+        np.savez(path, **{**pred, **change})
+        with pytest.raises(SystemExit) as e:
+            main([str(path), "--dataroot", str(tiny_world), "--out", str(tmp_path / f"{case}.json")])
+        assert e.value.code == 2 and not (tmp_path / f"{case}.json").exists(), case
+        line = capsys.readouterr().err.strip()
+        assert line.startswith(f"mtpp: error: {path}") and "\n" not in line and all(n in line for n in names), line
+    for case, (change, names) in cases.items():
+        with pytest.raises(DataError) as e:
+            to_challenge_records({**pred, **change}, helper)
+        error(f"export of {case} predictions", e, *names)
+    np.savez(tmp_path / "ok.npz", **pred)
+    main([str(tmp_path / "ok.npz"), "--dataroot", str(tiny_world)])
+    json.loads((tmp_path / "challenge.json").read_text(), parse_constant=lambda c: pytest.fail(f"{c} in JSON"))
+
+
+def test_scene_names_used_twice_are_refused(world):
+    """Two scenes of one name: a prediction's (scene, keyframe) would get either scene's sample token."""
+    scenes = table(world, "scene")
+    scenes[1]["name"] = scenes[0]["name"]
+    write(world, "scene", scenes)
+    with pytest.raises(DataError) as e:
+        load_lookup(world)
+    error("scene name used twice", e, "scene.json", repr(scenes[0]["name"]), "two scenes")

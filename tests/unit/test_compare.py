@@ -6,6 +6,7 @@ import json
 
 import numpy as np
 import pytest
+from faults import error
 
 from mtpp.baselines.evaluate import evaluate_baseline
 from mtpp.compare import compare, comparison_table, score_predictions
@@ -42,7 +43,7 @@ def test_baseline_matches_evaluate_baseline(dm):
         assert res[f"test/FDE_{t}s"] == pytest.approx(ref[f"test/FDE_{t}s"], abs=1e-4)
     assert not any("min" in k for k in res)  # single path: no minADE
     assert res["test/samples"] == res["test/matched"] == len(dm.rows["test"]) and res["test/coverage"] == 1.0
-    assert 0.0 <= res["test/offroad_rate"] < 0.5 and res["test/offroad_excluded"] == 0
+    assert 0.0 <= res["test/offroad_rate_6s"] < 0.5 and res["test/offroad_excluded"] == 0
 
 
 def test_scores_only_the_common_samples(dm):
@@ -58,12 +59,12 @@ def test_scores_only_the_common_samples(dm):
     cv = baseline_predictions("cv", dm.cache, dm.rows["test"])
     res = score_predictions(dm, "test", {"CV": cv, "perfect": perfect})
     assert res["perfect"]["test/ADE_6s"] < 1e-5 and res["perfect"]["test/FDE_6s"] < 1e-5
-    assert res["perfect"]["test/offroad_rate"] == 0.0  # raw annotations stay on the road here
+    assert res["perfect"]["test/offroad_rate_6s"] == 0.0  # raw annotations stay on the road here
     assert res["perfect"]["test/samples"] == res["CV"]["test/samples"] == len(half)
     assert res["perfect"]["test/matched"] == len(half) and res["CV"]["test/matched"] == len(test)
     assert res["perfect"]["test/coverage"] == pytest.approx(len(half) / len(test))
     only = score_predictions(dm, "test", {"CV": as_predictions(dm, half, cv["paths"][::2])})["CV"]
-    for k in ("test/ADE_3s", "test/FDE_6s", "test/offroad_rate"):
+    for k in ("test/ADE_3s", "test/FDE_6s", "test/offroad_rate_6s"):
         assert res["CV"][k] == pytest.approx(only[k], abs=1e-6)
 
     table = comparison_table(res, "test/")
@@ -108,14 +109,55 @@ def test_evaluate_baseline_has_no_min_keys(dm):
 
 def test_errors(dm):
     rows = dm.rows["test"][:4]
-    p = as_predictions(dm, np.r_[rows, rows[:1]], ground_truth_world(dm.cache, np.r_[rows, rows[:1]])[:, None])
-    with pytest.raises(DataError, match="more than once"):
-        score_predictions(dm, "test", {"dup": p})
+    gt = ground_truth_world(dm.cache, rows)[:, None]
+    with pytest.raises(DataError, match="duplicate sample"):
+        score_predictions(dm, "test", {"dup": {k: np.r_[v, v[:1]] for k, v in as_predictions(dm, rows, gt).items()}})
     train_only = as_predictions(dm, dm.rows["train"][:4], ground_truth_world(dm.cache, dm.rows["train"][:4])[:, None])
     with pytest.raises(DataError, match="no test sample"):
         score_predictions(dm, "test", {"a": train_only})
-    with pytest.raises(DataError, match="expected paths"):
+    with pytest.raises(DataError, match="expected .paths."):
         score_predictions(dm, "test", {"a": {**train_only, "probs": np.ones((4, 2))}})
+
+
+def _no_nan(name: str):
+    raise AssertionError(f"compare.json holds {name}, which is not JSON")
+
+
+def test_short_paths_have_no_long_horizon_columns(dm):
+    """A 6-step file (3 s at 2 Hz) is scored up to 3 s: its off-road rate is over 3 s, and it has no 6 s one."""
+    rows = dm.rows["test"]
+    cv = baseline_predictions("cv", dm.cache, rows)
+    short = {**cv, "paths": cv["paths"][:, :, :6]}
+    res = score_predictions(dm, "test", {"CV": cv, "short": short})
+    assert res["short"]["test/horizon_s"] == 3.0 and res["CV"]["test/horizon_s"] == 6.0
+    assert "test/offroad_rate_3s" in res["short"] and "test/offroad_rate_6s" not in res["short"]
+    assert "test/ADE_6s" not in res["short"] and res["short"]["test/ADE_3s"] == pytest.approx(res["CV"]["test/ADE_3s"])
+    assert res["short"]["test/offroad_rate_3s"] == pytest.approx(res["CV"]["test/offroad_rate_3s"])
+    row = next(line for line in comparison_table(res).splitlines() if line.startswith("| short |"))
+    assert row.split(" | ")[-3] == "–"  # the off-road % 6s column
+
+
+def test_non_finite_paths_are_refused_not_scored(dm, tmp_path, compose_config, tiny_world):
+    """Fault injection: a NaN path in a file (or a dict) is one line naming the file and the record, before any
+    row of compare.json is written."""
+    cv = baseline_predictions("cv", dm.cache, dm.rows["test"])
+    cv["paths"][4, 0, 11, 0] = np.inf
+    with pytest.raises(DataError) as e:
+        score_predictions(dm, "test", {"inf": cv})
+    error("inf in a predictions dict", e, "inf:", "'paths'", "non-finite", "record 4")
+    np.savez(tmp_path / "inf.npz", **cv)
+    cfg = compose_config(
+        "compare",
+        f"paths.data_dir={tmp_path / 'data'}",
+        f"paths.output_dir={tmp_path / 'run'}",
+        "data=nuscenes",
+        f"data.dataroot={tiny_world}",
+        f"predictions={{M: {tmp_path / 'inf.npz'}}}",
+    )
+    with pytest.raises(DataError) as e:
+        compare(cfg)
+    error("inf in a predictions file", e, "inf.npz", "'paths'", "non-finite", "record 4")
+    assert not (tmp_path / "run" / "compare.json").exists()
 
 
 def test_hydra_entry_point(tiny_world, tmp_path, compose_config):
@@ -147,7 +189,7 @@ def test_hydra_entry_point(tiny_world, tmp_path, compose_config):
     res = compare(cfg)
     assert list(res) == ["CV", "KALMAN", "MTPP", "Trajectron++"]
     assert res["MTPP"]["test/ADE_6s"] == pytest.approx(res["CV"]["test/ADE_6s"], abs=1e-6)
-    saved = json.loads((out / "compare.json").read_text())
+    saved = json.loads((out / "compare.json").read_text(), parse_constant=_no_nan)  # strict JSON
     assert saved["methods"]["KALMAN"]["test/FDE_6s"] == pytest.approx(res["KALMAN"]["test/FDE_6s"])
     assert saved["samples_in_split"] == ref_dm_rows == res["CV"]["test/samples"]
     assert (out / "compare.md").read_text().strip() == saved["table"]

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from faults import error
 
 from mtpp.data.datamodule import MTPPDataModule
 from mtpp.errors import DataError
@@ -65,8 +66,63 @@ def test_bad_files_name_themselves(cache, tmp_path):
     (tmp_path / "cut.npz").write_bytes(good.read_bytes()[:200])
     with pytest.raises(DataError, match="cut.npz: not a readable predictions file"):
         load_predictions(tmp_path / "cut.npz")
-    with pytest.raises(DataError, match="shape.npz: expected paths"):
+    with pytest.raises(DataError, match="shape.npz: expected 'paths'"):
         save_predictions(tmp_path / "shape.npz", {**pred, "paths": pred["paths"][:, 0]})
     twice = {k: np.concatenate([v, v[:1]]) for k, v in pred.items()}
     with pytest.raises(DataError, match="twice.npz: sample .* appears more than once"):
         match_rows(twice, cache, rows, "twice.npz")
+
+
+def _bad_files(pred: dict) -> dict:
+    """case -> (one fault of a valid predictions dict, the names its error must hold)."""
+    n = len(pred["paths"])
+    nan, neg, zero = pred["paths"].copy(), pred["probs"].copy(), pred["probs"].copy()
+    nan[2, 0, 5, 1] = np.nan
+    neg[1, 0] = -0.5
+    zero[3] = 0.0
+    inf_probs = pred["probs"].copy()
+    inf_probs[0, 0] = np.inf
+    return {
+        "NaN in paths": ({"paths": nan}, ("'paths'", "non-finite", "record 2")),
+        "inf in probs": ({"probs": inf_probs}, ("'probs'", "non-finite", "record 0")),
+        "negative probability": ({"probs": neg}, ("'probs'", "negative", "record 1")),
+        "probabilities summing to 0": ({"probs": zero}, ("record 3", "no path with probability > 0")),
+        "duplicate sample key": (
+            {k: np.concatenate([pred[k], pred[k][:1]]) for k in pred},
+            ("duplicate sample", f"records 0 and {n}"),
+        ),
+        "fractional keyframes": ({"keyframe": pred["keyframe"] + 0.5}, ("'keyframe'", "integers", "float64")),
+        "float16 world paths": ({"paths": pred["paths"].astype(np.float16)}, ("'paths'", "float16", "float64")),
+        "integer world paths": ({"paths": pred["paths"].round().astype(np.int64)}, ("'paths'", "int64", "1 m")),
+        "paths 1 s apart (dt)": ({"dt": np.asarray(1.0)}, ("'dt'", "[1.0] s per step", "resample")),
+    }
+
+
+def test_every_fault_of_a_predictions_file_is_one_line(cache, tmp_path):
+    """Fault injection: each case breaks one thing of a valid file; load_predictions (compare, the figures and the
+    challenge export read files through it) answers one line naming the file, the key and the record."""
+    pred = baseline_predictions("cv", cache, np.arange(0, 40, 5))
+    assert float(np.abs(pred["paths"]).max()) > 100  # world coordinates, where float16 keeps 0.06 m or less
+    for case, (change, names) in _bad_files(pred).items():
+        path = tmp_path / f"{case.split()[0]}.npz"
+        np.savez(path, **{**pred, **change})
+        with pytest.raises(DataError) as e:
+            load_predictions(path)
+        error(case, e, path.name, *names)
+    ok = {**pred, "paths": pred["paths"].astype(np.float32)}  # float32 keeps < 1 mm at these coordinates
+    np.savez(tmp_path / "f32.npz", **ok)
+    assert load_predictions(tmp_path / "f32.npz")["paths"].dtype == np.float32
+    saved = np.load(save_predictions(tmp_path / "saved.npz", pred))
+    assert float(saved["dt"]) == 0.5  # the file states its step, so T steps are T * 0.5 s
+
+
+def test_trajectron_import_uses_the_same_check(cache, tmp_path):
+    from mtpp.baselines.trajectron.external import load_external_predictions
+
+    pred = baseline_predictions("cv", cache, np.arange(0, 40, 5))
+    for case, (change, names) in _bad_files(pred).items():
+        path = tmp_path / f"{case.split()[0]}.npz"
+        np.savez(path, **{**pred, **change})
+        with pytest.raises(DataError) as e:
+            load_external_predictions(path)
+        error(f"imported {case}", e, path.name, *names)

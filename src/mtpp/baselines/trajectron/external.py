@@ -23,7 +23,9 @@ from pathlib import Path
 
 import numpy as np
 
+from mtpp.domain import NUSC_DT
 from mtpp.errors import DataError
+from mtpp.predictions import check_predictions
 
 KEYS = ("scene", "instance", "keyframe", "paths", "probs")
 
@@ -46,72 +48,33 @@ def write_predictions(path: str | os.PathLike, scene, instance, keyframe, paths,
     validate_predictions(arrays, str(out))
     out.parent.mkdir(parents=True, exist_ok=True)
     with open(out, "wb") as f:  # a file object keeps np.savez from appending ".npz"
-        np.savez(f, **arrays)
+        np.savez(f, **arrays, dt=np.asarray(NUSC_DT))  # s per step: the file states its horizon
     return out
 
 
 def validate_predictions(arrays: dict, where: str, expected_steps: int | None = None) -> dict:
-    """Check shapes, dtypes, finiteness and unique keys; returns the arrays normalised (K axis, float64)."""
+    """Imported arrays as ours: a (N, T, 2) `paths` taken as K = 1 and missing `probs` as uniform, then checked by
+    `mtpp.predictions.check_predictions` (the one check of every reader); returns scene/instance str, keyframe
+    int64 and paths/probs float64."""
     for k in ("scene", "instance", "keyframe", "paths"):
         if k not in arrays:
             raise DataError(f"{where}: missing key {k!r} (need {', '.join(KEYS[:4])}; probs optional)")
+    out = dict(arrays)
     paths = np.asarray(arrays["paths"])
-    if paths.dtype.kind not in "fiu":
-        raise DataError(f"{where}: key 'paths' must be numeric, got dtype {paths.dtype}")
-    paths = paths.astype(np.float64)
     if paths.ndim == 3:
-        paths = paths[:, None]
-    if paths.ndim != 4 or paths.shape[-1] != 2 or paths.shape[1] < 1 or paths.shape[2] < 1:
-        raise DataError(
-            f"{where}: key 'paths' must have shape (N, K, T, 2) or (N, T, 2), got {tuple(np.shape(arrays['paths']))}"
-        )
-    n, k, t = paths.shape[:3]
-    if expected_steps is not None and t != expected_steps:
-        raise DataError(f"{where}: key 'paths' has {t} steps per path, expected {expected_steps}")
-    out = {"paths": paths}
-    for name in ("scene", "instance", "keyframe"):
-        a = np.asarray(arrays[name])
-        if a.shape != (n,):
-            raise DataError(f"{where}: key {name!r} must have shape ({n},) like paths, got {a.shape}")
-        out[name] = a
-    out["scene"] = out["scene"].astype(str)
-    out["instance"] = out["instance"].astype(str)
-    kf = out["keyframe"]
-    if kf.dtype.kind not in "iu" and not (
-        kf.dtype.kind == "f" and np.all(np.isfinite(kf)) and np.all(kf == np.round(kf))
-    ):
-        raise DataError(f"{where}: key 'keyframe' must hold integers, got dtype {kf.dtype}")
-    out["keyframe"] = kf.astype(np.int64)
-    if (out["keyframe"] < 0).any():
-        i = int(np.flatnonzero(out["keyframe"] < 0)[0])
-        raise DataError(f"{where}: key 'keyframe' is negative at record {i}")
-    bad = ~np.isfinite(paths).all(axis=(1, 2, 3))
-    if bad.any():
-        i = int(np.flatnonzero(bad)[0])
-        raise DataError(
-            f"{where}: key 'paths' has non-finite values at record {i} "
-            f"({out['scene'][i]}, {out['instance'][i]}, {out['keyframe'][i]})"
-        )
-    if "probs" in arrays and arrays["probs"] is not None:
-        probs = np.asarray(arrays["probs"])
-        if probs.dtype.kind not in "fiu":
-            raise DataError(f"{where}: key 'probs' must be numeric, got dtype {probs.dtype}")
-        probs = probs.astype(np.float64)
-        if probs.ndim == 1 and k == 1:
-            probs = probs[:, None]
-        if probs.shape != (n, k):
-            raise DataError(f"{where}: key 'probs' must have shape ({n}, {k}), got {probs.shape}")
-        if not np.isfinite(probs).all() or (probs < 0).any():
-            raise DataError(f"{where}: key 'probs' must be finite and non-negative")
-    else:
-        probs = np.full((n, k), 1.0 / k)
-    out["probs"] = probs
-    seen: dict[tuple, int] = {}
-    for i, key in enumerate(zip(out["scene"].tolist(), out["instance"].tolist(), out["keyframe"].tolist())):
-        if key in seen:
-            raise DataError(f"{where}: duplicate sample {key} at records {seen[key]} and {i}")
-        seen[key] = i
-    return {name: out[name] for name in KEYS}
+        out["paths"] = paths = paths[:, None]
+    if arrays.get("probs") is None:
+        out["probs"] = np.full(paths.shape[:2], 1.0 / max(paths.shape[1], 1)) if paths.ndim >= 2 else np.ones(0)
+    elif np.ndim(arrays["probs"]) == 1 and paths.ndim == 4 and paths.shape[1] == 1:
+        out["probs"] = np.asarray(arrays["probs"])[:, None]
+    check_predictions(out, where, expected_steps)
+    return {
+        "scene": np.asarray(out["scene"]).astype(str),
+        "instance": np.asarray(out["instance"]).astype(str),
+        "keyframe": np.asarray(out["keyframe"]).astype(np.int64),
+        "paths": paths.astype(np.float64),
+        "probs": np.asarray(out["probs"], np.float64),
+    }
 
 
 def _json_records(path: Path) -> list:
