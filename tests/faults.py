@@ -133,7 +133,7 @@ def scenarionet_dir(tmp_path: Path, n: int = 3) -> Path:
     folder = tmp_path / "sn"
     folder.mkdir(exist_ok=True)
     for i in range(n):
-        dump(long_scenario(), folder / f"sd_{i}.pkl")
+        dump({**long_scenario(), "id": f"fake-{i}"}, folder / f"sd_{i}.pkl")  # one scene id per file
     return folder
 
 

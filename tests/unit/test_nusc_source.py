@@ -165,6 +165,13 @@ def duplicate_tokens(name):
     return breaks
 
 
+def scene_name_twice(world):
+    scenes = table(world, "scene")
+    scenes[2]["name"] = scenes[0]["name"]
+    write(world, "scene", scenes)
+    return "scene.json", repr(scenes[0]["name"]), "used by 2 scenes", "unique"
+
+
 # case -> a function that breaks the world's tables and returns the names the error must hold
 TABLE_FAULTS = {
     "missing table file": missing_table,
@@ -174,6 +181,7 @@ TABLE_FAULTS = {
     "dangling token (scene.log_token)": dangling_log_token,
     "duplicate token (sample_annotation)": duplicate_tokens("sample_annotation"),
     "duplicate token (instance)": duplicate_tokens("instance"),
+    "scene name used twice": scene_name_twice,
 }
 
 
@@ -288,3 +296,25 @@ def test_scene_without_vehicles(world, tmp_path):
     _, _, counts = process_scene(sc, ProcessConfig())
     assert counts["tracks_vehicle"] == 0 and counts["kept"] == 0 and counts["tracks_not_vehicle"] == len(insts)
     dropped("scene with no vehicles", datamodule(nusc(world), tmp_path), tracks_not_vehicle=len(insts), scenes=3)
+
+
+@pytest.mark.parametrize("unit,scale", [("seconds", 1e-6), ("milliseconds", 1e-3), ("nanoseconds", 1e3)])
+def test_timestamps_not_in_microseconds(world, unit, scale):
+    """Fault injection: timestamps in another unit are named at the source, not as an empty split later on."""
+    samples = table(world, "sample")
+    for s in samples:
+        s["timestamp"] = s["timestamp"] * scale
+    write(world, "sample", samples)
+    with pytest.raises(DataError) as e:
+        list(NuScenesSource(world).scenes())
+    error(f"timestamps in {unit}", e, "sample.json", "microseconds", f"these look like {unit}")
+
+
+def test_dataroot_that_is_a_file(world):
+    f = world / VERSION / "scene.json"
+    with pytest.raises(DataError) as e:
+        NuScenesSource(f)
+    error("dataroot is a file", e, "scene.json", "is a file, not a folder")
+    with pytest.raises(DataError) as e:
+        NuScenesSource(world, version=f"{VERSION}/scene.json")
+    error("version is a file", e, "scene.json", "is a file, not a folder")

@@ -284,7 +284,26 @@ def test_scenarionet_one_point_lane_counted(tmp_path):
 def test_scenarionet_without_lanes_has_no_samples(tmp_path):
     (tmp_path / "data").mkdir()
     for n in "abcd":
-        dump(fake_scenario(lanes=False), tmp_path / "data" / f"sd_{n}.pkl")
+        dump({**fake_scenario(lanes=False), "id": n}, tmp_path / "data" / f"sd_{n}.pkl")
     with pytest.raises(DataError) as e:
         datamodule({"_target_": "mtpp.sources.scenarionet.ScenarioNetSource", "root": str(tmp_path / "data")}, tmp_path)
     error("ScenarioNet data without lanes", e, "no training samples", "report.json")
+
+
+@needs_data
+def test_scene_in_two_files_is_refused(tmp_path):
+    """Fault injection: a copy of a scene in a subfolder would be read twice (its samples counted twice)."""
+    first = sorted(DATA.glob("*.pkl"))[0]
+    (tmp_path / first.name).symlink_to(first)
+    (tmp_path / "copy").mkdir()
+    (tmp_path / "copy" / first.name).symlink_to(first)
+    with pytest.raises(DataError) as e:
+        list(ScenarioNetSource(tmp_path).scenes())
+    error("a scene in two files", e, "copy", first.name, "scene-0061", "also in", "keep one")
+
+
+def test_root_that_is_a_file(tmp_path):
+    dump(fake_scenario(), tmp_path / "sd_a.pkl")
+    with pytest.raises(DataError) as e:
+        ScenarioNetSource(tmp_path / "sd_a.pkl")
+    error("ScenarioNet root is a file", e, "sd_a.pkl", "is a file, not a folder")

@@ -2,7 +2,7 @@
 the internal `mtpp.domain.Scene` model. Any malformed input raises a one-line `DataError` naming the file.
 
 Rules, stated once:
-- Tables must load with the devkit, hold unique tokens, and every scene must reference an existing log.
+- Tables must load with the devkit, hold unique tokens and scene names, and every scene must reference a log.
   When the devkit fails (a dangling token, a missing field, bad JSON), the tables are re-read to name the
   file, record and field at fault.
 - A scene's timeline is its `sample` records (by `scene_token`) sorted by timestamp; tracks are built from
@@ -67,6 +67,7 @@ REFERENCES = (
     ("scene", "log_token", "log"),
 )
 REQUIRED_FIELDS = {"sample_data": ("is_key_frame",), "sensor": ("modality", "channel"), "map": ("log_tokens",)}
+US_PER_S = 1e6  # nuScenes timestamps are microseconds
 MAP_MARGIN = 100.0  # m around the scene's tracks for lanes and the drivable area
 
 
@@ -151,9 +152,13 @@ class NuScenesSource:
         return self.dataroot / self.version / f"{table}.json"
 
     def _check_tables(self) -> None:
+        if self.dataroot.exists() and not self.dataroot.is_dir():
+            raise DataError(f"{self.dataroot}: nuScenes dataroot is a file, not a folder")
         if not self.dataroot.is_dir():
             raise DataError(f"{self.dataroot}: nuScenes dataroot does not exist")
         vdir = self.dataroot / self.version
+        if vdir.exists() and not vdir.is_dir():
+            raise DataError(f"{vdir}: version {self.version!r} is a file, not a folder of tables")
         if not vdir.is_dir():
             raise DataError(f"{vdir}: version folder {self.version!r} does not exist")
         for t in TABLES:
@@ -197,12 +202,19 @@ class NuScenesSource:
                 raise DataError(f"{self._file('log')}: log {r['token']!r} is not in any map.json log_tokens") from err
 
     def _check_loaded(self) -> None:
-        """What the devkit does not check at load: unique tokens, scenes pointing to a log."""
+        """What the devkit does not check at load: unique tokens and scene names, scenes pointing to a log."""
         nusc = self.nusc
         for t in TABLES:
             records = getattr(nusc, t)
             if len(nusc._token2ind[t]) != len(records):
                 raise DataError(f"{self._file(t)}: duplicate token {first_duplicate(records)!r}")
+        names = Counter(s.get("name") for s in nusc.scene)
+        twice = [n for n, c in names.items() if c > 1]
+        if twice:
+            raise DataError(
+                f"{self._file('scene')}: scene name {twice[0]!r} is used by {names[twice[0]]} scenes "
+                f"({len(twice)} names used twice); samples are keyed by scene name, so names must be unique"
+            )
         for s in nusc.scene:
             if s.get("log_token") not in nusc._token2ind["log"]:
                 raise DataError(
@@ -406,7 +418,14 @@ class NuScenesSource:
                 f"{self._file('sample')}: scene {rec['name']!r} has two samples with the same "
                 f"timestamp {int(ts[np.flatnonzero(np.diff(ts) <= 0)[0]])}"
             )
-        ts = (ts - ts[0]) / 1e6
+        step = float(np.median(np.diff(ts))) if len(ts) > 1 else US_PER_S * NUSC_DT
+        if not 1e4 <= step <= 5e7:  # 10 ms .. 50 s between keyframes: not microseconds
+            unit = "seconds" if step < 10 else "milliseconds" if step < 1e4 else "nanoseconds"
+            raise DataError(
+                f"{self._file('sample')}: scene {rec['name']!r} has timestamps {step:g} apart (median); nuScenes "
+                f"timestamps are microseconds ({NUSC_DT} s = {US_PER_S * NUSC_DT:.0f}), these look like {unit}"
+            )
+        ts = (ts - ts[0]) / US_PER_S
         kept, slots, counts = timeline_slots(ts, NUSC_DT)
         if counts:
             log.warning(

@@ -29,6 +29,8 @@ Rules, stated once:
   centreline buffered to `FALLBACK_LANE_WIDTH_M` where it has not (nuScenes lane connectors carry no
   polygon in this export). The export has no nuScenes drivable_area layer, so parking lots etc. are
   missing.
+- Scenes: a scene id (`metadata.scenario_id`, else `id`, else the file name) read from two files (a copy in a
+  subfolder) is refused with a `DataError` naming both, before its samples are counted twice.
 - Files: a pickle that is not a dict with any of `tracks`/`map_features`/`metadata` (for example
   dataset_summary.pkl, dataset_mapping.pkl) is another format: it is skipped with a warning and recorded in
   `source.skipped`. A pickle that has some
@@ -145,8 +147,10 @@ class ScenarioNetSource:
         connect_max_angle_deg: float = 90.0,  # deg, largest direction change at a link
     ) -> None:
         self.root = Path(root)
+        if self.root.exists() and not self.root.is_dir():
+            raise DataError(f"ScenarioNet root {self.root} is a file, not a folder of scenario pickles")
         if not self.root.is_dir():
-            raise DataError(f"ScenarioNet root {self.root} does not exist or is not a folder")
+            raise DataError(f"ScenarioNet root {self.root} does not exist")
         if keyframe_stride is not None and keyframe_stride < 1:
             raise ValueError(f"keyframe_stride must be >= 1, got {keyframe_stride}")
         self.keyframe_stride = keyframe_stride
@@ -165,10 +169,16 @@ class ScenarioNetSource:
     def scenes(self) -> Iterator[Scene]:
         """Yield one `Scene` per scenario pickle; raises DataError if none of the pickles is one."""
         self.skipped = []
-        yielded = 0
+        yielded, first_file = 0, {}  # scene name -> the file it was read from
         for path in self.paths:
             scene = self.load(path)
             if scene is not None:
+                if scene.name in first_file:
+                    raise DataError(
+                        f"{path}: scene {scene.name!r} is also in {first_file[scene.name]} (a copy?); every scene "
+                        "must be read once, so keep one of the files"
+                    )
+                first_file[scene.name] = path
                 yielded += 1
                 yield scene
         if yielded == 0:
