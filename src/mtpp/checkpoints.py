@@ -56,18 +56,20 @@ def check_trained_processing(hp, process, where: str) -> None:
         raise ConfigError(f"{where}: {problems[0]}")
 
 
-def check_checkpoint(path: str | Path, key: str = "ckpt_path") -> dict:
-    """Load the checkpoint file `path` (the value of config key `key`) on the CPU; one-line errors for a missing
-    file, a folder, a truncated file or a file that is not a Lightning checkpoint. Returns the loaded dict."""
+def check_checkpoint(path: str | Path, key: str | None = "ckpt_path") -> dict:
+    """Load the checkpoint file `path` (the value of config key `key`; None: an argument of the Python API) on the
+    CPU; one-line errors for a missing file, a folder, a truncated file or a file that is not a Lightning
+    checkpoint. Returns the loaded dict."""
     import torch
 
     p = Path(path)
+    where, error = (f"{key}={path}", ConfigError) if key else (str(p), DataError)
     if not p.exists():
-        raise ConfigError(f"{key}={path}: no such checkpoint file")
+        raise error(f"{where}: no such checkpoint file")
     if p.is_dir():
         found = sorted(q.name for q in p.rglob("*.ckpt"))[:3]
         hint = f" (it holds {', '.join(found)})" if found else ""
-        raise ConfigError(f"{key}={path}: is a folder, not a checkpoint file{hint}")
+        raise error(f"{where}: is a folder, not a checkpoint file{hint}")
     try:
         ckpt = torch.load(p, map_location="cpu", weights_only=False)
     except Exception as e:  # truncated zip, not a torch file at all, unpickling errors
@@ -80,13 +82,37 @@ def check_checkpoint(path: str | Path, key: str = "ckpt_path") -> dict:
     return ckpt
 
 
+def load_module(path: str | Path, key: str | None = "ckpt_path", map_location="cpu"):
+    """The MTPPModule of checkpoint `path`, rebuilt from its own hyper-parameters; one-line errors (check_checkpoint)
+    for a missing, folder, truncated or foreign file, and for tensors that do not fit those hyper-parameters."""
+    from mtpp.models.module import MTPPModule
+
+    ckpt = check_checkpoint(path, key)
+    if not isinstance(ckpt.get("hyper_parameters"), dict):
+        raise DataError(f"{path}: not an MTPP checkpoint (no hyper_parameters to rebuild the model from)")
+    try:
+        return MTPPModule.load_from_checkpoint(str(path), map_location=map_location)
+    except (RuntimeError, TypeError, KeyError, ValueError) as e:
+        first = str(e).strip().splitlines()
+        raise DataError(
+            f"{path}: not a checkpoint of this MTPP version or its tensors do not fit its own "
+            f"hyper-parameters ({type(e).__name__}: {' '.join(first[:2])[:300]})"
+        ) from None
+
+
 def check_state_fits(ckpt: dict, path: str | Path, model, optional: tuple[str, ...] = ()) -> None:
     """ConfigError when the checkpoint's tensors do not fit `model` (built from the config), naming the first;
-    tensors whose names start with one of `optional` may be missing from the checkpoint (they keep their start)."""
+    tensors whose names start with one of `optional` may be missing from the checkpoint (they keep their start).
+    DataError when none of them is one of the model's: another model's checkpoint (e.g. Trajectron++'s)."""
     from mtpp.models.residual import loaded_name, loaded_shape
 
     own = model.state_dict()
     theirs = {loaded_name(k): v for k, v in ckpt["state_dict"].items()}  # older names as they load
+    if own and not own.keys() & theirs.keys():
+        raise DataError(
+            f"{path}: not an MTPP checkpoint: none of its {len(theirs)} tensors is one of the model's "
+            f"(e.g. {next(iter(theirs), 'none')!r}); pass a checkpoint written by train.py"
+        )
     missing = [k for k in own if k not in theirs and not k.startswith(optional)]
     unexpected = [k for k in theirs if k not in own]
     wrong = [k for k in own if k in theirs and tuple(own[k].shape) != loaded_shape(k, tuple(theirs[k].shape))]

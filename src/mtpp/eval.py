@@ -12,6 +12,7 @@ from hydra.utils import instantiate
 from omegaconf import DictConfig, open_dict
 
 from mtpp.checkpoints import check_checkpoint, check_trained_processing, input_differences
+from mtpp.checkpoints import load_module as load_module_of
 from mtpp.cli import CONF_DIR, check_group_options, provenance, run_guarded
 from mtpp.config_checks import check_config
 from mtpp.data.samples import ProcessConfig
@@ -67,24 +68,11 @@ def use_checkpoint_process(cfg: DictConfig, ckpt: dict, path: str) -> None:
 
 
 def load_module(path: str, dm):
-    """The MTPPModule of checkpoint `path`, rebuilt from its own hyper-parameters; one-line errors for a missing,
-    folder, truncated or foreign file, tensors that do not fit those hyper-parameters, or sizes (lanes, steps,
-    raster) that differ from the data's."""
-    from mtpp.models.module import MTPPModule
-
-    ckpt = check_checkpoint(path)
-    hp = ckpt.get("hyper_parameters")
-    if not isinstance(hp, dict):
-        raise DataError(f"{path}: not an MTPP checkpoint (no hyper_parameters to rebuild the model from)")
-    try:
-        model = MTPPModule.load_from_checkpoint(path, map_location="cpu")
-    except (RuntimeError, TypeError, KeyError, ValueError) as e:
-        first = str(e).strip().splitlines()
-        raise DataError(
-            f"{path}: not a checkpoint of this MTPP version or its tensors do not fit its own "
-            f"hyper-parameters ({type(e).__name__}: {' '.join(first[:2])[:300]})"
-        ) from None
-    check_trained_processing(hp, dm.process.to_dict(), path)
+    """The MTPPModule of checkpoint `path` (`mtpp.checkpoints.load_module`: one-line errors for a missing, folder,
+    truncated or foreign file, or tensors that do not fit its hyper-parameters); refused when the data's sizes
+    (lanes, steps, raster) or processing differ from training."""
+    model = load_module_of(path)
+    check_trained_processing(model.hparams, dm.process.to_dict(), path)
     return model
 
 

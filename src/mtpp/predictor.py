@@ -17,7 +17,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from mtpp.checkpoints import check_trained_processing
+from mtpp.checkpoints import check_trained_processing, load_module
 from mtpp.data.dataset import motion_features
 from mtpp.data.lane_index import LaneIndex
 from mtpp.data.raster import SceneRaster
@@ -148,8 +148,9 @@ class Predictor:
         **kwargs,
     ) -> Predictor:
         """Load an MTPPModule checkpoint with the processing it was trained on (saved in it); `process` and
-        keyword arguments (ProcessConfig field names, plus device/dt/incremental) as in `Predictor(...)`."""
-        module = MTPPModule.load_from_checkpoint(str(path), map_location=torch.device(device))
+        keyword arguments (ProcessConfig field names, plus device/dt/incremental) as in `Predictor(...)`. A missing,
+        truncated or foreign file is a one-line DataError naming it."""
+        module = load_module(path, key=None, map_location=torch.device(device))
         return cls(module, process, device=device, **kwargs)
 
     # ---- map ----
@@ -305,8 +306,26 @@ class Predictor:
         return program
 
     def load_exported(self, path: str | Path) -> None:
-        """Use a program saved by `export` for the network part of `predict`."""
-        self._program = torch.export.load(str(path)).module()
+        """Use a program saved by `export` for the network part of `predict`; a DataError naming the file for a
+        missing, truncated or foreign one."""
+        p = Path(path)
+        if not p.is_file():
+            what = "is a folder, not a program" if p.is_dir() else "no such file (a program"
+            raise DataError(f"{p}: {what} saved by Predictor.export{'' if p.is_dir() else ')'}")
+        quiet = logging.getLogger("torch.export")  # torch logs its own traceback before raising
+        level = quiet.level
+        quiet.setLevel(logging.CRITICAL)
+        try:
+            program = torch.export.load(str(p))
+        except Exception as e:  # BadZipFile, the zip reader's RuntimeError, unpickling errors
+            first = (str(e).strip().splitlines() or [""])[0].split(". Please check the warnings")[0]
+            raise DataError(
+                f"{p}: not a program saved by Predictor.export, truncated or of another format "
+                f"({type(e).__name__}: {first[:200]})"
+            ) from None
+        finally:
+            quiet.setLevel(level)
+        self._program = program.module()
 
     def use_eager(self, incremental: bool = True) -> None:
         """Drop any exported program; run the eager network with the cached (or naive) rollout."""

@@ -123,6 +123,10 @@ def test_checkpoint_faults(plain_ckpt, tmp_path):
     with pytest.raises(ConfigError) as e:
         check_state_fits(check_checkpoint(plain_ckpt), plain_ckpt, MTPPModule(**{**TINY, "d_model": 32, "heads": 4}))
     error("checkpoint whose shapes disagree with the config", e, "model.ckpt", "differ in shape", "d_model")
+    trajectron = {"state_dict": {f"VEHICLE/edge_encoder_{i}.weight": torch.zeros(3) for i in range(99)}}
+    with pytest.raises(DataError) as e:  # init_from=<a Trajectron++ checkpoint>: not 99 mismatches
+        check_state_fits(trajectron, "trajectron.ckpt", MTPPModule(**TINY))
+    error("init_from a Trajectron++ checkpoint", e, "trajectron.ckpt", "not an MTPP checkpoint", "none of its 99")
 
 
 def test_cli_eval_truncated_checkpoint(plain_ckpt, tmp_path, tiny_world):

@@ -232,3 +232,39 @@ def test_predictor_wrong_shapes():
         with pytest.raises(DataError) as e:
             pred.predict({"a": xy}, lane)
         error(f"Predictor history {case}", e, "histories['a']", "(N, 2)", name)
+
+
+# ---- Predictor files: one line naming the file, as the CLIs --------------------------------------------------
+def test_predictor_files_that_are_not_ours(checkpoint, tmp_path):
+    """Fault injection: Predictor.from_checkpoint and load_exported on a missing, truncated, foreign or empty file
+    (or a folder) raise one DataError naming the file, never the zip reader's or the unpickler's own error."""
+    junk, empty, cut = tmp_path / "junk.ckpt", tmp_path / "empty.ckpt", tmp_path / "cut.ckpt"
+    junk.write_bytes(b"not a checkpoint at all")
+    empty.write_bytes(b"")
+    cut.write_bytes(checkpoint.read_bytes()[:2000])
+    trajectron = tmp_path / "trajectron.ckpt"  # the layout of mtpp.baselines.trajectron.fit's checkpoints
+    torch.save({"state_dict": {"VEHICLE/node_history_encoder.weight": torch.zeros(2)}, "hyperparams": {}}, trajectron)
+    cases = {
+        "missing file": (tmp_path / "nope.ckpt", "no such checkpoint file"),
+        "folder": (tmp_path, "is a folder"),
+        "not a checkpoint": (junk, "not a readable checkpoint"),
+        "empty file": (empty, "not a readable checkpoint"),
+        "truncated checkpoint": (cut, "not a readable checkpoint"),
+        "Trajectron++ checkpoint": (trajectron, "not an MTPP checkpoint"),
+    }
+    for case, (path, why) in cases.items():
+        with pytest.raises(DataError) as e:
+            Predictor.from_checkpoint(path)
+        error(f"Predictor.from_checkpoint of a {case}", e, str(path), why)
+    predictor = Predictor.from_checkpoint(checkpoint, **CFG)
+    for case, (path, why) in {
+        "missing program": (tmp_path / "nope.pt2", "no such file"),
+        "folder": (tmp_path, "is a folder"),
+        "checkpoint, not a program": (checkpoint, "not a program saved by Predictor.export"),
+        "empty program": (empty, "not a program saved by Predictor.export"),
+        "junk program": (junk, "not a program saved by Predictor.export"),
+    }.items():
+        with pytest.raises(DataError) as e:
+            predictor.load_exported(path)
+        error(f"Predictor.load_exported of a {case}", e, str(path), why)
+    assert predictor._program is None  # still the eager network

@@ -258,9 +258,9 @@ def checkpoint_predictions(ckpt: str | Path, cache: SampleCache, rows: list[int]
     the model's inputs."""
     import torch
 
-    from mtpp.models.module import MTPPModule
+    from mtpp.checkpoints import load_module
 
-    model = MTPPModule.load_from_checkpoint(str(ckpt), map_location="cpu").eval()
+    model = load_module(ckpt, key=None).eval()
     check_trained_processing(model.hparams, cache.meta["process"], str(ckpt))
     with torch.no_grad():
         out = model(_batch(cache, rows))
