@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import difflib
 import logging
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -96,6 +98,43 @@ def check_group_options(config_name: str, argv: list[str] | None = None) -> None
         for v in values:
             if v != "null" and not (conf / key / f"{v}.yaml").is_file():
                 fail(f"{key}={v}: no such option in conf/{key}/ ({config_name}); choose one of {', '.join(options)}")
+    _check_keys(
+        config_name, [o for o in overrides if not o.key_or_group.startswith("hydra") and not o.is_sweep_override()]
+    )
+
+
+def _check_keys(config_name: str, overrides: list) -> None:
+    """Compose the config as Hydra will: an override of a key it does not have (a typo) is one line with the
+    closest existing key, instead of Hydra's several lines; any other composition error is one line too."""
+    from hydra import compose, initialize_config_dir
+    from hydra.errors import ConfigCompositionException
+    from omegaconf import OmegaConf
+
+    try:
+        with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
+            compose(config_name, overrides=[o.input_line for o in overrides])
+    except ConfigCompositionException as e:
+        bad = re.match(r"Could not override '([^']+)'", str(e))
+        if bad is None:
+            fail(f"{config_name}: {e}")
+        key = bad.group(1)
+        groups = [
+            o.input_line for o in overrides if "." not in o.key_or_group and (Path(CONF_DIR) / o.key_or_group).is_dir()
+        ]
+        with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
+            cfg = OmegaConf.to_container(compose(config_name, overrides=groups), resolve=False)
+        close = difflib.get_close_matches(
+            key, _paths(cfg) + sorted(p.name for p in Path(CONF_DIR).iterdir() if p.is_dir()), n=1
+        )
+        hint = f"; did you mean {close[0]}?" if close else f" (add a new key with +{key}=...)"
+        fail(f"{key}: no such key in the {config_name} config{hint}")
+
+
+def _paths(node, prefix: str = "") -> list[str]:
+    """Every dotted key path of a plain config container."""
+    if not isinstance(node, dict):
+        return []
+    return [q for k, v in node.items() for q in [f"{prefix}{k}", *_paths(v, f"{prefix}{k}.")]]
 
 
 def _check_creatable(key: str, folder: Path) -> None:

@@ -16,6 +16,7 @@ from omegaconf import DictConfig, ListConfig, OmegaConf
 
 from mtpp.data import datamodule, split
 from mtpp.data.samples import ProcessConfig
+from mtpp.data.split import check_options as check_split_options
 from mtpp.errors import ConfigError
 from mtpp.models import module
 from mtpp.models.network import NetConfig, shared_size_errors
@@ -87,6 +88,11 @@ def check_config(cfg: DictConfig, task: str = "train") -> None:
             )
         if r[0] == 0 and task == "train":
             raise ConfigError(f"data.split.ratios={r}: the train share is 0, so there is nothing to train on")
+    kind = OmegaConf.select(cfg, "data.split.kind", default=None)
+    if kind is not None:  # a setting the split kind would ignore
+        check_split_options(
+            kind, split, OmegaConf.select(cfg, "data.split.test", default=None), OmegaConf.select(cfg, "data.split.val")
+        )
     if task == "train":
         trainer = cfg.get("trainer") or {}
         starts_trained = bool(cfg.get("init_from") or cfg.get("pretrain"))  # 0 epochs: score those weights as they are

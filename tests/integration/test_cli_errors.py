@@ -94,3 +94,30 @@ def test_mtpp_world_arguments(tmp_path):
         )
         cli_error(f"mtpp-world {' '.join(args)}", r, name)
     assert not (tmp_path / "w").exists()
+
+
+def test_cli_misspelt_key_is_one_line_with_the_closest_key(tmp_path):
+    """Hydra's own message for a key the config lacks is several lines and exit code 1."""
+    r = cli(tmp_path, "data=nuscenes", "data.datarot=/data/sets/nuscenes")
+    cli_error("misspelt key data.datarot", r, "data.datarot", "no such key", "did you mean data.dataroot?")
+    r = cli(tmp_path, "zzqx=3")
+    cli_error("unknown key zzqx", r, "zzqx", "no such key", "+zzqx=")
+
+
+def test_cli_challenge_split_with_ratios(tmp_path):
+    """data.split.kind=challenge uses the official scene lists: ratios would be silently ignored."""
+    r = cli(tmp_path, "debug=tiny", "data.split.kind=challenge", "data.split.ratios=[0.5,0.25,0.25]")
+    cli_error("data.split.kind=challenge with ratios", r, "data.split.ratios=[0.5, 0.25, 0.25]", "kind=challenge")
+
+
+def test_mtpp_world_over_an_existing_world(tmp_path):
+    out = tmp_path / "w"
+    (out / "v1.0-trainval").mkdir(parents=True)
+    (out / "v1.0-trainval" / "scene.json").write_text("[]")
+    args = [sys.executable, "-m", "mtpp.world.cli", "--out", str(out), "--scenes", "1"]
+    r = subprocess.run(args, cwd=ROOT, capture_output=True, text=True, timeout=120)
+    cli_error("mtpp-world --out over a world", r, str(out), "already holds a world", "--force")
+    assert (out / "v1.0-trainval" / "scene.json").read_text() == "[]"  # untouched
+    r = subprocess.run([*args, "--force"], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert len(json.loads((out / "v1.0-trainval" / "scene.json").read_text())) == 1

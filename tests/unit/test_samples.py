@@ -5,14 +5,16 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+from faults import error
 from shapely.geometry import box
 
 from mtpp.data.augment import rotation_angle, upsample_indices
 from mtpp.data.cache import SampleCache, build_cache, cache_key, is_complete
 from mtpp.data.dataset import SampleDataset, motion_features
 from mtpp.data.samples import ProcessConfig, heading_change, lane_label, polyline_distance, process_scene, rotate
-from mtpp.data.split import challenge_split, random_split
+from mtpp.data.split import challenge_split, make_split, random_split
 from mtpp.domain import LaneGraph, Scene, Track
+from mtpp.errors import ConfigError
 
 
 def straight_scene(name: str = "scene-0001", T: int = 40) -> Scene:
@@ -162,6 +164,24 @@ def test_challenge_split_uses_official_lists():
     assert s["train"] == sorted(off["train"][200:205])
     assert s["val"] == sorted(off["train"][195:200])
     assert s["test"] == sorted(off["val"][:3])
+
+
+def test_split_settings_the_kind_ignores_are_refused():
+    """Fault injection: ratios with kind=challenge, scene names with kind=random or challenge, are not ignored."""
+    from nuscenes.utils.splits import create_splits_scenes
+
+    off = create_splits_scenes()
+    names = off["train"][195:205] + off["val"][:3]
+    for kind, kw, names_in_msg in (
+        ("challenge", {"ratios": [0.5, 0.25, 0.25]}, ("data.split.ratios=[0.5, 0.25, 0.25]", "kind=challenge")),
+        ("random", {"test": names[:1]}, ("data.split.test", "kind=random", "kind=scenes")),
+        ("challenge", {"val": "train"}, ("data.split.val", "kind=challenge")),
+    ):
+        with pytest.raises(ConfigError) as e:
+            make_split(kind, names, **kw)
+        error(f"{kind} with {kw}", e, *names_in_msg)
+    assert make_split("challenge", names, [0.8, 0.1, 0.1]) == challenge_split(names)  # the default is no setting
+    assert make_split("scenes", names, (0.8, 0.2, 0.0), test=names[:1])["test"] == names[:1]  # crossval's folds
 
 
 def test_upsampling_repeats_only_turns():

@@ -8,10 +8,27 @@ from mtpp.errors import ConfigError
 from mtpp.rules import one_of
 
 SPLITS = ("train", "val", "test")
+DEFAULT_RATIOS = (0.8, 0.1, 0.1)  # train : val : test by scene, the paper's 8:1:1
+
+
+def check_options(kind: str, ratios=DEFAULT_RATIOS, test=None, val=None) -> None:
+    """ConfigError for a data.split setting that `kind` would silently ignore: ratios other than the default with
+    kind=challenge, test/val scene names outside kind=scenes. (kind=scenes keeps the ratios an experiment sets
+    for its random split, as mtpp.crossval's folds of experiment=real do.)"""
+    if kind == "challenge" and ratios is not None and tuple(float(r) for r in ratios) != DEFAULT_RATIOS:
+        raise ConfigError(
+            f"data.split.ratios={list(ratios)} is ignored by data.split.kind=challenge, which uses the official "
+            "scene lists; drop the ratios, or use data.split.kind=random"
+        )
+    if kind != "scenes" and (test or val is not None):
+        key = "test" if test else "val"
+        raise ConfigError(
+            f"data.split.{key} is ignored by data.split.kind={kind}; use data.split.kind=scenes to name the scenes"
+        )
 
 
 def random_split(
-    scene_names: list[str], ratios: tuple[float, float, float] = (0.8, 0.1, 0.1), seed: int = 0
+    scene_names: list[str], ratios: tuple[float, float, float] = DEFAULT_RATIOS, seed: int = 0
 ) -> dict[str, list[str]]:
     """Shuffle scenes with `seed` and cut by `ratios`; each split gets >= 1 scene when there are >= 3."""
     if len(ratios) != 3 or min(ratios) < 0 or sum(ratios) <= 0:
@@ -70,11 +87,12 @@ KINDS = one_of("random", "challenge", "scenes")  # data.split.kind
 def make_split(
     kind: str,
     scene_names: list[str],
-    ratios=(0.8, 0.1, 0.1),
+    ratios=DEFAULT_RATIOS,
     seed: int = 0,
     test: list[str] | None = None,
     val: list[str] | str | None = None,
 ) -> dict[str, list[str]]:
+    check_options(kind, ratios, test, val)
     if kind == "random":
         return random_split(scene_names, tuple(ratios), seed)
     if kind == "challenge":

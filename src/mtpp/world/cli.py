@@ -117,8 +117,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--maps", nargs="+", default=["boston-seaport", "singapore-onenorth"], choices=MAP_NAMES)
     ap.add_argument("--version", default="v1.0-trainval")
     ap.add_argument("--plot", default=None, help="also save a PNG of the first map with lanes and tracks")
+    ap.add_argument("--force", action="store_true", help="write over a world already in --out")
     args = ap.parse_args(argv)
-    params = {k: v for k, v in vars(args).items() if k not in ("out", "plot")}
+    params = {k: v for k, v in vars(args).items() if k not in ("out", "plot", "force")}
     params["maps"], params["grid"] = tuple(args.maps), tuple(args.grid)
     for key, default in world_defaults().items():
         if isinstance(default, tuple) and key in params:
@@ -128,6 +129,12 @@ def main(argv: list[str] | None = None) -> int:
         out = Path(args.out)
         if out.exists() and not out.is_dir():
             raise MTPPError(f"--out {out}: exists and is not a folder")
+        held = [p.name for p in (out / args.version, out / "maps") if p.exists()]
+        if held and not args.force:
+            raise MTPPError(
+                f"--out {out}: already holds a world ({', '.join(held)}); pass --force to write over it, "
+                "or choose another folder"
+            )
         try:
             s = generate_world(out, **params)
         except OSError as e:
