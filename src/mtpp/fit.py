@@ -20,6 +20,7 @@ from mtpp.config_checks import check_config
 from mtpp.errors import ConfigError
 from mtpp.fsutil import write_json_atomic
 from mtpp.report.text import summary_table
+from mtpp.rundir import RunCheckpoints, check_same_data, data_identity, run_seconds
 
 log = logging.getLogger("mtpp.fit")
 
@@ -43,15 +44,16 @@ def check_combination(cfg: DictConfig, dm) -> None:
         raise ConfigError("no samples survived lane processing (is there lane data?); see the cache's report.json")
 
 
-def build_trainer(cfg: DictConfig, out_dir: Path) -> L.Trainer:
-    callbacks = [instantiate(c) for c in (cfg.get("callbacks") or {}).values() if c is not None]
+def build_trainer(cfg: DictConfig, out_dir: Path, extra: list | None = None) -> L.Trainer:
+    callbacks = [instantiate(c) for c in (cfg.get("callbacks") or {}).values() if c is not None] + list(extra or [])
     loggers = [instantiate(c) for c in (cfg.get("logger") or {}).values() if c is not None]
     return instantiate(cfg.trainer, callbacks=callbacks, logger=loggers or False, default_root_dir=str(out_dir))
 
 
-def resolve_ckpt(ckpt_path: str | None, out_dir: Path, model=None) -> str | None:
+def resolve_ckpt(ckpt_path: str | None, out_dir: Path, model=None, data: dict | None = None) -> str | None:
     """The checkpoint to resume from: "last" is <run dir>/checkpoints/last.ckpt. A file that is missing, a folder,
-    unreadable, or whose tensors do not fit `model` is refused with one line."""
+    unreadable, whose tensors do not fit `model`, or trained on other data than `data` (rundir.data_identity) is
+    refused with one line."""
     if ckpt_path == "last":
         last = out_dir / "checkpoints" / "last.ckpt"
         if not last.exists():
@@ -63,6 +65,7 @@ def resolve_ckpt(ckpt_path: str | None, out_dir: Path, model=None) -> str | None
         ckpt = check_checkpoint(ckpt_path)
         if model is not None:
             check_state_fits(ckpt, ckpt_path, model)
+        check_same_data(ckpt, ckpt_path, data)
     return ckpt_path
 
 
@@ -112,10 +115,11 @@ def fit_and_test(
     dm.check_splits(test=run_test)  # before training: an empty val/test split must not cost a training run
     log.info("data: %s", dm.report)
     model = instantiate(cfg.model)
-    ckpt_path = resolve_ckpt(cfg.get("ckpt_path"), out_dir, model)
+    data = data_identity(dm)
+    ckpt_path = resolve_ckpt(cfg.get("ckpt_path"), out_dir, model, data)
     if init_from and ckpt_path is None:  # a resumed run restores its own weights
         init_weights(model, str(init_from))
-    trainer = build_trainer(cfg, out_dir)
+    trainer = build_trainer(cfg, out_dir, [RunCheckpoints(data, ckpt_path)])
     hparams = {"choices": choices(), "data_report": dm.report, "seed": cfg.seed}
     for lg in trainer.loggers:
         lg.log_hyperparams(hparams)
@@ -155,7 +159,7 @@ def fit_and_test(
         **provenance(),
         "run/baseline_rows": [str(b) for b in cfg.get("baseline_rows") or []],
         **metrics_ckpt,
-        "run/seconds": round(time.perf_counter() - started, 1),
+        "run/seconds": run_seconds(out_dir, ckpt_path is not None, time.perf_counter() - started),
     }
     write_json_atomic(out_dir / "metrics.json", summary)
     if metrics:
