@@ -59,7 +59,8 @@ def run_guarded(fn: Callable, cfg) -> object:
 
 def _remove_empty_run_dir() -> None:
     """After a failure: remove this job's run folder if it holds nothing but Hydra's own files (.hydra/ and the
-    job's .log), so failed runs leave no empty outputs/<task>/<time>/ behind. Never masks the run's own error."""
+    job's .log) and the run's lock, so failed runs leave no empty outputs/<task>/<time>/ behind. Never masks the
+    run's own error."""
     try:
         from hydra.core.hydra_config import HydraConfig
 
@@ -67,7 +68,7 @@ def _remove_empty_run_dir() -> None:
             return  # composed outside @hydra.main (tests): no run folder of ours
         hc = HydraConfig.get()
         run_dir = Path(hc.runtime.output_dir)
-        own = {".hydra", f"{hc.job.name}.log"}
+        own = {".hydra", f"{hc.job.name}.log", ".lock"}  # .lock: mtpp.rundir.lock
         if run_dir.is_dir() and all(p.name in own for p in run_dir.iterdir()):
             shutil.rmtree(run_dir)
     except Exception:  # noqa: BLE001 - cleanup is best effort

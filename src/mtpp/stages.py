@@ -18,9 +18,11 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
+import sys
 import time
 from pathlib import Path
 
+from hydra.core.hydra_config import HydraConfig
 from hydra.core.override_parser.overrides_parser import OverridesParser
 from omegaconf import DictConfig, OmegaConf, open_dict
 
@@ -29,6 +31,8 @@ from mtpp.errors import ConfigError
 from mtpp.fit import fit_and_test
 from mtpp.fsutil import write_json_atomic
 from mtpp.models.module import FINETUNE_ONLY, OPTIMISER_KEYS
+from mtpp.resume import ddp_child
+from mtpp.rundir import lock
 
 log = logging.getLogger("mtpp.stages")
 COMPLETE = "_COMPLETE"
@@ -40,6 +44,8 @@ def train(cfg: DictConfig) -> dict[str, float]:
     """Run `cfg`: resolve its starting weights (init_from, or its pre-training, trained unless cached), then fit
     and test it; returns the test metrics (metrics.json also names the pre-training: pretrain/*)."""
     started = time.perf_counter()
+    if HydraConfig.initialized() and not ddp_child(sys.argv[1:]):  # a run of train.py: one training per folder
+        lock(Path(HydraConfig.get().runtime.output_dir))  # held already where train.py was given hydra.run.dir
     check_config(cfg, "train")
     init_from = cfg.get("init_from")
     if cfg.model.get("freeze") and not (init_from or cfg.get("pretrain") or cfg.get("ckpt_path")):

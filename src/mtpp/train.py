@@ -17,13 +17,15 @@ def _hydra_main(cfg: DictConfig) -> None:
 
 def main() -> None:
     """`mtpp-train` / `python train.py`: an unknown group option (model=foo) is one line and exit code 2 too;
-    `hydra.run.dir=<run> ckpt_path=last` resumes with that run's own saved overrides (mtpp.resume)."""
+    `hydra.run.dir=<run> ckpt_path=last` resumes with that run's own saved overrides (mtpp.resume); the run folder
+    is this process's until it ends, and one that holds a run already takes only its resume (claim_run_dir)."""
     import sys
 
-    from mtpp.resume import resume_argv
+    from mtpp.resume import claim_run_dir, resume_argv
 
     sys.argv[1:] = resume_argv(sys.argv[1:])
     check_group_options("train")
+    claim_run_dir(sys.argv[1:])
     _hydra_main()
 
 

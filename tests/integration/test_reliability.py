@@ -18,6 +18,7 @@ import numpy as np
 import pytest
 import torch
 from conftest import TINY_MODEL as CONFTEST_TINY_MODEL
+from faults import cli_error
 
 from mtpp.callbacks import FiniteLossGuard
 from mtpp.data.cache import MARKER, is_complete
@@ -242,3 +243,138 @@ def fresh_test_metrics(run_dir: Path) -> dict[str, float]:
         accelerator="cpu", logger=False, enable_progress_bar=False, enable_model_summary=False, deterministic=True
     )
     return {k: float(v) for k, v in trainer.test(model, datamodule=dm, verbose=False)[0].items()}
+
+
+# ---- runs that stay what their label says (resume, run folders) -----------------------------------------
+@pytest.fixture(scope="module")
+def finished_run(tiny_world, tmp_path_factory) -> dict:
+    """A finished one-epoch run of the tiny world (a private copy, to replace), started with a quoted
+    hydra.run.dir (a comma and a space in its name, as Hydra needs them quoted)."""
+    import shutil
+
+    base = tmp_path_factory.mktemp("runs")
+    world = Path(shutil.copytree(tiny_world, base / "world"))
+    run = base / "run, 1"
+    argv = [
+        "debug=tiny",
+        "logger=csv",
+        f"paths.data_dir={base / 'data'}",
+        "data=nuscenes",
+        f"data.dataroot={world}",
+        "seed=7",
+        "baseline_rows=[]",
+    ]
+    r = train_py(f'hydra.run.dir="{run}"', *argv)
+    assert r.returncode == 0, r.stderr[-3000:]
+    return {"run": run, "world": world, "base": base}
+
+
+def train_py(*argv: str, env: dict | None = None) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, "train.py", *argv], cwd=ROOT, capture_output=True, text=True, timeout=600, env=env
+    )
+
+
+def test_resume_parses_a_quoted_run_dir_and_keeps_config_group_choices(finished_run, capsys):
+    """Hydra's parser reads the resume's command line: a quoted hydra.run.dir is the run's folder, whose saved
+    overrides are merged (seed=7 kept, seed=8 a conflict); a config-group choice the run was not made with
+    (experiment=quick: null in the run) is a conflict too, not an added key that relabels metrics.json."""
+    from mtpp.resume import resume_argv
+
+    run = finished_run["run"]
+    argv = [f'hydra.run.dir="{run}"', "ckpt_path=last"]
+    merged = resume_argv(argv)
+    assert "seed=7" in merged and f"data.dataroot={finished_run['world']}" in merged
+    assert merged[-1].startswith("hydra.output_subdir=.hydra/resume-")
+    for extra, theirs in (("seed=8", "seed=7"), ("experiment=quick", "experiment=null"), ("model=none", "model=lane")):
+        with pytest.raises(SystemExit) as e:
+            resume_argv([*argv, extra])
+        assert e.value.code == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and f"mtpp: error: {extra} conflicts with the run's own {theirs}" in err
+    ddp = [*merged, f'hydra.run.dir="{run}"', "hydra.job.name=train_ddp_process_1", "hydra.output_subdir=null"]
+    assert resume_argv(ddp) == ddp  # a DDP child's command line was merged by its rank-0 process
+
+
+def test_a_run_folder_takes_one_training(finished_run, monkeypatch, capsys):
+    """A second training into a folder that holds a run is refused before Hydra writes into it; a folder another
+    process writes into is refused naming that process (also to a resume), but not to Lightning's DDP child
+    processes, which work in their rank-0 process's folder."""
+    from mtpp.resume import claim_run_dir
+
+    run = finished_run["run"]
+    saved = (run / ".hydra" / "config.yaml").read_bytes()
+    r = train_py("debug=tiny", f'hydra.run.dir="{run}"', "seed=2")
+    cli_error("a second training into a run folder", r, f"hydra.run.dir={run} holds a run already", "ckpt_path=last")
+    assert (run / ".hydra" / "config.yaml").read_bytes() == saved
+
+    hold = (
+        "import sys, time; from mtpp.rundir import lock; lock(sys.argv[1]); print('held', flush=True); time.sleep(600)"
+    )
+    other = subprocess.Popen([sys.executable, "-c", hold, str(run)], stdout=subprocess.PIPE, text=True)
+    try:
+        assert other.stdout.readline().strip() == "held"
+        r = train_py(f'hydra.run.dir="{run}"', "ckpt_path=last")
+        cli_error("a resume while another process trains", r, f"{run} is in use by another run (pid {other.pid})")
+        argv = [f'hydra.run.dir="{run}"', "ckpt_path=last"]
+        with pytest.raises(SystemExit):
+            claim_run_dir(argv)
+        assert f"(pid {other.pid})" in capsys.readouterr().err
+        claim_run_dir([*argv, "hydra.job.name=train_ddp_process_1", "hydra.output_subdir=null"])  # no error
+        monkeypatch.setenv("LOCAL_RANK", "1")
+        claim_run_dir(argv)  # no error
+    finally:
+        other.kill()
+        other.wait()
+
+
+def test_resume_of_a_moved_run_tests_its_own_checkpoints_and_adds_its_time(finished_run):
+    """last.ckpt names the best checkpoint by the path it was written at; a resume of the moved folder resolves it
+    inside the folder, and metrics.json's run/seconds is the training's time plus the resume's."""
+    run = finished_run["run"]
+    before = json.loads((run / "metrics.json").read_text())
+    moved = run.parent / "moved"
+    run.rename(moved)
+    try:
+        r = train_py(f"hydra.run.dir={moved}", "ckpt_path=last")
+        assert r.returncode == 0, r.stderr[-3000:]
+        after = json.loads((moved / "metrics.json").read_text())
+    finally:
+        moved.rename(run)
+    for key in ("ckpt/best", "ckpt/tested"):
+        assert Path(before[key]).parent == run / "checkpoints"
+        assert after[key] == str(moved / "checkpoints" / Path(before[key]).name), key
+    assert after["test/FDE_6s"] == pytest.approx(before["test/FDE_6s"], rel=1e-6)  # the same checkpoint, tested
+    assert before["run/seconds"] < after["run/seconds"] < before["run/seconds"] + 120
+
+
+def test_resume_on_other_data_is_refused(finished_run, tiny_world):
+    """The checkpoint names the data it was trained on; the run's dataroot replaced by another world, a resume is
+    refused naming both (metrics.json untouched)."""
+    import shutil
+
+    from conftest import TINY_WORLD
+
+    from mtpp.world import ensure_world
+
+    run, world = finished_run["run"], finished_run["world"]
+    trained = torch.load(run / "checkpoints" / "last.ckpt", map_location="cpu", weights_only=False)["mtpp_data"]
+    assert trained["samples"]["train"] > 0
+    metrics = (run / "metrics.json").read_bytes()
+    other = ensure_world(finished_run["base"] / "other", **{**TINY_WORLD, "seed": 2})
+    shutil.rmtree(world)
+    shutil.copytree(other, world)
+    try:
+        r = train_py(f'hydra.run.dir="{run}"', "ckpt_path=last")
+    finally:
+        shutil.rmtree(world)
+        shutil.copytree(tiny_world, world)
+    cli_error(
+        "a resume on other data",
+        r,
+        "last.ckpt: the checkpoint was trained on data " + trained["digest"],
+        f"cache {trained['cache']}",
+        "this run has data",
+        "a resume continues on the same data",
+    )
+    assert (run / "metrics.json").read_bytes() == metrics
