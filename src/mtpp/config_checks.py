@@ -96,6 +96,12 @@ def check_config(cfg: DictConfig, task: str = "train") -> None:
                 f"{key}=0 trains nothing, and the untrained model would be reported as MTPP; "
                 f"train at least one epoch, or score a checkpoint with eval.py ckpt_path=..."
             )
+        steps = trainer.get("max_steps")
+        if trainer.get("max_epochs") == -1 and (steps is None or steps == -1) and not trainer.get("max_time"):
+            raise ConfigError(
+                "trainer.max_epochs=-1 trains until it is stopped: bound the run with trainer.max_steps=N or "
+                "+trainer.max_time=DD:HH:MM:SS, or give a number of epochs"
+            )
     if OmegaConf.select(cfg, "data._target_", default="").endswith("MTPPDataModule") and str(
         OmegaConf.select(cfg, "data.source._target_", default="")
     ).endswith("SyntheticSource"):

@@ -91,6 +91,7 @@ def test_option_composes_and_builds(config, group, option, compose_config, tmp_p
         ("world.scenes=0", ["world.scenes", "[1, 624]"]),
         ("+world.foo=1", ["world.foo", "unknown"]),
         ("trainer.max_epochs=0", ["trainer.max_epochs=0", "untrained"]),
+        ("trainer.max_epochs=-1", ["trainer.max_epochs=-1", "until it is stopped", "trainer.max_steps"]),
         ("data.split.ratios=[0.5,0.5]", ["data.split.ratios", "three"]),
         ("data.process.smoothing=yes", ["data.process.smoothing", "filter"]),
         ("model.offset_bands=8", ["model.offset_bands=8", "a list of speeds"]),
@@ -105,5 +106,12 @@ def test_config_values_checked(tmp_path, override, names, tiny_config):
 
 
 def test_default_configs_pass(tmp_path, tiny_config):
-    for extra in ([], ["experiment=quick"], ["model=map"], ["model=none", "decoding=nar"]):
+    for extra in (
+        [],
+        ["experiment=quick"],
+        ["model=map"],
+        ["model=none", "decoding=nar"],
+        ["trainer.max_epochs=-1", "trainer.max_steps=5"],  # -1 epochs, bounded by the steps
+        ["trainer.max_epochs=-1", "+trainer.max_time=00:00:01:00"],  # or by the time
+    ):
         check_config(tiny_config(tmp_path / "data", tmp_path, *extra), "train")
