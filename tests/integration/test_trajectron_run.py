@@ -178,3 +178,14 @@ def test_leave_one_scene_out_predicts_every_sample_once(data, tmp_path):
     keys = sorted(zip(pred["scene"].tolist(), pred["instance"].tolist(), pred["keyframe"].tolist()))
     every = sorted(sample_keys(dm.cache, np.concatenate([dm.rows[k] for k in ("train", "val", "test")])))
     assert keys == every
+
+
+def test_zero_iterations_are_refused(tmp_path, capsys):
+    """--max-iters 0 would write the predictions of an untrained model: one line, exit code 2, nothing written."""
+    from mtpp.baselines.trajectron.run import main
+
+    run_dir = tmp_path / "run"
+    assert main(["train", "--run-dir", str(run_dir), "--max-iters", "0", *TRAIN]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "mtpp: error: --max-iters 0 trains nothing" in err and "--max-iters >= 1" in err
+    assert not run_dir.exists()

@@ -337,6 +337,11 @@ def main(argv: list[str] | None = None) -> int:
     args.overrides = extra  # Hydra overrides of the data, as for train.py (experiment=quick ...)
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     try:
+        if getattr(args, "max_iters", 1) < 1:
+            raise ConfigError(
+                f"--max-iters {args.max_iters} trains nothing, and the untrained model's predictions would be "
+                f"written as Trajectron++'s; give --max-iters >= 1"
+            )
         return args.fn(args)
     except (MTPPError, compat.TrajectronUnavailable) as e:
         print(f"mtpp: error: {' '.join(str(e).split())}", file=sys.stderr)
