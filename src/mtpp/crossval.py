@@ -9,20 +9,30 @@ by its number of test samples (a pooled mean over all test samples), the table g
 Methods (each a label and a list of train.py overrides, in conf/crossval.yaml): `recipe` is `experiment=real`
 (pre-training on the synthetic world, cached, then fine-tuning with the model options); `paper` is the paper's model
 and loss (no prior, MSE in m^2, no label smoothing, lr 5e-4), trained on the real scenes only with the same budget.
-A fold whose metrics.json exists is not rerun (delete the folder, or pass --rerun).
+A fold whose metrics.json exists is not rerun (delete the folder, or pass --rerun) if its composed config (its
+`.hydra/config.yaml`) is this command's; a fold trained with another config is refused, naming the keys that
+differ. A fold without metrics.json (a killed one) is trained afresh. The folds' train.py processes die with this
+one (even on SIGKILL, on Linux), and `--out` is this process's while it runs (mtpp.rundir.lock): no fold is trained
+twice at once.
 """
 
 from __future__ import annotations
 
 import argparse
+import ctypes
 import json
+import os
 import shlex
+import shutil
+import signal
 import subprocess
 import sys
 from pathlib import Path
 
-from mtpp.cli import CONF_DIR
+from mtpp.cli import CONF_DIR, fail
+from mtpp.errors import ConfigError
 from mtpp.metrics import HORIZONS_S
+from mtpp.rundir import holder, lock
 
 BASELINES = ("cv", "ca", "ctrv", "kalman")
 
@@ -50,15 +60,21 @@ def load_methods(path: Path | None = None) -> tuple[dict[str, list[str]], dict[s
 METHODS, LABELS, GROUPS = load_methods()
 
 
+def compose_train(overrides: list[str]):
+    """conf/train.yaml composed with train.py `overrides` (hydra.* ones left out), as train.py composes it."""
+    from hydra import compose, initialize_config_dir
+
+    with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
+        return compose("train", overrides=[o for o in overrides if not o.startswith("hydra.")])
+
+
 def samples_per_scene(dataroot: str, extra: list[str]) -> dict[str, int]:
     """{scene: processed samples} of the folder, through the recipe's data config (builds the shared cache)."""
     import numpy as np
-    from hydra import compose, initialize_config_dir
     from hydra.utils import instantiate
 
     data_extra = [o for o in extra if o.startswith(("data.", "+data.", "paths."))]
-    with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
-        cfg = compose("train", overrides=[*METHODS["recipe"], f"data.dataroot={dataroot}", *data_extra])
+    cfg = compose_train([*METHODS["recipe"], f"data.dataroot={dataroot}", *data_extra])
     dm = instantiate(cfg.data)
     dm.prepare_data()
     dm.setup("fit")
@@ -87,15 +103,58 @@ def fold_command(method: str, dataroot: str, scene: str, run_dir: Path, extra: l
     ]
 
 
+def _flat(d, prefix: str = "") -> dict:
+    if not isinstance(d, dict):
+        return {prefix[:-1]: d}
+    return {k: v for key, value in d.items() for k, v in _flat(value, f"{prefix}{key}.").items()}
+
+
+def config_changes(run: Path, argv: list[str]) -> list[str]:
+    """The keys (`key: trained, now`, at most 3) where the composed config of fold command `argv` differs from the
+    config the fold in `run` was trained with (its .hydra/config.yaml); [] when they are the same."""
+    from omegaconf import OmegaConf
+
+    try:
+        trained = _flat(OmegaConf.to_container(OmegaConf.load(run / ".hydra" / "config.yaml")))
+    except (OSError, ValueError) as e:
+        return [f"its .hydra/config.yaml cannot be read ({e})"]
+    now = _flat(OmegaConf.to_container(compose_train(argv[2:])))
+    keys = sorted(k for k in trained.keys() | now.keys() if trained.get(k) != now.get(k))
+    return [f"{k}: {trained.get(k)}, now {now.get(k)}" for k in keys[:3]] + (["..."] if len(keys) > 3 else [])
+
+
+def _die_with_parent(parent: int, prctl) -> None:
+    """In a fold's train.py, before it starts (Linux): SIGKILL when this process dies, so no fold trains unowned."""
+    prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
+    if os.getppid() != parent:  # it died before that
+        os._exit(1)
+
+
+def train_fold(argv: list[str], run: Path) -> int:
+    """Train one fold afresh in `run` (a killed fold's or a rerun's folder is removed first; one that another
+    process is training is refused); its exit code."""
+    pid = holder(run)
+    if pid is not None:
+        fail(f"{run} is being trained by another process (pid {pid}); wait for it to end")
+    shutil.rmtree(run, ignore_errors=True)
+    preexec = None
+    if sys.platform.startswith("linux"):
+        prctl, parent = ctypes.CDLL(None, use_errno=True).prctl, os.getpid()
+        preexec = lambda: _die_with_parent(parent, prctl)  # noqa: E731
+    return subprocess.run([sys.executable if a == "python" else a for a in argv], preexec_fn=preexec).returncode
+
+
 def run_folds(args: argparse.Namespace) -> dict[str, dict[str, dict]]:
     """{method: {scene: metrics.json}}, training the folds that have none yet."""
     out: dict[str, dict[str, dict]] = {}
+    try:
+        lock(args.out)
+    except ConfigError as e:
+        fail(f"--out {e}")
     counts = samples_per_scene(args.dataroot, list(args.extra))
     scenes = [s for s, n in counts.items() if n > 0]
     if len(scenes) < 2:
-        raise SystemExit(
-            f"mtpp: error: {args.dataroot}: leave-one-scene-out needs >= 2 scenes with samples, found {counts}"
-        )
+        fail(f"{args.dataroot}: leave-one-scene-out needs >= 2 scenes with samples, found {counts}")
     args.without_samples = [s for s, n in counts.items() if n == 0]
     for s in args.without_samples:
         print(f"{s}: no samples after processing: no fold (its scene still trains the other folds)", flush=True)
@@ -104,11 +163,17 @@ def run_folds(args: argparse.Namespace) -> dict[str, dict[str, dict]]:
         for scene in scenes:
             run = args.out / method / scene
             metrics = run / "metrics.json"
-            if args.rerun or not metrics.is_file():
-                argv = fold_command(method, args.dataroot, scene, run, list(args.extra))
+            argv = fold_command(method, args.dataroot, scene, run, list(args.extra))
+            if not args.rerun and metrics.is_file():
+                if changes := config_changes(run, argv):
+                    fail(
+                        f"fold {method}/{scene} in {run} was trained with another config "
+                        f"({'; '.join(changes)}); pass --rerun to train the folds again, or use another --out"
+                    )
+            else:
                 print("+", " ".join(shlex.quote(a) for a in argv), flush=True)
-                if subprocess.run([sys.executable if a == "python" else a for a in argv]).returncode != 0:
-                    raise SystemExit(f"mtpp: error: fold {method}/{scene} failed (its log: {run})")
+                if train_fold(argv, run) != 0:
+                    fail(f"fold {method}/{scene} failed (its log: {run})")
             out[method][scene] = json.loads(metrics.read_text())
     return out
 

@@ -378,3 +378,76 @@ def test_resume_on_other_data_is_refused(finished_run, tiny_world):
         "a resume continues on the same data",
     )
     assert (run / "metrics.json").read_bytes() == metrics
+
+
+# ---- crossval folds ----------------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def two_scenes(tmp_path_factory) -> Path:
+    """A ScenarioNet folder of two 20 s scenes (one car on a straight road), for two leave-one-scene-out folds."""
+    from faults import dump, long_scenario
+
+    folder = tmp_path_factory.mktemp("two-scenes")
+    for i in range(2):
+        dump({**long_scenario(), "id": f"scene-{i}"}, folder / f"sd_{i}.pkl")
+    return folder
+
+
+def crossval(scenes: Path, out: Path, *extra: str, **kw):
+    argv = [sys.executable, "-m", "mtpp.crossval", "--dataroot", str(scenes), "--out", str(out), "--methods", "paper"]
+    argv += ["--extra", "debug=tiny", "logger=csv", f"paths.data_dir={out.parent / 'data'}", *extra]
+    if kw.get("background"):
+        return subprocess.Popen(argv, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    return subprocess.run(argv, cwd=ROOT, capture_output=True, text=True, timeout=600)
+
+
+def test_crossval_folds_die_with_it_and_one_crossval_per_out(two_scenes, tmp_path):
+    """A crossval SIGKILLed while a fold trains takes the fold's train.py with it; while it runs, a second
+    crossval into the same --out is refused naming it."""
+    import time
+
+    from mtpp.rundir import holder
+
+    out = tmp_path / "cv"
+    first = crossval(two_scenes, out, "trainer.max_epochs=100000", background=True)  # a fold that never ends
+    try:
+        deadline, child = time.monotonic() + 300, None
+        while child is None and time.monotonic() < deadline and first.poll() is None:
+            time.sleep(0.5)
+            child = next((holder(f) for f in out.glob("paper/*") if holder(f)), None)
+        assert child is not None and child != first.pid, "no fold started training"
+        r = crossval(two_scenes, out)
+        cli_error("a second crossval into the same --out", r, f"--out {out} is in use by another run (pid {first.pid})")
+    finally:
+        first.kill()
+        first.wait()
+    deadline = time.monotonic() + 30
+    while Path(f"/proc/{child}").exists() and time.monotonic() < deadline:
+        if Path(f"/proc/{child}/stat").read_text().split(")")[-1].split()[0] == "Z":
+            break  # dead, waiting for init to reap it
+        time.sleep(0.2)
+    else:
+        assert not Path(f"/proc/{child}").exists(), f"the fold's train.py (pid {child}) outlived its crossval"
+
+
+@pytest.mark.slow
+def test_crossval_reuses_only_folds_of_the_same_config(two_scenes, tmp_path):
+    """Finished folds are reused by the same command (nothing retrained) and refused to another, naming the key;
+    a killed fold's folder is trained afresh (tests/unit/test_crossval_methods.py compares the configs in a
+    second)."""
+    out = tmp_path / "cv"
+    killed = out / "paper" / "scene-0"
+    (killed / "checkpoints").mkdir(parents=True)  # a fold killed before its metrics.json
+    r = crossval(two_scenes, out)
+    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-3000:]
+    assert r.stdout.count("+ python train.py") == 2 and (killed / "metrics.json").is_file()
+    summary = (out / "crossval.json").read_text()
+    again = crossval(two_scenes, out)
+    assert again.returncode == 0 and "+ python" not in again.stdout, again.stderr[-3000:]
+    changed = crossval(two_scenes, out, "model.d_model=16")
+    cli_error(
+        "a crossval rerun with other settings",
+        changed,
+        f"fold paper/scene-0 in {killed} was trained with another config (model.d_model: 32, now 16)",
+        "--rerun",
+    )
+    assert (out / "crossval.json").read_text() == summary

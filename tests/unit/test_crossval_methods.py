@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 
 from mtpp.config_checks import check_config
-from mtpp.crossval import GROUPS, LABELS, METHODS, fold_command, load_methods, main
+from mtpp.crossval import GROUPS, LABELS, METHODS, compose_train, config_changes, fold_command, load_methods, main
 
 
 def test_methods_as_written():
@@ -86,3 +86,19 @@ def test_conf_mistakes_are_one_line(tmp_path):
     bad.write_text("methods:\n  a: {label: A, overrides: [x=1]}\ngroups:\n  g: [a, b]\n")
     with pytest.raises(SystemExit, match=r"group 'g' names unknown methods \['b'\]"):
         load_methods(bad)
+
+
+def test_a_finished_fold_is_reused_only_by_its_own_config(tmp_path):
+    """A fold's .hydra/config.yaml (what Hydra saves: the composed config, unresolved) against the composed config
+    of this command: the same command gives no change; --extra model.d_model=16 is named, trained value first."""
+    from omegaconf import OmegaConf
+
+    argv = fold_command("paper", "REAL", "scene-0061", tmp_path, ["debug=tiny", "seed=1"])
+    (tmp_path / ".hydra").mkdir()
+    OmegaConf.save(compose_train(argv[2:]), tmp_path / ".hydra" / "config.yaml")
+    assert config_changes(tmp_path, argv) == []
+    assert config_changes(tmp_path, [*argv, "model.d_model=16"]) == ["model.d_model: 32, now 16"]
+    other = fold_command("paper", "REAL", "scene-0061", tmp_path, ["debug=tiny", "seed=2"])
+    assert config_changes(tmp_path, other) == ["seed: 1, now 2"]
+    changes = config_changes(tmp_path, fold_command("paper", "REAL", "scene-0061", tmp_path, ["seed=1"]))
+    assert len(changes) == 4 and changes[0] == "data.batch_size: 32, now 64" and changes[-1] == "..."  # no debug=tiny
