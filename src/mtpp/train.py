@@ -17,14 +17,15 @@ def _hydra_main(cfg: DictConfig) -> None:
 
 def main() -> None:
     """`mtpp-train` / `python train.py`: an unknown group option (model=foo) is one line and exit code 2 too;
-    `hydra.run.dir=<run> ckpt_path=last` resumes with that run's own saved overrides (mtpp.resume)."""
+    `hydra.run.dir=<run> ckpt_path=last` resumes with that run's own saved overrides (mtpp.resume); the run folder
+    is this process's until it ends, and one that holds a run already takes only its resume (claim_run_dir)."""
     import sys
 
-    from mtpp.resume import resume_argv
+    from mtpp.resume import claim_run_dir, resume_argv
 
-    if not any(a.startswith("hydra.job.name=train_ddp_process_") for a in sys.argv[1:]):
-        sys.argv[1:] = resume_argv(sys.argv[1:])  # not in a DDP child: Lightning hands it the rewritten argv
+    sys.argv[1:] = resume_argv(sys.argv[1:])  # a DDP child's argv is left as its rank-0 process rewrote it
     check_group_options("train")
+    claim_run_dir(sys.argv[1:])
     _hydra_main()
 
 
