@@ -9,7 +9,7 @@ split:
   ratios: [0.8, 0.1, 0.1]            # train : val : test, by scene (kind=random)
   seed: 0                            # scene shuffle seed (kind=random)
   test: []                           # kind=scenes: the test scenes by name; train = every scene not in test or val
-  val: null                          # kind=scenes: val scene names, or "train" to validate on the training scenes
+  val: null                          # kind=scenes: val scene names, "train" (validate on the training scenes) or "fewest" (the other scene with the fewest samples)
 batch_size: 256                      # samples per training batch (paper)
 eval_batch_size: 512                 # samples per val/test batch
 num_workers: null                    # DataLoader workers: null = auto (0 without a GPU; else CPUs per GPU - 1, <= 8)

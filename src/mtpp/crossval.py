@@ -2,13 +2,17 @@
 
 For every scene S of the ScenarioNet folder DIR and every method, `train.py` trains on the other scenes and
 tests on S (`data.split.kind=scenes data.split.test=[S] data.split.val=train`: with 4 training scenes there
-is no held-out validation scene, so the checkpoint is chosen on the training scenes, never on S). The physics
+is no held-out validation scene, so the checkpoint is chosen on the training scenes, never on S; `--val fewest`
+holds out one). The physics
 baselines are scored by the same run on exactly MTPP's test samples. Pooled over the folds, each fold weighted
 by its number of test samples (a pooled mean over all test samples), the table gives ADE/FDE at 1-6 s.
 
 Methods (each a label and a list of train.py overrides, in conf/crossval.yaml): `recipe` is `experiment=real`
 (pre-training on the synthetic world, cached, then fine-tuning with the model options); `paper` is the paper's model
 and loss (no prior, MSE in m^2, no label smoothing, lr 5e-4), trained on the real scenes only with the same budget.
+The folds of a method are one Hydra multirun of train.py (a job per test scene, `hydra.sweep.subdir` its
+scene) on `--launcher` (basic: one after the other; joblib: parallel processes; submitit_*: a cluster); the fold
+definition is mtpp.data.split.leave_one_scene_out, Trajectron++'s too (`--val fewest` is its held-out validation).
 A fold whose metrics.json exists is not rerun (delete the folder, or pass --rerun) if its composed config (its
 `.hydra/config.yaml`) is this command's; a fold trained with another config is refused, naming the keys that
 differ. A fold without metrics.json (a killed one) is trained afresh. The folds' train.py processes die with this
@@ -30,6 +34,7 @@ import sys
 from pathlib import Path
 
 from mtpp.cli import CONF_DIR, fail
+from mtpp.data.split import VALIDATIONS, leave_one_scene_out
 from mtpp.errors import ConfigError
 from mtpp.metrics import HORIZONS_S
 from mtpp.rundir import holder, lock
@@ -70,7 +75,6 @@ def compose_train(overrides: list[str]):
 
 def samples_per_scene(dataroot: str, extra: list[str]) -> dict[str, int]:
     """{scene: processed samples} of the folder, through the recipe's data config (builds the shared cache)."""
-    import numpy as np
     from hydra.utils import instantiate
 
     data_extra = [o for o in extra if o.startswith(("data.", "+data.", "paths."))]
@@ -78,28 +82,68 @@ def samples_per_scene(dataroot: str, extra: list[str]) -> dict[str, int]:
     dm = instantiate(cfg.data)
     dm.prepare_data()
     dm.setup("fit")
-    names = list(dm.cache.meta["scenes"])
-    counts = np.bincount(np.asarray(dm.cache.arrays["scene"]), minlength=len(names))
-    return {n: int(c) for n, c in sorted(zip(names, counts))}
+    return dict(sorted(dm.scene_counts().items()))
 
 
-def fold_command(method: str, dataroot: str, scene: str, run_dir: Path, extra: list[str]) -> list[str]:
+LAUNCHERS = ("basic", "joblib", "submitit_local", "submitit_slurm")  # hydra/launcher options the folds run on
+
+
+def _fold_overrides(method: str, dataroot: str, test: str, val: str, extra: list[str]) -> list[str]:
+    """train.py overrides of the folds of `method` whose data.split.test is `test`, but the run folder."""
     if "pretrain=null" in METHODS[method]:  # overrides of the pre-training do not apply to a method without one
         extra = [o for o in extra if not o.lstrip("+~").startswith("pretrain.")]
     return [
-        "python",
-        "train.py",
         *METHODS[method],
         f"data.dataroot={dataroot}",
         "data.split.kind=scenes",
-        f"data.split.test=[{scene}]",
-        "data.split.val=train",
+        f"data.split.test={test}",
+        f"data.split.val={val}",  # train | fewest: mtpp.data.split.fold_validation, as Trajectron++'s folds
         "test=true",
         "data.max_eval_samples=null",
-        "trainer.check_val_every_n_epoch=5",  # validation is on the training scenes: a checkpoint choice only
+        "trainer.check_val_every_n_epoch=5",  # with val=train, validation on the training scenes: a checkpoint choice
         f"baseline_rows=[{','.join(BASELINES)}]",
         *extra,
+    ]
+
+
+def _scene(name: str) -> str:
+    """A scene name as a Hydra list element (quoted unless plain)."""
+    plain = name.replace("-", "").replace("_", "").replace(".", "").isalnum()
+    return name if plain else "'" + name.replace("\\", "\\\\").replace("'", "\\'") + "'"
+
+
+def fold_command(
+    method: str, dataroot: str, scene: str, run_dir: Path, extra: list[str], val: str = "train"
+) -> list[str]:
+    """The train.py command of one fold: what its multirun job composes (a finished fold's config is compared to it)."""
+    return [
+        "python",
+        "train.py",
+        *_fold_overrides(method, dataroot, f"[{_scene(scene)}]", val, extra),
         f"hydra.run.dir={run_dir}",
+    ]
+
+
+def sweep_command(
+    method: str,
+    dataroot: str,
+    scenes: list[str],
+    out: Path,
+    extra: list[str],
+    val: str = "train",
+    launcher: str = "basic",
+) -> list[str]:
+    """One Hydra multirun of train.py over the folds `scenes` of `method`: a job per test scene, in
+    `<out>/<method>/<scene>/` (hydra.sweep.subdir is the job's own data.split.test), on `hydra/launcher=<launcher>`
+    (joblib runs folds in parallel processes, submitit_slurm on a cluster; hydra.launcher.* settings go in --extra)."""
+    return [
+        "python",
+        "train.py",
+        "--multirun",
+        *_fold_overrides(method, dataroot, ",".join(f"[{_scene(s)}]" for s in scenes), val, extra),
+        f"hydra.sweep.dir={out / method}",
+        "hydra.sweep.subdir=${data.split.test.0}",
+        *([] if launcher == "basic" else [f"hydra/launcher={launcher}"]),
     ]
 
 
@@ -130,13 +174,8 @@ def _die_with_parent(parent: int, prctl) -> None:
         os._exit(1)
 
 
-def train_fold(argv: list[str], run: Path) -> int:
-    """Train one fold afresh in `run` (a killed fold's or a rerun's folder is removed first; one that another
-    process is training is refused); its exit code."""
-    pid = holder(run)
-    if pid is not None:
-        fail(f"{run} is being trained by another process (pid {pid}); wait for it to end")
-    shutil.rmtree(run, ignore_errors=True)
+def _run_owned(argv: list[str]) -> int:
+    """Run `argv` (python = this interpreter) as a child that dies with this process; its exit code."""
     preexec = None
     if sys.platform.startswith("linux"):
         prctl, parent = ctypes.CDLL(None, use_errno=True).prctl, os.getpid()
@@ -144,37 +183,56 @@ def train_fold(argv: list[str], run: Path) -> int:
     return subprocess.run([sys.executable if a == "python" else a for a in argv], preexec_fn=preexec).returncode
 
 
+def pending_folds(args: argparse.Namespace, method: str, scenes: list[str]) -> list[str]:
+    """The scenes whose fold of `method` must be trained: all with --rerun, else those without metrics.json. A
+    finished fold trained with another config than this command's is refused, naming the keys that differ; a
+    pending fold's folder is removed (a killed fold is trained afresh), unless another process is training it."""
+    todo = []
+    for scene in scenes:
+        run = args.out / method / scene
+        if not args.rerun and (run / "metrics.json").is_file():
+            argv = fold_command(method, args.dataroot, scene, run, list(args.extra), args.val)
+            if changes := config_changes(run, argv):
+                fail(
+                    f"fold {method}/{scene} in {run} was trained with another config "
+                    f"({'; '.join(changes)}); pass --rerun to train the folds again, or use another --out"
+                )
+            continue
+        pid = holder(run)
+        if pid is not None:
+            fail(f"{run} is being trained by another process (pid {pid}); wait for it to end")
+        shutil.rmtree(run, ignore_errors=True)
+        todo.append(scene)
+    return todo
+
+
 def run_folds(args: argparse.Namespace) -> dict[str, dict[str, dict]]:
-    """{method: {scene: metrics.json}}, training the folds that have none yet."""
+    """{method: {scene: metrics.json}}, training the folds that have none yet: one Hydra multirun per method."""
     out: dict[str, dict[str, dict]] = {}
     try:
         lock(args.out)
     except ConfigError as e:
         fail(f"--out {e}")
     counts = samples_per_scene(args.dataroot, list(args.extra))
-    scenes = [s for s, n in counts.items() if n > 0]
-    if len(scenes) < 2:
-        fail(f"{args.dataroot}: leave-one-scene-out needs >= 2 scenes with samples, found {counts}")
+    try:
+        folds = leave_one_scene_out(counts, args.val)
+    except ConfigError as e:
+        fail(f"{args.dataroot}: {e}")
+    scenes = [f["test"][0] for f in folds]
+    args.fold_scenes = {f["test"][0]: f for f in folds}
     args.without_samples = [s for s, n in counts.items() if n == 0]
     for s in args.without_samples:
         print(f"{s}: no samples after processing: no fold (its scene still trains the other folds)", flush=True)
     for method in args.methods:
-        out[method] = {}
-        for scene in scenes:
-            run = args.out / method / scene
-            metrics = run / "metrics.json"
-            argv = fold_command(method, args.dataroot, scene, run, list(args.extra))
-            if not args.rerun and metrics.is_file():
-                if changes := config_changes(run, argv):
-                    fail(
-                        f"fold {method}/{scene} in {run} was trained with another config "
-                        f"({'; '.join(changes)}); pass --rerun to train the folds again, or use another --out"
-                    )
-            else:
-                print("+", " ".join(shlex.quote(a) for a in argv), flush=True)
-                if train_fold(argv, run) != 0:
-                    fail(f"fold {method}/{scene} failed (its log: {run})")
-            out[method][scene] = json.loads(metrics.read_text())
+        todo = pending_folds(args, method, scenes)
+        if todo:
+            argv = sweep_command(method, args.dataroot, todo, args.out, list(args.extra), args.val, args.launcher)
+            print("+", " ".join(shlex.quote(a) for a in argv), flush=True)
+            code = _run_owned(argv)
+            failed = [s for s in todo if not (args.out / method / s / "metrics.json").is_file()]
+            if code != 0 or failed:
+                fail(f"folds {method}/{failed or todo} failed (exit code {code}; their logs: {args.out / method})")
+        out[method] = {s: json.loads((args.out / method / s / "metrics.json").read_text()) for s in scenes}
     return out
 
 
@@ -240,6 +298,20 @@ def main(argv: list[str] | None = None) -> None:
     )
     p.add_argument("--extra", nargs="*", default=[], help="train.py overrides appended to every fold")
     p.add_argument("--rerun", action="store_true", help="train every fold again")
+    p.add_argument(
+        "--val",
+        default="train",
+        choices=list(VALIDATIONS.choices),
+        help="a fold's validation: its training scenes (train), or the other scene with the fewest samples held out "
+        "(fewest: Trajectron++'s folds)",
+    )
+    p.add_argument(
+        "--launcher",
+        default="basic",
+        choices=LAUNCHERS,
+        help="Hydra launcher of the folds: basic (one after the other), joblib (parallel processes; "
+        "--extra hydra.launcher.n_jobs=N), submitit_local, submitit_slurm (a cluster; hydra.launcher.* in --extra)",
+    )
     args = p.parse_args(argv)
     folds = run_folds(args)
     results = {m: pooled(f) for m, f in folds.items()}
@@ -251,10 +323,13 @@ def main(argv: list[str] | None = None) -> None:
     summary = {
         "methods": results,
         "folds": {m: sorted(f) for m, f in folds.items()},
+        "fold_scenes": args.fold_scenes,  # {test scene: its train/val/test scenes} (split.leave_one_scene_out)
         "table": md,
         "scenes_without_samples": args.without_samples,
         "dataroot": args.dataroot,
         "extra": list(args.extra),
+        "val": args.val,
+        "launcher": args.launcher,
         "code/commit": ", ".join(commits),
         "code/dirty": any(m.get("code/dirty") for m in metas),
         "crossval/code": provenance()["code/commit"],

@@ -5,7 +5,9 @@ from __future__ import annotations
 
 import hashlib
 import json
+import logging
 import os
+from contextlib import contextmanager
 from pathlib import Path
 
 import lightning as L
@@ -20,6 +22,7 @@ except ImportError:  # not POSIX: no lock
 
 LOCK = ".lock"  # holds the pid of the process writing into the folder; flock-ed while it runs
 DATA_KEY = "mtpp_data"  # the checkpoint's entry naming the data it was trained on (data_identity)
+log = logging.getLogger("mtpp.rundir")
 _HELD: dict[str, int] = {}  # folder -> fd of the locks this process holds (until it exits)
 
 
@@ -42,6 +45,30 @@ def lock(folder: Path) -> None:
     os.ftruncate(fd, 0)
     os.write(fd, f"{os.getpid()}\n".encode())
     _HELD[str(folder)] = fd
+
+
+@contextmanager
+def waiting_lock(folder: Path):
+    """Hold `<folder>/.lock` for the `with` block, waiting while another process holds it (parallel crossval folds
+    that share one cached pre-training: the first trains it, the others wait and reuse it)."""
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    if fcntl is None:
+        yield
+        return
+    with open(folder / LOCK, "a+") as f:
+        try:
+            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            log.info("%s is in use by another process: waiting for it", folder)
+            fcntl.flock(f, fcntl.LOCK_EX)
+        f.truncate(0)
+        f.write(f"{os.getpid()}\n")
+        f.flush()
+        try:
+            yield
+        finally:
+            fcntl.flock(f, fcntl.LOCK_UN)
 
 
 def holder(folder: Path) -> int | None:

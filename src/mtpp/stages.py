@@ -32,7 +32,7 @@ from mtpp.fit import fit_and_test
 from mtpp.fsutil import write_json_atomic
 from mtpp.models.module import FINETUNE_ONLY, OPTIMISER_KEYS
 from mtpp.resume import ddp_child
-from mtpp.rundir import lock
+from mtpp.rundir import lock, waiting_lock
 
 log = logging.getLogger("mtpp.stages")
 COMPLETE = "_COMPLETE"
@@ -149,9 +149,18 @@ def pretrain_key(pre: DictConfig) -> str:
 
 
 def pretrained_checkpoint(cfg: DictConfig) -> tuple[str, dict]:
-    """(best checkpoint of the pre-training, metrics.json entries about it); trains it unless cached."""
+    """(best checkpoint of the pre-training, metrics.json entries about it); trains it unless cached. Processes
+    that need the same pre-training at once (parallel folds) take turns: one trains it, the others then reuse it. A
+    DDP child process joins its rank-0 process's pre-training (which holds the turn) without waiting for it."""
     pre = pretrain_config(cfg)
     folder = Path(cfg.paths.data_dir) / "pretrain" / pretrain_key(pre)
+    if ddp_child(sys.argv[1:]):
+        return _pretrained(cfg, pre, folder)
+    with waiting_lock(folder):
+        return _pretrained(cfg, pre, folder)
+
+
+def _pretrained(cfg: DictConfig, pre: DictConfig, folder: Path) -> tuple[str, dict]:
     done = folder / COMPLETE
     if done.is_file():
         info = json.loads(done.read_text())

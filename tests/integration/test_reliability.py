@@ -439,7 +439,7 @@ def test_crossval_reuses_only_folds_of_the_same_config(two_scenes, tmp_path):
     (killed / "checkpoints").mkdir(parents=True)  # a fold killed before its metrics.json
     r = crossval(two_scenes, out)
     assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-3000:]
-    assert r.stdout.count("+ python train.py") == 2 and (killed / "metrics.json").is_file()
+    assert r.stdout.count("+ python train.py --multirun") == 1 and (killed / "metrics.json").is_file()
     summary = (out / "crossval.json").read_text()
     again = crossval(two_scenes, out)
     assert again.returncode == 0 and "+ python" not in again.stdout, again.stderr[-3000:]

@@ -216,8 +216,20 @@ class MTPPDataModule(L.LightningDataModule):
         val = c.get("val")
         val = val if val is None or isinstance(val, str) else list(val)
         return make_split(
-            c["kind"], self.cache.meta["scenes"], c["ratios"], c["seed"], test=list(c.get("test") or []), val=val
+            c["kind"],
+            self.cache.meta["scenes"],
+            c["ratios"],
+            c["seed"],
+            test=list(c.get("test") or []),
+            val=val,
+            counts=self.scene_counts(),
         )
+
+    def scene_counts(self) -> dict[str, int]:
+        """{scene: processed samples} of the whole cache (every scene, with 0 for one whose samples were dropped)."""
+        names = list(self.cache.meta["scenes"])
+        counts = np.bincount(np.asarray(self.cache.arrays["scene"], np.int64), minlength=len(names))
+        return {n: int(c) for n, c in zip(names, counts)}
 
     def split_sizes(self) -> dict[str, int]:
         return {k: int(len(v)) for k, v in self.rows.items()}

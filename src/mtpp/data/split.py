@@ -61,11 +61,53 @@ def challenge_split(scene_names: list[str]) -> dict[str, list[str]]:
     return out
 
 
-def scene_split(scene_names: list[str], test: list[str], val: list[str] | str | None = None) -> dict[str, list[str]]:
+VALIDATIONS = one_of("train", "fewest")  # a named validation of kind=scenes (else a list of scene names)
+
+
+def fold_validation(test: list[str], counts: dict[str, int], val: str) -> list[str] | str:
+    """The validation of the fold that tests on `test`: "train" (the training scenes themselves), or "fewest": the
+    other scene with samples that has the fewest of them (ties by name), held out so a plateau rule can stop on it
+    while training keeps the most. `counts` is {scene: processed samples}."""
+    if val == "train":
+        return "train"
+    if val != "fewest":
+        raise ConfigError(f"data.split.val={val!r}: must be a list of scene names or {VALIDATIONS.span()}")
+    others = [n for n, c in counts.items() if c > 0 and n not in test]
+    if len(others) < 2:
+        raise ConfigError(
+            f"data.split.val=fewest holds out one of the scenes besides data.split.test={list(test)}, which needs "
+            f">= 2 of them with samples (found {len(others)}); use data.split.val=train"
+        )
+    return [min(others, key=lambda n: (counts[n], n))]
+
+
+def leave_one_scene_out(counts: dict[str, int], val: str = "train") -> list[dict[str, list[str]]]:
+    """The folds of a leave-one-scene-out, for MTPP (mtpp.crossval) and Trajectron++ alike: each scene with samples
+    is the test scene of one fold, whose validation is `fold_validation` and whose training scenes are all the others
+    (a scene without samples trains every fold and tests none). {"train", "val", "test"} per fold, as scene_split
+    gives it."""
+    scenes = sorted(counts)
+    tested = [n for n in scenes if counts[n] > 0]
+    need = 3 if val == "fewest" else 2
+    if len(tested) < need:
+        raise ConfigError(
+            f"leave-one-scene-out with data.split.val={val} needs >= {need} scenes with samples, found {counts}"
+        )
+    return [scene_split(scenes, [t], fold_validation([t], counts, val)) for t in tested]
+
+
+def scene_split(
+    scene_names: list[str], test: list[str], val: list[str] | str | None = None, counts: dict[str, int] | None = None
+) -> dict[str, list[str]]:
     """Named scenes: `test` (and `val`) as listed, train = every other scene. `val="train"` validates on the
-    training scenes themselves (no held-out validation: leave-one-scene-out on few scenes)."""
+    training scenes themselves (no held-out validation: leave-one-scene-out on few scenes); `val="fewest"` holds
+    out the other scene with the fewest samples (`counts`, fold_validation)."""
     present = sorted(set(scene_names))
     test = [str(x) for x in test or []]
+    if val == "fewest":
+        val = fold_validation(test, counts if counts is not None else dict.fromkeys(present, 1), val)
+    elif isinstance(val, str) and val != "train":
+        raise ConfigError(f"data.split.val={val!r}: must be a list of scene names or {VALIDATIONS.span()}")
     reuse = val == "train"
     val = [] if reuse or val is None else [str(x) for x in val]
     for key, names in (("test", test), ("val", val)):
@@ -91,12 +133,15 @@ def make_split(
     seed: int = 0,
     test: list[str] | None = None,
     val: list[str] | str | None = None,
+    counts: dict[str, int] | None = None,
 ) -> dict[str, list[str]]:
+    """Scene names per split; `counts` ({scene: processed samples}) serves kind=scenes val=fewest."""
     check_options(kind, ratios, test, val)
     if kind == "random":
         return random_split(scene_names, tuple(ratios), seed)
     if kind == "challenge":
         return challenge_split(scene_names)
     if kind == "scenes":
-        return scene_split(scene_names, list(test or []), val if isinstance(val, str) or val is None else list(val))
+        val = val if isinstance(val, str) or val is None else list(val)
+        return scene_split(scene_names, list(test or []), val, counts)
     raise ConfigError(f"data.split.kind={kind!r}: must be {KINDS.span()}")

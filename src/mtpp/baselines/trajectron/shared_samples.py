@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from mtpp.data.split import leave_one_scene_out as scene_folds
 from mtpp.domain import Scene
 from mtpp.errors import ConfigError, DataError
 
@@ -112,17 +113,15 @@ def load_samples(overrides: list[str], splits: tuple[str, ...] = ("train", "val"
 
 
 def leave_one_scene_out(samples: SplitSamples) -> list[tuple[str, str, list[str]]]:
-    """Folds over the scenes of `samples`: (test scene, val scene, train scenes). Each scene is the test scene of
-    one fold; its validation scene (for the plateau) is the other scene with the fewest samples, so training keeps
-    the most; a fold never sees its test scene."""
-    names = samples.scene_names()
-    if len(names) < 3:
-        raise DataError(f"leave-one-scene-out needs >= 3 scenes with samples (test, val, train), got {len(names)}")
-    count = {n: 0 for n in names}
+    """Folds over the scenes of `samples`: (test scene, val scene, train scenes), from the fold definition MTPP's
+    cross-validation uses (mtpp.data.split.leave_one_scene_out) with its held-out validation, data.split.val=fewest:
+    the other scene with the fewest samples stops the plateau, so training keeps the most; a fold never sees its
+    test scene."""
+    count = dict.fromkeys(samples.scene_names(), 0)
     for k in samples.keys:
         count[k[0]] += 1
-    folds = []
-    for test in names:
-        val = min((n for n in names if n != test), key=lambda n: (count[n], n))
-        folds.append((test, val, [n for n in names if n not in (test, val)]))
-    return folds
+    try:
+        folds = scene_folds(count, val="fewest")
+    except ConfigError as e:
+        raise DataError(str(e)) from None
+    return [(f["test"][0], f["val"][0], f["train"]) for f in folds]
