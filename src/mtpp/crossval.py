@@ -36,7 +36,7 @@ from pathlib import Path
 from mtpp.cli import CONF_DIR, fail
 from mtpp.data.split import VALIDATIONS, leave_one_scene_out
 from mtpp.errors import ConfigError
-from mtpp.metrics import HORIZONS_S
+from mtpp.metrics import HORIZONS_S, lane_choice_scores
 from mtpp.rundir import holder, lock
 
 BASELINES = ("cv", "ca", "ctrv", "kalman")
@@ -252,11 +252,27 @@ def pooled(folds: dict[str, dict]) -> dict[str, dict[str, float]]:
                 for t in HORIZONS_S:
                     key = f"{kind}_{t}s"
                     sums[key] = sums.get(key, 0.0) + n * float(m[prefix + key])
-            for key in ("lane_acc", "lane_acc_middle"):
-                if label == "MTPP" and f"test/{key}" in m:
+            if label != "MTPP":
+                continue
+            for key in ("lane_acc", "lane_acc_middle", *(f"minFDE_3_{t}s" for t in HORIZONS_S)):
+                if f"test/{key}" in m:
                     sums[key] = sums.get(key, 0.0) + n * float(m[f"test/{key}"])
         rows[label] = {k: v / total for k, v in sums.items()} | {"samples": total}
+        if label == "MTPP":
+            rows[label] |= pooled_lane_choice(folds.values())
     return rows
+
+
+def pooled_lane_choice(folds) -> dict[str, float]:
+    """Balanced accuracy and side-lane recall over all folds' test samples, from their summed per-lane hits and
+    labels (metrics.lane_choice_scores); {} where the folds' metrics lack them (not lane mode, or older runs)."""
+    keys = sorted({k[len("test/lane_labels_") :] for m in folds for k in m if k.startswith("test/lane_labels_")})
+    folds = list(folds)
+    if not keys or not all(f"test/lane_labels_{k}" in m for m in folds for k in keys):
+        return {}
+    hits = [sum(float(m[f"test/lane_hits_{k}"]) for m in folds) for k in keys]
+    labels = [sum(float(m[f"test/lane_labels_{k}"]) for m in folds) for k in keys]
+    return lane_choice_scores(hits, labels) | {"lane_labels": labels}
 
 
 def table(results: dict[str, dict[str, dict[str, float]]]) -> str:
@@ -341,6 +357,13 @@ def main(argv: list[str] | None = None) -> None:
     (args.out / "crossval.json").write_text(json.dumps(summary, indent=1))
     (args.out / "crossval.md").write_text(md + "\n")
     print(md)
+    for method, rows in results.items():
+        if "lane_bacc" in (r := rows["MTPP"]):
+            print(
+                f"lane choice of {LABELS.get(method, method)}: balanced accuracy {r['lane_bacc']:.3f}, side-lane "
+                f"recall {r['lane_recall_side']:.3f} (labels left/middle/right {r['lane_labels']}), "
+                f"minFDE_3@6s {r.get('minFDE_3_6s', float('nan')):.2f} m"
+            )
     print(f"written to {args.out / 'crossval.json'}")
 
 

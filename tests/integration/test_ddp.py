@@ -55,6 +55,8 @@ def test_ddp_tests_every_sample_once_and_matches_one_process(ddp_run, tmp_path):
     one = json.loads((tmp_path / "eval" / "metrics.json").read_text())
     keys = [k for k in one if k.startswith("test/")]
     assert {"test/FDE_6s", "test/ADE_1s", "test/lane_acc", "test/minFDE_3_6s", "test/loss"} <= set(keys)
+    assert {"test/lane_bacc", "test/lane_recall_side", "test/lane_labels_1"} <= set(keys)
+    assert sum(metrics[f"test/lane_labels_{k}"] for k in range(3)) == metrics["data/samples_test"]  # every sample
     for k in keys:
         assert metrics[k] == pytest.approx(one[k], rel=1e-6, abs=1e-6), k
     # the physics baseline row is scored on every sample too: it equals eval.py's CV on the same split

@@ -7,7 +7,7 @@ import math
 import pytest
 import torch
 
-from mtpp.metrics import ADE, FDE, LaneAccuracy, MinADE, MinFDE, displacement_metrics
+from mtpp.metrics import ADE, FDE, LaneAccuracy, LaneConfusion, MinADE, MinFDE, displacement_metrics, lane_choice_scores
 
 
 def naive(batches, horizon_steps):
@@ -106,6 +106,39 @@ def test_lane_accuracy():
     m.update(torch.tensor([[0.1, 0.8, 0.1], [0.5, 0.2, 0.3]]), torch.tensor([1, 2]))
     m.update(torch.tensor([[0.0, 0.4, 0.6]]), torch.tensor([2]))
     assert m.compute().item() == pytest.approx(2 / 3)
+
+
+def test_lane_confusion_balanced_accuracy_and_side_recall():
+    """Labels 1, 1, 1, 0, 2; predicted 1, 1, 0, 1, 2: middle recall 2/3, left 0/1, right 1/1."""
+    m = LaneConfusion(3)
+    probs = torch.tensor([[0.1, 0.8, 0.1], [0.2, 0.7, 0.1], [0.6, 0.3, 0.1]])
+    m.update(probs, torch.tensor([1, 1, 1]))
+    m.update(torch.tensor([[0.1, 0.8, 0.1], [0.1, 0.2, 0.7]]), torch.tensor([0, 2]))
+    hits, labels = m.compute()
+    assert hits.tolist() == [0, 2, 1] and labels.tolist() == [1, 3, 1]
+    scores = lane_choice_scores(hits, labels)
+    assert scores["lane_bacc"] == pytest.approx((0 + 2 / 3 + 1) / 3)
+    assert scores["lane_recall_side"] == pytest.approx(1 / 2)
+    always_middle = lane_choice_scores([0, 3, 0], [1, 3, 1])  # the reference: 1 / labels present, no side hits
+    assert always_middle == {"lane_bacc": pytest.approx(1 / 3), "lane_recall_side": 0.0}
+    only_middle = lane_choice_scores([0, 4, 0], [0, 4, 0])  # absent labels do not count; no side samples: NaN
+    assert only_middle["lane_bacc"] == 1.0 and math.isnan(only_middle["lane_recall_side"])
+    with pytest.raises(ValueError, match=r"expected probs \(B, 3\)"):
+        m.update(torch.zeros(2, 4), torch.tensor([0, 1]))
+
+
+def test_crossval_pools_lane_choice_from_counts():
+    """Folds pool hits and labels, not their per-fold scores: 1/1 side hits of fold a and 0/3 of fold b is 1/4."""
+    from mtpp.crossval import pooled_lane_choice
+
+    a = {"test/lane_hits_0": 1, "test/lane_hits_1": 5, "test/lane_hits_2": 0}
+    a |= {"test/lane_labels_0": 1, "test/lane_labels_1": 5, "test/lane_labels_2": 0}
+    b = {"test/lane_hits_0": 0, "test/lane_hits_1": 9, "test/lane_hits_2": 0}
+    b |= {"test/lane_labels_0": 1, "test/lane_labels_1": 10, "test/lane_labels_2": 2}
+    got = pooled_lane_choice([a, b])
+    assert got["lane_recall_side"] == pytest.approx(1 / 4) and got["lane_labels"] == [2, 15, 2]
+    assert got["lane_bacc"] == pytest.approx((1 / 2 + 14 / 15 + 0) / 3)
+    assert pooled_lane_choice([a, {"test/ADE_1s": 1.0}]) == {}  # a fold without the counts: nothing pooled
 
 
 def test_metric_attributes_and_validation():

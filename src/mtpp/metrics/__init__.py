@@ -1,4 +1,4 @@
-"""Evaluation metrics: ADE/FDE per horizon, min-over-(valid)-paths variants, lane accuracy, off-road rate."""
+"""Evaluation metrics: ADE/FDE per horizon, min-over-(valid)-paths variants, lane accuracy and recall, off-road rate."""
 
 from mtpp.metrics.displacement import (
     ADE,
@@ -6,9 +6,11 @@ from mtpp.metrics.displacement import (
     HORIZONS_S,
     STEPS_PER_SECOND,
     LaneAccuracy,
+    LaneConfusion,
     MinADE,
     MinFDE,
     displacement_metrics,
+    lane_choice_scores,
 )
 from mtpp.metrics.offroad import OffRoadRate, offroad_flags
 
@@ -18,6 +20,8 @@ __all__ = [
     "MinADE",
     "MinFDE",
     "LaneAccuracy",
+    "LaneConfusion",
+    "lane_choice_scores",
     "displacement_metrics",
     "HORIZONS_S",
     "STEPS_PER_SECOND",

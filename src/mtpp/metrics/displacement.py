@@ -142,6 +142,49 @@ class LaneAccuracy(Metric):
         return self.correct.float() / self.count
 
 
+class LaneConfusion(Metric):
+    """Per lane label k (0 left, 1 middle, 2 right of K): how many samples carry it and how many of those the most
+    probable path got right, summed (over processes too). update(probs (B, K), label (B,)); compute() is
+    (2, K) long: hits, then labels. `lane_choice_scores` turns them into balanced accuracy and side recall."""
+
+    is_differentiable = False
+    higher_is_better = True
+    full_state_update = False
+
+    def __init__(self, num_classes: int = 3, **kwargs) -> None:
+        super().__init__(**kwargs)
+        self.num_classes = num_classes
+        self.add_state("hits", default=torch.zeros(num_classes, dtype=torch.long), dist_reduce_fx="sum")
+        self.add_state("labels", default=torch.zeros(num_classes, dtype=torch.long), dist_reduce_fx="sum")
+
+    def update(self, probs: torch.Tensor, label: torch.Tensor) -> None:
+        if probs.dim() != 2 or label.shape != probs.shape[:1] or probs.shape[1] != self.num_classes:
+            raise ValueError(
+                f"expected probs (B, {self.num_classes}) and label (B,), got {tuple(probs.shape)} and "
+                f"{tuple(label.shape)}"
+            )
+        hit = probs.argmax(dim=-1) == label
+        self.labels += torch.bincount(label, minlength=self.num_classes)
+        self.hits += torch.bincount(label[hit], minlength=self.num_classes)
+
+    def compute(self) -> torch.Tensor:
+        return torch.stack([self.hits, self.labels])
+
+
+def lane_choice_scores(hits, labels, middle: int = 1) -> dict[str, float]:
+    """From per-label hits and counts (K,) each: `lane_bacc`, the mean over the labels present of their recall
+    (balanced accuracy: always-middle scores 1/labels present), and `lane_recall_side`, the share of the samples
+    whose label is not the middle lane that the classifier gets right (NaN without any)."""
+    hits, labels = torch.as_tensor(hits, dtype=torch.float64), torch.as_tensor(labels, dtype=torch.float64)
+    present = labels > 0
+    side = torch.ones_like(labels, dtype=torch.bool)
+    side[middle] = False
+    bacc = (hits[present] / labels[present]).mean() if present.any() else torch.tensor(float("nan"))
+    n_side = labels[side].sum()
+    recall = hits[side].sum() / n_side if n_side > 0 else torch.tensor(float("nan"))
+    return {"lane_bacc": float(bacc), "lane_recall_side": float(recall)}
+
+
 def displacement_metrics(
     prefix: str = "",
     num_paths: int = 3,

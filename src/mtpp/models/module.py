@@ -14,7 +14,7 @@ from torchmetrics import SumMetric
 
 from mtpp.data.batch import Batch
 from mtpp.errors import ConfigError, NonFiniteLossError
-from mtpp.metrics import LaneAccuracy, displacement_metrics
+from mtpp.metrics import LaneAccuracy, LaneConfusion, displacement_metrics, lane_choice_scores
 from mtpp.models.network import NET_KEYS, ModelOutput, MTPPNet, NetConfig, shared_size_errors
 from mtpp.models.residual import FINETUNE_ONLY as HEAD_FINETUNE_ONLY
 from mtpp.models.residual import STARTS_AT_IDENTITY
@@ -116,6 +116,8 @@ class MTPPModule(L.LightningModule):
         self.val_lane_acc, self.test_lane_acc = LaneAccuracy(), LaneAccuracy()
         self.val_middle_acc, self.test_middle_acc = LaneAccuracy(), LaneAccuracy()  # "always the middle lane"
         self.val_samples, self.test_samples = SumMetric(), SumMetric()  # samples scored, over every process
+        k = self.net_cfg.num_paths
+        self.val_confusion, self.test_confusion = LaneConfusion(k), LaneConfusion(k)  # hits and labels per lane
 
     def forward(self, batch: Batch, future: torch.Tensor | None = None) -> ModelOutput:
         """future (B, T, 2) turns on teacher forcing for NAR training; None rolls out."""
@@ -185,7 +187,27 @@ class MTPPModule(L.LightningModule):
                 middle = self.val_middle_acc if stage == "val" else self.test_middle_acc
                 middle.update(F.one_hot(torch.ones_like(label), out.probs.shape[-1]).float(), label)
                 self.log(f"{stage}/lane_acc_middle", middle, batch_size=b)
+                (self.val_confusion if stage == "val" else self.test_confusion).update(out.probs, label)
         return loss, out
+
+    def _log_lane_choice(self, stage: str) -> None:
+        """Lane mode, at an epoch's end: balanced accuracy and recall on the side lanes (lane_choice_scores), and
+        the hits and labels per lane (`{stage}/lane_hits_k`, `lane_labels_k`) that let folds pool them exactly."""
+        confusion = self.val_confusion if stage == "val" else self.test_confusion
+        if self.net_cfg.map_encoder != "lane" or not confusion.update_called:
+            return
+        hits, labels = confusion.compute().cpu()  # summed over the processes already
+        scores = lane_choice_scores(hits, labels)
+        scores |= {f"lane_hits_{k}": float(h) for k, h in enumerate(hits)}
+        scores |= {f"lane_labels_{k}": float(n) for k, n in enumerate(labels)}
+        self.log_dict({f"{stage}/{key}": v for key, v in scores.items()})  # the same on every process
+        confusion.reset()
+
+    def on_validation_epoch_end(self) -> None:
+        self._log_lane_choice("val")
+
+    def on_test_epoch_end(self) -> None:
+        self._log_lane_choice("test")
 
     def training_step(self, batch: Batch, batch_idx: int) -> torch.Tensor:
         loss, _ = self.model_step(batch, "train")
