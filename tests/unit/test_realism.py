@@ -77,6 +77,17 @@ def test_fast_braking_falls_behind_cv():
     st = realism.statistics([_scene({"braker": _track(np.stack([x, np.zeros(T)], axis=1))})])
     gap = [(x[s + 16] - (x[s + 4] + 12 * (x[s + 4] - x[s + 3]))) for s in range(4)]  # all behind CV
     assert st["fast_share"] == 1.0 and st["cv_along6_fast"] == pytest.approx(np.mean(gap)) and np.mean(gap) < -15
+    # per band: every window is fast (> 8 m/s at t) and ends the 6 s 6 m/s slower, below 0.7x its speed: braking
+    assert st["brake_share_fast"] == 1.0 and st["turn_share_fast"] == 0.0
+    assert np.isnan(st["brake_share_slow"]) and np.isnan(st["cv_along6_slow"])  # no 2-8 m/s window
+
+
+def test_gentle_slowing_is_not_braking():
+    """10 m/s losing 0.25 m/s^2: at the end of the 6 s 8.5 m/s, above 0.7x: fast, not braking, behind CV."""
+    v = 10.0 - 0.25 * np.arange(T) * 0.5
+    x = np.r_[0.0, np.cumsum(v[:-1] * 0.5)]
+    st = realism.statistics([_scene({"cruiser": _track(np.stack([x, np.zeros(T)], axis=1))})])
+    assert st["fast_share"] == 1.0 and st["brake_share_fast"] == 0.0 and st["cv_along6_fast"] < 0
 
 
 def _world_stats(tmp_path: Path, name: str, **params) -> dict[str, float]:

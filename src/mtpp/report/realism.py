@@ -42,6 +42,7 @@ STATIONARY_M = 1.0  # m in the 8 s window
 ON_LANE_M = 2.0  # m from a centreline: the windows lane processing can keep (data.process.on_lane_distance)
 TURN_DEG = 30.0
 GO_MPS, STOP_MPS = 2.0, 0.5
+BRAKE_RATIO = 0.7  # a window brakes when its speed at the end of the 6 s is below this share of its speed at t
 FAST_MPS = 8.0  # m/s at the current keyframe: the fast windows, whose CV error says how eventful fast driving is
 
 # name -> (label, format); the order of the printed table
@@ -65,6 +66,12 @@ STATS = {
     "fast_share": ("fast share (> 8 m/s) among moving", "{:.1%}"),
     "cv_fde6_fast": ("CV FDE@6s of fast windows (m)", "{:.2f}"),
     "cv_along6_fast": ("fast windows at 6 s: along-track gap to CV (m, < 0 behind: braking)", "{:.2f}"),
+    "brake_share_slow": ("2-8 m/s: braking share (speed at 6 s < 0.7x)", "{:.1%}"),
+    "brake_share_fast": ("> 8 m/s: braking share (speed at 6 s < 0.7x)", "{:.1%}"),
+    "turn_share_slow": ("2-8 m/s: turns > 30 deg", "{:.1%}"),
+    "turn_share_fast": ("> 8 m/s: turns > 30 deg", "{:.1%}"),
+    "cv_fde6_slow": ("CV FDE@6s of 2-8 m/s windows (m)", "{:.2f}"),
+    "cv_along6_slow": ("2-8 m/s at 6 s: along-track gap to CV (m)", "{:.2f}"),
 }
 # statistic -> (lowest, highest) ratio of a source to the real scenes (issue "Real traffic")
 BOUNDS = {
@@ -99,7 +106,8 @@ def _lane_distance(scene: Scene, points: np.ndarray) -> np.ndarray:
 def scene_windows(scene: Scene) -> dict[str, np.ndarray]:
     """Per-window raw quantities of one scene's vehicles (arrays of equal length, one entry per window)."""
     out: dict[str, list] = {
-        k: [] for k in ("moved6", "moved8", "noise", "speed", "turn", "curv", "vmin", "cv_fde6", "cv_along6", "xy")
+        k: []
+        for k in ("moved6", "moved8", "noise", "speed", "turn", "curv", "vmin", "vend", "cv_fde6", "cv_along6", "xy")
     }
     span = HISTORY + FUTURE + 1
     for track in scene.tracks.values():
@@ -124,6 +132,7 @@ def scene_windows(scene: Scene) -> dict[str, np.ndarray]:
         out["turn"].append(dh)
         out["curv"].append(np.where(length > 0, dh / np.maximum(length, 1e-9), 0.0))
         out["vmin"].append(speed[:, t:].min(1))  # speeds at t+1 .. t+11
+        out["vend"].append(speed[:, -1])  # at t+11, the last centred speed of the 6 s
         last = xy[:, t] - xy[:, t - 1]  # (W, 2): the displacement CV extrapolates
         cv = xy[:, t] + FUTURE * last
         out["cv_fde6"].append(np.linalg.norm(cv - xy[:, t + FUTURE], axis=-1))
@@ -178,7 +187,31 @@ def statistics(scenes: Iterable[Scene]) -> dict[str, float]:
         "fast_share": share(w["speed"] > FAST_MPS, moving),
         "cv_fde6_fast": float(w["cv_fde6"][fast].mean()) if fast.any() else math.nan,
         "cv_along6_fast": float(w["cv_along6"][fast].mean()) if fast.any() else math.nan,
+        **band_statistics(w, moving),
     }
+
+
+def band_statistics(w: dict[str, np.ndarray], moving: np.ndarray) -> dict[str, float]:
+    """Per speed band of the moving windows (slow: 2-8 m/s at t, fast: > 8 m/s): the braking share (the speed at
+    the end of the 6 s below BRAKE_RATIO of the speed at t), the turn share, and the CV FDE@6s and along-track gap
+    to CV at 6 s of the slow band (the fast band's are cv_fde6_fast and cv_along6_fast); NaN for an empty band."""
+    out = {}
+    bands = {
+        "slow": moving & (w["speed"] > GO_MPS) & (w["speed"] <= FAST_MPS),
+        "fast": moving & (w["speed"] > FAST_MPS),
+    }
+    for name, band in bands.items():
+        turn = w["turn"][band]
+        turn = turn[np.isfinite(turn)]
+        out[f"brake_share_{name}"] = _mean(w["vend"][band] < BRAKE_RATIO * w["speed"][band])
+        out[f"turn_share_{name}"] = _mean(turn > TURN_DEG)
+    out["cv_fde6_slow"] = _mean(w["cv_fde6"][bands["slow"]])
+    out["cv_along6_slow"] = _mean(w["cv_along6"][bands["slow"]])
+    return out
+
+
+def _mean(x: np.ndarray) -> float:
+    return float(np.mean(x)) if len(x) else math.nan
 
 
 def within_bounds(stats: dict[str, float], real: dict[str, float]) -> dict[str, tuple[float, bool]]:
