@@ -138,6 +138,32 @@ def test_cache_roundtrip_and_determinism(tmp_path):
     assert cache_key(src, CFG) != cache_key(src, ProcessConfig(**{**CFG.to_dict(), "max_angle_deg": 20.0}))
 
 
+def test_cache_arrays_are_streamed_byte_identical(tmp_path):
+    """The writer appends each scene's rows as they come; every .npy is byte for byte what np.save of the
+    concatenated scene arrays (the writer before streaming) gave, also with a scene without samples between."""
+    import io
+
+    from mtpp.data.samples import ARRAY_FIELDS
+
+    scenes = [straight_scene("scene-0001"), straight_scene("scene-0002", T=10), straight_scene("scene-0003")]
+    folder = build_cache(iter(scenes), CFG, tmp_path / "c", source={}, num_workers=1)
+    per_scene = [process_scene(s, CFG) for s in scenes]
+    assert [len(a["history"]) for a, _i, _c in per_scene] == [24, 0, 24]  # T=10: no 2 s + 6 s window
+    offset = 0
+    for i, (arrays, insts, _c) in enumerate(per_scene):  # what the writer adds: scene and global instance indices
+        arrays["scene"] = np.full(len(arrays["history"]), i, np.int32)
+        arrays["instance"] = arrays["instance"] + offset
+        offset += len(insts)
+    for k in ARRAY_FIELDS:
+        expected = io.BytesIO()
+        np.save(expected, np.concatenate([a[k] for a, _i, _c in per_scene]))
+        assert (folder / f"{k}.npy").read_bytes() == expected.getvalue(), k
+    cache = SampleCache(folder)
+    assert len(cache) == 48 and cache.arrays["history"].shape == (48, 5, 2)
+    np.testing.assert_array_equal(cache.arrays["scene"], np.repeat([0, 2], 24))
+    assert sorted(p.name for p in folder.iterdir() if p.suffix == ".rows") == []  # the row files are gone
+
+
 def test_incomplete_cache_is_rebuilt(tmp_path):
     folder = tmp_path / "k"
     folder.mkdir()

@@ -7,7 +7,8 @@ Layout of one cache folder (`<root>/<key>/`):
     report.json      drop counts per step (plus the sources' repairs: timeline gaps, invalid headings)
     _COMPLETE        written last; a folder without it is never read
 Everything is first written into `<root>/.tmp-<key>-<pid>/` and renamed into place; an error removes it, and
-the temporaries of dead processes are removed by the next build.
+the temporaries of dead processes are removed by the next build. The arrays are written scene by scene as the
+scenes are processed (`_RowStream`), so the writer's memory does not grow with the dataset.
 
 The key covers the configs; the input files are covered by a fingerprint (`input_fingerprint`: every input
 file's relative path, size and modification time) stored in meta.json and compared before a cache is reused:
@@ -20,6 +21,7 @@ import hashlib
 import json
 import logging
 import os
+import shutil
 from collections import Counter
 from collections.abc import Iterable
 from multiprocessing import get_context
@@ -157,7 +159,7 @@ def _build_into(
     total: int | None,
     inputs: dict | None,
 ) -> None:
-    parts: dict[str, list[np.ndarray]] = {k: [] for k in ARRAY_FIELDS}
+    arrays_out = {k: _RowStream(tmp / f"{k}.npy") for k in ARRAY_FIELDS}
     scene_names, map_names, instances, drivable = [], [], [], []
     counts: Counter = Counter()
     jobs = ((s, cfg) for s in scenes)
@@ -172,7 +174,7 @@ def _build_into(
             arrays["scene"] = np.full(n, len(scene_names), np.int32)
             arrays["instance"] = arrays["instance"] + len(instances)
             for k in ARRAY_FIELDS:
-                parts[k].append(arrays[k])
+                arrays_out[k].append(arrays[k])
             scene_names.append(name)
             map_names.append(map_name)
             instances.extend(insts)
@@ -183,10 +185,12 @@ def _build_into(
         if pool is not None:
             pool.terminate()  # on an error, do not wait for the other scenes
             pool.join()
+        for stream in arrays_out.values():
+            stream.rows.close()
     if not scene_names:
         raise DataError(f"the data source yielded no scenes ({source})")
-    for k in ARRAY_FIELDS:
-        np.save(tmp / f"{k}.npy", np.concatenate(parts[k]))
+    for stream in arrays_out.values():
+        stream.finish()
     np.save(tmp / "drivable.npy", np.array(drivable + [None], dtype=object)[:-1], allow_pickle=True)
     meta = {
         "scenes": scene_names,
@@ -202,6 +206,38 @@ def _build_into(
     (tmp / "meta.json").write_text(json.dumps(meta, default=str))
     (tmp / "report.json").write_text(json.dumps(dict(sorted(counts.items())), indent=1))
     (tmp / MARKER).write_text("ok\n")
+
+
+class _RowStream:
+    """One cache array written scene by scene, so memory does not grow with the dataset: each scene's rows are
+    appended to `<name>.rows` as they come, and `finish` writes `<name>.npy` (its header needs the final row count)
+    followed by those bytes. The file is byte for byte what `np.save(path, np.concatenate(scene arrays))` writes;
+    every scene's array must have the dtype and row shape of the first (process_scene gives fixed ones)."""
+
+    def __init__(self, path: Path):
+        self.path, self.part = path, path.with_suffix(".rows")
+        self.rows = open(self.part, "wb")
+        self.empty: np.ndarray | None = None  # (0, *row shape) of the first scene's dtype
+        self.n = 0
+
+    def append(self, a: np.ndarray) -> None:
+        if self.empty is None:
+            self.empty = np.empty((0, *a.shape[1:]), a.dtype)
+        elif a.dtype != self.empty.dtype or a.shape[1:] != self.empty.shape[1:]:
+            raise ValueError(
+                f"{self.path.name}: a scene's array is {a.dtype} {a.shape[1:]}, the first was "
+                f"{self.empty.dtype} {self.empty.shape[1:]}"
+            )
+        self.rows.write(np.ascontiguousarray(a).tobytes())
+        self.n += len(a)
+
+    def finish(self) -> None:
+        header = np.lib.format.header_data_from_array_1_0(self.empty)
+        header["shape"] = (self.n, *self.empty.shape[1:])
+        with open(self.path, "wb") as out, open(self.part, "rb") as rows:
+            np.lib.format.write_array_header_1_0(out, header)  # np.save's header (version 1.0 fits every shape here)
+            shutil.copyfileobj(rows, out, 16 << 20)
+        self.part.unlink()
 
 
 class SampleCache:
