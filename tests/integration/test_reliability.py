@@ -59,15 +59,15 @@ def test_sigkill_during_preprocessing_leaves_nothing_complete(tiny_world, tmp_pa
     # folder (the middle of the write, where an interrupted build must not be taken as complete)
     script = textwrap.dedent(f"""
         import os, signal
-        import numpy as np
+        from mtpp.data import cache
         from mtpp.data.datamodule import MTPPDataModule
-        save, written = np.save, []
-        def save_then_die(*args, **kwargs):
-            save(*args, **kwargs)
-            written.append(args[0])
+        finish, written = cache._RowStream.finish, []
+        def finish_then_die(self):
+            finish(self)
+            written.append(self.path)
             if len(written) == 2:
                 os.kill(os.getpid(), signal.SIGKILL)
-        np.save = save_then_die
+        cache._RowStream.finish = finish_then_die
         MTPPDataModule(source={source(tiny_world)!r}, cache_dir={str(cache_dir)!r}, process_workers=1).prepare_data()
     """)
     proc = subprocess.run([sys.executable, "-c", script], capture_output=True, timeout=300)

@@ -98,7 +98,8 @@ def test_cache_dir_not_writable(world, tmp_path):
     error("cache dir not writable (a file in the way)", e, "a-file", "cannot write the cache")
 
 
-def test_disk_full_leaves_no_temporary(world, tmp_path, monkeypatch):
+@pytest.mark.parametrize("where", ["np.save", "rows"])  # drivable.npy; the arrays streamed scene by scene
+def test_disk_full_leaves_no_temporary(world, tmp_path, monkeypatch, where):
     import errno
 
     import mtpp.data.cache as cache
@@ -106,7 +107,10 @@ def test_disk_full_leaves_no_temporary(world, tmp_path, monkeypatch):
     def full(path, *a, **k):
         raise OSError(errno.ENOSPC, "No space left on device", str(path))
 
-    monkeypatch.setattr(cache.np, "save", full)
+    if where == "np.save":
+        monkeypatch.setattr(cache.np, "save", full)
+    else:
+        monkeypatch.setattr(cache._RowStream, "append", lambda self, a: full(self.path))
     with pytest.raises(DataError) as e:
         MTPPDataModule(source=nusc(world), cache_dir=str(tmp_path / "cache"), process_workers=1).prepare_data()
     assert not list((tmp_path / "cache").glob(".tmp-*"))
