@@ -255,6 +255,10 @@ COMMANDS: list[tuple[str, Run | Skip]] = [
         ),
     ),
     (
+        r"^python -m mtpp\.ensemble ",
+        Skip("needs finished crossval runs of several seeds; tests/integration/test_ensemble.py runs it on tiny ones"),
+    ),
+    (
         r"^python -m mtpp\.report\.realism default ",
         Skip("reads the full default world (~30 s); tests/unit/test_realism.py runs the same command on a small world"),
     ),
