@@ -109,10 +109,19 @@ def cost_seconds(folds: dict[str, list[Path]]) -> dict[str, float]:
     for dirs in folds.values():
         for d in dirs:
             m = json.loads((d / "metrics.json").read_text())
-            folds_s += float(m.get("run/seconds") or 0)
+            folds_s += fold_seconds(m)
             if m.get("pretrain/ckpt"):
                 pre[m["pretrain/ckpt"]] = float(m.get("pretrain/seconds") or 0)
     return {"folds": round(folds_s, 1), "pretrainings": round(sum(pre.values()), 1), "pretrained_models": len(pre)}
+
+
+def fold_seconds(metrics: dict) -> float:
+    """A fold's own training seconds: run/fit_seconds; for runs from before it, run/seconds less a pre-training it
+    includes (one it made, or waited for in a parallel launch: then the run took longer than the pre-training)."""
+    if "run/fit_seconds" in metrics:
+        return float(metrics["run/fit_seconds"])
+    run, pre = float(metrics.get("run/seconds") or 0), float(metrics.get("pretrain/seconds") or 0)
+    return run - pre if pre and run > pre else run
 
 
 def main(argv: list[str] | None = None) -> None:

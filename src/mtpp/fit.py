@@ -100,8 +100,10 @@ def fit_and_test(
 ) -> dict[str, float]:
     """Fit `cfg` (resuming from `cfg.ckpt_path`; weights only from `init_from`), test its best checkpoint, write
     metrics.json (with `notes`, the stage runner's entries) and return the test metrics. `started`
-    (time.perf_counter()) is when the run began, for run/seconds (default: now)."""
-    started = time.perf_counter() if started is None else started
+    (time.perf_counter()) is when the run began, for run/seconds (default: now); run/fit_seconds is this fit's own
+    time (without a pre-training, or the wait for another process's, that came before it)."""
+    fit_started = time.perf_counter()
+    started = fit_started if started is None else started
     check_config(cfg, "train")
     if init_from is None and (cfg.get("init_from") or cfg.get("pretrain")):  # they are the stages' to resolve
         raise ConfigError("fit_and_test: init_from / pretrain in the config are resolved by mtpp.stages.train")
@@ -160,6 +162,7 @@ def fit_and_test(
         "run/baseline_rows": [str(b) for b in cfg.get("baseline_rows") or []],
         **metrics_ckpt,
         "run/seconds": run_seconds(out_dir, ckpt_path is not None, time.perf_counter() - started),
+        "run/fit_seconds": round(time.perf_counter() - fit_started, 1),
     }
     if not trainer.is_global_zero:  # data parallelism: every process holds the same metrics; rank 0 writes them
         return metrics
