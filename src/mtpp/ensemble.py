@@ -111,7 +111,8 @@ def cost_seconds(folds: dict[str, list[Path]]) -> dict[str, float]:
             m = json.loads((d / "metrics.json").read_text())
             folds_s += fold_seconds(m)
             if m.get("pretrain/ckpt"):
-                pre[m["pretrain/ckpt"]] = float(m.get("pretrain/seconds") or 0)
+                key = Path(m["pretrain/ckpt"]).parent.parent.name  # <data_dir>/pretrain/<key>/checkpoints/*.ckpt
+                pre[key] = float(m.get("pretrain/seconds") or 0)
     return {"folds": round(folds_s, 1), "pretrainings": round(sum(pre.values()), 1), "pretrained_models": len(pre)}
 
 

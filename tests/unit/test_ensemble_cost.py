@@ -21,7 +21,9 @@ def test_cost_counts_each_pretraining_once(tmp_path):
         for scene, seconds in (("a", 300.0), ("b", 12.0)):
             d = tmp_path / f"s{seed}" / scene
             d.mkdir(parents=True)
-            m = {"run/seconds": seconds, "pretrain/seconds": 280.0, "pretrain/ckpt": f"pre{seed}.ckpt"}
+            where = "data" if scene == "a" else "/abs/data"  # the folds name one pre-training both ways
+            m = {"run/seconds": seconds, "pretrain/seconds": 280.0}
+            m["pretrain/ckpt"] = f"{where}/pretrain/key{seed}/checkpoints/best.ckpt"
             (d / "metrics.json").write_text(json.dumps(m))
             folds.setdefault(scene, []).append(d)
     assert cost_seconds(folds) == {"folds": 2 * (20.0 + 12.0), "pretrainings": 560.0, "pretrained_models": 2}
