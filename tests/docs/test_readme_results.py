@@ -98,7 +98,8 @@ def test_blocks_and_fill(tmp_path: Path, monkeypatch):
     for seed, v in ((0, 1.0), (1, 2.0), (2, 4.5), (3, 1.0), (4, 4.0)):
         folder = tmp_path / ("crossval" if seed == 0 else f"crossval-seed{seed}")
         folder.mkdir(exist_ok=True)
-        methods = {m: {"MTPP": dict.fromkeys(keys, v), "CV": dict.fromkeys(keys, 9.0)} for m in GROUPS["seeds"]}
+        mtpp = dict.fromkeys(keys, v) | {"lane_labels": [1.0, 8.0, 1.0], "lane_recall_side": float("nan")}
+        methods = {m: {"MTPP": mtpp, "CV": dict.fromkeys(keys, 9.0)} for m in GROUPS["seeds"]}
         (folder / "crossval.json").write_text(json.dumps({**base, "methods": methods, "code/commit": f"c{seed}"}))
         if seed == 2:  # seeds 1 and 2 only: their rows, and the seeds not run named with their commands
             part = readme.blocks()["crossval-seeds"]

@@ -236,7 +236,8 @@ def seeds_table(seeds: dict[int, dict]) -> str:
         rows = {s: c["methods"][method]["MTPP"] for s, c in sorted(seeds.items()) if method in c["methods"]}
         for s, r in rows.items():
             lines.append(f"| {LABELS.get(method, method)} | {s} | {cells(r)} |")
-        mean = {key: sum(r[key] for r in rows.values()) / len(rows) for key in next(iter(rows.values()))}
+        keys = [f"{k}_{t}s" for k, t in cols]  # the rows hold other entries too (lane_labels: a list)
+        mean = {key: sum(r[key] for r in rows.values()) / len(rows) for key in keys}
         lines.append(f"| {LABELS.get(method, method)} | mean of {len(rows)} | {cells(mean)} |")
     cv_row = next(iter(seeds.values()))["methods"]["recipe"]["CV"]
     lines.append(f"| CV | – | {cells(cv_row)} |")
