@@ -140,6 +140,26 @@ def test_command_prints_and_checks(tmp_path):
     assert missing.returncode == 2 and "absent: not a folder" in missing.stderr
 
 
+@pytest.mark.skipif(not REAL.is_dir(), reason="the shared real scenes are not here")
+def test_default_world_over_world_seeds(tmp_path):
+    """--world sets the default world's parameters and --world-seeds gives a column per world seed: their own
+    worlds (other statistics), each the world `generate_world` makes with that seed."""
+    small = ["scenes=3", "grid=[4,3]", "maps=[boston-seaport]", "keyframes=30"]  # _world_stats's world
+    args = ("default", f"real={REAL}", "--data-dir", str(tmp_path), "--json", str(tmp_path / "r.json"))
+    out = _cli(*args, "--world", *small, "--world-seeds", "0", "1", cwd=tmp_path)
+    assert out.returncode == 0, out.stderr
+    assert "default-seed0 / real" in out.stdout and "default-seed1 / real" in out.stdout
+    stats = json.loads((tmp_path / "r.json").read_text())["sources"]
+    assert set(stats) == {"default-seed0", "default-seed1", "real"}
+    assert stats["default-seed0"]["windows"] != stats["default-seed1"]["windows"]
+    for seed in (0, 1):
+        own = _world_stats(tmp_path, f"seed{seed}", seed=seed)  # the same small world, generated directly
+        assert stats[f"default-seed{seed}"]["windows"] == own["windows"]
+        assert stats[f"default-seed{seed}"]["moving_share"] == pytest.approx(own["moving_share"])
+    bad = _cli("default", "--data-dir", str(tmp_path), "--world", "speed=fast", cwd=tmp_path)
+    assert bad.returncode == 2 and bad.stderr.startswith("mtpp: error: --world speed") and "Traceback" not in bad.stderr
+
+
 @pytest.mark.slow
 @pytest.mark.skipif(not REAL.is_dir(), reason="the shared real scenes are not here")
 def test_default_world_is_within_bounds_of_the_real_scenes(tmp_path):

@@ -274,6 +274,21 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--data-dir", default="data", help="where the default world is generated (paths.data_dir)")
     p.add_argument("--json", help="also write the statistics to this JSON file")
     p.add_argument("--check", action="store_true", help="exit 1 if a source is outside BOUNDS of the reference")
+    p.add_argument(
+        "--world",
+        nargs="+",
+        default=[],
+        metavar="KEY=VALUE",
+        help="generator parameters of the `default` world (mtpp.world.world_defaults), e.g. speed=[7,24] scenes=200",
+    )
+    p.add_argument(
+        "--world-seeds",
+        nargs="+",
+        type=int,
+        metavar="SEED",
+        help="the `default` world with each of these world seeds, a column each (default-seed<S>): a statistic of "
+        "one world varies with its seed, so a calibration is judged on several",
+    )
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -284,13 +299,34 @@ def main(argv: list[str] | None = None) -> None:
     run(p.parse_args(argv))
 
 
+def world_params(items: list[str]) -> dict:
+    """{key: value} of `--world KEY=VALUE` items (values read as YAML: numbers, lists), checked like world.*."""
+    import yaml
+
+    from mtpp.world import check_world_params
+
+    params = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            raise MTPPError(f"--world {item!r}: expected KEY=VALUE, e.g. speed=[7,24]")
+        params[key] = yaml.safe_load(value)
+    check_world_params(params, prefix="--world ")
+    return params
+
+
 def run(a: argparse.Namespace) -> None:
     named = {}
     try:
+        world = world_params(list(getattr(a, "world", None) or []))
         for spec in a.sources:
             label, _, path = spec.rpartition("=") if "=" in spec else (None, "", spec)
             label = label or (path if path == "default" else Path(path).name)
-            named[label] = statistics(open_source(path, a.data_dir).scenes())
+            seeds = getattr(a, "world_seeds", None) if path == "default" else None
+            for seed in seeds or [None]:
+                params = world if seed is None else {**world, "seed": seed}
+                name = label if seed is None else f"{label}-seed{seed}"
+                named[name] = statistics(open_source(path, a.data_dir, world=params).scenes())
     except MTPPError as e:
         print(f"mtpp: error: {e}", file=sys.stderr)
         sys.exit(2)
