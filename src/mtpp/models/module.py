@@ -14,7 +14,7 @@ from torchmetrics import SumMetric
 
 from mtpp.data.batch import Batch
 from mtpp.errors import ConfigError, NonFiniteLossError
-from mtpp.metrics import LaneAccuracy, LaneConfusion, displacement_metrics, lane_choice_scores
+from mtpp.metrics import LaneConfusion, displacement_metrics, lane_choice_scores
 from mtpp.models.network import NET_KEYS, ModelOutput, MTPPNet, NetConfig, shared_size_errors
 from mtpp.models.residual import FINETUNE_ONLY as HEAD_FINETUNE_ONLY
 from mtpp.models.residual import STARTS_AT_IDENTITY
@@ -113,11 +113,9 @@ class MTPPModule(L.LightningModule):
             parts[name].requires_grad_(False)
         self.val_metrics = displacement_metrics("val/", self.net_cfg.num_paths)
         self.test_metrics = displacement_metrics("test/", self.net_cfg.num_paths)
-        self.val_lane_acc, self.test_lane_acc = LaneAccuracy(), LaneAccuracy()
-        self.val_middle_acc, self.test_middle_acc = LaneAccuracy(), LaneAccuracy()  # "always the middle lane"
         self.val_samples, self.test_samples = SumMetric(), SumMetric()  # samples scored, over every process
-        k = self.net_cfg.num_paths
-        self.val_confusion, self.test_confusion = LaneConfusion(k), LaneConfusion(k)  # hits and labels per lane
+        k = self.net_cfg.num_paths  # hits and labels per path label: every lane-choice score is derived from them
+        self.val_confusion, self.test_confusion = LaneConfusion(k), LaneConfusion(k)
 
     def forward(self, batch: Batch, future: torch.Tensor | None = None) -> ModelOutput:
         """future (B, T, 2) turns on teacher forcing for NAR training; None rolls out."""
@@ -168,7 +166,6 @@ class MTPPModule(L.LightningModule):
         self.log(f"{stage}/ce", ce, batch_size=b, sync_dist=sync)
         if stage != "train":
             metrics = self.val_metrics if stage == "val" else self.test_metrics
-            lane_acc = self.val_lane_acc if stage == "val" else self.test_lane_acc
             # Lane mode: one path per candidate lane, and a padded lane's path does not exist (the mask
             # the network applies to the logits, all K for a lane-less sample). Learned modes: all valid.
             valid = (
@@ -177,29 +174,28 @@ class MTPPModule(L.LightningModule):
                 else None
             )
             metrics.update(out.paths, out.probs, batch.future, valid=valid)
-            lane_acc.update(out.probs, label)
+            (self.val_confusion if stage == "val" else self.test_confusion).update(out.probs, label)
             self.log_dict(metrics, batch_size=b)
-            self.log(f"{stage}/lane_acc", lane_acc, batch_size=b)
             samples = self.val_samples if stage == "val" else self.test_samples
             samples.update(torch.tensor(float(b)))
             self.log(f"{stage}/samples", samples, batch_size=b)
-            if self.net_cfg.map_encoder == "lane":  # the reference a lane classifier has to beat
-                middle = self.val_middle_acc if stage == "val" else self.test_middle_acc
-                middle.update(F.one_hot(torch.ones_like(label), out.probs.shape[-1]).float(), label)
-                self.log(f"{stage}/lane_acc_middle", middle, batch_size=b)
-                (self.val_confusion if stage == "val" else self.test_confusion).update(out.probs, label)
         return loss, out
 
     def _log_lane_choice(self, stage: str) -> None:
-        """Lane mode, at an epoch's end: balanced accuracy and recall on the side lanes (lane_choice_scores), and
-        the hits and labels per lane (`{stage}/lane_hits_k`, `lane_labels_k`) that let folds pool them exactly."""
+        """At an epoch's end, from the hits and labels per path label: `lane_acc` (the most probable path is the
+        labelled one); in lane mode also `lane_acc_middle` (always the middle lane: the reference a lane classifier
+        has to beat), balanced accuracy and side-lane recall (lane_choice_scores), and the hits and labels per lane
+        (`lane_hits_k`, `lane_labels_k`) that let folds pool them exactly."""
         confusion = self.val_confusion if stage == "val" else self.test_confusion
-        if self.net_cfg.map_encoder != "lane" or not confusion.update_called:
+        if not confusion.update_called:
             return
         hits, labels = confusion.compute().cpu()  # summed over the processes already
-        scores = lane_choice_scores(hits, labels)
-        scores |= {f"lane_hits_{k}": float(h) for k, h in enumerate(hits)}
-        scores |= {f"lane_labels_{k}": float(n) for k, n in enumerate(labels)}
+        scores = {"lane_acc": float(hits.sum() / labels.sum())}
+        if self.net_cfg.map_encoder == "lane":
+            scores["lane_acc_middle"] = float(labels[1] / labels.sum())
+            scores |= lane_choice_scores(hits, labels)
+            scores |= {f"lane_hits_{k}": float(h) for k, h in enumerate(hits)}
+            scores |= {f"lane_labels_{k}": float(n) for k, n in enumerate(labels)}
         self.log_dict({f"{stage}/{key}": v for key, v in scores.items()})  # the same on every process
         confusion.reset()
 
