@@ -104,10 +104,8 @@ def scene_split(
     out the other scene with the fewest samples (`counts`, fold_validation)."""
     present = sorted(set(scene_names))
     test = [str(x) for x in test or []]
-    if val == "fewest":
+    if isinstance(val, str):  # a named validation: train, or fewest (resolved to its scene)
         val = fold_validation(test, counts if counts is not None else dict.fromkeys(present, 1), val)
-    elif isinstance(val, str) and val != "train":
-        raise ConfigError(f"data.split.val={val!r}: must be a list of scene names or {VALIDATIONS.span()}")
     reuse = val == "train"
     val = [] if reuse or val is None else [str(x) for x in val]
     for key, names in (("test", test), ("val", val)):
