@@ -318,11 +318,11 @@ def world_params(items: list[str]) -> dict:
 def run(a: argparse.Namespace) -> None:
     named = {}
     try:
-        world = world_params(list(getattr(a, "world", None) or []))
+        world = world_params(a.world)
         for spec in a.sources:
             label, _, path = spec.rpartition("=") if "=" in spec else (None, "", spec)
             label = label or (path if path == "default" else Path(path).name)
-            seeds = getattr(a, "world_seeds", None) if path == "default" else None
+            seeds = a.world_seeds if path == "default" else None
             for seed in seeds or [None]:
                 params = world if seed is None else {**world, "seed": seed}
                 name = label if seed is None else f"{label}-seed{seed}"
