@@ -76,8 +76,8 @@ def _datamodule(fold: Path):
 def score_folds(folds: dict[str, list[Path]]) -> tuple[dict[str, dict[str, float]], int]:
     """({row: pooled metrics}, samples): the ensemble, each seed alone (`seed <i>`) and CV, over every fold's test
     samples."""
+    from mtpp.baselines.evaluate import baseline_paths
     from mtpp.checkpoints import load_module
-    from mtpp.models.residual import CVResidual
 
     n_seeds = len(next(iter(folds.values())))
     rows = {"ensemble": displacement_metrics("", 3), "CV": displacement_metrics("", 1)}
@@ -96,8 +96,8 @@ def score_folds(folds: dict[str, list[Path]]) -> tuple[dict[str, dict[str, float
             paths = torch.stack([o.paths for o in outs]).mean(0)  # (B, K, T, 2): lane by lane
             probs = torch.stack([o.probs for o in outs]).mean(0)  # (B, K)
             rows["ensemble"].update(paths, probs, batch.future, valid=valid)
-            cv = CVResidual("cv", 0.0, 1.0, False, (), batch.future.shape[1]).cv_path(batch.features)  # (B, T, 2)
-            rows["CV"].update(cv[:, None], torch.ones(len(batch), 1), batch.future)
+            cv = baseline_paths("cv", batch)  # (B, 1, T, 2): the physics baseline, as crossval's CV row
+            rows["CV"].update(cv, torch.ones(len(batch), 1), batch.future)
             samples += len(batch)
         print(f"fold {scene}: {len(dm.rows['test'])} test samples, {len(models)} seeds", flush=True)
     return {name: {k: float(v) for k, v in m.compute().items()} for name, m in rows.items()}, samples
