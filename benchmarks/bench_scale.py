@@ -169,7 +169,6 @@ def write_stage(folder: str) -> dict:
             for k, stream in streams.items():
                 stream.append(np.asarray(cache.arrays[k][lo:hi]))
         for stream in streams.values():
-            stream.rows.close()
             stream.finish()
         seconds = time.perf_counter() - start
     same = all(filecmp.cmp(scratch / f"{k}.npy", Path(folder) / f"{k}.npy", shallow=False) for k in streams)

@@ -186,7 +186,7 @@ def _build_into(
             pool.terminate()  # on an error, do not wait for the other scenes
             pool.join()
         for stream in arrays_out.values():
-            stream.rows.close()
+            stream.close()
     if not scene_names:
         raise DataError(f"the data source yielded no scenes ({source})")
     for stream in arrays_out.values():
@@ -231,7 +231,12 @@ class _RowStream:
         self.rows.write(np.ascontiguousarray(a).tobytes())
         self.n += len(a)
 
+    def close(self) -> None:
+        """Close the rows file (idempotent; after an error the folder is removed with it)."""
+        self.rows.close()
+
     def finish(self) -> None:
+        self.close()
         header = np.lib.format.header_data_from_array_1_0(self.empty)
         header["shape"] = (self.n, *self.empty.shape[1:])
         with open(self.path, "wb") as out, open(self.part, "rb") as rows:
