@@ -129,11 +129,13 @@ def long_scenario() -> dict:
     return data
 
 
-def scenarionet_dir(tmp_path: Path, n: int = 3) -> Path:
+def scenarionet_dir(tmp_path: Path, n: int = 3, name: str = "fake") -> Path:
+    """A ScenarioNet folder `<tmp_path>/sn` of `n` long_scenario scenes, `<name>-0` .. (one car on a straight road
+    each: n leave-one-scene-out folds)."""
     folder = tmp_path / "sn"
     folder.mkdir(exist_ok=True)
     for i in range(n):
-        dump({**long_scenario(), "id": f"fake-{i}"}, folder / f"sd_{i}.pkl")  # one scene id per file
+        dump({**long_scenario(), "id": f"{name}-{i}"}, folder / f"sd_{i}.pkl")  # one scene id per file
     return folder
 
 

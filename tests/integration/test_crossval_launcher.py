@@ -10,17 +10,14 @@ import sys
 from pathlib import Path
 
 import pytest
-from faults import dump, long_scenario
+from faults import scenarionet_dir
 
 ROOT = Path(__file__).resolve().parents[2]
 
 
 @pytest.fixture(scope="module")
 def three_scenes(tmp_path_factory) -> Path:
-    folder = tmp_path_factory.mktemp("three-scenes")
-    for i in range(3):
-        dump({**long_scenario(), "id": f"scene-{i}"}, folder / f"sd_{i}.pkl")
-    return folder
+    return scenarionet_dir(tmp_path_factory.mktemp("three-scenes"), 3, name="scene")
 
 
 def crossval(scenes: Path, out: Path, *args: str) -> dict:

@@ -11,7 +11,7 @@ import sys
 from pathlib import Path
 
 import pytest
-from faults import cli_error, dump, long_scenario
+from faults import cli_error, scenarionet_dir
 
 ROOT = Path(__file__).resolve().parents[2]
 KEYS = [f"{k}_{t}s" for k in ("ADE", "FDE") for t in (1, 3, 6)]
@@ -20,12 +20,7 @@ KEYS = [f"{k}_{t}s" for k in ("ADE", "FDE") for t in (1, 3, 6)]
 @pytest.fixture(scope="module")
 def seeds(tmp_path_factory) -> tuple[Path, list[Path]]:
     base = tmp_path_factory.mktemp("ensemble")
-    scenes = base / "scenes"
-    scenes.mkdir()
-    for i in range(3):
-        scenario = long_scenario()
-        scenario["id"] = f"scene-{i}"
-        dump(scenario, scenes / f"sd_{i}.pkl")
+    scenes = scenarionet_dir(base, 3, name="scene")
     outs = []
     for seed in (0, 1):
         out = base / f"seed{seed}"

@@ -384,12 +384,9 @@ def test_resume_on_other_data_is_refused(finished_run, tiny_world):
 @pytest.fixture(scope="module")
 def two_scenes(tmp_path_factory) -> Path:
     """A ScenarioNet folder of two 20 s scenes (one car on a straight road), for two leave-one-scene-out folds."""
-    from faults import dump, long_scenario
+    from faults import scenarionet_dir
 
-    folder = tmp_path_factory.mktemp("two-scenes")
-    for i in range(2):
-        dump({**long_scenario(), "id": f"scene-{i}"}, folder / f"sd_{i}.pkl")
-    return folder
+    return scenarionet_dir(tmp_path_factory.mktemp("two-scenes"), 2, name="scene")
 
 
 def crossval(scenes: Path, out: Path, *extra: str, **kw):
