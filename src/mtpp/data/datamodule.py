@@ -222,7 +222,7 @@ class MTPPDataModule(L.LightningDataModule):
             c["seed"],
             test=list(c.get("test") or []),
             val=val,
-            counts=self.scene_counts(),
+            counts=self.scene_counts() if val == "fewest" else None,  # only the named validation needs them
         )
 
     def scene_counts(self) -> dict[str, int]:
