@@ -92,7 +92,7 @@ def check_group_options(config_name: str, argv: list[str] | None = None) -> None
         key = o.key_or_group
         if o.is_delete() or key.startswith("hydra") or "." in key or not (conf / key).is_dir():
             if key in ("hydra.run.dir", "paths.output_dir") and not o.is_sweep_override():
-                _check_creatable(key, Path(o.get_value_element_as_str()))
+                _check_creatable(key, Path(str(o.value())))  # value(): a quoted path unquoted
             continue
         values = list(o.sweep_string_iterator()) if o.is_sweep_override() else [o.get_value_element_as_str()]
         options = sorted(p.stem for p in (conf / key).glob("*.yaml") if not p.stem.startswith("_"))

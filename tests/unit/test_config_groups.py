@@ -115,3 +115,15 @@ def test_default_configs_pass(tmp_path, tiny_config):
         ["trainer.max_epochs=-1", "+trainer.max_time=00:00:01:00"],  # or by the time
     ):
         check_config(tiny_config(tmp_path / "data", tmp_path, *extra), "train")
+
+
+def test_a_quoted_run_dir_is_created_unquoted(tmp_path, monkeypatch):
+    """hydra.run.dir="<dir, with comma>" is checked (created) as <dir, with comma>, not as a folder whose name
+    starts with a quote under the current directory."""
+    from mtpp.cli import check_group_options
+
+    monkeypatch.chdir(tmp_path)
+    run = tmp_path / "run, 1"
+    check_group_options("train", [f'hydra.run.dir="{run}"'])
+    assert run.is_dir()
+    assert [p.name for p in tmp_path.iterdir()] == ["run, 1"]
