@@ -1,9 +1,10 @@
-"""`python -m mtpp.report.readme [--run]` (`make results`): run the README's result commands into fixed folders
-under outputs/results/, then rewrite every results block of README.md from what those runs wrote.
+"""`python -m mtpp.report.readme [--run]` (`make results`): run the docs' result commands into fixed folders under
+outputs/results/, then rewrite every results block of README.md and docs/*.md (PAGES: each block's page) from what
+those runs wrote, and the README's headline from those blocks.
 
 A block is the text between `<!-- results:NAME -->` and `<!-- /results:NAME -->`. Each one is regenerated with
 the exact commands that made it and the commit (`code/commit` in the run's metrics.json / compare.json), so no
-number in the README is typed by hand. Without `--run`, the blocks are rebuilt from existing runs only. The steps
+number in the docs is typed by hand. Without `--run`, the blocks are rebuilt from existing runs only. The steps
 (their commands, folders and runner) are mtpp.report.pipeline's; this module renders the blocks.
 """
 
@@ -11,11 +12,13 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import re
 import shutil
 from pathlib import Path
 
 from mtpp.crossval import GROUPS, LABELS
+from mtpp.report import headline
 from mtpp.report.pipeline import (
     BLOCK_STEPS,
     CROSSVAL,
@@ -254,15 +257,63 @@ ONLY = {
 }
 
 
-def fill(readme: str, new: dict[str, str]) -> str:
+# the page (relative to --root) that holds each block: make results rewrites every block in its own page
+PAGES = {
+    "headline": "README.md",
+    "realism": "docs/data.md",
+    "processing": "docs/data.md",
+    "main": "docs/results.md",
+    "compare-synthetic": "docs/results.md",
+    "compare-real": "docs/results.md",
+    "crossval": "docs/results.md",
+    "crossval-seeds": "docs/results.md",
+    "crossval-speed": "docs/results.md",
+    "crossval-ablations": "docs/results.md",
+    "tables": "docs/paper-tables.md",
+}
+
+
+def fill(text: str, new: dict[str, str], page: str = "README.md") -> str:
     for name, body in new.items():
         pat = re.compile(rf"(<!-- results:{re.escape(name)} -->\n).*?(<!-- /results:{re.escape(name)} -->)", re.S)
-        if not pat.search(readme):
-            raise SystemExit(
-                f"mtpp: error: README.md has no block <!-- results:{name} --> ... <!-- /results:{name} -->"
-            )
-        readme = pat.sub(lambda m, body=body: m.group(1) + body.rstrip() + "\n" + m.group(2), readme)
-    return readme
+        if not pat.search(text):
+            raise SystemExit(f"mtpp: error: {page} has no block <!-- results:{name} --> ... <!-- /results:{name} -->")
+        text = pat.sub(lambda m, body=body: m.group(1) + body.rstrip() + "\n" + m.group(2), text)
+    return text
+
+
+def headline_block(root: Path, texts: dict[str, str] | None = None) -> dict[str, str]:
+    """{"headline": markdown}, a view of the rows of the other blocks as `root`'s pages hold them (or `texts`, their
+    new text by page): nothing is read from the runs."""
+    texts = texts or {}
+    bodies = {}
+    for name, page in PAGES.items():
+        text = texts.get(page)
+        body = headline.block_body(text if text is not None else (root / page).read_text(), name)
+        if name != "headline" and body is not None:
+            bodies[name] = body
+    here = Path(PAGES["headline"]).parent
+    links = {name: os.path.relpath(page, here) for name, page in PAGES.items()}
+    return {"headline": headline.render(bodies, links)}
+
+
+def write_pages(root: Path, new: dict[str, str]) -> dict[str, str]:
+    """Rewrite each block of `new` in its page under `root`; every page is checked before any is written, and each is
+    written whole (a temporary file, then a rename). Returns {page: new text}."""
+    unknown = [name for name in new if name not in PAGES]
+    if unknown:
+        raise SystemExit(f"mtpp: error: no page for the blocks {', '.join(unknown)} (mtpp.report.readme.PAGES)")
+    texts = {}
+    for page in dict.fromkeys(PAGES[name] for name in new):
+        path = root / page
+        if not path.is_file():
+            raise SystemExit(f"mtpp: error: {path} not found: it holds the blocks of PAGES")
+        texts[page] = fill(path.read_text(), {k: v for k, v in new.items() if PAGES[k] == page}, page)
+    for page, text in texts.items():
+        tmp = (root / page).with_suffix(".md.tmp")
+        tmp.write_text(text)
+        tmp.replace(root / page)
+    return texts
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -276,7 +327,12 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument(
         "--tables", action="store_true", help="with --run: also the paper's Tables 1, 2 and 5 (4 runs, ~10 min more)"
     )
-    p.add_argument("--readme", type=Path, default=Path("README.md"))
+    p.add_argument("--root", type=Path, default=Path("."), help="the folder of README.md and docs/ (see PAGES)")
+    p.add_argument(
+        "--headline",
+        action="store_true",
+        help="rewrite the README's headline only, from the blocks the docs hold now (reads no run)",
+    )
     p.add_argument(
         "--only",
         nargs="+",
@@ -296,15 +352,16 @@ def main(argv: list[str] | None = None) -> None:
                 print(f"removing the previous results in {folder}")
                 shutil.rmtree(folder)
         run_steps(steps)
-    if args.only:
+    if args.headline:
+        new = {}
+    elif args.only:
         new = {k: v for b in dict.fromkeys(args.only) for k, v in ONLY[b]().items() if k in args.only}
     else:
         new = blocks()
-    text = fill(args.readme.read_text(), new)
-    tmp = args.readme.with_suffix(".md.tmp")
-    tmp.write_text(text)
-    tmp.replace(args.readme)
-    print(f"rewrote the blocks {', '.join(new)} into {args.readme}")
+    texts = write_pages(args.root, new)
+    write_pages(args.root, headline_block(args.root, texts))  # the headline is a view of the blocks just written
+    pages = ", ".join(dict.fromkeys([*(PAGES[k] for k in new), PAGES["headline"]]))
+    print(f"rewrote the blocks {', '.join([*new, 'headline'])} in {pages} under {args.root}")
 
 
 if __name__ == "__main__":
