@@ -107,7 +107,8 @@ def render(bodies: dict[str, str], links: dict[str, str]) -> str:
         f"annotations. The real scenes are {len(scenes)} nuScenes-mini scenes ({', '.join(scenes)}) in ScenarioNet "
         f"format; leave-one-scene-out: each fold trains on the other scenes and tests on its own, and the folds are "
         f"pooled. The recipe's design (its two speed bands and the grid of shrink multipliers) was chosen on these "
-        f"same {len(scenes)} scenes, so its real rows are not a held-out benchmark; no full-nuScenes run is reported."
+        f"same {len(scenes)} scenes, and the synthetic world was calibrated to them, so the real rows are not a "
+        f"held-out benchmark; no full-nuScenes run is reported."
     ]
     if fde:
         notes.append(f"Over its {len(fde)} training seeds its FDE@6s runs from {fde[0]:.2f} to {fde[-1]:.2f}.")
