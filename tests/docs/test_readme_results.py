@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 
 import pytest
@@ -117,13 +118,13 @@ def test_blocks_and_fill(tmp_path: Path, monkeypatch):
     ablations = readme.crossval_blocks()["crossval-ablations"]
     assert "| ablations |" in ablations and ablations.endswith("Not run at this commit: no-bands.")
     assert readme.realism_block()["realism"] == out["realism"]
-    page = tmp_path / "README.md"  # --only rewrites the named block and leaves the others as they are
-    page.write_text(
-        "<!-- results:realism -->\nold\n<!-- /results:realism -->\n"
-        "<!-- results:main -->\nkept\n<!-- /results:main -->\n"
-    )
-    readme.main(["--only", "realism", "--readme", str(page)])
-    assert out["realism"] in page.read_text() and "kept" in page.read_text() and "old" not in page.read_text()
+    site = _copy_pages(tmp_path / "site")  # --only rewrites the named block in its page, the others stay as they are
+    before = {p: (site / p).read_text() for p in set(readme.PAGES.values())}
+    readme.main(["--only", "realism", "--root", str(site)])
+    data = (site / readme.PAGES["realism"]).read_text()
+    assert out["realism"] in data and readme.headline.block_body(data, "processing") in before["docs/data.md"]
+    for page in set(readme.PAGES.values()) - {"docs/data.md"}:  # the headline re-rendered from the same rows
+        assert (site / page).read_text() == before[page], page
     (tmp_path / "crossval" / "crossval.json").write_text(json.dumps(base))
     assert "| moving share (> 3 m in 6 s) | 100.0% | 50.0% | 2.00 ✗ | 0.7-1.4x |" in out["realism"]
     assert "scene-1, scene-2; no samples, so no fold: scene-3" in out["crossval"] and "| cv table |" in out["crossval"]
@@ -141,25 +142,52 @@ def test_blocks_and_fill(tmp_path: Path, monkeypatch):
         and new.endswith("<!-- /results:main -->\nb\n")
     )
     assert readme.fill(new, {"main": out["main"]}) == new  # idempotent
-    with pytest.raises(SystemExit, match="no block"):
-        readme.fill("nothing here", {"main": "x"})
+    with pytest.raises(SystemExit, match="^mtpp: error: docs/x.md has no block <!-- results:main -->"):
+        readme.fill("nothing here", {"main": "x"}, "docs/x.md")
 
 
-def test_readme_has_every_block():
-    text = (Path(__file__).parents[2] / "README.md").read_text()
-    for name in (
-        "main",
-        "realism",
-        "compare-synthetic",
-        "compare-real",
-        "processing",
-        "tables",
-        "crossval",
-        "crossval-seeds",
-        "crossval-ablations",
-        "crossval-speed",
-    ):
-        assert f"<!-- results:{name} -->" in text and f"<!-- /results:{name} -->" in text
+ROOT = Path(__file__).parents[2]
+
+
+def _copy_pages(site: Path) -> Path:
+    """The checkout's README.md and docs/*.md under `site`."""
+    for page in ["README.md", *(str(p.relative_to(ROOT)) for p in (ROOT / "docs").glob("*.md"))]:
+        (site / page).parent.mkdir(parents=True, exist_ok=True)
+        (site / page).write_text((ROOT / page).read_text())
+    return site
+
+
+def test_every_block_is_in_its_page():
+    """Each block of PAGES is once in its page and in no other; no page holds a block PAGES does not know."""
+    pages = ["README.md", *(str(p.relative_to(ROOT)) for p in sorted((ROOT / "docs").glob("*.md")))]
+    found = {}
+    for page in pages:
+        for name in re.findall(r"^<!-- results:([\w-]+) -->$", (ROOT / page).read_text(), re.M):
+            found.setdefault(name, []).append(page)
+    assert found == {name: [page] for name, page in readme.PAGES.items()}
+    for name, page in readme.PAGES.items():
+        assert (ROOT / page).read_text().count(f"<!-- /results:{name} -->") == 1, (name, page)
+    assert set(readme.PAGES) >= {"headline", *readme.ONLY}
+
+
+def test_write_pages_checks_every_page_before_writing_any(tmp_path: Path):
+    (tmp_path / "docs").mkdir()
+    (tmp_path / "docs" / "results.md").write_text("<!-- results:main -->\nold\n<!-- /results:main -->\n")
+    (tmp_path / "docs" / "data.md").write_text("no blocks here\n")
+    with pytest.raises(SystemExit, match="^mtpp: error: docs/data.md has no block <!-- results:realism -->"):
+        readme.write_pages(tmp_path, {"main": "new", "realism": "x"})
+    assert "old" in (tmp_path / "docs" / "results.md").read_text()  # nothing written
+    texts = readme.write_pages(tmp_path, {"main": "new"})
+    assert (tmp_path / "docs" / "results.md").read_text() == texts["docs/results.md"]
+    assert "new\n<!-- /results:main -->" in texts["docs/results.md"] and not list(tmp_path.rglob("*.tmp"))
+    with pytest.raises(SystemExit, match="no page for the blocks nope"):
+        readme.write_pages(tmp_path, {"nope": "x"})
+
+
+def test_the_readme_headline_is_its_blocks_rows():
+    """The README's headline is what headline.py renders from the blocks the docs hold now: never typed."""
+    body = readme.headline.block_body((ROOT / "README.md").read_text(), "headline")
+    assert body is not None and body.rstrip() == readme.headline_block(ROOT)["headline"].rstrip()
 
 
 def test_only_blocks_have_their_steps():
