@@ -39,13 +39,15 @@ LINKS = dict.fromkeys(["compare-synthetic", "crossval", "crossval-seeds", "compa
 def test_render_copies_each_cell_from_its_block():
     text = headline.render(_bodies(), LINKS)
     rows = {line.split(" | ")[1]: line for line in text.splitlines() if line.startswith("| ") and " | " in line}
-    assert "| 2.50 | 0.50 | 1.80 | 6.00 | 99 | [`compare-synthetic`](docs/results.md) (`aaa`) |" in rows[
-        "MTPP, main job (`make run`)"
-    ]
+    assert (
+        "| 2.50 | 0.50 | 1.80 | 6.00 | 99 | [`compare-synthetic`](docs/results.md) (`aaa`) |"
+        in rows["MTPP, main job (`make run`)"]
+    )
     assert "| 2.10 | 0.20 | 1.40 | 5.50 | 99 |" in rows["Trajectron++, trained on the main job's samples"]
-    assert "| 1.90 | 0.30 | 1.50 | 4.40 | 77 | [`crossval`](docs/results.md) (`bbb`) |" in rows[
-        "MTPP, `experiment=real` (seed 0)"
-    ]
+    assert (
+        "| 1.90 | 0.30 | 1.50 | 4.40 | 77 | [`crossval`](docs/results.md) (`bbb`) |"
+        in rows["MTPP, `experiment=real` (seed 0)"]
+    )
     seeds = rows["MTPP, `experiment=real`, mean of 2 seeds"]
     assert "| – | 0.30 | 1.50 | 4.55 | – | [`crossval-seeds`](docs/results.md) (`bbb, ccc`) |" in seeds
     assert "| 3.20 | 0.40 | 2.40 | 7.70 | 88 |" in rows["Trajectron++, trained on the real scenes"]
