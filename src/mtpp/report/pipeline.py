@@ -1,17 +1,26 @@
 """The steps of `make results` (`python -m mtpp.report.readme --run`): each one's name (its folder under
-outputs/results/), its command as a user types it, and `run_steps`, which runs them; mtpp.report.readme renders the
-README's blocks from what they wrote.
+outputs/results/), its command as a user types it, the steps and data it reads, and `run_steps`, which runs them and
+reuses a finished step whose inputs did not change (its record: mtpp.report.records), so the results can be made in
+parts; `plan` says what would run, `made_with` which code made them. mtpp.report.readme renders the README's blocks.
 """
 
 from __future__ import annotations
 
 import shlex
+import shutil
 import subprocess
 import sys
+import time
+import uuid
 from dataclasses import dataclass
+from datetime import datetime
 from pathlib import Path
 
 from mtpp.crossval import GROUPS
+from mtpp.errors import ConfigError
+from mtpp.fsutil import write_json_atomic
+from mtpp.report import records
+from mtpp.rundir import lock
 
 ROOT = Path("outputs/results")
 REAL = "../shared/data/nuscenes-mini-scenarionet"
@@ -24,6 +33,9 @@ class Step:
     name: str  # folder under ROOT
     argv: tuple[str, ...]  # the command, as a user types it (with {best} for the main job's best checkpoint)
     hydra: bool = True  # a Hydra app (its run folder is appended); plain CLIs name their outputs in argv
+    reads: tuple[str, ...] = ()  # the steps whose folders it reads ({best}: main's checkpoint)
+    data: tuple[str, ...] = ()  # the ScenarioNet dataroots it reads (the synthetic world is made by the code)
+    resumes: bool = False  # its tool finishes an interrupted run of the same inputs in its folder, keeping what it did
 
     def command(self) -> str:
         argv = [a.replace("{best}", f"{ROOT}/main/checkpoints/<best>.ckpt") for a in self.argv]
@@ -57,9 +69,10 @@ STEPS = (
         "realism",
         ("python", "-m", "mtpp.report.realism", "default", f"real={REAL}", "--json", f"{ROOT}/realism/realism.json"),
         hydra=False,
+        data=(REAL,),
     ),
     Step("main", ("python", "train.py", "experiment=quick")),
-    Step("eval-synthetic", ("python", "eval.py", "ckpt_path={best}", "data.max_eval_samples=3000")),
+    Step("eval-synthetic", ("python", "eval.py", "ckpt_path={best}", "data.max_eval_samples=3000"), reads=("main",)),
     Step("trajectron-synthetic", (*TPP, "train", "--run-dir", TPP_RUN, *TPP_TRAIN, "experiment=quick"), hydra=False),
     Step(
         "compare-synthetic",
@@ -71,17 +84,21 @@ STEPS = (
             f"predictions={{MTPP: {ROOT}/eval-synthetic/predictions.npz, Trajectron++: {TPP_RUN}/predictions.npz}}",
             BASELINES,
         ),
+        reads=("eval-synthetic", "trajectron-synthetic"),
     ),
-    Step("eval-real", ("python", "eval.py", "ckpt_path={best}", *REAL_DATA)),
+    Step("eval-real", ("python", "eval.py", "ckpt_path={best}", *REAL_DATA), reads=("main",), data=(REAL,)),
     Step(
         "trajectron-real",
         (*TPP, "predict", "--run-dir", TPP_RUN, "--out", f"{ROOT}/trajectron-real/predictions.npz", *REAL_DATA),
         hydra=False,
+        reads=("trajectron-synthetic",),
+        data=(REAL,),
     ),
     Step(
         "trajectron-real-loso",
         (*TPP, "crossval", "--run-dir", f"{ROOT}/trajectron-real-loso", *TPP_LOSO, *REAL_DATA),
         hydra=False,
+        data=(REAL,),
     ),
     Step(
         "compare-real",
@@ -95,14 +112,17 @@ STEPS = (
             f"Trajectron++-real-LOSO: {ROOT}/trajectron-real-loso/predictions.npz}}",
             BASELINES,
         ),
+        reads=("eval-real", "trajectron-real", "trajectron-real-loso"),
+        data=(REAL,),
     ),
 )
 
 
 def crossval_step(name: str, methods: tuple[str, ...], *extra: str) -> Step:
-    """`python -m mtpp.crossval` over the real scenes into ROOT/name (`extra`: train.py overrides of every fold)."""
+    """`python -m mtpp.crossval` over the real scenes into ROOT/name (`extra`: train.py overrides of every fold); an
+    interrupted one resumes: mtpp.crossval keeps the finished folds (their stored config is checked)."""
     argv = ("python", "-m", "mtpp.crossval", "--dataroot", REAL, "--out", f"{ROOT}/{name}", "--methods", *methods)
-    return Step(name, argv + (("--extra", *extra) if extra else ()), hydra=False)
+    return Step(name, argv + (("--extra", *extra) if extra else ()), hydra=False, data=(REAL,), resumes=True)
 
 
 # Real traffic: leave-one-scene-out over the real scenes, the recipe, its variants and the paper's defaults (the
@@ -132,6 +152,8 @@ TABLES = Step(
         f"{ROOT}/tables",
     ),
     hydra=False,
+    reads=("compare-synthetic",),
+    resumes=True,  # --run-missing trains only the jobs that have no finished run (metrics.json) yet
 )
 TPP_STEPS = {
     "synthetic": ("trajectron-synthetic",),
@@ -154,13 +176,186 @@ def best_checkpoint(run: Path) -> Path:
     return found[-1]
 
 
-def run_steps(steps: tuple[Step, ...]) -> None:
+def record(name: str) -> dict | None:
+    """The record of step `name` (`ROOT/<name>/.step.json`: written when it succeeded), or None."""
+    return records.read(ROOT / name / records.RECORD)
+
+
+def inputs(step: Step, code: str) -> dict:
+    """What a step's results depend on: its command, the code (`code`: records.code_digest) and packages, the data
+    it reads and the runs of the steps it reads (their records' run ids: an upstream run again is a new input)."""
+    return {
+        "argv": list(step.argv),
+        "hydra": step.hydra,
+        "code": code,
+        "packages": records.packages(),
+        "data": {root: records.data_digest(root) for root in step.data},
+        "reads": {name: (record(name) or {}).get("run") for name in step.reads},
+    }
+
+
+def _changed(rec: dict, now: dict) -> str | None:
+    """Why the finished record `rec` does not match the inputs `now` (None if it does)."""
+    old = rec.get("inputs") or {}
+    if (old.get("argv"), old.get("hydra")) != (now["argv"], now["hydra"]):
+        return "its command changed"
+    if old.get("code") != now["code"]:
+        return f"the code changed (it was made at commit {(rec.get('code') or {}).get('commit', 'unknown')})"
+    if old.get("packages") != now["packages"]:
+        return f"the packages changed (it was made with {old.get('packages')})"
+    for root, digest in now["data"].items():
+        if (old.get("data") or {}).get(root) != digest:
+            return f"the data in {root} changed"
+    for name, run in now["reads"].items():
+        if run is None:
+            return f"its upstream step {name} has no record"
+        if (old.get("reads") or {}).get(name) != run:
+            return f"its upstream step {name} was made again since"
+    if (old.get("data"), old.get("reads")) != (now["data"], now["reads"]):
+        return "the data or steps it reads changed"
+    return None
+
+
+@dataclass(frozen=True)
+class Decision:
+    """What `run_steps` does with a step: reuse its finished folder, or run it (`resume`: in its folder as left)."""
+
+    step: Step
+    run: bool
+    reason: str
+    resume: bool = False
+
+
+def decide(step: Step, code: str, rerun: set[str], fresh: bool = False) -> Decision:
+    """Reuse `step` if its record matches its inputs; else run it afresh, or resume it where it was interrupted with
+    the same inputs and its tool resumes (`step.resumes`). `rerun`: the steps run before it in this pass."""
+    folder = ROOT / step.name
+    if fresh:
+        return Decision(step, True, "fresh: every step runs again")
+    if up := next((name for name in step.reads if name in rerun), None):
+        return Decision(step, True, f"its upstream step {up} is made again first")
+    now = inputs(step, code)
+    rec = records.read(folder / records.RECORD)
+    if rec is not None:
+        why = _changed(rec, now)
+        if why is not None:
+            return Decision(step, True, why)
+        made = f"made {rec.get('ended')} at commit {(rec.get('code') or {}).get('commit', 'unknown')}"
+        return Decision(step, False, f"reused ({made}): same command, code, packages, data and upstream runs")
+    if not folder.exists():
+        return Decision(step, True, "not run yet")
+    started = records.read(folder / records.STARTED)
+    if step.resumes and started is not None and started.get("digest") == records.digest(now):
+        return Decision(step, True, "interrupted; resumed with the same inputs (its tool keeps what it finished)", True)
+    return Decision(step, True, "interrupted (its folder has no record)")
+
+
+def _check_order(steps: tuple[Step, ...]) -> None:
+    names = [st.name for st in steps]
+    for i, st in enumerate(steps):
+        for name in st.reads:
+            if name in names[i + 1 :]:
+                raise SystemExit(f"mtpp: error: step {st.name!r} reads step {name!r}, which comes after it")
+
+
+def plan(steps: tuple[Step, ...], fresh: bool = False) -> list[Decision]:
+    """What `run_steps(steps, fresh)` would do with each step, and why; runs and writes nothing."""
+    _check_order(steps)
+    code, rerun, out = records.code_digest(), set(), []
     for step in steps:
-        argv = [sys.executable if a == "python" else a for a in step.argv]
-        if any("{best}" in a for a in argv):
-            argv = [a.replace("{best}", str(best_checkpoint(ROOT / "main"))) for a in argv]
-        if step.hydra:
-            argv.append(f"hydra.run.dir={ROOT / step.name}")
-        print("+", step.command(), flush=True)
-        if subprocess.run(argv).returncode != 0:
-            raise SystemExit(f"mtpp: error: step {step.name!r} failed: {step.command()}")
+        out.append(decide(step, code, rerun, fresh))
+        if out[-1].run:
+            rerun.add(step.name)
+    return out
+
+
+def print_plan(steps: tuple[Step, ...], fresh: bool = False) -> None:
+    """One line per step: `reuse NAME: why` or `run NAME: why`."""
+    for d in plan(steps, fresh):
+        print(f"{'run' if d.run else 'reuse'} {d.step.name}: {d.reason}", flush=True)
+
+
+def run_steps(steps: tuple[Step, ...], fresh: bool = False) -> None:
+    """Run `steps` in order into ROOT, reusing each one whose record matches its inputs (`decide`; fresh: none). A
+    step that runs has its folder removed first (unless it resumes); its record is written when it succeeds, so a
+    failed or interrupted step has none. A failure is one line naming the step."""
+    _check_order(steps)
+    ROOT.mkdir(parents=True, exist_ok=True)
+    try:
+        lock(ROOT)  # one `make results` at a time: another would remove this one's folders
+    except ConfigError as e:
+        raise SystemExit(f"mtpp: error: {e}") from None
+    rerun: set[str] = set()
+    for step in steps:
+        code = records.code_digest()
+        d = decide(step, code, rerun, fresh)
+        print(f"{'run' if d.run else 'reuse'} {step.name}: {d.reason}", flush=True)
+        if d.run:
+            rerun.add(step.name)
+            _run(d, code)
+
+
+def _run(d: Decision, code: str) -> None:
+    step, folder = d.step, ROOT / d.step.name
+    if folder.exists() and not d.resume:
+        print(f"removing {folder}", flush=True)
+        shutil.rmtree(folder)
+    now = inputs(step, code)
+    started, t0 = datetime.now().astimezone().isoformat(timespec="seconds"), time.monotonic()
+    write_json_atomic(folder / records.STARTED, {"digest": records.digest(now), "started": started})
+    argv = [sys.executable if a == "python" else a for a in step.argv]
+    if any("{best}" in a for a in argv):
+        argv = [a.replace("{best}", str(best_checkpoint(ROOT / "main"))) for a in argv]
+    if step.hydra:
+        argv.append(f"hydra.run.dir={folder}")
+    print("+", step.command(), flush=True)
+    rc = subprocess.run(argv).returncode
+    if rc != 0:
+        raise SystemExit(
+            f"mtpp: error: step {step.name!r} failed (exit code {rc}; no record, so it runs again): {step.command()}"
+        )
+    if records.code_digest() != code:
+        raise SystemExit(
+            f"mtpp: error: step {step.name!r}: the code changed while it ran (no record, so it runs again)"
+        )
+    commit, head = records.head_code()
+    rec = {
+        "step": step.name,
+        "run": uuid.uuid4().hex,  # what the steps that read this one record as their input
+        "digest": records.digest(now),
+        "inputs": now,
+        "command": argv,
+        "code": {"commit": commit, "digest": code, "dirty": code != head},
+        "started": started,
+        "ended": datetime.now().astimezone().isoformat(timespec="seconds"),
+        "seconds": round(time.monotonic() - t0, 1),
+        "resumed": d.resume,  # seconds: this part only
+    }
+    write_json_atomic(folder / records.RECORD, rec)
+    (folder / records.STARTED).unlink(missing_ok=True)
+
+
+@dataclass(frozen=True)
+class Made:
+    """The code a set of finished steps was made with (for the README's stamps)."""
+
+    commits: tuple[str, ...]  # the commits their records name, each once
+    head: str  # HEAD's short commit
+    current: bool  # every step has a record made with the code of HEAD's tree (CODE's content: docs do not count)
+    missing: tuple[str, ...]  # the steps without a record
+
+    @property
+    def commit(self) -> str:
+        """The commit to name: HEAD where every step was made with HEAD's code, else the records' commits."""
+        return self.head if self.current else ", ".join(self.commits) or "unknown"
+
+
+def made_with(steps: tuple[Step, ...]) -> Made:
+    """The commits and code the records of `steps` name, against HEAD's."""
+    head, head_digest = records.head_code()
+    recs = {st.name: record(st.name) for st in steps}
+    done = [r for r in recs.values() if r is not None]
+    missing = tuple(name for name, r in recs.items() if r is None)
+    digests = {(r.get("code") or {}).get("digest") for r in done}
+    commits = tuple(sorted({(r.get("code") or {}).get("commit", "unknown") for r in done}))
+    return Made(commits, head, not missing and head_digest is not None and digests == {head_digest}, missing)
