@@ -32,9 +32,10 @@ install-trajectron: $(STAMP)
 run: $(STAMP)
 	$(BIN)/python train.py experiment=quick $(ARGS)
 
-# Every results table of the README, regenerated from runs of this commit (about 5.5 h on a 2-core machine: MTPP ~25 min, Trajectron++ to its plateau <= 90 min + ~15 min of real folds, the cross-validations ~3 h (10 pre-trainings, 38 methods x 5 folds), Tables 1-5 ~15 min).
+# Every results table of the README, from runs of this code (about 5.5 h on a 2-core machine: MTPP ~25 min, Trajectron++ to its plateau <= 90 min + ~15 min of real folds, the cross-validations ~3 h (10 pre-trainings, 38 methods x 5 folds), Tables 1-5 ~15 min).
+# It resumes: a step that finished (its outputs/results/<step>/.step.json) is reused unless its command, the code (src/, conf/, train.py, eval.py, pyproject.toml: not the docs), the packages, the data or a step it reads changed; so it can run in parts, on several days. FRESH=1: every step again.
 results: $(STAMP)
-	$(BIN)/python -m mtpp.report.readme --run --tables $(ARGS)
+	$(BIN)/python -m mtpp.report.readme --run --tables $(if $(FRESH),--fresh) $(ARGS)
 
 # Lint (ruff, configured in pyproject.toml), as CI runs it.
 lint: $(STAMP)

@@ -233,7 +233,7 @@ def decide(step: Step, code: str, rerun: set[str], fresh: bool = False) -> Decis
     if fresh:
         return Decision(step, True, "fresh: every step runs again")
     if up := next((name for name in step.reads if name in rerun), None):
-        return Decision(step, True, f"its upstream step {up} is made again first")
+        return Decision(step, True, f"its upstream step {up} runs before it")
     now = inputs(step, code)
     rec = records.read(folder / records.RECORD)
     if rec is not None:
