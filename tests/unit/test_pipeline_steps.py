@@ -29,11 +29,11 @@ if fail.exists():
 
 @pytest.fixture
 def root(tmp_path, monkeypatch):
-    """ROOT in tmp_path, and a code digest the test sets (`code["digest"]`), HEAD's being "d1" at commit c1."""
-    code = {"digest": "d1"}
+    """ROOT in tmp_path, and the code digest and HEAD (commit, its code digest) the test sets."""
+    code = {"digest": "d1", "head": ("c1", "d1")}
     monkeypatch.setattr(pipeline, "ROOT", tmp_path / "results")
     monkeypatch.setattr(records, "code_digest", lambda repo=None: code["digest"])
-    monkeypatch.setattr(records, "head_code", lambda repo=None: ("c1", "d1"))
+    monkeypatch.setattr(records, "head_code", lambda repo=None: code["head"])
     return tmp_path, code
 
 
@@ -145,7 +145,7 @@ def test_code_change_reruns_and_made_with_names_one_commit(root):
     tmp, code = root
     steps = (fake(tmp, "a"), fake(tmp, "b", reads=("a",)))
     pipeline.run_steps(steps)
-    assert pipeline.made_with(steps) == pipeline.Made(("c1",), "c1", True, ())
+    assert pipeline.made_with(steps) == pipeline.Made(("c1",), "c1", True, False, ())
     code["digest"] = "d2"  # an uncommitted change of the code
     assert [d.reason for d in pipeline.plan(steps)] == [
         "the code changed (it was made at commit c1)",
@@ -154,9 +154,19 @@ def test_code_change_reruns_and_made_with_names_one_commit(root):
     pipeline.run_steps(steps[:1])
     assert (runs(tmp, "a"), runs(tmp, "b")) == (2, 1)
     made = pipeline.made_with(steps)
-    assert made == pipeline.Made(("c1",), "c1", False, ()) and made.commit == "c1"
+    assert made == pipeline.Made(("c1",), "c1", False, True, ()) and made.commit == "c1"
     assert pipeline.record("a")["code"] == {"commit": "c1", "digest": "d2", "dirty": True}
     assert pipeline.made_with((*steps, fake(tmp, "c"))).missing == ("c",)
+
+
+def test_docs_only_commit_reuses_and_names_head(root):
+    tmp, code = root
+    steps = (fake(tmp, "a"), fake(tmp, "b", reads=("a",)))
+    pipeline.run_steps(steps)
+    code["head"] = ("c2", "d1")  # a commit that changed no code: the steps stand, made with HEAD's code
+    assert [d.run for d in pipeline.plan(steps)] == [False, False]
+    made = pipeline.made_with(steps)
+    assert made == pipeline.Made(("c1",), "c2", True, False, ()) and made.commit == "c2"
 
 
 def test_fresh_reruns_everything(root):

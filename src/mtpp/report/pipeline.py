@@ -342,6 +342,7 @@ class Made:
     commits: tuple[str, ...]  # the commits their records name, each once
     head: str  # HEAD's short commit
     current: bool  # every step has a record made with the code of HEAD's tree (CODE's content: docs do not count)
+    dirty: bool  # some step was made with uncommitted code (its record's commit is not all of its code)
     missing: tuple[str, ...]  # the steps without a record
 
     @property
@@ -358,4 +359,5 @@ def made_with(steps: tuple[Step, ...]) -> Made:
     missing = tuple(name for name, r in recs.items() if r is None)
     digests = {(r.get("code") or {}).get("digest") for r in done}
     commits = tuple(sorted({(r.get("code") or {}).get("commit", "unknown") for r in done}))
-    return Made(commits, head, not missing and head_digest is not None and digests == {head_digest}, missing)
+    current = not missing and head_digest is not None and digests == {head_digest}
+    return Made(commits, head, current, any((r.get("code") or {}).get("dirty") for r in done), missing)
