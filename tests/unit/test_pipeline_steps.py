@@ -62,7 +62,11 @@ def test_finished_step_is_reused(root, capsys):
     pipeline.run_steps((step,))
     assert runs(tmp, "a") == 1
     out = capsys.readouterr().out.splitlines()
-    assert out[-1].startswith("reuse a: reused (made ") and "at commit c1" in out[-1]
+    assert re.fullmatch(
+        r"reuse a: made \S+ at commit c1, with the same command, code, packages, data and upstream "
+        r"runs",
+        out[-1],
+    )
     rec = pipeline.record("a")
     assert rec["step"] == "a" and rec["code"] == {"commit": "c1", "digest": "d1", "dirty": False}
     assert rec["inputs"]["argv"] == list(step.argv) and rec["seconds"] >= 0 and rec["resumed"] is False

@@ -241,7 +241,7 @@ def decide(step: Step, code: str, rerun: set[str], fresh: bool = False) -> Decis
         if why is not None:
             return Decision(step, True, why)
         made = f"made {rec.get('ended')} at commit {(rec.get('code') or {}).get('commit', 'unknown')}"
-        return Decision(step, False, f"reused ({made}): same command, code, packages, data and upstream runs")
+        return Decision(step, False, f"{made}, with the same command, code, packages, data and upstream runs")
     if not folder.exists():
         return Decision(step, True, "not run yet")
     started = records.read(folder / records.STARTED)
