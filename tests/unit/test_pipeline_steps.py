@@ -4,6 +4,7 @@ command, the code, the data, the runs of the steps it reads) changed; a failed o
 from __future__ import annotations
 
 import re
+import shutil
 import subprocess
 
 import pytest
@@ -202,6 +203,7 @@ def test_step_before_its_upstream_is_an_error(root):
         pipeline.plan((fake(tmp, "b", reads=("a",)), fake(tmp, "a")))
 
 
+@pytest.mark.skipif(shutil.which("git") is None, reason="needs git")
 def test_code_digest_ignores_docs(tmp_path):
     def git(*args):
         subprocess.run(["git", "-C", str(tmp_path), "-c", "user.name=t", "-c", "user.email=t@t", *args], check=True)
