@@ -14,7 +14,6 @@ import argparse
 import json
 import os
 import re
-import shutil
 from pathlib import Path
 
 from mtpp.crossval import GROUPS, LABELS
@@ -28,6 +27,8 @@ from mtpp.report.pipeline import (
     STEPS,
     TABLES,
     TPP_STEPS,
+    made_with,
+    print_plan,
     run_steps,
 )
 from mtpp.report.realism import table as realism_table
@@ -51,6 +52,9 @@ def _stamp(meta: dict, commands: list[str], choices: bool = True) -> str:
         else ""
     )
     cmds = "\n".join(commands)
+    made = made_with(STEPS)  # the step records: was every step made with the code of HEAD's tree?
+    if made.current and made.head != commit:  # e.g. a docs-only commit since: the blocks name one commit
+        commit = f"{commit}, whose code (src/, conf/) is that of `{made.head}`"
     # a `text` fence: these are make results' own steps (tests/docs/test_docs_commands.py runs the ```bash blocks)
     return f"Made by `make results` at commit `{commit}`{dirty}{how}. The steps:\n\n```text\n{cmds}\n```\n"
 
@@ -321,8 +325,13 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument(
         "--run",
         action="store_true",
-        help=f"delete {ROOT}, then run every step (on 2 cores: MTPP "
-        f"~25 min, Trajectron++ to a plateau within 90 min + ~15 min of real-scene folds, cross-validations ~3 h)",
+        help=f"run the steps into {ROOT}, reusing each finished one whose command, code, packages, data and upstream "
+        f"steps are unchanged (pipeline.run_steps); all of them on 2 cores: MTPP ~25 min, Trajectron++ to a plateau "
+        f"within 90 min + ~15 min of real-scene folds, cross-validations ~3 h",
+    )
+    p.add_argument("--fresh", action="store_true", help="with --run: rerun every step, reusing none")
+    p.add_argument(
+        "--dry-run", action="store_true", help="print which steps --run would reuse or run, and why; run nothing"
     )
     p.add_argument(
         "--tables", action="store_true", help="with --run: also the paper's Tables 1, 2 and 5 (4 runs, ~10 min more)"
@@ -338,20 +347,21 @@ def main(argv: list[str] | None = None) -> None:
         nargs="+",
         choices=list(ONLY),
         help="rewrite these blocks only, from their runs alone (the other blocks stay as they are); with --run, "
-        "run (afresh) only their steps (the cross-validations ~3 h, the realism report ~1 min)",
+        "run only their steps (reused where unchanged) (the cross-validations ~3 h, the realism report ~1 min)",
     )
     args = p.parse_args(argv)
+    named = {st.name: st for st in STEPS}
+    if args.only:  # their steps only, each once
+        steps = tuple(dict.fromkeys(named[n] for b in args.only for n in BLOCK_STEPS[b]))
+    else:
+        steps = STEPS + ((TABLES,) if args.tables else ())
+    if args.dry_run:
+        print_plan(steps, fresh=args.fresh)
+        return
+    if args.fresh and not args.run:
+        raise SystemExit("mtpp: error: --fresh reruns steps: give it with --run")
     if args.run:
-        named = {st.name: st for st in STEPS}
-        if args.only:  # their steps only, each once
-            steps = tuple(dict.fromkeys(named[n] for b in args.only for n in BLOCK_STEPS[b]))
-        else:
-            steps = STEPS + ((TABLES,) if args.tables else ())
-        for folder in [ROOT / st.name for st in steps] if args.only else [ROOT]:
-            if folder.exists():
-                print(f"removing the previous results in {folder}")
-                shutil.rmtree(folder)
-        run_steps(steps)
+        run_steps(steps, fresh=args.fresh)
     if args.headline:
         new = {}
     elif args.only:
