@@ -166,15 +166,20 @@ def test_agents_relative_to_lanes(nusc, lanes):
 
 
 def test_turn_ratio_follows_config():
+    """The planned turns per straight crossing follow turn_ratio where a junction offers both; junctions without a
+    straight movement (T junctions) add turns to both ratios alike, so the measured ratios differ as the planned."""
     town = build_town("boston-seaport", CANVAS["boston-seaport"], np.random.default_rng(3), nx=4, ny=3)
+    measured = {}
     for ratio in (1 / 6, 0.5):
         turns = straights = 0
-        for seed in range(2):
+        for seed in range(6):
             sim = simulate_scene(
                 town, np.random.default_rng(seed), num_keyframes=20, behaviour=Behaviour(density=20.0, turn_ratio=ratio)
             )
             turns, straights = turns + sim.turns, straights + sim.straights
-        assert abs(turns / straights - ratio) < 0.25 * ratio
+        measured[ratio] = turns / straights
+        assert ratio <= measured[ratio] < ratio + 0.08  # forced turns only add
+    assert abs(measured[0.5] - measured[1 / 6] - (0.5 - 1 / 6)) < 0.1 * (0.5 - 1 / 6)
 
 
 def _hashes(root: Path) -> dict:
@@ -232,9 +237,14 @@ def test_block_length_sets_the_street_grid():
 
 
 def test_new_knobs_at_their_defaults_keep_the_world_key(tmp_path):
+    """A knob added after generator version 2, set to its version-2 value, stays out of the key: the v2 world (the
+    folder name it had at commit f1aab31, before the fast-traffic calibration) is found again by those values."""
     from mtpp.world import world_folder
 
-    base = world_folder(tmp_path, scenes=2)
-    assert world_folder(tmp_path, scenes=2, block=[115.0, 165.0], ego_driving=0.0) == base
-    assert world_folder(tmp_path, scenes=2, ego_driving=0.5) != base
-    assert world_folder(tmp_path, scenes=2, block=(150.0, 200.0)) != base
+    v2 = {"block": [115.0, 165.0], "curve_accel": 1.8, "turn_accel": 1.8, "approach_decel": 1.5}
+    base = world_folder(tmp_path, scenes=2, **v2)
+    assert base.name == "world-4a1a40fc7a" and world_folder(tmp_path, **v2).name == "world-67e08cd1ad"
+    assert world_folder(tmp_path, scenes=2, **v2, ego_driving=0.0, arterial_green=0.5, side_speed=1.0) == base
+    assert world_folder(tmp_path, scenes=2) != base  # today's defaults are another world
+    assert world_folder(tmp_path, scenes=2, **v2, ego_driving=0.5) != base
+    assert world_folder(tmp_path, scenes=2, **{**v2, "block": (150.0, 200.0)}) != base

@@ -84,6 +84,12 @@ BOUNDS = {
     "lane_distance_p50": (0.5, 2.0),
     "cv_fde6": (0.7, 1.4),
     "speed_p90": (0.7, 1.4),  # not in the issue's list: the fast tail decides the fast-road scenes
+    # per speed band (issue "Real traffic, round 2"): what a network learns to extend a history into
+    "brake_share_slow": (0.7, 1.4),
+    "brake_share_fast": (0.7, 1.4),
+    "turn_share_slow": (0.7, 1.4),
+    "cv_along6_fast": (0.7, 1.4),
+    "cv_fde6_fast": (0.7, 1.4),
 }
 
 

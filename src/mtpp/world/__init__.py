@@ -113,7 +113,7 @@ GENERATOR_DEFAULTS = {
     "missing_connectors": 0.05,
     "maps": ("boston-seaport", "singapore-onenorth"),
     "grid": (5, 4),
-    "block": (115.0, 165.0),
+    "block": (160.0, 260.0),  # m: longer blocks than generator v2's (115, 165), where fast cars braked too often
     "version": "v1.0-trainval",
 }
 
@@ -199,7 +199,15 @@ def generate_world(out_dir: str | os.PathLike, **params) -> dict:
 
 # parameters added after generator version 2 whose defaults give that version's worlds bit for bit: they enter a
 # world's key only when set to something else, so the existing worlds (and the caches built on them) keep their keys
-KEY_IF_SET = {"block": (115.0, 165.0), "ego_driving": 0.0}
+KEY_IF_SET = {
+    "block": (115.0, 165.0),
+    "ego_driving": 0.0,
+    "arterial_green": 0.5,
+    "side_speed": 1.0,
+    "curve_accel": 1.8,
+    "turn_accel": 1.8,
+    "approach_decel": 1.5,
+}
 
 
 def _params_key(params: dict) -> str:

@@ -14,14 +14,14 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
-from mtpp.world.roads import PARKING_WIDTH, WALKWAY_WIDTH, Town
+from mtpp.world.roads import LATERAL_ACCEL, MAX_SPEED, PARKING_WIDTH, WALKWAY_WIDTH, Town
 
 DT = 0.1  # s, simulation step
 STEPS_PER_KEYFRAME = 5  # 0.5 s keyframes
 ALL_RED = 3.0  # s, amber + all-red between signal phases
 STOP_DECEL = 3.5  # m/s^2, a vehicle stops for a red light if it can within this deceleration
 DRIFT_TAU = 4.0  # s, time constant of a driver's lateral wander
-APPROACH_DECEL = 1.5  # m/s^2, comfortable slowing before a slower (curved) path
+APPROACH_DECEL = 1.5  # m/s^2, the slowing before a slower (curved) path of generator-v2 worlds
 STILL_MPS = 0.2  # m/s, a box slower than this is standing (its annotation may stay fixed)
 SIZES = {"vehicle.car": (1.9, 4.6, 1.6), "vehicle.truck": (2.5, 7.2, 3.0), "vehicle.bus.rigid": (2.9, 11.0, 3.3)}
 
@@ -142,6 +142,14 @@ class Behaviour:
     parked_on_lane: float = 0.25  # share of them parked at the lane edge (1.5-2 m from the outer lane's centreline)
     pedestrians: float = 8.0  # mean number of pedestrians per scene
     ego_driving: float = 0.0  # share of scenes whose ego drives with the traffic (the others: it stands)
+    arterial_green: float = 0.5  # share of a signal's green time given to the phase with more incoming lanes
+    side_speed: float = 1.0  # drivers' desired speed on roads of one lane per direction, times their own
+    # the speed limits of curves, sqrt(a * R), at the lateral acceleration drivers accept there, and their slowing
+    # before one: calibrated on the fast band (> 8 m/s) of the real scenes, whose cars brake and turn less than
+    # the generator-v2 world's (roads.LATERAL_ACCEL everywhere and APPROACH_DECEL: braking 1.7x, CV FDE@6s 1.5x real)
+    curve_accel: float = 3.0  # m/s^2, on the curves of the roads
+    turn_accel: float = 1.5  # m/s^2, in junction turns (left, right), taken slower
+    approach_decel: float = 1.0  # m/s^2, the slowing before a curve or turn of lower speed limit
 
 
 def simulate_scene(
@@ -161,8 +169,19 @@ def simulate_scene(
     P_len = np.array([p.length for p in paths])
     P_geom = np.array([p.geom for p in paths])
     P_vlim = np.array([p.vlim for p in paths])
+    # the curvature limits sqrt(a * R), at the drivers' own a: turn_accel in junction turns, curve_accel elsewhere
+    P_turn = np.array([p.kind == "connector" and p.turn in ("left", "right") for p in paths])
+    accept = np.where(P_turn, bh.turn_accel, bh.curve_accel)
+    P_vlim = np.where(P_vlim < MAX_SPEED, np.minimum(P_vlim * np.sqrt(accept / LATERAL_ACCEL), MAX_SPEED), P_vlim)
     P_lane = np.array([p.kind == "lane" for p in paths])
     P_dst = np.array([p.dst for p in paths])
+    # desired-speed factor of a path: side_speed on roads of one lane per direction (a connector: its target's)
+    P_vf = np.array(
+        [
+            bh.side_speed if paths[p.dst if p.kind == "connector" else i].n_lanes == 1 else 1.0
+            for i, p in enumerate(paths)
+        ]
+    )
     P_cut = (
         np.array([{"left": 1.0, "right": -1.0}.get(p.turn, 0.0) if p.kind == "connector" else 0.0 for p in paths])
         * bh.corner_cut
@@ -178,6 +197,14 @@ def simulate_scene(
             sibs.setdefault((p.road, p.direction), []).append(i)
     nJ = len(town.junctions)
     cyc_g = rng.uniform(18.0, 30.0, (nJ, 2))
+    if bh.arterial_green != 0.5:  # the phase with more incoming lanes (the arterial) gets this share of the green
+        lanes_in = np.zeros((nJ, 2))
+        np.add.at(lanes_in, (P_lightJ[P_lightJ >= 0], P_phase[P_lightJ >= 0]), 1.0)
+        major = np.argmax(lanes_in, axis=1)
+        split = np.where(lanes_in[:, 0] == lanes_in[:, 1], 0.5, bh.arterial_green)
+        total = cyc_g.sum(1)
+        cyc_g[np.arange(nJ), major] = total * split
+        cyc_g[np.arange(nJ), 1 - major] = total * (1 - split)
     cyc_off = rng.uniform(0.0, 100.0, nJ)
     p_turn = turn_ratio / (1.0 + turn_ratio)
     counts = {"turn": 0, "straight": 0}
@@ -287,9 +314,9 @@ def simulate_scene(
         upd = red & (sg < gap)
         gap[upd], vl[upd] = sg[upd], 0.0
         # IDM with a desired speed capped by the path's and the next path's curvature limits
-        v0e = np.minimum(fleet.v0[A], P_vlim[pa])
+        v0e = np.minimum(fleet.v0[A] * P_vf[pa], P_vlim[pa])
         nlim = np.where(nx >= 0, P_vlim[np.maximum(nx, 0)], np.inf)
-        v0e = np.maximum(np.minimum(v0e, np.sqrt(nlim**2 + 2 * APPROACH_DECEL * np.maximum(dist, 0))), 0.5)
+        v0e = np.maximum(np.minimum(v0e, np.sqrt(nlim**2 + 2 * bh.approach_decel * np.maximum(dist, 0))), 0.5)
         T, amax, b = fleet.T[A], fleet.amax[A], fleet.b[A]
         s_star = 2.0 + np.maximum(0.0, va * T + va * (va - vl) / (2 * np.sqrt(amax * b)))
         acc = amax * (1 - (va / v0e) ** 4 - (s_star / np.maximum(gap, 0.2)) ** 2)
