@@ -24,6 +24,12 @@ methods:
       - model.lr=5.0e-4
       - model.freeze=[]
       - data.scale=null
+  ridge:  # the offsets corrected by ridge regression (heading frame, per step and band), not only shrunk
+    label: recipe with a ridge-regression correction of the offsets
+    overrides:
+      - experiment=real
+      - model.offset_scale=false
+      - model.offset_ridge=true
   # ablations: the recipe with one or two things changed
   pretrained-only:  # the pre-trained weights as they are (0 fine-tuning epochs)
     label: recipe without fine-tuning (synthetic only)
@@ -160,7 +166,7 @@ methods:
 groups:
   default: [recipe, paper]  # `--methods` when none are named
   # the README's main cross-validation table (make results, seed 0): the recipe, its variants, the paper's defaults
-  crossval: [recipe, ls-factors, classifier-only, pretrained-only, paper]
+  crossval: [recipe, ridge, ls-factors, classifier-only, pretrained-only, paper]
   # the same folds with training seeds 1-4 (pre-training and fine-tuning): how much of the difference between the
   # recipe, its one band of least-squares factors, the lane classifier alone and their pre-trained weights is luck
   seeds: [recipe, ls-factors, classifier-only, pretrained-only]

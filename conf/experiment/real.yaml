@@ -43,6 +43,7 @@ callbacks:
   offset_scale_fit:            # the offsets' factors: least squares on the training split before epoch 1, then fixed,
     _target_: mtpp.callbacks.FitOffsetScale   # each shrunk by the multiplier a leave-one-training-scene-out picks
     shrink: [0.0, 0.25, 0.5, 0.75, 1.0]
+    lambdas: [0.1, 1.0, 10.0, 100.0, 1000.0, 10000.0, 100000.0]  # model.offset_ridge instead: ridge strengths
 trainer:
   max_epochs: 20
 test: false                    # no test split here; `python -m mtpp.crossval` tests on held-out scenes

@@ -20,7 +20,7 @@ import numpy as np
 import torch
 
 from mtpp.errors import ConfigError, MTPPError, NonFiniteLossError
-from mtpp.models.residual import fit_offset_scale
+from mtpp.models.residual import fit_offset_ridge, fit_offset_scale
 
 log = logging.getLogger(__name__)
 
@@ -117,11 +117,15 @@ class FitOffsetScale(L.Callback):
     on (a band with fewer than two training scenes takes the choice made on all bands pooled).
     None keeps the least-squares factors as they are. A run resumed from its own checkpoint keeps the factors it
     saved; a run of 0 epochs (the starting weights as they are) and a model without factors are left alone.
+
+    model.offset_ridge instead: the head's linear correction (models.residual.OffsetRidge) is fitted by ridge
+    regression on the same samples, its strength per speed band chosen from `lambdas` by the same nested
+    leave-one-training-scene-out (`ridge_weights`), then kept fixed.
     experiment=real sets it as `callbacks.offset_scale_fit`; without it the optimiser fits the factors (at
     `model.offset_scale_lr`).
     """
 
-    def __init__(self, shrink: Sequence[float] | None = None) -> None:
+    def __init__(self, shrink: Sequence[float] | None = None, lambdas: Sequence[float] | None = None) -> None:
         if shrink is not None:
             if isinstance(shrink, (str, int, float)):
                 raise ConfigError(f"callbacks.offset_scale_fit.shrink={shrink!r}: a list of multipliers, or null")
@@ -132,9 +136,20 @@ class FitOffsetScale(L.Callback):
                     "at least one (or null: none)"
                 )
         self.shrink = shrink
+        if lambdas is not None:
+            if isinstance(lambdas, (str, int, float)) or not lambdas or any(float(v) <= 0 for v in lambdas):
+                raise ConfigError(
+                    f"callbacks.offset_scale_fit.lambdas={lambdas!r}: ridge strengths > 0, at least one (or null)"
+                )
+            lambdas = sorted({float(v) for v in lambdas})
+        self.lambdas = lambdas
 
     def on_fit_start(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
-        scale = getattr(getattr(getattr(pl_module, "net", None), "residual", None), "offset_scale", None)
+        head = getattr(getattr(pl_module, "net", None), "residual", None)
+        if getattr(head, "offset_ridge", None) is not None and trainer.max_epochs:
+            self._fit_ridge(trainer, pl_module, head.offset_ridge)
+            return
+        scale = getattr(head, "offset_scale", None)
         if scale is None or not trainer.max_epochs:
             return
         if not trainer.ckpt_path:  # a resumed run has its factors from its checkpoint: no refit
@@ -150,3 +165,22 @@ class FitOffsetScale(L.Callback):
             log.info("offset_scale: factors per band and step %s", [[round(float(f), 3) for f in r] for r in factor])
         # fixed, resumed or not: no gradient reaches them, so the optimiser (set up before this hook) leaves them
         scale.factor.requires_grad_(False)
+
+    def _fit_ridge(self, trainer: L.Trainer, pl_module: L.LightningModule, ridge) -> None:
+        if self.lambdas is None:
+            raise ConfigError(
+                "callbacks.offset_scale_fit.lambdas: model.offset_ridge needs ridge strengths to choose from"
+            )
+        if not trainer.ckpt_path:  # a resumed run has its weights from its checkpoint: no refit
+            scenes = torch.from_numpy(np.array(self._datamodule(trainer).cache.arrays["scene"], dtype=np.int64))
+            weight = fit_offset_ridge(pl_module, trainer.datamodule.eval_dataloader("train"), scenes, self.lambdas)
+            with torch.no_grad():
+                ridge.weight.copy_(weight)
+        ridge.weight.requires_grad_(False)
+
+    @staticmethod
+    def _datamodule(trainer: L.Trainer):
+        dm = trainer.datamodule
+        if dm is None or not hasattr(dm, "eval_dataloader") or getattr(dm, "cache", None) is None:
+            raise MTPPError("callbacks.offset_scale_fit: fits on the training split of an MTPPDataModule; none is here")
+        return dm

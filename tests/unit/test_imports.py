@@ -147,6 +147,9 @@ def test_data_imports_no_source_but_the_protocol():
 
 RESIDUAL_NAMES = (
     "OffsetScale",
+    "OffsetRidge",
+    "ridge_weights",
+    "fit_offset_ridge",
     "CVResidual",
     "least_squares_factors",
     "fit_offset_scale",

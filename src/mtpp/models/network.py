@@ -53,7 +53,8 @@ class NetConfig:
     offset_scale: bool = (
         False  # prior=cv: a learned factor per future step on the offsets (starts at 1, see models.residual)
     )
-    offset_bands: tuple[float, ...] = ()  # m/s; offset_scale: speed edges of bands with factors of their own
+    offset_bands: tuple[float, ...] = ()  # m/s; offset_scale/offset_ridge: speed edges of bands of their own
+    offset_ridge: bool = False  # prior=cv: a linear correction of the offsets per step and band (models.residual)
 
     def __post_init__(self) -> None:
         check_fields(self, "model.", SettingError)
@@ -121,7 +122,9 @@ class MTPPNet(nn.Module):
         """`MTPPNet(NetConfig(...))`, or keyword arguments naming NetConfig fields (`MTPPNet(map_encoder="map")`)."""
         super().__init__()
         c = replace(cfg or NetConfig(), **kwargs)
-        residual = CVResidual(c.prior, c.prior_gate, c.prior_power, c.offset_scale, c.offset_bands, c.future_steps)
+        residual = CVResidual(
+            c.prior, c.prior_gate, c.prior_power, c.offset_scale, c.offset_bands, c.future_steps, c.offset_ridge
+        )
         self.cfg = c
         self.map_kind, self.decoding, self.incremental = c.map_encoder, c.decoding, c.incremental
         self.future_steps, self.num_paths = c.future_steps, c.num_paths

@@ -1,6 +1,8 @@
 """The CV-residual head of MTPPNet (model.prior=cv): the decoder's outputs are offsets from the constant-velocity
-path, gated for slow agents, grown with the horizon and scaled per step and speed band; and the closed-form
-least-squares fit of those factors (callbacks.offset_scale_fit). prior=none (the paper) is the identity."""
+path, gated for slow agents, grown with the horizon and scaled per step and speed band (model.offset_scale) or
+corrected by a linear map per step and speed band in the agent's heading frame (model.offset_ridge); and the
+closed-form fits of either on real training scenes (callbacks.offset_scale_fit). prior=none (the paper) is the
+identity."""
 
 from __future__ import annotations
 
@@ -20,11 +22,11 @@ PRIOR = one_of("none", "cv")  # model.prior
 PRIOR_POWER = positive()  # model.prior_power
 # model keys of the head that belong to a fine-tuning, at their pre-training values: the offsets' per-step factors
 # (and their speed bands) start at 1 when it begins (a pre-training has none); models.module.FINETUNE_ONLY adds freeze
-FINETUNE_ONLY = {"offset_scale": False, "offset_bands": []}
+FINETUNE_ONLY = {"offset_scale": False, "offset_ridge": False, "offset_bands": []}
 FACTOR = "residual.offset_scale.factor"  # the factors' name in the network's state dict
 LEGACY_FACTOR = "offset_scale.factor"  # their name in checkpoints from before this head
 # network tensors a starting checkpoint (init_from) may lack: they start as the identity (a pre-training has none)
-STARTS_AT_IDENTITY = ("residual.offset_scale.",)
+STARTS_AT_IDENTITY = ("residual.offset_scale.", "residual.offset_ridge.")
 
 
 class OffsetScale(nn.Module):
@@ -48,30 +50,98 @@ class OffsetScale(nn.Module):
         return self.factor[self.band(speed)]
 
 
+def heading(step: torch.Tensor) -> torch.Tensor:
+    """(B, 2) unit vectors along the last input displacements `step` (B, 2); +x for a standing agent."""
+    norm = step.norm(dim=-1, keepdim=True)
+    return torch.where(norm > 1e-6, step / norm.clamp(min=1e-6), torch.tensor([1.0, 0.0], dtype=step.dtype))
+
+
+def to_heading(v: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+    """(..., 2) along- and cross-track parts of frame vectors v (B, ..., 2) for headings u (B, 2)."""
+    u = u.reshape(u.shape[0], *([1] * (v.dim() - 2)), 2)
+    return torch.stack([(v * u).sum(-1), u[..., 0] * v[..., 1] - u[..., 1] * v[..., 0]], dim=-1)
+
+
+def from_heading(h: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+    """(..., 2) frame vectors of along/cross parts h (B, ..., 2) for headings u (B, 2) (to_heading's inverse)."""
+    u = u.reshape(u.shape[0], *([1] * (h.dim() - 2)), 2)
+    ux, uy = u[..., 0], u[..., 1]
+    return torch.stack([h[..., 0] * ux - h[..., 1] * uy, h[..., 0] * uy + h[..., 1] * ux], dim=-1)
+
+
+class OffsetRidge(nn.Module):
+    """prior=cv, model.offset_ridge: the decoded offsets from CV, corrected by a linear map per speed band (`edges`,
+    m/s) and future step, in the agent's heading frame (along and across its last input displacement): the
+    corrected offset at step t is W_t [o_along, o_cross, level_t], with level_t = gate x ramp_t (a constant
+    offset that grows with the horizon and that a standing car lacks). W starts as [I | 0], the network as it
+    was; W = 0 is CV itself. Unlike offset_scale's factors it can correct the offsets (a bias along the track,
+    a mix of along and across), not only shrink them. Fitted in closed form by ridge regression on the real
+    training scenes (`ridge_weights`, callbacks.offset_scale_fit), never by the optimiser."""
+
+    FEATURES = 3  # o_along, o_cross, level
+
+    def __init__(self, steps: int, edges: tuple[float, ...] = ()) -> None:
+        super().__init__()
+        weight = torch.zeros(len(edges) + 1, steps, 2, self.FEATURES)  # (bands, T, 2, J)
+        weight[..., 0, 0] = weight[..., 1, 1] = 1.0
+        self.weight = nn.Parameter(weight)
+        self.register_buffer("edges", torch.tensor(edges, dtype=torch.float32), persistent=False)
+
+    def band(self, speed: torch.Tensor) -> torch.Tensor:
+        """(B,) long: the band of each speed (m/s); an edge belongs to the band above it."""
+        return torch.bucketize(speed, self.edges.to(speed.dtype), right=True)
+
+    @staticmethod
+    def regressors(offsets: torch.Tensor, u: torch.Tensor, level: torch.Tensor) -> torch.Tensor:
+        """(B, K, T, J): the regressors of frame offsets (B, K, T, 2), headings u (B, 2), levels (B, T)."""
+        along_cross = to_heading(offsets, u)  # (B, K, T, 2)
+        lvl = level[:, None, :, None].expand(-1, offsets.shape[1], -1, 1).to(offsets.dtype)
+        return torch.cat([along_cross, lvl], dim=-1)
+
+    def forward(self, offsets: torch.Tensor, u: torch.Tensor, level: torch.Tensor, speed: torch.Tensor):
+        """(B, K, T, 2) corrected frame offsets of `offsets` (B, K, T, 2), for headings u (B, 2), levels (B, T)
+        and speeds (B,) m/s."""
+        w = self.weight[self.band(speed)].to(offsets.dtype)  # (B, T, 2, J)
+        corrected = torch.einsum("btcj,bktj->bktc", w, self.regressors(offsets, u, level))
+        return from_heading(corrected, u)
+
+
 class CVResidual(nn.Module):
     """Between the decoder's space and positions. prior=cv: step t's position is the CV path's plus the decoded
     offset times ((t + 1) / T)^power (the ramp: short horizons, where CV is hard to beat, stay close to it; power
     2 is the way a constant acceleration departs from CV, a t^2 / 2), times the gate (a standing car stands) and,
     with offset_scale, the factors of the agent's speed band (`bands`: speed edges, m/s). prior=none: identity.
 
-    Args: prior (none | cv), gate (m per step, 0: off), power, offset_scale, bands, steps (T): NetConfig's
-    prior, prior_gate, prior_power, offset_scale, offset_bands, future_steps."""
+    Args: prior (none | cv), gate (m per step, 0: off), power, offset_scale, bands, steps (T), ridge: NetConfig's
+    prior, prior_gate, prior_power, offset_scale, offset_bands, future_steps, offset_ridge."""
 
     def __init__(
-        self, prior: str, gate: float, power: float, offset_scale: bool, bands: tuple[float, ...], steps: int
+        self,
+        prior: str,
+        gate: float,
+        power: float,
+        offset_scale: bool,
+        bands: tuple[float, ...],
+        steps: int,
+        ridge: bool = False,
     ) -> None:
         super().__init__()
         PRIOR.check("model.prior", prior, SettingError)
         PRIOR_POWER.check("model.prior_power", power, SettingError)
         if offset_scale and prior != "cv":
             raise ValueError("offset_scale scales the offsets from the CV path: it needs prior='cv'")
-        if bands and not offset_scale:
+        if ridge and (prior != "cv" or offset_scale):
+            raise ValueError(
+                "offset_ridge corrects the offsets from the CV path: it needs prior='cv', offset_scale=false"
+            )
+        if bands and not (offset_scale or ridge):
             raise ValueError("offset_bands are speed bands of the offsets' factors: they need offset_scale=true")
         if list(bands) != sorted(set(bands)) or any(e <= 0 for e in bands):
             raise ValueError(f"offset_bands must be increasing speeds > 0 (m/s), got {list(bands)}")
         self.prior, self.gate_step, self.steps = prior, gate, steps
         self.register_buffer("ramp", (torch.arange(1, steps + 1) / steps) ** power, persistent=False)  # (T,)
         self.offset_scale = OffsetScale(steps, tuple(bands)) if offset_scale else None
+        self.offset_ridge = OffsetRidge(steps, tuple(bands)) if ridge else None
 
     def init_output(self, layer: nn.Linear) -> None:
         """prior=cv: the decoder's output layer starts at zero, so a new network is exactly CV."""
@@ -88,7 +158,12 @@ class CVResidual(nn.Module):
         if self.offset_scale is not None:
             ramp = ramp * self.offset_scale(self.speed(features)).to(decoded.dtype)
         prior = self.cv_path(features)  # (B, T, 2)
-        return prior.unsqueeze(1) + decoded * (ramp * self.gate(features)[:, None])[:, None, :, None]
+        level = ramp * self.gate(features)[:, None]  # (B, T)
+        offsets = decoded * level[:, None, :, None]  # (B, K, T, 2)
+        if self.offset_ridge is not None:
+            u = heading(self.last_step(features))
+            offsets = self.offset_ridge(offsets, u, level, self.speed(features))
+        return prior.unsqueeze(1) + offsets
 
     def to_decoder_space(self, future: torch.Tensor, features: torch.Tensor) -> torch.Tensor:
         """(B, T, 2): the true future (B, T, 2) in the decoder's own output space (NAR teacher forcing): positions,
@@ -124,8 +199,9 @@ class CVResidual(nn.Module):
         return (self.last_step(features).norm(dim=-1) / self.gate_step).clamp(max=1.0)
 
     def band(self, features: torch.Tensor) -> torch.Tensor:
-        """(B,) long, offset_scale: each agent's speed band (the row of its factors)."""
-        return self.offset_scale.band(self.speed(features))
+        """(B,) long, offset_scale or offset_ridge: each agent's speed band (the row of its factors or weights)."""
+        head = self.offset_scale if self.offset_scale is not None else self.offset_ridge
+        return head.band(self.speed(features))
 
     def param_groups(self, params: Iterable[nn.Parameter], lr: float) -> list[dict]:
         """The optimiser's groups of the model's `params`: the trained ones but the factors, then the factors at
@@ -258,4 +334,93 @@ def least_squares_factors(
             continue
         own = _nested_multiplier(o, r, scene[band == k], grid)
         out[k] = out[k] * (own if own is not None else pooled_choice)
+    return out
+
+
+@torch.no_grad()
+def fit_offset_ridge(pl_module, loader, scenes: torch.Tensor | None, lambdas: Sequence[float]) -> torch.Tensor:
+    """(bands, T, 2, J) the weights of `pl_module`'s offset_ridge fitted on `loader`'s samples (`ridge_weights`,
+    on the labelled paths' offsets of the network as it is, W = [I | 0]); `scenes` (cache rows -> scene) drives
+    the nested choice of the ridge strength."""
+    head = pl_module.net.residual
+    ridge = head.offset_ridge
+    was_training = pl_module.training
+    pl_module.eval()
+    saved = ridge.weight.detach().clone()
+    ridge.weight.copy_(OffsetRidge(saved.shape[1]).weight.expand_as(saved))  # the network's own offsets
+    xs, residuals, bands, rows = [], [], [], []
+    try:
+        for batch in loader:
+            batch = batch.to(pl_module.device)
+            out = pl_module(batch)
+            label = pl_module.classification_target(out, batch)  # (B,)
+            chosen = out.paths[torch.arange(len(batch), device=label.device), label]  # (B, T, 2)
+            prior = head.cv_path(batch.features)  # (B, T, 2)
+            u = heading(head.last_step(batch.features))  # (B, 2)
+            level = head.ramp.to(prior.dtype)[None] * head.gate(batch.features)[:, None]  # (B, T)
+            xs.append(OffsetRidge.regressors((chosen - prior)[:, None], u, level)[:, 0].double().cpu())  # (B, T, J)
+            residuals.append(to_heading(batch.future - prior, u).double().cpu())  # (B, T, 2)
+            bands.append(head.band(batch.features).cpu())
+            rows.append(batch.index.cpu())
+    finally:
+        ridge.weight.copy_(saved)
+        pl_module.train(was_training)
+    scene = None if scenes is None else scenes[torch.cat(rows)]
+    return ridge_weights(torch.cat(xs), torch.cat(residuals), torch.cat(bands), len(saved), scene, lambdas).float()
+
+
+def _ridge(x: torch.Tensor, r: torch.Tensor, lam: float) -> torch.Tensor:
+    """(T, 2, J): per step, the ridge regression of residuals r (N, T, 2) on regressors x (N, T, J), strength lam
+    (toward W = 0, which is CV)."""
+    j = x.shape[-1]
+    a = torch.einsum("ntj,ntk->tjk", x, x) + lam * torch.eye(j, dtype=x.dtype)  # (T, J, J)
+    b = torch.einsum("ntj,ntc->tjc", x, r)  # (T, J, 2)
+    return torch.linalg.solve(a, b).transpose(1, 2)  # (T, 2, J)
+
+
+def _nested_lambda(x: torch.Tensor, r: torch.Tensor, scene: torch.Tensor, grid: Sequence[float]) -> float | None:
+    """The strength of `grid` whose fits without each scene s of `scene` (N,) best predict s's samples (their
+    displacement summed over every step); the largest on a tie; None with fewer than two scenes."""
+    names = torch.unique(scene)
+    if len(names) < 2:
+        return None
+    lams = sorted(grid, reverse=True)  # argmin takes the first: the strongest shrinkage on a tie
+    err = torch.zeros(len(lams), dtype=x.dtype)
+    for name in names:
+        held = scene == name
+        for i, lam in enumerate(lams):
+            w = _ridge(x[~held], r[~held], lam)
+            err[i] += (torch.einsum("tcj,ntj->ntc", w, x[held]) - r[held]).norm(dim=-1).sum()
+    return float(lams[int(err.argmin())])
+
+
+def ridge_weights(
+    x: torch.Tensor,
+    residuals: torch.Tensor,
+    band: torch.Tensor,
+    bands: int,
+    scene: torch.Tensor | None,
+    lambdas: Sequence[float],
+) -> torch.Tensor:
+    """(bands, T, 2, J): per speed band, the ridge regression (per step and heading-frame coordinate) of the
+    `residuals` (N, T, 2) = truth - CV on the regressors `x` (N, T, J) of `OffsetRidge`, its strength chosen from
+    `lambdas` by a nested leave-one-training-scene-out over the band's scenes (`scene` (N,)). A band with fewer than
+    two scenes takes the strength chosen on all samples pooled, and a band without samples the pooled fit; with
+    fewer than two scenes in all, the strongest of `lambdas` (the closest to CV; logged)."""
+    if not lambdas or any(lam <= 0 for lam in lambdas):
+        raise ValueError(f"ridge strengths must be > 0, at least one; got {list(lambdas)}")
+    pooled = None if scene is None else _nested_lambda(x, residuals, scene, lambdas)
+    if pooled is None:
+        log.warning("offset_ridge: fewer than two training scenes, so no nested choice: the strongest ridge is used")
+        pooled = max(lambdas)
+    out = torch.empty(bands, x.shape[1], 2, x.shape[2], dtype=x.dtype)
+    for k in range(bands):
+        mine = band == k
+        if not mine.any():
+            out[k] = _ridge(x, residuals, pooled)
+            continue
+        own = None if scene is None else _nested_lambda(x[mine], residuals[mine], scene[mine], lambdas)
+        lam = own if own is not None else pooled
+        out[k] = _ridge(x[mine], residuals[mine], lam)
+        log.info("offset_ridge: band %d, %d samples, ridge strength %g", k, int(mine.sum()), lam)
     return out
