@@ -24,3 +24,11 @@ lr_monitor:
 progress:
   _target_: lightning.pytorch.callbacks.TQDMProgressBar
   refresh_rate: 10             # batches between progress-bar updates
+timer:                         # the training clock (Lightning's Timer): trainer.max_time's cap, val_curve's minutes
+  _target_: lightning.pytorch.callbacks.Timer
+  duration: ${trainer.max_time}  # DD:HH:MM:SS or null (no cap); resumes add up (the clock is in the checkpoints)
+  interval: step               # the cap is checked after every optimizer step
+val_curve:                     # val FDE@6s against wall-clock minutes, after every validation (docs/training-budget.md)
+  _target_: mtpp.callbacks.ValCurve
+  path: ${paths.output_dir}/val_curve.csv
+  monitor: val/FDE_6s

@@ -1,7 +1,9 @@
 """Lightning callbacks of mtpp. `FiniteLossGuard` stops training on a NaN/inf loss with a message naming the
 batch's sample rows and, where the DataModule has a cache, their (scene, instance, keyframe) ids.
 `FitOffsetScale` fits model.offset_scale's per-step (per speed band) factors in closed form before the first epoch
-(mtpp.models.residual.least_squares_factors).
+(mtpp.models.residual.least_squares_factors). `PlateauStopping` is the stopping rule every learned method shares
+(EarlyStopping with Trajectron++'s relative margin and minimum steps; docs/training-budget.md) and `ValCurve` writes
+the learning curve, val_curve.csv, in the form Trajectron++'s runs write it too.
 
 `MTPPModule.model_step` already raises `NonFiniteLossError` on a non-finite loss; the guard then only adds the
 sample ids to that error. For any other module it does the check itself, before backward (so no NaN
@@ -11,15 +13,21 @@ ModelCheckpoint last): the last good checkpoint stays.
 
 from __future__ import annotations
 
+import csv
 import logging
+import math
 from collections.abc import Sequence
+from pathlib import Path
 from typing import Any
 
 import lightning as L
 import numpy as np
 import torch
+from lightning.pytorch.callbacks import EarlyStopping, Timer
+from lightning.pytorch.callbacks.early_stopping import EarlyStoppingReason
 
-from mtpp.errors import ConfigError, MTPPError, NonFiniteLossError
+from mtpp.errors import ConfigError, DataError, MTPPError, NonFiniteLossError
+from mtpp.fsutil import atomic_write
 from mtpp.models.residual import fit_offset_scale
 
 log = logging.getLogger(__name__)
@@ -150,3 +158,147 @@ class FitOffsetScale(L.Callback):
             log.info("offset_scale: factors per band and step %s", [[round(float(f), 3) for f in r] for r in factor])
         # fixed, resumed or not: no gradient reaches them, so the optimiser (set up before this hook) leaves them
         scale.factor.requires_grad_(False)
+
+
+class PlateauStopping(EarlyStopping):
+    """Lightning's EarlyStopping with Trajectron++'s plateau rule (mtpp.baselines.trajectron.fit): a validation is
+    an improvement only by a *relative* margin, current < best - min_delta * |best| (mode min; the first one always
+    is), `patience` validations in a row without one stop the training, but not before `min_steps` optimizer steps
+    (the count runs on meanwhile, as Trajectron++'s does). Its best score and count are saved in the checkpoints, so a
+    resumed run (ckpt_path=last) continues the count. The metric is the synced (all processes) validation mean."""
+
+    def __init__(
+        self,
+        monitor: str = "val/FDE_6s",
+        patience: int = 5,
+        min_delta: float = 0.005,
+        min_steps: int = 0,
+        mode: str = "min",
+        verbose: bool = True,
+    ) -> None:
+        if not isinstance(patience, int) or patience < 1:
+            raise ConfigError(f"callbacks.early_stopping.patience={patience!r}: must be an integer >= 1")
+        if not isinstance(min_delta, (int, float)) or not 0 <= min_delta < 1:
+            raise ConfigError(f"callbacks.early_stopping.min_delta={min_delta!r}: must be a number in [0, 1)")
+        if not isinstance(min_steps, int) or min_steps < 0:
+            raise ConfigError(f"callbacks.early_stopping.min_steps={min_steps!r}: must be an integer >= 0")
+        super().__init__(monitor=monitor, patience=patience, mode=mode, verbose=verbose, check_on_train_epoch_end=False)
+        self.relative_delta = float(min_delta)
+        self.min_steps = min_steps
+        self.stopped_step: int | None = None  # optimizer step at which this run's plateau stop came
+        self._step = 0
+
+    def on_fit_start(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
+        """A resumed run has its count back (from the checkpoint) but has not stopped yet."""
+        self.stopping_reason, self.stopped_step = EarlyStoppingReason.NOT_STOPPED, None
+
+    def _run_early_stopping_check(self, trainer: L.Trainer) -> None:
+        self._step = trainer.global_step
+        super()._run_early_stopping_check(trainer)
+
+    def _evaluate_stopping_criteria(self, current: torch.Tensor) -> tuple[bool, str | None]:
+        best = float(self.best_score)
+        margin = self.relative_delta * abs(best) if math.isfinite(best) else 0.0
+        self.min_delta = margin if self.monitor_op == torch.gt else -margin  # EarlyStopping's signed absolute delta
+        stop, reason = super()._evaluate_stopping_criteria(current)
+        if stop and self.stopping_reason == EarlyStoppingReason.PATIENCE_EXHAUSTED and self._step < self.min_steps:
+            self.stopping_reason = EarlyStoppingReason.NOT_STOPPED
+            return False, f"{reason.split(' Signaling')[0]} No stop before step {self.min_steps} (min_steps)."
+        if stop:
+            self.stopped_step = self._step
+        return stop, reason
+
+    def plateaued(self) -> bool:
+        """Whether this fit ended at a plateau (not at a non-finite metric, a cap or the epochs' end)."""
+        return self.stopping_reason == EarlyStoppingReason.PATIENCE_EXHAUSTED
+
+
+# The learning curve of a run, the same file for every learned method (MTPP here, Trajectron++ in
+# mtpp.baselines.trajectron.fit): one row per validation during training; wall_minutes is the training clock when
+# that validation began (Lightning's Timer for MTPP; setup and data loading excluded, earlier validations included,
+# resumes added up).
+VAL_CURVE = "val_curve.csv"
+VAL_CURVE_FIELDS = ("step", "epoch", "wall_minutes", "val_FDE_6s")
+CURVE_TAG = "val/FDE_6s_vs_wall_seconds"  # TensorBoard scalar: val FDE@6s with the step = whole seconds of that clock
+
+
+def write_val_curve(path: str | Path, points: list[dict]) -> Path:
+    """`points` (dicts of VAL_CURVE_FIELDS) as CSV, written atomically."""
+
+    def write(f) -> None:
+        w = csv.DictWriter(f, fieldnames=VAL_CURVE_FIELDS, lineterminator="\n")
+        w.writeheader()
+        w.writerows({k: p[k] for k in VAL_CURVE_FIELDS} for p in points)
+
+    return atomic_write(path, write)
+
+
+def read_val_curve(path: str | Path) -> list[dict]:
+    """The rows of a val_curve.csv (step an int, the rest floats); a missing or malformed file is a DataError."""
+    path = Path(path)
+    try:
+        with path.open(newline="") as f:
+            reader = csv.DictReader(f)
+            if tuple(reader.fieldnames or ()) != VAL_CURVE_FIELDS:
+                raise DataError(f"{path}: not a learning curve (columns {reader.fieldnames}, want {VAL_CURVE_FIELDS})")
+            return [{k: int(r[k]) if k == "step" else float(r[k]) for k in VAL_CURVE_FIELDS} for r in reader]
+    except OSError as e:
+        raise DataError(f"{path}: cannot read the learning curve ({e.strerror})") from None
+    except (ValueError, TypeError) as e:
+        raise DataError(f"{path}: a row that is not numbers ({e})") from None
+
+
+def run_timer(trainer: L.Trainer) -> Timer:
+    """The run's training clock: the Timer callback (callbacks.timer, which is also trainer.max_time's cap)."""
+    timer = next((c for c in trainer.callbacks if isinstance(c, Timer)), None)
+    if timer is None:
+        raise ConfigError("callbacks.val_curve needs the run's clock: keep callbacks.timer (Lightning's Timer)")
+    return timer
+
+
+class ValCurve(L.Callback):
+    """Write `path` (val_curve.csv) after every validation during training: the step, the epoch (fractional), the
+    training wall clock in minutes and the validation `monitor`; and the TensorBoard scalar CURVE_TAG. The points
+    are saved in the checkpoints, so a resumed run rewrites the file as far as its checkpoint, then goes on."""
+
+    def __init__(self, path: str, monitor: str = "val/FDE_6s") -> None:
+        self.path = Path(path)
+        self.monitor = monitor
+        self.points: list[dict] = []
+        self._seconds = 0.0  # the clock when the current validation began
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"points": [dict(p) for p in self.points]}
+
+    def load_state_dict(self, state_dict: dict[str, Any]) -> None:
+        self.points = [dict(p) for p in state_dict.get("points", [])]
+
+    def on_fit_start(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
+        run_timer(trainer)
+        if trainer.is_global_zero:
+            write_val_curve(self.path, self.points)  # a resume: the curve as far as its checkpoint
+
+    def on_validation_start(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
+        self._seconds = run_timer(trainer).time_elapsed("train")
+
+    def on_validation_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
+        value = trainer.callback_metrics.get(self.monitor)
+        if trainer.sanity_checking or trainer.state.fn != "fit" or value is None:
+            return
+        batches = trainer.num_training_batches
+        epoch = trainer.global_step / batches if batches and math.isfinite(batches) else float(trainer.current_epoch)
+        point = {
+            "step": int(trainer.global_step),
+            "epoch": round(epoch, 4),
+            "wall_minutes": round(self._seconds / 60, 4),
+            "val_FDE_6s": round(float(value), 6),
+        }
+        self.points.append(point)
+        if not trainer.is_global_zero:
+            return
+        write_val_curve(self.path, self.points)
+        from lightning.pytorch.loggers import TensorBoardLogger
+
+        for lg in trainer.loggers:
+            if isinstance(lg, TensorBoardLogger):
+                lg.experiment.add_scalar(CURVE_TAG, point["val_FDE_6s"], round(self._seconds))

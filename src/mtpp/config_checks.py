@@ -106,7 +106,7 @@ def check_config(cfg: DictConfig, task: str = "train") -> None:
         if trainer.get("max_epochs") == -1 and (steps is None or steps == -1) and not trainer.get("max_time"):
             raise ConfigError(
                 "trainer.max_epochs=-1 trains until it is stopped: bound the run with trainer.max_steps=N or "
-                "+trainer.max_time=DD:HH:MM:SS, or give a number of epochs"
+                "trainer.max_time=DD:HH:MM:SS (a plateau rule alone is no bound), or give a number of epochs"
             )
     trainer = cfg.get("trainer") or {}
     if trainer.get("precision") is not None:

@@ -1,4 +1,5 @@
-"""The training core: fit one composed config, test its best checkpoint, write metrics.json, print the table.
+"""The training core: fit one composed config, test its best checkpoint, write metrics.json (with the fit's
+budget, `stop/...`), print the table.
 
 It knows nothing of stages: a pre-training or `init_from` is resolved above it (mtpp.stages), which hands it the
 starting weights as `init_from`."""
@@ -6,12 +7,16 @@ starting weights as `init_from`."""
 from __future__ import annotations
 
 import logging
+import math
+import platform
 import time
 from pathlib import Path
 
 import lightning as L
+import torch
 from hydra.core.hydra_config import HydraConfig
 from hydra.utils import instantiate
+from lightning.pytorch.callbacks import Timer
 from omegaconf import DictConfig
 
 from mtpp.checkpoints import check_checkpoint, check_state_fits
@@ -126,6 +131,7 @@ def fit_and_test(
     for lg in trainer.loggers:
         lg.log_hyperparams(hparams)
     trainer.fit(model, datamodule=dm, ckpt_path=ckpt_path)
+    stopped = stop_facts(trainer)
     metrics: dict[str, float] = {}
     has_best = trainer.checkpoint_callback is not None and trainer.checkpoint_callback.best_model_path
     metrics_ckpt: dict = {
@@ -163,6 +169,7 @@ def fit_and_test(
         **metrics_ckpt,
         "run/seconds": run_seconds(out_dir, ckpt_path is not None, time.perf_counter() - started),
         "run/fit_seconds": round(time.perf_counter() - fit_started, 1),
+        **stopped,
     }
     if not trainer.is_global_zero:  # data parallelism: every process holds the same metrics; rank 0 writes them
         return metrics
@@ -171,6 +178,57 @@ def fit_and_test(
         print(summary_table(metrics, cfg.get("baseline_rows")))
         print(f"metrics written to {out_dir / 'metrics.json'}")
     return metrics
+
+
+def stop_reason(trainer: L.Trainer) -> str:
+    """Why this fit ended: plateau (callbacks.early_stopping), time_cap (trainer.max_time), max_steps, max_epochs,
+    or stopped (something else set trainer.should_stop, e.g. a non-finite monitored metric)."""
+    from mtpp.callbacks import PlateauStopping
+
+    if any(isinstance(c, PlateauStopping) and c.plateaued() for c in trainer.callbacks):
+        return "plateau"
+    timer = next((c for c in trainer.callbacks if isinstance(c, Timer)), None)
+    if timer is not None and timer.time_remaining() is not None and timer.time_remaining() <= 0:
+        return "time_cap"
+    if trainer.max_steps not in (None, -1) and trainer.global_step >= trainer.max_steps:
+        return "max_steps"
+    if trainer.max_epochs not in (None, -1) and trainer.current_epoch >= trainer.max_epochs:
+        return "max_epochs"
+    return "stopped"
+
+
+def stop_facts(trainer: L.Trainer) -> dict:
+    """metrics.json's `stop/` entries, the budget a table row states (the same keys as Trajectron++'s
+    trajectron.json): why the fit ended, its steps, epochs and training wall minutes (the Timer's clock: validations
+    included, setup not, resumes added up), the best validation (lowest val FDE@6s of val_curve.csv, the
+    checkpoint that is tested), the number of validations and the device."""
+    from mtpp.callbacks import PlateauStopping, ValCurve
+
+    rule = next((c for c in trainer.callbacks if isinstance(c, PlateauStopping)), None)
+    curve = next((c for c in trainer.callbacks if isinstance(c, ValCurve)), None)
+    points = curve.points if curve is not None else []
+    best = min(points, key=lambda p: p["val_FDE_6s"]) if points else None
+    timer = next((c for c in trainer.callbacks if isinstance(c, Timer)), None)
+    left = timer.time_remaining("train") if timer is not None else None  # None: no cap
+    batches = trainer.num_training_batches
+    device = trainer.strategy.root_device
+    name = torch.cuda.get_device_name(device) if device.type == "cuda" else platform.processor() or "cpu"
+    return {
+        "stop/reason": stop_reason(trainer),
+        "stop/steps": int(trainer.global_step),
+        "stop/epochs": round(trainer.global_step / batches, 3) if batches and math.isfinite(batches) else None,
+        "stop/wall_minutes": round(timer.time_elapsed("train") / 60, 3) if timer is not None else None,
+        "stop/best_step": best["step"] if best else None,
+        "stop/best_val_FDE_6s": best["val_FDE_6s"] if best else None,
+        "stop/validations": len(points),
+        "stop/device": f"{trainer.world_size} x {device.type} ({name})",
+        # the rule it ran under (null: not set)
+        "stop/val_every_steps": int(trainer.val_check_batch) if trainer.check_val_every_n_epoch is None else None,
+        "stop/patience": rule.patience if rule else None,
+        "stop/min_delta": rule.relative_delta if rule else None,
+        "stop/min_steps": rule.min_steps if rule else None,
+        "stop/max_minutes": round((left + timer.time_elapsed("train")) / 60, 3) if left is not None else None,
+    }
 
 
 def log_hparams_with_metrics(trainer: L.Trainer, hparams: dict, metrics: dict[str, float]) -> None:

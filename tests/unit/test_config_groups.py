@@ -112,7 +112,8 @@ def test_default_configs_pass(tmp_path, tiny_config):
         ["model=map"],
         ["model=none", "decoding=nar"],
         ["trainer.max_epochs=-1", "trainer.max_steps=5"],  # -1 epochs, bounded by the steps
-        ["trainer.max_epochs=-1", "+trainer.max_time=00:00:01:00"],  # or by the time
+        ["trainer.max_epochs=-1", "trainer.max_time=00:00:01:00"],  # or by the time
+        ["experiment=[tables,budget]"],  # the shared stopping rule, on another experiment
     ):
         check_config(tiny_config(tmp_path / "data", tmp_path, *extra), "train")
 
