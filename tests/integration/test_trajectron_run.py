@@ -81,6 +81,7 @@ def test_items_are_mtpp_samples_with_its_inputs_and_targets(data):
 
 def test_cli_trains_logs_and_predicts_mtpp_test_samples(run, data):
     from mtpp.baselines.trajectron.fit import read_curve
+    from mtpp.callbacks import read_val_curve
     from mtpp.predictions import sample_keys
 
     _, samples, dm = data
@@ -92,6 +93,14 @@ def test_cli_trains_logs_and_predicts_mtpp_test_samples(run, data):
     summary = json.loads((run / "trajectron.json").read_text())
     assert summary["iterations"] == 4 and summary["stopped"] == "max_iters" and summary["threads"] == 1
     assert summary["train_samples"] == len(samples.splits["train"]) and summary["choice/target"] == "raw"
+    # the learning curve in MTPP's form (val_curve.csv) holds curve.csv's numbers; the budget as metrics.json's
+    points = read_val_curve(run / "val_curve.csv")
+    assert [(p["step"], p["val_FDE_6s"]) for p in points] == [(r["iteration"], r["val_FDE_6s"]) for r in curve]
+    assert [p["wall_minutes"] for p in points] == [round(r["seconds"] / 60, 4) for r in curve]
+    best = min(curve, key=lambda r: r["val_nll"])
+    assert summary["stop/reason"] == "max_steps" and summary["stop/steps"] == 4 and summary["stop/validations"] == 2
+    assert summary["stop/best_step"] == best["iteration"] and summary["stop/best_val_FDE_6s"] == best["val_FDE_6s"]
+    assert summary["stop/wall_minutes"] >= points[-1]["wall_minutes"] and summary["stop/val_every_steps"] == 2
     pred = load_external_predictions(run / "predictions.npz", expected_steps=12)
     keys = list(zip(pred["scene"].tolist(), pred["instance"].tolist(), pred["keyframe"].tolist()))
     assert keys == sample_keys(dm.cache, np.asarray(dm.rows["test"]))  # exactly MTPP's test samples
@@ -135,6 +144,12 @@ def test_resume_ends_with_the_same_weights(run, data, tmp_path):
     for k, v in a["state_dict"].items():
         assert torch.equal(v, b["state_dict"][k]), k
     assert (resumed / "curve.csv").read_text().splitlines()[1:] != []
+    from mtpp.callbacks import read_val_curve
+
+    steps = [p["step"] for p in read_val_curve(resumed / "val_curve.csv")]
+    assert steps == [2, 4]  # the first run's point and the resumed run's, once each
+    summary = json.loads((resumed / "trajectron.json").read_text())
+    assert summary["stop/wall_minutes"] >= read_val_curve(resumed / "val_curve.csv")[-1]["wall_minutes"]
     assert main(["train", "--run-dir", str(tmp_path / "none"), "--resume", *TRAIN, *data[0]]) == 2
 
 

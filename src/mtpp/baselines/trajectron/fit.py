@@ -7,7 +7,10 @@ the exact ELBO of the discrete latent, so there is no cheaper sampling to choose
 the validation NLL (`eval_loss`, the package's own evaluation loss) and the ADE/FDE of the most likely path on
 MTPP's validation samples are logged to `curve.csv` (and TensorBoard under `tb/`); `best.pt` keeps the lowest
 validation NLL, `last.pt` everything a resume needs. Training stops at a plateau: `patience` validations in a row
-without a relative improvement of `min_delta`, after `min_iters` (the annealers settle by ~800 iterations).
+without a relative improvement of `min_delta`, after `min_iters` (the annealers settle by ~800 iterations), or at
+`max_iters` / `max_minutes`. This is the rule MTPP's experiment=budget runs under (mtpp.callbacks.PlateauStopping,
+docs/training-budget.md); both write val FDE@6s against the training wall clock as `val_curve.csv` (and the
+TensorBoard scalar mtpp.callbacks.CURVE_TAG), and the summary's `stop/` entries are metrics.json's.
 """
 
 from __future__ import annotations
@@ -24,6 +27,7 @@ import torch
 
 from mtpp.baselines.trajectron import compat
 from mtpp.baselines.trajectron.dataset import SampleIndex, TrajectronDataset
+from mtpp.callbacks import CURVE_TAG, VAL_CURVE, write_val_curve
 from mtpp.errors import ConfigError, TrainingError
 
 log = logging.getLogger(__name__)
@@ -179,8 +183,9 @@ def fit(
         torch.set_rng_state(st["torch_rng"])
         for _ in range(it):  # the annealers are functions of their step count
             model.step_annealers(train_index.node_type)
-        rows = read_curve(curve_path) if curve_path.is_file() else []
-        _write_curve(curve_path, [r for r in rows if r["iteration"] <= it])
+        rows = [r for r in (read_curve(curve_path) if curve_path.is_file() else []) if r["iteration"] <= it]
+        _write_curve(curve_path, rows)
+        write_val_curve(run_dir / VAL_CURVE, val_points(rows))
         log.info(
             "resumed %s at iteration %d (epoch %d, batch %d, %.0f s trained)", run_dir, it, epoch, start_batch, seconds
         )
@@ -191,6 +196,7 @@ def fit(
             )
     else:
         _write_curve(curve_path, [])
+        write_val_curve(run_dir / VAL_CURVE, [])
     writer = _tensorboard(run_dir / "tb")
     ds = TrajectronDataset(train_index, augment=cfg.augment, seed=cfg.seed)
     running: list[float] = []
@@ -231,10 +237,12 @@ def fit(
                 }
                 running = []
                 _append_curve(curve_path, row)
+                write_val_curve(run_dir / VAL_CURVE, val_points(read_curve(curve_path)))
                 if writer is not None:
                     for k, val in row.items():
                         if k != "iteration":
                             writer.add_scalar(f"trajectron/{k}", val, it)
+                    writer.add_scalar(CURVE_TAG, v["val_FDE_6s"], round(elapsed))
                     writer.flush()
                 improved = v["val_nll"] < best - cfg.min_delta * abs(best) if math.isfinite(best) else True
                 if improved:
@@ -288,7 +296,48 @@ def fit(
         "device": cfg.device,
         "threads": torch.get_num_threads(),
         "fit": asdict(cfg),
+        **stop_facts(cfg, it, stopped, rows, best_row, time.perf_counter() - t0),
     }
+
+
+STOP_REASONS = {"plateau": "plateau", "max_minutes": "time_cap", "max_iters": "max_steps"}  # as metrics.json's
+
+
+def stop_facts(cfg: FitConfig, iterations: int, stopped: str, rows: list[dict], best_row: dict, seconds: float) -> dict:
+    """The `stop/` entries of MTPP's metrics.json (mtpp.fit.stop_facts), for this fit: the best validation is the
+    one best.pt holds (lowest val NLL), with its val FDE@6s; `seconds` is the training clock at the end (validations
+    included, resumes added up)."""
+    import platform
+
+    name = torch.cuda.get_device_name(cfg.device) if str(cfg.device).startswith("cuda") else platform.processor()
+    return {
+        "stop/reason": STOP_REASONS[stopped],
+        "stop/steps": iterations,
+        "stop/epochs": round(float(rows[-1]["epoch"]), 3),
+        "stop/wall_minutes": round(seconds / 60, 3),
+        "stop/best_step": int(best_row["iteration"]),
+        "stop/best_val_FDE_6s": float(best_row["val_FDE_6s"]),
+        "stop/validations": len(rows),
+        "stop/device": f"1 x {torch.device(cfg.device).type} ({name or 'cpu'})",
+        "stop/val_every_steps": cfg.val_every,
+        "stop/patience": cfg.patience,
+        "stop/min_delta": cfg.min_delta,
+        "stop/min_steps": cfg.min_iters,
+        "stop/max_minutes": cfg.max_minutes,
+    }
+
+
+def val_points(rows: list[dict]) -> list[dict]:
+    """curve.csv rows as val_curve.csv points (mtpp.callbacks.VAL_CURVE_FIELDS)."""
+    return [
+        {
+            "step": r["iteration"],
+            "epoch": r["epoch"],
+            "wall_minutes": round(r["seconds"] / 60, 4),
+            "val_FDE_6s": r["val_FDE_6s"],
+        }
+        for r in rows
+    ]
 
 
 def read_curve(path: Path) -> list[dict]:
