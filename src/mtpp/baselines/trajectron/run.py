@@ -308,7 +308,9 @@ def build_parser() -> argparse.ArgumentParser:
     ):
         s = sub.add_parser(name, help=helptext)
         s.set_defaults(fn=fn)
-        s.add_argument("--run-dir", required=True, help="run folder: checkpoints/, curve.csv, val_curve.csv, tb/, trajectron.json")
+        s.add_argument(
+            "--run-dir", required=True, help="run folder: checkpoints/, curve.csv, val_curve.csv, tb/, trajectron.json"
+        )
         s.add_argument("--device", default="cpu", help="cpu | cuda")
         if name in ("train", "crossval"):
             _training_options(s)
