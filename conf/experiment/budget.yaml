@@ -3,7 +3,7 @@
 # (python -m mtpp.baselines.trajectron train --val-every 100 --patience 5 --min-delta 0.005 --min-iters 800
 # --max-minutes 90): validate every 100 steps on the validation split; stop after 5 validations in a row without a
 # 0.5 % relative gain in val FDE@6s, not before step 800, or at 90 minutes of training, whichever comes first.
-# With another experiment: experiment=[tables,budget] (later ones win).
+# With experiment=tables's sizes: experiment=tables_budget.
 callbacks:
   early_stopping:
     _target_: mtpp.callbacks.PlateauStopping

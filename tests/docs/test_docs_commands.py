@@ -244,7 +244,21 @@ COMMANDS: list[tuple[str, Run | Skip]] = [
             "README's `--experiment tables` command trains its jobs for real, tiny)",
         ),
     ),
+    (
+        r"^python -m mtpp\.report\.curves ",
+        Skip(
+            "needs finished MTPP and Trajectron++ runs; tests/unit/test_curves.py draws the figure from hand-made "
+            "curve files and checks the CLI"
+        ),
+    ),
     (r"^python -m mtpp\.report( |$)", Run()),
+    (
+        r"^python -m mtpp\.baselines\.trajectron train ",
+        Run(
+            append=("--max-iters", "2", "--val-every", "1", "--batch-size", "16", "--threads", "1", *EVAL_TINY),
+            note="2 iterations on the tiny world (the later flags win)",
+        ),
+    ),
     (r"^mtpp-world ", Run(append=("--scenes", "2"))),
     (r"^mtpp-data ", Run()),
     (

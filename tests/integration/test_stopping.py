@@ -89,3 +89,32 @@ def test_resume_goes_on_counting_the_plateau(data_dir, tmp_path, tiny_config):
     assert s2["stop/reason"] == "plateau" and s2["stop/steps"] == 6
     assert [p["step"] for p in read_val_curve(tmp_path / "val_curve.csv")] == [2, 4, 6]  # each validation once
     assert s2["stop/wall_minutes"] > s1["stop/wall_minutes"]  # the clock goes on from the checkpoint's
+
+
+def test_a_run_resumed_at_its_cap_stops_at_once(data_dir, tmp_path, tiny_config):
+    """The Timer's elapsed time is in last.ckpt: the same trainer.max_time leaves nothing to train."""
+    rule = [*RULE, "callbacks.early_stopping.min_delta=0.0", "callbacks.early_stopping.patience=1000"]
+    train(tiny_config(data_dir, tmp_path, *rule, "trainer.max_time=00:00:00:02"))
+    first = stop(tmp_path)
+    train(tiny_config(data_dir, tmp_path, *rule, "trainer.max_time=00:00:00:02", "ckpt_path=last"))
+    again = stop(tmp_path)
+    assert again["stop/reason"] == "time_cap" and again["stop/steps"] == first["stop/steps"]
+    assert again["stop/validations"] == first["stop/validations"]
+
+
+@pytest.mark.slow
+def test_ddp_processes_stop_together_on_the_synced_metric(data_dir, tmp_path):
+    """Two CPU processes (gloo): both stop at the same plateau step, rank 0 writes one curve."""
+    import os
+    import subprocess
+    import sys
+
+    root = Path(__file__).resolve().parents[2]
+    ddp = ["trainer=ddp", "trainer.accelerator=cpu", "trainer.devices=2", "trainer.precision=32-true"]
+    args = ["debug=tiny", "logger=csv", f"paths.data_dir={data_dir}", f"hydra.run.dir={tmp_path}", *ddp, *RULE]
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    r = subprocess.run([sys.executable, str(root / "train.py"), *args], capture_output=True, text=True, env=env)
+    assert r.returncode == 0, r.stderr[-3000:]
+    s = stop(tmp_path)
+    assert s["stop/reason"] == "plateau" and s["stop/steps"] == 6 and s["stop/device"].startswith("2 x cpu")
+    assert [p["step"] for p in read_val_curve(tmp_path / "val_curve.csv")] == [2, 4, 6]

@@ -75,7 +75,10 @@ def test_option_composes_and_builds(config, group, option, compose_config, tmp_p
     if group == "logger":
         kind = {"csv": "CSVLogger", "tensorboard": "TensorBoardLogger"}[option]
         assert [type(lg).__name__ for lg in trainer.loggers] == [kind]
-    if group == "experiment":
+    if group == "experiment" and option == "budget":  # the stopping rule alone, on the default model
+        assert trainer.val_check_interval == 100 and trainer.check_val_every_n_epoch is None
+        assert [type(c).__name__ for c in trainer.callbacks].count("PlateauStopping") == 1
+    elif group == "experiment":
         assert module.net_cfg.d_model == 64
 
 
@@ -113,7 +116,7 @@ def test_default_configs_pass(tmp_path, tiny_config):
         ["model=none", "decoding=nar"],
         ["trainer.max_epochs=-1", "trainer.max_steps=5"],  # -1 epochs, bounded by the steps
         ["trainer.max_epochs=-1", "trainer.max_time=00:00:01:00"],  # or by the time
-        ["experiment=[tables,budget]"],  # the shared stopping rule, on another experiment
+        ["experiment=tables_budget"],  # the shared stopping rule, on experiment=tables
     ):
         check_config(tiny_config(tmp_path / "data", tmp_path, *extra), "train")
 
