@@ -29,6 +29,7 @@ from lightning.pytorch.callbacks.early_stopping import EarlyStoppingReason
 from mtpp.errors import ConfigError, DataError, MTPPError, NonFiniteLossError
 from mtpp.fsutil import atomic_write
 from mtpp.models.residual import fit_offset_scale
+from mtpp.rules import Rule, check_table, integer, number
 
 log = logging.getLogger(__name__)
 
@@ -160,6 +161,14 @@ class FitOffsetScale(L.Callback):
         scale.factor.requires_grad_(False)
 
 
+# the plateau rule's settings (callbacks.early_stopping in experiment=budget; mtpp.config_checks checks them too)
+PLATEAU_RULES: dict[str, Rule] = {
+    "patience": integer(1),  # validations in a row without a gain
+    "min_delta": number(0, 1, high_open=True),  # relative gain that counts
+    "min_steps": integer(0),  # optimizer steps before a plateau may stop the run
+}
+
+
 class PlateauStopping(EarlyStopping):
     """Lightning's EarlyStopping with Trajectron++'s plateau rule (mtpp.baselines.trajectron.fit): a validation is
     an improvement only by a *relative* margin, current < best - min_delta * |best| (mode min; the first one always
@@ -176,12 +185,11 @@ class PlateauStopping(EarlyStopping):
         mode: str = "min",
         verbose: bool = True,
     ) -> None:
-        if not isinstance(patience, int) or patience < 1:
-            raise ConfigError(f"callbacks.early_stopping.patience={patience!r}: must be an integer >= 1")
-        if not isinstance(min_delta, (int, float)) or not 0 <= min_delta < 1:
-            raise ConfigError(f"callbacks.early_stopping.min_delta={min_delta!r}: must be a number in [0, 1)")
-        if not isinstance(min_steps, int) or min_steps < 0:
-            raise ConfigError(f"callbacks.early_stopping.min_steps={min_steps!r}: must be an integer >= 0")
+        values = {"patience": patience, "min_delta": min_delta, "min_steps": min_steps}
+        for name, value in values.items():
+            if value is None:
+                raise ConfigError(f"callbacks.early_stopping.{name}=None: must be {PLATEAU_RULES[name].span()}")
+        check_table(PLATEAU_RULES, values, "callbacks.early_stopping.")
         super().__init__(monitor=monitor, patience=patience, mode=mode, verbose=verbose, check_on_train_epoch_end=False)
         self.relative_delta = float(min_delta)
         self.min_steps = min_steps

@@ -14,6 +14,7 @@ import math
 
 from omegaconf import DictConfig, ListConfig, OmegaConf
 
+from mtpp.callbacks import PLATEAU_RULES
 from mtpp.data import datamodule, split
 from mtpp.data.samples import ProcessConfig
 from mtpp.data.split import check_options as check_split_options
@@ -38,6 +39,7 @@ _ALL: dict[str, Rule] = {
     **{f"model.{k}": r for k, r in rules_of(NetConfig).items()},
     **{f"model.{k}": r for k, r in module.RULES.items()},
     **OTHER_RULES,
+    **{f"callbacks.early_stopping.{k}": r for k, r in PLATEAU_RULES.items()},
 }
 RANGES: dict[str, Rule] = {k: r for k, r in _ALL.items() if r.kind != "choice"}  # key -> numeric rule
 CHOICES: dict[str, Rule] = {k: r for k, r in _ALL.items() if r.kind == "choice"}  # key -> allowed values

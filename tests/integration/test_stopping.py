@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from mtpp.callbacks import read_val_curve
+from mtpp.callbacks import CURVE_TAG, read_val_curve
 from mtpp.stages import train
 
 # validate every 2 steps (3 training batches an epoch, so across epochs); a gain must be 99 %: after the first
@@ -64,14 +64,30 @@ def test_plateau_stops_at_the_known_step(data_dir, tmp_path, tiny_config, min_st
     assert torch.load(ckpt, map_location="cpu", weights_only=False)["global_step"] == best["step"]
 
 
+def tensorboard_curve(folder: Path) -> list[tuple[int, float]]:
+    """(step = whole seconds, value) of the CURVE_TAG scalar in the event files under `folder`."""
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    out = []
+    for events in sorted({p.parent for p in folder.rglob("events.out.tfevents.*")}):
+        acc = EventAccumulator(str(events))
+        acc.Reload()
+        if CURVE_TAG in acc.Tags()["scalars"]:
+            out += [(e.step, e.value) for e in acc.Scalars(CURVE_TAG)]
+    return out
+
+
 def test_time_cap_stops_the_run(data_dir, tmp_path, tiny_config):
     rule = [*RULE, "callbacks.early_stopping.min_delta=0.0", "callbacks.early_stopping.patience=1000"]
-    train(tiny_config(data_dir, tmp_path, *rule, "trainer.max_time=00:00:00:02"))
+    train(tiny_config(data_dir, tmp_path, *rule, "trainer.max_time=00:00:00:02", "logger=tensorboard"))
     s = stop(tmp_path)
     assert s["stop/reason"] == "time_cap" and s["stop/max_minutes"] == pytest.approx(2 / 60, abs=1e-3)
     assert 2 / 60 <= s["stop/wall_minutes"] < 1
     curve = read_val_curve(tmp_path / "val_curve.csv")
     assert curve[-1]["step"] == s["stop/steps"]  # a last validation where the cap stopped it, as Trajectron++'s
+    board = tensorboard_curve(tmp_path)  # the same points, against whole seconds of the same clock
+    assert [v for _, v in board] == pytest.approx([p["val_FDE_6s"] for p in curve], abs=1e-5)
+    assert all(abs(t - p["wall_minutes"] * 60) <= 1 for (t, _), p in zip(board, curve))
 
 
 def test_resume_goes_on_counting_the_plateau(data_dir, tmp_path, tiny_config):

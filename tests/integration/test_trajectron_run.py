@@ -101,6 +101,11 @@ def test_cli_trains_logs_and_predicts_mtpp_test_samples(run, data):
     assert summary["stop/reason"] == "max_steps" and summary["stop/steps"] == 4 and summary["stop/validations"] == 2
     assert summary["stop/best_step"] == best["iteration"] and summary["stop/best_val_FDE_6s"] == best["val_FDE_6s"]
     assert summary["stop/wall_minutes"] >= points[-1]["wall_minutes"] and summary["stop/val_every_steps"] == 2
+    from test_stopping import tensorboard_curve
+
+    board = tensorboard_curve(run / "tb")  # MTPP's TensorBoard curve: the same tag, step = whole seconds
+    assert [v for _, v in board] == pytest.approx([p["val_FDE_6s"] for p in points], rel=1e-5)  # curve.csv: 6 digits
+    assert len(board) == len(curve) and all(abs(t - r["seconds"]) <= 1 for (t, _), r in zip(board, curve))
     pred = load_external_predictions(run / "predictions.npz", expected_steps=12)
     keys = list(zip(pred["scene"].tolist(), pred["instance"].tolist(), pred["keyframe"].tolist()))
     assert keys == sample_keys(dm.cache, np.asarray(dm.rows["test"]))  # exactly MTPP's test samples

@@ -116,8 +116,24 @@ def test_no_plateau_stop_before_min_steps_but_the_count_runs_on():
 
 @pytest.mark.parametrize(
     "kwargs, needle",
-    [({"patience": 0}, "patience=0"), ({"min_delta": 1.0}, "min_delta=1.0"), ({"min_steps": -1}, "min_steps=-1")],
+    [
+        ({"patience": 0}, "patience=0: must be an integer >= 1"),
+        ({"min_delta": 1.0}, r"min_delta=1.0: must be a number in \[0, 1\)"),
+        ({"min_steps": -1}, "min_steps=-1"),
+        ({"patience": None}, "patience=None"),
+    ],
 )
 def test_rule_settings_are_checked(kwargs, needle):
     with pytest.raises(ConfigError, match=f"callbacks.early_stopping.{needle}"):
         PlateauStopping(**kwargs)
+
+
+def test_config_check_refuses_a_bad_rule_before_training(compose_config):
+    """mtpp.config_checks names the key before any data is processed (and a rule alone bounds no run)."""
+    from mtpp.config_checks import check_config
+
+    with pytest.raises(ConfigError, match="callbacks.early_stopping.min_delta=1.5"):
+        check_config(compose_config("train", "experiment=budget", "callbacks.early_stopping.min_delta=1.5"), "train")
+    with pytest.raises(ConfigError, match="a plateau rule alone is no bound"):
+        check_config(compose_config("train", "experiment=budget", "trainer.max_time=null"), "train")
+    check_config(compose_config("train", "experiment=budget"), "train")
