@@ -1,5 +1,6 @@
 """The learning-curve figure: val FDE@6s against training wall-clock minutes, one line per run (MTPP and
-Trajectron++ runs alike, from their `val_curve.csv`; docs/training-budget.md), the best validation of each marked.
+Trajectron++ runs alike, from their `val_curve.csv`; docs/training-budget.md), the lowest point of each marked (MTPP's
+tested checkpoint; Trajectron++'s is chosen by val NLL, its run's `stop/best_step`).
 
     python -m mtpp.report.curves outputs/train/<run> outputs/tpp --out curves.png
     python -m mtpp.report.curves RUN_A RUN_B --labels "MTPP lane" "Trajectron++" --out curves.png
@@ -65,7 +66,7 @@ def plot_curves(curves: dict[str, list[dict]], path: str | Path, dpi: int = DPI)
         drawn[label] = np.stack([line.get_xdata(), line.get_ydata()], axis=1).astype(float)
     ax.set_xlabel("training wall clock (min, validations included)")
     ax.set_ylabel("val FDE@6s (m)")
-    ax.set_title("Learning curves (star: best validation)")
+    ax.set_title("Learning curves (star: lowest val FDE@6s)")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
     path = Path(path)
