@@ -217,7 +217,7 @@ def stop_facts(trainer: L.Trainer) -> dict:
         "stop/reason": stop_reason(trainer),
         "stop/steps": int(trainer.global_step),
         "stop/epochs": round(trainer.global_step / batches, 3) if batches and math.isfinite(batches) else None,
-        "stop/wall_minutes": round(timer.time_elapsed("train") / 60, 3) if timer is not None else None,
+        "stop/wall_minutes": round(timer.time_elapsed("train") / 60, 4) if timer is not None else None,
         "stop/best_step": best["step"] if best else None,
         "stop/best_val_FDE_6s": best["val_FDE_6s"] if best else None,
         "stop/validations": len(points),

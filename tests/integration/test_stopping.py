@@ -82,7 +82,7 @@ def test_time_cap_stops_the_run(data_dir, tmp_path, tiny_config):
     train(tiny_config(data_dir, tmp_path, *rule, "trainer.max_time=00:00:00:02", "logger=tensorboard"))
     s = stop(tmp_path)
     assert s["stop/reason"] == "time_cap" and s["stop/max_minutes"] == pytest.approx(2 / 60, abs=1e-3)
-    assert 2 / 60 <= s["stop/wall_minutes"] < 1
+    assert round(2 / 60, 4) <= s["stop/wall_minutes"] < 1  # minutes to 4 decimals, as the curve
     curve = read_val_curve(tmp_path / "val_curve.csv")
     assert curve[-1]["step"] == s["stop/steps"]  # a last validation where the cap stopped it, as Trajectron++'s
     board = tensorboard_curve(tmp_path)  # the same points, against whole seconds of the same clock

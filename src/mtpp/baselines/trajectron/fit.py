@@ -314,7 +314,7 @@ def stop_facts(cfg: FitConfig, iterations: int, stopped: str, rows: list[dict], 
         "stop/reason": STOP_REASONS[stopped],
         "stop/steps": iterations,
         "stop/epochs": round(float(rows[-1]["epoch"]), 3),
-        "stop/wall_minutes": round(seconds / 60, 3),
+        "stop/wall_minutes": round(seconds / 60, 4),  # as val_curve.csv
         "stop/best_step": int(best_row["iteration"]),
         "stop/best_val_FDE_6s": float(best_row["val_FDE_6s"]),
         "stop/validations": len(rows),
