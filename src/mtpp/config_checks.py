@@ -14,6 +14,7 @@ import math
 
 from omegaconf import DictConfig, ListConfig, OmegaConf
 
+from mtpp.callbacks import PLATEAU_RULES
 from mtpp.data import datamodule, split
 from mtpp.data.samples import ProcessConfig
 from mtpp.data.split import check_options as check_split_options
@@ -38,6 +39,7 @@ _ALL: dict[str, Rule] = {
     **{f"model.{k}": r for k, r in rules_of(NetConfig).items()},
     **{f"model.{k}": r for k, r in module.RULES.items()},
     **OTHER_RULES,
+    **{f"callbacks.early_stopping.{k}": r for k, r in PLATEAU_RULES.items()},
 }
 RANGES: dict[str, Rule] = {k: r for k, r in _ALL.items() if r.kind != "choice"}  # key -> numeric rule
 CHOICES: dict[str, Rule] = {k: r for k, r in _ALL.items() if r.kind == "choice"}  # key -> allowed values
@@ -106,7 +108,7 @@ def check_config(cfg: DictConfig, task: str = "train") -> None:
         if trainer.get("max_epochs") == -1 and (steps is None or steps == -1) and not trainer.get("max_time"):
             raise ConfigError(
                 "trainer.max_epochs=-1 trains until it is stopped: bound the run with trainer.max_steps=N or "
-                "+trainer.max_time=DD:HH:MM:SS, or give a number of epochs"
+                "trainer.max_time=DD:HH:MM:SS (a plateau rule alone is no bound), or give a number of epochs"
             )
     trainer = cfg.get("trainer") or {}
     if trainer.get("precision") is not None:
