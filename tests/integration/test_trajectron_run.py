@@ -209,3 +209,37 @@ def test_zero_iterations_are_refused(tmp_path, capsys):
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "mtpp: error: --max-iters 0 trains nothing" in err and "--max-iters >= 1" in err
     assert not run_dir.exists()
+
+
+def test_init_from_starts_a_fine_tuning_from_a_checkpoints_weights(run, data, tmp_path, capsys):
+    """--init-from (pre-train on the world, fine-tune elsewhere): the model starts with exactly the checkpoint's
+    weights (a fresh optimiser and count), the run records where it started, and a file that is not a Trajectron++
+    checkpoint is one line naming it, exit code 2."""
+    from mtpp.baselines.trajectron.config import hyperparams
+    from mtpp.baselines.trajectron.dataset import SampleIndex
+    from mtpp.baselines.trajectron.fit import build_model, read_checkpoint, start_from
+    from mtpp.baselines.trajectron.run import main
+
+    _, samples, _ = data
+    tt = compat.load()
+    index = SampleIndex(tt, samples, samples.splits["train"], hyperparams())
+    _, registrar = build_model(tt, index.env, index.hp, "cpu")
+    best = run / "checkpoints" / "best.pt"
+    before = copy.deepcopy(registrar.model_dict.state_dict())
+    start_from(registrar, best)
+    want = read_checkpoint(best)["state_dict"]
+    assert any(not torch.equal(before[k], want[k]) for k in want)  # a fresh model differs from the trained one
+    for k, v in registrar.model_dict.state_dict().items():
+        assert torch.equal(v, want[k]), k
+    tuned = tmp_path / "tuned"
+    argv = ["train", "--run-dir", str(tuned), "--max-iters", "2", "--no-predict", *TRAIN, "--init-from", str(best)]
+    assert main([*argv, *data[0]]) == 0
+    summary = json.loads((tuned / "trajectron.json").read_text())
+    assert summary["fit"]["init_from"] == str(best) and summary["iterations"] == 2
+    foreign = tmp_path / "mtpp.ckpt"
+    torch.save({"state_dict": {}, "hyper_parameters": {}}, foreign)  # a Lightning checkpoint's shape
+    capsys.readouterr()
+    bad = ["train", "--run-dir", str(tmp_path / "bad"), "--max-iters", "2", *TRAIN, "--init-from", str(foreign)]
+    assert main([*bad, *data[0]]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and f"{foreign}: not a Trajectron++ checkpoint" in err

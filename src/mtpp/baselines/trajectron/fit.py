@@ -18,6 +18,7 @@ from __future__ import annotations
 import csv
 import logging
 import math
+import pickle
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -49,6 +50,7 @@ class FitConfig:
     node_freq_mult: bool = False  # official curvature-based node frequency multiplier
     threads: int | None = None  # torch.set_num_threads (None: torch's default)
     device: str = "cpu"
+    init_from: str | None = None  # a Trajectron++ checkpoint whose weights the training starts from (fine-tuning)
 
 
 def batches(n: int, batch_size: int, seed: int, epoch: int) -> list[np.ndarray]:
@@ -195,6 +197,9 @@ def fit(
                 st["stopped"],
             )
     else:
+        if cfg.init_from:  # a fine-tuning: the pre-trained weights, a fresh optimiser, count and curve
+            start_from(registrar, Path(cfg.init_from), cfg.device)
+            log.info("starting from the weights of %s", cfg.init_from)
         _write_curve(curve_path, [])
         write_val_curve(run_dir / VAL_CURVE, [])
     writer = _tensorboard(run_dir / "tb")
@@ -368,22 +373,48 @@ def _tensorboard(folder: Path):
     return SummaryWriter(str(folder))
 
 
-def load_model(tt, env, path: Path, device: str = "cpu"):
-    """A Trajectron over `env` with the parameters of checkpoint `path` (best.pt / last.pt)."""
+def read_checkpoint(path: Path, device: str = "cpu") -> dict:
+    """The contents of Trajectron++ checkpoint `path` (best.pt / last.pt of a `train` run); a one-line DataError
+    for a file that cannot be read or is not one."""
     from mtpp.errors import DataError
 
     try:
         st = torch.load(path, map_location=device, weights_only=False)
-    except (OSError, RuntimeError) as e:
+    except (OSError, RuntimeError, EOFError, pickle.UnpicklingError) as e:
         raise DataError(f"{path}: cannot read the Trajectron++ checkpoint ({e})") from e
-    model, registrar = build_model(tt, env, st["hyperparams"], device)
-    missing, unexpected = registrar.model_dict.load_state_dict(st["state_dict"], strict=False)
+    if not isinstance(st, dict) or "state_dict" not in st or "hyperparams" not in st:
+        raise DataError(
+            f"{path}: not a Trajectron++ checkpoint (no state_dict and hyperparams): give a checkpoints/best.pt or "
+            "last.pt of `python -m mtpp.baselines.trajectron train`"
+        )
+    return st
+
+
+def _load_weights(registrar, st: dict, path: Path) -> None:
+    from mtpp.errors import DataError
+
+    try:
+        missing, unexpected = registrar.model_dict.load_state_dict(st["state_dict"], strict=False)
+    except RuntimeError as e:  # a tensor of another shape
+        raise DataError(f"{path}: checkpoint does not match the model ({str(e).splitlines()[-1].strip()})") from e
     if missing or unexpected:
         raise DataError(
             f"{path}: checkpoint does not match the model (missing {missing[:1]}, unexpected {unexpected[:1]})"
         )
+
+
+def start_from(registrar, path: Path, device: str = "cpu") -> None:
+    """Load the weights of Trajectron++ checkpoint `path` into `registrar`'s model (FitConfig.init_from)."""
+    _load_weights(registrar, read_checkpoint(path, device), path)
+
+
+def load_model(tt, env, path: Path, device: str = "cpu"):
+    """A Trajectron over `env` with the parameters of checkpoint `path` (best.pt / last.pt)."""
+    st = read_checkpoint(path, device)
+    model, registrar = build_model(tt, env, st["hyperparams"], device)
+    _load_weights(registrar, st, path)
     registrar.model_dict.eval()
     return model, st
 
 
-__all__ = ["FitConfig", "fit", "most_likely", "validate", "load_model", "batches", "compat"]
+__all__ = ["FitConfig", "fit", "most_likely", "validate", "load_model", "start_from", "batches", "compat"]

@@ -63,6 +63,7 @@ def _fit_config(args):
         node_freq_mult=args.node_freq_mult,
         threads=args.threads,
         device=args.device,
+        init_from=args.init_from,
     )
 
 
@@ -291,6 +292,12 @@ def _training_options(p: argparse.ArgumentParser) -> None:
         "--max-history", type=int, default=None, help="history keyframes (default 4 = MTPP's 2 s; official 8)"
     )
     g.add_argument("--resume", action="store_true", help="continue from <run-dir>/checkpoints/last.pt")
+    g.add_argument(
+        "--init-from",
+        default=None,
+        help="start from the weights of this Trajectron++ checkpoint (e.g. a synthetic run's checkpoints/best.pt), "
+        "with a fresh optimiser: pre-train on the world, fine-tune here",
+    )
 
 
 def build_parser() -> argparse.ArgumentParser:
