@@ -14,6 +14,7 @@ import argparse
 import json
 from pathlib import Path
 
+import numpy as np
 import torch
 
 from mtpp.cli import fail
@@ -22,9 +23,10 @@ from mtpp.metrics import displacement_metrics
 from mtpp.report.text import metric_table
 
 
-def fold_runs(runs: list[Path], method: str) -> dict[str, list[Path]]:
+def fold_runs(runs: list[Path], method: str, least: int = 2) -> dict[str, list[Path]]:
     """{test scene: its fold folder in each of `runs`}; the seeds must hold the same finished folds, trained on the
-    same data (their composed `data` configs equal), else a one-line ConfigError naming the folder."""
+    same data (their composed `data` configs equal), and be `least` at least, else a one-line ConfigError naming the
+    folder."""
     from omegaconf import OmegaConf
 
     folds: dict[str, list[Path]] = {}
@@ -41,8 +43,8 @@ def fold_runs(runs: list[Path], method: str) -> dict[str, list[Path]]:
             raise ConfigError(f"{summary}: holds no folds of method {method!r}")
         for scene in scenes:
             folds.setdefault(scene, []).append(run / method / scene)
-    if len(runs) < 2:
-        raise ConfigError("an ensemble needs the folds of at least 2 seeds (--runs)")
+    if len(runs) < least:
+        raise ConfigError("an ensemble needs the folds of at least 2 seeds (--runs; one with --predictions)")
     uneven = {s: len(f) for s, f in folds.items() if len(f) != len(runs)}
     if uneven:
         raise ConfigError(f"the --runs do not hold the same folds: {uneven} of {len(runs)} runs")
@@ -73,11 +75,14 @@ def _datamodule(fold: Path):
 
 
 @torch.no_grad()
-def score_folds(folds: dict[str, list[Path]]) -> tuple[dict[str, dict[str, float]], int]:
+def score_folds(
+    folds: dict[str, list[Path]], predictions: list | None = None
+) -> tuple[dict[str, dict[str, float]], int]:
     """({row: pooled metrics}, samples): the ensemble, each seed alone (`seed <i>`) and CV, over every fold's test
-    samples."""
+    samples. `predictions`, a list: each fold's predictions dict of the ensemble (mtpp.predictions) is appended."""
     from mtpp.baselines.evaluate import baseline_paths
     from mtpp.checkpoints import load_module
+    from mtpp.predictions import predictions_of
 
     n_seeds = len(next(iter(folds.values())))
     rows = {"ensemble": displacement_metrics("", 3), "CV": displacement_metrics("", 1)}
@@ -88,6 +93,7 @@ def score_folds(folds: dict[str, list[Path]]) -> tuple[dict[str, dict[str, float
         models = []
         for d in dirs:
             models.append(load_module(tested_checkpoint(d)).eval())
+        kept: dict[str, list] = {"rows": [], "paths": [], "probs": []}
         for batch in dm.eval_dataloader("test"):
             valid = batch.lane_mask | ~batch.lane_mask.any(dim=-1, keepdim=True)  # (B, K): the lanes that exist
             outs = [m(batch) for m in models]
@@ -96,9 +102,15 @@ def score_folds(folds: dict[str, list[Path]]) -> tuple[dict[str, dict[str, float
             paths = torch.stack([o.paths for o in outs]).mean(0)  # (B, K, T, 2): lane by lane
             probs = torch.stack([o.probs for o in outs]).mean(0)  # (B, K)
             rows["ensemble"].update(paths, probs, batch.future, valid=valid)
+            kept["rows"].append(batch.index.numpy())
+            kept["paths"].append(paths.numpy())
+            kept["probs"].append((probs * valid).numpy())  # a padded lane's path: probability 0, not scored
             cv = baseline_paths("cv", batch)  # (B, 1, T, 2): the physics baseline, as crossval's CV row
             rows["CV"].update(cv, torch.ones(len(batch), 1), batch.future)
             samples += len(batch)
+        if predictions is not None:
+            cat = {k: np.concatenate(v) for k, v in kept.items()}
+            predictions.append(predictions_of(dm.cache, cat["rows"], cat["paths"], cat["probs"], frame=True))
         print(f"fold {scene}: {len(dm.rows['test'])} test samples, {len(models)} seeds", flush=True)
     return {name: {k: float(v) for k, v in m.compute().items()} for name, m in rows.items()}, samples
 
@@ -130,10 +142,21 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--runs", nargs="+", type=Path, required=True, help="mtpp.crossval --out folders, one per seed")
     p.add_argument("--method", default="recipe", help="the crossval method whose folds are ensembled")
     p.add_argument("--out", type=Path, help="write ensemble.json and ensemble.md here")
+    p.add_argument(
+        "--predictions",
+        type=Path,
+        help="also write the ensemble's paths of every fold's test samples as one predictions .npz (for "
+        "mtpp.compare; one --runs folder: that seed's folds alone)",
+    )
     args = p.parse_args(argv)
+    parts: list | None = [] if args.predictions else None
     try:
-        folds = fold_runs(list(args.runs), args.method)
-        rows, samples = score_folds(folds)
+        folds = fold_runs(list(args.runs), args.method, least=1 if args.predictions else 2)
+        rows, samples = score_folds(folds, parts)
+        if parts is not None:
+            from mtpp.predictions import concat, save_predictions
+
+            save_predictions(args.predictions, concat(parts))
     except MTPPError as e:
         fail(str(e))
     table = metric_table(rows, prefix="")

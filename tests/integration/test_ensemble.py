@@ -69,6 +69,27 @@ def test_seed_rows_are_their_crossval_and_a_copy_ensembles_to_itself(seeds, tmp_
 def test_runs_that_cannot_form_an_ensemble_are_one_line(seeds, tmp_path):
     _base, (s0, s1) = seeds
     cli_error("one run twice", ensemble("--runs", str(s0), str(s0)), "names", "twice")
-    cli_error("one run", ensemble("--runs", str(s0)), "at least 2 seeds")
+    cli_error("one run", ensemble("--runs", str(s0)), "at least 2 seeds (--runs; one with --predictions)")
     cli_error("not a crossval", ensemble("--runs", str(s0), str(tmp_path)), "crossval.json: not found")
     cli_error("another method", ensemble("--runs", str(s0), str(s1), "--method", "recipe"), "no folds of method")
+
+
+def test_one_seeds_folds_as_one_predictions_file_score_as_its_crossval(seeds, tmp_path):
+    """--predictions with one seed: its folds' test samples in one predictions.npz, which mtpp.compare scores on
+    the real scenes (all as test) exactly as the crossval pooled them (the same samples, raw targets)."""
+    base, (s0, _s1) = seeds
+    pred = tmp_path / "loso.npz"
+    r = ensemble("--runs", str(s0), "--predictions", str(pred))
+    assert r.returncode == 0, r.stderr[-3000:]
+    scenes = base / "sn"  # the fixture's scenarionet_dir
+    argv = [sys.executable, "-m", "mtpp.compare", "data=scenarionet", f"data.dataroot={scenes}"]
+    argv += ["data.split.ratios=[0,0,1]", "debug=tiny", f"paths.data_dir={base / 'data'}", "baselines=[cv]"]
+    argv += [f"predictions={{LOSO: {pred}}}", f"hydra.run.dir={tmp_path / 'cmp'}"]
+    c = subprocess.run(argv, cwd=ROOT, capture_output=True, text=True, timeout=600)
+    assert c.returncode == 0, c.stderr[-3000:]
+    got = json.loads((tmp_path / "cmp" / "compare.json").read_text())["methods"]
+    table = json.loads((s0 / "crossval.json").read_text())["methods"]["paper"]
+    assert got["LOSO"]["test/samples"] == 75
+    for k in KEYS:
+        assert got["LOSO"][f"test/{k}"] == pytest.approx(table["MTPP"][k], rel=1e-5), k
+        assert got["CV"][f"test/{k}"] == pytest.approx(table["CV"][k], rel=1e-5), k
