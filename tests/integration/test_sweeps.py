@@ -18,7 +18,12 @@ ROOT = Path(__file__).resolve().parents[2]
 EXPECTED = {
     "ablation": {"model": "none,map,lane", "decoding": "ar"},
     "decoding": {"decoding": "ar,nar", "model": "lane"},
-    "alpha": {"model.alpha": "0.1,0.3,0.5,0.7,0.9", "model": "lane", "decoding": "ar"},
+    "alpha": {
+        "model.alpha": "0.01,0.03,0.1,0.3,0.5,0.9",
+        "model.mse_scale": "1,100",
+        "model": "lane",
+        "decoding": "ar",
+    },
     "augmentation": {"data.rotation": "true,false", "data.turn_upsampling": "1,6", "model": "lane", "decoding": "ar"},
     "upsampling": {"data.turn_upsampling": "1,3,6,12", "data.rotation": "true", "model": "lane", "decoding": "ar"},
 }
@@ -39,7 +44,8 @@ def test_sweep_jobs_expand_the_grid():
     assert len(sweep_jobs(["augmentation"])) == 4
     jobs = sweep_jobs(["ablation", "decoding"])
     assert len(jobs) == 4  # lane/ar is shared
-    assert sorted(len(v) for v in sweep_jobs(["alpha"]).values()) == [3] * 5
+    assert sorted(len(v) for v in sweep_jobs(["alpha"]).values()) == [4] * 12
+    assert len(sweep_jobs(["alpha"], ["model.alpha=0.1,0.5", "debug=tiny"])) == 4  # an --extra list replaces the axis
 
 
 TINY_JOB = (
@@ -122,7 +128,7 @@ def _has_plugin(module: str) -> bool:
 
 
 def test_joblib_launcher_runs_two_jobs_in_parallel_and_the_report_picks_both_up(tmp_path):
-    """`sweep=alpha hydra/launcher=joblib` with two alpha values: two job processes, two metrics.json, and
+    """`sweep=alpha hydra/launcher=joblib` with two alpha values (mse_scale 1): two job processes, two metrics.json, and
     the report's alpha table lists both. The plugin comes with the `sweep` extra (`make test` installs it)."""
     assert _has_plugin("hydra_plugins.hydra_joblib_launcher"), (
         "hydra-joblib-launcher is missing: pip install -e '.[dev,sweep]' (make install does)"
@@ -139,6 +145,7 @@ def test_joblib_launcher_runs_two_jobs_in_parallel_and_the_report_picks_both_up(
         "hydra/launcher=joblib",
         "hydra.launcher.n_jobs=2",
         "model.alpha=0.3,0.7",
+        "model.mse_scale=1",
         f"paths.data_dir={tmp_path / 'data'}",
         f"hydra.sweep.dir={tmp_path / 'mr'}",
         "trainer.limit_train_batches=1",
@@ -152,8 +159,8 @@ def test_joblib_launcher_runs_two_jobs_in_parallel_and_the_report_picks_both_up(
     assert "Joblib.Parallel(n_jobs=2" in r.stdout  # the joblib launcher ran the jobs, not the basic one
     runs = sorted((tmp_path / "mr").glob("*/metrics.json"))
     assert [p.parent.name for p in runs] == [
-        "0_decoding=ar,model.alpha=0.3,model=lane",
-        "1_decoding=ar,model.alpha=0.7,model=lane",
+        "0_decoding=ar,model.alpha=0.3,model.mse_scale=1,model=lane",
+        "1_decoding=ar,model.alpha=0.7,model.mse_scale=1,model=lane",
     ]
     for path, alpha in zip(runs, (0.3, 0.7)):
         m = json.loads(path.read_text())
@@ -201,3 +208,40 @@ def test_submitit_slurm_launcher_composes_as_documented():
         720,
     ]
     assert launcher["submitit_folder"] == "${hydra.sweep.dir}/.submitit/%j"  # Slurm logs beside the sweep's jobs
+
+
+@pytest.mark.slow
+def test_report_runs_the_alpha_sweep_with_two_seeds_and_tables_their_spread(tmp_path, tiny_world):
+    """`python -m mtpp.report --run-missing --sweeps alpha --seeds 0 1` with a 2-alpha grid on the tiny world:
+    4 tiny runs, then the alpha table has 2 seeds per row, mean ± spread and the always-middle row; a second
+    dry run finds nothing missing."""
+    runs, out = tmp_path / "runs", tmp_path / "rep"
+    extra = [
+        *TINY_JOB,
+        "data=nuscenes",
+        f"data.dataroot={tiny_world}",
+        f"paths.data_dir={tmp_path / 'data'}",
+        "model.alpha=0.1,0.5",  # replaces the alpha axis of the grid
+        "model.mse_scale=1",
+    ]
+    cmd = [sys.executable, "-m", "mtpp.report", str(runs), "--run-missing", "--sweeps", "alpha", "--seeds", "0", "1"]
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    r = subprocess.run(
+        [*cmd, "--out", str(out), "--extra", *extra], capture_output=True, text=True, timeout=900, env=env
+    )
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert "4 missing job(s) (2 seeds)" in r.stdout
+    seeds = sorted(OmegaConf.load(p.parent / ".hydra" / "config.yaml").seed for p in runs.rglob("metrics.json"))
+    assert seeds == [0, 0, 1, 1]
+    md = (out / "tables.md").read_text()
+    part = md.split("## Alpha:", 1)[1].split("\n## ", 1)[0]
+    rows = {
+        c[1]: c for c in ([x.strip() for x in l.strip("|").split("|")] for l in part.splitlines() if l.startswith("| "))
+    }
+    for label in ("alpha = 0.1, mse_scale = 1", "alpha = 0.5, mse_scale = 1"):
+        assert rows[label][-2:] == ["2", "2"], rows[label]  # seeds, runs
+        assert all(" ± " in c for c in rows[label][2:-2]), rows[label]  # every metric: mean ± spread
+    middle = rows["always middle"]
+    assert middle[2:6] == ["–"] * 4 and 0 < float(middle[6].strip("*")) <= 1  # lane acc (bold if best)
+    r = subprocess.run([*cmd, "--dry-run", "--extra", *extra], capture_output=True, text=True, timeout=300, env=env)
+    assert r.returncode == 0 and "nothing missing" in r.stdout, r.stdout + r.stderr[-2000:]

@@ -29,6 +29,9 @@ def fake_run(
     ups: int = 6,
     debug: str | None = None,
     baseline: float | None = None,
+    seed: int | None = None,
+    mse_scale: float | None = None,
+    lane: dict[str, float] | None = None,
 ) -> Path:
     """A run folder as train.py leaves it: metrics.json, .hydra/config.yaml and .hydra/hydra.yaml."""
     (folder / ".hydra").mkdir(parents=True)
@@ -39,6 +42,7 @@ def fake_run(
     metrics |= {"test/lane_acc": 0.9, "choice/model": model, "choice/decoding": decoding, "data/kept": 100}
     if baseline is not None:
         metrics |= {f"baseline/cv/test/{m}_{t}s": baseline * t for m in ("ADE", "FDE") for t in H}
+    metrics |= {f"test/{k}": v for k, v in (lane or {}).items()}
     (folder / "metrics.json").write_text(json.dumps(metrics))
     cfg = {
         "model": {"map_encoder": model, "decoding": decoding, "alpha": alpha},
@@ -50,6 +54,10 @@ def fake_run(
         },
         "trainer": {"max_epochs": 3},
     }
+    if seed is not None:
+        cfg["seed"] = seed
+    if mse_scale is not None:
+        cfg["model"]["mse_scale"] = mse_scale
     OmegaConf.save(cfg, folder / ".hydra" / "config.yaml")
     choices = {"data": "synthetic", "model": model, "decoding": decoding, "experiment": None, "debug": debug}
     OmegaConf.save({"hydra": {"runtime": {"choices": choices}}}, folder / ".hydra" / "hydra.yaml")
@@ -120,7 +128,8 @@ def test_tables_markdown(runs, tmp_path):
     base = section(md, "Baselines")
     assert any(cells(l)[1] == "CV" and cells(l)[2] == "**0.25**" for l in base)
     alpha = [cells(l) for l in section(md, "Alpha")[2:]]
-    assert [r[1] for r in alpha[:2]] == ["alpha = 0.1", "alpha = 0.5"] and alpha[1][3] == "**4.60**"
+    assert [r[1] for r in alpha] == ["alpha = 0.1, mse_scale = 1", "alpha = 0.5, mse_scale = 1"]  # no middle logged
+    assert alpha[1][4] == "**4.60**" and alpha[1][-2:] == ["1", "2"]  # FDE 6 s; 2 runs without a seed: 1 seed
     aug = [cells(l)[1] for l in section(md, "Augmentation")[2:]]
     assert "rotation off, turns x1" in aug and "rotation on, turns x6" in aug
     assert "minADE_3 1s" in section(md, "Multimodal")[0]
@@ -207,3 +216,89 @@ def test_dry_run_writes_nothing(runs, tmp_path):
     out = tmp_path / "reports"
     report_main([str(runs), "--run-missing", "--dry-run", "--out", str(out), "--sweeps", "decoding"])
     assert not out.exists()
+
+
+LANE_LABELS = {"lane_labels_0": 10.0, "lane_labels_1": 62.0, "lane_labels_2": 0.0}  # left and middle present
+
+
+def sweep_run(folder: Path, fde6: float, acc: float, bacc: float, **kw) -> Path:
+    lane = {"lane_acc": acc, "lane_bacc": bacc, "lane_acc_middle": 0.62} | LANE_LABELS
+    run = fake_run(folder, "lane", "ar", [0.3] * 6, [0.4] * 5 + [fde6], **kw)
+    metrics = json.loads((run / "metrics.json").read_text()) | {f"test/{k}": v for k, v in lane.items()}
+    (run / "metrics.json").write_text(json.dumps(metrics))
+    return run
+
+
+def test_sweep_tables_show_the_mean_and_spread_over_seeds_and_always_middle(tmp_path):
+    """Two seeds of one alpha setting: mean, ± half their range, 2 seeds; always-middle's lane accuracy as given
+    (balanced: 1 / the 2 labels present); the augmentation table the same way; the CSV carries seeds and spread."""
+    root = tmp_path / "outputs"
+    sweep_run(root / "a01_s0", 4.0, 0.70, 0.50, alpha=0.1, seed=0)
+    sweep_run(root / "a01_s1", 4.2, 0.74, 0.56, alpha=0.1, seed=1)
+    sweep_run(root / "a05_m100", 5.0, 0.60, 0.40, alpha=0.5, mse_scale=100, seed=0)
+    sweep_run(root / "default_s0", 4.5, 0.65, 0.45, seed=0)
+    sweep_run(root / "norot_s0", 3.0, 0.80, 0.60, rotation=False, ups=1, seed=0)
+    sweep_run(root / "norot_s1", 3.4, 0.84, 0.70, rotation=False, ups=1, seed=1)
+    report_main([str(root), "--out", str(tmp_path / "rep")])
+    md = (tmp_path / "rep" / "tables.md").read_text()
+    alpha = {cells(l)[1]: cells(l)[2:] for l in section(md, "Alpha")[2:]}
+    assert section(md, "Alpha")[0].endswith("| lane acc | lane bacc | seeds | runs |")
+    # ADE 1s, FDE 3s, FDE 6s, minFDE_3 6s, lane acc, lane bacc, seeds, runs
+    assert alpha["alpha = 0.1, mse_scale = 1"] == [
+        "**0.30** ± 0.00",
+        "**0.40** ± 0.00",
+        "**4.10** ± 0.10",
+        "**2.05** ± 0.05",
+        "**0.720** ± 0.020",
+        "**0.530** ± 0.030",
+        "2",
+        "2",
+    ]
+    assert alpha["alpha = 0.5, mse_scale = 100"][2:] == ["5.00", "2.50", "0.600", "0.400", "1", "1"]
+    assert list(alpha)[:3] == [
+        "alpha = 0.1, mse_scale = 1",
+        "alpha = 0.5, mse_scale = 1",
+        "alpha = 0.5, mse_scale = 100",
+    ]
+    assert alpha["always middle"] == ["–"] * 4 + ["0.620", "0.500", "–", "4"]
+    aug = {cells(l)[1]: cells(l)[2:] for l in section(md, "Augmentation")[2:]}
+    assert list(aug) == ["rotation on, turns x6", "rotation off, turns x1", "always middle"]
+    assert aug["rotation off, turns x1"][2] == "**3.20** ± 0.20" and aug["rotation off, turns x1"][-2:] == ["2", "2"]
+    assert aug["always middle"][4] == "0.620"
+    assert "Budget of ours (synthetic, 3 ep): all training samples (data.max_train_samples), 3 epochs" in md
+    assert "± half their range" in md
+    rows = list(csv.DictReader(io.StringIO((tmp_path / "rep" / "tables.csv").read_text())))
+    fde = next(
+        r
+        for r in rows
+        if r["table"] == "alpha" and r["row"] == "alpha = 0.1, mse_scale = 1" and r["column"] == "FDE_6s"
+    )
+    assert (fde["value"], fde["spread"], fde["seeds"], fde["runs"]) == ("4.1000", "0.1000", "2", "2")
+    mid = next(r for r in rows if r["table"] == "alpha" and r["row"] == "always middle" and r["column"] == "lane_acc")
+    assert (mid["value"], mid["spread"]) == ("0.6200", "")
+
+
+def test_run_missing_with_seeds_plans_each_seed_without_a_run(tmp_path, compose_config):
+    """--seeds 0 1: a job is present only for the seeds it has a run of; a swept key in --extra replaces its axis."""
+    folder = tmp_path / "outputs" / "a01_s0"
+    (folder / ".hydra").mkdir(parents=True)
+    cfg = compose_config(
+        "train", "experiment=tables", "model=lane", "decoding=ar", "model.alpha=0.1", "seed=0", hydra=True
+    )
+    OmegaConf.save(
+        {"hydra": {"runtime": {"choices": OmegaConf.to_container(cfg.hydra.runtime.choices)}}},
+        folder / ".hydra" / "hydra.yaml",
+    )
+    plain = OmegaConf.to_container(cfg, resolve=False)
+    plain.pop("hydra")
+    OmegaConf.save(plain, folder / ".hydra" / "config.yaml")
+    (folder / "metrics.json").write_text(json.dumps({"test/ADE_1s": 1.0}))
+    base = ["experiment=tables", "model.alpha=0.1,0.5", "model.mse_scale=1"]
+    planned = run_missing([tmp_path / "outputs"], ["alpha"], base, dry_run=True, seeds=[0, 1])
+    assert sorted(" ".join(sorted(p)) for p in planned) == [
+        "decoding=ar experiment=tables model.alpha=0.1 model.mse_scale=1 model=lane seed=1",
+        "decoding=ar experiment=tables model.alpha=0.5 model.mse_scale=1 model=lane seed=0",
+        "decoding=ar experiment=tables model.alpha=0.5 model.mse_scale=1 model=lane seed=1",
+    ]
+    with pytest.raises(SystemExit, match="--seeds and seed="):
+        run_missing([tmp_path / "outputs"], ["alpha"], [*base, "seed=3"], dry_run=True, seeds=[0, 1])

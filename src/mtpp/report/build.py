@@ -3,6 +3,8 @@
 python -m mtpp.report                                  # outputs/ and multirun/ -> reports/tables.{md,csv}
 python -m mtpp.report --run-missing --experiment quick # train what Tables 1, 2 and 5 lack, then rebuild
 python -m mtpp.report --run-missing --sweeps all --extra data=nuscenes data.dataroot=/data/nuscenes
+python -m mtpp.report --run-missing --experiment tables --sweeps alpha augmentation --seeds 0 1   # 2 seeds each
+python -m mtpp.report --run-missing --sweeps alpha --seeds 0 1 --extra model.alpha=0.1,0.5 --dry-run  # 2 alphas
 python -m mtpp.report --score-trajectron tpp.npz mtpp.npz --extra debug=tiny   # Tables 3-4 on matched samples
 """
 
@@ -40,8 +42,16 @@ def write_report(roots: list[Path], out_dir: Path) -> tuple[Path, Path]:
     return md, csv
 
 
-def sweep_jobs(names: list[str]) -> dict[str, list[str]]:
-    """{job name: overrides} of the named conf/sweep files, their sweeper params expanded (comma lists)."""
+def override_key(override: str) -> str:
+    """`model.alpha` of `model.alpha=0.1,0.5` (and of `+model.alpha=...`)."""
+    return override.split("=", 1)[0].lstrip("+~")
+
+
+def sweep_jobs(names: list[str], extra: list[str] = ()) -> dict[str, list[str]]:
+    """{job name: overrides} of the named conf/sweep files, their sweeper params expanded (comma lists). An
+    override in `extra` that names a swept key replaces that axis, as on a `train.py -m` command line
+    (`model.alpha=0.1,0.5`: two alphas)."""
+    replaced = {override_key(o): o.split("=", 1)[1] for o in extra if "=" in o}
     available = sorted(p.stem for p in SWEEP_DIR.glob("*.yaml") if not p.stem.startswith("_"))
     if names == ["all"]:
         names = available
@@ -50,7 +60,7 @@ def sweep_jobs(names: list[str]) -> dict[str, list[str]]:
         if name not in available:
             raise SystemExit(f"mtpp-tables: error: unknown sweep {name!r}; choose from {available} or 'all'")
         params = OmegaConf.select(OmegaConf.load(SWEEP_DIR / f"{name}.yaml"), "hydra.sweeper.params") or {}
-        grid = [[f"{k}={v.strip()}" for v in str(vals).split(",")] for k, vals in params.items()]
+        grid = [[f"{k}={v.strip()}" for v in str(replaced.get(k, vals)).split(",")] for k, vals in params.items()]
         for combo in itertools.product(*grid):
             jobs.setdefault(",".join(sorted(combo)), list(combo))
     return jobs
@@ -69,15 +79,30 @@ def planned_key(overrides: list[str]) -> tuple:
     return setting, freeze(variant)
 
 
-def run_missing(roots: list[Path], sweeps: list[str], base: list[str], dry_run: bool = False) -> list[list[str]]:
-    """Train, one after the other, every job of `sweeps` (with `base` overrides) that has no run yet."""
-    have = {(g.setting, freeze(g.variant)) for g in scan_runs(roots)}
+def run_missing(
+    roots: list[Path], sweeps: list[str], base: list[str], dry_run: bool = False, seeds: list[int] | None = None
+) -> list[list[str]]:
+    """Train, one after the other, every job of `sweeps` (with `base` overrides) that has no run yet; with
+    `seeds`, every (job, seed) without a run of that seed (`seed=S` added to the job)."""
+    if seeds and any(override_key(o) == "seed" for o in base):
+        raise SystemExit("mtpp-tables: error: both --seeds and seed= in --extra; choose one")
+    groups = scan_runs(roots)
+    if seeds:
+        have = {(g.setting, freeze(g.variant), seed) for g in groups for seed in g.seeds}
+    else:
+        have = {(g.setting, freeze(g.variant)) for g in groups}
     todo = []
-    for name, ov in sweep_jobs(sweeps).items():
-        key = planned_key(base + ov)
-        if key not in have:  # also skips a job another sweep already plans (e.g. lane/ar in several)
-            have.add(key)
-            todo.append((name, base + ov))
+    for name, ov in sweep_jobs(sweeps, base).items():
+        swept = {override_key(o) for o in ov}
+        job = [o for o in base if override_key(o) not in swept] + ov  # a swept key in `base` replaced its axis
+        key = planned_key(job)
+        for seed in seeds or [None]:
+            want = key if seed is None else (*key, seed)
+            if want not in have:  # also skips a job another sweep already plans (e.g. lane/ar in several)
+                have.add(want)
+                todo.append((name, job) if seed is None else (f"{name},seed={seed}", job + [f"seed={seed}"]))
+    if todo:
+        print(f"{len(todo)} missing job(s)" + (f" ({len(seeds)} seeds)" if seeds else ""), flush=True)
     stamp = time.strftime("%Y-%m-%d_%H-%M-%S")
     done = []
     for i, (name, ov) in enumerate(todo):
@@ -129,6 +154,13 @@ def main(argv: list[str] | None = None) -> None:
     )
     p.add_argument("--experiment", default=None, help="experiment=<name> for the --run-missing runs (e.g. quick)")
     p.add_argument("--extra", nargs="*", default=[], help="more Hydra overrides for the runs (data=..., debug=...)")
+    p.add_argument(
+        "--seeds",
+        nargs="+",
+        type=int,
+        default=None,
+        help="with --run-missing: run each job with each of these seeds (seed=S), where that seed has no run yet",
+    )
     p.add_argument("--dry-run", action="store_true", help="with --run-missing: print the commands only")
     p.add_argument(
         "--score-trajectron",
@@ -145,7 +177,7 @@ def main(argv: list[str] | None = None) -> None:
         if score_trajectron(*args.score_trajectron, roots[0], list(args.extra)) != 0:
             sys.exit(2)
     if args.run_missing:
-        run_missing(roots, args.sweeps, base, args.dry_run)
+        run_missing(roots, args.sweeps, base, args.dry_run, args.seeds)
     if args.dry_run:
         return  # a dry run writes nothing
     md, csv = write_report(roots, args.out)

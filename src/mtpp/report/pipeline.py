@@ -133,7 +133,8 @@ CROSSVAL_ABLATIONS = crossval_step("crossval-ablations", GROUPS["ablations"], "s
 # The same cross-validation with other training seeds (the pre-training and the fine-tuning)
 CROSSVAL_SEEDS = tuple(crossval_step(f"crossval-seed{seed}", GROUPS["seeds"], f"seed={seed}") for seed in (1, 2, 3, 4))
 STEPS = STEPS + (CROSSVAL, *CROSSVAL_SEEDS, CROSSVAL_ABLATIONS)
-# Tables 1, 2, 5 from the reduced runs; Tables 3-4 from the synthetic comparison (MTPP main job vs Trajectron++)
+# Tables 1, 2, 5 and the alpha and augmentation sweeps from the reduced runs (experiment=tables), seeds 0 and 1;
+# Tables 3-4 from the synthetic comparison (MTPP main job vs Trajectron++)
 TABLES = Step(
     "tables",
     (
@@ -148,6 +149,11 @@ TABLES = Step(
         "--sweeps",
         "decoding",
         "ablation",
+        "alpha",
+        "augmentation",
+        "--seeds",
+        "0",
+        "1",
         "--out",
         f"{ROOT}/tables",
     ),

@@ -3,7 +3,8 @@
 A run's key is its *setting* (data source, experiment, debug mode, epochs, sample caps: what makes numbers
 comparable) plus the *variant* fields the tables vary (model, decoding, alpha, rotation, upsampling, ...).
 Values come from `<run>/.hydra/config.yaml` and `hydra.yaml` (runtime choices); metrics.json's `choice/*`
-keys are the fallback for runs without a .hydra folder. Runs with the same key are averaged (seeds).
+keys are the fallback for runs without a .hydra folder. Runs with the same key are averaged (seeds); each run's
+`seed` is kept, so a table can show how many seeds a row has and how far they spread.
 """
 
 from __future__ import annotations
@@ -24,6 +25,7 @@ VARIANT_PATHS: dict[str, tuple[str, ...]] = {
     "model": ("model", "map_encoder"),  # none | map | lane (= the model group's name)
     "decoding": ("model", "decoding"),  # ar | nar
     "alpha": ("model", "alpha"),  # MSE weight in the loss
+    "mse_scale": ("model", "mse_scale"),  # m^2 the loss's MSE is divided by (1: the paper's; 100: normalised)
     "rotation": ("data", "rotation"),  # rotation augmentation on/off
     "turn_upsampling": ("data", "turn_upsampling"),  # turning samples drawn this many times as often
     "frame": ("data", "process", "frame"),  # translation | heading
@@ -42,6 +44,7 @@ SETTING_DEFAULTS = {"split": "random", "smoothing": "filter", "target": "raw"}
 # Used when the real config cannot be composed (the values of conf/ at the time of writing).
 FALLBACK_DEFAULTS = {
     "alpha": 0.5,
+    "mse_scale": 1.0,
     "rotation": True,
     "turn_upsampling": 6,
     "frame": "translation",
@@ -83,7 +86,25 @@ class RunGroup:
     setting: Setting
     variant: dict
     paths: list[Path] = field(default_factory=list)
-    metrics: dict[str, float] = field(default_factory=dict)
+    metrics: dict[str, float] = field(default_factory=dict)  # mean over the runs
+    seeds: list = field(default_factory=list)  # each run's `seed` (None: not in its config), as `paths`
+    runs: list[dict[str, float]] = field(default_factory=list)  # each run's metrics, as `paths`
+
+    @property
+    def n_seeds(self) -> int:
+        return len(set(self.seeds))
+
+    def spread(self, key: str) -> float | None:
+        """Half the range (max - min) / 2 over the seeds of metric `key` (runs of one seed averaged first);
+        None with fewer than two seeds carrying it."""
+        per_seed: dict = defaultdict(list)
+        for seed, m in zip(self.seeds, self.runs):
+            if key in m:
+                per_seed[seed].append(m[key])
+        if len(per_seed) < 2:
+            return None
+        means = [float(np.mean(v)) for v in per_seed.values()]
+        return (max(means) - min(means)) / 2
 
 
 def _get(cfg: dict, path: tuple[str, ...]):
@@ -108,6 +129,8 @@ def key_of(config: dict, choices: dict) -> tuple[Setting, dict]:
         variant["model"] = choices.get("model")
     if variant["decoding"] is None:
         variant["decoding"] = choices.get("decoding")
+    if variant["mse_scale"] is None:  # configs before the key: the MSE was not scaled
+        variant["mse_scale"] = 1.0
     s = {k: _get(config, p) for k, p in SETTING_PATHS.items()}
     for k in SETTING_DEFAULTS:  # runs without the key in their config: metrics.json's choice/*, else the default
         if s[k] is None:
@@ -149,8 +172,8 @@ def _yaml(path: Path) -> dict:
     return OmegaConf.to_container(OmegaConf.load(path), resolve=False) if path.is_file() else {}
 
 
-def read_run(folder: Path) -> tuple[Setting, dict, dict[str, float]] | None:
-    """(setting, variant, numeric metrics) of a training run folder, or None if it is not one."""
+def read_run(folder: Path) -> tuple[Setting, dict, dict[str, float], object] | None:
+    """(setting, variant, numeric metrics, seed) of a training run folder, or None if it is not one."""
     try:
         raw = json.loads((folder / "metrics.json").read_text())
     except (OSError, json.JSONDecodeError) as e:
@@ -163,7 +186,7 @@ def read_run(folder: Path) -> tuple[Setting, dict, dict[str, float]] | None:
     choices = {**{k.split("/", 1)[1]: v for k, v in raw.items() if k.startswith("choice/")}, **choices}
     setting, variant = key_of(config, choices)
     metrics = {k: float(v) for k, v in raw.items() if isinstance(v, (int, float)) and not isinstance(v, bool)}
-    return setting, variant, metrics
+    return setting, variant, metrics, config.get("seed")
 
 
 def freeze(variant: dict) -> tuple:
@@ -179,10 +202,12 @@ def scan_runs(roots: list[Path]) -> list[RunGroup]:
             res = read_run(mfile.parent)
             if res is None:
                 continue
-            setting, variant, metrics = res
+            setting, variant, metrics, seed = res
             key = (setting, freeze(variant))
             group = found.setdefault(key, RunGroup(setting, variant))
             group.paths.append(mfile.parent)
+            group.seeds.append(seed)
+            group.runs.append(metrics)
             for k, v in metrics.items():
                 values[key][k].append(v)
     for key, group in found.items():
@@ -227,3 +252,19 @@ def scan_comparisons(roots: list[Path]) -> list[Comparison]:
                 )
             )
     return out
+
+
+def budget(group: RunGroup) -> str | None:
+    """The training budget of a group's first run, from its .hydra/config.yaml: samples, epochs, network size
+    (the parts its config has); None without a config."""
+    cfg = _yaml(group.paths[0] / ".hydra" / "config.yaml") if group.paths else {}
+    if not cfg:
+        return None
+    samples = _get(cfg, ("data", "max_train_samples"))
+    epochs = _get(cfg, ("trainer", "max_epochs"))
+    width, enc, dec = (_get(cfg, ("model", k)) for k in ("d_model", "encoder_layers", "decoder_layers"))
+    parts = [f"{'all' if samples is None else samples} training samples (data.max_train_samples)"]
+    parts += [f"{epochs} epochs"] if epochs is not None else []
+    parts += [f"d_model {width}"] if width is not None else []
+    parts += [f"{enc} encoder + {dec} decoder layers"] if enc is not None and dec is not None else []
+    return ", ".join(parts)

@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 
 from mtpp.metrics import HORIZONS_S as HORIZONS
 from mtpp.report.paper import PAPER, PAPER_LABEL, paper_cells
-from mtpp.report.runs import Comparison, RunGroup, Setting
+from mtpp.report.runs import Comparison, RunGroup, Setting, budget
 
 NOT_RUN = "not run"
 MAIN_COLS = ("ADE", "FDE")
@@ -26,6 +26,8 @@ class Row:
     note: str = ""  # shown instead of missing values, e.g. "not run"
     runs: int | None = None  # runs averaged (None for the paper)
     bold: set[str] = field(default_factory=set)
+    seeds: int | None = None  # distinct training seeds among the runs (None: not a run row)
+    spread: dict[str, float] = field(default_factory=dict)  # column -> half the range over the seeds
 
 
 @dataclass
@@ -43,16 +45,20 @@ class Table:
     groups: list[Group] = field(default_factory=list)
     note: str = ""
     higher_better: frozenset[str] = frozenset()
+    digits: dict[str, int] = field(default_factory=dict)  # column -> decimals shown (default 2)
+    seeds: bool = False  # markdown: a `seeds` column, and cells as mean ± spread
 
 
 def horizon_cols(metric: str, horizons=HORIZONS) -> tuple[list[str], list[str]]:
     return [f"{metric}_{t}s" for t in horizons], [f"{metric} {t}s" for t in horizons]
 
 
-def mark_best(group: Group, columns: list[str], higher_better: frozenset[str] = frozenset()) -> None:
-    """Bold the best value of each column among the group's rows (ties on the shown 2 decimals all bold)."""
+def mark_best(
+    group: Group, columns: list[str], higher_better: frozenset[str] = frozenset(), digits: dict[str, int] | None = None
+) -> None:
+    """Bold the best value of each column among the group's rows (ties on the shown decimals all bold)."""
     for c in columns:
-        shown = [(round(r.values[c], 2), r) for r in group.rows if r.values.get(c) is not None]
+        shown = [(round(r.values[c], (digits or {}).get(c, 2)), r) for r in group.rows if r.values.get(c) is not None]
         if len(shown) < 2:
             continue
         best = (max if c in higher_better else min)(v for v, _ in shown)
@@ -95,14 +101,16 @@ class RunIndex:
 
 def run_row(label: str, g: RunGroup | None, columns: list[str], prefix: str = "test/") -> Row:
     if g is None:
-        return Row(label, {c: None for c in columns}, note=NOT_RUN, runs=0)
-    return Row(label, {c: g.metrics.get(prefix + c) for c in columns}, runs=len(g.paths))
+        return Row(label, {c: None for c in columns}, note=NOT_RUN, runs=0, seeds=0)
+    spread = {c: v for c in columns if (v := g.spread(prefix + c)) is not None}
+    values = {c: g.metrics.get(prefix + c) for c in columns}
+    return Row(label, values, runs=len(g.paths), seeds=g.n_seeds, spread=spread)
 
 
 def _finish(table: Table) -> Table:
     for grp in table.groups:
         if grp.label != PAPER_LABEL:
-            mark_best(grp, table.columns, table.higher_better)
+            mark_best(grp, table.columns, table.higher_better, table.digits)
     return table
 
 
@@ -224,32 +232,90 @@ def table_baselines(idx: RunIndex) -> Table:
     return _finish(t)
 
 
+# The sweep tables' columns: short and long horizon, best of 3, and the lane choice beside always-middle
+SWEEP_COLS = ["ADE_1s", "FDE_3s", "FDE_6s", "minFDE_3_6s", "lane_acc", "lane_bacc"]
+SWEEP_HEADS = ["ADE 1s", "FDE 3s", "FDE 6s", "minFDE_3 6s", "lane acc", "lane bacc"]
+LANE_COLS = frozenset({"lane_acc", "lane_bacc"})
+SWEEP_NOTE = (
+    "Cells: mean over the seeds ± half their range ((max - min) / 2; runs of one seed are averaged first); "
+    "`seeds`: distinct training seeds, `runs`: runs averaged. Lane acc: the most probable path is the labelled "
+    "lane; lane bacc: its recall averaged over the labels present. *always middle*: choosing the middle lane on "
+    "the same test samples (test/lane_acc_middle; balanced accuracy 1 / labels present); it predicts no path."
+)
+
+
+def middle_row(groups: list[RunGroup], prefix: str = "test/") -> Row:
+    """The always-middle reference of the runs in `groups`: their test/lane_acc_middle and, where the lane label
+    counts are logged, 1 / labels present (its balanced accuracy); a spread only if the runs' samples differ."""
+    acc = [m[prefix + "lane_acc_middle"] for g in groups for m in g.runs if prefix + "lane_acc_middle" in m]
+    bacc = []
+    for m in (m for g in groups for m in g.runs):
+        counts = [v for k, v in m.items() if k.startswith(prefix + "lane_labels_")]
+        if counts and any(counts):
+            bacc.append(1.0 / sum(1 for v in counts if v > 0))
+    values: dict[str, float | None] = {c: None for c in SWEEP_COLS}
+    spread = {}
+    for c, vals in (("lane_acc", acc), ("lane_bacc", bacc)):
+        if vals:
+            values[c] = float(sum(vals) / len(vals))
+            if max(vals) - min(vals) > 1e-9:
+                spread[c] = (max(vals) - min(vals)) / 2
+    return Row("always middle", values, runs=len(acc) or None, spread=spread)
+
+
+def sweep_table(tid: str, title: str, note: str) -> Table:
+    return Table(
+        tid,
+        title,
+        list(SWEEP_COLS),
+        list(SWEEP_HEADS),
+        note=f"{note} {SWEEP_NOTE}",
+        higher_better=LANE_COLS,
+        digits={c: 3 for c in LANE_COLS},
+        seeds=True,
+    )
+
+
+def add_sweep_group(t: Table, s: Setting, found: list[RunGroup], rows: list[Row]) -> None:
+    """Our rows of one setting, the always-middle reference below them (where the runs log it), and the setting's
+    budget in the note."""
+    middle = middle_row(found)
+    t.groups.append(Group(s.label, rows + ([middle] if any(v is not None for v in middle.values.values()) else [])))
+    if (b := budget(found[0])) is not None:
+        t.note += f"\n\nBudget of {s.label}: {b} (from the runs' .hydra/config.yaml)."
+
+
 def table_alpha(idx: RunIndex) -> Table:
-    cols = ["ADE_6s", "FDE_6s", "minADE_3_6s", "minFDE_3_6s", "lane_acc"]
-    t = Table(
+    t = sweep_table(
         "alpha",
-        "Loss weight alpha (alpha MSE + (1 - alpha) CE), MTPP (lanes, AR)",
-        cols,
-        ["ADE 6s", "FDE 6s", "minADE_3 6s", "minFDE_3 6s", "lane acc"],
-        higher_better=frozenset({"lane_acc"}),
-        note="The paper does not state its alpha. `python train.py -m sweep=alpha`.",
+        "Loss weight alpha (alpha MSE / mse_scale + (1 - alpha) CE), MTPP (lanes, AR)",
+        "The paper does not state its alpha; it uses mse_scale 1 (MSE in m^2); mse_scale 100 = position_scale^2 "
+        "normalises the MSE to O(1), the scale of the CE. `python train.py -m sweep=alpha`; the reduced runs: "
+        "`python -m mtpp.report --run-missing --experiment tables --sweeps alpha --seeds 0 1` "
+        "(experiment=tables: conf/experiment/tables.yaml).",
     )
     for s in idx.settings:
-        found = sorted(idx.varying(s, ("alpha",), model="lane", decoding="ar"), key=lambda g: g.variant["alpha"])
+        found = sorted(
+            idx.varying(s, ("alpha", "mse_scale"), model="lane", decoding="ar"),
+            key=lambda g: (g.variant["mse_scale"], g.variant["alpha"]),
+        )
         if len(found) > 1:
-            t.groups.append(Group(s.label, [run_row(f"alpha = {g.variant['alpha']}", g, cols) for g in found]))
+            rows = [
+                run_row(f"alpha = {g.variant['alpha']:g}, mse_scale = {g.variant['mse_scale']:g}", g, SWEEP_COLS)
+                for g in found
+            ]
+            add_sweep_group(t, s, found, rows)
     return _finish(t)
 
 
 def table_augmentation(idx: RunIndex) -> Table:
-    cols = ["ADE_6s", "FDE_6s", "minADE_3_6s", "minFDE_3_6s"]
-    t = Table(
+    t = sweep_table(
         "augmentation",
         "Rotation augmentation and turn upsampling, MTPP (lanes, AR)",
-        cols,
-        ["ADE 6s", "FDE 6s", "minADE_3 6s", "minFDE_3 6s"],
-        note="The paper uses both (24 rotations, turns upsampled) without an ablation. "
-        "`python train.py -m sweep=augmentation` and `sweep=upsampling`.",
+        "The paper uses both (24 rotations, turns upsampled) without an ablation. "
+        "`python train.py -m sweep=augmentation` and `sweep=upsampling`; the reduced runs: "
+        "`python -m mtpp.report --run-missing --experiment tables --sweeps augmentation --seeds 0 1` "
+        "(experiment=tables: conf/experiment/tables.yaml).",
     )
     for s in idx.settings:
         found = sorted(
@@ -261,11 +327,11 @@ def table_augmentation(idx: RunIndex) -> Table:
                 run_row(
                     f"rotation {'on' if g.variant['rotation'] else 'off'}, turns x{g.variant['turn_upsampling']}",
                     g,
-                    cols,
+                    SWEEP_COLS,
                 )
                 for g in found
             ]
-            t.groups.append(Group(s.label, rows))
+            add_sweep_group(t, s, found, rows)
     return _finish(t)
 
 
@@ -308,12 +374,14 @@ def build_tables(groups: list[RunGroup], comparisons: list[Comparison], defaults
 TITLES = {"table1": "Table 1", "table2": "Table 2", "table3": "Table 3", "table4": "Table 4", "table5": "Table 5"}
 
 
-def _cell(row: Row, c: str) -> str:
+def _cell(t: Table, row: Row, c: str) -> str:
     v = row.values.get(c)
     if v is None:
         return row.note or "–"
-    s = f"{v:.2f}"
-    return f"**{s}**" if c in row.bold else s
+    d = t.digits.get(c, 2)
+    s = f"{v:.{d}f}"
+    s = f"**{s}**" if c in row.bold else s
+    return f"{s} ± {row.spread[c]:.{d}f}" if t.seeds and c in row.spread else s
 
 
 def render_markdown(tables: list[Table]) -> str:
@@ -331,25 +399,27 @@ def render_markdown(tables: list[Table]) -> str:
         if not t.groups:
             out += [f"_No runs yet ({NOT_RUN})._", ""]
             continue
-        out.append("| | method | " + " | ".join(t.headers) + " | runs |")
-        out.append("|---|---|" + "---:|" * (len(t.headers) + 1))
+        extra = ["seeds", "runs"] if t.seeds else ["runs"]
+        out.append("| | method | " + " | ".join(t.headers + extra) + " |")
+        out.append("|---|---|" + "---:|" * (len(t.headers) + len(extra)))
         for g in t.groups:
             for i, r in enumerate(g.rows):
-                runs = "–" if r.runs is None else str(r.runs)
+                counts = [r.seeds, r.runs] if t.seeds else [r.runs]
                 out.append(
                     f"| {g.label if i == 0 else ''} | {r.label} | "
-                    + " | ".join(_cell(r, c) for c in t.columns)
-                    + f" | {runs} |"
+                    + " | ".join([_cell(t, r, c) for c in t.columns] + ["–" if n is None else str(n) for n in counts])
+                    + " |"
                 )
         out.append("")
     return "\n".join(out)
 
 
-CSV_COLUMNS = ("table", "group", "row", "column", "value", "bold", "note", "runs")
+CSV_COLUMNS = ("table", "group", "row", "column", "value", "bold", "note", "runs", "seeds", "spread")
 
 
 def render_csv(tables: list[Table]) -> str:
-    """Long format: one line per (table, group, row, column) cell; value empty where missing."""
+    """Long format: one line per (table, group, row, column) cell; value empty where missing; spread: half the
+    range over the seeds (empty with fewer than two)."""
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
     w.writerow(CSV_COLUMNS)
@@ -368,6 +438,8 @@ def render_csv(tables: list[Table]) -> str:
                             int(c in r.bold),
                             r.note if v is None else "",
                             "" if r.runs is None else r.runs,
+                            "" if r.seeds is None else r.seeds,
+                            f"{r.spread[c]:.4f}" if c in r.spread else "",
                         ]
                     )
     return buf.getvalue()
