@@ -238,6 +238,7 @@ def test_real_steps_declare_what_they_read():
         assert all(names.index(r) < names.index(st.name) for r in st.reads), st.name
         assert st.data == ((pipeline.REAL,) if pipeline.REAL in text else ()), st.name
     assert [st.name for st in steps if st.resumes] == [
+        "crossval-tpp-folds",
         "crossval",
         *(f"crossval-seed{s}" for s in (1, 2, 3, 4)),
         "crossval-ablations",

@@ -100,21 +100,6 @@ STEPS = (
         hydra=False,
         data=(REAL,),
     ),
-    Step(
-        "compare-real",
-        (
-            "python",
-            "-m",
-            "mtpp.compare",
-            *REAL_DATA,
-            f"predictions={{MTPP-synthetic: {ROOT}/eval-real/predictions.npz, "
-            f"Trajectron++-synthetic: {ROOT}/trajectron-real/predictions.npz, "
-            f"Trajectron++-real-LOSO: {ROOT}/trajectron-real-loso/predictions.npz}}",
-            BASELINES,
-        ),
-        reads=("eval-real", "trajectron-real", "trajectron-real-loso"),
-        data=(REAL,),
-    ),
 )
 
 
@@ -132,6 +117,51 @@ CROSSVAL = crossval_step("crossval", GROUPS["crossval"], "seed=0")  # the seed t
 CROSSVAL_ABLATIONS = crossval_step("crossval-ablations", GROUPS["ablations"], "seed=0")
 # The same cross-validation with other training seeds (the pre-training and the fine-tuning)
 CROSSVAL_SEEDS = tuple(crossval_step(f"crossval-seed{seed}", GROUPS["seeds"], f"seed={seed}") for seed in (1, 2, 3, 4))
+# The real folds of Trajectron++ for both methods (one fold definition: mtpp.data.split.leave_one_scene_out, with
+# --val fewest its held-out validation scene): the recipe's folds as one predictions file (mtpp.ensemble of one
+# seed), and Trajectron++ pre-trained on the world (trajectron-synthetic), then fine-tuned on each fold's scenes
+CROSSVAL_TPP_FOLDS = Step(
+    "crossval-tpp-folds",
+    ("python", "-m", "mtpp.crossval", "--dataroot", REAL, "--out", f"{ROOT}/crossval-tpp-folds", "--methods")
+    + ("recipe", "--val", "fewest", "--extra", "seed=0"),
+    hydra=False,
+    data=(REAL,),
+    resumes=True,
+)
+LOSO_PREDICTIONS = Step(
+    "loso-predictions",
+    ("python", "-m", "mtpp.ensemble", "--runs", f"{ROOT}/crossval-tpp-folds", "--method", "recipe")
+    + ("--predictions", f"{ROOT}/loso-predictions/recipe.npz"),
+    hydra=False,
+    reads=("crossval-tpp-folds",),  # its data is the folds' (their stored configs)
+)
+TPP_FINETUNE = Step(
+    "trajectron-real-finetune",
+    (*TPP, "crossval", "--run-dir", f"{ROOT}/trajectron-real-finetune", *TPP_LOSO, *REAL_DATA)
+    + ("--init-from", f"{TPP_RUN}/checkpoints/best.pt"),
+    hydra=False,
+    reads=("trajectron-synthetic",),
+    data=(REAL,),
+)
+COMPARE_REAL = Step(
+    "compare-real",
+    (
+        "python",
+        "-m",
+        "mtpp.compare",
+        *REAL_DATA,
+        f"predictions={{MTPP-synthetic: {ROOT}/eval-real/predictions.npz, "
+        f"Trajectron++-synthetic: {ROOT}/trajectron-real/predictions.npz, "
+        f"Trajectron++-real-LOSO: {ROOT}/trajectron-real-loso/predictions.npz, "
+        f"Trajectron++-synthetic-then-real-LOSO: {ROOT}/trajectron-real-finetune/predictions.npz, "
+        f"MTPP-recipe-LOSO: {ROOT}/loso-predictions/recipe.npz}}",
+        BASELINES,
+    ),
+    reads=("eval-real", "trajectron-real", "trajectron-real-loso", "trajectron-real-finetune", "loso-predictions"),
+    data=(REAL,),
+)
+
+STEPS = STEPS + (CROSSVAL_TPP_FOLDS, LOSO_PREDICTIONS, TPP_FINETUNE, COMPARE_REAL)
 STEPS = STEPS + (CROSSVAL, *CROSSVAL_SEEDS, CROSSVAL_ABLATIONS)
 # Tables 1, 2, 5 and the alpha and augmentation sweeps from the reduced runs (experiment=tables), seeds 0 and 1;
 # Tables 3-4 from the synthetic comparison (MTPP main job vs Trajectron++)
@@ -163,7 +193,14 @@ TABLES = Step(
 )
 TPP_STEPS = {
     "synthetic": ("trajectron-synthetic",),
-    "real": ("trajectron-synthetic", "trajectron-real", "trajectron-real-loso"),
+    "real": (
+        "trajectron-synthetic",
+        "trajectron-real",
+        "trajectron-real-loso",
+        "trajectron-real-finetune",
+        "crossval-tpp-folds",
+        "loso-predictions",
+    ),
 }
 # the blocks `--only` rewrites alone, and the steps that make their runs
 BLOCK_STEPS = {
