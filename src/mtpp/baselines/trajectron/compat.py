@@ -126,6 +126,7 @@ def load() -> types.SimpleNamespace:
         Node=environment.Node,
         DoubleHeaderNumpyArray=environment.DoubleHeaderNumpyArray,
         derivative_of=environment.derivative_of,
+        GeometricMap=environment.GeometricMap,
         EnvironmentDataset=dataset_mod.EnvironmentDataset,
         collate=dataset_mod.collate,
         get_node_timestep_data=dataset_mod.get_node_timestep_data,

@@ -8,6 +8,15 @@ Values come from the official repository StanfordASL/Trajectron-plus-plus:
 Deviations, all deliberate and listed: `prediction_horizon` 12 (6 s, the MTPP paper's horizon; the
 official nuScenes models use 6 = 3 s), only the VEHICLE node type (PEDESTRIAN entries dropped), and the
 train.py argument defaults folded in (edge filters, batch size 256, offline scene graph).
+
+`hyperparams(map=True)` is `int_ee_me` (`experiments/nuScenes/models/int_ee_me/config.json`): the official file
+differs from int_ee in `use_map_encoding` only (its `map_encoder` block, below, is the same in both), and so does
+ours. The map it encodes is ours, not the nuScenes map API's (`scene_map.py`): 3 channels at the official 3 px/m,
+drivable area | lane edges | lane centrelines, in place of (lane | road_segment | drivable_area) | road_divider |
+lane_divider. So `map_channels` stays 3 and the CNN is the official one. The lane edges are the outlines of every
+lane area (connectors included, a source has no divider layer), and a source without a drivable area (ScenarioNet)
+gets its lane corridors. The official patch ([50, 10, 50, 90] px: 16.7 m to each side, 3.3 m behind, 30 m ahead) is
+kept, though a 6 s path at 50 km/h runs 83 m.
 """
 
 from __future__ import annotations
@@ -135,9 +144,14 @@ HYPERPARAMS: Final[dict] = {
 }
 
 
-def hyperparams(**overrides) -> dict:
-    """A fresh deep copy of HYPERPARAMS with top-level keys replaced."""
+MAP_KEYS: Final[dict] = {"use_map_encoding": True}  # int_ee_me = int_ee with these values
+
+
+def hyperparams(*, map: bool = False, **overrides) -> dict:
+    """A fresh deep copy of HYPERPARAMS (int_ee; with `map`, int_ee_me) with top-level keys replaced."""
     hp = copy.deepcopy(HYPERPARAMS)
+    if map:
+        hp.update(copy.deepcopy(MAP_KEYS))
     unknown = [k for k in overrides if k not in hp]
     if unknown:
         raise KeyError(f"unknown Trajectron++ hyperparameter {unknown[0]!r}")
@@ -156,6 +170,7 @@ __all__ = [
     "ATTENTION_RADIUS_VEHICLE",
     "AUGMENT_ANGLES_DEG",
     "HYPERPARAMS",
+    "MAP_KEYS",
     "hyperparams",
     "standardization",
 ]

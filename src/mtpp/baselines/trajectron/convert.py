@@ -232,18 +232,21 @@ def pick_augmented(scene):
     return scene_aug
 
 
-def to_trajectron_scene(tt, env, sa: SceneArrays, *, augment: bool = False):
+def to_trajectron_scene(tt, env, sa: SceneArrays, *, augment: bool = False, scene_map=None):
     """A Trajectron++ `Scene` from `SceneArrays`; with augment, also its 24 rotated copies (15° steps),
-    each node's state recomputed from the rotated positions/yaw as process_data.py's augment_scene."""
+    each node's state recomputed from the rotated positions/yaw as process_data.py's augment_scene. `scene_map`
+    (a `GeometricMap` in the scene's local frame) becomes `scene.map['VEHICLE']`, shared by the rotated copies: the
+    package crops it around the unrotated node, as the official augmentation does."""
     vt = env.NodeType.VEHICLE
     scene = tt.Scene(timesteps=sa.num_steps, dt=sa.dt, name=sa.name, aug_func=pick_augmented if augment else None)
     scene.offset = sa.offset
+    scene.map = None if scene_map is None else {"VEHICLE": scene_map}
     scene.nodes = [_make_node(tt, vt, na) for na in sa.nodes]
     if augment:
         scene.augmented = []
         for angle in AUGMENT_ANGLES_DEG:
             alpha = np.deg2rad(angle)
-            aug = tt.Scene(timesteps=sa.num_steps, dt=sa.dt, name=sa.name, non_aug_scene=scene)
+            aug = tt.Scene(timesteps=sa.num_steps, dt=sa.dt, name=sa.name, map=scene.map, non_aug_scene=scene)
             for na, node in zip(sa.nodes, scene.nodes):
                 xy = _rotate(na.data[:, :2], alpha)
                 yaw = wrap_angle(na.data[:, 8] + alpha)
@@ -262,10 +265,12 @@ def make_environment(tt, scenes: list | None = None):
     return env
 
 
-def to_environment(tt, arrays: list[SceneArrays], hyperparams: dict, *, augment: bool = False):
-    """Environment over the given scenes, with offline temporal scene graphs (offline_scene_graph 'yes')."""
+def to_environment(tt, arrays: list[SceneArrays], hyperparams: dict, *, augment: bool = False, maps=None):
+    """Environment over the given scenes, with offline temporal scene graphs (offline_scene_graph 'yes');
+    `maps`: one `GeometricMap` per scene (int_ee_me), or None."""
     env = make_environment(tt)
-    env.scenes = [to_trajectron_scene(tt, env, sa, augment=augment) for sa in arrays]
+    maps = maps if maps is not None else [None] * len(arrays)
+    env.scenes = [to_trajectron_scene(tt, env, sa, augment=augment, scene_map=m) for sa, m in zip(arrays, maps)]
     for s in env.scenes:
         s.calculate_scene_graph(
             env.attention_radius, hyperparams["edge_addition_filter"], hyperparams["edge_removal_filter"]

@@ -6,6 +6,8 @@ neighbours), finds each sample's node and builds the package's own batch element
 annotations by default), in the scene's local frame. `TrajectronDataset` is the torch Dataset over such an index,
 with the official 15° rotation augmentation drawn per (seed, epoch, item) so that a resumed run sees the same batches.
 The official node frequency multiplier (curvature-based, `node_freq_mult_train`) is an option, off by default.
+With `use_map_encoding` (int_ee_me) every scene gets its map raster (`scene_map`), and each element carries the
+package's map tuple, which `collate` crops around the agent.
 """
 
 from __future__ import annotations
@@ -16,7 +18,8 @@ import numpy as np
 import torch
 
 from mtpp.baselines.trajectron.config import AUGMENT_ANGLES_DEG
-from mtpp.baselines.trajectron.convert import CurvatureCounter, scene_arrays, to_environment
+from mtpp.baselines.trajectron.convert import CurvatureCounter, SceneArrays, scene_arrays, to_environment
+from mtpp.baselines.trajectron.scene_map import geometric_map, rasterize
 from mtpp.baselines.trajectron.shared_samples import SampleSet, SplitSamples
 from mtpp.errors import DataError
 
@@ -28,6 +31,11 @@ class Item:
     node: object  # Trajectron++ Node (of the unrotated scene)
     target: np.ndarray  # (T, 2) float64 scene-local target
     key: tuple  # (scene name, instance, keyframe)
+
+
+def node_positions(sa: SceneArrays) -> np.ndarray:
+    """(N, 2) scene-local positions of every node row (the extent the map raster must cover)."""
+    return np.concatenate([na.data[:, :2] for na in sa.nodes]) if sa.nodes else np.zeros((0, 2))
 
 
 def _rotate(xy: np.ndarray, alpha: float) -> np.ndarray:
@@ -50,13 +58,17 @@ class SampleIndex:
     ):
         self.tt, self.hp = tt, hyperparams
         counter = CurvatureCounter() if node_freq_mult else None
+        scenes = sample_set.scenes_of(samples)
         arrays = [
             scene_arrays(
                 s, smoothing=sample_set.smoothing, smoothing_kwargs=sample_set.smoothing_kwargs, counter=counter
             )
-            for s in sample_set.scenes_of(samples)
+            for s in scenes
         ]
-        self.env = to_environment(tt, arrays, hyperparams, augment=augment)
+        maps = None
+        if hyperparams["use_map_encoding"]:
+            maps = [geometric_map(tt, rasterize(s, sa.offset, node_positions(sa))) for s, sa in zip(scenes, arrays)]
+        self.env = to_environment(tt, arrays, hyperparams, augment=augment, maps=maps)
         for scene in self.env.scenes:
             for aug in getattr(scene, "augmented", None) or []:  # rotations keep distances: share the graph
                 aug.temporal_scene_graph = scene.temporal_scene_graph

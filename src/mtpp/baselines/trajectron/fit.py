@@ -86,7 +86,7 @@ def most_likely(model, index: SampleIndex, batch_size: int = 256) -> np.ndarray:
     out = []
     for b in range(0, len(ds), batch_size):
         ids = range(b, min(b + batch_size, len(ds)))
-        (fhi, x, _y, x_st, _y_st, nb, nb_edge, robot, _map) = tt.collate([ds[i] for i in ids])
+        (fhi, x, _y, x_st, _y_st, nb, nb_edge, robot, maps) = tt.collate([ds[i] for i in ids])  # maps (B, 3, 100, 100)
         pred = node_model.predict(
             inputs=x.to(model.device),
             inputs_st=x_st.to(model.device),
@@ -94,7 +94,7 @@ def most_likely(model, index: SampleIndex, batch_size: int = 256) -> np.ndarray:
             neighbors=nb,
             neighbors_edge_value=nb_edge,
             robot=robot,
-            map=None,
+            map=None if maps is None else maps.to(model.device),  # None without use_map_encoding
             prediction_horizon=index.hp["prediction_horizon"],
             num_samples=1,
             z_mode=True,

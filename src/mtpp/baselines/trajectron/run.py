@@ -13,7 +13,9 @@ cross-validate over scenes, or import predictions made elsewhere.
 The trailing `key=value` arguments are the Hydra overrides `train.py`, `eval.py` and `mtpp.compare` take; they pick
 the data, its processing and split, so the samples are MTPP's own (`mtpp.baselines.trajectron.shared_samples`).
 The predictions file has eval.py's format and is scored by `mtpp.compare` like any other method. Hyperparameters
-are the official nuScenes `int_ee` ones (`config.py`), with MTPP's 2 s history (`--max-history 8`: the official 4 s).
+are the official nuScenes `int_ee` ones (`config.py`), with MTPP's 2 s history (`--max-history 8`: the official 4 s);
+`--map` gives `int_ee_me`, the same plus a CNN over a raster of our map (`scene_map.py`). The run's trajectron.json
+records it, and `predict` and `--resume` use what the training used.
 """
 
 from __future__ import annotations
@@ -30,6 +32,7 @@ import numpy as np
 from mtpp.baselines.trajectron import compat
 from mtpp.baselines.trajectron.config import hyperparams as default_hyperparams
 from mtpp.baselines.trajectron.external import load_external_predictions, write_predictions
+from mtpp.baselines.trajectron.scene_map import map_summary
 from mtpp.errors import ConfigError, MTPPError
 
 log = logging.getLogger("mtpp.trajectron")
@@ -38,7 +41,7 @@ SUMMARY = "trajectron.json"
 
 
 def _hp(args) -> dict:
-    hp = default_hyperparams()
+    hp = default_hyperparams(map=bool(args.map))
     if args.max_history is not None:
         hp["maximum_history_length"] = int(args.max_history)
     hp["batch_size"] = int(args.batch_size)
@@ -65,6 +68,21 @@ def _fit_config(args):
         device=args.device,
         init_from=args.init_from,
     )
+
+
+def _saved_map(run_dir: Path) -> bool:
+    f = run_dir / SUMMARY
+    return bool(json.loads(f.read_text()).get("map")) if f.is_file() else False
+
+
+def _check_map(ckpt: Path, hp: dict, what: str) -> None:
+    """A checkpoint of the other configuration (with / without --map) for `what` is refused in one line."""
+    from mtpp.baselines.trajectron.fit import read_checkpoint
+
+    theirs = bool(read_checkpoint(ckpt)["hyperparams"].get("use_map_encoding"))
+    if theirs != bool(hp["use_map_encoding"]):
+        ours = "with" if hp["use_map_encoding"] else "without"
+        raise ConfigError(f"{what}: {ckpt} was trained {'with' if theirs else 'without'} --map, this run {ours} it")
 
 
 def _write(out: Path, index, paths: np.ndarray) -> int:
@@ -115,10 +133,15 @@ def cmd_train(args) -> int:
                 f"not {overrides} (leave them out to reuse the run's own)"
             )
         overrides = saved
-    else:  # written first, so that a killed run can be resumed with its own data
-        _summary(run_dir, {"overrides": overrides, "running": True})
-    samples = load_samples(overrides)
+        if args.map and not _saved_map(run_dir):
+            raise ConfigError(f"--resume --map in {run_dir}: that run was trained without --map")
+        args.map = _saved_map(run_dir)
     hp = _hp(args)
+    if args.init_from:
+        _check_map(Path(args.init_from), hp, "--init-from")
+    if not args.resume:  # written first, so that a killed run can be resumed with its own data
+        _summary(run_dir, {"overrides": overrides, "map": map_summary(hp), "running": True})
+    samples = load_samples(overrides)
     train_index = _index(
         tt, samples, samples.splits["train"], hp, augment=hp["augment"], node_freq_mult=args.node_freq_mult
     )
@@ -126,11 +149,18 @@ def cmd_train(args) -> int:
     print(
         f"Trajectron++ on MTPP's samples: {len(samples.splits['train'])} train ({len(train_index)} items"
         f"{' with the frequency multiplier' if args.node_freq_mult else ''}), {len(samples.splits['val'])} val, "
-        f"{len(samples.splits['test'])} test; batch {args.batch_size}, history {hp['maximum_history_length']} steps",
+        f"{len(samples.splits['test'])} test; batch {args.batch_size}, history {hp['maximum_history_length']} steps"
+        f"{'; int_ee_me (map)' if hp['use_map_encoding'] else '; int_ee (no map)'}",
         flush=True,
     )
     summary = fit(train_index, val_index, _fit_config(args), run_dir, resume=args.resume)
-    out = {"overrides": overrides, **samples.choices, **summary, "test_samples": len(samples.splits["test"])}
+    out = {
+        "overrides": overrides,
+        "map": map_summary(hp),
+        **samples.choices,
+        **summary,
+        "test_samples": len(samples.splits["test"]),
+    }
     if not args.no_predict and len(samples.splits["test"]):
         test_index = _index(tt, samples, samples.splits["test"], hp)
         model, _ = load_model(tt, test_index.env, run_dir / "checkpoints" / "best.pt", args.device)
@@ -153,7 +183,7 @@ def cmd_train(args) -> int:
 
 
 def cmd_predict(args) -> int:
-    from mtpp.baselines.trajectron.fit import load_model, most_likely
+    from mtpp.baselines.trajectron.fit import load_model, most_likely, read_checkpoint
     from mtpp.baselines.trajectron.shared_samples import load_samples
 
     tt = compat.load()
@@ -162,9 +192,9 @@ def cmd_predict(args) -> int:
     if not ckpt.is_file():
         raise ConfigError(f"{ckpt}: no Trajectron++ checkpoint (train one with `train --run-dir {run_dir}`)")
     samples = load_samples(_overrides(args, run_dir), splits=(args.split,))
-    import torch
-
-    hp = torch.load(ckpt, map_location="cpu", weights_only=False)["hyperparams"]
+    hp = read_checkpoint(ckpt)["hyperparams"]  # with use_map_encoding: the map, as in training
+    if args.map and not hp["use_map_encoding"]:
+        raise ConfigError(f"--map: {ckpt} was trained without a map (train with --map)")
     index = _index(tt, samples, samples.splits[args.split], hp)
     model, _ = load_model(tt, index.env, ckpt, args.device)
     t0 = time.perf_counter()
@@ -179,6 +209,7 @@ def cmd_predict(args) -> int:
             "ckpt": str(ckpt),
             "overrides": samples.overrides,
             "split": args.split,
+            "map": map_summary(hp),
             "predicted": n,
             **samples.choices,
             "predict_seconds": round(time.perf_counter() - t0, 1),
@@ -186,7 +217,8 @@ def cmd_predict(args) -> int:
             "trained": json.loads(trained.read_text()) if trained.is_file() else {},
         },
     )
-    print(f"predicted {n} {args.split} samples with {ckpt} -> {args.out}")
+    with_map = " and its map" if hp["use_map_encoding"] else ""
+    print(f"predicted {n} {args.split} samples with {ckpt}{with_map} -> {args.out}")
     return 0
 
 
@@ -199,15 +231,18 @@ def cmd_crossval(args) -> int:
     samples = load_samples(list(args.overrides), splits=(args.split,))
     pool = samples.splits[args.split]
     hp = _hp(args)
+    if args.init_from:
+        _check_map(Path(args.init_from), hp, "--init-from")
     folds, paths, keys = [], [], []
     for test, val, train in leave_one_scene_out(pool):
         fold_dir = run_dir / f"fold-{test}"
         tr = _index(tt, samples, pool.subset(set(train)), hp, augment=hp["augment"], node_freq_mult=args.node_freq_mult)
         va, te = _index(tt, samples, pool.subset({val}), hp), _index(tt, samples, pool.subset({test}), hp)
         print(f"fold test={test} val={val}: {len(tr)} train items, {len(va)} val, {len(te)} test", flush=True)
-        s = fit(
-            tr, va, _fit_config(args), fold_dir, resume=args.resume and (fold_dir / "checkpoints" / "last.pt").is_file()
-        )
+        last = fold_dir / "checkpoints" / "last.pt"
+        if args.resume and last.is_file():
+            _check_map(last, hp, "--resume")
+        s = fit(tr, va, _fit_config(args), fold_dir, resume=args.resume and last.is_file())
         model, _ = load_model(tt, te.env, fold_dir / "checkpoints" / "best.pt", args.device)
         paths.append(most_likely(model, te))
         keys += te.items
@@ -241,6 +276,7 @@ def cmd_crossval(args) -> int:
         run_dir,
         {
             "overrides": list(args.overrides),
+            "map": map_summary(hp),
             **samples.choices,
             "folds": folds,
             **total,
@@ -319,6 +355,12 @@ def build_parser() -> argparse.ArgumentParser:
             "--run-dir", required=True, help="run folder: checkpoints/, curve.csv, val_curve.csv, tb/, trajectron.json"
         )
         s.add_argument("--device", default="cpu", help="cpu | cuda")
+        s.add_argument(
+            "--map",
+            action="store_true",
+            help="int_ee_me: encode a raster of our map (drivable area, lane edges, centrelines at 3 px/m); "
+            "predict and --resume take it from the run, so it is only a check there",
+        )
         if name in ("train", "crossval"):
             _training_options(s)
         if name == "train":
