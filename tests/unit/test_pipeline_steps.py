@@ -233,7 +233,7 @@ def test_real_steps_declare_what_they_read():
     for st in steps:
         text = " ".join(st.argv)
         named = set(re.findall(rf"{re.escape(str(pipeline.ROOT))}/([\w-]+)", text)) - {st.name}
-        named |= {"main"} if "{best}" in text else set()
+        named |= {m or "main" for m in pipeline.BEST.findall(text)}  # {best}: main's checkpoint, {best:S}: S's
         assert set(st.reads) == named, st.name
         assert all(names.index(r) < names.index(st.name) for r in st.reads), st.name
         assert st.data == ((pipeline.REAL,) if pipeline.REAL in text else ()), st.name

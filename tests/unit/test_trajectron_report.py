@@ -110,3 +110,53 @@ def test_make_results_runs_and_reports_trajectron():
     assert "hydra.run.dir" not in train  # a plain CLI
     assert "Trajectron++: outputs/results/trajectron-synthetic/predictions.npz" in step["compare-synthetic"].command()
     assert "outputs/results/compare-synthetic" in pipeline.TABLES.command()  # Tables 3-4 see that comparison
+
+
+def test_equal_budget_rows_state_each_learned_methods_budget(tmp_path):
+    """Tables 3-4 with every learned row of the comparison (two Trajectron++, two MTPP): each row by its method's
+    name, and the budget line of an MTPP eval.py file read from its training's metrics.json `stop/` facts."""
+    run = _run(tmp_path)
+    train = tmp_path / "budget-mtpp-cpu"
+    (train / "checkpoints").mkdir(parents=True)
+    stop = {
+        "stop/reason": "plateau",
+        "stop/steps": 4200,
+        "stop/epochs": 20.4,
+        "stop/wall_minutes": 61.25,
+        "stop/best_step": 3700,
+        "stop/best_val_FDE_6s": 5.123,
+        "stop/device": "1 x cpu (x86_64)",
+        "stop/max_minutes": 90.0,
+    }
+    (train / "metrics.json").write_text(json.dumps(stop))
+    ev = tmp_path / "eval-budget-mtpp-cpu"
+    (ev / ".hydra").mkdir(parents=True)
+    (ev / ".hydra" / "config.yaml").write_text(f"ckpt_path: {train / 'checkpoints' / 'epoch019-fde5.123.ckpt'}\n")
+    names = ("Trajectron++", "Trajectron++ (map)", "MTPP", "MTPP CPU-sized (budget)", "CV")
+    methods = {
+        n: {f"test/{m}_{t}s": (1 + i / 10) * t for m in ("ADE", "FDE") for t in range(1, 7)} | {"test/samples": 9.0}
+        for i, n in enumerate(names)
+    }
+    sources = {
+        "Trajectron++": str(run / "predictions.npz"),
+        "MTPP CPU-sized (budget)": str(ev / "predictions.npz"),
+        "MTPP": "m.npz",
+        "CV": "baseline:cv",
+    }
+    c = Comparison(tmp_path / "compare.json", "synthetic", None, "test", methods, sources)
+    t = table_trajectron(RunIndex([], {}), [c], "FDE", "table4")
+    ours = t.groups[1]
+    assert [r.label for r in ours.rows] == [
+        "Trajectron++",
+        "Trajectron++ (map)",
+        "MTPP",
+        "MTPP CPU-sized (budget)",
+        "CV",
+    ]
+    assert ours.rows[3].values["FDE_6s"] == methods["MTPP CPU-sized (budget)"]["test/FDE_6s"]
+    md = render_markdown([t])
+    want = (
+        "- **MTPP CPU-sized (budget)**: 4,200 steps (20.4 epochs), 61.2 min of training on 1 x cpu (x86_64), cap 90 "
+        "min, stopped at a val FDE@6s plateau; best val FDE@6s 5.12 at step 3,700."
+    )
+    assert want in md and "2,000 iterations" in md

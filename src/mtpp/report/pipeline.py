@@ -6,6 +6,7 @@ parts; `plan` says what would run, `made_with` which code made them. mtpp.report
 
 from __future__ import annotations
 
+import re
 import shlex
 import shutil
 import subprocess
@@ -28,17 +29,20 @@ REAL_DATA = ["data=scenarionet", f"data.dataroot={REAL}", "data.split.ratios=[0,
 BASELINES = "baselines=[cv,ca,ctrv,kalman]"
 
 
+BEST = re.compile(r"\{best(?::([\w-]+))?\}")  # {best} or {best:<step>}: that training step's best checkpoint
+
+
 @dataclass(frozen=True)
 class Step:
     name: str  # folder under ROOT
-    argv: tuple[str, ...]  # the command, as a user types it (with {best} for the main job's best checkpoint)
+    argv: tuple[str, ...]  # the command, as a user types it ({best}: the main job's best checkpoint, {best:S} step S's)
     hydra: bool = True  # a Hydra app (its run folder is appended); plain CLIs name their outputs in argv
-    reads: tuple[str, ...] = ()  # the steps whose folders it reads ({best}: main's checkpoint)
+    reads: tuple[str, ...] = ()  # the steps whose folders it reads ({best}: main's checkpoint, {best:S}: S's)
     data: tuple[str, ...] = ()  # the ScenarioNet dataroots it reads (the synthetic world is made by the code)
     resumes: bool = False  # its tool finishes an interrupted run of the same inputs in its folder, keeping what it did
 
     def command(self) -> str:
-        argv = [a.replace("{best}", f"{ROOT}/main/checkpoints/<best>.ckpt") for a in self.argv]
+        argv = [BEST.sub(lambda m: f"{ROOT}/{m.group(1) or 'main'}/checkpoints/<best>.ckpt", a) for a in self.argv]
         cmd = " ".join(shlex.quote(a) if any(c in a for c in " {}[]") else a for a in argv)
         return cmd + (f" hydra.run.dir={ROOT / self.name}" if self.hydra else "")
 
@@ -64,6 +68,18 @@ TPP_LOSO = (
     "--max-minutes",
     "3",
 )
+PAPER_SIZE = (
+    "model.d_model=128",
+    "model.encoder_layers=6",
+    "model.decoder_layers=6",
+    "model.heads=8",
+    "model.ff_dim=512",
+)
+BUDGET_RUNS = {  # step: its row label in compare-synthetic and Tables 3-4
+    "budget-mtpp-paper": "MTPP paper-sized (budget)",
+    "budget-mtpp-cpu": "MTPP CPU-sized (budget)",
+    "budget-mtpp-cv": "MTPP CPU-sized prior=cv (budget)",
+}
 STEPS = (
     Step(
         "realism",
@@ -74,6 +90,21 @@ STEPS = (
     Step("main", ("python", "train.py", "experiment=quick")),
     Step("eval-synthetic", ("python", "eval.py", "ckpt_path={best}", "data.max_eval_samples=3000"), reads=("main",)),
     Step("trajectron-synthetic", (*TPP, "train", "--run-dir", TPP_RUN, *TPP_TRAIN, "experiment=quick"), hydra=False),
+    # Tables 3-4 at equal budget: every learned row under one stopping rule (a plateau, or 90 min of training) on the
+    # same training samples (experiment=quick's) and device: MTPP paper-sized (conf/model defaults), CPU-sized, with
+    # model.prior=cv, and Trajectron++ with a map (int_ee_me, a raster of our map) beside trajectron-synthetic
+    Step("budget-mtpp-paper", ("python", "train.py", "experiment=quick_budget", *PAPER_SIZE)),
+    Step("budget-mtpp-cpu", ("python", "train.py", "experiment=quick_budget")),
+    Step("budget-mtpp-cv", ("python", "train.py", "experiment=quick_budget", "model.prior=cv")),
+    *(
+        Step(f"eval-{b}", ("python", "eval.py", f"ckpt_path={{best:{b}}}", "data.max_eval_samples=3000"), reads=(b,))
+        for b in BUDGET_RUNS
+    ),
+    Step(
+        "trajectron-synthetic-map",
+        (*TPP, "train", "--run-dir", f"{ROOT}/trajectron-synthetic-map", "--map", *TPP_TRAIN, "experiment=quick"),
+        hydra=False,
+    ),
     Step(
         "compare-synthetic",
         (
@@ -81,10 +112,17 @@ STEPS = (
             "-m",
             "mtpp.compare",
             "data.max_eval_samples=3000",
-            f"predictions={{MTPP: {ROOT}/eval-synthetic/predictions.npz, Trajectron++: {TPP_RUN}/predictions.npz}}",
+            f"predictions={{MTPP: {ROOT}/eval-synthetic/predictions.npz, Trajectron++: {TPP_RUN}/predictions.npz, "
+            + ", ".join(f"{label}: {ROOT}/eval-{b}/predictions.npz" for b, label in BUDGET_RUNS.items())
+            + f", Trajectron++ (map): {ROOT}/trajectron-synthetic-map/predictions.npz}}",
             BASELINES,
         ),
-        reads=("eval-synthetic", "trajectron-synthetic"),
+        reads=(
+            "eval-synthetic",
+            "trajectron-synthetic",
+            *(f"eval-{b}" for b in BUDGET_RUNS),
+            "trajectron-synthetic-map",
+        ),
     ),
     Step("eval-real", ("python", "eval.py", "ckpt_path={best}", *REAL_DATA), reads=("main",), data=(REAL,)),
     Step(
@@ -192,7 +230,12 @@ TABLES = Step(
     resumes=True,  # --run-missing trains only the jobs that have no finished run (metrics.json) yet
 )
 TPP_STEPS = {
-    "synthetic": ("trajectron-synthetic",),
+    "synthetic": (
+        "trajectron-synthetic",
+        *BUDGET_RUNS,
+        *(f"eval-{b}" for b in BUDGET_RUNS),
+        "trajectron-synthetic-map",
+    ),
     "real": (
         "trajectron-synthetic",
         "trajectron-real",
@@ -347,8 +390,7 @@ def _run(d: Decision, code: str) -> None:
     started, t0 = datetime.now().astimezone().isoformat(timespec="seconds"), time.monotonic()
     write_json_atomic(folder / records.STARTED, {"digest": records.digest(now), "started": started})
     argv = [sys.executable if a == "python" else a for a in step.argv]
-    if any("{best}" in a for a in argv):
-        argv = [a.replace("{best}", str(best_checkpoint(ROOT / "main"))) for a in argv]
+    argv = [BEST.sub(lambda m: str(best_checkpoint(ROOT / (m.group(1) or "main"))), a) for a in argv]
     if step.hydra:
         argv.append(f"hydra.run.dir={folder}")
     print("+", step.command(), flush=True)

@@ -153,17 +153,24 @@ def table_trajectron(idx: RunIndex, comparisons: list[Comparison], metric: str, 
             continue
         mtpp = [n for n in c.methods if "mtpp" in n.lower()]
         p = f"{c.split}/"
-        rows = [Row("Trajectron++", {k: c.methods[tpp[0]].get(p + k) for k in cols}, runs=1)]
-        rows.append(
-            Row("MTPP", {k: c.methods[mtpp[0]].get(p + k) for k in cols}, runs=1)
+        # every learned row of the comparison (the first of each method is named as in the paper), then CV
+        rows = [
+            Row("Trajectron++" if i == 0 else n, {k: c.methods[n].get(p + k) for k in cols}, runs=1)
+            for i, n in enumerate(tpp)
+        ]
+        rows += (
+            [
+                Row("MTPP" if i == 0 else n, {k: c.methods[n].get(p + k) for k in cols}, runs=1)
+                for i, n in enumerate(mtpp)
+            ]
             if mtpp
-            else Row("MTPP", {k: None for k in cols}, note="not in this comparison", runs=0)
+            else [Row("MTPP", {k: None for k in cols}, note="not in this comparison", runs=0)]
         )
         if "CV" in c.methods:
             rows.append(Row("CV", {k: c.methods["CV"].get(p + k) for k in cols}, runs=1))
         parts = [c.data] + ([c.debug] if c.debug else []) + [f"{c.samples} matched samples"]
         t.groups.append(Group(f"ours ({', '.join(parts)})", rows))
-        lines = budget_lines({tpp[0]: c.sources[tpp[0]]} if tpp[0] in c.sources else {})
+        lines = budget_lines({n: c.sources[n] for n in [*tpp, *mtpp] if n in c.sources})
         if lines:
             t.note += f"\n\nTraining budget of ours ({', '.join(parts)}):\n" + "\n".join(lines)
         compared.add(c.data)

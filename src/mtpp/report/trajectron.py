@@ -58,14 +58,56 @@ def budget(s: dict) -> str:
     )
 
 
+def mtpp_training_of(predictions: str | Path) -> dict | None:
+    """The metrics.json of the MTPP training whose checkpoint an eval.py predictions file was made with (the eval
+    folder's .hydra/config.yaml names the checkpoint; its run folder holds the training's metrics.json), if any."""
+    p = Path(predictions)
+    config = p.parent / ".hydra" / "config.yaml"
+    if not config.is_file():
+        return None
+    try:
+        from omegaconf import OmegaConf
+
+        ckpt = OmegaConf.load(config).get("ckpt_path")
+        metrics = Path(str(ckpt)).parent.parent / "metrics.json" if ckpt else None
+        return json.loads(metrics.read_text()) if metrics is not None and metrics.is_file() else None
+    except (OSError, ValueError):
+        return None
+
+
+STOP_REASONS = {
+    "plateau": "stopped at a val FDE@6s plateau",
+    "time_cap": "stopped at its wall-time cap",
+    "max_epochs": "ran its fixed epochs",
+    "max_steps": "stopped at its step cap",
+}
+
+
+def mtpp_budget(m: dict) -> str:
+    """One sentence: how an MTPP checkpoint was trained (metrics.json's `stop/` facts)."""
+    cap = f", cap {m['stop/max_minutes']:.0f} min" if m.get("stop/max_minutes") else ""
+    best = (
+        f"; best val FDE@6s {m['stop/best_val_FDE_6s']:.2f} at step {m['stop/best_step']:,}"
+        if m.get("stop/best_step") is not None
+        else ""
+    )
+    return (
+        f"{m['stop/steps']:,} steps ({m['stop/epochs']:.1f} epochs), {m['stop/wall_minutes']:.1f} min of training on "
+        f"{m['stop/device']}{cap}, {STOP_REASONS.get(m['stop/reason'], m['stop/reason'])}{best}"
+    )
+
+
 def budget_lines(sources: dict[str, str]) -> list[str]:
-    """`- **name**: budget` for every method of a comparison whose predictions file has a Trajectron++ summary."""
+    """`- **name**: budget` for every method of a comparison whose predictions file has a training summary (a
+    Trajectron++ run's, or the `stop/` facts of the MTPP training of an eval.py file)."""
     out = []
     for name, path in sources.items():
         s = summary_of(path)
-        if s is not None:
-            try:
+        try:
+            if s is not None:
                 out.append(f"- **{name}**: {budget(s)}.")
-            except (KeyError, TypeError, ValueError):  # a summary of an older format: say nothing rather than guess
-                continue
+            elif (m := mtpp_training_of(path)) is not None and "stop/steps" in m:
+                out.append(f"- **{name}**: {mtpp_budget(m)}.")
+        except (KeyError, TypeError, ValueError):  # a summary of an older format: say nothing rather than guess
+            continue
     return out
