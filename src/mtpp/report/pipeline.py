@@ -199,7 +199,16 @@ COMPARE_REAL = Step(
     data=(REAL,),
 )
 
-STEPS = STEPS + (CROSSVAL_TPP_FOLDS, LOSO_PREDICTIONS, TPP_FINETUNE, COMPARE_REAL)
+# The learning-curve figure of the equal-budget rows (val FDE@6s against training minutes), into the docs
+CURVES = Step(
+    "curves",
+    ("python", "-m", "mtpp.report.curves", *(f"{ROOT}/{b}" for b in BUDGET_RUNS), TPP_RUN)
+    + (f"{ROOT}/trajectron-synthetic-map", "--labels", *BUDGET_RUNS.values(), "Trajectron++", "Trajectron++ (map)")
+    + ("--out", "docs/img/learning-curves.png"),
+    hydra=False,
+    reads=(*BUDGET_RUNS, "trajectron-synthetic", "trajectron-synthetic-map"),
+)
+STEPS = STEPS + (CURVES, CROSSVAL_TPP_FOLDS, LOSO_PREDICTIONS, TPP_FINETUNE, COMPARE_REAL)
 STEPS = STEPS + (CROSSVAL, *CROSSVAL_SEEDS, CROSSVAL_ABLATIONS)
 # Tables 1, 2, 5 and the alpha and augmentation sweeps from the reduced runs (experiment=tables), seeds 0 and 1;
 # Tables 3-4 from the synthetic comparison (MTPP main job vs Trajectron++)
