@@ -237,7 +237,7 @@ COMMANDS: list[tuple[str, Run | Skip]] = [
         ),
     ),
     (
-        r"^python -m mtpp\.report --run-missing ",
+        r"^python -m mtpp\.report (\S+ )*--run-missing ",
         Run(
             append=("--dry-run",),
             note="with --dry-run appended, the plan only (its jobs train for minutes each; "

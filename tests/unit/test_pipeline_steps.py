@@ -228,7 +228,7 @@ def test_code_digest_ignores_docs(tmp_path):
 
 
 def test_real_steps_declare_what_they_read():
-    steps = (*pipeline.STEPS, pipeline.TABLES)
+    steps = (*pipeline.STEPS, pipeline.SWEEPS, pipeline.TABLES)
     names = [st.name for st in steps]
     for st in steps:
         text = " ".join(st.argv)
@@ -242,5 +242,5 @@ def test_real_steps_declare_what_they_read():
         "crossval",
         *(f"crossval-seed{s}" for s in (1, 2, 3, 4)),
         "crossval-ablations",
-        "tables",
+        "sweeps",
     ]

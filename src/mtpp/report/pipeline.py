@@ -210,33 +210,21 @@ CURVES = Step(
 )
 STEPS = STEPS + (CURVES, CROSSVAL_TPP_FOLDS, LOSO_PREDICTIONS, TPP_FINETUNE, COMPARE_REAL)
 STEPS = STEPS + (CROSSVAL, *CROSSVAL_SEEDS, CROSSVAL_ABLATIONS)
-# Tables 1, 2, 5 and the alpha and augmentation sweeps from the reduced runs (experiment=tables), seeds 0 and 1;
-# Tables 3-4 from the synthetic comparison (MTPP main job vs Trajectron++)
+# The training runs of Tables 1, 2, 5 and of the alpha and augmentation sweeps (experiment=tables), seeds 0 and 1;
+# they read no other step, so they can run (and resume) before the comparisons exist
+SWEEPS = Step(
+    "sweeps",
+    ("python", "-m", "mtpp.report", f"{ROOT}/sweeps", "--run-missing", "--experiment", "tables", "--sweeps")
+    + ("decoding", "ablation", "alpha", "augmentation", "--seeds", "0", "1", "--out", f"{ROOT}/sweeps"),
+    hydra=False,
+    resumes=True,  # --run-missing trains only the jobs that have no finished run (metrics.json) yet
+)
+# The tables from those runs; Tables 3-4 from the synthetic comparison (MTPP main job vs Trajectron++)
 TABLES = Step(
     "tables",
-    (
-        "python",
-        "-m",
-        "mtpp.report",
-        f"{ROOT}/tables",
-        f"{ROOT}/compare-synthetic",
-        "--run-missing",
-        "--experiment",
-        "tables",
-        "--sweeps",
-        "decoding",
-        "ablation",
-        "alpha",
-        "augmentation",
-        "--seeds",
-        "0",
-        "1",
-        "--out",
-        f"{ROOT}/tables",
-    ),
+    ("python", "-m", "mtpp.report", f"{ROOT}/sweeps", f"{ROOT}/compare-synthetic", "--out", f"{ROOT}/tables"),
     hydra=False,
-    reads=("compare-synthetic",),
-    resumes=True,  # --run-missing trains only the jobs that have no finished run (metrics.json) yet
+    reads=("sweeps", "compare-synthetic"),
 )
 TPP_STEPS = {
     "synthetic": (

@@ -25,6 +25,7 @@ from mtpp.report.pipeline import (
     CROSSVAL_SEEDS,
     ROOT,
     STEPS,
+    SWEEPS,
     TABLES,
     TPP_STEPS,
     made_with,
@@ -74,7 +75,7 @@ def processing_table(world: dict, real: dict) -> str:
 def blocks() -> dict[str, str]:
     """{block name: markdown} from the runs under ROOT."""
     main = _read(ROOT / "main" / "metrics.json")
-    runs = sorted((ROOT / "tables").glob("report/*/metrics.json"))
+    runs = sorted((ROOT / SWEEPS.name).glob("report/*/metrics.json"))
     if runs:
         metas = [json.loads(p.read_text()) for p in runs]
         tpp = ROOT / "compare-synthetic" / "compare.json"  # Tables 3-4 (Trajectron++) come from that comparison
@@ -94,7 +95,8 @@ def blocks() -> dict[str, str]:
             if tpp.is_file()
             else f"{len(runs)} training runs."
         )
-        tables_block = _stamp(meta, (before if tpp.is_file() else []) + [TABLES.command()]) + f"\n{via}\n\n" + table
+        made = (before if tpp.is_file() else []) + [SWEEPS.command(), TABLES.command()]
+        tables_block = _stamp(meta, made) + f"\n{via}\n\n" + table
     else:
         tables_block = None
     secs = main.get("run/seconds")
@@ -354,7 +356,7 @@ def main(argv: list[str] | None = None) -> None:
     if args.only:  # their steps only, each once
         steps = tuple(dict.fromkeys(named[n] for b in args.only for n in BLOCK_STEPS[b]))
     else:
-        steps = STEPS + ((TABLES,) if args.tables else ())
+        steps = STEPS + ((SWEEPS, TABLES) if args.tables else ())
     if args.dry_run:
         print_plan(steps, fresh=args.fresh)
         return
