@@ -31,10 +31,10 @@ methods:
       - model.offset_scale=false
       - model.offset_ridge=true
   # ablations: the recipe with one or two things changed
-  world-v2:  # pre-trained on the world before the fast-traffic calibration (generator v2's curves, turns, blocks)
-    label: recipe pre-trained on the generator-v2 world
+  world-round2:  # pre-trained on the round-2 world (its fast traffic calibrated on the real scenes' speed bands)
+    label: recipe pre-trained on the round-2 world (fast traffic calibrated)
     overrides:
-      - experiment=real_world_v2
+      - experiment=real_world_round2
   pretrained-only:  # the pre-trained weights as they are (0 fine-tuning epochs)
     label: recipe without fine-tuning (synthetic only)
     overrides:
@@ -176,7 +176,7 @@ groups:
   seeds: [recipe, ls-factors, classifier-only, pretrained-only]
   # the recipe's ablations (seed 0), a step and a block of their own: 5 more pre-trainings, ~1.5 h on 2 cores
   ablations:
-    - world-v2
+    - world-round2
     - no-bands
     - no-shrink
     - bands-6

@@ -164,11 +164,13 @@ def test_default_world_over_world_seeds(tmp_path):
 @pytest.mark.slow
 @pytest.mark.skipif(not REAL.is_dir(), reason="the shared real scenes are not here")
 def test_default_world_is_within_bounds_of_the_real_scenes(tmp_path):
-    """Every bounded statistic of the default world is inside its bounds but the known miss: the slow band turns
-    less than the real scenes' (0.62x at the fast-traffic calibration). The test fails if another leaves its bounds
-    or this one enters them (then drop it from the list)."""
+    """Every bounded statistic of the default world is inside its bounds but the known misses of its speed bands:
+    the fast band brakes more often than the real scenes' (1.50x) and the slow band less (0.70x, just outside).
+    The round-2 world that meets them (experiment=real_world_round2) transferred worse (docs/data.md). The test
+    fails if another statistic leaves its bounds or one of these enters them (then drop it from the list)."""
     out = _cli("default", f"real={REAL}", "--check", "--data-dir", str(tmp_path), cwd=tmp_path)
     outside = out.stderr.split("outside the bounds:")[-1] if "outside the bounds:" in out.stderr else ""
-    assert {k.split()[0] for k in re.findall(r"default: (\w+ [\d.]+x)", outside)} == {"turn_share_slow"}, (
-        out.stdout + out.stderr
-    )
+    assert {k.split()[0] for k in re.findall(r"default: (\w+ [\d.]+x)", outside)} == {
+        "brake_share_fast",
+        "brake_share_slow",
+    }, out.stdout + out.stderr

@@ -237,14 +237,15 @@ def test_block_length_sets_the_street_grid():
 
 
 def test_new_knobs_at_their_defaults_keep_the_world_key(tmp_path):
-    """A knob added after generator version 2, set to its version-2 value, stays out of the key: the v2 world (the
-    folder name it had at commit f1aab31, before the fast-traffic calibration) is found again by those values."""
+    """A knob added after generator version 2, set to its version-2 value (its default), stays out of the key: the
+    default world keeps the folder name it had at commit f1aab31, before the knobs, given explicitly or not."""
     from mtpp.world import world_folder
 
     v2 = {"block": [115.0, 165.0], "curve_accel": 1.8, "turn_accel": 1.8, "approach_decel": 1.5}
     base = world_folder(tmp_path, scenes=2, **v2)
     assert base.name == "world-4a1a40fc7a" and world_folder(tmp_path, **v2).name == "world-67e08cd1ad"
     assert world_folder(tmp_path, scenes=2, **v2, ego_driving=0.0, arterial_green=0.5, side_speed=1.0) == base
-    assert world_folder(tmp_path, scenes=2) != base  # today's defaults are another world
+    assert world_folder(tmp_path, scenes=2) == base  # the defaults are generator v2's
+    assert world_folder(tmp_path, scenes=2, curve_accel=3.0, turn_accel=1.5, approach_decel=1.0) != base
     assert world_folder(tmp_path, scenes=2, **v2, ego_driving=0.5) != base
     assert world_folder(tmp_path, scenes=2, **{**v2, "block": (150.0, 200.0)}) != base

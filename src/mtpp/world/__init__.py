@@ -113,7 +113,7 @@ GENERATOR_DEFAULTS = {
     "missing_connectors": 0.05,
     "maps": ("boston-seaport", "singapore-onenorth"),
     "grid": (5, 4),
-    "block": (160.0, 260.0),  # m: longer blocks than generator v2's (115, 165), where fast cars braked too often
+    "block": (115.0, 165.0),
     "version": "v1.0-trainval",
 }
 

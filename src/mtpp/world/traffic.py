@@ -21,7 +21,7 @@ STEPS_PER_KEYFRAME = 5  # 0.5 s keyframes
 ALL_RED = 3.0  # s, amber + all-red between signal phases
 STOP_DECEL = 3.5  # m/s^2, a vehicle stops for a red light if it can within this deceleration
 DRIFT_TAU = 4.0  # s, time constant of a driver's lateral wander
-APPROACH_DECEL = 1.5  # m/s^2, the slowing before a slower (curved) path of generator-v2 worlds
+APPROACH_DECEL = 1.5  # m/s^2, comfortable slowing before a slower (curved) path
 STILL_MPS = 0.2  # m/s, a box slower than this is standing (its annotation may stay fixed)
 SIZES = {"vehicle.car": (1.9, 4.6, 1.6), "vehicle.truck": (2.5, 7.2, 3.0), "vehicle.bus.rigid": (2.9, 11.0, 3.3)}
 
@@ -145,11 +145,12 @@ class Behaviour:
     arterial_green: float = 0.5  # share of a signal's green time given to the phase with more incoming lanes
     side_speed: float = 1.0  # drivers' desired speed on roads of one lane per direction, times their own
     # the speed limits of curves, sqrt(a * R), at the lateral acceleration drivers accept there, and their slowing
-    # before one: calibrated on the fast band (> 8 m/s) of the real scenes, whose cars brake and turn less than
-    # the generator-v2 world's (roads.LATERAL_ACCEL everywhere and APPROACH_DECEL: braking 1.7x, CV FDE@6s 1.5x real)
-    curve_accel: float = 3.0  # m/s^2, on the curves of the roads
-    turn_accel: float = 1.5  # m/s^2, in junction turns (left, right), taken slower
-    approach_decel: float = 1.0  # m/s^2, the slowing before a curve or turn of lower speed limit
+    # before one. The defaults are generator v2's; the round-2 calibration on the real scenes' fast band (curves 3.0,
+    # turns 1.5, slowing 1.0, with blocks of 160-260 m: experiment=real_world_round2) brought the fast band's
+    # braking and CV error closer to the real scenes', but a network pre-trained on it transferred worse to them
+    curve_accel: float = LATERAL_ACCEL  # m/s^2, on the curves of the roads
+    turn_accel: float = LATERAL_ACCEL  # m/s^2, in junction turns (left, right)
+    approach_decel: float = APPROACH_DECEL  # m/s^2, the slowing before a curve or turn of lower speed limit
 
 
 def simulate_scene(
