@@ -170,12 +170,13 @@ methods:
 groups:
   default: [recipe, paper]  # `--methods` when none are named
   # the README's main cross-validation table (make results, seed 0): the recipe, its variants, the paper's defaults
-  crossval: [recipe, ridge, ls-factors, classifier-only, pretrained-only, paper]
+  crossval: [recipe, ls-factors, classifier-only, pretrained-only, paper]
   # the same folds with training seeds 1-4 (pre-training and fine-tuning): how much of the difference between the
   # recipe, its one band of least-squares factors, the lane classifier alone and their pre-trained weights is luck
   seeds: [recipe, ls-factors, classifier-only, pretrained-only]
   # the recipe's ablations (seed 0), a step and a block of their own: 5 more pre-trainings, ~1.5 h on 2 cores
   ablations:
+    - ridge
     - world-round2
     - no-bands
     - no-shrink

@@ -618,10 +618,12 @@ def test_documented_multirun_composes(doc: DocCommand):
 
 def test_sweep_values_on_the_command_line_replace_the_grid():
     """sweeps/README: `model.alpha=0.2,0.4` replaces the alpha values of sweep=alpha; a new key adds an axis."""
-    jobs = multirun_jobs(["sweep=alpha", "model.alpha=0.2,0.4"])
-    assert sorted(j[0] for j in jobs) == ["model.alpha=0.2", "model.alpha=0.4"]
+    jobs = multirun_jobs(["sweep=alpha", "model.alpha=0.2,0.4", "model.mse_scale=1"])
+    assert sorted(o for j in jobs for o in j if o.startswith("model.alpha=")) == ["model.alpha=0.2", "model.alpha=0.4"]
+    assert len(multirun_jobs(["sweep=alpha", "model.alpha=0.2,0.4"])) == 4  # x the grid's 2 mse_scale values
     assert len(multirun_jobs(["sweep=ablation", "seed=1,2,3"])) == 9
-    assert "-m sweep=alpha model.alpha=0.2,0.4" in (ROOT / "sweeps" / "README.md").read_text()  # as documented
+    documented = "-m sweep=alpha model.alpha=0.2,0.4 model.mse_scale=1"
+    assert documented in (ROOT / "sweeps" / "README.md").read_text()
 
 
 def test_cuda_install_command_splits_the_torch_spec_from_its_index(tmp_path):

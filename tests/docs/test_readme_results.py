@@ -91,7 +91,7 @@ def test_blocks_and_fill(tmp_path: Path, monkeypatch):
     }
     assert (
         out["crossval-ablations"].startswith("Not run at this commit")
-        and "--methods world-round2 no-bands no-shrink" in out["crossval-ablations"]
+        and "--methods ridge world-round2 no-bands no-shrink" in out["crossval-ablations"]
     )
     # with the seed replicates: their table, one row per seed and the mean, and CV
     keys = [f"{k}_{t}s" for k in ("ADE", "FDE") for t in range(1, 7)]
@@ -116,7 +116,7 @@ def test_blocks_and_fill(tmp_path: Path, monkeypatch):
         json.dumps({**base, "methods": {m: {} for m in GROUPS["ablations"][1:]}, "table": "| ablations |"})
     )
     ablations = readme.crossval_blocks()["crossval-ablations"]
-    assert "| ablations |" in ablations and ablations.endswith("Not run at this commit: world-round2.")
+    assert "| ablations |" in ablations and ablations.endswith("Not run at this commit: ridge.")
     assert readme.realism_block()["realism"] == out["realism"]
     site = _copy_pages(tmp_path / "site")  # --only rewrites the named block in its page, the others stay as they are
     before = {p: (site / p).read_text() for p in set(readme.PAGES.values())}

@@ -21,6 +21,7 @@ NEEDS = {
     ("data", "nuscenes"): ["data.dataroot=/data/nuscenes"],  # options whose data has no default folder
     ("data", "scenarionet"): ["data.dataroot=/data/scenarionet"],
     ("experiment", "real"): ["data.dataroot=/data/scenarionet"],
+    ("experiment", "real_world_round2"): ["data.dataroot=/data/scenarionet"],
 }
 
 

@@ -27,10 +27,10 @@ def test_methods_as_written():
     ]
     assert LABELS["recipe"] == "MTPP (experiment=real)"
     assert LABELS["ls-factors"] == "recipe with one band of least-squares factors, not shrunk"
-    assert set(LABELS) == set(METHODS) and len(METHODS) == 25 and len(set(LABELS.values())) == len(LABELS)
+    assert set(LABELS) == set(METHODS) and len(METHODS) == 27 and len(set(LABELS.values())) == len(LABELS)
     assert GROUPS["default"] == ("recipe", "paper")
     assert GROUPS["crossval"] == ("recipe", "ls-factors", "classifier-only", "pretrained-only", "paper")
-    assert GROUPS["seeds"] == GROUPS["crossval"][:4] and len(GROUPS["ablations"]) == 17
+    assert GROUPS["seeds"] == GROUPS["crossval"][:4] and len(GROUPS["ablations"]) == 19
 
 
 def test_fold_command_as_written():

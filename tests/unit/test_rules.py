@@ -25,6 +25,7 @@ def test_every_rule_names_a_key_of_the_configs(compose_config):
         compose_config("train"),
         compose_config("train", "experiment=real"),
         compose_config("train", "data=scenarionet"),
+        compose_config("train", "experiment=budget"),  # the plateau rule's keys (callbacks.early_stopping)
     ]
     missing = [
         key

@@ -151,7 +151,7 @@ def crossval_step(name: str, methods: tuple[str, ...], *extra: str) -> Step:
 # Real traffic: leave-one-scene-out over the real scenes, the recipe, its variants and the paper's defaults (the
 # method groups are conf/crossval.yaml's)
 CROSSVAL = crossval_step("crossval", GROUPS["crossval"], "seed=0")  # the seed table's seed 0 (train.py's is 42)
-# The recipe's ablations (seed 0), a step and a block of their own: 5 more pre-trainings, ~1.5 h on 2 cores
+# The recipe's ablations (seed 0), a step and a block of their own: 6 more pre-trainings, ~1.8 h on 2 cores
 CROSSVAL_ABLATIONS = crossval_step("crossval-ablations", GROUPS["ablations"], "seed=0")
 # The same cross-validation with other training seeds (the pre-training and the fine-tuning)
 CROSSVAL_SEEDS = tuple(crossval_step(f"crossval-seed{seed}", GROUPS["seeds"], f"seed={seed}") for seed in (1, 2, 3, 4))
