@@ -94,7 +94,12 @@ def check_group_options(config_name: str, argv: list[str] | None = None) -> None
             if key in ("hydra.run.dir", "paths.output_dir") and not o.is_sweep_override():
                 _check_creatable(key, Path(str(o.value())))  # value(): a quoted path unquoted
             continue
-        values = list(o.sweep_string_iterator()) if o.is_sweep_override() else [o.get_value_element_as_str()]
+        if o.is_sweep_override():
+            values = list(o.sweep_string_iterator())
+        elif isinstance(o.value(), list):  # a list of options of one group, e.g. experiment=[tables,budget]
+            values = [str(v) for v in o.value()]
+        else:
+            values = [o.get_value_element_as_str()]
         options = sorted(p.stem for p in (conf / key).glob("*.yaml") if not p.stem.startswith("_"))
         for v in values:
             if v != "null" and not (conf / key / f"{v}.yaml").is_file():

@@ -132,3 +132,16 @@ def test_a_quoted_run_dir_is_created_unquoted(tmp_path, monkeypatch):
     check_group_options("train", [f'hydra.run.dir="{run}"'])
     assert run.is_dir()
     assert [p.name for p in tmp_path.iterdir()] == ["run, 1"]
+
+
+def test_a_list_of_options_of_one_group_is_checked_option_by_option(capsys):
+    """experiment=[tables,budget] (Hydra's list of a group's options) passes the check when each option exists, and
+    names the one that does not."""
+    from mtpp.cli import check_group_options
+
+    check_group_options("train", ["experiment=[tables,budget]"])
+    with pytest.raises(SystemExit) as e:
+        check_group_options("train", ["experiment=[tables,nope]"])
+    assert e.value.code == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "experiment=nope: no such option in conf/experiment/" in err
