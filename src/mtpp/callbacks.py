@@ -162,12 +162,7 @@ class FitOffsetScale(L.Callback):
         if scale is None or not trainer.max_epochs:
             return
         if not trainer.ckpt_path:  # a resumed run has its factors from its checkpoint: no refit
-            dm = trainer.datamodule
-            if dm is None or not hasattr(dm, "eval_dataloader") or getattr(dm, "cache", None) is None:
-                raise MTPPError(
-                    "callbacks.offset_scale_fit: fits on the training split of an MTPPDataModule; none is here"
-                )
-            scenes = torch.from_numpy(np.array(dm.cache.arrays["scene"], dtype=np.int64))  # (N,) scene per cache row
+            dm, scenes = self._training_split(trainer)
             factor = fit_offset_scale(pl_module, dm.eval_dataloader("train"), scenes, self.shrink)
             with torch.no_grad():
                 scale.factor.copy_(factor)
@@ -181,18 +176,19 @@ class FitOffsetScale(L.Callback):
                 "callbacks.offset_scale_fit.lambdas: model.offset_ridge needs ridge strengths to choose from"
             )
         if not trainer.ckpt_path:  # a resumed run has its weights from its checkpoint: no refit
-            scenes = torch.from_numpy(np.array(self._datamodule(trainer).cache.arrays["scene"], dtype=np.int64))
-            weight = fit_offset_ridge(pl_module, trainer.datamodule.eval_dataloader("train"), scenes, self.lambdas)
+            dm, scenes = self._training_split(trainer)
+            weight = fit_offset_ridge(pl_module, dm.eval_dataloader("train"), scenes, self.lambdas)
             with torch.no_grad():
                 ridge.weight.copy_(weight)
         ridge.weight.requires_grad_(False)
 
     @staticmethod
-    def _datamodule(trainer: L.Trainer):
+    def _training_split(trainer: L.Trainer):
+        """(the run's MTPPDataModule, (N,) scene per cache row): what both fits read."""
         dm = trainer.datamodule
         if dm is None or not hasattr(dm, "eval_dataloader") or getattr(dm, "cache", None) is None:
             raise MTPPError("callbacks.offset_scale_fit: fits on the training split of an MTPPDataModule; none is here")
-        return dm
+        return dm, torch.from_numpy(np.array(dm.cache.arrays["scene"], dtype=np.int64))
 
 
 # the plateau rule's settings (callbacks.early_stopping in experiment=budget; mtpp.config_checks checks them too)

@@ -249,17 +249,17 @@ def saved_factors(ckpt: dict) -> tuple[list[float], torch.Tensor] | None:
 
 
 @torch.no_grad()
-def fit_offset_scale(
-    pl_module, loader, scenes: torch.Tensor | None = None, shrink: Sequence[float] | None = None
-) -> torch.Tensor:
-    """(bands, T) the factors of `pl_module`'s offsets (its labelled paths) fitted on `loader`'s samples
-    (`least_squares_factors`); `scenes` (cache rows -> scene) is needed for `shrink`."""
+def labelled_offsets(pl_module, loader, param: nn.Parameter, identity: torch.Tensor) -> dict[str, torch.Tensor]:
+    """Over `loader`'s samples, with the head's `param` set to `identity` (the network's own offsets; restored after,
+    and the module's train mode too): {"offsets": (N, T, 2) of the labelled path from CV, "residuals": (N, T, 2)
+    truth - CV, "band": (N,), "rows": (N,) cache rows, "heading": (N, 2), "level": (N, T) gate x ramp}, float64
+    on the CPU. What the closed-form fits of the factors and of the ridge read."""
     head = pl_module.net.residual
     was_training = pl_module.training
     pl_module.eval()
-    saved = head.offset_scale.factor.detach().clone()
-    head.offset_scale.factor.fill_(1.0)
-    offsets, residuals, bands, rows = [], [], [], []
+    saved = param.detach().clone()
+    param.copy_(identity.expand_as(saved))
+    keep: dict[str, list] = {k: [] for k in ("offsets", "residuals", "band", "rows", "heading", "level")}
     try:
         for batch in loader:
             batch = batch.to(pl_module.device)
@@ -267,17 +267,27 @@ def fit_offset_scale(
             label = pl_module.classification_target(out, batch)  # (B,)
             chosen = out.paths[torch.arange(len(batch), device=label.device), label]  # (B, T, 2)
             prior = head.cv_path(batch.features)  # (B, T, 2)
-            offsets.append((chosen - prior).double().cpu())
-            residuals.append((batch.future - prior).double().cpu())
-            bands.append(head.band(batch.features).cpu())
-            rows.append(batch.index.cpu())
+            keep["offsets"].append((chosen - prior).double().cpu())
+            keep["residuals"].append((batch.future - prior).double().cpu())
+            keep["band"].append(head.band(batch.features).cpu())
+            keep["rows"].append(batch.index.cpu())
+            keep["heading"].append(heading(head.last_step(batch.features)).double().cpu())
+            keep["level"].append((head.ramp.to(prior.dtype)[None] * head.gate(batch.features)[:, None]).double().cpu())
     finally:
-        head.offset_scale.factor.copy_(saved)
+        param.copy_(saved)
         pl_module.train(was_training)
-    scene = None if scenes is None or shrink is None else scenes[torch.cat(rows)]
-    return least_squares_factors(
-        torch.cat(offsets), torch.cat(residuals), torch.cat(bands), len(saved), scene, shrink
-    ).float()
+    return {k: torch.cat(v) for k, v in keep.items()}
+
+
+def fit_offset_scale(
+    pl_module, loader, scenes: torch.Tensor | None = None, shrink: Sequence[float] | None = None
+) -> torch.Tensor:
+    """(bands, T) the factors of `pl_module`'s offsets (its labelled paths) fitted on `loader`'s samples
+    (`least_squares_factors`); `scenes` (cache rows -> scene) is needed for `shrink`."""
+    factor = pl_module.net.residual.offset_scale.factor
+    d = labelled_offsets(pl_module, loader, factor, torch.ones(()))
+    scene = None if scenes is None or shrink is None else scenes[d["rows"]]
+    return least_squares_factors(d["offsets"], d["residuals"], d["band"], len(factor), scene, shrink).float()
 
 
 def _ls(o: torch.Tensor, r: torch.Tensor, fallback: torch.Tensor) -> torch.Tensor:
@@ -337,36 +347,16 @@ def least_squares_factors(
     return out
 
 
-@torch.no_grad()
 def fit_offset_ridge(pl_module, loader, scenes: torch.Tensor | None, lambdas: Sequence[float]) -> torch.Tensor:
     """(bands, T, 2, J) the weights of `pl_module`'s offset_ridge fitted on `loader`'s samples (`ridge_weights`,
     on the labelled paths' offsets of the network as it is, W = [I | 0]); `scenes` (cache rows -> scene) drives
     the nested choice of the ridge strength."""
-    head = pl_module.net.residual
-    ridge = head.offset_ridge
-    was_training = pl_module.training
-    pl_module.eval()
-    saved = ridge.weight.detach().clone()
-    ridge.weight.copy_(OffsetRidge(saved.shape[1]).weight.expand_as(saved))  # the network's own offsets
-    xs, residuals, bands, rows = [], [], [], []
-    try:
-        for batch in loader:
-            batch = batch.to(pl_module.device)
-            out = pl_module(batch)
-            label = pl_module.classification_target(out, batch)  # (B,)
-            chosen = out.paths[torch.arange(len(batch), device=label.device), label]  # (B, T, 2)
-            prior = head.cv_path(batch.features)  # (B, T, 2)
-            u = heading(head.last_step(batch.features))  # (B, 2)
-            level = head.ramp.to(prior.dtype)[None] * head.gate(batch.features)[:, None]  # (B, T)
-            xs.append(OffsetRidge.regressors((chosen - prior)[:, None], u, level)[:, 0].double().cpu())  # (B, T, J)
-            residuals.append(to_heading(batch.future - prior, u).double().cpu())  # (B, T, 2)
-            bands.append(head.band(batch.features).cpu())
-            rows.append(batch.index.cpu())
-    finally:
-        ridge.weight.copy_(saved)
-        pl_module.train(was_training)
-    scene = None if scenes is None else scenes[torch.cat(rows)]
-    return ridge_weights(torch.cat(xs), torch.cat(residuals), torch.cat(bands), len(saved), scene, lambdas).float()
+    weight = pl_module.net.residual.offset_ridge.weight
+    d = labelled_offsets(pl_module, loader, weight, OffsetRidge(weight.shape[1]).weight.detach())
+    u = d["heading"]
+    x = OffsetRidge.regressors(d["offsets"][:, None], u, d["level"])[:, 0]  # (N, T, J)
+    scene = None if scenes is None else scenes[d["rows"]]
+    return ridge_weights(x, to_heading(d["residuals"], u), d["band"], len(weight), scene, lambdas).float()
 
 
 def _ridge(x: torch.Tensor, r: torch.Tensor, lam: float) -> torch.Tensor:
