@@ -21,6 +21,7 @@ import numpy as np  # noqa: E402
 
 from mtpp.callbacks import VAL_CURVE, read_val_curve  # noqa: E402
 from mtpp.errors import DataError, MTPPError  # noqa: E402
+from mtpp.report.figures import save_figure  # noqa: E402
 
 DPI = 90  # as mtpp.report.figures
 
@@ -69,11 +70,7 @@ def plot_curves(curves: dict[str, list[dict]], path: str | Path, dpi: int = DPI)
     ax.set_title("Learning curves (star: lowest val FDE@6s)")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.tight_layout()
-    fig.savefig(path, dpi=dpi)
-    plt.close(fig)
+    save_figure(fig, path, dpi)
     return drawn
 
 

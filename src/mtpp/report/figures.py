@@ -232,10 +232,11 @@ def plot_lane_processing(steps: LaneSteps, path: str | Path, title: str = "", dp
     a2.legend(fontsize=6, loc="lower left")
     if title:
         fig.suptitle(title, fontsize=9)
-    return _save(fig, path, dpi)
+    return save_figure(fig, path, dpi)
 
 
-def _save(fig, path: str | Path, dpi: int) -> Path:
+def save_figure(fig, path: str | Path, dpi: int) -> Path:
+    """Write `fig` to `path` (its folder made), tight, and close it."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.tight_layout()
@@ -315,7 +316,7 @@ def plot_predictions(
         ax.legend(fontsize=7, loc="lower left")
     if title:
         fig.suptitle(title, fontsize=9)
-    return _save(fig, path, dpi)
+    return save_figure(fig, path, dpi)
 
 
 def sample_title(cache: SampleCache, row: int) -> str:
