@@ -169,11 +169,11 @@ def test_matched_trajectron_comparison(runs, tmp_path):
     assert not any("not run" in l and "synthetic, 3 ep" in l for l in t3)
 
 
-def test_run_missing_plans_only_what_is_absent(tmp_path, compose_config):
-    """A run made from the real composed config counts as present; the rest of Tables 1, 2, 5 is planned."""
-    folder = tmp_path / "outputs" / "lane_ar"
+def _composed_run(folder, compose_config, *overrides: str) -> None:
+    """A finished run folder as train.py leaves it for `overrides`: the real composed config and Hydra's choices in
+    .hydra/, and a metrics.json."""
     (folder / ".hydra").mkdir(parents=True)
-    cfg = compose_config("train", "experiment=quick", "model=lane", "decoding=ar", hydra=True)
+    cfg = compose_config("train", *overrides, hydra=True)
     OmegaConf.save(
         {"hydra": {"runtime": {"choices": OmegaConf.to_container(cfg.hydra.runtime.choices)}}},
         folder / ".hydra" / "hydra.yaml",
@@ -182,6 +182,11 @@ def test_run_missing_plans_only_what_is_absent(tmp_path, compose_config):
     plain.pop("hydra")
     OmegaConf.save(plain, folder / ".hydra" / "config.yaml")
     (folder / "metrics.json").write_text(json.dumps({"test/ADE_1s": 1.0}))
+
+
+def test_run_missing_plans_only_what_is_absent(tmp_path, compose_config):
+    """A run made from the real composed config counts as present; the rest of Tables 1, 2, 5 is planned."""
+    _composed_run(tmp_path / "outputs" / "lane_ar", compose_config, "experiment=quick", "model=lane", "decoding=ar")
     assert planned_key(["experiment=quick", "decoding=ar", "model=lane"])[0].experiment == "quick"
     planned = run_missing([tmp_path / "outputs"], ["decoding", "ablation"], ["experiment=quick"], dry_run=True)
     assert sorted(" ".join(sorted(p[1:])) for p in planned) == [
@@ -280,19 +285,8 @@ def test_sweep_tables_show_the_mean_and_spread_over_seeds_and_always_middle(tmp_
 
 def test_run_missing_with_seeds_plans_each_seed_without_a_run(tmp_path, compose_config):
     """--seeds 0 1: a job is present only for the seeds it has a run of; a swept key in --extra replaces its axis."""
-    folder = tmp_path / "outputs" / "a01_s0"
-    (folder / ".hydra").mkdir(parents=True)
-    cfg = compose_config(
-        "train", "experiment=tables", "model=lane", "decoding=ar", "model.alpha=0.1", "seed=0", hydra=True
-    )
-    OmegaConf.save(
-        {"hydra": {"runtime": {"choices": OmegaConf.to_container(cfg.hydra.runtime.choices)}}},
-        folder / ".hydra" / "hydra.yaml",
-    )
-    plain = OmegaConf.to_container(cfg, resolve=False)
-    plain.pop("hydra")
-    OmegaConf.save(plain, folder / ".hydra" / "config.yaml")
-    (folder / "metrics.json").write_text(json.dumps({"test/ADE_1s": 1.0}))
+    overrides = ("experiment=tables", "model=lane", "decoding=ar", "model.alpha=0.1", "seed=0")
+    _composed_run(tmp_path / "outputs" / "a01_s0", compose_config, *overrides)
     base = ["experiment=tables", "model.alpha=0.1,0.5", "model.mse_scale=1"]
     planned = run_missing([tmp_path / "outputs"], ["alpha"], base, dry_run=True, seeds=[0, 1])
     assert sorted(" ".join(sorted(p)) for p in planned) == [
