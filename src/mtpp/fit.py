@@ -221,7 +221,7 @@ def stop_facts(trainer: L.Trainer) -> dict:
         "stop/best_step": best["step"] if best else None,
         "stop/best_val_FDE_6s": best["val_FDE_6s"] if best else None,
         "stop/validations": len(points),
-        "stop/device": f"{trainer.world_size} x {device.type} ({name})",
+        "stop/device": f"{trainer.world_size} x {device.type} ({name}, {torch.get_num_threads()} threads)",
         # the rule it ran under (null: not set)
         "stop/val_every_steps": int(trainer.val_check_batch) if trainer.check_val_every_n_epoch is None else None,
         "stop/patience": rule.patience if rule else None,

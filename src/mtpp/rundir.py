@@ -27,8 +27,8 @@ _HELD: dict[str, int] = {}  # folder -> fd of the locks this process holds (unti
 
 
 def lock(folder: Path) -> None:
-    """Hold `<folder>/.lock` until this process exits (the kernel releases it, even on SIGKILL); a folder another
-    live process holds is a one-line ConfigError naming it and that process."""
+    """Hold `<folder>/.lock` until this process exits or calls `release` (the kernel releases it, even on SIGKILL); a
+    folder another live process holds is a one-line ConfigError naming it and that process."""
     folder = Path(folder).resolve()
     if fcntl is None or str(folder) in _HELD:
         return
@@ -45,6 +45,18 @@ def lock(folder: Path) -> None:
     os.ftruncate(fd, 0)
     os.write(fd, f"{os.getpid()}\n".encode())
     _HELD[str(folder)] = fd
+
+
+def is_held(folder: Path) -> bool:
+    """Whether this process holds `<folder>/.lock`."""
+    return str(Path(folder).resolve()) in _HELD
+
+
+def release(folder: Path) -> None:
+    """Let go of `<folder>/.lock` if this process holds it (`lock`)."""
+    fd = _HELD.pop(str(Path(folder).resolve()), None)
+    if fd is not None:
+        os.close(fd)  # closing the descriptor releases its flock
 
 
 @contextmanager

@@ -191,8 +191,8 @@ def test_the_readme_headline_is_its_blocks_rows():
 
 
 def test_only_blocks_have_their_steps():
-    from mtpp.report import pipeline
+    from mtpp.report import results
 
-    assert list(readme.ONLY) == list(pipeline.BLOCK_STEPS)
-    names = {st.name for st in pipeline.STEPS}
-    assert all(set(steps) <= names for steps in pipeline.BLOCK_STEPS.values())
+    assert list(readme.ONLY) == list(results.BLOCK_STEPS)
+    names = {st.name for st in results.STEPS}
+    assert all(set(steps) <= names for steps in results.BLOCK_STEPS.values())

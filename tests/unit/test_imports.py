@@ -178,3 +178,17 @@ def test_the_network_loads_old_checkpoints_on_old_torch_too():
     `register_load_state_dict_pre_hook` needs torch 2.5, and pyproject allows torch >= 2.1)."""
     text = MODULES["mtpp.models.network"].read_text()
     assert "_register_load_state_dict_pre_hook(upgrade_state_dict, with_module=True)" in text
+
+
+def test_only_the_report_loads_its_rendering_code():
+    """Outside mtpp.report, no module loads a report module but the shared ones (records.SHARED): the code digest of
+    the steps that run no report module (mtpp.report.records.in_scope) leaves the rest of the report out."""
+    from mtpp.report import records
+
+    shared = {module_name(SRC.parent / p) for p in records.SHARED}
+    assert shared == {"mtpp.report", "mtpp.report.text"}
+    for name in MODULES:
+        if name == "mtpp.report" or name.startswith("mtpp.report."):
+            continue
+        report = {m for m in loaded(name) if m == "mtpp.report" or m.startswith("mtpp.report.")}
+        assert report <= shared, (name, sorted(report - shared))

@@ -6,10 +6,11 @@ from __future__ import annotations
 import re
 import shutil
 import subprocess
+import sys
 
 import pytest
 
-from mtpp.report import pipeline, records
+from mtpp.report import pipeline, records, results
 
 # A fake step (the script tmp/step.py): counts its runs in COUNT (outside the results), writes TAG into
 # FOLDER/out.txt and FOLDER/seen.txt (appended: what an interrupted run left), and fails (exit 3) while FAIL exists.
@@ -33,8 +34,8 @@ def root(tmp_path, monkeypatch):
     """ROOT in tmp_path, and the code digest and HEAD (commit, its code digest) the test sets."""
     code = {"digest": "d1", "head": ("c1", "d1")}
     monkeypatch.setattr(pipeline, "ROOT", tmp_path / "results")
-    monkeypatch.setattr(records, "code_digest", lambda repo=None: code["digest"])
-    monkeypatch.setattr(records, "head_code", lambda repo=None: code["head"])
+    monkeypatch.setattr(records, "code_digest", lambda repo=None, renders=True: code["digest"])
+    monkeypatch.setattr(records, "head_code", lambda repo=None, renders=True: code["head"])
     return tmp_path, code
 
 
@@ -228,7 +229,7 @@ def test_code_digest_ignores_docs(tmp_path):
 
 
 def test_real_steps_declare_what_they_read():
-    steps = (*pipeline.STEPS, pipeline.SWEEPS, pipeline.TABLES)
+    steps = (*results.STEPS, results.SWEEPS, results.TABLES)
     names = [st.name for st in steps]
     for st in steps:
         text = " ".join(st.argv)
@@ -236,7 +237,7 @@ def test_real_steps_declare_what_they_read():
         named |= {m or "main" for m in pipeline.BEST.findall(text)}  # {best}: main's checkpoint, {best:S}: S's
         assert set(st.reads) == named, st.name
         assert all(names.index(r) < names.index(st.name) for r in st.reads), st.name
-        assert st.data == ((pipeline.REAL,) if pipeline.REAL in text else ()), st.name
+        assert st.data == ((results.REAL,) if results.REAL in text else ()), st.name
     assert [st.name for st in steps if st.resumes] == [
         "crossval-tpp-folds",
         "crossval",
@@ -244,3 +245,75 @@ def test_real_steps_declare_what_they_read():
         "crossval-ablations",
         "sweeps",
     ]
+
+
+def test_threads_set_the_steps_environment_and_are_an_input(root):
+    tmp, _ = root
+    out = tmp / "results" / "t" / "threads.txt"
+    code = f"import os, pathlib; p = pathlib.Path({str(out)!r}); p.parent.mkdir(parents=True, exist_ok=True); "
+    code += "p.write_text(os.environ.get('OMP_NUM_THREADS', '-'))"
+    step = pipeline.Step("t", ("python", "-c", code), hydra=False, threads=1)
+    assert step.command().startswith("OMP_NUM_THREADS=1 python -c ")
+    pipeline.run_steps((step,))
+    assert out.read_text() == "1" and pipeline.record("t")["inputs"]["threads"] == 1
+    two = pipeline.Step("t", step.argv, hydra=False, threads=2)
+    assert pipeline.plan((two,))[0].reason == "its threads changed (it ran on 1)"
+
+
+def test_a_step_reading_an_unfinished_step_outside_the_pass_is_refused(root):
+    tmp, _ = root
+    a, b = fake(tmp, "a"), fake(tmp, "b", reads=("a",))
+    msg = r"^mtpp: error: step 'b' reads step 'a', which has no record: run 'a' first \(or in the same pass\)$"
+    with pytest.raises(SystemExit, match=msg):
+        pipeline.run_steps((b,))
+    pipeline.run_steps((a,))
+    pipeline.run_steps((b,))  # a lane that runs b alone, once a has finished
+    assert (runs(tmp, "a"), runs(tmp, "b")) == (1, 1)
+
+
+def test_a_step_another_pass_holds_is_refused_by_name(root):
+    tmp, _ = root
+    a, b = fake(tmp, "a"), fake(tmp, "b", reads=("a",))
+    pipeline.run_steps((a,))
+    held = pipeline.ROOT / ".running" / "a"
+    hold = "import sys, time; from mtpp.rundir import lock; lock(sys.argv[1]); print('held', flush=True); "
+    hold += "time.sleep(60)"
+    other = subprocess.Popen([sys.executable, "-c", hold, str(held)], stdout=subprocess.PIPE, text=True)
+    try:
+        assert other.stdout.readline().strip() == "held"
+        with pytest.raises(SystemExit, match=rf"^mtpp: error: step 'a': .* in use by another run \(pid {other.pid}\)"):
+            pipeline.run_steps((a,))
+        running = rf"^mtpp: error: step 'b' reads step 'a', which pid {other.pid} is running now$"
+        with pytest.raises(SystemExit, match=running):
+            pipeline.run_steps((b,))
+    finally:
+        other.kill()
+        other.wait()
+    pipeline.run_steps((a, b))  # released: the same pass runs both, and a second pass after it reuses them
+    pipeline.run_steps((a, b))
+    assert (runs(tmp, "a"), runs(tmp, "b")) == (1, 1)
+
+
+@pytest.mark.skipif(shutil.which("git") is None, reason="needs git")
+def test_the_reports_rendering_code_counts_only_for_report_steps(tmp_path):
+    def git(*args):
+        subprocess.run(["git", "-C", str(tmp_path), "-c", "user.name=t", "-c", "user.email=t@t", *args], check=True)
+
+    report = tmp_path / "src" / "mtpp" / "report"
+    report.mkdir(parents=True)
+    for name in ("__init__.py", "text.py", "tables.py"):
+        (report / name).write_text("x = 1\n")
+    (tmp_path / "src" / "mtpp" / "fit.py").write_text("x = 1\n")
+    git("init", "-q")
+    git("add", ".")
+    git("commit", "-qm", "one")
+    first = {r: records.code_digest(tmp_path, renders=r) for r in (True, False)}
+    assert first[True] != first[False] and records.head_code(tmp_path, renders=False)[1] == first[False]
+    (report / "tables.py").write_text("x = 2\n")  # rendering only: the training steps stand
+    assert records.code_digest(tmp_path, renders=False) == first[False]
+    assert records.code_digest(tmp_path, renders=True) != first[True]
+    (report / "text.py").write_text("x = 2\n")  # imported by eval.py and fit.py: every step
+    assert records.code_digest(tmp_path, renders=False) != first[False]
+    assert pipeline.Step("r", ("python", "-m", "mtpp.report.curves")).renders
+    assert not pipeline.Step("t", ("python", "train.py", "experiment=quick")).renders
+    assert not pipeline.Step("c", ("python", "-m", "mtpp.compare")).renders

@@ -6,7 +6,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from mtpp.report import pipeline
+from mtpp.report import results
 from mtpp.report.runs import Comparison
 from mtpp.report.tables import RunIndex, render_markdown, table_trajectron
 from mtpp.report.trajectron import budget, budget_lines, summary_of
@@ -101,15 +101,15 @@ def test_tables_3_4_state_the_budget(tmp_path):
 
 
 def test_make_results_runs_and_reports_trajectron():
-    names = [s.name for s in pipeline.STEPS]
+    names = [s.name for s in results.STEPS]
     assert names.index("trajectron-synthetic") < names.index("compare-synthetic")
     assert names.index("trajectron-real-loso") < names.index("compare-real")
-    step = {s.name: s for s in pipeline.STEPS}
+    step = {s.name: s for s in results.STEPS}
     train = step["trajectron-synthetic"].command()
     assert train.startswith("python -m mtpp.baselines.trajectron train") and "experiment=quick" in train
     assert "hydra.run.dir" not in train  # a plain CLI
     assert "Trajectron++: outputs/results/trajectron-synthetic/predictions.npz" in step["compare-synthetic"].command()
-    assert "outputs/results/compare-synthetic" in pipeline.TABLES.command()  # Tables 3-4 see that comparison
+    assert "outputs/results/compare-synthetic" in results.TABLES.command()  # Tables 3-4 see that comparison
 
 
 def test_equal_budget_rows_state_each_learned_methods_budget(tmp_path):

@@ -5,7 +5,8 @@ those runs wrote, and the README's headline from those blocks.
 A block is the text between `<!-- results:NAME -->` and `<!-- /results:NAME -->`. Each one is regenerated with
 the exact commands that made it and the commit (`code/commit` in the run's metrics.json / compare.json), so no
 number in the docs is typed by hand. Without `--run`, the blocks are rebuilt from existing runs only. The steps
-(their commands, folders and runner) are mtpp.report.pipeline's; this module renders the blocks.
+(their commands and folders) are mtpp.report.results', run by mtpp.report.pipeline; this module renders the
+blocks.
 """
 
 from __future__ import annotations
@@ -18,21 +19,18 @@ from pathlib import Path
 
 from mtpp.crossval import GROUPS, LABELS
 from mtpp.report import headline
-from mtpp.report.pipeline import (
+from mtpp.report.pipeline import ROOT, made_with, print_plan, run_steps
+from mtpp.report.realism import table as realism_table
+from mtpp.report.results import (
     BLOCK_STEPS,
     CROSSVAL,
     CROSSVAL_ABLATIONS,
     CROSSVAL_SEEDS,
-    ROOT,
     STEPS,
     SWEEPS,
     TABLES,
     TPP_STEPS,
-    made_with,
-    print_plan,
-    run_steps,
 )
-from mtpp.report.realism import table as realism_table
 from mtpp.report.text import summary_table
 from mtpp.report.trajectron import budget_lines
 
@@ -253,7 +251,7 @@ def seeds_table(seeds: dict[int, dict]) -> str:
     return "\n".join(lines)
 
 
-# blocks `--only` rewrites alone: their builder (the steps that make their runs: pipeline.BLOCK_STEPS)
+# blocks `--only` rewrites alone: their builder (the steps that make their runs: results.BLOCK_STEPS)
 ONLY = {
     "realism": realism_block,
     "crossval": crossval_blocks,
@@ -322,6 +320,9 @@ def write_pages(root: Path, new: dict[str, str]) -> dict[str, str]:
     return texts
 
 
+ALL_STEPS = (*STEPS, SWEEPS, TABLES)  # every step, in the order make results runs them (--tables: the last two)
+
+
 def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(prog="mtpp-results", description=__doc__.split("\n")[0])
     p.add_argument(
@@ -351,9 +352,21 @@ def main(argv: list[str] | None = None) -> None:
         help="rewrite these blocks only, from their runs alone (the other blocks stay as they are); with --run, "
         "run only their steps (reused where unchanged) (the cross-validations ~3 h, the realism report ~1 min)",
     )
+    p.add_argument(
+        "--steps",
+        nargs="+",
+        choices=[st.name for st in ALL_STEPS],
+        metavar="STEP",
+        help="with --run or --dry-run: these steps only, in the pipeline's order (the steps they read must have "
+        "finished), and rewrite no block; two such passes can run side by side on different steps (lanes)",
+    )
     args = p.parse_args(argv)
     named = {st.name: st for st in STEPS}
-    if args.only:  # their steps only, each once
+    if args.steps:
+        if not (args.run or args.dry_run) or args.only or args.headline:
+            raise SystemExit("mtpp: error: --steps selects steps to run: give it with --run or --dry-run alone")
+        steps = tuple(st for st in ALL_STEPS if st.name in args.steps)
+    elif args.only:  # their steps only, each once
         steps = tuple(dict.fromkeys(named[n] for b in args.only for n in BLOCK_STEPS[b]))
     else:
         steps = STEPS + ((SWEEPS, TABLES) if args.tables else ())
@@ -364,6 +377,9 @@ def main(argv: list[str] | None = None) -> None:
         raise SystemExit("mtpp: error: --fresh reruns steps: give it with --run")
     if args.run:
         run_steps(steps, fresh=args.fresh)
+    if args.steps:
+        print(f"ran the steps {', '.join(st.name for st in steps)}; the blocks are rewritten by `make results`")
+        return
     if args.headline:
         new = {}
     elif args.only:

@@ -1,5 +1,6 @@
 """What a step of `make results` was made from: the code (a digest of the content of src/, conf/, train.py, eval.py
-and pyproject.toml, so a docs-only commit changes nothing), the packages, the real data it read (the sample cache's
+and pyproject.toml, so a docs-only commit changes nothing; the report's rendering code only counts for the steps that
+run mtpp.report modules), the packages, the real data it read (the sample cache's
 input fingerprint), and the step records that say so (`<ROOT>/<step>/.step.json`, written when the step ends)."""
 
 from __future__ import annotations
@@ -13,6 +14,8 @@ from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[3]
 CODE = ("src", "conf", "train.py", "eval.py", "pyproject.toml")  # what can change a step's numbers
+RENDERING = "src/mtpp/report/"  # the report: only the steps that run its modules can change with it
+SHARED = ("src/mtpp/report/__init__.py", "src/mtpp/report/text.py")  # its files other modules import (test_imports)
 PACKAGES = ("torch", "lightning", "numpy")  # their versions are inputs too
 SCENARIONET = "mtpp.sources.scenarionet.ScenarioNetSource"
 RECORD = ".step.json"  # written (atomically) when the step succeeds
@@ -49,14 +52,23 @@ def code_files(repo: Path = REPO) -> list[str]:
     return [str(p.relative_to(repo)) for p in found if p.is_file() and not any(s in str(p) for s in skip)]
 
 
-def code_digest(repo: Path = REPO) -> str:
-    """Digest of the working tree's content of CODE (a deleted tracked file counts as a change)."""
-    files = {p: _blob((repo / p).read_bytes()) for p in code_files(repo) if (repo / p).is_file()}
+def in_scope(path: str, renders: bool = True) -> bool:
+    """Whether file `path` of CODE counts for a step (renders: the step runs a module of mtpp.report)."""
+    return renders or not path.startswith(RENDERING) or path in SHARED
+
+
+def code_digest(repo: Path = REPO, renders: bool = True) -> str:
+    """Digest of the working tree's content of CODE (a deleted tracked file counts as a change); renders=False: without
+    the report's rendering code (in_scope)."""
+    files = {
+        p: _blob((repo / p).read_bytes()) for p in code_files(repo) if (repo / p).is_file() and in_scope(p, renders)
+    }
     return digest(files)
 
 
-def head_code(repo: Path = REPO) -> tuple[str, str | None]:
-    """(HEAD's short commit, the digest of CODE in HEAD's tree), ("unknown", None) outside a git checkout."""
+def head_code(repo: Path = REPO, renders: bool = True) -> tuple[str, str | None]:
+    """(HEAD's short commit, the digest of CODE in HEAD's tree, of the scope `renders` as code_digest's),
+    ("unknown", None) outside a git checkout."""
     commit = _git(repo, "rev-parse", "--short=12", "HEAD")
     tree = _git(repo, "ls-tree", "-r", "-z", "HEAD", "--", *CODE)
     if commit is None or tree is None:
@@ -65,7 +77,7 @@ def head_code(repo: Path = REPO) -> tuple[str, str | None]:
     for entry in filter(None, tree.split("\0")):
         info, path = entry.split("\t", 1)
         _mode, kind, blob = info.split()
-        if kind == "blob":
+        if kind == "blob" and in_scope(path, renders):
             files[path] = blob
     return commit.strip(), digest(files)
 
