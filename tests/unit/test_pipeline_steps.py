@@ -34,8 +34,8 @@ def root(tmp_path, monkeypatch):
     """ROOT in tmp_path, and the code digest and HEAD (commit, its code digest) the test sets."""
     code = {"digest": "d1", "head": ("c1", "d1")}
     monkeypatch.setattr(pipeline, "ROOT", tmp_path / "results")
-    monkeypatch.setattr(records, "code_digest", lambda repo=None, renders=True: code["digest"])
-    monkeypatch.setattr(records, "head_code", lambda repo=None, renders=True: code["head"])
+    monkeypatch.setattr(records, "code_digest", lambda repo=None, report=True: code["digest"])
+    monkeypatch.setattr(records, "head_code", lambda repo=None, report=True: code["head"])
     return tmp_path, code
 
 
@@ -281,6 +281,7 @@ def test_a_step_another_pass_holds_is_refused_by_name(root):
     other = subprocess.Popen([sys.executable, "-c", hold, str(held)], stdout=subprocess.PIPE, text=True)
     try:
         assert other.stdout.readline().strip() == "held"
+        assert pipeline.plan((a,))[0].reason.startswith(f"running now in another pass (pid {other.pid})")
         with pytest.raises(SystemExit, match=rf"^mtpp: error: step 'a': .* in use by another run \(pid {other.pid}\)"):
             pipeline.run_steps((a,))
         running = rf"^mtpp: error: step 'b' reads step 'a', which pid {other.pid} is running now$"
@@ -307,13 +308,19 @@ def test_the_reports_rendering_code_counts_only_for_report_steps(tmp_path):
     git("init", "-q")
     git("add", ".")
     git("commit", "-qm", "one")
-    first = {r: records.code_digest(tmp_path, renders=r) for r in (True, False)}
-    assert first[True] != first[False] and records.head_code(tmp_path, renders=False)[1] == first[False]
+    sweeps = ("src/mtpp/report/build.py",)
+    first = {r: records.code_digest(tmp_path, report=r) for r in (True, False, sweeps)}
+    assert first[True] != first[False] and records.head_code(tmp_path, report=False)[1] == first[False]
     (report / "tables.py").write_text("x = 2\n")  # rendering only: the training steps stand
-    assert records.code_digest(tmp_path, renders=False) == first[False]
-    assert records.code_digest(tmp_path, renders=True) != first[True]
+    assert records.code_digest(tmp_path, report=False) == first[False]
+    assert records.code_digest(tmp_path, report=sweeps) == first[sweeps]
+    assert records.code_digest(tmp_path, report=True) != first[True]
+    (report / "build.py").write_text("x = 1\n")  # a new file of the report that a step names
+    assert records.code_digest(tmp_path, report=sweeps) != first[sweeps]
+    assert records.code_digest(tmp_path, report=False) == first[False]
     (report / "text.py").write_text("x = 2\n")  # imported by eval.py and fit.py: every step
-    assert records.code_digest(tmp_path, renders=False) != first[False]
-    assert pipeline.Step("r", ("python", "-m", "mtpp.report.curves")).renders
-    assert not pipeline.Step("t", ("python", "train.py", "experiment=quick")).renders
-    assert not pipeline.Step("c", ("python", "-m", "mtpp.compare")).renders
+    assert records.code_digest(tmp_path, report=False) != first[False]
+    assert pipeline.Step("r", ("python", "-m", "mtpp.report.curves")).scope is True
+    assert pipeline.Step("t", ("python", "train.py", "experiment=quick")).scope is False
+    assert pipeline.Step("c", ("python", "-m", "mtpp.compare")).scope is False
+    assert results.SWEEPS.scope == ("src/mtpp/report/build.py", "src/mtpp/report/runs.py")

@@ -36,6 +36,7 @@ class Step:
     data: tuple[str, ...] = ()  # the ScenarioNet dataroots it reads (the synthetic world is made by the code)
     resumes: bool = False  # its tool finishes an interrupted run of the same inputs in its folder, keeping what it did
     threads: int | None = None  # OMP_NUM_THREADS of its process (None: torch's default, one per core)
+    report: tuple[str, ...] | None = None  # mtpp.report's files its results depend on (None: the `scope` rule)
 
     def command(self) -> str:
         argv = [BEST.sub(lambda m: f"{ROOT}/{m.group(1) or 'main'}/checkpoints/<best>.ckpt", a) for a in self.argv]
@@ -44,9 +45,11 @@ class Step:
         return env + cmd + (f" hydra.run.dir={ROOT / self.name}" if self.hydra else "")
 
     @property
-    def renders(self) -> bool:
-        """Whether it runs a module of mtpp.report, whose outputs the report's rendering code can change (the other
-        steps' code digest leaves that code out: records.code_digest)."""
+    def scope(self) -> records.Scope:
+        """The files of mtpp.report its code digest covers (records.code_digest): those it names (`report`), else every
+        one if it runs a module of mtpp.report, else only those other modules import (records.SHARED)."""
+        if self.report is not None:
+            return self.report
         argv = list(self.argv)
         return "-m" in argv[:-1] and argv[argv.index("-m") + 1].startswith("mtpp.report")
 
@@ -120,6 +123,8 @@ def decide(step: Step, code: str, rerun: set[str], fresh: bool = False) -> Decis
         return Decision(step, True, "fresh: every step runs again")
     if up := next((name for name in step.reads if name in rerun), None):
         return Decision(step, True, f"its upstream step {up} runs before it")
+    if (pid := _running(step.name)) is not None:
+        return Decision(step, True, f"running now in another pass (pid {pid}); this pass is refused when it reaches it")
     now = inputs(step, code)
     rec = records.read(folder / records.RECORD)
     if rec is not None:
@@ -172,17 +177,17 @@ def _running(name: str) -> str | None:
     return None
 
 
-def _codes() -> dict[bool, str]:
-    """The working tree's code digest of both scopes: with the report's rendering code (True) and without it."""
-    return {renders: records.code_digest(renders=renders) for renders in (True, False)}
+def _codes(steps: tuple[Step, ...]) -> dict[records.Scope, str]:
+    """The working tree's code digest of each scope of `steps`."""
+    return {scope: records.code_digest(report=scope) for scope in {st.scope for st in steps}}
 
 
 def plan(steps: tuple[Step, ...], fresh: bool = False) -> list[Decision]:
     """What `run_steps(steps, fresh)` would do with each step, and why; runs and writes nothing."""
     _check_order(steps)
-    codes, rerun, out = _codes(), set(), []
+    codes, rerun, out = _codes(steps), set(), []
     for step in steps:
-        out.append(decide(step, codes[step.renders], rerun, fresh))
+        out.append(decide(step, codes[step.scope], rerun, fresh))
         if out[-1].run:
             rerun.add(step.name)
     return out
@@ -207,7 +212,7 @@ def run_steps(steps: tuple[Step, ...], fresh: bool = False) -> None:
             lock(_lock_dir(step.name))  # another pass that runs or reuses this step now: a one-line error
         except ConfigError as e:
             raise SystemExit(f"mtpp: error: step {step.name!r}: {e}") from None
-        code = records.code_digest(renders=step.renders)
+        code = records.code_digest(report=step.scope)
         d = decide(step, code, rerun, fresh)
         print(f"{'run' if d.run else 'reuse'} {step.name}: {d.reason}", flush=True)
         if d.run:
@@ -235,11 +240,11 @@ def _run(d: Decision, code: str) -> None:
         raise SystemExit(
             f"mtpp: error: step {step.name!r} failed (exit code {rc}; no record, so it runs again): {step.command()}"
         )
-    if records.code_digest(renders=step.renders) != code:
+    if records.code_digest(report=step.scope) != code:
         raise SystemExit(
             f"mtpp: error: step {step.name!r}: the code changed while it ran (no record, so it runs again)"
         )
-    commit, head = records.head_code(renders=step.renders)
+    commit, head = records.head_code(report=step.scope)
     rec = {
         "step": step.name,
         "run": uuid.uuid4().hex,  # what the steps that read this one record as their input
@@ -274,14 +279,13 @@ class Made:
 
 def made_with(steps: tuple[Step, ...]) -> Made:
     """The commits and code the records of `steps` name, against HEAD's."""
-    heads = {renders: records.head_code(renders=renders) for renders in (True, False)}
+    heads = {scope: records.head_code(report=scope) for scope in {st.scope for st in steps} | {True}}
     head = heads[True][0]
     recs = {st.name: (st, record(st.name)) for st in steps}
     done = [(st, r) for st, r in recs.values() if r is not None]
     missing = tuple(name for name, (_, r) in recs.items() if r is None)
     commits = tuple(sorted({(r.get("code") or {}).get("commit", "unknown") for _, r in done}))
     current = not missing and all(
-        heads[st.renders][1] is not None and (r.get("code") or {}).get("digest") == heads[st.renders][1]
-        for st, r in done
+        heads[st.scope][1] is not None and (r.get("code") or {}).get("digest") == heads[st.scope][1] for st, r in done
     )
     return Made(commits, head, current, any((r.get("code") or {}).get("dirty") for _, r in done), missing)

@@ -1,7 +1,8 @@
 """What a step of `make results` was made from: the code (a digest of the content of src/, conf/, train.py, eval.py
-and pyproject.toml, so a docs-only commit changes nothing; the report's rendering code only counts for the steps that
-run mtpp.report modules), the packages, the real data it read (the sample cache's
-input fingerprint), and the step records that say so (`<ROOT>/<step>/.step.json`, written when the step ends)."""
+and pyproject.toml, so a docs-only commit changes nothing; of mtpp.report's files, only those a step depends on:
+every one for the steps that run its modules, the ones other modules import for the rest), the packages, the real
+data it read (the sample cache's input fingerprint), and the step records that say so (`<ROOT>/<step>/.step.json`,
+written when the step ends)."""
 
 from __future__ import annotations
 
@@ -52,22 +53,27 @@ def code_files(repo: Path = REPO) -> list[str]:
     return [str(p.relative_to(repo)) for p in found if p.is_file() and not any(s in str(p) for s in skip)]
 
 
-def in_scope(path: str, renders: bool = True) -> bool:
-    """Whether file `path` of CODE counts for a step (renders: the step runs a module of mtpp.report)."""
-    return renders or not path.startswith(RENDERING) or path in SHARED
+Scope = bool | tuple[str, ...]  # the report's files a step depends on: all (True), SHARED only (False), or these too
 
 
-def code_digest(repo: Path = REPO, renders: bool = True) -> str:
-    """Digest of the working tree's content of CODE (a deleted tracked file counts as a change); renders=False: without
-    the report's rendering code (in_scope)."""
+def in_scope(path: str, report: Scope = True) -> bool:
+    """Whether file `path` of CODE counts for a step whose results depend on the report's files `report`."""
+    if report is True or not path.startswith(RENDERING):
+        return True
+    return path in SHARED or path in (report or ())
+
+
+def code_digest(repo: Path = REPO, report: Scope = True) -> str:
+    """Digest of the working tree's content of CODE (a deleted tracked file counts as a change), of the report's files
+    `report` only (in_scope)."""
     files = {
-        p: _blob((repo / p).read_bytes()) for p in code_files(repo) if (repo / p).is_file() and in_scope(p, renders)
+        p: _blob((repo / p).read_bytes()) for p in code_files(repo) if (repo / p).is_file() and in_scope(p, report)
     }
     return digest(files)
 
 
-def head_code(repo: Path = REPO, renders: bool = True) -> tuple[str, str | None]:
-    """(HEAD's short commit, the digest of CODE in HEAD's tree, of the scope `renders` as code_digest's),
+def head_code(repo: Path = REPO, report: Scope = True) -> tuple[str, str | None]:
+    """(HEAD's short commit, the digest of CODE in HEAD's tree, of the report's files `report` as code_digest's),
     ("unknown", None) outside a git checkout."""
     commit = _git(repo, "rev-parse", "--short=12", "HEAD")
     tree = _git(repo, "ls-tree", "-r", "-z", "HEAD", "--", *CODE)
@@ -77,7 +83,7 @@ def head_code(repo: Path = REPO, renders: bool = True) -> tuple[str, str | None]
     for entry in filter(None, tree.split("\0")):
         info, path = entry.split("\t", 1)
         _mode, kind, blob = info.split()
-        if kind == "blob" and in_scope(path, renders):
+        if kind == "blob" and in_scope(path, report):
             files[path] = blob
     return commit.strip(), digest(files)
 

@@ -184,6 +184,8 @@ SWEEPS = Step(
     + ("decoding", "ablation", "alpha", "augmentation", "--seeds", "0", "1", "--out", f"{ROOT}/sweeps"),
     hydra=False,
     resumes=True,  # --run-missing trains only the jobs that have no finished run (metrics.json) yet
+    # its runs depend on the jobs these list and find (the tables it prints are the tables step's to make)
+    report=("src/mtpp/report/build.py", "src/mtpp/report/runs.py"),
 )
 # The tables from those runs; Tables 3-4 from the synthetic comparison (MTPP main job vs Trajectron++)
 TABLES = Step(
