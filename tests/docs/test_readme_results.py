@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 
 from mtpp.crossval import GROUPS
-from mtpp.report import readme
+from mtpp.report import pipeline, readme
 from mtpp.report.text import summary_table
 
 
@@ -21,6 +21,7 @@ def _metrics(scale: float) -> dict:
 
 def test_blocks_and_fill(tmp_path: Path, monkeypatch):
     monkeypatch.setattr(readme, "ROOT", tmp_path)
+    monkeypatch.setattr(pipeline, "ROOT", tmp_path)  # the step records the stamps read: none here
     main = {
         **_metrics(0.123),
         "code/commit": "abc123",
@@ -111,6 +112,7 @@ def test_blocks_and_fill(tmp_path: Path, monkeypatch):
     assert "| MTPP (experiment=real) | mean of 5 | 2.50 |" in seeded and "| CV | – | 9.00 |" in seeded
     assert "`c0, c1, c2, c3, c4`" in seeded and "--extra seed=4" in seeded and "--extra seed=0" in seeded
     assert set(readme.crossval_blocks()) == {"crossval", "crossval-ablations", "crossval-seeds"}  # --only's, alone
+    assert readme.main_blocks() == {k: out[k] for k in ("main", "processing")}  # --only main, alone
     (tmp_path / "crossval-ablations").mkdir()  # some ablations run: their table, and the others named
     (tmp_path / "crossval-ablations" / "crossval.json").write_text(
         json.dumps({**base, "methods": {m: {} for m in GROUPS["ablations"][1:]}, "table": "| ablations |"})

@@ -34,6 +34,8 @@ from mtpp.report.results import (
 from mtpp.report.text import summary_table
 from mtpp.report.trajectron import budget_lines
 
+ALL_STEPS = (*STEPS, SWEEPS, TABLES)  # every step, in the order make results runs them (--tables: the last two)
+
 
 def _read(path: Path) -> dict:
     if not path.is_file():
@@ -41,7 +43,9 @@ def _read(path: Path) -> dict:
     return json.loads(path.read_text())
 
 
-def _stamp(meta: dict, commands: list[str], choices: bool = True) -> str:
+def _stamp(meta: dict, commands: list[str], choices: bool = True, steps: tuple[str, ...] = ()) -> str:
+    """The block's first line: the commit its runs name (`meta`), whether the code of HEAD's tree is theirs (the
+    records of `steps`, the steps whose runs the block shows; none given: every step), and their commands."""
     commit = meta.get("code/commit", "unknown")
     dirty = " (with uncommitted changes)" if meta.get("code/dirty") else ""
     leak = " **LEAKS THE FUTURE (smoothing=track)**" if meta.get("choice/leaks_future") else ""
@@ -51,11 +55,13 @@ def _stamp(meta: dict, commands: list[str], choices: bool = True) -> str:
         else ""
     )
     cmds = "\n".join(commands)
-    made = made_with(STEPS)  # the step records: was every step made with the code of HEAD's tree?
-    if made.current and made.head != commit:  # e.g. a docs-only commit since: the blocks name one commit
-        commit = f"{commit}, whose code (src/, conf/) is that of `{made.head}`"
+    named = {st.name: st for st in ALL_STEPS}
+    made = made_with(tuple(named[n] for n in steps) if steps else STEPS)  # were they made with HEAD's tree's code?
+    same = ""
+    if made.current and made.head != commit:  # e.g. a docs-only commit since: the code these steps run is HEAD's
+        same = f" (HEAD `{made.head}` has the same code for these steps)"
     # a `text` fence: these are make results' own steps (tests/docs/test_docs_commands.py runs the ```bash blocks)
-    return f"Made by `make results` at commit `{commit}`{dirty}{how}. The steps:\n\n```text\n{cmds}\n```\n"
+    return f"Made by `make results` at commit `{commit}`{same}{dirty}{how}. The steps:\n\n```text\n{cmds}\n```\n"
 
 
 def processing_table(world: dict, real: dict) -> str:
@@ -72,7 +78,6 @@ def processing_table(world: dict, real: dict) -> str:
 
 def blocks() -> dict[str, str]:
     """{block name: markdown} from the runs under ROOT."""
-    main = _read(ROOT / "main" / "metrics.json")
     runs = sorted((ROOT / SWEEPS.name).glob("report/*/metrics.json"))
     if runs:
         metas = [json.loads(p.read_text()) for p in runs]
@@ -94,19 +99,12 @@ def blocks() -> dict[str, str]:
             else f"{len(runs)} training runs."
         )
         made = (before if tpp.is_file() else []) + [SWEEPS.command(), TABLES.command()]
-        tables_block = _stamp(meta, made) + f"\n{via}\n\n" + table
+        made_by = (*(("main", "eval-synthetic", "trajectron-synthetic", "compare-synthetic") if tpp.is_file() else ()),)
+        tables_block = _stamp(meta, made, steps=(*made_by, SWEEPS.name, TABLES.name)) + f"\n{via}\n\n" + table
     else:
         tables_block = None
-    secs = main.get("run/seconds")
-    took = f"It took {secs / 60:.1f} min on the machine that made it (data processing included).\n\n" if secs else ""
     step = {s.name: s for s in STEPS}
-    out = {
-        "main": _stamp(main, [step["main"].command()])
-        + "\n"
-        + took
-        + summary_table(main, main.get("run/baseline_rows", []))
-    }
-    out |= realism_block()
+    out = main_blocks() | realism_block()
     for kind in ("synthetic", "real"):
         eval_step, cmp_step = step[f"eval-{kind}"], step[f"compare-{kind}"]
         res = _read(ROOT / cmp_step.name / "compare.json")
@@ -124,26 +122,39 @@ def blocks() -> dict[str, str]:
             else ""
         )
         out[f"compare-{kind}"] = (
-            _stamp(res, cmds)
+            _stamp(res, cmds, steps=("main", eval_step.name, *TPP_STEPS[kind], cmp_step.name))
             + f"\n{n} samples of the {res['split']} split, every method on the same ones.\n"
             + budget
             + "\n"
             + res["table"]
         )
-    real = _read(ROOT / "eval-real" / "metrics.json")
-    out["processing"] = (
-        _stamp(main, [step["main"].command(), step["eval-real"].command()]) + "\n" + processing_table(main, real)
-    )
     if tables_block is not None:
         out["tables"] = tables_block
     return out | crossval_blocks() | speed_block()
+
+
+def main_blocks() -> dict[str, str]:
+    """The main job's block and the processing report (its samples, and those of the real scenes)."""
+    main = _read(ROOT / "main" / "metrics.json")
+    real = _read(ROOT / "eval-real" / "metrics.json")
+    step = {s.name: s for s in STEPS}
+    secs = main.get("run/seconds")
+    took = f"It took {secs / 60:.1f} min on the machine that made it (data processing included).\n\n" if secs else ""
+    both = [step["main"].command(), step["eval-real"].command()]
+    return {
+        "main": _stamp(main, [step["main"].command()], steps=("main",))
+        + "\n"
+        + took
+        + summary_table(main, main.get("run/baseline_rows", [])),
+        "processing": _stamp(main, both, steps=("main", "eval-real")) + "\n" + processing_table(main, real),
+    }
 
 
 def realism_block() -> dict[str, str]:
     realism = _read(ROOT / "realism" / "realism.json")
     command = next(st for st in STEPS if st.name == "realism").command()
     return {
-        "realism": _stamp(realism, [command], choices=False)
+        "realism": _stamp(realism, [command], choices=False, steps=("realism",))
         + "\nRaw annotations (no smoothing); the last column is the ratio the issue bounds.\n\n"
         + realism_table(realism["sources"], realism["reference"])
     }
@@ -157,7 +168,7 @@ def crossval_blocks() -> dict[str, str]:
     took = ", ".join(f"{m} {sum(v for v in f.values() if v) / 60:.0f} min" for m, f in secs.items())
     pre = cv.get("pretrain_seconds")
     out["crossval"] = (
-        _stamp(cv, [CROSSVAL.command()])
+        _stamp(cv, [CROSSVAL.command()], steps=(CROSSVAL.name,))
         + f"\nFolds (test scene each): {', '.join(cv['folds']['recipe'])}"
         + (
             f"; no samples, so no fold: {', '.join(cv['scenes_without_samples'])}"
@@ -175,7 +186,7 @@ def crossval_blocks() -> dict[str, str]:
         ab = _read(ablations)
         missing = [m for m in GROUPS["ablations"] if m not in ab["methods"]]
         out["crossval-ablations"] = (
-            _stamp(ab, [CROSSVAL_ABLATIONS.command()])
+            _stamp(ab, [CROSSVAL_ABLATIONS.command()], steps=(CROSSVAL_ABLATIONS.name,))
             + "\n"
             + ab["table"]
             + (f"\n\nNot run at this commit: {', '.join(missing)}." if missing else "")
@@ -200,6 +211,7 @@ def crossval_blocks() -> dict[str, str]:
                 ),
             },
             [CROSSVAL.command(), *(st.command() for st in present)],
+            steps=(CROSSVAL.name, *(st.name for st in present)),
         )
         + "\n"
         + seeds_table(seeds)
@@ -253,6 +265,8 @@ def seeds_table(seeds: dict[int, dict]) -> str:
 
 # blocks `--only` rewrites alone: their builder (the steps that make their runs: results.BLOCK_STEPS)
 ONLY = {
+    "main": main_blocks,
+    "processing": main_blocks,
     "realism": realism_block,
     "crossval": crossval_blocks,
     "crossval-ablations": crossval_blocks,
@@ -318,9 +332,6 @@ def write_pages(root: Path, new: dict[str, str]) -> dict[str, str]:
         tmp.write_text(text)
         tmp.replace(root / page)
     return texts
-
-
-ALL_STEPS = (*STEPS, SWEEPS, TABLES)  # every step, in the order make results runs them (--tables: the last two)
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -212,6 +212,8 @@ TPP_STEPS = {
 }
 # the blocks `--only` rewrites alone, and the steps that make their runs
 BLOCK_STEPS = {
+    "main": ("main", "eval-real"),
+    "processing": ("main", "eval-real"),
     "realism": ("realism",),
     "crossval": (CROSSVAL.name,),
     "crossval-ablations": (CROSSVAL.name, CROSSVAL_ABLATIONS.name),
