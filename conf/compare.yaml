@@ -10,7 +10,7 @@ task_name: compare
 world: {}                  # synthetic-world generator parameters (data=synthetic only; see mtpp-world --help)
 seed: 42
 split: test                        # which split to score: train | val | test
-baselines: [cv, ca, ctrv, kalman]  # physics baselines computed on the fly ([] = none)
+baselines: [cv, ca, ctrv, kalman, lane_cv]  # physics baselines computed on the fly ([] = none)
 predictions: null                  # {method name: predictions.npz of eval.py (world paths)}; null = none
 debug_tracebacks: false
 

@@ -30,6 +30,11 @@ methods:
       - experiment=real
       - model.offset_scale=false
       - model.offset_ridge=true
+  lane-prior:  # each speed band's factors shrink toward LANE_CV (CV along the car's own lane) or CV, as the nested fit chooses
+    label: recipe shrinking toward LANE_CV or CV per speed band (nested choice)
+    overrides:
+      - experiment=real
+      - model.lane_prior=true
   # ablations: the recipe with one or two things changed
   world-round2:  # pre-trained on the round-2 world (its fast traffic calibrated on the real scenes' speed bands)
     label: recipe pre-trained on the round-2 world (fast traffic calibrated)
@@ -170,10 +175,10 @@ methods:
 groups:
   default: [recipe, paper]  # `--methods` when none are named
   # the README's main cross-validation table (make results, seed 0): the recipe, its variants, the paper's defaults
-  crossval: [recipe, ls-factors, classifier-only, pretrained-only, paper]
+  crossval: [recipe, lane-prior, ls-factors, classifier-only, pretrained-only, paper]
   # the same folds with training seeds 1-4 (pre-training and fine-tuning): how much of the difference between the
-  # recipe, its one band of least-squares factors, the lane classifier alone and their pre-trained weights is luck
-  seeds: [recipe, ls-factors, classifier-only, pretrained-only]
+  # recipe, its lane-prior variant, its one band of least-squares factors, the lane classifier alone and their pre-trained weights is luck
+  seeds: [recipe, lane-prior, ls-factors, classifier-only, pretrained-only]
   # the recipe's ablations (seed 0), a step and a block of their own: 5 more pre-trainings, ~1.5 h on 2 cores
   ablations:
     - ridge

@@ -11,7 +11,7 @@ task_name: eval
 world: {}                  # synthetic-world generator parameters (data=synthetic only; see mtpp-world --help)
 seed: 42
 ckpt_path: null            # a trained MTPPModule checkpoint (required unless baseline is set)
-baseline: null             # cv | ca | ctrv | kalman: score a physics baseline instead of a checkpoint
+baseline: null             # cv | ca | ctrv | kalman | lane_cv: score a physics baseline instead of a checkpoint
 split: test                # which split to score: train | val | test
 save_predictions: true     # write predictions.npz (scene, instance, keyframe, world paths, probabilities)
 debug_tracebacks: false

@@ -47,4 +47,4 @@ callbacks:
 trainer:
   max_epochs: 20
 test: false                    # no test split here; `python -m mtpp.crossval` tests on held-out scenes
-baseline_rows: [cv, ca, ctrv, kalman]
+baseline_rows: [cv, ca, ctrv, kalman, lane_cv]

@@ -30,6 +30,7 @@ prior_gate: 0.0  # m per 0.5 s step; prior=cv: offsets x min(1, last input step 
 offset_scale: false  # prior=cv: a factor per future step on the offsets, 1 at start (0 = CV), fitted by a fine-tuning: by least squares on the training split before the first epoch, then fixed, where callbacks.offset_scale_fit is set (experiment=real), else by the optimiser; a pre-training has none
 offset_scale_lr: 1.0e-2  # Adam rate of those factors when the optimiser fits them (no callbacks.offset_scale_fit)
 offset_ridge: false  # prior=cv: instead of offset_scale, a linear correction of the offsets per step and speed band in the agent's heading frame, W [along, across, 1]; starts as the network's own offsets; fitted in closed form by ridge regression on the training split before the first epoch (callbacks.offset_scale_fit.lambdas), then fixed; a pre-training has none
+lane_prior: false  # offset_scale: per speed band, the fit (callbacks.offset_scale_fit) may shrink the factors toward LANE_CV (constant velocity along the car's own lane) instead of CV, where the nested leave-one-training-scene-out says so; a pre-training has none
 offset_bands: []  # m/s, increasing; offset_scale: speed edges of bands with factors of their own (the speed of the last input step; [8]: below and from 8 m/s)
 prior_power: 1.0  # prior=cv: the offsets grow as ((t+1)/T)^prior_power (1: linear; 2: as a constant acceleration departs from CV)
 lr: 5.0e-4  # Adam initial learning rate (paper: 0.0005)

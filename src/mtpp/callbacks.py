@@ -28,7 +28,7 @@ from lightning.pytorch.callbacks.early_stopping import EarlyStoppingReason
 
 from mtpp.errors import ConfigError, DataError, MTPPError, NonFiniteLossError
 from mtpp.fsutil import atomic_write
-from mtpp.models.residual import fit_offset_ridge, fit_offset_scale
+from mtpp.models.residual import fit_lane_prior, fit_offset_ridge, fit_offset_scale
 from mtpp.rules import Rule, check_table, integer, number
 
 log = logging.getLogger(__name__)
@@ -127,6 +127,10 @@ class FitOffsetScale(L.Callback):
     None keeps the least-squares factors as they are. A run resumed from its own checkpoint keeps the factors it
     saved; a run of 0 epochs (the starting weights as they are) and a model without factors are left alone.
 
+    With model.lane_prior, each band's factors shrink toward CV or toward LANE_CV (constant velocity along the car's
+    own lane), whichever the same nested leave-one-training-scene-out scores better (models.residual.
+    lane_or_cv_factors); the choice is saved with the model.
+
     model.offset_ridge instead: the head's linear correction (models.residual.OffsetRidge) is fitted by ridge
     regression on the same samples, its strength per speed band chosen from `lambdas` by the same nested
     leave-one-training-scene-out (`ridge_weights`), then kept fixed.
@@ -163,7 +167,13 @@ class FitOffsetScale(L.Callback):
             return
         if not trainer.ckpt_path:  # a resumed run has its factors from its checkpoint: no refit
             dm, scenes = self._training_split(trainer)
-            factor = fit_offset_scale(pl_module, dm.eval_dataloader("train"), scenes, self.shrink)
+            if head.lane_weight is not None:  # model.lane_prior: each band's target, CV or LANE_CV, chosen too
+                factor, weight = fit_lane_prior(pl_module, dm.eval_dataloader("train"), scenes, self.shrink)
+                with torch.no_grad():
+                    head.lane_weight.copy_(weight)
+                log.info("lane_prior: LANE_CV (1) or CV (0) per band %s", [int(w) for w in weight])
+            else:
+                factor = fit_offset_scale(pl_module, dm.eval_dataloader("train"), scenes, self.shrink)
             with torch.no_grad():
                 scale.factor.copy_(factor)
             log.info("offset_scale: factors per band and step %s", [[round(float(f), 3) for f in r] for r in factor])

@@ -184,11 +184,11 @@ def compare(cfg: DictConfig) -> dict[str, dict[str, float]]:
     files = OmegaConf.to_container(files, resolve=True) if OmegaConf.is_config(files) else files
     if not isinstance(files, dict):
         raise ConfigError(f"predictions must be a mapping {{name: path.npz}}, got {files!r}")
-    from mtpp.baselines.evaluate import BASELINES
+    from mtpp.baselines.evaluate import NAMES
 
-    unknown = [b for b in baselines if b not in BASELINES]
+    unknown = [b for b in baselines if b not in NAMES]
     if unknown:
-        raise ConfigError(f"unknown baselines {unknown}; choose from {sorted(BASELINES)}")
+        raise ConfigError(f"unknown baselines {unknown}; choose from {list(NAMES)}")
     if not baselines and not files:
         raise ConfigError("nothing to compare: give baselines=[cv,...] and/or predictions={name: file.npz}")
     clash = [str(n) for n in files if str(n) in {b.upper() for b in baselines}]

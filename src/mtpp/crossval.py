@@ -33,13 +33,14 @@ import subprocess
 import sys
 from pathlib import Path
 
+from mtpp.baselines.evaluate import NAMES
 from mtpp.cli import CONF_DIR, fail
 from mtpp.data.split import VALIDATIONS, leave_one_scene_out
 from mtpp.errors import ConfigError
 from mtpp.metrics import HORIZONS_S, lane_choice_scores
 from mtpp.rundir import holder, lock
 
-BASELINES = ("cv", "ca", "ctrv", "kalman")
+BASELINES = NAMES  # every physics baseline, scored by each fold's run on its test samples
 
 
 def load_methods(path: Path | None = None) -> tuple[dict[str, list[str]], dict[str, str], dict[str, tuple[str, ...]]]:

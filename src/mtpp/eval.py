@@ -82,7 +82,7 @@ def evaluate(cfg: DictConfig) -> dict[str, float]:
     L.seed_everything(cfg.seed, workers=True)
     if not cfg.get("baseline"):
         if not cfg.get("ckpt_path"):
-            raise ConfigError("eval needs ckpt_path=<checkpoint> or baseline=cv|ca|ctrv|kalman")
+            raise ConfigError("eval needs ckpt_path=<checkpoint> or baseline=cv|ca|ctrv|kalman|lane_cv")
         use_checkpoint_process(cfg, check_checkpoint(cfg.ckpt_path), cfg.ckpt_path)
     dm = instantiate(cfg.data)
     dm.prepare_data()

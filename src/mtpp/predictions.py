@@ -197,7 +197,7 @@ def by_row(pred: Mapping[str, np.ndarray], cache, rows, name: str = "predictions
 
 
 def baseline_predictions(name: str, cache, rows, batch_size: int = 512) -> dict[str, np.ndarray]:
-    """Physics baseline `name` (cv | ca | ctrv | kalman, one path of probability 1) on cache rows `rows`."""
+    """Physics baseline `name` (cv | ca | ctrv | kalman | lane_cv, one path of probability 1) on cache rows `rows`."""
     from mtpp.baselines.evaluate import baseline_paths
     from mtpp.data.batch import Batch
     from mtpp.data.dataset import SampleDataset

@@ -284,7 +284,15 @@ class Predictor:
     # ---- export ----
     def export(self, path: str | Path | None = None, example_batch: int = 8):
         """torch.export the inference network (cached rollout unrolled) with a dynamic batch dimension;
-        save it to `path` (.pt2) if given, and use it for later `predict` calls. Returns the program."""
+        save it to `path` (.pt2) if given, and use it for later `predict` calls. Returns the program. A network
+        that shrinks toward LANE_CV (model.lane_prior, a band chose it) computes that path with shapely, outside
+        torch: it is refused in one line."""
+        weight = getattr(self.net.residual, "lane_weight", None)
+        if weight is not None and bool(weight.any()):
+            raise ConfigError(
+                "Predictor.export: this network's model.lane_prior path (LANE_CV, computed with shapely) cannot be "
+                "exported; use Predictor.predict, or a model trained with model.lane_prior=false"
+            )
         self.net.incremental = True
         model = ExportableNet(self.net).eval()
         P, R = self.cfg.points_ahead + 1, self.cfg.raster_size

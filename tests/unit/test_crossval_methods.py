@@ -27,10 +27,10 @@ def test_methods_as_written():
     ]
     assert LABELS["recipe"] == "MTPP (experiment=real)"
     assert LABELS["ls-factors"] == "recipe with one band of least-squares factors, not shrunk"
-    assert set(LABELS) == set(METHODS) and len(METHODS) == 27 and len(set(LABELS.values())) == len(LABELS)
+    assert set(LABELS) == set(METHODS) and len(METHODS) == 28 and len(set(LABELS.values())) == len(LABELS)
     assert GROUPS["default"] == ("recipe", "paper")
-    assert GROUPS["crossval"] == ("recipe", "ls-factors", "classifier-only", "pretrained-only", "paper")
-    assert GROUPS["seeds"] == GROUPS["crossval"][:4] and len(GROUPS["ablations"]) == 19
+    assert GROUPS["crossval"] == ("recipe", "lane-prior", "ls-factors", "classifier-only", "pretrained-only", "paper")
+    assert GROUPS["seeds"] == GROUPS["crossval"][:5] and len(GROUPS["ablations"]) == 19
 
 
 def test_fold_command_as_written():
@@ -48,7 +48,7 @@ def test_fold_command_as_written():
         "test=true",
         "data.max_eval_samples=null",
         "trainer.check_val_every_n_epoch=5",
-        "baseline_rows=[cv,ca,ctrv,kalman]",
+        "baseline_rows=[cv,ca,ctrv,kalman,lane_cv]",
         "seed=0",
         "hydra.run.dir=out/ls-factors/scene-0061",
     ]
@@ -66,7 +66,7 @@ def test_every_fold_composes(method, compose_config, tmp_path):
     check_config(cfg, "train")
     assert cfg.data.source._target_.endswith("ScenarioNetSource")
     assert cfg.data.split.kind == "scenes" and list(cfg.data.split.test) == ["scene-0061"] and cfg.test
-    assert cfg.seed == 0 and list(cfg.baseline_rows) == ["cv", "ca", "ctrv", "kalman"]
+    assert cfg.seed == 0 and list(cfg.baseline_rows) == ["cv", "ca", "ctrv", "kalman", "lane_cv"]
 
 
 def test_unknown_method_is_one_line(capsys):

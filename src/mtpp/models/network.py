@@ -55,6 +55,7 @@ class NetConfig:
     )
     offset_bands: tuple[float, ...] = ()  # m/s; offset_scale/offset_ridge: speed edges of bands of their own
     offset_ridge: bool = False  # prior=cv: a linear correction of the offsets per step and band (models.residual)
+    lane_prior: bool = False  # offset_scale: a band's factors may shrink toward LANE_CV, not CV (models.residual)
 
     def __post_init__(self) -> None:
         check_fields(self, "model.", SettingError)
@@ -123,7 +124,14 @@ class MTPPNet(nn.Module):
         super().__init__()
         c = replace(cfg or NetConfig(), **kwargs)
         residual = CVResidual(
-            c.prior, c.prior_gate, c.prior_power, c.offset_scale, c.offset_bands, c.future_steps, c.offset_ridge
+            c.prior,
+            c.prior_gate,
+            c.prior_power,
+            c.offset_scale,
+            c.offset_bands,
+            c.future_steps,
+            c.offset_ridge,
+            c.lane_prior,
         )
         self.cfg = c
         self.map_kind, self.decoding, self.incremental = c.map_encoder, c.decoding, c.incremental
@@ -176,7 +184,7 @@ class MTPPNet(nn.Module):
             paths = self.decoder.rollout_cached(memory, self.future_steps)  # (B*K, T, 2)
         else:
             paths = self.decoder.rollout_naive(memory, self.future_steps)  # (B*K, T, 2)
-        paths = self.residual.to_positions(paths.view(b, k, -1, 2), features)  # (B, K, T, 2) m
+        paths = self.residual.to_positions(paths.view(b, k, -1, 2), features, lanes, lane_mask)  # (B, K, T, 2) m
         return ModelOutput(paths, logits, logits.softmax(dim=-1))
 
     def memory(self, fused: Tensor, per_lane: Tensor | None) -> Tensor:

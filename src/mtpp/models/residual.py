@@ -1,8 +1,9 @@
 """The CV-residual head of MTPPNet (model.prior=cv): the decoder's outputs are offsets from the constant-velocity
 path, gated for slow agents, grown with the horizon and scaled per step and speed band (model.offset_scale) or
-corrected by a linear map per step and speed band in the agent's heading frame (model.offset_ridge); and the
-closed-form fits of either on real training scenes (callbacks.offset_scale_fit). prior=none (the paper) is the
-identity."""
+corrected by a linear map per step and speed band in the agent's heading frame (model.offset_ridge); with
+model.lane_prior, a speed band's factors may shrink toward LANE_CV (constant velocity along the car's own lane,
+mtpp.baselines.lane_following) instead of CV; and the closed-form fits of these on real training scenes
+(callbacks.offset_scale_fit). prior=none (the paper) is the identity."""
 
 from __future__ import annotations
 
@@ -12,6 +13,7 @@ from collections.abc import Iterable, Sequence
 import torch
 from torch import nn
 
+from mtpp.baselines.lane_following import lane_following
 from mtpp.domain import NUSC_DT
 from mtpp.errors import SettingError
 from mtpp.rules import one_of, positive
@@ -22,11 +24,12 @@ PRIOR = one_of("none", "cv")  # model.prior
 PRIOR_POWER = positive()  # model.prior_power
 # model keys of the head that belong to a fine-tuning, at their pre-training values: the offsets' per-step factors
 # (and their speed bands) start at 1 when it begins (a pre-training has none); models.module.FINETUNE_ONLY adds freeze
-FINETUNE_ONLY = {"offset_scale": False, "offset_ridge": False, "offset_bands": []}
+FINETUNE_ONLY = {"offset_scale": False, "offset_ridge": False, "offset_bands": [], "lane_prior": False}
 FACTOR = "residual.offset_scale.factor"  # the factors' name in the network's state dict
 LEGACY_FACTOR = "offset_scale.factor"  # their name in checkpoints from before this head
 # network tensors a starting checkpoint (init_from) may lack: they start as the identity (a pre-training has none)
-STARTS_AT_IDENTITY = ("residual.offset_scale.", "residual.offset_ridge.")
+STARTS_AT_IDENTITY = ("residual.offset_scale.", "residual.offset_ridge.", "residual.lane_weight")
+LANE_WEIGHT = "residual.lane_weight"  # the per-band choice of LANE_CV (1) or CV (0) as the factors' shrink target
 
 
 class OffsetScale(nn.Module):
@@ -112,8 +115,12 @@ class CVResidual(nn.Module):
     2 is the way a constant acceleration departs from CV, a t^2 / 2), times the gate (a standing car stands) and,
     with offset_scale, the factors of the agent's speed band (`bands`: speed edges, m/s). prior=none: identity.
 
-    Args: prior (none | cv), gate (m per step, 0: off), power, offset_scale, bands, steps (T), ridge: NetConfig's
-    prior, prior_gate, prior_power, offset_scale, offset_bands, future_steps, offset_ridge."""
+    With lane_prior, a band whose `lane_weight` is 1 shrinks toward LANE_CV instead: position = P + f (network - P)
+    with P = CV + w (LANE_CV - CV), w the band's weight (0 or 1, chosen with the factors by the fit), so f = 0 gives
+    LANE_CV and f = 1 the network's own path; it needs the sample's lanes (`to_positions`).
+
+    Args: prior (none | cv), gate (m per step, 0: off), power, offset_scale, bands, steps (T), ridge, lane_prior:
+    NetConfig's prior, prior_gate, prior_power, offset_scale, offset_bands, future_steps, offset_ridge, lane_prior."""
 
     def __init__(
         self,
@@ -124,6 +131,7 @@ class CVResidual(nn.Module):
         bands: tuple[float, ...],
         steps: int,
         ridge: bool = False,
+        lane_prior: bool = False,
     ) -> None:
         super().__init__()
         PRIOR.check("model.prior", prior, SettingError)
@@ -134,6 +142,8 @@ class CVResidual(nn.Module):
             raise ValueError(
                 "offset_ridge corrects the offsets from the CV path: it needs prior='cv', offset_scale=false"
             )
+        if lane_prior and not offset_scale:
+            raise ValueError("lane_prior chooses the target the offsets' factors shrink to: it needs offset_scale=true")
         if bands and not (offset_scale or ridge):
             raise ValueError("offset_bands are speed bands of the offsets' factors: they need offset_scale=true")
         if list(bands) != sorted(set(bands)) or any(e <= 0 for e in bands):
@@ -142,6 +152,11 @@ class CVResidual(nn.Module):
         self.register_buffer("ramp", (torch.arange(1, steps + 1) / steps) ** power, persistent=False)  # (T,)
         self.offset_scale = OffsetScale(steps, tuple(bands)) if offset_scale else None
         self.offset_ridge = OffsetRidge(steps, tuple(bands)) if ridge else None
+        self.lane_weight: torch.Tensor | None
+        if lane_prior:  # (bands,) 0: CV, 1: LANE_CV; the fit sets it (callbacks.offset_scale_fit), saved with the model
+            self.register_buffer("lane_weight", torch.zeros(len(bands) + 1))
+        else:
+            self.lane_weight = None
 
     def init_output(self, layer: nn.Linear) -> None:
         """prior=cv: the decoder's output layer starts at zero, so a new network is exactly CV."""
@@ -149,15 +164,26 @@ class CVResidual(nn.Module):
             nn.init.zeros_(layer.weight)
             nn.init.zeros_(layer.bias)
 
-    def to_positions(self, decoded: torch.Tensor, features: torch.Tensor) -> torch.Tensor:
+    def to_positions(
+        self,
+        decoded: torch.Tensor,
+        features: torch.Tensor,
+        lanes: torch.Tensor | None = None,
+        lane_mask: torch.Tensor | None = None,
+    ) -> torch.Tensor:
         """(B, K, T, 2) m, frame positions of the decoder's outputs `decoded` (B, K, T, 2) for inputs `features`
-        (B, H, F); on the outputs only, the factors (the decoder's own space stays the ramp's)."""
+        (B, H, F); on the outputs only, the factors (the decoder's own space stays the ramp's), and with lane_prior
+        the lanes (B, 3, P, 2) and lane_mask (B, 3) of the samples (without them: CV's target)."""
         if self.prior == "none":
             return decoded
         ramp = self.ramp.to(decoded.dtype)[None].expand(decoded.shape[0], -1)  # (B, T)
-        if self.offset_scale is not None:
-            ramp = ramp * self.offset_scale(self.speed(features)).to(decoded.dtype)
         prior = self.cv_path(features)  # (B, T, 2)
+        if self.offset_scale is not None:
+            factor = self.offset_scale(self.speed(features)).to(decoded.dtype)  # (B, T)
+            ramp = ramp * factor
+            if self.lane_weight is not None and lanes is not None and bool(self.lane_weight.any()):
+                w = self.lane_weight[self.band(features)].to(decoded.dtype)  # (B,)
+                prior = prior + (w[:, None] * (1 - factor))[..., None] * self.lane_offset(features, lanes, lane_mask)
         level = ramp * self.gate(features)[:, None]  # (B, T)
         offsets = decoded * level[:, None, :, None]  # (B, K, T, 2)
         if self.offset_ridge is not None:
@@ -172,6 +198,14 @@ class CVResidual(nn.Module):
             return future
         scale = self.ramp.to(future.dtype)[:, None] * self.gate(features).clamp(min=1e-3)[:, None, None]
         return (future - self.cv_path(features)) / scale
+
+    def lane_offset(self, features: torch.Tensor, lanes: torch.Tensor, lane_mask: torch.Tensor) -> torch.Tensor:
+        """(B, T, 2) m: LANE_CV's path minus CV's for the inputs (B, H, F) and lanes (B, 3, P, 2), lane_mask (B, 3);
+        no gradient (mtpp.baselines.lane_following, on the CPU)."""
+        history = features[..., :2].detach().double().cpu().numpy()
+        lane = lane_following(history, lanes.detach().double().cpu().numpy(), lane_mask.detach().cpu().numpy())
+        path = torch.from_numpy(lane - history[:, -1:, :]).to(features.device, features.dtype)  # from the origin
+        return path - self.cv_path(features).detach()
 
     @staticmethod
     def last_step(features: torch.Tensor) -> torch.Tensor:
@@ -252,14 +286,17 @@ def saved_factors(ckpt: dict) -> tuple[list[float], torch.Tensor] | None:
 def labelled_offsets(pl_module, loader, param: nn.Parameter, identity: torch.Tensor) -> dict[str, torch.Tensor]:
     """Over `loader`'s samples, with the head's `param` set to `identity` (the network's own offsets; restored after,
     and the module's train mode too): {"offsets": (N, T, 2) of the labelled path from CV, "residuals": (N, T, 2)
-    truth - CV, "band": (N,), "rows": (N,) cache rows, "heading": (N, 2), "level": (N, T) gate x ramp}, float64
-    on the CPU. What the closed-form fits of the factors and of the ridge read."""
+    truth - CV, "band": (N,), "rows": (N,) cache rows, "heading": (N, 2), "level": (N, T) gate x ramp, and with
+    lane_prior "lane": (N, T, 2) LANE_CV - CV}, float64 on the CPU. What the closed-form fits of the factors, the
+    lane prior and the ridge read."""
     head = pl_module.net.residual
     was_training = pl_module.training
     pl_module.eval()
     saved = param.detach().clone()
     param.copy_(identity.expand_as(saved))
-    keep: dict[str, list] = {k: [] for k in ("offsets", "residuals", "band", "rows", "heading", "level")}
+    names = ("offsets", "residuals", "band", "rows", "heading", "level")
+    names += ("lane",) if head.lane_weight is not None else ()
+    keep: dict[str, list] = {k: [] for k in names}
     try:
         for batch in loader:
             batch = batch.to(pl_module.device)
@@ -273,6 +310,8 @@ def labelled_offsets(pl_module, loader, param: nn.Parameter, identity: torch.Ten
             keep["rows"].append(batch.index.cpu())
             keep["heading"].append(heading(head.last_step(batch.features)).double().cpu())
             keep["level"].append((head.ramp.to(prior.dtype)[None] * head.gate(batch.features)[:, None]).double().cpu())
+            if "lane" in keep:
+                keep["lane"].append(head.lane_offset(batch.features, batch.lanes, batch.lane_mask).double().cpu())
     finally:
         param.copy_(saved)
         pl_module.train(was_training)
@@ -290,6 +329,39 @@ def fit_offset_scale(
     return least_squares_factors(d["offsets"], d["residuals"], d["band"], len(factor), scene, shrink).float()
 
 
+def fit_lane_prior(
+    pl_module, loader, scenes: torch.Tensor | None, shrink: Sequence[float] | None
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """((bands, T) factors, (bands,) lane weights) of `pl_module`'s offsets fitted on `loader`'s samples, each
+    band shrinking toward CV or LANE_CV as `lane_or_cv_factors` chooses."""
+    head = pl_module.net.residual
+    factor = head.offset_scale.factor
+    d = labelled_offsets(pl_module, loader, factor, torch.ones(()))
+    scene = None if scenes is None or shrink is None else scenes[d["rows"]]
+    f, w = lane_or_cv_factors(d["offsets"], d["residuals"], d["lane"], d["band"], len(factor), scene, shrink)
+    return f.float(), w.float()
+
+
+def lane_or_cv_factors(
+    offsets: torch.Tensor,
+    residuals: torch.Tensor,
+    lane: torch.Tensor,
+    band: torch.Tensor,
+    bands: int,
+    scene: torch.Tensor | None,
+    shrink: Sequence[float] | None,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """((bands, T) factors, (bands,) weights 0 | 1): per speed band, the factors shrinking toward CV
+    (`least_squares_factors` of the offsets from CV) or toward LANE_CV (the same of the offsets and residuals from
+    LANE_CV: minus `lane` (N, T, 2), LANE_CV - CV), whichever the nested leave-one-training-scene-out scores better
+    (the held-out scenes' summed displacement at the multipliers it chose, over the band's steps). A band where it
+    cannot choose (no `shrink`, or fewer than two training scenes) keeps CV."""
+    f_cv, e_cv = least_squares_factors(offsets, residuals, band, bands, scene, shrink, held_out=True)
+    f_lane, e_lane = least_squares_factors(offsets - lane, residuals - lane, band, bands, scene, shrink, held_out=True)
+    use = e_lane < e_cv  # (bands,) never where both are inf (no choice)
+    return torch.where(use[:, None], f_lane, f_cv), use.to(offsets.dtype)
+
+
 def _ls(o: torch.Tensor, r: torch.Tensor, fallback: torch.Tensor) -> torch.Tensor:
     """(T,) per-step least-squares factor of offsets o on residuals r, both (N, T, 2), clamped at 0; `fallback`
     (T,) where the offsets are all zero (no samples)."""
@@ -299,10 +371,10 @@ def _ls(o: torch.Tensor, r: torch.Tensor, fallback: torch.Tensor) -> torch.Tenso
 
 def _nested_multiplier(
     o: torch.Tensor, r: torch.Tensor, scene: torch.Tensor, grid: torch.Tensor
-) -> torch.Tensor | None:
-    """(T,) the multiplier of `grid` (G,) per step whose factors, refitted without each scene s of `scene` (N,),
-    best predict s's samples (summed displacement over the left-out scenes' samples); None with fewer than two
-    scenes (nothing to choose on)."""
+) -> tuple[torch.Tensor, torch.Tensor] | None:
+    """((T,) the multiplier of `grid` (G,) per step whose factors, refitted without each scene s of `scene` (N,),
+    best predict s's samples, (T,) that summed displacement over the left-out scenes' samples); None with fewer
+    than two scenes (nothing to choose on)."""
     names = torch.unique(scene)
     if len(names) < 2:
         return None
@@ -312,7 +384,8 @@ def _nested_multiplier(
         f = _ls(o[~held], r[~held], torch.ones(o.shape[1], dtype=o.dtype))  # (T,) without the held-out scene
         pred = grid[:, None, None, None] * (f[:, None] * o[held])[None]  # (G, n, T, 2)
         err += (pred - r[held][None]).norm(dim=-1).sum(dim=1)
-    return grid[err.argmin(dim=0)]  # the first (smallest) multiplier on a tie
+    best = err.argmin(dim=0)  # the first (smallest) multiplier on a tie
+    return grid[best], err.gather(0, best[None])[0]
 
 
 def least_squares_factors(
@@ -322,29 +395,36 @@ def least_squares_factors(
     bands: int,
     scene: torch.Tensor | None = None,
     shrink: Sequence[float] | None = None,
-) -> torch.Tensor:
+    held_out: bool = False,
+) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor]:
     """(bands, T): per speed band and step, the least-squares factor f of `offsets` (N, T, 2) on `residuals`
     (N, T, 2) (truth - CV), over the samples of that band (`band` (N,) long); a band without offsets takes the
     factor fitted on all samples (and 1 where there are none at all). With `shrink` and `scene` (N,), each
     factor is multiplied by the multiplier m of `shrink` minimising, over the band's training scenes s, the
     summed displacement |m f_(-s) o - r| of scene s's samples at that step, with f_(-s) fitted without s. A band
     with fewer than two scenes takes the multipliers chosen so on all samples pooled (its own factors unchecked
-    would be a one-scene fit); with fewer than two scenes in all, the factors stay as fitted (logged)."""
+    would be a one-scene fit); with fewer than two scenes in all, the factors stay as fitted (logged). held_out:
+    also (bands,) each band's summed held-out displacement over its steps at its own chosen multipliers (inf where
+    it had no choice of its own)."""
     ones = torch.ones(offsets.shape[1], dtype=offsets.dtype)
-    pooled = _ls(offsets, residuals, ones)
+    pooled_factors = _ls(offsets, residuals, ones)
     grid = None if shrink is None or scene is None else torch.tensor(sorted(shrink), dtype=offsets.dtype)
-    pooled_choice = None if grid is None else _nested_multiplier(offsets, residuals, scene, grid)
+    pooled = None if grid is None else _nested_multiplier(offsets, residuals, scene, grid)
+    pooled_choice = None if pooled is None else pooled[0]
     if grid is not None and pooled_choice is None:
         log.warning("offset_scale: fewer than two training scenes, so no nested choice: the factors are not shrunk")
     out = torch.empty(bands, offsets.shape[1], dtype=offsets.dtype)
+    err = torch.full((bands,), float("inf"), dtype=offsets.dtype)
     for k in range(bands):
         o, r = offsets[band == k], residuals[band == k]
-        out[k] = _ls(o, r, pooled)
+        out[k] = _ls(o, r, pooled_factors)
         if grid is None or pooled_choice is None:
             continue
         own = _nested_multiplier(o, r, scene[band == k], grid)
-        out[k] = out[k] * (own if own is not None else pooled_choice)
-    return out
+        out[k] = out[k] * (own[0] if own is not None else pooled_choice)
+        if own is not None:
+            err[k] = own[1].sum()
+    return (out, err) if held_out else out
 
 
 def fit_offset_ridge(pl_module, loader, scenes: torch.Tensor | None, lambdas: Sequence[float]) -> torch.Tensor:

@@ -345,7 +345,9 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--ckpt", type=Path, help="an MTPP checkpoint for the prediction figure")
     p.add_argument("--predictions", type=Path, help="an eval.py predictions.npz for the prediction figure")
     p.add_argument("--label", default="MTPP", help="title of the model panel (say which model made it)")
-    p.add_argument("--baseline", default="cv", help="physics baseline shown beside it (cv | ca | ctrv | kalman)")
+    p.add_argument(
+        "--baseline", default="cv", help="physics baseline shown beside it (cv | ca | ctrv | kalman | lane_cv)"
+    )
     p.add_argument("--kind", nargs="+", choices=("lanes", "predictions"), default=["lanes", "predictions"])
     p.add_argument("--out", type=Path, default=Path("figures"))
     p.add_argument("--dpi", type=int, default=DPI)

@@ -9,7 +9,7 @@ from mtpp.report.pipeline import ROOT, Step
 
 REAL = "../shared/data/nuscenes-mini-scenarionet"
 REAL_DATA = ["data=scenarionet", f"data.dataroot={REAL}", "data.split.ratios=[0,0,1]"]
-BASELINES = "baselines=[cv,ca,ctrv,kalman]"
+BASELINES = "baselines=[cv,ca,ctrv,kalman,lane_cv]"
 
 
 # Trajectron++ (mtpp.baselines.trajectron): trained on the main job's training samples (experiment=quick) to a
