@@ -268,3 +268,20 @@ def test_predictor_files_that_are_not_ours(checkpoint, tmp_path):
             predictor.load_exported(path)
         error(f"Predictor.load_exported of a {case}", e, str(path), why)
     assert predictor._program is None  # still the eager network
+
+
+def test_a_lane_prior_network_predicts_but_is_not_exported():
+    """model.lane_prior: a band that chose LANE_CV is computed with shapely, outside torch: Predictor.predict runs,
+    Predictor.export is refused in one line (a network whose bands all kept CV exports as before)."""
+    from mtpp.errors import ConfigError
+
+    kw = dict(prior="cv", offset_scale=True, lane_prior=True, plot_every_n_epochs=0)
+    module = MTPPModule(**{**TINY_MODEL, "map_encoder": "lane", **kw}).eval()
+    pred = Predictor(module)
+    with torch.no_grad():
+        module.net.residual.lane_weight.fill_(1.0)
+    lane = {"L": np.stack([np.arange(0, 200.0, 1.0), np.zeros(200)], 1)}
+    xy = np.stack([np.arange(10.0), np.zeros(10)], 1)
+    assert np.isfinite(pred.predict({"a": xy}, lane)["a"].paths).all()
+    with pytest.raises(ConfigError, match=r"^Predictor.export: this network's model.lane_prior path"):
+        pred.export()
