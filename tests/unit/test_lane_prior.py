@@ -79,3 +79,12 @@ def test_the_fit_chooses_lane_cv_where_the_scenes_follow_their_lanes():
     assert w_plain.tolist() == [0.0, 0.0]
     _, w_one = lane_or_cv_factors(o, r, lane, band, 2, torch.zeros_like(scene), grid)  # one scene: no choice
     assert w_one.tolist() == [0.0, 0.0]
+
+
+def test_the_factor_table_names_each_bands_target():
+    from mtpp.report.speed import factor_table
+
+    factor = np.array([[0.1] * 12, [0.0] * 12])
+    table = factor_table({"scene-A": ([8.0], factor)}, targets={"scene-A": ["LANE_CV", "CV"]})
+    assert "| scene-A | 0-8 | LANE_CV | 0.10 |" in table and "| scene-A | >= 8 | CV | 0.00 |" in table
+    assert "target" not in factor_table({"scene-A": ([8.0], factor)})

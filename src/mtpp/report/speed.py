@@ -92,19 +92,37 @@ def fold_factors(run: Path) -> tuple[list[float], np.ndarray] | None:
     return None if saved is None else (saved[0], saved[1].double().numpy())
 
 
-def factor_table(folds: dict[str, tuple[list[float], np.ndarray]], steps_per_s: int = 2) -> str:
-    """Markdown: per fold (its test scene) and speed band, the factors on the offsets at 1-6 s (0: CV itself)."""
+def fold_targets(run: Path) -> list[str] | None:
+    """Per speed band, what a fold's factors shrink toward ("CV" or "LANE_CV", model.lane_prior's choice saved in
+    its tested checkpoint); None for a model without lane_prior."""
+    from mtpp.models.residual import LANE_WEIGHT
+
+    metrics = json.loads((run / "metrics.json").read_text())
+    state = torch.load(metrics["ckpt/tested"], map_location="cpu", weights_only=False)["state_dict"]
+    weight = state.get("net." + LANE_WEIGHT)
+    return None if weight is None else ["LANE_CV" if float(w) > 0 else "CV" for w in weight]
+
+
+def factor_table(
+    folds: dict[str, tuple[list[float], np.ndarray]],
+    steps_per_s: int = 2,
+    targets: dict[str, list[str]] | None = None,
+) -> str:
+    """Markdown: per fold (its test scene) and speed band, the factors on the offsets at 1-6 s (0: CV itself, or
+    with `targets` the band's target, CV or LANE_CV, in a column of its own)."""
     steps = min(f.shape[1] for _e, f in folds.values())
     secs = [h for h in range(1, 7) if steps_per_s * h <= steps]  # the whole seconds the factors reach
     t = [steps_per_s * h - 1 for h in secs]  # their step indices
-    lines = ["| fold (test scene) | speed band (m/s) | " + " | ".join(f"{h} s" for h in secs) + " |"]
-    lines.append("|---|---|" + "---:|" * len(t))
+    col = "target | " if targets else ""
+    lines = [f"| fold (test scene) | speed band (m/s) | {col}" + " | ".join(f"{h} s" for h in secs) + " |"]
+    lines.append("|---|---|" + ("---|" if targets else "") + "---:|" * len(t))
     for scene, (edges, factor) in sorted(folds.items()):
         bounds = [0.0, *edges, np.inf]
         for k, row in enumerate(factor):
             lo, hi = bounds[k], bounds[k + 1]
             band = f"{lo:g}-{hi:g}" if hi < np.inf else f">= {lo:g}"
-            lines.append(f"| {scene} | {band} | " + " | ".join(f"{row[i]:.2f}" for i in t) + " |")
+            target = f"{(targets.get(scene) or ['CV'] * len(factor))[k]} | " if targets else ""
+            lines.append(f"| {scene} | {band} | {target}" + " | ".join(f"{row[i]:.2f}" for i in t) + " |")
     return "\n".join(lines)
 
 
@@ -112,10 +130,12 @@ def report(runs: list[Path]) -> str:
     """Markdown: the speed table of the fold runs pooled, then (for a method with factors) their factor table."""
     text = speed_table(np.concatenate([fold_rows(run) for run in runs]))
     factors = {run.name: f for run in runs if (f := fold_factors(run)) is not None}
+    targets = {run.name: g for run in runs if (g := fold_targets(run)) is not None}
     if factors:
+        zero = "the band's target (CV or LANE_CV)" if targets else "CV itself"
         text += (
-            "\n\nThe offsets' factors of each fold's tested checkpoint (0: CV itself, 1: the network's offsets):"
-            f"\n\n{factor_table(factors)}"
+            f"\n\nThe offsets' factors of each fold's tested checkpoint (0: {zero}, 1: the network's offsets):"
+            f"\n\n{factor_table(factors, targets=targets or None)}"
         )
     return text
 
