@@ -3,9 +3,10 @@
 # split and run folder follow them, see mtpp.crossval.fold_command). A method's key names its output folder.
 # Recurring parts: "experiment=real" is the recipe (pre-training on the synthetic world, then fine-tuning);
 # an ablation is the recipe with one or two things changed; "trainer.max_epochs=0" (last) keeps the pre-trained
-# weights as they are (what the fine-tuning adds); "model.offset_scale=false model.offset_bands=[]": no offsets'
-# factors, so no speed bands of them; "callbacks.offset_scale_fit.shrink=null": the least-squares factors as they
-# are; "data.process.frame=heading data.rotation=false": motion along +x, so no rotation augmentation.
+# weights as they are (what the fine-tuning adds); "model.offset_scale=false model.offset_bands=[]
+# model.lane_prior=false": no offsets' factors, so no speed bands and no LANE_CV target of them;
+# "callbacks.offset_scale_fit.shrink=null": the least-squares factors as they are (and so CV as their target);
+# "data.process.frame=heading data.rotation=false": motion along +x, so no rotation augmentation.
 methods:
   recipe:
     label: MTPP (experiment=real)
@@ -18,6 +19,7 @@ methods:
       - pretrain=null
       - model.prior=none
       - model.offset_scale=false
+      - model.lane_prior=false
       - model.offset_bands=[]
       - model.mse_scale=1.0
       - model.label_smoothing=0.0
@@ -29,12 +31,13 @@ methods:
     overrides:
       - experiment=real
       - model.offset_scale=false
+      - model.lane_prior=false
       - model.offset_ridge=true
-  lane-prior:  # each speed band's factors shrink toward LANE_CV (CV along the car's own lane) or CV, as the nested fit chooses
-    label: recipe shrinking toward LANE_CV or CV per speed band (nested choice)
+  cv-target:  # the recipe before LANE_CV: every speed band's factors shrink toward CV
+    label: recipe shrinking toward CV only (no LANE_CV target)
     overrides:
       - experiment=real
-      - model.lane_prior=true
+      - model.lane_prior=false
   # ablations: the recipe with one or two things changed
   world-round2:  # pre-trained on the round-2 world (its fast traffic calibrated on the real scenes' speed bands)
     label: recipe pre-trained on the round-2 world (fast traffic calibrated)
@@ -50,6 +53,7 @@ methods:
     overrides:
       - experiment=real
       - model.offset_scale=false
+      - model.lane_prior=false
       - model.offset_bands=[]
   ls-factors:  # one band of factors (no speed bands), the least-squares ones as they are (no nested choice)
     label: recipe with one band of least-squares factors, not shrunk
@@ -163,6 +167,7 @@ methods:
       - experiment=real
       - model.prior=none
       - model.offset_scale=false
+      - model.lane_prior=false
       - model.offset_bands=[]
   paper-loss:  # the paper's loss: MSE in m^2, no label smoothing
     label: recipe with the paper's loss (MSE in m², no smoothing)
@@ -175,10 +180,10 @@ methods:
 groups:
   default: [recipe, paper]  # `--methods` when none are named
   # the README's main cross-validation table (make results, seed 0): the recipe, its variants, the paper's defaults
-  crossval: [recipe, lane-prior, ls-factors, classifier-only, pretrained-only, paper]
+  crossval: [recipe, cv-target, ls-factors, classifier-only, pretrained-only, paper]
   # the same folds with training seeds 1-4 (pre-training and fine-tuning): how much of the difference between the
-  # recipe, its lane-prior variant, its one band of least-squares factors, the lane classifier alone and their pre-trained weights is luck
-  seeds: [recipe, lane-prior, ls-factors, classifier-only, pretrained-only]
+  # recipe, its CV-only target, its one band of least-squares factors, the lane classifier alone and their pre-trained weights is luck
+  seeds: [recipe, cv-target, ls-factors, classifier-only, pretrained-only]
   # the recipe's ablations (seed 0), a step and a block of their own: 5 more pre-trainings, ~1.5 h on 2 cores
   ablations:
     - ridge

@@ -10,7 +10,9 @@
 # pre-trained (fine-tuning all of it on 4 real scenes made held-out scenes worse, most of all a fast road) but for
 # the lane classifier and one factor per future step and speed band on the offsets from CV (model.offset_scale,
 # model.offset_bands), least squares on the training scenes, each kept only as far as a nested
-# leave-one-training-scene-out says it carries over to a scene it was not fitted on (shrink).
+# leave-one-training-scene-out says it carries over to a scene it was not fitted on (shrink); and each band's
+# factors shrink toward CV or toward LANE_CV (constant velocity along the car's own lane), whichever that nested
+# choice scores better (model.lane_prior).
 defaults:
   - override /data: scenarionet
 model:
@@ -26,6 +28,7 @@ model:
   lr: 2.0e-4                   # fine-tuning (the pre-training uses the paper's 5e-4, below)
   offset_scale: true           # per-step factors on the offsets, fitted by the fine-tuning (the shrinkage toward CV)
   offset_bands: [8.0]          # m/s: factors of their own below and from 8 m/s (the realism report's "fast")
+  lane_prior: true             # each band shrinks toward CV or LANE_CV, as the nested choice says
   freeze: [motion_encoder, map_encoder, fusion, memory_proj, cond_proj, decoder]  # fine-tune the classifier + factors
 data:
   batch_size: 64

@@ -29,7 +29,8 @@ def test_methods_as_written():
     assert LABELS["ls-factors"] == "recipe with one band of least-squares factors, not shrunk"
     assert set(LABELS) == set(METHODS) and len(METHODS) == 28 and len(set(LABELS.values())) == len(LABELS)
     assert GROUPS["default"] == ("recipe", "paper")
-    assert GROUPS["crossval"] == ("recipe", "lane-prior", "ls-factors", "classifier-only", "pretrained-only", "paper")
+    assert GROUPS["crossval"] == ("recipe", "cv-target", "ls-factors", "classifier-only", "pretrained-only", "paper")
+    assert METHODS["cv-target"] == ["experiment=real", "model.lane_prior=false"]
     assert GROUPS["seeds"] == GROUPS["crossval"][:5] and len(GROUPS["ablations"]) == 19
 
 
