@@ -21,7 +21,7 @@ from pathlib import Path
 from mtpp.errors import ConfigError
 from mtpp.fsutil import write_json_atomic
 from mtpp.report import records
-from mtpp.rundir import is_held, lock, release
+from mtpp.rundir import holder, is_held, lock, release
 
 ROOT = Path("outputs/results")
 BEST = re.compile(r"\{best(?::([\w-]+))?\}")  # {best} or {best:<step>}: that training step's best checkpoint
@@ -164,17 +164,10 @@ def _lock_dir(name: str) -> Path:
     return ROOT / ".running" / name  # outside the step's folder, which a rerun removes
 
 
-def _running(name: str) -> str | None:
+def _running(name: str) -> int | None:
     """The pid of another process that holds step `name`'s lock now, or None."""
-    path = _lock_dir(name) / ".lock"
-    if not path.is_file() or is_held(path.parent):
-        return None
-    try:
-        lock(path.parent)
-    except ConfigError as e:
-        return str(e).split("(pid ", 1)[-1].split(")", 1)[0]
-    release(path.parent)
-    return None
+    folder = _lock_dir(name)
+    return None if is_held(folder) else holder(folder)
 
 
 def _codes(steps: tuple[Step, ...]) -> dict[records.Scope, str]:
