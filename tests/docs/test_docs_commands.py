@@ -251,6 +251,7 @@ COMMANDS: list[tuple[str, Run | Skip]] = [
             "curve files and checks the CLI"
         ),
     ),
+    (r"^python -m mtpp\.report\.braking ", Run()),
     (r"^python -m mtpp\.report( |$)", Run()),
     (
         r"^python -m mtpp\.baselines\.trajectron train ",
