@@ -103,34 +103,36 @@ def blocks() -> dict[str, str]:
         tables_block = _stamp(meta, made, steps=(*made_by, SWEEPS.name, TABLES.name)) + f"\n{via}\n\n" + table
     else:
         tables_block = None
-    step = {s.name: s for s in STEPS}
-    out = main_blocks() | realism_block()
-    for kind in ("synthetic", "real"):
-        eval_step, cmp_step = step[f"eval-{kind}"], step[f"compare-{kind}"]
-        res = _read(ROOT / cmp_step.name / "compare.json")
-        n = int(next(iter(res["methods"].values()))[f"{res['split']}/samples"])
-        cmds = [
-            step["main"].command(),
-            eval_step.command(),
-            *(step[t].command() for t in TPP_STEPS[kind]),
-            cmp_step.command(),
-        ]
-        budget = budget_lines(res.get("sources", {}))
-        budget = (
-            "\nHow Trajectron++ was trained (from its runs' `trajectron.json`):\n" + "\n".join(budget) + "\n"
-            if budget
-            else ""
-        )
-        out[f"compare-{kind}"] = (
-            _stamp(res, cmds, steps=("main", eval_step.name, *TPP_STEPS[kind], cmp_step.name))
-            + f"\n{n} samples of the {res['split']} split, every method on the same ones.\n"
-            + budget
-            + "\n"
-            + res["table"]
-        )
+    out = main_blocks() | realism_block() | compare_block("synthetic") | compare_block("real")
     if tables_block is not None:
         out["tables"] = tables_block
     return out | crossval_blocks() | speed_block()
+
+
+def compare_block(kind: str) -> dict[str, str]:
+    """The block `compare-<kind>` (synthetic: Tables 3-4 at equal budget; real): every method on the same samples,
+    with how each learned row was trained (its budget)."""
+    step = {s.name: s for s in STEPS}
+    eval_step, cmp_step = step[f"eval-{kind}"], step[f"compare-{kind}"]
+    res = _read(ROOT / cmp_step.name / "compare.json")
+    n = int(next(iter(res["methods"].values()))[f"{res['split']}/samples"])
+    cmds = [step["main"].command(), eval_step.command(), *(step[t].command() for t in TPP_STEPS[kind])]
+    budget = budget_lines(res.get("sources", {}))
+    budget = (
+        "\nHow each learned row was trained (from its run's records: Trajectron++'s `trajectron.json`, "
+        "MTPP's `metrics.json`):\n" + "\n".join(budget) + "\n"
+        if budget
+        else ""
+    )
+    return {
+        f"compare-{kind}": _stamp(
+            res, [*cmds, cmp_step.command()], steps=("main", eval_step.name, *TPP_STEPS[kind], cmp_step.name)
+        )
+        + f"\n{n} samples of the {res['split']} split, every method on the same ones.\n"
+        + budget
+        + "\n"
+        + res["table"]
+    }
 
 
 def main_blocks() -> dict[str, str]:
@@ -268,6 +270,8 @@ ONLY = {
     "main": main_blocks,
     "processing": main_blocks,
     "realism": realism_block,
+    "compare-synthetic": lambda: compare_block("synthetic"),
+    "compare-real": lambda: compare_block("real"),
     "crossval": crossval_blocks,
     "crossval-ablations": crossval_blocks,
     "crossval-speed": speed_block,

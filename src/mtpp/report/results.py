@@ -215,6 +215,7 @@ BLOCK_STEPS = {
     "main": ("main", "eval-real"),
     "processing": ("main", "eval-real"),
     "realism": ("realism",),
+    **{f"compare-{k}": ("main", f"eval-{k}", *TPP_STEPS[k], f"compare-{k}") for k in TPP_STEPS},
     "crossval": (CROSSVAL.name,),
     "crossval-ablations": (CROSSVAL.name, CROSSVAL_ABLATIONS.name),
     "crossval-speed": (CROSSVAL.name,),
