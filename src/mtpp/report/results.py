@@ -109,9 +109,11 @@ STEPS = (
 
 def crossval_step(name: str, methods: tuple[str, ...], *extra: str) -> Step:
     """`python -m mtpp.crossval` over the real scenes into ROOT/name (`extra`: train.py overrides of every fold); an
-    interrupted one resumes: mtpp.crossval keeps the finished folds (their stored config is checked)."""
+    interrupted one resumes: mtpp.crossval keeps the finished folds (their stored config is checked). One thread, so
+    two cross-validations run side by side on 2 cores (`--steps`: lanes); a fit's last digits depend a little on the
+    thread count, which is why it is part of the step's inputs."""
     argv = ("python", "-m", "mtpp.crossval", "--dataroot", REAL, "--out", f"{ROOT}/{name}", "--methods", *methods)
-    return Step(name, argv + (("--extra", *extra) if extra else ()), hydra=False, data=(REAL,), resumes=True)
+    return Step(name, argv + (("--extra", *extra) if extra else ()), hydra=False, data=(REAL,), resumes=True, threads=1)
 
 
 # Real traffic: leave-one-scene-out over the real scenes, the recipe, its variants and the paper's defaults (the
@@ -131,6 +133,7 @@ CROSSVAL_TPP_FOLDS = Step(
     hydra=False,
     data=(REAL,),
     resumes=True,
+    threads=1,
 )
 LOSO_PREDICTIONS = Step(
     "loso-predictions",
@@ -184,6 +187,7 @@ SWEEPS = Step(
     + ("decoding", "ablation", "alpha", "augmentation", "--seeds", "0", "1", "--out", f"{ROOT}/sweeps"),
     hydra=False,
     resumes=True,  # --run-missing trains only the jobs that have no finished run (metrics.json) yet
+    threads=1,
     # its runs depend on the jobs these list and find (the tables it prints are the tables step's to make)
     report=("src/mtpp/report/build.py", "src/mtpp/report/runs.py"),
 )
