@@ -324,3 +324,24 @@ def test_the_reports_rendering_code_counts_only_for_report_steps(tmp_path):
     assert pipeline.Step("t", ("python", "train.py", "experiment=quick")).scope is False
     assert pipeline.Step("c", ("python", "-m", "mtpp.compare")).scope is False
     assert results.SWEEPS.scope == ("src/mtpp/report/build.py", "src/mtpp/report/runs.py")
+
+
+def test_every_hydra_steps_overrides_parse():
+    """A Hydra step's arguments are overrides in Hydra's grammar (a row label with `(` in a dict key once failed
+    only after 3 h of upstream steps)."""
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+
+    parser = OverridesParser.create()
+    hydra_steps = [st for st in results.STEPS if st.hydra]
+    assert {"main", "compare-synthetic", "compare-real"} <= {st.name for st in hydra_steps}
+    for st in hydra_steps:
+        start = 3 if st.argv[1] == "-m" else 2  # python -m module ... | python script.py ...
+        for token in st.argv[start:]:  # {best}, {best:S}: a checkpoint the pipeline fills in
+            parser.parse_override(pipeline.BEST.sub("outputs/x.ckpt", token))  # raises on a bad input
+    labels = [str(k) for k in parser.parse_override(_compare_arg()).value()]
+    assert set(results.BUDGET_RUNS.values()) <= set(labels) and "Trajectron++ with a map" in labels
+
+
+def _compare_arg() -> str:
+    step = next(st for st in results.STEPS if st.name == "compare-synthetic")
+    return next(t for t in step.argv if t.startswith("predictions="))

@@ -132,14 +132,14 @@ def test_equal_budget_rows_state_each_learned_methods_budget(tmp_path):
     ev = tmp_path / "eval-budget-mtpp-cpu"
     (ev / ".hydra").mkdir(parents=True)
     (ev / ".hydra" / "config.yaml").write_text(f"ckpt_path: {train / 'checkpoints' / 'epoch019-fde5.123.ckpt'}\n")
-    names = ("Trajectron++", "Trajectron++ (map)", "MTPP", "MTPP CPU-sized (budget)", "CV")
+    names = ("Trajectron++", "Trajectron++ with a map", "MTPP", "MTPP CPU-sized", "CV")
     methods = {
         n: {f"test/{m}_{t}s": (1 + i / 10) * t for m in ("ADE", "FDE") for t in range(1, 7)} | {"test/samples": 9.0}
         for i, n in enumerate(names)
     }
     sources = {
         "Trajectron++": str(run / "predictions.npz"),
-        "MTPP CPU-sized (budget)": str(ev / "predictions.npz"),
+        "MTPP CPU-sized": str(ev / "predictions.npz"),
         "MTPP": "m.npz",
         "CV": "baseline:cv",
     }
@@ -148,15 +148,15 @@ def test_equal_budget_rows_state_each_learned_methods_budget(tmp_path):
     ours = t.groups[1]
     assert [r.label for r in ours.rows] == [
         "Trajectron++",
-        "Trajectron++ (map)",
+        "Trajectron++ with a map",
         "MTPP",
-        "MTPP CPU-sized (budget)",
+        "MTPP CPU-sized",
         "CV",
     ]
-    assert ours.rows[3].values["FDE_6s"] == methods["MTPP CPU-sized (budget)"]["test/FDE_6s"]
+    assert ours.rows[3].values["FDE_6s"] == methods["MTPP CPU-sized"]["test/FDE_6s"]
     md = render_markdown([t])
     want = (
-        "- **MTPP CPU-sized (budget)**: 4,200 steps (20.4 epochs), 61.2 min of training on 1 x cpu (x86_64), cap 90 "
+        "- **MTPP CPU-sized**: 4,200 steps (20.4 epochs), 61.2 min of training on 1 x cpu (x86_64), cap 90 "
         "min, stopped at a val FDE@6s plateau; best val FDE@6s 5.12 at step 3,700."
     )
     assert want in md and "2,000 iterations" in md

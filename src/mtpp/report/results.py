@@ -40,10 +40,10 @@ PAPER_SIZE = (
     "model.heads=8",
     "model.ff_dim=512",
 )
-BUDGET_RUNS = {  # step: its row label in compare-synthetic and Tables 3-4
-    "budget-mtpp-paper": "MTPP paper-sized (budget)",
-    "budget-mtpp-cpu": "MTPP CPU-sized (budget)",
-    "budget-mtpp-cv": "MTPP CPU-sized prior=cv (budget)",
+BUDGET_RUNS = {  # step: its row label in compare-synthetic and Tables 3-4 (a key of a Hydra dict: no ( ) [ ] , =)
+    "budget-mtpp-paper": "MTPP paper-sized",
+    "budget-mtpp-cpu": "MTPP CPU-sized",
+    "budget-mtpp-cv": "MTPP CPU-sized CV prior",
 }
 STEPS = (
     Step(
@@ -80,7 +80,7 @@ STEPS = (
             "data.max_eval_samples=3000",
             f"predictions={{MTPP: {ROOT}/eval-synthetic/predictions.npz, Trajectron++: {TPP_RUN}/predictions.npz, "
             + ", ".join(f"{label}: {ROOT}/eval-{b}/predictions.npz" for b, label in BUDGET_RUNS.items())
-            + f", Trajectron++ (map): {ROOT}/trajectron-synthetic-map/predictions.npz}}",
+            + f", Trajectron++ with a map: {ROOT}/trajectron-synthetic-map/predictions.npz}}",
             BASELINES,
         ),
         reads=(
@@ -172,7 +172,7 @@ COMPARE_REAL = Step(
 CURVES = Step(
     "curves",
     ("python", "-m", "mtpp.report.curves", *(f"{ROOT}/{b}" for b in BUDGET_RUNS), TPP_RUN)
-    + (f"{ROOT}/trajectron-synthetic-map", "--labels", *BUDGET_RUNS.values(), "Trajectron++", "Trajectron++ (map)")
+    + (f"{ROOT}/trajectron-synthetic-map", "--labels", *BUDGET_RUNS.values(), "Trajectron++", "Trajectron++ with a map")
     + ("--out", "docs/img/learning-curves.png"),
     hydra=False,
     reads=(*BUDGET_RUNS, "trajectron-synthetic", "trajectron-synthetic-map"),
