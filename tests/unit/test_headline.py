@@ -17,7 +17,10 @@ def _bodies() -> dict[str, str]:
         "compare-synthetic": STAMP.format("aaa")
         + COMPARE
         + "| CV | 3.50 | 0.40 | 2.60 | 8.60 | 99 |\n| MTPP | 2.50 | 0.50 | 1.80 | **6.00** | 99 |\n"
-        + "| Trajectron++ | 2.10 | 0.20 | 1.40 | 5.50 | 99 |\n\n| method | predictions |\n|---|---:|\n| CV | 7 |\n",
+        + "| Trajectron++ | 2.10 | 0.20 | 1.40 | 5.50 | 99 |\n| LANE_CV | 3.30 | 0.40 | 2.40 | 8.10 | 99 |\n"
+        + "| MTPP paper-sized | 2.30 | 0.70 | 1.70 | 5.40 | 99 |\n| MTPP CPU-sized | 2.40 | 0.50 | 1.80 | 5.45 | 99 |\n"
+        + "| Trajectron++ with a map | 2.60 | 0.30 | 1.80 | 6.60 | 99 |\n"
+        + "\n| method | predictions |\n|---|---:|\n| CV | 7 |\n",
         "crossval": STAMP.format("bbb")
         + "Folds (test scene each): scene-1, scene-2, scene-3. Metres.\n\n"
         + CROSSVAL
@@ -41,9 +44,12 @@ def test_render_copies_each_cell_from_its_block():
     rows = {line.split(" | ")[1]: line for line in text.splitlines() if line.startswith("| ") and " | " in line}
     assert (
         "| 2.50 | 0.50 | 1.80 | 6.00 | 99 | [`compare-synthetic`](docs/results.md) (`aaa`) |"
-        in rows["MTPP, main job (`make run`)"]
+        in rows["MTPP, main job (`make run`, 12 epochs)"]
     )
-    assert "| 2.10 | 0.20 | 1.40 | 5.50 | 99 |" in rows["Trajectron++, trained on the main job's samples"]
+    assert "| 2.10 | 0.20 | 1.40 | 5.50 | 99 |" in rows["Trajectron++, equal budget"]
+    assert "| 2.30 | 0.70 | 1.70 | 5.40 | 99 |" in rows["MTPP paper-sized, equal budget"]
+    assert "| 2.60 | 0.30 | 1.80 | 6.60 | 99 |" in rows["Trajectron++ with a map, equal budget"]
+    assert "| 3.30 | 0.40 | 2.40 | 8.10 | 99 |" in rows["LANE_CV"]
     assert (
         "| 1.90 | 0.30 | 1.50 | 4.40 | 77 | [`crossval`](docs/results.md) (`bbb`) |"
         in rows["MTPP, `experiment=real` (seed 0)"]

@@ -10,6 +10,7 @@ import re
 from dataclasses import dataclass
 
 from mtpp.crossval import LABELS
+from mtpp.report.results import BUDGET_RUNS
 
 COLUMNS = ("ADE@6s", "FDE@1s", "FDE@3s", "FDE@6s")  # in every source block but crossval-seeds (no ADE@6s)
 
@@ -27,9 +28,13 @@ RECIPE = LABELS["recipe"]
 WORLD = "default synthetic world, test split"
 REAL = "real scenes, leave-one-scene-out"
 ROWS = (
-    Row("compare-synthetic", WORLD, "MTPP", "MTPP, main job (`make run`)"),
-    Row("compare-synthetic", WORLD, "Trajectron++", "Trajectron++, trained on the main job's samples"),
+    Row("compare-synthetic", WORLD, "MTPP", "MTPP, main job (`make run`, 12 epochs)"),
+    Row("compare-synthetic", WORLD, BUDGET_RUNS["budget-mtpp-paper"], "MTPP paper-sized, equal budget"),
+    Row("compare-synthetic", WORLD, BUDGET_RUNS["budget-mtpp-cpu"], "MTPP CPU-sized, equal budget"),
+    Row("compare-synthetic", WORLD, "Trajectron++", "Trajectron++, equal budget"),
+    Row("compare-synthetic", WORLD, "Trajectron++ with a map", "Trajectron++ with a map, equal budget"),
     Row("compare-synthetic", WORLD, "CV", "CV"),
+    Row("compare-synthetic", WORLD, "LANE_CV", "LANE_CV"),
     Row("crossval", REAL, RECIPE, "MTPP, `experiment=real` (seed 0)"),
     Row("crossval-seeds", REAL, RECIPE, "MTPP, `experiment=real`", seed="mean of"),
     Row("crossval", REAL, "CV", "CV"),
