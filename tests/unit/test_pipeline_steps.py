@@ -339,7 +339,7 @@ def test_every_hydra_steps_overrides_parse():
         for token in st.argv[start:]:  # {best}, {best:S}: a checkpoint the pipeline fills in
             parser.parse_override(pipeline.BEST.sub("outputs/x.ckpt", token))  # raises on a bad input
     labels = [str(k) for k in parser.parse_override(_compare_arg()).value()]
-    assert set(results.BUDGET_RUNS.values()) <= set(labels) and "Trajectron++ with a map" in labels
+    assert set(results.BUDGET_RUNS.values()) <= set(labels) and results.TPP_MAP_LABEL in labels
 
 
 def _compare_arg() -> str:

@@ -10,7 +10,7 @@ import re
 from dataclasses import dataclass
 
 from mtpp.crossval import LABELS
-from mtpp.report.results import BUDGET_RUNS
+from mtpp.report.results import BUDGET_RUNS, TPP_LABEL, TPP_MAP_LABEL
 
 COLUMNS = ("ADE@6s", "FDE@1s", "FDE@3s", "FDE@6s")  # in every source block but crossval-seeds (no ADE@6s)
 
@@ -31,8 +31,8 @@ ROWS = (
     Row("compare-synthetic", WORLD, "MTPP", "MTPP, main job (`make run`, 12 epochs)"),
     Row("compare-synthetic", WORLD, BUDGET_RUNS["budget-mtpp-paper"], "MTPP paper-sized, equal budget"),
     Row("compare-synthetic", WORLD, BUDGET_RUNS["budget-mtpp-cpu"], "MTPP CPU-sized, equal budget"),
-    Row("compare-synthetic", WORLD, "Trajectron++", "Trajectron++, equal budget"),
-    Row("compare-synthetic", WORLD, "Trajectron++ with a map", "Trajectron++ with a map, equal budget"),
+    Row("compare-synthetic", WORLD, TPP_LABEL, "Trajectron++, equal budget"),
+    Row("compare-synthetic", WORLD, TPP_MAP_LABEL, "Trajectron++ with a map, equal budget"),
     Row("compare-synthetic", WORLD, "CV", "CV"),
     Row("compare-synthetic", WORLD, "LANE_CV", "LANE_CV"),
     Row("crossval", REAL, RECIPE, "MTPP, `experiment=real` (seed 0)"),

@@ -45,6 +45,7 @@ BUDGET_RUNS = {  # step: its row label in compare-synthetic and Tables 3-4 (a ke
     "budget-mtpp-cpu": "MTPP CPU-sized",
     "budget-mtpp-cv": "MTPP CPU-sized CV prior",
 }
+TPP_LABEL, TPP_MAP_LABEL = "Trajectron++", "Trajectron++ with a map"  # trajectron-synthetic(-map)'s row labels
 STEPS = (
     Step(
         "realism",
@@ -78,9 +79,9 @@ STEPS = (
             "-m",
             "mtpp.compare",
             "data.max_eval_samples=3000",
-            f"predictions={{MTPP: {ROOT}/eval-synthetic/predictions.npz, Trajectron++: {TPP_RUN}/predictions.npz, "
+            f"predictions={{MTPP: {ROOT}/eval-synthetic/predictions.npz, {TPP_LABEL}: {TPP_RUN}/predictions.npz, "
             + ", ".join(f"{label}: {ROOT}/eval-{b}/predictions.npz" for b, label in BUDGET_RUNS.items())
-            + f", Trajectron++ with a map: {ROOT}/trajectron-synthetic-map/predictions.npz}}",
+            + f", {TPP_MAP_LABEL}: {ROOT}/trajectron-synthetic-map/predictions.npz}}",
             BASELINES,
         ),
         reads=(
@@ -172,7 +173,7 @@ COMPARE_REAL = Step(
 CURVES = Step(
     "curves",
     ("python", "-m", "mtpp.report.curves", *(f"{ROOT}/{b}" for b in BUDGET_RUNS), TPP_RUN)
-    + (f"{ROOT}/trajectron-synthetic-map", "--labels", *BUDGET_RUNS.values(), "Trajectron++", "Trajectron++ with a map")
+    + (f"{ROOT}/trajectron-synthetic-map", "--labels", *BUDGET_RUNS.values(), TPP_LABEL, TPP_MAP_LABEL)
     + ("--out", "docs/img/learning-curves.png"),
     hydra=False,
     reads=(*BUDGET_RUNS, "trajectron-synthetic", "trajectron-synthetic-map"),
