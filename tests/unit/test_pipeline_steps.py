@@ -198,6 +198,24 @@ def test_changed_data_reruns(root):
     assert runs(tmp, "a") == 2
 
 
+def test_a_recopied_dataroot_is_the_same_data_and_new_content_is_not(root):
+    """The data digest reads content, not mtime: a dataroot copied afresh (new mtimes, as each session's shared
+    folder is) reuses the step; one byte changed in a scene, same size, reruns it."""
+    import os
+
+    tmp, _ = root
+    data = tmp / "scenes"
+    data.mkdir()
+    (data / "s1.pkl").write_bytes(b"12")
+    step = fake(tmp, "a", data=(str(data),))
+    pipeline.run_steps((step,))
+    os.utime(data / "s1.pkl", ns=(10**18, 10**18))
+    assert not pipeline.plan((step,))[0].run
+    (data / "s1.pkl").write_bytes(b"13")
+    os.utime(data / "s1.pkl", ns=(10**18, 10**18))
+    assert pipeline.plan((step,))[0].reason == f"the data in {data} changed"
+
+
 def test_step_before_its_upstream_is_an_error(root):
     tmp, _ = root
     with pytest.raises(SystemExit, match=r"^mtpp: error: step 'b' reads step 'a', which comes after it$"):

@@ -18,7 +18,6 @@ CODE = ("src", "conf", "train.py", "eval.py", "pyproject.toml")  # what can chan
 RENDERING = "src/mtpp/report/"  # the report: only the steps that run its modules can change with it
 SHARED = ("src/mtpp/report/__init__.py", "src/mtpp/report/text.py")  # its files other modules import (test_imports)
 PACKAGES = ("torch", "lightning", "numpy")  # their versions are inputs too
-SCENARIONET = "mtpp.sources.scenarionet.ScenarioNetSource"
 RECORD = ".step.json"  # written (atomically) when the step succeeds
 STARTED = ".step-started.json"  # written when it starts: the inputs of a run that may be interrupted
 
@@ -100,10 +99,19 @@ def packages() -> dict[str, str]:
 
 
 def data_digest(dataroot: str) -> str:
-    """Digest of a ScenarioNet dataroot's files (relative path, size, mtime: the sample cache's fingerprint)."""
-    from mtpp.data.cache import input_fingerprint
+    """Digest of a ScenarioNet dataroot's files: relative path, size and content (not mtime, which changes
+    whenever the folder is copied afresh, so a step's record survives a re-copied dataroot)."""
+    from mtpp.sources.scenarionet import ScenarioNetSource
 
-    return digest(input_fingerprint({"_target_": SCENARIONET, "root": dataroot}) or {})
+    base, files = ScenarioNetSource.input_files(dataroot)
+    out = {}
+    for f in files:
+        try:
+            data = f.read_bytes()
+        except OSError:
+            continue
+        out[str(f.relative_to(base))] = [len(data), hashlib.sha256(data).hexdigest()]
+    return digest(out)
 
 
 def read(path: Path) -> dict | None:
