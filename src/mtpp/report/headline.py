@@ -26,7 +26,8 @@ class Row:
 
 RECIPE = LABELS["recipe"]
 WORLD = "default synthetic world, test split"
-REAL = "real scenes, leave-one-scene-out"
+FOLDS = "real scenes, leave-one-scene-out (train on 3, validate on 1)"  # Trajectron++'s folds (`--val fewest`)
+REAL = "real scenes, leave-one-scene-out (train on 4)"  # mtpp.crossval's default folds
 ROWS = (
     Row("compare-synthetic", WORLD, "MTPP", "MTPP, main job (`make run`, 12 epochs)"),
     Row("compare-synthetic", WORLD, BUDGET_RUNS["budget-mtpp-paper"], "MTPP paper-sized, equal budget"),
@@ -35,16 +36,17 @@ ROWS = (
     Row("compare-synthetic", WORLD, TPP_MAP_LABEL, "Trajectron++ with a map, equal budget"),
     Row("compare-synthetic", WORLD, "CV", "CV"),
     Row("compare-synthetic", WORLD, "LANE_CV", "LANE_CV"),
-    Row("crossval", REAL, RECIPE, "MTPP, `experiment=real` (seed 0)"),
-    Row("crossval-seeds", REAL, RECIPE, "MTPP, `experiment=real`", seed="mean of"),
-    Row("crossval", REAL, "CV", "CV"),
+    Row("compare-real", FOLDS, "MTPP-recipe-LOSO", "MTPP, `experiment=real` (seed 0)"),
+    Row("compare-real", FOLDS, "Trajectron++-real-LOSO", "Trajectron++, trained on the real scenes"),
     Row(
         "compare-real",
-        "real scenes, all as test (Trajectron++: leave-one-scene-out)",
-        "Trajectron++-real-LOSO",
-        "Trajectron++, trained on the real scenes",
+        FOLDS,
+        "Trajectron++-synthetic-then-real-LOSO",
+        "Trajectron++, pre-trained on the world, fine-tuned on the real scenes",
     ),
-    Row("compare-real", "real scenes, all as test (Trajectron++: leave-one-scene-out)", "CV", "CV"),
+    Row("compare-real", FOLDS, "LANE_CV", "LANE_CV"),
+    Row("compare-real", FOLDS, "CV", "CV"),
+    Row("crossval-seeds", REAL, RECIPE, "MTPP, `experiment=real`", seed="mean of"),
 )
 
 
@@ -110,13 +112,18 @@ def render(bodies: dict[str, str], links: dict[str, str]) -> str:
     notes = [
         f"Metres; ADE/FDE@Ns: the mean/final displacement of the most probable path over/at N s, against the raw "
         f"annotations. The real scenes are {len(scenes)} nuScenes-mini scenes ({', '.join(scenes)}) in ScenarioNet "
-        f"format; leave-one-scene-out: each fold trains on the other scenes and tests on its own, and the folds are "
-        f"pooled. The recipe's design (its two speed bands and the grid of shrink multipliers) was chosen on these "
-        f"same {len(scenes)} scenes, and the synthetic world was calibrated to them, so the real rows are not a "
+        f"format; leave-one-scene-out: each fold tests on one scene and trains on the others (on all "
+        f"{len(scenes) - 1}, or on {len(scenes) - 2} with the one of fewest samples held out for validation, as "
+        f"Trajectron++'s folds), and the folds are pooled. The "
+        f"recipe's design (its two speed bands, the grid of shrink multipliers, LANE_CV as its target) was chosen on "
+        f"these same {len(scenes)} scenes, and the synthetic world was calibrated to them, so the real rows are not a "
         f"held-out benchmark; no full-nuScenes run is reported."
     ]
     if fde:
-        notes.append(f"Over its {len(fde)} training seeds its FDE@6s runs from {fde[0]:.2f} to {fde[-1]:.2f}.")
+        notes.append(
+            f"Over {len(fde)} training seeds (train on {len(scenes) - 1}) the recipe's FDE@6s runs from "
+            f"{fde[0]:.2f} to {fde[-1]:.2f}."
+        )
     real = {
         b: (_find(tables[b], Row(b, "", "CV", "")).get("samples"), commit_of(bodies[b]))
         for b in ("crossval", "compare-real")
