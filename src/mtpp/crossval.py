@@ -74,16 +74,21 @@ def compose_train(overrides: list[str]):
         return compose("train", overrides=[o for o in overrides if not o.startswith("hydra.")])
 
 
-def samples_per_scene(dataroot: str, extra: list[str]) -> dict[str, int]:
-    """{scene: processed samples} of the folder, through the recipe's data config (builds the shared cache)."""
+def recipe_data(dataroot: str, overrides: list[str], stage: str = "fit"):
+    """The recipe's data module of the folder (its data config plus `overrides`), prepared and set up for `stage`
+    (builds the shared cache)."""
     from hydra.utils import instantiate
 
-    data_extra = [o for o in extra if o.startswith(("data.", "+data.", "paths."))]
-    cfg = compose_train([*METHODS["recipe"], f"data.dataroot={dataroot}", *data_extra])
-    dm = instantiate(cfg.data)
+    dm = instantiate(compose_train([*METHODS["recipe"], f"data.dataroot={dataroot}", *overrides]).data)
     dm.prepare_data()
-    dm.setup("fit")
-    return dict(sorted(dm.scene_counts().items()))
+    dm.setup(stage)
+    return dm
+
+
+def samples_per_scene(dataroot: str, extra: list[str]) -> dict[str, int]:
+    """{scene: processed samples} of the folder, through the recipe's data config (builds the shared cache)."""
+    data_extra = [o for o in extra if o.startswith(("data.", "+data.", "paths."))]
+    return dict(sorted(recipe_data(dataroot, data_extra).scene_counts().items()))
 
 
 LAUNCHERS = ("basic", "joblib", "submitit_local", "submitit_slurm")  # hydra/launcher options the folds run on

@@ -25,14 +25,9 @@ SHRINK = (0.0, 0.25, 0.5, 0.75, 1.0)  # the recipe's multipliers (conf/experimen
 def real_samples(dataroot: str) -> dict[str, np.ndarray]:
     """The recipe's samples of every scene of `dataroot` (all in one split): features (N, H, F), future (N, T, 2),
     lanes (N, 3, P, 2), lane_mask (N, 3), scene (N,) int (index into `names`), names (S,)."""
-    from hydra.utils import instantiate
+    from mtpp.crossval import recipe_data
 
-    from mtpp.crossval import METHODS, compose_train
-
-    cfg = compose_train([*METHODS["recipe"], f"data.dataroot={dataroot}", "data.split.ratios=[0,0,1]"])
-    dm = instantiate(cfg.data)
-    dm.prepare_data()
-    dm.setup("test")
+    dm = recipe_data(dataroot, ["data.split.ratios=[0,0,1]"], "test")
     keys = ("features", "future", "lanes", "lane_mask", "index")
     parts = {k: [] for k in keys}
     for b in dm.test_dataloader():
@@ -74,15 +69,15 @@ def report(samples: dict[str, np.ndarray], edges: tuple[float, ...] = (8.0,)) ->
     """Markdown: FDE@6s per speed band (and all) of CV, LANE_CV and the braking CV (as fitted, and shrunk), then
     each fold's factor at 6 s per band."""
     from mtpp.baselines.lane_following import lane_following
+    from mtpp.baselines.physics import constant_velocity
     from mtpp.models.residual import CVResidual, OffsetScale
 
     feats = torch.as_tensor(samples["features"], dtype=torch.float64)
     future = torch.as_tensor(samples["future"], dtype=torch.float64)
     scene = torch.as_tensor(samples["scene"], dtype=torch.long)
     steps = future.shape[1]
-    n = torch.arange(1, steps + 1, dtype=feats.dtype)
-    cv = CVResidual.last_step(feats)[:, None] * n[None, :, None]  # (N, T, 2) CV, as the recipe's head makes it
     history = feats[..., :2].numpy()
+    cv = torch.from_numpy(constant_velocity(history, steps) - history[:, -1:, :])  # (N, T, 2) in the frame
     lane = torch.from_numpy(
         lane_following(history, samples["lanes"].astype(np.float64), samples["lane_mask"]) - history[:, -1:, :]
     )

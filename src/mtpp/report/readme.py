@@ -344,15 +344,18 @@ def main(argv: list[str] | None = None) -> None:
         "--run",
         action="store_true",
         help=f"run the steps into {ROOT}, reusing each finished one whose command, code, packages, data and upstream "
-        f"steps are unchanged (pipeline.run_steps); all of them on 2 cores: MTPP ~25 min, Trajectron++ to a plateau "
-        f"within 90 min + ~15 min of real-scene folds, cross-validations ~3 h",
+        f"steps are unchanged (pipeline.run_steps); all of them on 2 cores, in two one-thread lanes, about 7 h (the "
+        f"Makefile's `results` target lists each step's time)",
     )
     p.add_argument("--fresh", action="store_true", help="with --run: rerun every step, reusing none")
     p.add_argument(
         "--dry-run", action="store_true", help="print which steps --run would reuse or run, and why; run nothing"
     )
     p.add_argument(
-        "--tables", action="store_true", help="with --run: also the paper's Tables 1, 2 and 5 (4 runs, ~10 min more)"
+        "--tables",
+        action="store_true",
+        help="with --run: also the sweeps (Tables 1, 2 and 5, alpha and augmentation: 36 runs, 2 seeds, ~1 h on one "
+        "thread) and the tables step",
     )
     p.add_argument("--root", type=Path, default=Path("."), help="the folder of README.md and docs/ (see PAGES)")
     p.add_argument(
