@@ -184,13 +184,19 @@ def test_fresh_reruns_everything(root):
     assert (runs(tmp, "a"), runs(tmp, "b")) == (2, 2)
 
 
-def test_changed_data_reruns(root):
-    tmp, _ = root
+def _step_on_scenes(tmp, content: bytes):
+    """(a dataroot holding one scene file of `content`, a fake step reading it), the step run once."""
     data = tmp / "scenes"
     data.mkdir()
-    (data / "s1.pkl").write_bytes(b"1")
+    (data / "s1.pkl").write_bytes(content)
     step = fake(tmp, "a", data=(str(data),))
     pipeline.run_steps((step,))
+    return data, step
+
+
+def test_changed_data_reruns(root):
+    tmp, _ = root
+    data, step = _step_on_scenes(tmp, b"1")
     pipeline.run_steps((step,))
     (data / "s2.pkl").write_bytes(b"2")
     assert pipeline.plan((step,))[0].reason == f"the data in {data} changed"
@@ -204,11 +210,7 @@ def test_a_recopied_dataroot_is_the_same_data_and_new_content_is_not(root):
     import os
 
     tmp, _ = root
-    data = tmp / "scenes"
-    data.mkdir()
-    (data / "s1.pkl").write_bytes(b"12")
-    step = fake(tmp, "a", data=(str(data),))
-    pipeline.run_steps((step,))
+    data, step = _step_on_scenes(tmp, b"12")
     os.utime(data / "s1.pkl", ns=(10**18, 10**18))
     assert not pipeline.plan((step,))[0].run
     (data / "s1.pkl").write_bytes(b"13")
