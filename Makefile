@@ -32,7 +32,7 @@ install-trajectron: $(STAMP)
 run: $(STAMP)
 	$(BIN)/python train.py experiment=quick $(ARGS)
 
-# Every results table of the README, from runs of this code (measured on a 2-core machine, two one-thread lanes: the equal-budget rows of Tables 3-4 up to 90 min each (MTPP paper-sized 90 min, CPU-sized 17, CV prior 15; Trajectron++ 44, with a map 90), the main job ~10 min (~16 beside another lane), the real-scene steps (Trajectron++'s folds, fine-tuning, comparison) ~25 min, the cross-validation ~10 min and ~7 min per further seed (4), the ablations' folds, Tables 1, 2 and 5 and the alpha and augmentation sweeps ~1 h (36 runs, 2 seeds); about 7 h of lane time in all, 3.5 h on two lanes).
+# Every results table of the README, from runs of this code (measured on a 2-core machine, two one-thread lanes: the equal-budget rows of Tables 3-4 up to 90 min each (over two runs: MTPP paper-sized 83-90 min, CPU-sized 17-18, CV prior 8-15; Trajectron++ 44-63, with a map 90), the main job ~10 min (~16 beside another lane), the real-scene steps (Trajectron++'s folds, fine-tuning, comparison) ~25 min, the cross-validation ~10 min and ~7 min per further seed (4), the ablations' folds, Tables 1, 2 and 5 and the alpha and augmentation sweeps ~1 h (36 runs, 2 seeds); about 7 h of lane time in all, 3.5 h on two lanes).
 # It resumes: a step that finished (its outputs/results/<step>/.step.json) is reused unless its command, the code (src/, conf/, train.py, eval.py, pyproject.toml: not the docs), the packages, the data or a step it reads changed; so it can run in parts, on several days. FRESH=1: every step again.
 results: $(STAMP)
 	$(BIN)/python -m mtpp.report.readme --run --tables $(if $(FRESH),--fresh) $(ARGS)
